@@ -1,0 +1,39 @@
+# v2c-data: two commands to get going.
+#   make demo   build the bundled sample workspace and open it in the review UI
+#   make test   run the whole test suite (installs what it needs)
+PYTHON ?= python3.11
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+WS     ?= demo-workspace
+
+.PHONY: demo test lint bench clean
+
+$(VENV)/.core:
+	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(VENV)/.test: $(VENV)/.core pyproject.toml
+	$(PY) -m pip install -q -e '.[models,test]'
+	@command -v chromium >/dev/null || command -v /usr/bin/chromium >/dev/null || \
+	  { (apt-get update -qq && apt-get install -y -qq chromium) || echo "warning: could not install Debian chromium; browser tests will skip"; }
+	touch $@
+
+demo: $(VENV)/.core
+	$(VENV)/bin/v2c sample $(WS)
+	$(VENV)/bin/v2c ssv2 build --workspace $(WS) \
+	  --labels $(WS)/sources/ssv2/labels.json --train $(WS)/sources/ssv2/train.json \
+	  --validation $(WS)/sources/ssv2/validation.json --test $(WS)/sources/ssv2/test.json \
+	  --videos $(WS)/sources/ssv2/videos
+	$(VENV)/bin/v2c review $(WS)
+
+test: $(VENV)/.test
+	$(PY) -m pytest -q
+
+lint: $(VENV)/.test
+	$(VENV)/bin/ruff check v2c_data tests benchmarks
+
+clean:
+	rm -rf $(VENV) $(WS) .pytest_cache

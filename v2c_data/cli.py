@@ -1,0 +1,131 @@
+"""The ``v2c`` command. Thin: each command parses its arguments, calls one library function, prints.
+
+Usage mistakes exit 2 with "Try 'v2c ... --help'"; other failures exit 1 with one line naming the
+input (add ``--debug`` for the traceback).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+from rich.console import Console
+
+from v2c_data.errors import V2CError
+
+console = Console(stderr=True)
+
+EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
+EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
+WORKSPACE = click.Path(file_okay=False, path_type=Path)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+@click.version_option(package_name="v2c-data")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """v2c: build, pre-annotate, review and export video -> robot-command datasets."""
+    ctx.obj = {"debug": debug}
+
+
+# ---- v2c env ---------------------------------------------------------------------------------------
+@cli.command("env")
+def env_command() -> None:
+    """Print versions of v2c and its main dependencies (paste this into bug reports)."""
+    from v2c_data.environment import describe_environment
+
+    for key, value in describe_environment().items():
+        click.echo(f"{key}: {value}")
+
+
+# ---- v2c sample ------------------------------------------------------------------------------------
+@cli.command("sample")
+@click.argument("workspace", type=WORKSPACE)
+@click.option("--seed", default=0, show_default=True, help="Random seed of the generated sample.")
+def sample_command(workspace: Path, seed: int) -> None:
+    """Write the bundled SSv2-format sample (JSON files and generated webm clips) into WORKSPACE/sources/ssv2/."""
+    from v2c_data.sample import write_sample
+
+    paths = write_sample(workspace, seed=seed)
+    click.echo(f"sample written to {paths.root} ({paths.num_videos} videos)")
+
+
+# ---- v2c ssv2 ... ----------------------------------------------------------------------------------
+@cli.group("ssv2")
+def ssv2_group() -> None:
+    """Something-Something V2: build the ten-primitive splits from the official files."""
+
+
+@ssv2_group.command("build")
+@click.option("--labels", type=EXISTING_FILE, required=True, help="something-something-v2-labels.json")
+@click.option("--train", type=EXISTING_FILE, required=True, help="something-something-v2-train.json")
+@click.option("--validation", type=EXISTING_FILE, required=True, help="something-something-v2-validation.json")
+@click.option("--test", type=EXISTING_FILE, help="something-something-v2-test.json (ids only; becomes 'unlabelled').")
+@click.option("--videos", type=EXISTING_DIR, help="Folder of <id>.webm videos; missing ones are recorded per clip.")
+@click.option("--templates", type=EXISTING_FILE, help="Template mapping CSV (default: the shipped strict profile).")
+@click.option(
+    "--profile",
+    type=click.Choice(["strict", "broad"]),
+    default="strict",
+    show_default=True,
+    help="Which column set of the shipped mapping to use (ignored with --templates).",
+)
+@click.option("--workspace", type=WORKSPACE, required=True, help="Workspace folder (created if missing).")
+@click.option("--strict", "strict_entries", is_flag=True, help="Fail on the first bad entry instead of rejecting it.")
+def ssv2_build_command(**kwargs) -> None:
+    """Read the official SSv2 files and write clips.parquet, rejected.parquet and reports/build.json."""
+    from v2c_data.ssv2 import build_ssv2, print_report
+
+    report = build_ssv2(**kwargs)
+    print_report(report)
+
+
+# ---- v2c objects ... -------------------------------------------------------------------------------
+@cli.group("objects")
+def objects_group() -> None:
+    """Object names: canonical category and set (standard / novel / other) of free text."""
+
+
+@objects_group.command("normalize")
+@click.argument("texts", nargs=-1)
+@click.option("--file", "file", type=click.File("r", encoding="utf-8"), help="One text per line ('-' for stdin).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per line: text, name, set.")
+def objects_normalize_command(texts: tuple[str, ...], file, as_json: bool) -> None:
+    """Print the canonical name and set of each TEXT (and of each line of --file), in input order."""
+    import orjson
+
+    from v2c_data.objects import normalize
+
+    inputs = list(texts) + ([line.rstrip("\r\n") for line in file] if file else [])
+    if not inputs:
+        raise click.UsageError("give TEXT arguments or --file")
+    for text in inputs:
+        result = normalize(text)
+        if as_json:
+            click.echo(orjson.dumps({"text": result.text, "name": result.name, "set": result.set}).decode())
+        else:
+            click.echo(f"{result.text}\t{result.name if result.name is not None else ''}\t{result.set}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``v2c`` console script."""
+    debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    try:
+        cli.main(args=argv, prog_name="v2c", standalone_mode=False)
+    except click.exceptions.Abort:
+        console.print("aborted")
+        sys.exit(130)
+    except click.ClickException as err:
+        err.show()
+        sys.exit(err.exit_code)
+    except (V2CError, OSError) as err:
+        if debug:
+            raise
+        console.print(f"[red]error:[/red] {err}", markup=True, highlight=False)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""Object names: free text typed by crowd workers or reviewers -> a canonical category and its set.
+
+SSv2 placeholders are free text: ``pen``, ``a pen``, ``pens``, ``\\"plastic chair``, ``a glas bottle``,
+``orange cup``, ``a box of tissues``. Commands need one canonical name per thing, and the paper's splits
+need to know whether it is one of the 12 standard or 9 novel categories (``annotations/objects.yaml``).
+
+The rule, in order: clean (lower case, control characters and punctuation dropped), drop leading
+articles and quantities, ``X of Y`` -> X (or Y when X is a measure such as ``piece`` or ``pair``), cut
+trailing modifiers (``cup with water`` -> cup), lemmatise the head noun (lemminflect: ``knives`` ->
+knife), then match the longest suffix against the categories and their aliases (so ``water bottle`` is a
+bottle and ``bottle cap`` a cap), then a fuzzy match of the head noun for typos (rapidfuzz), else the
+cleaned head noun itself in set ``other``. Results are cached per unique string.
+
+>>> normalize("a box of tissues")
+ObjectName(text='a box of tissues', name='box', set='standard')
+>>> [normalize(t).name for t in ["water bottle", "bottle cap", "orange cup", "Knives", "a glas bottle"]]
+['bottle', 'cap', 'cup', 'knife', 'bottle']
+>>> normalize("two red chillies").set
+'novel'
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+import unicodedata
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import yaml
+from lemminflect import getLemma
+from rapidfuzz import fuzz, process
+
+OBJECTS_YAML = Path(str(resources.files("v2c_data") / "annotations" / "objects.yaml"))
+
+DETERMINERS = frozenset(
+    "a an the some any my your his her its our their this that these those another each every "
+    "one two three four five six seven eight nine ten few several many lots".split()
+)
+MEASURES = frozenset(
+    "piece pieces pair pairs bunch bunches handful lot lots couple set sets stack stacks pile piles bit bits "
+    "sheet sheets slice slices roll rolls bundle bundles group groups heap".split()
+)
+MODIFIER_WORDS = frozenset(
+    "with on in from for that which full filled containing inside under near without at into onto to by "
+    "made over behind beside".split()
+)
+FUZZY_MIN_SCORE = 88  # rapidfuzz ratio 0-100; lower catches more typos but also maps real words wrongly
+FUZZY_MIN_LENGTH = 4  # shorter words (pen/pan, cap/cup) are too close to fuzz safely
+
+_NOT_WORD = re.compile(r"[^a-z0-9'\- ]+")
+
+
+@dataclass(frozen=True)
+class ObjectName:
+    """One normalised object name: the input ``text``, canonical ``name`` (None if nothing is left) and ``set``."""
+
+    text: str
+    name: str | None
+    set: str
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """The categories of ``objects.yaml``: alias/name -> canonical name, and canonical name -> set."""
+
+    aliases: dict[str, str]
+    sets: dict[str, str]
+    version: int
+
+    @property
+    def names(self) -> list[str]:
+        return sorted(self.sets)
+
+    def names_in(self, object_set: str) -> list[str]:
+        return sorted(n for n, s in self.sets.items() if s == object_set)
+
+
+def load_vocabulary(path: str | Path = OBJECTS_YAML) -> Vocabulary:
+    """Read a categories file (same shape as ``annotations/objects.yaml``)."""
+    data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    aliases: dict[str, str] = {}
+    sets: dict[str, str] = {}
+    for object_set in ("standard", "novel", "other"):
+        for name, names in (data.get(object_set) or {}).items():
+            if name in sets:
+                raise ValueError(f"{path}: category {name!r} is listed twice ({sets[name]} and {object_set})")
+            sets[name] = object_set
+            for alias in [name, *(names or [])]:
+                key = _clean(alias)
+                if aliases.get(key, name) != name:
+                    raise ValueError(f"{path}: alias {alias!r} names both {aliases[key]!r} and {name!r}")
+                aliases[key] = name
+    return Vocabulary(aliases=aliases, sets=sets, version=int(data.get("version", 1)))
+
+
+@functools.cache
+def vocabulary() -> Vocabulary:
+    """The shipped vocabulary, loaded once."""
+    return load_vocabulary()
+
+
+def _clean(text: str) -> str:
+    text = unicodedata.normalize("NFKC", text)
+    text = "".join(ch for ch in text if unicodedata.category(ch)[0] != "C")
+    text = _NOT_WORD.sub(" ", text.lower())
+    tokens = [tok.strip("'-") for tok in text.split()]
+    return " ".join(tok for tok in tokens if tok)
+
+
+def _lemma(word: str, known: dict[str, str]) -> str:
+    if word in known:
+        return word
+    lemmas = getLemma(word, upos="NOUN")
+    if not lemmas or word in lemmas:
+        return word
+    return next((lem for lem in lemmas if lem in known), lemmas[0])
+
+
+def _head_phrase(tokens: list[str]) -> list[str]:
+    """Drop determiners, resolve ``X of Y`` and cut trailing modifiers; return what names the thing."""
+    while tokens and (tokens[0] in DETERMINERS or tokens[0].isdigit()):
+        tokens = tokens[1:]
+    if "of" in tokens:
+        i = tokens.index("of")
+        left, right = tokens[:i], tokens[i + 1 :]
+        tokens = _head_phrase(right) if (not left or left[-1] in MEASURES) else left
+    for i, tok in enumerate(tokens):
+        if tok in MODIFIER_WORDS and i > 0:
+            return tokens[:i]
+    return tokens
+
+
+@functools.lru_cache(maxsize=200_000)
+def _normalize_cached(text: str) -> tuple[str | None, str]:
+    vocab = vocabulary()
+    tokens = _head_phrase(_clean(text).split())
+    if not tokens:
+        return None, "other"
+    head = _lemma(tokens[-1], vocab.aliases)
+    tokens = [*tokens[:-1], head]
+    for k in range(len(tokens), 0, -1):
+        name = vocab.aliases.get(" ".join(tokens[-k:]))
+        if name:
+            return name, vocab.sets[name]
+    if len(head) >= FUZZY_MIN_LENGTH:
+        match = process.extractOne(head, vocab.aliases.keys(), scorer=fuzz.ratio, score_cutoff=FUZZY_MIN_SCORE)
+        if match and match[0][0] == head[0]:
+            name = vocab.aliases[match[0]]
+            return name, vocab.sets[name]
+    return head, "other"
+
+
+def normalize(text: str) -> ObjectName:
+    """Canonical name and set of free-text ``text`` (cached per unique string)."""
+    name, object_set = _normalize_cached(text)
+    return ObjectName(text=text, name=name, set=object_set)
+
+
+def object_set_of(name: str | None) -> str:
+    """The set (standard | novel | other) of a canonical name; unknown names are ``other``."""
+    return vocabulary().sets.get(name, "other") if name else "other"
+
+
+def clip_object_set(object_name: str | None, target_name: str | None) -> str:
+    """A clip's set: ``novel`` if object or target is novel, ``standard`` if the object is standard, else ``other``."""
+    sets = (object_set_of(object_name), object_set_of(target_name))
+    if "novel" in sets:
+        return "novel"
+    return "standard" if sets[0] == "standard" else "other"

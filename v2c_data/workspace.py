@@ -1,0 +1,249 @@
+"""Opening, locking and writing a workspace: one folder that holds a dataset in progress.
+
+Layout (see DESIGN.md)::
+
+    WS/workspace.json            name, schema version, sources, mapping profile
+    WS/clips.parquet             one row per clip (schema.CLIPS)
+    WS/rejected.parquet          unusable input entries with their reason (schema.REJECTED)
+    WS/predictions/RUN.parquet   one file per pipeline run
+    WS/review.sqlite             the review journal
+    WS/media/                    what the review UI may serve, nothing else
+    WS/exports/NAME/             evaluation-ready datasets
+    WS/reports/                  build / ingest reports (JSON)
+
+Every write is atomic (temp file in the same folder, fsync, rename), so a reader never sees a half
+file. Writers take an exclusive lock on ``WS/.lock``; a second writer gets :class:`WorkspaceLocked`
+at once instead of waiting or interleaving.
+
+>>> import tempfile
+>>> ws = Workspace.create(tempfile.mkdtemp())
+>>> ws.load_clips().num_rows
+0
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import filelock
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from v2c_data import schema
+from v2c_data.errors import V2CError
+
+
+class WorkspaceError(V2CError, RuntimeError):
+    """A workspace cannot be opened or written."""
+
+
+class WorkspaceLocked(WorkspaceError):
+    """Another process is writing this workspace."""
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temp path beside ``path``; on success fsync it and rename it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    """Write ``obj`` as indented, key-sorted JSON atomically."""
+    write_bytes_atomic(path, (json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=False) + "\n").encode())
+
+
+def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -> None:
+    """Validate ``table`` against ``table_schema`` and write it atomically (deterministic bytes)."""
+    table = schema.validate(table, table_schema, str(path))
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=64_000)
+
+
+def read_parquet(path: Path, table_schema: pa.Schema) -> pa.Table:
+    """Read ``path`` and check it against ``table_schema``; a missing file is an empty table."""
+    path = Path(path)
+    if not path.exists():
+        return schema.empty(table_schema)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
+    return schema.validate(table, table_schema, str(path))
+
+
+class Workspace:
+    """A dataset in progress on disk. Create with :meth:`create`, open with :meth:`open`.
+
+    This object only knows paths and how to read and write tables safely; each stage (ssv2, ingest,
+    pipeline, review, export) owns its own logic.
+    """
+
+    def __init__(self, root: Path):
+        self.root = Path(root).resolve()
+
+    # ---- paths ---------------------------------------------------------------------------------
+    @property
+    def meta_path(self) -> Path:
+        return self.root / "workspace.json"
+
+    @property
+    def clips_path(self) -> Path:
+        return self.root / "clips.parquet"
+
+    @property
+    def rejected_path(self) -> Path:
+        return self.root / "rejected.parquet"
+
+    @property
+    def predictions_dir(self) -> Path:
+        return self.root / "predictions"
+
+    @property
+    def review_db_path(self) -> Path:
+        return self.root / "review.sqlite"
+
+    @property
+    def media_dir(self) -> Path:
+        return self.root / "media"
+
+    @property
+    def exports_dir(self) -> Path:
+        return self.root / "exports"
+
+    @property
+    def reports_dir(self) -> Path:
+        return self.root / "reports"
+
+    @property
+    def sources_dir(self) -> Path:
+        return self.root / "sources"
+
+    # ---- life cycle ----------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: str | os.PathLike, name: str | None = None) -> Workspace:
+        """Open ``root`` as a workspace, creating the folder and ``workspace.json`` if needed."""
+        ws = cls(Path(root))
+        ws.root.mkdir(parents=True, exist_ok=True)
+        if not ws.meta_path.exists():
+            write_json_atomic(
+                ws.meta_path,
+                {"name": name or ws.root.name, "schema_version": schema.SCHEMA_VERSION, "sources": {}},
+            )
+        return ws.open(ws.root)
+
+    @classmethod
+    def open(cls, root: str | os.PathLike) -> Workspace:
+        """Open an existing workspace; raise :class:`WorkspaceError` naming the folder if it is not one."""
+        ws = cls(Path(root))
+        if not ws.meta_path.is_file():
+            raise WorkspaceError(
+                f"{ws.root}: not a v2c workspace (no workspace.json); create one with `v2c ssv2 build` "
+                f"or `v2c ingest`, or `v2c sample {root}`"
+            )
+        meta = ws.load_meta()
+        version = meta.get("schema_version")
+        if version != schema.SCHEMA_VERSION:
+            raise WorkspaceError(
+                f"{ws.meta_path}: schema version {version!r}, this v2c reads version {schema.SCHEMA_VERSION}"
+            )
+        return ws
+
+    def load_meta(self) -> dict:
+        try:
+            return json.loads(self.meta_path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as err:
+            raise WorkspaceError(f"{self.meta_path}: unreadable ({err})") from err
+
+    def update_meta(self, **fields: object) -> None:
+        """Merge ``fields`` into ``workspace.json`` (atomic)."""
+        meta = self.load_meta()
+        meta.update(fields)
+        write_json_atomic(self.meta_path, meta)
+
+    @contextlib.contextmanager
+    def lock(self, what: str = "write") -> Iterator[None]:
+        """Hold the workspace's writer lock; raise :class:`WorkspaceLocked` at once if another holds it."""
+        lock = filelock.FileLock(str(self.root / ".lock"), timeout=0)
+        try:
+            lock.acquire()
+        except filelock.Timeout as err:
+            raise WorkspaceLocked(
+                f"{self.root}: another v2c process is writing this workspace (lock {self.root / '.lock'}); "
+                f"wait for it to finish and retry the {what}"
+            ) from err
+        try:
+            yield
+        finally:
+            lock.release()
+
+    # ---- tables --------------------------------------------------------------------------------
+    def load_clips(self) -> pa.Table:
+        return read_parquet(self.clips_path, schema.CLIPS)
+
+    def load_rejected(self) -> pa.Table:
+        return read_parquet(self.rejected_path, schema.REJECTED)
+
+    def write_clips(self, clips: pa.Table) -> None:
+        """Replace ``clips.parquet`` with ``clips`` sorted by clip id (so equal inputs give equal bytes)."""
+        clips = schema.validate(clips, schema.CLIPS, str(self.clips_path))
+        write_parquet_atomic(self.clips_path, clips.sort_by("clip_id"), schema.CLIPS)
+
+    def replace_clips(self, new: pa.Table, *, drop: pa.ChunkedArray | pa.Array | None = None) -> pa.Table:
+        """Upsert ``new`` rows by clip id; rows matching the boolean mask ``drop`` are removed first.
+
+        Returns the table written.
+        """
+        current = self.load_clips()
+        if drop is not None:
+            current = current.filter(pc.invert(drop))
+        new = schema.validate(new, schema.CLIPS, "new clips")
+        keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
+        merged = pa.concat_tables([current.filter(keep), new])
+        self.write_clips(merged)
+        return merged.sort_by("clip_id")
+
+    def replace_rejected(self, source: str, rows: pa.Table, *, source_file: str | None = None) -> None:
+        """Replace the rejections of ``source`` (optionally only those of ``source_file``) with ``rows``."""
+        current = self.load_rejected()
+        mask = pc.equal(current["source"], source)
+        if source_file is not None:
+            mask = pc.and_(mask, pc.equal(current["source_file"], source_file))
+        kept = current.filter(pc.invert(pc.fill_null(mask, False)))
+        rows = schema.validate(rows, schema.REJECTED, "rejected rows")
+        merged = pa.concat_tables([kept, rows]).sort_by(
+            [("source", "ascending"), ("source_file", "ascending"), ("entry_index", "ascending")]
+        )
+        write_parquet_atomic(self.rejected_path, merged, schema.REJECTED)
+
+    def write_report(self, name: str, report: dict) -> Path:
+        path = self.reports_dir / f"{name}.json"
+        write_json_atomic(path, report)
+        return path
