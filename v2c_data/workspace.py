@@ -146,6 +146,13 @@ class Workspace:
     def sources_dir(self) -> Path:
         return self.root / "sources"
 
+    def clip_media_dir(self, clip_id: str) -> Path:
+        """``WS/media/<source>/<id>/``: where a clip's playable video, keyframes and crops go."""
+        source, _, key = clip_id.partition(":")
+        if not key or "/" in key or "\\" in key or key in {".", ".."} or source not in schema.SOURCES:
+            raise WorkspaceError(f"clip id {clip_id!r} is not of the form ssv2:<id> or self:<hash>")
+        return self.media_dir / source / key
+
     # ---- life cycle ----------------------------------------------------------------------------
     @classmethod
     def create(cls, root: str | os.PathLike, name: str | None = None) -> Workspace:
