@@ -114,6 +114,88 @@ REJECTED = pa.schema(
     ]
 )
 
+# ---- predictions (owner: issue 6, v2c_data/pipeline) ---------------------------------------------------
+PREDICTION_STATUSES: tuple[str, ...] = ("ok", "partial", "failed")
+"""ok: a command from the pipeline; partial: a part missing (see ``reason``); failed: nothing to compose."""
+
+PREDICTION_REASONS: tuple[str, ...] = (
+    "no_video",  # no video file for the clip (video_path null or missing)
+    "unreadable_video",  # OpenCV could not decode it
+    "no_detections",  # the detector found no object box
+    "no_usable_track",  # object boxes, but no track long enough to select from
+    "too_many_objects",  # more than two interacting objects: not guessed
+    "no_namer",  # no --vlm / --namer given, or no crop to name (no video)
+    "unnamed",  # the namer's answer normalised to nothing
+    "no_action",  # neither --action nor a label primitive
+    "detector_error",  # the detector raised for this clip (detail has the message)
+)
+"""Machine-readable values of ``PREDICTIONS.reason`` (the first missing piece, in pipeline order)."""
+
+TRACK = pa.struct(
+    [
+        ("track_id", pa.int32()),
+        ("kind", pa.string()),  # hand | object
+        ("label", pa.string()),  # detector's category when it gives one (Something-Else), else null
+        ("role", pa.string()),  # P1 | P2 for object tracks that were classified, null otherwise
+        ("displacement", pa.float64()),  # D(o) = sum of centre steps, pixels
+        ("vertical_variance", pa.float64()),  # V(o) = Var of the centre's y, pixels^2
+        ("frame_index", pa.list_(pa.int32())),  # per box, ascending
+        ("xyxy", pa.list_(pa.list_(pa.float64(), 4))),  # per box, pixels of the decoded frame
+        ("score", pa.list_(pa.float64())),  # per box, detector confidence in [0, 1]
+        ("contact", pa.list_(pa.string())),  # per box: none|self|other|portable|stationary
+        ("side", pa.list_(pa.string())),  # per box (hand-object detector): left | right
+    ]
+)
+"""One trajectory of :class:`v2c_data.pipeline.tracks.Tracks`, stored nested in ``PREDICTIONS.tracks``."""
+
+SELECTION = pa.struct(
+    [
+        ("role", pa.string()),  # object | target | candidate (--no-selection)
+        ("track_id", pa.int32()),
+        ("frame_index", pa.int32()),  # frame of the chosen instance (crop)
+        ("xyxy", pa.list_(pa.float64(), 4)),
+        ("blur", pa.float64()),  # B(o): variance of the Laplacian of the crop (null without video)
+        ("hand_iou", pa.float64()),  # IoU(o, h) with the hand box in the same frame (0 without a hand)
+        ("quality", pa.float64()),  # alpha * B_normalised - beta * IoU, the value argmax'ed
+        ("crop_path", pa.string()),  # JPEG relative to WS/media (under ws.clip_media_dir), null without video
+        ("answer", pa.string()),  # the namer's raw answer, null when not named
+        ("name", pa.string()),  # objects.normalize(answer).name
+        ("name_set", pa.string()),  # standard | novel | other
+    ]
+)
+"""One selected object instance of a clip and what the namer called it."""
+
+PREDICTIONS = pa.schema(
+    [
+        ("clip_id", pa.string()),
+        ("run", pa.string()),
+        ("status", pa.string()),  # PREDICTION_STATUSES
+        ("reason", pa.string()),  # PREDICTION_REASONS, null when ok
+        ("detail", pa.string()),  # human-readable: everything that is missing and why
+        ("num_frames", pa.int32()),  # decoded frames (or annotated frames without video)
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("keyframes", pa.list_(pa.int32())),  # frame indices the detector saw, in time order
+        ("tracks", pa.list_(TRACK)),
+        ("object_selection", SELECTION),  # P1 (or the best P2 when no track is pickable); null if none
+        ("target_selection", SELECTION),  # P2 when there is a P1; null otherwise
+        ("candidates", pa.list_(SELECTION)),  # --no-selection: every object track, named; else []
+        ("action", pa.string()),  # top-1 primitive, null when none
+        ("action_score", pa.float64()),
+        ("action_topk", ACTION_TOPK),
+        ("action_source", pa.string()),  # model | label | none
+        ("object", pa.string()),  # canonical name of the object (from object_selection.name)
+        ("preposition", pa.string()),  # transfer primitives with a target only
+        ("target", pa.string()),  # canonical name of the target (transfer primitives only)
+        ("command", pa.string()),  # commands.render_command(...); null without an object
+    ]
+)
+"""``WS/predictions/RUN.parquet``: one row per clip of a ``v2c predict`` run.
+
+The run's settings (detector, namer, thresholds, ablation switches) are stored twice: as JSON in the
+Parquet schema metadata under ``b"v2c.run"`` and in the sidecar ``WS/predictions/RUN.json``.
+"""
+
 
 class SchemaError(V2CError, ValueError):
     """A table does not match its declared schema."""
