@@ -1,0 +1,342 @@
+"""The review journal: append, latest wins, conflicts, undo, validation, crash and concurrent writers."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import pytest
+
+from v2c_data import schema
+from v2c_data.review.store import DECISIONS, Decision, ReviewError, ReviewStore
+from v2c_data.workspace import Workspace
+
+CLIPS = {f"ssv2:{i}" for i in range(1, 21)}
+
+
+@pytest.fixture
+def store(tmp_path: Path):
+    with ReviewStore(tmp_path / "review.sqlite", clip_ids=CLIPS) as opened:
+        yield opened
+
+
+def test_record_returns_the_stored_row_with_a_rendered_command(store: ReviewStore):
+    decision = store.record(
+        "ssv2:1", " ana ", "corrected", action="put", object="A Red Apple", preposition="into", target="bowls"
+    )
+    assert decision.revision == 1 and decision.reviewer == "ana" and not decision.conflict
+    assert (decision.object, decision.target, decision.command) == ("apple", "bowl", "put apple into bowl")
+    assert decision.created_at.endswith("Z")
+    assert store.history("ssv2:1") == [decision]
+
+
+@pytest.mark.parametrize(
+    ("action", "target", "expected"),
+    [
+        pytest.param("pick", "bowl", ("pick spoon", None, None), id="single-object-primitive-drops-target"),
+        pytest.param("move", "bowl", ("move spoon to bowl", "to", "bowl"), id="transfer-default-preposition"),
+        pytest.param("pour", None, ("pour spoon", None, None), id="transfer-without-target"),
+    ],
+)
+def test_fields_follow_the_grammar(store: ReviewStore, action, target, expected):
+    decision = store.record("ssv2:2", "ana", "corrected", action=action, object="spoon", target=target)
+    assert (decision.command, decision.preposition, decision.target) == expected
+
+
+@pytest.mark.parametrize(
+    ("clip_id", "kwargs", "match"),
+    [
+        pytest.param(
+            "ssv2:999", {"status": "accepted"}, "'ssv2:999' is not in this workspace", id="unknown-clip"
+        ),
+        pytest.param("../etc", {"status": "rejected"}, "is not in this workspace", id="path-like-clip"),
+        pytest.param("ssv2:1", {"status": "done"}, "status 'done' is not one of", id="bad-status"),
+        pytest.param(
+            "ssv2:1", {"status": "undone"}, "status 'undone' is not one of", id="undone-is-undo-only"
+        ),
+        pytest.param(
+            "ssv2:1",
+            {"status": "accepted", "action": "throw", "object": "cup"},
+            "action 'throw'",
+            id="bad-action",
+        ),
+        pytest.param("ssv2:1", {"status": "accepted", "object": "cup"}, "needs an action", id="no-action"),
+        pytest.param(
+            "ssv2:1",
+            {"status": "corrected", "action": "pick", "object": "the"},
+            "needs an object",
+            id="empty-object",
+        ),  # fmt: skip
+        pytest.param(
+            "ssv2:1",
+            {
+                "status": "corrected",
+                "action": "put",
+                "object": "cup",
+                "preposition": "inside of",
+                "target": "box",
+            },
+            "preposition 'inside of'",
+            id="bad-preposition",
+        ),  # fmt: skip
+        pytest.param(
+            "ssv2:1",
+            {"status": "accepted", "action": "pick", "object": "cup", "command": "drop cup"},
+            "does not match its fields, which give 'pick cup'",
+            id="forged-command",
+        ),  # fmt: skip
+        pytest.param("ssv2:1", {"status": "rejected", "reviewer": " "}, "reviewer name", id="blank-reviewer"),
+        pytest.param(
+            "ssv2:1", {"status": "rejected", "reviewer": "a\nb"}, "printable", id="control-in-reviewer"
+        ),
+        pytest.param("ssv2:1", {"status": "flagged", "note": "x" * 2001}, "at most 2000", id="long-note"),
+        pytest.param(
+            "ssv2:1", {"status": "flagged", "base_revision": "3"}, "base_revision must be", id="str-base"
+        ),
+    ],
+)
+def test_bad_decisions_are_refused_and_nothing_is_written(store: ReviewStore, clip_id, kwargs, match):
+    kwargs = {"reviewer": "ana", **kwargs}
+    with pytest.raises(ReviewError, match=match):
+        store.record(clip_id, kwargs.pop("reviewer"), kwargs.pop("status"), **kwargs)
+    assert store.to_table().num_rows == 0
+
+
+def test_a_matching_client_command_is_accepted(store: ReviewStore):
+    decision = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup", command=" pick  cup ")
+    assert decision.command == "pick cup"
+
+
+def test_latest_wins_and_history_is_kept(store: ReviewStore):
+    first = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+    store.record("ssv2:2", "ana", "rejected", note="blurry")
+    second = store.record(
+        "ssv2:1", "ana", "corrected", action="push", object="cup", base_revision=first.revision
+    )
+    skipped = store.record("ssv2:1", "ana", "skipped", base_revision=second.revision)
+    latest = store.latest()
+    assert latest.schema == DECISIONS
+    assert latest["clip_id"].to_pylist() == ["ssv2:1", "ssv2:2"]
+    assert latest["status"].to_pylist() == ["corrected", "rejected"]
+    assert [d.revision for d in store.history("ssv2:1")] == [
+        first.revision,
+        second.revision,
+        skipped.revision,
+    ]
+    assert store.latest_decision("ssv2:1") == second
+    assert store.latest_decision("ssv2:3") is None
+    assert store.latest(["ssv2:2", "ssv2:3"])["clip_id"].to_pylist() == ["ssv2:2"]
+    assert store.latest(sorted(CLIPS) * 30)["clip_id"].to_pylist() == ["ssv2:1", "ssv2:2"]  # > 500 ids path
+    assert store.latest([]).num_rows == 0
+    assert not any(d.conflict for d in store.history("ssv2:1"))
+
+
+def test_a_stale_second_save_is_kept_and_flagged_as_conflict(store: ReviewStore):
+    ana = store.record("ssv2:5", "ana", "accepted", action="pick", object="cup")
+    # ben opened the clip before ana saved: he saw no decision (base None)
+    ben = store.record("ssv2:5", "ben", "corrected", action="drop", object="cup", base_revision=None)
+    assert ben.conflict and not ana.conflict
+    assert store.latest_decision("ssv2:5") == ben  # kept, latest, but flagged: never silently lost
+    assert store.conflicts() == [ben]
+    # ana reloads (sees ben's revision) and saves again: no conflict
+    assert not store.record(
+        "ssv2:5", "ana", "accepted", action="drop", object="cup", base_revision=ben.revision
+    ).conflict
+
+
+def test_undo_restores_the_previous_state_append_only(store: ReviewStore):
+    first = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+    second = store.record(
+        "ssv2:1", "ana", "corrected", action="push", object="box", base_revision=first.revision
+    )
+    undo = store.undo_last("ana")
+    assert (undo.status, undo.command, undo.undoes, undo.conflict) == (
+        "accepted",
+        "pick cup",
+        second.revision,
+        False,
+    )
+    assert store.latest_decision("ssv2:1") == undo
+    again = store.undo_last("ana")
+    assert (again.status, again.command, again.undoes) == ("undone", None, first.revision)
+    assert store.progress()["reviewed"] == 0
+    with pytest.raises(ReviewError, match="no decision left to undo"):
+        store.undo_last("ana")
+    assert len(store.history("ssv2:1")) == 4  # nothing deleted
+
+
+def test_undo_is_refused_when_someone_else_decided_later(store: ReviewStore):
+    mine = store.record("ssv2:3", "ana", "accepted", action="pick", object="cup")
+    store.record("ssv2:3", "ben", "rejected", base_revision=mine.revision)
+    with pytest.raises(
+        ReviewError, match=r"clip ssv2:3: 'ben' decided it at revision 2 after your revision 1"
+    ):
+        store.undo_last("ana")
+    assert store.latest_decision("ssv2:3").reviewer == "ben"
+
+
+def test_undo_of_one_clip(store: ReviewStore):
+    store.record("ssv2:1", "ana", "rejected")
+    store.record("ssv2:2", "ana", "rejected")
+    assert store.undo_last("ana", clip_id="ssv2:1").clip_id == "ssv2:1"
+    assert store.latest_decision("ssv2:2").status == "rejected"
+
+
+def test_progress_counts_effective_decisions_per_status_and_reviewer(store: ReviewStore):
+    store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+    store.record("ssv2:2", "ana", "flagged", note="which object?")
+    store.record("ssv2:3", "ben", "rejected")
+    store.record("ssv2:3", "ben", "accepted", action="open", object="box", base_revision=3)
+    store.record("ssv2:4", "ben", "skipped")
+    progress = store.progress()
+    assert progress == {
+        "reviewed": 3,
+        "decisions": 5,
+        "by_status": {"accepted": 2, "flagged": 1},
+        "by_reviewer": {"ana": {"accepted": 1, "flagged": 1}, "ben": {"accepted": 1}},
+    }
+
+
+def test_record_many_is_all_or_nothing(store: ReviewStore):
+    good = {"clip_id": "ssv2:1", "reviewer": "ana", "status": "accepted", "action": "pick", "object": "cup"}
+    with pytest.raises(ReviewError, match="ssv2:404"):
+        store.record_many([good, {**good, "clip_id": "ssv2:404"}])
+    assert store.to_table().num_rows == 0
+    rows = store.record_many([good, {**good, "clip_id": "ssv2:2"}])
+    assert [r.revision for r in rows] == [1, 2]
+
+
+def test_open_on_a_workspace_checks_its_clips(tmp_path: Path):
+    ws = Workspace.create(tmp_path / "ws")
+    rows = [{"clip_id": "ssv2:7", "source": "ssv2", "source_split": "train", "split": "train"}]
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "test clips"))
+    with ReviewStore.open(ws) as store:
+        assert store.record("ssv2:7", "ana", "rejected").revision == 1
+        with pytest.raises(ReviewError, match="'ssv2:8' is not in this workspace"):
+            store.record("ssv2:8", "ana", "rejected")
+    assert ws.review_db_path.exists()
+    with ReviewStore.open(ws) as reopened:  # durable across opens
+        assert reopened.latest()["clip_id"].to_pylist() == ["ssv2:7"]
+
+
+def test_the_journal_is_wal_with_full_sync_and_indexed(store: ReviewStore):
+    conn = sqlite3.connect(store.path)
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    indexes = {row[1] for row in conn.execute("PRAGMA index_list(decisions)")}
+    assert {"decisions_clip", "decisions_reviewer"} <= indexes
+    plan = " ".join(str(r) for r in conn.execute("EXPLAIN QUERY PLAN SELECT MAX(revision) FROM decisions "
+                                                  "WHERE clip_id = 'x'"))  # fmt: skip
+    assert "decisions_clip" in plan
+    assert store._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+
+
+def test_a_file_that_is_not_a_journal_is_a_clear_error(tmp_path: Path):
+    bad = tmp_path / "review.sqlite"
+    bad.write_bytes(b"this is not sqlite at all" * 100)
+    with pytest.raises(ReviewError, match="not a readable review journal"):
+        ReviewStore(bad)
+    assert bad.read_bytes().startswith(b"this is not")  # left as it was
+
+
+def test_decision_mirrors_the_table_schema():
+    assert list(Decision.__dataclass_fields__) == DECISIONS.names
+
+
+def test_threads_share_one_store(store: ReviewStore):
+    def work(name: str) -> None:
+        for i in range(1, 21):
+            store.record(f"ssv2:{i}", name, "rejected", base_revision=None)
+
+    threads = [threading.Thread(target=work, args=(f"t{k}",)) for k in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    table = store.to_table()
+    assert table.num_rows == 80 and table["revision"].to_pylist() == list(range(1, 81))
+    # per clip: the first writer saw the truth (base None), the three later ones were stale
+    assert sum(table["conflict"].to_pylist()) == 60
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys
+    from v2c_data.review.store import ReviewStore
+    path, name, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    store = ReviewStore(path)
+    print("ready", flush=True)
+    for i in range(count):
+        clip = f"ssv2:{i % 50}"
+        base = store.latest_decision(clip)
+        d = store.record(clip, name, "corrected", action="put", object="apple", target="bowl",
+                         note=f"{name} {i}", base_revision=base.revision if base else None)
+        print(d.revision, flush=True)
+    """
+)
+
+
+def _start_writer(path: Path, name: str, count: int) -> subprocess.Popen:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path), name, str(count)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def test_kill_9_during_writes_loses_at_most_the_decision_in_flight(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    for round_number in range(3):
+        proc = _start_writer(path, f"w{round_number}", 100_000)
+        acknowledged = [int(proc.stdout.readline()) for _ in range(15 + 10 * round_number)]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        with ReviewStore(path) as store:
+            assert store.integrity_check() == "ok"
+            stored = set(store.to_table()["revision"].to_pylist())
+        assert set(acknowledged) <= stored  # every "saved" the writer saw is on disk
+        conn = sqlite3.connect(path)
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        conn.close()
+
+
+def test_two_processes_write_concurrently(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    ReviewStore(path).close()
+    procs = [_start_writer(path, name, 60) for name in ("ana", "ben")]
+    outputs = [proc.communicate(timeout=120) for proc in procs]
+    assert [proc.returncode for proc in procs] == [0, 0], [err for _, err in outputs]
+    revisions = [int(line) for out, _ in outputs for line in out.split()]
+    with ReviewStore(path) as store:
+        table = store.to_table()
+        assert sorted(revisions) == table["revision"].to_pylist() == list(range(1, 121))
+        assert sorted(table["reviewer"].to_pylist()) == ["ana"] * 60 + ["ben"] * 60
+        # each save read the latest revision first; any interleaving between read and write is a conflict
+        for decision in store.conflicts():
+            assert decision.base_revision != max(
+                d.revision for d in store.history(decision.clip_id) if d.revision < decision.revision
+            )
+        assert store.integrity_check() == "ok"
+
+
+def test_a_busy_journal_waits_for_the_other_writer(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    with ReviewStore(path) as store:
+        other = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        other.execute("BEGIN IMMEDIATE")
+        other.execute("INSERT INTO decisions (clip_id, reviewer, status, created_at) VALUES ('ssv2:1', 'x', "
+                      "'rejected', 'now')")  # fmt: skip
+        release = threading.Timer(0.3, lambda: other.execute("COMMIT"))
+        release.start()
+        decision = store.record("ssv2:1", "ana", "rejected")  # blocks until the other commits
+        release.join()
+        other.close()
+        assert decision.revision == 2 and decision.conflict  # it saw the other writer's row

@@ -1,0 +1,516 @@
+"""The review journal: every decision a reviewer makes, one append-only SQLite row, durable on return.
+
+``WS/review.sqlite`` (WAL mode, ``synchronous=FULL``) holds one table, ``decisions``; a row is never
+updated or deleted. The **effective decision** of a clip is its latest row whose status is not
+``skipped``; history is kept and shown. What a row holds:
+
+========== =====================================================================================
+revision   monotonic integer id of the row (SQLite rowid, AUTOINCREMENT: never reused)
+clip_id    a clip of the workspace (checked on write)
+reviewer   who decided (from the UI login); stripped, 1-100 printable characters
+status     accepted | corrected | rejected | flagged | skipped | undone (see :data:`STATUSES`)
+action     one of the ten primitives; required for accepted / corrected, optional otherwise
+object     canonical object name (free text goes through :func:`v2c_data.objects.normalize`)
+preposition, target   kept only for transfer primitives with a target (grammar of :mod:`v2c_data.commands`)
+command    rendered here by :func:`v2c_data.commands.render_command`; a client string is never trusted
+note       free text (flag reasons); at most 2,000 characters
+base_revision   the clip's effective revision the client saw (None: it saw no decision)
+conflict   1 when ``base_revision`` was not the clip's effective revision at commit time (a second
+           reviewer saving from a stale view). The row is still stored, and wins as the latest.
+undoes     for an ``undo_last`` row, the revision it undid
+created_at ISO 8601 UTC with milliseconds
+========== =====================================================================================
+
+Statuses: ``accepted`` (the shown command is right), ``corrected`` (the fields were edited),
+``rejected`` (the clip is unusable: left out of exports), ``flagged`` (needs a second look, listed in the
+export's card), ``skipped`` (recorded for the audit trail, but never changes the effective decision),
+``undone`` (written only by :meth:`ReviewStore.undo_last` when the undone decision had no predecessor:
+the clip is unreviewed again). Undo is append-only too: :meth:`ReviewStore.undo_last` appends a copy of
+the state before the reviewer's last decision.
+
+Durability: :meth:`ReviewStore.record` returns only after the transaction is committed and fsynced, so
+a caller (the UI) may say "saved" exactly then; a kill at any moment loses at most the decision in
+flight. Writers from several threads share one connection behind a lock; writers from several processes
+serialise on SQLite's write lock (``BEGIN IMMEDIATE``, 10 s busy timeout), so the conflict check and the
+insert are one atomic step.
+
+>>> import tempfile, os
+>>> path = os.path.join(tempfile.mkdtemp(), "review.sqlite")
+>>> with ReviewStore(path, clip_ids={"ssv2:1", "ssv2:2"}) as store:
+...     first = store.record("ssv2:1", "ana", "accepted", action="put", object="a red apple",
+...                          preposition="into", target="the bowl")
+...     second = store.record("ssv2:1", "ben", "corrected", action="pick", object="apple", base_revision=None)
+...     print(first.command, first.revision, first.conflict)
+...     print(second.command, second.conflict, store.latest()["status"].to_pylist())
+put apple into bowl 1 False
+pick apple True ['corrected']
+>>> ReviewStore(path).record("ssv2:1", "ana", "accepted", action="fly", object="kite")
+Traceback (most recent call last):
+...
+v2c_data.review.store.ReviewError: clip ssv2:1: action 'fly' is not one of the ten primitives (touch, ...)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import os
+import sqlite3
+import threading
+from collections.abc import Callable, Collection, Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from v2c_data.commands import PREPOSITIONS, render_command
+from v2c_data.errors import V2CError
+from v2c_data.objects import normalize
+from v2c_data.schema import PRIMITIVES, TRANSFER_PRIMITIVES
+
+if TYPE_CHECKING:
+    from v2c_data.workspace import Workspace
+
+STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped", "undone")
+"""Every status a journal row may have."""
+
+RECORD_STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped")
+"""Statuses :meth:`ReviewStore.record` accepts (``undone`` is written only by ``undo_last``)."""
+
+GROUND_TRUTH_STATUSES: frozenset[str] = frozenset({"accepted", "corrected"})
+"""Statuses whose fields are the clip's ground truth (they need an action and an object)."""
+
+MAX_REVIEWER_CHARS = 100
+MAX_NOTE_CHARS = 2000
+BUSY_TIMEOUT_S = 10.0  # how long a writer waits for another process's write lock before failing
+
+DECISIONS = pa.schema(
+    [
+        ("revision", pa.int64()),
+        ("clip_id", pa.string()),
+        ("reviewer", pa.string()),
+        ("status", pa.string()),
+        ("action", pa.string()),
+        ("object", pa.string()),
+        ("preposition", pa.string()),
+        ("target", pa.string()),
+        ("command", pa.string()),
+        ("note", pa.string()),
+        ("base_revision", pa.int64()),
+        ("conflict", pa.bool_()),
+        ("undoes", pa.int64()),
+        ("created_at", pa.string()),
+    ]
+)
+"""Columns of :meth:`ReviewStore.latest`, :meth:`ReviewStore.to_table` (one row per journal row)."""
+
+_COLUMNS = ", ".join(DECISIONS.names)
+_DDL = """
+CREATE TABLE IF NOT EXISTS decisions (
+    revision INTEGER PRIMARY KEY AUTOINCREMENT,
+    clip_id TEXT NOT NULL,
+    reviewer TEXT NOT NULL,
+    status TEXT NOT NULL,
+    action TEXT,
+    object TEXT,
+    preposition TEXT,
+    target TEXT,
+    command TEXT,
+    note TEXT,
+    base_revision INTEGER,
+    conflict INTEGER NOT NULL DEFAULT 0,
+    undoes INTEGER,
+    created_at TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS decisions_clip ON decisions (clip_id, revision);
+CREATE INDEX IF NOT EXISTS decisions_reviewer ON decisions (reviewer, revision);
+"""
+# The effective decision per clip: its latest non-skipped row (the (clip_id, revision) index covers it).
+_EFFECTIVE = (
+    "SELECT {cols} FROM decisions WHERE revision IN "
+    "(SELECT MAX(revision) FROM decisions WHERE status != 'skipped' {where} GROUP BY clip_id)"
+)
+
+
+class ReviewError(V2CError, ValueError):
+    """A decision that cannot be recorded (unknown clip, action outside the ten, bad field...)."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One stored journal row (see the module docstring for the fields). Never changed in place."""
+
+    revision: int
+    clip_id: str
+    reviewer: str
+    status: str
+    action: str | None
+    object: str | None
+    preposition: str | None
+    target: str | None
+    command: str | None
+    note: str | None
+    base_revision: int | None
+    conflict: bool
+    undoes: int | None
+    created_at: str
+
+    @classmethod
+    def from_row(cls, row: tuple) -> Decision:
+        values = dict(zip(DECISIONS.names, row, strict=True))
+        values["conflict"] = bool(values["conflict"])
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _clean_text(value: str | None, field: str, where: str, max_chars: int) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise ReviewError(f"{where}: {field} must be text, got {type(value).__name__}")
+    value = value.strip()
+    if len(value) > max_chars:
+        raise ReviewError(f"{where}: {field} is {len(value)} characters long, at most {max_chars} allowed")
+    return value or None
+
+
+def normalize_fields(
+    clip_id: str,
+    status: str,
+    action: str | None,
+    object_text: str | None,
+    preposition: str | None,
+    target_text: str | None,
+) -> dict:
+    """Validate and canonicalise a decision's fields; return action, object, preposition, target, command.
+
+    Pure (no database): the UI may call it to show the composed command live.
+
+    >>> normalize_fields("ssv2:1", "corrected", "pour", "Water Bottle", None, "a glass")["command"]
+    'pour bottle to glass'
+    """
+    where = f"clip {clip_id}"
+    if status not in RECORD_STATUSES:
+        raise ReviewError(f"{where}: status {status!r} is not one of {', '.join(RECORD_STATUSES)}")
+    action = _clean_text(action, "action", where, 20)
+    if action is not None and action not in PRIMITIVES:
+        raise ReviewError(
+            f"{where}: action {action!r} is not one of the ten primitives ({PRIMITIVES[0]}, ...)"
+        )
+    object_name = normalize(_clean_text(object_text, "object", where, 200) or "").name
+    target = normalize(_clean_text(target_text, "target", where, 200) or "").name
+    preposition = _clean_text(preposition, "preposition", where, 30)
+    if preposition is not None:
+        preposition = " ".join(preposition.lower().split())
+        if preposition not in PREPOSITIONS:
+            raise ReviewError(f"{where}: preposition {preposition!r} is not one of {', '.join(PREPOSITIONS)}")
+    if status in GROUND_TRUTH_STATUSES:
+        if action is None:
+            raise ReviewError(
+                f"{where}: a {status} decision needs an action (one of {', '.join(PRIMITIVES)})"
+            )
+        if object_name is None:
+            raise ReviewError(f"{where}: a {status} decision needs an object name, got {object_text!r}")
+    if action is None or action not in TRANSFER_PRIMITIVES or object_name is None or target is None:
+        preposition, target = None, None
+    elif preposition is None:
+        preposition = "to"
+    command = render_command(action, object_name, preposition, target) if action and object_name else None
+    return {"action": action, "object": object_name, "preposition": preposition, "target": target,
+            "command": command}  # fmt: skip
+
+
+class ReviewStore:
+    """The review journal of one workspace (``WS/review.sqlite``); a context manager.
+
+    It is not the UI and knows nothing of predictions: it validates, stores and answers queries about
+    decisions. ``clip_ids`` limits which clips may be decided: a collection of ids, a predicate, or None
+    (no check; :meth:`open` always passes the workspace's clips). Safe to share between threads.
+
+    >>> import tempfile
+    >>> from v2c_data.workspace import Workspace
+    >>> with ReviewStore.open(Workspace.create(tempfile.mkdtemp())) as store:
+    ...     store.record("ssv2:404", "ana", "rejected")
+    Traceback (most recent call last):
+    ...
+    v2c_data.review.store.ReviewError: clip 'ssv2:404' is not in this workspace
+    """
+
+    def __init__(
+        self, path: str | os.PathLike, *, clip_ids: Collection[str] | Callable[[str], bool] | None = None
+    ):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if clip_ids is None or callable(clip_ids):
+            self._is_clip = clip_ids
+        else:
+            known = frozenset(clip_ids)
+            self._is_clip = known.__contains__
+        self._lock = threading.RLock()
+        self._conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+                                     check_same_thread=False)  # fmt: skip
+        try:
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            self._conn.executescript(_DDL)
+        except sqlite3.DatabaseError as err:
+            self._conn.close()
+            raise ReviewError(f"{self.path}: not a readable review journal ({err})") from err
+
+    @classmethod
+    def open(cls, ws: Workspace) -> ReviewStore:
+        """The journal of workspace ``ws``, accepting decisions only for the clips in its clips.parquet."""
+        clip_ids: frozenset[str] = frozenset()
+        if ws.clips_path.exists():
+            clip_ids = frozenset(pq.read_table(ws.clips_path, columns=["clip_id"])["clip_id"].to_pylist())
+        return cls(ws.review_db_path, clip_ids=clip_ids)
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> ReviewStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- writing -------------------------------------------------------------------------------
+    def record(
+        self,
+        clip_id: str,
+        reviewer: str,
+        status: str,
+        *,
+        action: str | None = None,
+        object: str | None = None,  # noqa: A002 - the column's name
+        preposition: str | None = None,
+        target: str | None = None,
+        command: str | None = None,
+        note: str | None = None,
+        base_revision: int | None = None,
+    ) -> Decision:
+        """Validate and append one decision in its own durable transaction; return the stored row.
+
+        ``command`` is optional: the command is always rendered here from the fields; a given one must
+        equal the rendering (a mismatch means the client's view is stale or forged). ``base_revision``
+        is the clip's effective revision the client showed (None when it showed no decision); the row's
+        ``conflict`` is True when that is no longer the effective one. Raises :class:`ReviewError`.
+        """
+        row = self._validate(clip_id, reviewer, status, action, object, preposition, target, command, note)
+        with self._lock, self._transaction():
+            return self._insert(row, base_revision)
+
+    def record_many(self, decisions: Iterable[dict]) -> list[Decision]:
+        """Record several decisions (dicts of :meth:`record`'s arguments) in one transaction: all or none."""
+        rows = [
+            (self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
+                            d.get("preposition"), d.get("target"), d.get("command"), d.get("note")),
+             d.get("base_revision"))
+            for d in decisions
+        ]  # fmt: skip
+        with self._lock, self._transaction():
+            return [self._insert(row, base) for row, base in rows]
+
+    def undo_last(self, reviewer: str, clip_id: str | None = None) -> Decision:
+        """Undo ``reviewer``'s latest decision not yet undone (optionally on ``clip_id``); return the new row.
+
+        Appends a copy of the clip's state before that decision (status ``undone`` when there was none).
+        Refused when someone else decided the clip afterwards: undo would silently drop their work.
+        """
+        reviewer = self._check_reviewer(reviewer, f"undo on {clip_id or 'last clip'}")
+        with self._lock, self._transaction():
+            query = (f"SELECT {_COLUMNS} FROM decisions WHERE reviewer = ? AND undoes IS NULL "
+                     f"AND status NOT IN ('skipped', 'undone') {'AND clip_id = ?' if clip_id else ''} "
+                     "AND revision NOT IN (SELECT undoes FROM decisions WHERE undoes IS NOT NULL) "
+                     "ORDER BY revision DESC LIMIT 1")  # fmt: skip
+            found = self._conn.execute(query, (reviewer, clip_id) if clip_id else (reviewer,)).fetchone()
+            if found is None:
+                raise ReviewError(f"reviewer {reviewer!r}: no decision left to undo")
+            target = Decision.from_row(found)
+            current = self._effective_revision(target.clip_id)
+            later = self._conn.execute(
+                "SELECT reviewer, revision FROM decisions WHERE clip_id = ? AND revision > ? "
+                "AND reviewer != ? AND status != 'skipped' ORDER BY revision LIMIT 1",
+                (target.clip_id, target.revision, reviewer),
+            ).fetchone()
+            if later is not None:
+                raise ReviewError(
+                    f"clip {target.clip_id}: {later[0]!r} decided it at revision {later[1]} after your "
+                    f"revision {target.revision}; undo refused (record a new decision instead)"
+                )
+            before = self._conn.execute(
+                f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? AND revision < ? "
+                "AND status != 'skipped' ORDER BY revision DESC LIMIT 1",
+                (target.clip_id, target.revision),
+            ).fetchone()
+            if before is None:
+                state = {"status": "undone", "action": None, "object": None, "preposition": None,
+                         "target": None, "command": None, "note": None}  # fmt: skip
+            else:
+                prev = Decision.from_row(before)
+                state = {k: getattr(prev, k) for k in ("status", "action", "object", "preposition", "target",
+                                                       "command", "note")}  # fmt: skip
+            row = {"clip_id": target.clip_id, "reviewer": reviewer, **state, "undoes": target.revision}
+            return self._insert(row, current)
+
+    def _check_reviewer(self, reviewer: str, where: str) -> str:
+        name = _clean_text(reviewer, "reviewer", where, MAX_REVIEWER_CHARS)
+        if not name or not name.isprintable():
+            raise ReviewError(
+                f"{where}: reviewer name {reviewer!r} must be 1-{MAX_REVIEWER_CHARS} printable characters"
+            )
+        return name
+
+    def _validate(
+        self, clip_id, reviewer, status, action, object_text, preposition, target, command, note
+    ) -> dict:
+        if not isinstance(clip_id, str) or (self._is_clip is not None and not self._is_clip(clip_id)):
+            raise ReviewError(f"clip {clip_id!r} is not in this workspace")
+        where = f"clip {clip_id}"
+        reviewer = self._check_reviewer(reviewer, where)
+        parts = normalize_fields(clip_id, status, action, object_text, preposition, target)
+        sent = _clean_text(command, "command", where, 400)
+        if sent is not None and " ".join(sent.split()) != parts["command"]:
+            raise ReviewError(
+                f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}"
+            )
+        note = _clean_text(note, "note", where, MAX_NOTE_CHARS)
+        return {
+            "clip_id": clip_id,
+            "reviewer": reviewer,
+            "status": status,
+            **parts,
+            "note": note,
+            "undoes": None,
+        }
+
+    def _effective_revision(self, clip_id: str) -> int | None:
+        (revision,) = self._conn.execute(
+            "SELECT MAX(revision) FROM decisions WHERE clip_id = ? AND status != 'skipped'", (clip_id,)
+        ).fetchone()
+        return revision
+
+    def _insert(self, row: dict, base_revision: int | None) -> Decision:
+        if base_revision is not None and (
+            isinstance(base_revision, bool) or not isinstance(base_revision, int)
+        ):
+            raise ReviewError(
+                f"clip {row['clip_id']}: base_revision must be an integer or None, got {base_revision!r}"
+            )
+        current = self._effective_revision(row["clip_id"])
+        conflict = row["status"] != "skipped" and current != base_revision
+        values = {**row, "base_revision": base_revision, "conflict": int(conflict), "created_at": _now()}
+        names = [n for n in DECISIONS.names if n != "revision"]
+        cursor = self._conn.execute(
+            f"INSERT INTO decisions ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
+            [values[n] for n in names],
+        )
+        return Decision(revision=cursor.lastrowid, **{**values, "conflict": conflict})
+
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (rolled back on error): takes the write lock before reading."""
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as err:
+            raise ReviewError(
+                f"{self.path}: journal busy (another writer held it over {BUSY_TIMEOUT_S:.0f} s): {err}"
+            ) from err
+        try:
+            yield
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+        self._conn.execute("COMMIT")
+
+    # ---- reading -------------------------------------------------------------------------------
+    def _table(self, sql: str, params: Iterable = ()) -> pa.Table:
+        with self._lock:
+            rows = self._conn.execute(sql, list(params)).fetchall()
+        columns = list(zip(*rows, strict=True)) if rows else [[] for _ in DECISIONS.names]
+        arrays = {name: list(col) for name, col in zip(DECISIONS.names, columns, strict=True)}
+        arrays["conflict"] = [bool(v) for v in arrays["conflict"]]
+        return pa.table(arrays, schema=DECISIONS)
+
+    def latest(self, clip_ids: Collection[str] | None = None) -> pa.Table:
+        """The effective decision of every decided clip (or of ``clip_ids``), as a :data:`DECISIONS` table.
+
+        Clips whose effective status is ``undone`` are included (they are unreviewed again). Sorted by
+        clip id.
+        """
+        if clip_ids is not None and len(clip_ids) <= 500:
+            ids = list(clip_ids)
+            where = f"AND clip_id IN ({', '.join('?' * len(ids))})" if ids else "AND 0"
+            table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=where), ids)
+        else:
+            table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=""))
+            if clip_ids is not None:
+                table = table.filter(
+                    pc.is_in(table["clip_id"], value_set=pa.array(list(clip_ids), pa.string()))
+                )
+        return table.sort_by("clip_id")
+
+    def latest_decision(self, clip_id: str) -> Decision | None:
+        """The effective decision of one clip, or None when it has none."""
+        with self._lock:
+            row = self._conn.execute(
+                f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? AND status != 'skipped' "
+                "ORDER BY revision DESC LIMIT 1",
+                (clip_id,),
+            ).fetchone()
+        return Decision.from_row(row) if row else None
+
+    def history(self, clip_id: str) -> list[Decision]:
+        """Every row of ``clip_id``, oldest first."""
+        with self._lock:
+            rows = self._conn.execute(
+                f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? ORDER BY revision", (clip_id,)
+            ).fetchall()
+        return [Decision.from_row(r) for r in rows]
+
+    def conflicts(self) -> list[Decision]:
+        """Every row saved from a stale view (``conflict`` True), newest first."""
+        with self._lock:
+            rows = self._conn.execute(
+                f"SELECT {_COLUMNS} FROM decisions WHERE conflict = 1 ORDER BY revision DESC"
+            ).fetchall()
+        return [Decision.from_row(r) for r in rows]
+
+    def progress(self) -> dict:
+        """Counts over effective decisions: ``reviewed`` clips, ``by_status`` and ``by_reviewer`` {status: n}.
+
+        ``undone`` clips are not counted as reviewed; ``decisions`` is the number of journal rows.
+        """
+        with self._lock:
+            rows = self._conn.execute(
+                _EFFECTIVE.format(cols="reviewer, status, COUNT(*)", where="") + " GROUP BY reviewer, status"
+            ).fetchall()
+            (total_rows,) = self._conn.execute("SELECT COUNT(*) FROM decisions").fetchone()
+        by_status: dict[str, int] = {}
+        by_reviewer: dict[str, dict[str, int]] = {}
+        for reviewer, status, n in rows:
+            if status == "undone":
+                continue
+            by_status[status] = by_status.get(status, 0) + n
+            by_reviewer.setdefault(reviewer, {})[status] = n
+        return {"reviewed": sum(by_status.values()), "decisions": total_rows, "by_status": by_status,
+                "by_reviewer": by_reviewer}  # fmt: skip
+
+    def to_table(self) -> pa.Table:
+        """Every journal row, oldest first, as a :data:`DECISIONS` table."""
+        return self._table(f"SELECT {_COLUMNS} FROM decisions ORDER BY revision")
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check`` answer (``'ok'`` when the file is sound)."""
+        with self._lock:
+            return self._conn.execute("PRAGMA integrity_check").fetchone()[0]
