@@ -1,0 +1,1 @@
+"""The object-centric pre-annotation pipeline: keyframes, detection, tracking, selection, naming, action."""

@@ -1,0 +1,165 @@
+"""Keyframe extraction, the method's rule: grayscale frame differences, a threshold, the top M.
+
+For (downsampled) frames ``f_1 .. f_m`` the motion saliency of frame ``i`` is the mean absolute change
+of its grayscale image against the previous frame::
+
+    Delta_i = 1 / (H W) * sum_{u,v} | gray(f_i)(u, v) - gray(f_{i-1})(u, v) |      (Delta_0 = 0)
+
+and the keyframes are the ``M`` frames with the largest ``Delta_i`` among those with ``Delta_i > tau``,
+returned in time order. Frames caught in fast motion are blurred and frames of static periods add
+nothing new, so the frames of strongest *change* tend to show the interaction.
+
+When no frame passes ``tau`` (a static clip, or a very low-contrast one), :func:`select_keyframes`
+falls back to the single highest-scoring frame (frame 0 for a one-frame clip), so every readable clip has
+at least one keyframe; :func:`keyframes_of` reports whether that happened (``fallback``).
+
+>>> gray = np.zeros((5, 4, 4), np.uint8)
+>>> gray[3:] = 200                      # the scene changes at frame 3
+>>> motion_scores(gray).tolist()
+[0.0, 0.0, 0.0, 200.0, 0.0]
+>>> select_keyframes(motion_scores(gray), tau=1.0, top_m=2).tolist()
+[3]
+>>> select_keyframes(np.zeros(4), tau=1.0, top_m=2).tolist()   # nothing passes tau: best frame
+[0]
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+DEFAULT_TAU = 2.0
+"""Threshold on ``Delta_i`` (grey levels, 0-255). Raising it keeps only frames of strong change (fewer
+keyframes, more often the fallback on calm clips); lowering it lets near-static frames (sensor noise,
+compression flicker is ~0.5-1.5) compete for the top M."""
+
+DEFAULT_TOP_M = 8
+"""How many keyframes at most. Raising it gives the detector more views (slower, more redundant views of
+one moment); lowering it keeps only the peaks of motion (faster, but one bad frame weighs more)."""
+
+
+def frame_motion(previous_gray: np.ndarray, gray: np.ndarray) -> float:
+    """``Delta`` of ``gray`` against ``previous_gray``: mean absolute grey-level change (float)."""
+    if previous_gray.shape != gray.shape:
+        raise ValueError(f"frame shapes differ: {previous_gray.shape} vs {gray.shape}")
+    return float(cv2.mean(cv2.absdiff(previous_gray, gray))[0])
+
+
+def to_gray(frame_bgr: np.ndarray) -> np.ndarray:
+    """Grayscale (H, W) uint8 of one BGR (H, W, 3) frame; a gray frame is returned as is."""
+    return frame_bgr if frame_bgr.ndim == 2 else cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2GRAY)
+
+
+def motion_scores(gray: np.ndarray) -> np.ndarray:
+    """``Delta_i`` of every frame of ``gray`` (T, H, W) uint8, as float64 (T,); ``Delta_0 = 0``."""
+    gray = np.asarray(gray)
+    if gray.ndim != 3 or gray.dtype != np.uint8:
+        raise ValueError(f"gray frames must be (T, H, W) uint8, got shape {gray.shape} dtype {gray.dtype}")
+    scores = np.zeros(len(gray), dtype=np.float64)
+    for i in range(1, len(gray)):
+        scores[i] = frame_motion(gray[i - 1], gray[i])
+    return scores
+
+
+def _check_params(tau: float, top_m: int) -> None:
+    if top_m < 1:
+        raise ValueError(f"top_m must be >= 1, got {top_m}")
+    if not np.isfinite(tau):
+        raise ValueError(f"tau must be a finite number, got {tau}")
+
+
+def select_keyframes(scores: np.ndarray, tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M) -> np.ndarray:
+    """Indices (int64, time order) of the ``top_m`` highest ``scores`` among those ``> tau``.
+
+    Ties go to the earlier frame. If no score passes ``tau`` the single best frame is returned (the
+    earliest of equals; frame 0 when all are 0); an empty ``scores`` gives an empty array.
+    """
+    _check_params(tau, top_m)
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    ranked = np.argsort(-scores, kind="stable")
+    passing = ranked[scores[ranked] > tau][:top_m]
+    chosen = passing if passing.size else ranked[:1]
+    return np.sort(chosen).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Keyframes:
+    """Selected keyframes: ``indices`` (time order) into the frames scored, all ``scores``, ``fallback``.
+
+    ``fallback`` is True when no frame passed ``tau`` and the best frame was taken instead.
+    """
+
+    indices: np.ndarray
+    scores: np.ndarray
+    fallback: bool
+
+
+def keyframes_of(
+    frames_bgr: np.ndarray | list[np.ndarray], tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M
+) -> Keyframes:
+    """Score BGR (or gray) frames and select keyframes; indices refer to positions in ``frames_bgr``.
+
+    >>> frames = np.zeros((6, 8, 8, 3), np.uint8); frames[4:] = 255
+    >>> kf = keyframes_of(frames, tau=1.0, top_m=3)
+    >>> kf.indices.tolist(), kf.fallback
+    ([4], False)
+    """
+    if len(frames_bgr) == 0:
+        return Keyframes(indices=np.zeros(0, np.int64), scores=np.zeros(0), fallback=False)
+    scores = motion_scores(np.stack([to_gray(np.asarray(frame)) for frame in frames_bgr]))
+    indices = select_keyframes(scores, tau, top_m)
+    return Keyframes(indices=indices, scores=scores, fallback=not (scores[indices] > tau).any())
+
+
+@dataclass
+class StreamingSelector:
+    """Keyframe selection over a stream of frames in bounded memory (keeps at most ``top_m`` frames).
+
+    Feed frames in time order with :meth:`add`; :meth:`result` gives the same indices as
+    :func:`select_keyframes` over all scores, plus the kept payloads (e.g. the frames to save as JPEG).
+    ``index`` is the caller's frame number (it may skip frames, e.g. when sampling to a lower fps).
+
+    >>> sel = StreamingSelector(tau=1.0, top_m=2)
+    >>> for i, level in enumerate([0, 0, 50, 50, 90]):
+    ...     _ = sel.add(i, np.full((2, 2), level, np.uint8), payload=f"frame{i}")
+    >>> sel.result()
+    ([2, 4], ['frame2', 'frame4'], False)
+    """
+
+    tau: float = DEFAULT_TAU
+    top_m: int = DEFAULT_TOP_M
+    _heap: list = field(default_factory=list)  # (score, -position, index, payload): min-heap of the best
+    _previous: np.ndarray | None = None
+    _position: int = 0
+    scores: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        _check_params(self.tau, self.top_m)
+
+    def add(self, index: int, gray: np.ndarray, payload: object = None) -> float:
+        """Score frame ``index`` (gray (H, W) uint8) against the previous one; return its ``Delta``."""
+        score = 0.0 if self._previous is None else frame_motion(self._previous, gray)
+        self._previous = gray
+        self.scores.append(score)
+        item = (score, -self._position, index, payload)
+        self._position += 1
+        if len(self._heap) < self.top_m:
+            heapq.heappush(self._heap, item)
+        elif item[:2] > self._heap[0][:2]:
+            heapq.heapreplace(self._heap, item)
+        return score
+
+    def result(self) -> tuple[list[int], list[object], bool]:
+        """``(indices, payloads, fallback)`` in time order; see :func:`select_keyframes`."""
+        if not self._heap:
+            return [], [], False
+        best = sorted(self._heap, key=lambda item: (-item[0], -item[1]))
+        chosen = [item for item in best if item[0] > self.tau]
+        fallback = not chosen
+        chosen = sorted(chosen or best[:1], key=lambda item: -item[1])
+        return [item[2] for item in chosen], [item[3] for item in chosen], fallback
