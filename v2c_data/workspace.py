@@ -237,12 +237,23 @@ class Workspace:
         self.write_clips(merged)
         return merged.sort_by("clip_id")
 
-    def replace_rejected(self, source: str, rows: pa.Table, *, source_file: str | None = None) -> None:
-        """Replace the rejections of ``source`` (optionally only those of ``source_file``) with ``rows``."""
+    def replace_rejected(
+        self,
+        source: str,
+        rows: pa.Table,
+        *,
+        source_file: str | None = None,
+        source_files: list[str] | None = None,
+    ) -> None:
+        """Replace the rejections of ``source`` (optionally only those of ``source_file``, or of any of
+        ``source_files``) with ``rows``."""
         current = self.load_rejected()
         mask = pc.equal(current["source"], source)
         if source_file is not None:
             mask = pc.and_(mask, pc.equal(current["source_file"], source_file))
+        if source_files is not None:
+            listed = pc.is_in(current["source_file"], value_set=pa.array(source_files, pa.string()))
+            mask = pc.and_(mask, listed)
         kept = current.filter(pc.invert(pc.fill_null(mask, False)))
         rows = schema.validate(rows, schema.REJECTED, "rejected rows")
         merged = pa.concat_tables([kept, rows]).sort_by(
