@@ -109,6 +109,20 @@ def objects_normalize_command(texts: tuple[str, ...], file, as_json: bool) -> No
             click.echo(f"{result.text}\t{result.name if result.name is not None else ''}\t{result.set}")
 
 
+# ---- v2c export ------------------------------------------------------------------------------------
+@cli.command("export")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--name", required=True, help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -).")
+@click.option("--force", is_flag=True, help="Replace an existing export of that name.")
+def export_command(workspace: Path, name: str, force: bool) -> None:
+    """Write the ground truth (train/test/test_novel/self Parquet), dataset card and manifest to exports/NAME/."""
+    from v2c_data.export import export_workspace
+
+    result = export_workspace(workspace, name, force=force)
+    rows = ", ".join(f"{split} {n}" for split, n in result.rows.items())
+    click.echo(f"exported to {result.path} ({rows})")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])

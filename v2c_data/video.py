@@ -152,7 +152,8 @@ class VideoReader:
             if container is None:
                 raise VideoError(f"{self.path}: not a video (no known container signature)", "not_a_video")
             if container == "mp4/mov" and _mp4_truncated(self.path):
-                raise VideoError(f"{self.path}: truncated {container} file (a box runs past its end)", "truncated")
+                message = f"{self.path}: truncated {container} file (a box runs past its end)"
+                raise VideoError(message, "truncated")
             raise VideoError(f"{self.path}: {container} file that OpenCV/FFmpeg cannot open", "corrupt")
         self._capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
         self.fps = float(self._capture.get(cv2.CAP_PROP_FPS))

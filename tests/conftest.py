@@ -1,0 +1,45 @@
+"""Shared fixtures: the built sample workspace and the real SSv2 files when present."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from v2c_data.sample import write_sample
+from v2c_data.ssv2 import build_ssv2
+from v2c_data.workspace import Workspace
+
+REAL_SSV2 = Path(os.environ.get("V2C_SSV2_DIR", Path(__file__).resolve().parents[2] / "shared" / "ssv2"))
+
+
+def build_sample_workspace(root: Path) -> Workspace:
+    """Write the bundled sample into ``root`` and run the SSv2 build on it (with videos)."""
+    paths = write_sample(root)
+    build_ssv2(labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,
+               videos=paths.videos, workspace=root)  # fmt: skip
+    return Workspace.open(root)
+
+
+@pytest.fixture(scope="session")
+def sample_workspace_readonly(tmp_path_factory) -> Workspace:
+    """The sample workspace, built once per session. Do not modify it: use ``sample_workspace``."""
+    return build_sample_workspace(tmp_path_factory.mktemp("sample") / "ws")
+
+
+@pytest.fixture()
+def sample_workspace(sample_workspace_readonly, tmp_path) -> Workspace:
+    """A private copy of the built sample workspace, safe to modify."""
+    root = tmp_path / "ws"
+    shutil.copytree(sample_workspace_readonly.root, root)
+    return Workspace.open(root)
+
+
+@pytest.fixture(scope="session")
+def real_ssv2() -> Path:
+    """The real SSv2 files beside the checkout (``../shared/ssv2``, or ``$V2C_SSV2_DIR``); skip when absent."""
+    if not (REAL_SSV2 / "something-something-v2-validation.json").is_file():
+        pytest.skip(f"real SSv2 files not found at {REAL_SSV2}")
+    return REAL_SSV2
