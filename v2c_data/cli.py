@@ -123,6 +123,66 @@ def export_command(workspace: Path, name: str, force: bool) -> None:
     click.echo(f"exported to {result.path} ({rows})")
 
 
+# ---- v2c train / v2c test-action -------------------------------------------------------------------
+@cli.command("train")
+@click.argument("export_dir", type=EXISTING_DIR)
+@click.option("--out", "run_dir", type=WORKSPACE, required=True, help="Run folder (last.pt, train.json); resumes.")
+@click.option("--epochs", type=click.IntRange(1), help="Epochs in all [50].")
+@click.option("--batch-size", type=click.IntRange(1), help="Clips per step [64].")
+@click.option("--lr", type=click.FloatRange(0, min_open=True), help="Initial learning rate, cosine-annealed [0.01].")
+@click.option("--momentum", type=click.FloatRange(0, 1), help="SGD momentum [0.9].")
+@click.option("--weight-decay", type=click.FloatRange(0), help="SGD weight decay [5e-4].")
+@click.option("--clip-grad", type=click.FloatRange(0, min_open=True), help="Max gradient L2 norm [20].")
+@click.option("--dropout", type=click.FloatRange(0, 1, max_open=True), help="Dropout before the head [0.5].")
+@click.option("--segments", "num_segments", type=click.IntRange(1), help="Frames sampled per clip [8].")
+@click.option("--crop-size", type=click.IntRange(32), help="Input side in pixels [224].")
+@click.option("--workers", type=click.IntRange(0), help="DataLoader worker processes decoding video [4].")
+@click.option("--seed", type=int, help="Random seed [0].")
+@click.option("--no-amp", "amp", flag_value=False, default=None, help="Disable mixed precision on CUDA.")
+@click.option("--device", help="auto | cpu | cuda | cuda:N [auto].")
+@click.option("--pretrained", type=EXISTING_FILE, help="torchvision resnet50 ImageNet state dict (never downloaded).")
+@click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
+def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, video_root: Path | None, **options) -> None:
+    """Train the TSM ResNet-50 action model on EXPORT_DIR/train.parquet (the paper's recipe by default)."""
+    from v2c_data.train import TrainConfig, train_action
+
+    config = TrainConfig(**{key: value for key, value in options.items() if value is not None})
+    report = train_action(export_dir, run_dir, config, pretrained=pretrained, video_root=video_root, console=console)
+    click.echo(f"trained {report.epochs_done}/{config.epochs} epochs; checkpoint {report.checkpoint}"
+               f" ({report.num_bad_clips} unreadable clips skipped)")
+
+
+@cli.command("test-action")
+@click.argument("checkpoint", type=EXISTING_FILE)
+@click.argument("export_dir", type=EXISTING_DIR)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Predictions Parquet [CHECKPOINT_DIR/action_predictions.parquet]; metrics go beside it (.json).")
+@click.option("--split", "splits", multiple=True, type=click.Choice(["train", "test", "test_novel", "self"]),
+              help="Splits to test (repeatable) [test, test_novel, self where present].")
+@click.option("--crops", "num_crops", type=click.Choice(["1", "3"]), default="3", show_default=True,
+              help="Centre crop, or left/centre/right at full height.")
+@click.option("--clips", "num_clips", type=click.Choice(["1", "2"]), default="1", show_default=True,
+              help="Segment centres, or centres and starts.")
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--workers", type=click.IntRange(0), default=4, show_default=True)
+@click.option("--segments", "num_segments", type=click.IntRange(1), help="Override the checkpoint's (reference: 8).")
+@click.option("--crop-size", type=click.IntRange(32), help="Override the checkpoint's input side.")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
+def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, ...], num_crops: str,
+                        num_clips: str, **options) -> None:
+    """Test a TSM checkpoint on EXPORT_DIR: top-1 / top-5 per split and a top-5 predictions Parquet."""
+    from v2c_data.train import run_action_test
+
+    report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),
+                             num_clips=int(num_clips), console=console, **options)
+    for split, m in report.metrics.items():
+        top1 = "-" if m["top1"] is None else f"{m['top1']:.2f}"
+        top5 = "-" if m["top5"] is None else f"{m['top5']:.2f}"
+        click.echo(f"{split}: top-1 {top1}  top-5 {top5}  (n={m['n']}, skipped {m['skipped']})")
+    click.echo(f"predictions written to {report.predictions_path}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])

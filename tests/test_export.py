@@ -1,0 +1,224 @@
+"""Export: ground truth per split from labels and review decisions, card, manifest, atomic folder, loaders."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from v2c_data import export as export_module
+from v2c_data import schema
+from v2c_data.cli import cli
+from v2c_data.export import ExportError, export_workspace, load_export
+from v2c_data.review.store import ReviewStore
+from v2c_data.workspace import Workspace
+
+
+def _clip(clip_id, split, source_split, primitive=None, obj=None, prep=None, target=None, object_set="standard"):
+    from v2c_data.commands import render_command
+
+    source = clip_id.split(":")[0]
+    command = render_command(primitive, obj, prep, target) if primitive else None
+    return {"clip_id": clip_id, "source": source, "source_split": source_split, "split": split,
+            "video_path": f"videos/{clip_id.split(':')[1]}.webm", "primitive": primitive, "object": obj,
+            "preposition": prep, "target": target, "command": command, "object_set": object_set}  # fmt: skip
+
+
+CLIPS = [
+    _clip("ssv2:1", "train", "train", "pick", "cup"),
+    _clip("ssv2:2", "train", "train", "put", "apple", "into", "bowl"),
+    _clip("ssv2:3", "train", "train", "push", "box"),
+    _clip("ssv2:4", "test", "validation", "open", "box"),
+    _clip("ssv2:5", "test_novel", "validation", "pick", "carrot", object_set="novel"),
+    _clip("ssv2:6", "excluded", "train"),
+    _clip("ssv2:7", "unlabelled", "test"),
+    _clip("ssv2:8", "unlabelled", "test"),
+    _clip("self:aa", "self", "self", "drop", "spoon"),
+    _clip("self:bb", "unlabelled", "self"),
+    _clip("ssv2:9", "train", "train", "touch", "plate"),
+]
+
+
+@pytest.fixture
+def ws(tmp_path: Path) -> Workspace:
+    workspace = Workspace.create(tmp_path / "ws", name="demo")
+    workspace.write_clips(schema.from_rows(CLIPS, schema.CLIPS, "test clips"))
+    workspace.update_meta(mapping={"profile": "strict", "version": 1})
+    return workspace
+
+
+def _review(ws: Workspace) -> None:
+    with ReviewStore.open(ws) as store:
+        store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+        store.record("ssv2:2", "ana", "corrected", action="put", object="carrot", preposition="into", target="bowl")
+        store.record("ssv2:3", "ben", "rejected", note="not a push")
+        store.record("ssv2:4", "ben", "flagged", note="<script>alert(1)</script> | two objects?")
+        store.record("ssv2:6", "ana", "corrected", action="pick", object="cup")  # excluded: never exported
+        store.record("ssv2:7", "ana", "corrected", action="pick", object="spoon")
+        store.record("ssv2:8", "ana", "corrected", action="move", object="lemon", target="plate")
+        store.record("self:bb", "ben", "accepted", action="open", object="pot")
+        store.record("ssv2:9", "ana", "rejected")
+        store.undo_last("ana", clip_id="ssv2:9")  # undone: back to its label
+
+
+def _rows(result_path: Path, split: str) -> dict[str, dict]:
+    return {row["clip_id"]: row for row in load_export(result_path, split).to_pylist()}
+
+
+def test_label_only_export(ws: Workspace):
+    result = export_workspace(ws, "v1")
+    assert result.rows == {"train": 4, "test": 1, "test_novel": 1, "self": 1}
+    train = _rows(result.path, "train")
+    assert train["ssv2:2"] == {
+        "clip_id": "ssv2:2", "video_path": "videos/2.webm", "split": "train", "action": "put", "action_id": 3,
+        "object": "apple", "preposition": "into", "target": "bowl", "command": "put apple into bowl",
+        "object_set": "standard", "provenance": "label", "reviewer": None, "reviewed_at": None, "revision": None,
+    }  # fmt: skip
+    everything = {cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)}
+    assert not everything & {"ssv2:6", "ssv2:7", "ssv2:8", "self:bb"}  # excluded and unlabelled stay out
+    assert not ws.review_db_path.exists()  # exporting does not create a journal
+
+
+def test_review_decisions_become_ground_truth(ws: Workspace):
+    _review(ws)
+    result = export_workspace(ws, "v2")
+    train, test = _rows(result.path, "train"), _rows(result.path, "test")
+    novel, own = _rows(result.path, "test_novel"), _rows(result.path, "self")
+    assert sorted(train) == ["ssv2:1", "ssv2:9"]
+    assert train["ssv2:1"]["provenance"] == "reviewed" and train["ssv2:1"]["reviewer"] == "ana"
+    assert train["ssv2:1"]["revision"] == 1 and train["ssv2:1"]["reviewed_at"].endswith("Z")
+    assert train["ssv2:9"]["provenance"] == "label"  # its rejection was undone
+    # a train clip corrected to a novel object can never stay in train
+    assert novel["ssv2:2"]["command"] == "put carrot into bowl" and novel["ssv2:2"]["object_set"] == "novel"
+    assert novel["ssv2:8"]["command"] == "move lemon to plate"  # reviewed test-list clip, novel object
+    assert sorted(novel) == ["ssv2:2", "ssv2:5", "ssv2:8"]
+    assert sorted(test) == ["ssv2:4", "ssv2:7"]
+    assert test["ssv2:4"]["provenance"] == "label"  # flagged: kept from its label, listed in the card
+    assert test["ssv2:7"]["command"] == "pick spoon"
+    assert own["self:bb"]["command"] == "open pot" and own["self:bb"]["object_set"] == "novel"
+    assert sorted(own) == ["self:aa", "self:bb"]
+    everything = [cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)]
+    assert "ssv2:3" not in everything and "ssv2:6" not in everything  # rejected, excluded
+    assert len(everything) == len(set(everything))
+
+    card = (result.path / "README.md").read_text(encoding="utf-8")
+    assert "train -> test_novel: 1" in card
+    assert "rejected clips left out: 1" in card
+    assert "| ssv2:4 | ben | yes | &lt;script&gt;alert(1)&lt;/script&gt; \\| two objects? |" in card
+    assert "<script>" not in card
+    assert '"profile": "strict"' in card
+    assert "| **all** | 2 | 2 | 3 | 2 | 9 |" in card
+    assert (result.path / "counts.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_manifest_checksums_every_file(ws: Workspace):
+    result = export_workspace(ws, "v1")
+    manifest = json.loads((result.path / "manifest.json").read_text())
+    assert set(manifest["files"]) == {f"{s}.parquet" for s in schema.EXPORT_SPLITS} | {"README.md", "counts.png"}
+    for name, entry in manifest["files"].items():
+        data = (result.path / name).read_bytes()
+        assert entry["sha256"] == hashlib.sha256(data).hexdigest() and entry["size"] == len(data)
+    assert manifest["files"]["train.parquet"]["rows"] == 4
+    assert sorted(p.name for p in result.path.iterdir()) == sorted([*manifest["files"], "manifest.json"])
+
+
+def test_export_loads_with_datasets_and_pandas(ws: Workspace):
+    datasets = pytest.importorskip("datasets")
+    _review(ws)
+    result = export_workspace(ws, "hf")
+    files = export_module.data_files(result.path)
+    assert files == {split: str(result.path / f"{split}.parquet") for split in schema.EXPORT_SPLITS}
+    loaded = datasets.load_dataset("parquet", data_files=files, cache_dir=str(ws.root / "hf-cache"))
+    assert {split: loaded[split].num_rows for split in loaded} == {"train": 2, "test": 2, "test_novel": 3, "self": 2}
+    assert loaded["train"].column_names == schema.EXPORT.names
+    assert loaded["test_novel"]["command"] == ["put carrot into bowl", "pick carrot", "move lemon to plate"]
+    frame = pd.read_parquet(result.path / "test.parquet")
+    assert frame["clip_id"].tolist() == ["ssv2:4", "ssv2:7"] and frame["action_id"].tolist() == [4, 1]
+
+
+def test_empty_splits_are_written_and_left_out_of_the_loaders(tmp_path: Path):
+    datasets = pytest.importorskip("datasets")
+    ws = Workspace.create(tmp_path / "ws")
+    ws.write_clips(schema.from_rows([_clip("ssv2:1", "train", "train", "pick", "cup")], schema.CLIPS, "clips"))
+    result = export_workspace(ws, "v1")
+    assert result.rows == {"train": 1, "test": 0, "test_novel": 0, "self": 0}
+    empty = pd.read_parquet(result.path / "test.parquet")
+    assert empty.empty and list(empty.columns) == schema.EXPORT.names
+    files = export_module.data_files(result.path)
+    assert list(files) == ["train"]
+    loaded = datasets.load_dataset("parquet", data_files=files, cache_dir=str(tmp_path / "hf-cache"))
+    assert loaded["train"]["command"] == ["pick cup"]
+    card = (result.path / "README.md").read_text()
+    assert "not recorded" in card and "- split: test\n" not in card and "- split: train\n" in card
+
+
+def test_an_existing_export_is_kept_unless_forced(ws: Workspace):
+    first = export_workspace(ws, "v1")
+    before = (first.path / "manifest.json").read_bytes()
+    with pytest.raises(ExportError, match="export 'v1' exists; choose another --name or pass --force"):
+        export_workspace(ws, "v1")
+    assert (first.path / "manifest.json").read_bytes() == before
+    _review(ws)
+    second = export_workspace(ws, "v1", force=True)
+    assert second.rows["test_novel"] == 3
+    assert [p.name for p in ws.exports_dir.iterdir()] == ["v1"]  # no temp or old folders left
+
+
+def test_a_failed_export_leaves_nothing_behind(ws: Workspace, monkeypatch: pytest.MonkeyPatch):
+    export_workspace(ws, "v1")
+    before = {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()}
+
+    def broken_chart(counts, path):
+        raise OSError(f"{path}: disk full")
+
+    monkeypatch.setattr(export_module, "_write_chart", broken_chart)
+    with pytest.raises(OSError, match="disk full"):
+        export_workspace(ws, "v2")
+    with pytest.raises(OSError, match="disk full"):
+        export_workspace(ws, "v1", force=True)
+    assert [p.name for p in ws.exports_dir.iterdir()] == ["v1"]
+    assert {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()} == before
+
+
+@pytest.mark.parametrize("name", ["", ".hidden", "../escape", "a/b", "x" * 101, "v 1"])
+def test_bad_export_names_are_refused(ws: Workspace, name: str):
+    with pytest.raises(ExportError, match="export name"):
+        export_workspace(ws, name)
+    assert not ws.exports_dir.exists()
+
+
+def test_load_export_detects_a_changed_file(ws: Workspace):
+    result = export_workspace(ws, "v1")
+    path = result.path / "train.parquet"
+    path.chmod(0o644)
+    path.write_bytes(path.read_bytes() + b"\0")
+    with pytest.raises(ExportError, match=r"train.parquet: sha256 .* does not match the manifest"):
+        load_export(result.path, "train")
+    with pytest.raises(ExportError, match="split 'dev' is not one of"):
+        load_export(result.path, "dev")
+
+
+def test_cli_export(ws: Workspace):
+    runner = CliRunner()
+    ok = runner.invoke(cli, ["export", str(ws.root), "--name", "cli"])
+    assert ok.exit_code == 0, ok.output
+    assert "exported to" in ok.output and "train 4, test 1, test_novel 1, self 1" in ok.output
+    again = runner.invoke(cli, ["export", str(ws.root), "--name", "cli"])
+    assert again.exit_code == 1 and "pass --force" in str(again.exception)
+    assert runner.invoke(cli, ["export", str(ws.root), "--name", "cli", "--force"]).exit_code == 0
+    missing = runner.invoke(cli, ["export", str(ws.root)])
+    assert missing.exit_code == 2 and "--name" in missing.output
+
+
+def test_cli_main_prints_one_line_errors(ws: Workspace, capsys: pytest.CaptureFixture):
+    from v2c_data.cli import main
+
+    main(["export", str(ws.root), "--name", "v1"])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["export", str(ws.root), "--name", "v1"])
+    assert exit_info.value.code == 1
+    assert "export 'v1' exists" in capsys.readouterr().err

@@ -1,0 +1,376 @@
+"""Export: the workspace's ground truth as evaluation-ready Parquet, a dataset card and a checksum manifest.
+
+``export_workspace(ws, "v1")`` writes ``WS/exports/v1/``::
+
+    train.parquet  test.parquet  test_novel.parquet  self.parquet   one row per clip (schema.EXPORT)
+    README.md      dataset card: counts per split and primitive, review coverage, mapping, flagged clips
+    counts.png     the counts as a bar chart
+    manifest.json  sha256, size (and rows) of every file above
+
+Where a clip's ground truth comes from (:func:`ground_truth`, vectorised over the clips table):
+
+- its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted`` or ``corrected``
+  (``provenance = reviewed``, with reviewer, reviewed_at and revision);
+- else, for a labelled clip (split train / test / test_novel / self), the command derived from its SSv2
+  label in clips.parquet (``provenance = label``); a ``flagged`` clip keeps its label row and is listed in
+  the card;
+- ``rejected`` clips are left out; ``excluded`` clips never appear; ``unlabelled`` clips appear only once
+  reviewed: a self-recorded one goes to ``self``, an SSv2 test-list one to test or test_novel.
+
+A reviewed clip's split is decided again from the reviewed object and target: SSv2 train clips go to
+train, validation and test-list clips to test, unless the reviewed object or target is a novel category,
+which sends them to test_novel. So a correction can never put a novel object into train; the card counts
+the clips a review moved.
+
+The folder appears whole or not at all: everything is written into a hidden temp folder beside it, then
+renamed into place. An existing export is never overwritten unless ``force=True``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import json
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from v2c_data import schema
+from v2c_data.errors import V2CError
+from v2c_data.objects import clip_object_set
+from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
+from v2c_data.workspace import Workspace, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+CHART_NAME = "counts.png"
+CARD_NAME = "README.md"
+MANIFEST_NAME = "manifest.json"
+_CLIP_COLUMNS = ["clip_id", "source", "source_split", "video_path", "split", "primitive", "object",
+                 "preposition", "target", "command", "object_set"]  # fmt: skip
+
+
+class ExportError(V2CError, RuntimeError):
+    """An export cannot be written or read (bad name, existing folder, checksum mismatch...)."""
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """The export's rows per split plus what the card reports about them. Built by :func:`ground_truth`."""
+
+    splits: dict[str, pa.Table]
+    rejected: list[str]
+    flagged: pd.DataFrame  # clip_id, reviewer, note, exported
+    moved: dict[str, int]  # "train -> test_novel": n
+    decided: dict[str, int]  # effective status -> clips (clips still in the workspace)
+    reviewers: dict[str, int]  # reviewer -> exported reviewed rows
+    conflicts: int  # effective decisions saved from a stale view
+    orphan_decisions: int  # decisions of clips no longer in clips.parquet
+
+    @property
+    def num_rows(self) -> int:
+        return sum(t.num_rows for t in self.splits.values())
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export_workspace` wrote: the folder, rows per split, and its manifest."""
+
+    path: Path
+    rows: dict[str, int]
+    manifest: dict = field(repr=False)
+
+
+def _reviewed_split(source: pd.Series, source_split: pd.Series, object_set: pd.Series) -> np.ndarray:
+    novel = object_set.eq("novel").to_numpy()
+    is_self = source.eq("self").to_numpy()
+    is_train = source_split.eq("train").to_numpy()
+    return np.select([is_self, novel, is_train], ["self", "test_novel", "train"], default="test")
+
+
+def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
+    """Combine ``clips`` (schema.CLIPS) with effective ``decisions`` (store.DECISIONS) into export rows.
+
+    A reviewer corrects a train clip's object to a novel one (carrot): the row moves to test_novel.
+
+    >>> clip = {"clip_id": "ssv2:1", "source": "ssv2", "source_split": "train", "split": "train",
+    ...         "primitive": "pick", "object": "cup", "command": "pick cup", "object_set": "standard"}
+    >>> fix = {"revision": 7, "clip_id": "ssv2:1", "reviewer": "ana", "status": "corrected", "action": "pick",
+    ...        "object": "carrot", "command": "pick carrot", "conflict": False, "created_at": "2024-01-01T00:00:00Z"}
+    >>> gt = ground_truth(schema.from_rows([clip], schema.CLIPS, "clips"), schema.from_rows([fix], DECISIONS, "d"))
+    >>> gt.splits["test_novel"].select(["command", "provenance", "revision"]).to_pylist(), gt.moved
+    ([{'command': 'pick carrot', 'provenance': 'reviewed', 'revision': 7}], {'train -> test_novel': 1})
+    """
+    df = clips.select(_CLIP_COLUMNS).to_pandas()
+    dec = decisions.select(["clip_id", "revision", "reviewer", "status", "action", "object", "preposition",
+                            "target", "command", "note", "conflict", "created_at"]).to_pandas()  # fmt: skip
+    orphans = int((~dec["clip_id"].isin(df["clip_id"])).sum())
+    df = df.merge(dec.add_prefix("r_"), left_on="clip_id", right_on="r_clip_id", how="left")
+    kept = df["split"].ne("excluded")
+    status = df["r_status"]
+    reviewed = status.isin(GROUND_TRUTH_STATUSES) & kept
+    labelled = df["split"].isin(schema.EXPORT_SPLITS) & df["primitive"].notna() & df["command"].notna()
+    from_label = labelled & ~reviewed & status.ne("rejected")
+
+    out = df[from_label | reviewed].copy()
+    is_rev = reviewed[out.index]
+    for column, label_column in [("action", "primitive"), ("object", "object"), ("preposition", "preposition"),
+                                 ("target", "target"), ("command", "command")]:  # fmt: skip
+        out[column] = out[f"r_{column}"].where(is_rev, out[label_column])
+    pairs = out.loc[is_rev, ["object", "target"]].drop_duplicates()
+    set_of = {(o, t): clip_object_set(o, t if isinstance(t, str) else None) for o, t in pairs.itertuples(index=False)}
+    reviewed_sets = [set_of[pair] for pair in zip(out.loc[is_rev, "object"], out.loc[is_rev, "target"], strict=True)]
+    out.loc[is_rev, "object_set"] = reviewed_sets
+    split = np.where(is_rev, _reviewed_split(out["source"], out["source_split"], out["object_set"]), out["split"])
+    # Leakage guard for every row: a novel object or target never stays in train or test.
+    split = np.where(out["object_set"].eq("novel") & np.isin(split, ["train", "test"]), "test_novel", split)
+    changed = (split != out["split"].to_numpy()) & out["split"].isin(schema.EXPORT_SPLITS).to_numpy()
+    moved = pd.Series([f"{a} -> {b}" for a, b in zip(out["split"][changed], split[changed], strict=True)])
+    out["split"] = split
+    out["provenance"] = np.where(is_rev, "reviewed", "label")
+    out["reviewer"] = out["r_reviewer"].where(is_rev, None)
+    out["reviewed_at"] = out["r_created_at"].where(is_rev, None)
+    out["revision"] = out["r_revision"].where(is_rev).astype("Int64")
+
+    out = out.sort_values("clip_id", kind="stable")
+    out["action_id"] = out["action"].map({a: i for i, a in enumerate(schema.PRIMITIVES)}).astype("int32")
+    table = pa.Table.from_pandas(out[schema.EXPORT.names], schema=schema.EXPORT, preserve_index=False)
+    splits = {}
+    for split in schema.EXPORT_SPLITS:
+        mask = pc.equal(table["split"], split)
+        splits[split] = schema.validate(table.filter(mask), schema.EXPORT, f"export split {split}")
+
+    flagged_rows = df[status.eq("flagged")]
+    flagged = pd.DataFrame(
+        {
+            "clip_id": flagged_rows["clip_id"],
+            "reviewer": flagged_rows["r_reviewer"],
+            "note": flagged_rows["r_note"],
+            "exported": from_label[status.eq("flagged")],
+        }
+    )
+    decided = status[status.notna() & status.ne("undone")].value_counts()
+    return GroundTruth(
+        splits=splits,
+        rejected=df.loc[status.eq("rejected"), "clip_id"].tolist(),
+        flagged=flagged.reset_index(drop=True),
+        moved={k: int(v) for k, v in moved.value_counts().sort_index().items()},
+        decided={k: int(v) for k, v in decided.items()},
+        reviewers={k: int(v) for k, v in out.loc[is_rev, "reviewer"].value_counts().sort_index().items()},
+        conflicts=int(df.loc[status.notna(), "r_conflict"].astype(bool).sum()),
+        orphan_decisions=orphans,
+    )
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _counts(gt: GroundTruth) -> pd.DataFrame:
+    """Rows per primitive (index, in PRIMITIVES order) and split (columns)."""
+    columns = {}
+    for split, table in gt.splits.items():
+        values = pd.Series(table["action"].to_numpy(zero_copy_only=False)).value_counts()
+        columns[split] = [int(values.get(p, 0)) for p in schema.PRIMITIVES]
+    return pd.DataFrame(columns, index=list(schema.PRIMITIVES))
+
+
+def _write_chart(counts: pd.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4), dpi=100)
+    width = 0.8 / max(len(counts.columns), 1)
+    x = np.arange(len(counts.index))
+    for k, split in enumerate(counts.columns):
+        ax.bar(x + k * width, counts[split], width, label=split)
+    ax.set_xticks(x + width * (len(counts.columns) - 1) / 2, counts.index, rotation=30)
+    ax.set_ylabel("clips")
+    ax.set_title("Clips per primitive and split")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, format="png", metadata={"Software": None})
+    plt.close(fig)
+
+
+def _cell(text: object) -> str:
+    """Reviewer text made safe for a Markdown table cell (HTML escaped, one line, pipes escaped)."""
+    if text is None or (isinstance(text, float) and np.isnan(text)):
+        return ""
+    return html.escape(" ".join(str(text).split())).replace("|", "\\|")
+
+
+def _mapping_profile(ws: Workspace) -> str:
+    mapping = ws.load_meta().get("mapping")
+    build = ws.reports_dir / "build.json"
+    if mapping is None and build.is_file():
+        report = json.loads(build.read_text(encoding="utf-8"))
+        mapping = report.get("mapping", report.get("profile"))
+    if mapping is None:
+        return "not recorded (no `mapping` in workspace.json or reports/build.json)"
+    return f"`{json.dumps(mapping, sort_keys=True)}`"
+
+
+def _card(ws: Workspace, name: str, gt: GroundTruth, counts: pd.DataFrame, created_at: str) -> str:
+    total = gt.num_rows
+    reviewed_rows = sum(int(pc.sum(pc.equal(t["provenance"], "reviewed")).as_py() or 0)
+                        for t in gt.splits.values())  # fmt: skip
+    # datasets cannot load a split without rows, so the card's configs and snippet name only the others.
+    loadable = [s for s, t in gt.splits.items() if t.num_rows]
+    front = ["---", f"pretty_name: {json.dumps(name)}"]
+    if loadable:
+        front += ["configs:", "- config_name: default", "  data_files:"]
+        front += [f"  - split: {s}\n    path: {s}.parquet" for s in loadable]
+    table = ["| primitive | " + " | ".join(counts.columns) + " | all |",
+             "|---|" + "---:|" * (len(counts.columns) + 1)]  # fmt: skip
+    table += [f"| {p} | " + " | ".join(str(v) for v in row) + f" | {sum(row)} |" for p, row in counts.iterrows()]
+    table.append("| **all** | " + " | ".join(str(v) for v in counts.sum()) + f" | {total} |")
+    share = f"{100 * reviewed_rows / total:.1f}%" if total else "0%"
+    decided = ", ".join(f"{s} {n}" for s, n in sorted(gt.decided.items())) or "none"
+    reviewers = ", ".join(f"{_cell(r)} ({n})" for r, n in gt.reviewers.items()) or "none"
+    moved = ", ".join(f"{k}: {n}" for k, n in gt.moved.items()) or "none"
+    lines = [
+        *front, "---", "", f"# {name}", "",
+        f"Ground truth of workspace `{_cell(ws.load_meta().get('name', ws.root.name))}`, exported {created_at} "
+        "by v2c-data. One Parquet file per split, one row per clip, columns: "
+        + ", ".join(f"`{n}`" for n in schema.EXPORT.names) + ".", "",
+        "## Counts per split and primitive", "", *table, "", f"![clips per primitive and split]({CHART_NAME})", "",
+        "## Review coverage", "",
+        f"- rows from a review decision (`provenance = reviewed`): {reviewed_rows} of {total} ({share}); "
+        f"the rest come from the SSv2 label (`provenance = label`)",
+        f"- clips with a review decision: {decided}",
+        f"- rejected clips left out: {len(gt.rejected)}",
+        f"- reviewed rows per reviewer: {reviewers}",
+        f"- decisions saved from a stale view (conflicts, check them in the review UI): {gt.conflicts}",
+        f"- clips moved to another split because the reviewed object set differs from the label's "
+        f"(a novel object never lands in train): {moved}",
+        f"- decisions of clips no longer in the workspace (ignored): {gt.orphan_decisions}", "",
+        "## Mapping profile", "", f"SSv2 template mapping: {_mapping_profile(ws)}", "",
+        f"## Flagged clips ({len(gt.flagged)})", "",
+    ]  # fmt: skip
+    if len(gt.flagged):
+        lines += ["| clip | reviewer | exported (label) | note |", "|---|---|---|---|"]
+        lines += [f"| {_cell(r.clip_id)} | {_cell(r.reviewer)} | {'yes' if r.exported else 'no'} | {_cell(r.note)} |"
+                  for r in gt.flagged.itertuples()]  # fmt: skip
+    else:
+        lines.append("None.")
+    files = ", ".join(f'"{s}": "{s}.parquet"' for s in loadable)
+    lines += ["", "## Loading", "", "Splits without rows are written (pandas reads them) but `datasets` cannot "
+              "load an empty split, so leave them out of `data_files` (`v2c_data.export.data_files(path)` "
+              "does):", "", "```python", "from datasets import load_dataset", "",
+              f'ds = load_dataset("parquet", data_files={{{files}}})', "```", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def _check_name(name: str) -> str:
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise ExportError(
+            f"export name {name!r}: use 1-100 letters, digits, '.', '_' or '-', starting with a letter or digit"
+        )
+    return name
+
+
+def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: bool = False) -> ExportResult:
+    """Write ``WS/exports/NAME/`` (see the module docstring); return what was written.
+
+    Raises :class:`ExportError` if ``NAME`` exists and ``force`` is False (nothing is touched then).
+    """
+    ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
+    final = ws.exports_dir / _check_name(name)
+    if final.exists() and not force:
+        raise ExportError(f"{final}: export {name!r} exists; choose another --name or pass --force to replace it")
+    clips = ws.load_clips()
+    decisions = schema.empty(DECISIONS)
+    if ws.review_db_path.exists():
+        with ReviewStore(ws.review_db_path) as store:
+            decisions = store.latest()
+    gt = ground_truth(clips, decisions)
+    created_at = pd.Timestamp.now(tz="UTC").strftime("%Y-%m-%dT%H:%M:%SZ")
+
+    ws.exports_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=ws.exports_dir))
+    try:
+        files: dict[str, dict] = {}
+        for split, table in gt.splits.items():
+            write_parquet_atomic(tmp / f"{split}.parquet", table, schema.EXPORT)
+            files[f"{split}.parquet"] = {"rows": table.num_rows}
+        counts = _counts(gt)
+        _write_chart(counts, tmp / CHART_NAME)
+        write_bytes_atomic(tmp / CARD_NAME, _card(ws, name, gt, counts, created_at).encode("utf-8"))
+        for file_name in [*files, CHART_NAME, CARD_NAME]:
+            path = tmp / file_name
+            files[file_name] = {
+                **files.get(file_name, {}),
+                "sha256": _sha256(path),
+                "size": path.stat().st_size,
+            }
+        manifest = {"name": name, "created_at": created_at, "schema_version": schema.SCHEMA_VERSION,
+                    "rows": {s: t.num_rows for s, t in gt.splits.items()}, "files": files}  # fmt: skip
+        write_json_atomic(tmp / MANIFEST_NAME, manifest)
+        _move_into_place(tmp, final, force)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return ExportResult(path=final, rows=manifest["rows"], manifest=manifest)
+
+
+def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
+    old = None
+    if final.exists():
+        if not force:
+            raise ExportError(f"{final}: export appeared while writing; pass --force to replace it")
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.rename(final, old)
+    try:
+        os.rename(tmp, final)
+    except OSError as err:
+        if old is not None:
+            os.rename(old, final)
+        raise ExportError(f"{final}: could not move the finished export into place ({err})") from err
+    dir_fd = os.open(final.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def data_files(path: str | os.PathLike) -> dict[str, str]:
+    """``{split: file}`` of an export's splits that have rows, for ``datasets.load_dataset("parquet", ...)``."""
+    path = Path(path)
+    try:
+        rows = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["rows"]
+    except (OSError, KeyError, json.JSONDecodeError) as err:
+        raise ExportError(f"{path / MANIFEST_NAME}: not a readable export manifest ({err})") from err
+    return {split: str(path / f"{split}.parquet") for split in schema.EXPORT_SPLITS if rows.get(split)}
+
+
+def load_export(path: str | os.PathLike, split: str, *, verify: bool = True) -> pa.Table:
+    """Read one split of an export folder (schema.EXPORT), checking its sha256 against the manifest."""
+    path = Path(path)
+    if split not in schema.EXPORT_SPLITS:
+        raise ExportError(f"{path}: split {split!r} is not one of {', '.join(schema.EXPORT_SPLITS)}")
+    file = path / f"{split}.parquet"
+    if verify:
+        try:
+            expected = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["files"][file.name]["sha256"]
+        except (OSError, KeyError, json.JSONDecodeError) as err:
+            raise ExportError(f"{path / MANIFEST_NAME}: no readable checksum for {file.name} ({err})") from err
+        found = _sha256(file)
+        if found != expected:
+            raise ExportError(f"{file}: sha256 {found[:12]}... does not match the manifest's {expected[:12]}...")
+    return schema.validate(pq.read_table(file), schema.EXPORT, str(file))
