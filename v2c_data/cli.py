@@ -183,6 +183,51 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
     click.echo(f"predictions written to {report.predictions_path}")
 
 
+# ---- v2c evaluate ----------------------------------------------------------------------------------
+@cli.command("evaluate")
+@click.option("--predictions", "-p", "predictions", multiple=True, required=True,
+              help="Predictions file, PATH or NAME=PATH (repeat for several runs): WS/predictions/RUN.parquet, "
+                   "v2c test-action output, or Parquet/JSONL/CSV with clip_id and command / action_topk.")
+@click.option("--ground-truth", "-g", type=click.Path(exists=True, path_type=Path), required=True,
+              help="Export folder (WS/exports/NAME) or a Parquet/JSONL/CSV with clip_id and command.")
+@click.option("--splits", help="Comma-separated export splits to evaluate [test,test_novel,self].")
+@click.option("--by", type=click.Choice(["object_set", "split", "none"]), default="object_set", show_default=True,
+              help="Sets reported besides 'overall'.")
+@click.option("--baseline", help="Run NAME the relative gains are computed against.")
+@click.option("--tokenizer", type=click.Choice(["auto", "ptb", "python"]), default="auto", show_default=True,
+              help="PTB jar (needs Java) or the Python PTB-equivalent; auto: PTB when Java is present.")
+@click.option("--out", type=WORKSPACE, help="Folder for report.md, report.json, report.csv, confusion matrices.")
+def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: str | None, by: str,
+                     baseline: str | None, tokenizer: str, out: Path | None) -> None:
+    """Score predictions against ground truth: BLEU-1..4, ROUGE-L, METEOR, CIDEr; top-1/top-5 of actions."""
+    from v2c_data.evaluate import evaluate
+
+    split_names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
+    with console.status("scoring (pycocoevalcap; METEOR's JVM takes a few seconds to start)"):
+        report = evaluate(list(predictions), ground_truth, splits=split_names, by=by, baseline=baseline,
+                          out=out, tokenizer=tokenizer)
+    click.echo(report.to_frame().to_string(index=False, float_format=lambda v: f"{v:.3f}", na_rep="-"))
+    for note in report.notes + [f"{run.name}: {note}" for run in report.runs for note in run.notes]:
+        console.print(f"[yellow]note:[/yellow] {note}", markup=True, highlight=False)
+    if out is not None:
+        click.echo(f"report written to {out}/report.md, report.json, report.csv")
+
+
+# ---- v2c review ------------------------------------------------------------------------------------
+@cli.command("review")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on (0.0.0.0: every network).")
+@click.option("--port", default=7860, show_default=True, type=click.IntRange(1, 65535), help="Port to listen on.")
+@click.option("--auth", "auth_file", type=EXISTING_FILE,
+              help='users.json: {"name": "password" | "sha256:<hex>"}; every page and API call then needs a login.')
+@click.option("--run", type=EXISTING_FILE, help="Predictions file to review (default: the newest predictions/*.parquet).")
+def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None) -> None:
+    """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT."""
+    from v2c_data.review.app import launch
+
+    launch(workspace, host=host, port=port, auth_file=auth_file, run=run)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
