@@ -1,0 +1,75 @@
+"""Detection: per-frame hand and object boxes of one clip, behind one small interface.
+
+A detector is chosen by name, ``NAME[:ARG]``:
+
+- ``motion`` (default, offline, no weights): moving regions from frame differences against the clip's
+  background; the hand is the moving region entering from the frame edge (:mod:`.detect_motion`);
+- ``something-else:PATH``: the Something-Else box annotations of SSv2 clips (:mod:`.detect_something_else`);
+- ``hand-object:WEIGHTS``: Shan et al. (CVPR 2020) hand-object detector, when its code and weights are
+  installed (:mod:`.detect_hand_object`); keeps its contact state and hand side.
+
+Every detector is called as ``detector.detect(frames, frame_indices, clip_id) -> Tracks``: ``frames`` is the
+whole decoded clip (T, H, W, 3) BGR, or None when the clip has no video (only detectors with
+``needs_frames = False`` can work then), and ``frame_indices`` the frames to report boxes for (the
+keyframes). Boxes come back unlinked (track id -1) unless the source knows identities.
+
+>>> detector = load_detector("motion")
+>>> detector.name, detector.needs_frames
+('motion', True)
+>>> load_detector("yolo")
+Traceback (most recent call last):
+...
+v2c_data.pipeline.detect.DetectorError: unknown detector 'yolo'; expected one of motion, something-else:PATH, ...
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from v2c_data.errors import V2CError
+from v2c_data.pipeline.tracks import Tracks
+
+DETECTOR_NAMES = ("motion", "something-else:PATH", "hand-object:WEIGHTS")
+
+
+class DetectorError(V2CError, ValueError):
+    """A detector cannot be loaded or cannot read its input."""
+
+
+class Detector(Protocol):
+    """What the pipeline calls; see the module docstring."""
+
+    name: str
+    needs_frames: bool
+
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
+        """Boxes of ``clip_id`` at ``frame_indices``."""
+        ...
+
+    def settings(self) -> dict:
+        """What identifies this detector and its parameters, stored with the run."""
+        ...
+
+
+def load_detector(spec: str) -> Detector:
+    """Build the detector named by ``spec`` (``motion``, ``something-else:PATH``, ``hand-object:WEIGHTS``)."""
+    name, _, arg = spec.partition(":")
+    if name == "motion":
+        from v2c_data.pipeline.detect_motion import MotionDetector
+
+        return MotionDetector()
+    if name == "something-else":
+        from v2c_data.pipeline.detect_something_else import SomethingElseDetector
+
+        if not arg:
+            raise DetectorError("detector something-else needs the annotation file: something-else:PATH")
+        return SomethingElseDetector(arg)
+    if name == "hand-object":
+        from v2c_data.pipeline.detect_hand_object import HandObjectDetector
+
+        if not arg:
+            raise DetectorError("detector hand-object needs its weights: hand-object:WEIGHTS")
+        return HandObjectDetector(arg)
+    raise DetectorError(f"unknown detector {spec!r}; expected one of {', '.join(DETECTOR_NAMES)}")

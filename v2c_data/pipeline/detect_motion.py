@@ -1,0 +1,125 @@
+"""The ``motion`` detector: hands and objects from frame differences, no weights, no downloads.
+
+A camera that does not move sees a static background; the per-pixel temporal median of the clip
+estimates it. In every requested frame, pixels that differ from the background by more than
+``diff_threshold`` form the moving foreground; its connected regions that touch the frame edge are the
+hand (arms enter from the edge), and the rest are objects. Where the hand holds an object the two
+regions merge; skin-coloured pixels (YCrCb range) of an edge region are then the hand and the rest of it,
+when large enough, the object. Static objects that the hand reaches (a container being put into) differ
+from the background's large-scale smooth version; they are reported once per frame as objects when a
+moving region comes within ``reach_px`` of them.
+
+It is a fallback for offline use: good on a fixed camera and a plain table, not a replacement for a
+hand-object detector in cluttered scenes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from v2c_data.pipeline.tracks import Tracks
+
+_SKIN_LOW = np.array([0, 138, 80], np.uint8)  # YCrCb
+_SKIN_HIGH = np.array([255, 175, 125], np.uint8)
+
+
+@dataclass(frozen=True)
+class MotionDetector:
+    """Moving regions against the median background (see the module docstring).
+
+    diff_threshold: grey-level change (max over B, G, R) that counts as foreground. Raising it misses
+        low-contrast objects; lowering it picks up compression noise and shadows.
+    min_area_frac: smallest region, as a fraction of the frame area. Raising it drops small objects;
+        lowering it lets noise specks become objects.
+    reach_px: how close a moving region must come to a static region for it to be reported.
+    """
+
+    diff_threshold: int = 40
+    min_area_frac: float = 0.004
+    reach_px: int = 12
+    name: str = "motion"
+    needs_frames: bool = True
+
+    def settings(self) -> dict:
+        return asdict(self)
+
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
+        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
+        if frames is None or len(frames) == 0:
+            return Tracks.empty()
+        background = np.median(frames, axis=0).astype(np.uint8)
+        height, width = frames.shape[1:3]
+        min_area = self.min_area_frac * height * width
+        statics = self._static_boxes(background, min_area)
+        parts = []
+        for frame_index in np.asarray(frame_indices, dtype=np.int64):
+            moving = self._frame_boxes(frames[frame_index], background, min_area)
+            near = [s for s in statics if any(_near(s, box, self.reach_px) for box, _ in moving)]
+            rows = moving + [(box, "object") for box in near if not _covered(box, moving)]
+            if rows:
+                parts.append(Tracks.from_boxes([frame_index] * len(rows), [r[0] for r in rows], [r[1] for r in rows]))
+        return Tracks.merge(parts)
+
+    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float) -> list:
+        diff = cv2.absdiff(frame, background).max(axis=2)
+        mask = cv2.morphologyEx((diff > self.diff_threshold).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5)))
+        skin = cv2.inRange(cv2.cvtColor(frame, cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        height, width = mask.shape
+        rows = []
+        for label in range(1, count):
+            x, y, w, h, area = stats[label]
+            if area < min_area:
+                continue
+            at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
+            if not at_edge:
+                rows.append(((x, y, x + w, y + h), "object"))
+                continue
+            region = labels == label
+            hand = region & skin
+            rows.append((_box(hand if hand.any() else region), "hand"))
+            rest = (region & ~skin).astype(np.uint8)
+            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, np.ones((5, 5)))
+            sub_count, _, sub_stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=8)
+            for sub in range(1, sub_count):
+                sx, sy, sw, sh, sub_area = sub_stats[sub]
+                touches_edge = sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height
+                if sub_area >= min_area and not touches_edge:
+                    rows.append(((sx, sy, sx + sw, sy + sh), "object"))
+        return rows
+
+    def _static_boxes(self, background: np.ndarray, min_area: float) -> list:
+        smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
+        mask = (cv2.absdiff(background, smooth).max(axis=2) > self.diff_threshold).astype(np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((5, 5)))
+        count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        return [(x, y, x + w, y + h) for x, y, w, h, area in stats[1:count] if area >= min_area]
+
+
+def _odd(value: int) -> int:
+    return max(3, min(255, value | 1))
+
+
+def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    ys, xs = np.nonzero(mask)
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def _near(a: tuple, b: tuple, margin: int) -> bool:
+    return a[0] - margin < b[2] and b[0] < a[2] + margin and a[1] - margin < b[3] and b[1] < a[3] + margin
+
+
+def _covered(box: tuple, rows: list) -> bool:
+    """True if a moving object box covers most of ``box`` (the static region is that object's ghost)."""
+    for other, kind in rows:
+        if kind != "object":
+            continue
+        w = min(box[2], other[2]) - max(box[0], other[0])
+        h = min(box[3], other[3]) - max(box[1], other[1])
+        if w > 0 and h > 0 and w * h > 0.5 * (box[2] - box[0]) * (box[3] - box[1]):
+            return True
+    return False
