@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> None:
     except (V2CError, OSError) as err:
         if debug:
             raise
-        console.print(f"[red]error:[/red] {err}", markup=True, highlight=False)
+        click.echo(f"error: {err}", err=True)
         sys.exit(1)
 
 

@@ -1,0 +1,42 @@
+import json
+
+from click.testing import CliRunner
+
+from v2c_data.cli import cli, main
+from v2c_data.sample import write_sample
+
+
+def test_sample_then_build_prints_the_report(tmp_path):
+    runner = CliRunner()
+    ws = tmp_path / "ws"
+    paths = write_sample(ws, num_train=6, num_validation=3, num_test=2)
+    result = runner.invoke(cli, ["ssv2", "build", "--labels", str(paths.labels), "--train", str(paths.train),
+                                 "--validation", str(paths.validation), "--test", str(paths.test),
+                                 "--videos", str(paths.videos), "--workspace", str(ws)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "SSv2 build: 11 input entries" in result.output and "118,562" in result.output
+    assert json.loads((ws / "reports" / "build.json").read_text())["input_entries"] == 11
+
+
+def test_unknown_flag_is_a_usage_error():
+    result = CliRunner().invoke(cli, ["ssv2", "build", "--bogus"], prog_name="v2c")
+    assert result.exit_code == 2
+    assert "Try 'v2c ssv2 build --help'" in result.output
+
+
+def test_bad_input_exits_1_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "labels.json"
+    bad.write_text("{not json")
+    args = ["ssv2", "build", "--labels", str(bad), "--train", str(bad), "--validation", str(bad),
+            "--workspace", str(tmp_path / "ws")]  # fmt: skip
+    try:
+        main(args)
+    except SystemExit as exit_:
+        assert exit_.code == 1
+    err = capsys.readouterr().err
+    assert "labels.json: not valid JSON" in err and "Traceback" not in err
+
+
+def test_env_lists_versions():
+    result = CliRunner().invoke(cli, ["env"])
+    assert result.exit_code == 0 and "pyarrow:" in result.output
