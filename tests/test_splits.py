@@ -1,4 +1,3 @@
-import pyarrow as pa
 import pytest
 
 from v2c_data import schema

@@ -120,7 +120,8 @@ def test_commands_objects_and_splits(tmp_path):
     ]
     validation = [entry(8, "Pushing [something] from left to right", "a glas bottle")]
     report, clips, _ = build(tmp_path, train, validation, test=[{"id": "9"}])
-    assert clips.loc["ssv2:1", ["command", "object_set", "split"]].tolist() == ["put apple into bowl", "standard", "train"]
+    expected = ["put apple into bowl", "standard", "train"]
+    assert clips.loc["ssv2:1", ["command", "object_set", "split"]].tolist() == expected
     assert clips.loc["ssv2:2", "command"] == "pour bottle into cup"
     assert clips.loc["ssv2:3", ["command", "object_set", "split"]].tolist() == ["pick carrot", "novel", "test_novel"]
     assert clips.loc["ssv2:4", ["object_text", "command"]].tolist() == ["eggs", "put egg onto plate"]
