@@ -220,7 +220,7 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
 @click.option("--port", default=7860, show_default=True, type=click.IntRange(1, 65535), help="Port to listen on.")
 @click.option("--auth", "auth_file", type=EXISTING_FILE,
               help='users.json: {"name": "password" | "sha256:<hex>"}; every page and API call then needs a login.')
-@click.option("--run", type=EXISTING_FILE, help="Predictions file to review (default: the newest predictions/*.parquet).")
+@click.option("--run", type=EXISTING_FILE, help="Predictions file to review (default: the newest in predictions/).")
 def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None) -> None:
     """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT."""
     from v2c_data.review.app import launch

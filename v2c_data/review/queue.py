@@ -1,0 +1,291 @@
+"""The review queue: which clips to show, in which order, and how far the review has come.
+
+The clips table is loaded once into a few numpy columns (150,000 clips are a few MB); every query is a
+boolean mask over them plus a precomputed order, so filtering, paging and "next clip" cost milliseconds
+and never render the whole table. Review statuses come from the journal (:mod:`v2c_data.review.store`):
+read in full once, then only the rows appended since (by this app or by another process).
+
+Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
+no score last); order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the
+SSv2 label-derived one (both present).
+
+>>> import tempfile
+>>> from v2c_data import schema
+>>> from v2c_data.review.store import ReviewStore
+>>> from v2c_data.workspace import Workspace
+>>> ws = Workspace.create(tempfile.mkdtemp())
+>>> ws.write_clips(schema.from_rows([{"clip_id": f"ssv2:{i}", "source": "ssv2", "split": "train",
+...     "primitive": "pick", "command": "pick cup", "object_set": "standard"} for i in (1, 2, 3)],
+...     schema.CLIPS, "clips"))
+>>> with ReviewStore.open(ws) as store:
+...     queue = ReviewQueue(ws, store)
+...     _ = store.record("ssv2:2", "ana", "rejected")
+...     print(queue.ids(QueueFilter(status="unreviewed")), queue.neighbour(QueueFilter(), "ssv2:1", +1))
+['ssv2:1', 'ssv2:3'] ssv2:2
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from v2c_data.errors import V2CError
+from v2c_data.review.store import ReviewStore
+from v2c_data.workspace import Workspace
+
+QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged")
+"""What the status filter offers; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
+
+ORDERS: tuple[str, ...] = ("uncertainty", "id")
+
+_CLIP_COLUMNS = ["clip_id", "split", "primitive", "object_set", "command"]
+_PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
+
+
+class QueueError(V2CError, ValueError):
+    """A queue query that names something the workspace does not have."""
+
+
+@dataclass(frozen=True)
+class QueueFilter:
+    """Which clips the queue shows; None means "any". Not changed in place: build a new one."""
+
+    split: str | None = None
+    primitive: str | None = None
+    object_set: str | None = None
+    status: str | None = None
+    disagree: bool = False
+    order: str = "uncertainty"
+
+
+def latest_run(ws: Workspace) -> Path | None:
+    """The newest ``WS/predictions/RUN.parquet`` (by modification time), or None before any prediction."""
+    runs = sorted(ws.predictions_dir.glob("*.parquet"), key=lambda p: (p.stat().st_mtime, p.name))
+    return runs[-1] if runs else None
+
+
+def _strings(column: pa.ChunkedArray) -> np.ndarray:
+    return np.asarray(column.to_pylist(), dtype=object)
+
+
+class ReviewQueue:
+    """Filtered, ordered views of a workspace's clips with their review status. Thread-safe.
+
+    It is not a cache of clip details: :meth:`clip_index` gives a row position, and the app reads the
+    row it shows from ``clips`` / ``predictions`` (Arrow tables kept here).
+    """
+
+    def __init__(self, ws: Workspace, store: ReviewStore, run: str | Path | None = None):
+        self.ws = ws
+        self.store = store
+        self._lock = threading.Lock()
+        self.clips = ws.load_clips().sort_by("clip_id")
+        ids = _strings(self.clips["clip_id"])
+        self.clip_ids = ids
+        self._row_of = {clip_id: i for i, clip_id in enumerate(ids)}
+        self._split = _strings(self.clips["split"])
+        self._primitive = _strings(self.clips["primitive"])
+        self._object_set = _strings(self.clips["object_set"])
+        label_command = _strings(self.clips["command"])
+        self.run_path = Path(run) if run is not None else latest_run(ws)
+        self.predictions, pred_rows = self._load_predictions(ids)
+        n = len(ids)
+        self.prediction_row = pred_rows  # clip row -> prediction row, -1 when none
+        has_pred = pred_rows >= 0
+        self._score = np.full(n, np.nan)
+        pred_command = np.full(n, None, dtype=object)
+        if has_pred.any():
+            score = self.predictions["action_score"].to_numpy(zero_copy_only=False).astype(float)
+            self._score[has_pred] = score[pred_rows[has_pred]]
+            pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
+        both = (pred_command != None) & (label_command != None)  # noqa: E711 - elementwise on objects
+        self._disagree = both & (pred_command != label_command)
+        # Stable sort keys: NaN scores sort last; ties keep clip-id order.
+        by_score = np.argsort(np.where(np.isnan(self._score), np.inf, self._score), kind="stable")
+        self._orders = {"id": np.arange(n), "uncertainty": by_score}
+        self._ranks = {name: np.argsort(order, kind="stable") for name, order in self._orders.items()}
+        self._status = np.zeros(n, dtype=np.int8)  # index into QUEUE_STATUSES
+        self._reviewer = np.full(n, None, dtype=object)
+        self._revision = np.zeros(n, dtype=np.int64)  # effective revision, 0 when none
+        self._seen_revision = 0
+        self._reader = sqlite3.connect(f"file:{store.path}?mode=ro", uri=True, check_same_thread=False)
+        self._load_statuses()
+
+    # ---- loading -------------------------------------------------------------------------------
+    def _load_predictions(self, ids: np.ndarray) -> tuple[pa.Table, np.ndarray]:
+        rows = np.full(len(ids), -1, dtype=np.int64)
+        if self.run_path is None:
+            return pa.table({name: pa.array([], pa.string()) for name in _PREDICTION_COLUMNS}), rows
+        try:
+            table = pq.read_table(self.run_path)
+        except (pa.ArrowInvalid, OSError) as err:
+            raise QueueError(f"{self.run_path}: not a readable predictions file ({err})") from err
+        missing = [c for c in _PREDICTION_COLUMNS if c not in table.column_names]
+        if missing:
+            raise QueueError(f"{self.run_path}: missing prediction columns {missing}")
+        table = table.drop_columns([c for c in ("tracks",) if c in table.column_names])
+        position = pc.fill_null(pc.index_in(table["clip_id"], value_set=pa.array(ids, pa.string())), -1)
+        position = position.to_numpy()
+        known = position >= 0
+        rows[position[known]] = np.nonzero(known)[0]
+        return table, rows
+
+    def _load_statuses(self) -> None:
+        # Max first: a row appended while latest() runs is then taken in again by refresh().
+        (max_revision,) = self._reader.execute("SELECT MAX(revision) FROM decisions").fetchone()
+        latest = self.store.latest()
+        self._apply(
+            _strings(latest["clip_id"]),
+            _strings(latest["status"]),
+            _strings(latest["reviewer"]),
+            latest["revision"].to_numpy(),
+        )
+        self._seen_revision = int(max_revision or 0)
+
+    def _apply(self, clip_ids, statuses, reviewers, revisions) -> None:
+        for clip_id, status, reviewer, revision in zip(clip_ids, statuses, reviewers, revisions, strict=True):
+            row = self._row_of.get(clip_id)
+            if row is None or status == "skipped" or revision < self._revision[row]:
+                continue
+            self._status[row] = QUEUE_STATUSES.index(status) if status in QUEUE_STATUSES else 0
+            self._reviewer[row] = reviewer if status in QUEUE_STATUSES else None
+            self._revision[row] = revision
+
+    def close(self) -> None:
+        with self._lock:
+            self._reader.close()
+
+    def refresh(self) -> None:
+        """Take in journal rows appended since the last look (by anyone); cheap when there are none.
+
+        Every query calls it, so the queue reflects other reviewers' saves without a reload.
+        """
+        with self._lock:
+            # A read-only look at the journal's documented table: rows are append-only, so
+            # "revision > seen" is exactly what is new.
+            rows = self._reader.execute(
+                "SELECT clip_id, status, reviewer, revision FROM decisions WHERE revision > ? ORDER BY revision",
+                (self._seen_revision,),
+            ).fetchall()
+            if rows:
+                self._apply(*zip(*rows, strict=True))
+                self._seen_revision = rows[-1][3]
+
+    # ---- queries -------------------------------------------------------------------------------
+    def _mask(self, f: QueueFilter) -> np.ndarray:
+        self.refresh()
+        mask = np.ones(len(self.clip_ids), dtype=bool)
+        for value, column in ((f.split, self._split), (f.primitive, self._primitive),
+                              (f.object_set, self._object_set)):  # fmt: skip
+            if value:
+                mask &= column == value
+        if f.status:
+            if f.status not in QUEUE_STATUSES:
+                raise QueueError(f"status filter {f.status!r} is not one of {', '.join(QUEUE_STATUSES)}")
+            mask &= self._status == QUEUE_STATUSES.index(f.status)
+        if f.disagree:
+            mask &= self._disagree
+        return mask
+
+    def _positions(self, f: QueueFilter) -> np.ndarray:
+        """Rows matching ``f``, in queue order."""
+        if f.order not in self._orders:
+            raise QueueError(f"order {f.order!r} is not one of {', '.join(ORDERS)}")
+        order = self._orders[f.order]
+        return order[self._mask(f)[order]]
+
+    def count(self, f: QueueFilter) -> int:
+        return int(self._mask(f).sum())
+
+    def ids(self, f: QueueFilter, offset: int = 0, limit: int | None = None) -> list[str]:
+        """Clip ids of one page of the queue."""
+        positions = self._positions(f)
+        end = None if limit is None else offset + limit
+        return [str(x) for x in self.clip_ids[positions[offset:end]]]
+
+    def page(self, f: QueueFilter, offset: int, limit: int) -> tuple[list[dict], int]:
+        """One page of queue rows (clip id, split, label command, prediction, score, status) and the total."""
+        positions = self._positions(f)
+        rows = []
+        for row in positions[offset : offset + limit]:
+            score = self._score[row]
+            rows.append({
+                "clip_id": str(self.clip_ids[row]),
+                "split": self._split[row],
+                "primitive": self._primitive[row],
+                "score": None if np.isnan(score) else round(float(score), 3),
+                "status": QUEUE_STATUSES[self._status[row]],
+                "reviewer": self._reviewer[row],
+            })  # fmt: skip
+        return rows, len(positions)
+
+    def neighbour(self, f: QueueFilter, clip_id: str | None, step: int) -> str | None:
+        """The clip ``step`` places after (+) or before (-) ``clip_id`` in the queue ``f``.
+
+        ``clip_id`` need not match ``f`` (it may just have been decided out of an "unreviewed" queue): its
+        place is its rank in the full order. With ``clip_id`` None, the queue's first clip. None at the end.
+        """
+        positions = self._positions(f)
+        if not len(positions):
+            return None
+        if clip_id is None or clip_id not in self._row_of:
+            return str(self.clip_ids[positions[0]])
+        ranks = self._ranks[f.order]
+        here = ranks[self._row_of[clip_id]]
+        queue_ranks = ranks[positions]  # ascending
+        if step > 0:
+            at = int(np.searchsorted(queue_ranks, here, side="right")) + step - 1
+        else:
+            at = int(np.searchsorted(queue_ranks, here, side="left")) + step
+        return str(self.clip_ids[positions[at]]) if 0 <= at < len(positions) else None
+
+    def position(self, f: QueueFilter, clip_id: str) -> tuple[int | None, int]:
+        """1-based place of ``clip_id`` in queue ``f`` (None when it is not in it) and the queue's length."""
+        positions = self._positions(f)
+        row = self._row_of.get(clip_id)
+        if row is None:
+            return None, len(positions)
+        found = np.nonzero(positions == row)[0]
+        return (int(found[0]) + 1 if len(found) else None), len(positions)
+
+    # ---- one clip --------------------------------------------------------------------------------
+    def has_clip(self, clip_id: str) -> bool:
+        return isinstance(clip_id, str) and clip_id in self._row_of
+
+    def clip_row(self, clip_id: str) -> dict:
+        """The clips.parquet row of ``clip_id`` as a dict; :class:`QueueError` for an unknown id."""
+        if not self.has_clip(clip_id):
+            raise QueueError(f"clip {clip_id!r} is not in this workspace")
+        return self.clips.slice(self._row_of[clip_id], 1).to_pylist()[0]
+
+    def prediction(self, clip_id: str) -> dict | None:
+        """The prediction row of ``clip_id`` in the current run, or None."""
+        row = self.prediction_row[self._row_of[clip_id]] if self.has_clip(clip_id) else -1
+        return self.predictions.slice(int(row), 1).to_pylist()[0] if row >= 0 else None
+
+    def status_of(self, clip_id: str) -> tuple[str, int | None]:
+        """Queue status and effective revision (None when never decided) of ``clip_id``."""
+        self.refresh()
+        row = self._row_of[clip_id]
+        revision = int(self._revision[row])
+        return QUEUE_STATUSES[self._status[row]], (revision or None)
+
+    def progress(self) -> dict:
+        """``total`` clips, ``reviewed`` (any status but unreviewed), ``by_status`` and ``by_reviewer``."""
+        self.refresh()
+        counts = np.bincount(self._status, minlength=len(QUEUE_STATUSES))
+        reviewed = self._status > 0
+        names, per = np.unique(self._reviewer[reviewed].astype(str), return_counts=True)
+        return {
+            "total": len(self.clip_ids),
+            "reviewed": int(reviewed.sum()),
+            "by_status": {s: int(c) for s, c in zip(QUEUE_STATUSES, counts, strict=True)},
+            "by_reviewer": {str(n): int(c) for n, c in zip(names, per, strict=True)},
+        }
