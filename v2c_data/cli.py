@@ -228,6 +228,46 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
     launch(workspace, host=host, port=port, auth_file=auth_file, run=run)
 
 
+# ---- v2c predict -----------------------------------------------------------------------------------
+@cli.command("predict")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--run", default="default", show_default=True, help="Run name: writes predictions/RUN.parquet.")
+@click.option("--detector", default="motion", show_default=True,
+              help="motion | something-else:PATH | hand-object:WEIGHTS")
+@click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
+@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL or none.")
+@click.option("--action", type=EXISTING_FILE, help="Action predictions Parquet (`v2c test-action`); "
+              "default: the clip's label primitive.")
+@click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
+@click.option("--no-selection", is_flag=True, help="Ablation: name every detected object, no role/quality selection.")
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change (default 0.5).")
+@click.option("--top-m", type=click.IntRange(1), help="Keyframes (or uniform frames) per clip (default 8).")
+@click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
+@click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
+@click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyframes: bool, no_selection: bool,
+                    tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
+                    action: Path | None, **options) -> None:  # fmt: skip
+    """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
+    from v2c_data.pipeline.predict import PredictSettings, predict
+    from v2c_data.pipeline.select import SelectionParams
+
+    if vlm and namer:
+        raise click.UsageError("give --vlm or --namer, not both")
+    defaults = PredictSettings()
+    settings = PredictSettings(
+        namer=vlm or namer, action=str(action) if action else None, keyframes=not no_keyframes,
+        selection=not no_selection, tau=defaults.tau if tau is None else tau, top_m=top_m or defaults.top_m,
+        selection_params=SelectionParams(alpha=alpha, beta=beta), **options,
+    )  # fmt: skip
+    report = predict(workspace, settings, clip_ids=list(clip_ids) or None)
+    click.echo(f"{report['path']}: {report['clips']} clips ({report['new']} new, {report['skipped']} already done)")
+    click.echo("status: " + ", ".join(f"{k} {v}" for k, v in report["statuses"].items()))
+    if report["reasons"]:
+        click.echo("reasons: " + ", ".join(f"{k} {v}" for k, v in report["reasons"].items()))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])

@@ -1,0 +1,561 @@
+"""``v2c predict``: pre-annotate every clip of a workspace with the object-centric pipeline.
+
+Per clip: decode the video, pick keyframes (or uniform frames with ``keyframes=False``), detect hands and
+objects, link them into tracks, select the object (P1) and the target (P2) with their crops, name the
+crops (VLM or CLIP), take the action (the ``--action`` predictions, else the clip's label primitive), and
+compose the command. One row per clip lands in ``WS/predictions/RUN.parquet`` (:data:`schema.PREDICTIONS`)
+whatever happens, with ``status``/``reason``/``detail`` saying what it has and why.
+
+Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
+clips and merged atomically into ``RUN.parquet`` at the end; a rerun skips clips already in either. Clip
+analysis runs in ``jobs`` processes; naming runs in the main process, batched over many clips' crops.
+The run's settings are kept in ``RUN.json`` and in the Parquet metadata (``b"v2c.run"``); resuming a run
+with other settings is an error.
+
+The preposition of a transfer command is the clip's template preposition when the predicted action is the
+clip's own primitive, else :data:`DEFAULT_PREPOSITIONS` (the most frequent preposition of that primitive's
+templates with a target).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import filelock
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from v2c_data import commands, schema
+from v2c_data.errors import V2CError
+from v2c_data.objects import normalize
+from v2c_data.pipeline.detect import load_detector
+from v2c_data.pipeline.keyframes import keyframes_of
+from v2c_data.pipeline.select import SelectionParams, select, with_blur
+from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, track
+from v2c_data.pipeline.tracks import Tracks
+from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
+
+DEFAULT_PREPOSITIONS = {"put": "onto", "pour": "into", "move": "to"}
+DEFAULT_TAU = 0.5
+"""Keyframe threshold on ``Delta`` (mean absolute grey change). Lower than the keyframe module's default
+because a small object moving on a still table changes few pixels (the sample's clips peak near 1-2);
+raising it keeps fewer frames (a single fallback frame gives tracks of one box: no roles); lowering it
+admits compression flicker (~0.05-0.3 here)."""
+DEFAULT_TOP_M = 8
+
+
+class PredictError(V2CError, RuntimeError):
+    """A run cannot start or resume."""
+
+
+@dataclass(frozen=True)
+class PredictSettings:
+    """What a run does; stored with its predictions. ``jobs`` and ``flush_every`` only change speed."""
+
+    run: str = "default"
+    detector: str = "motion"
+    namer: str | None = None  # vlm model / folder, ``clip:MODEL``, or None
+    action: str | None = None  # ACTION_PREDICTIONS Parquet (or a checkpoint the action module scores)
+    keyframes: bool = True
+    tau: float = DEFAULT_TAU
+    top_m: int = DEFAULT_TOP_M
+    selection: bool = True
+    selection_params: SelectionParams = field(default_factory=SelectionParams)
+    min_iou: float = DEFAULT_MIN_IOU
+    max_gap: int = DEFAULT_MAX_GAP
+    jobs: int = 1
+    flush_every: int = 32
+
+    def identity(self) -> dict:
+        """The settings that define the run's results (everything but speed knobs)."""
+        data = asdict(self)
+        data.pop("jobs")
+        data.pop("flush_every")
+        return data
+
+
+@dataclass
+class ClipTask:
+    """What a worker needs to analyse one clip."""
+
+    clip_id: str
+    video_path: str | None
+    media_dir: str
+    crop_prefix: str  # relative to WS/media
+
+
+@dataclass
+class ClipAnalysis:
+    """A worker's result: everything but the names."""
+
+    clip_id: str
+    reason: str | None = None
+    detail: list[str] = field(default_factory=list)
+    num_frames: int | None = None
+    width: int | None = None
+    height: int | None = None
+    keyframes: list[int] = field(default_factory=list)
+    tracks: list[dict] = field(default_factory=list)
+    selections: dict[str, dict | None] = field(default_factory=dict)  # object, target
+    candidates: list[dict] = field(default_factory=list)
+    crops: dict[str, np.ndarray] = field(default_factory=dict)  # selection key -> BGR crop to name
+
+
+# ---- stage 1: one clip, in a worker ---------------------------------------------------------------
+def _decode(path: str) -> np.ndarray:
+    from v2c_data.video import VideoReader
+
+    with VideoReader(path) as reader:
+        frames = [frame for _, frame in reader.frames()]
+    if not frames:
+        raise OSError(f"{path}: no frames could be decoded")
+    return np.stack(frames)
+
+
+def _frame_indices(frames: np.ndarray, settings: PredictSettings) -> np.ndarray:
+    if settings.keyframes:
+        return keyframes_of(frames, settings.tau, settings.top_m).indices
+    return np.unique(np.linspace(0, len(frames) - 1, min(settings.top_m, len(frames))).round().astype(np.int64))
+
+
+def _track_rows(tracks: Tracks, stats) -> list[dict]:
+    roles = dict(zip(stats.track_id.tolist(), stats.role.tolist(), strict=True)) if stats is not None else {}
+    disp = dict(zip(stats.track_id.tolist(), stats.displacement.tolist(), strict=True)) if stats is not None else {}
+    vert = dict(zip(stats.track_id.tolist(), stats.vertical_variance.tolist(), strict=True)) if stats else {}
+    rows = []
+    ordered = tracks.sorted()
+    for tid in np.unique(ordered.track_id):
+        part = ordered[ordered.track_id == tid]
+        kind = str(part.kind[0])
+        labels = [v for v in (part.label.tolist() if part.label is not None else []) if v]
+        rows.append(
+            {
+                "track_id": int(tid),
+                "kind": kind,
+                "label": max(set(labels), key=labels.count) if labels else None,
+                "role": roles.get(int(tid)) if kind == "object" else None,
+                "displacement": disp.get(int(tid)) if kind == "object" else None,
+                "vertical_variance": vert.get(int(tid)) if kind == "object" else None,
+                "frame_index": part.frame_index.tolist(),
+                "xyxy": part.xyxy.tolist(),
+                "score": part.score.tolist(),
+                "contact": part.contact.tolist() if part.contact is not None else None,
+                "side": part.side.tolist() if part.side is not None else None,
+            }
+        )
+    return rows
+
+
+def _crop(frames: np.ndarray | None, frame_index: int, xyxy) -> np.ndarray | None:
+    if frames is None or not 0 <= frame_index < len(frames):
+        return None
+    height, width = frames.shape[1:3]
+    x1, y1 = max(int(np.floor(xyxy[0])), 0), max(int(np.floor(xyxy[1])), 0)
+    x2, y2 = min(int(np.ceil(xyxy[2])), width), min(int(np.ceil(xyxy[3])), height)
+    if x2 - x1 < 2 or y2 - y1 < 2:
+        return None
+    return np.ascontiguousarray(frames[frame_index, y1:y2, x1:x2])
+
+
+def _selection_row(choice, role: str, task: ClipTask, frames, result: ClipAnalysis, key: str) -> dict:
+    from v2c_data.video import write_jpeg
+
+    row = {
+        "role": role,
+        "track_id": choice.track_id,
+        "frame_index": choice.frame_index,
+        "xyxy": list(choice.xyxy),
+        "blur": choice.blur,
+        "hand_iou": choice.hand_iou,
+        "quality": choice.quality,
+        "crop_path": None,
+    }
+    crop = _crop(frames, choice.frame_index, choice.xyxy)
+    if crop is not None:
+        name = f"{task.crop_prefix}-{key}-t{choice.frame_index}.jpg"
+        write_jpeg(Path(task.media_dir) / name, crop)
+        row["crop_path"] = name
+        result.crops[key] = crop
+    return row
+
+
+def _unselected(tracks: Tracks) -> list:
+    """``--no-selection``: every object track, at its highest-scoring box (earliest on ties), by track id."""
+    from v2c_data.pipeline.select import Choice, hand_overlap
+
+    iou = hand_overlap(np.zeros(len(tracks), np.int64), tracks)
+    choices = []
+    for tid in np.unique(tracks.track_id[tracks.is_object]):
+        rows = np.flatnonzero(tracks.is_object & (tracks.track_id == tid))
+        row = int(rows[np.argmax(tracks.score[rows])])
+        blur = None if tracks.blur is None or np.isnan(tracks.blur[row]) else float(tracks.blur[row])
+        choices.append(
+            Choice("candidate", int(tid), int(tracks.frame_index[row]), tuple(tracks.xyxy[row].tolist()), blur,
+                   float(iou[row]), float(tracks.score[row]))
+        )  # fmt: skip
+    return choices
+
+
+def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
+    """Stage 1 of one clip (decode, keyframes, detect, track, select, crops); never raises for bad input."""
+    result = ClipAnalysis(clip_id=task.clip_id)
+    detector = _detector(settings.detector)
+    frames = None
+    if task.video_path is None or not Path(task.video_path).is_file():
+        result.reason = "no_video"
+        result.detail.append(f"no video file ({task.video_path or 'video_path is null'})")
+        if detector.needs_frames:
+            return result
+    else:
+        try:
+            frames = _decode(task.video_path)
+        except OSError as err:
+            result.reason = "unreadable_video"
+            result.detail.append(str(err))
+            return result
+        result.num_frames, result.height, result.width = int(len(frames)), *map(int, frames.shape[1:3])
+    if frames is not None:
+        indices = _frame_indices(frames, settings)
+    else:
+        indices = detector.frame_indices(task.clip_id)
+        result.num_frames = int(indices.max()) + 1 if indices.size else None
+    result.keyframes = [int(i) for i in indices]
+    try:
+        boxes = detector.detect(frames, indices, task.clip_id)
+    except V2CError as err:
+        result.reason = result.reason or "detector_error"
+        result.detail.append(f"detector {settings.detector}: {err}")
+        return result
+    tracks = track(boxes, settings.min_iou, settings.max_gap)
+    if frames is not None:
+        tracks = with_blur(tracks, frames)
+    if settings.selection:
+        selection = select(tracks, settings.selection_params)
+        result.tracks = _track_rows(tracks, selection.stats)
+        if selection.status != "ok":
+            result.reason = result.reason or selection.status
+            result.detail.append(f"selection: {selection.status.replace('_', ' ')}")
+        for key, choice in (("object", selection.object), ("target", selection.target)):
+            result.selections[key] = _selection_row(choice, key, task, frames, result, key) if choice else None
+    else:
+        result.tracks = _track_rows(tracks, None)
+        choices = _unselected(tracks)
+        if not choices:
+            result.reason = result.reason or "no_detections"
+            result.detail.append("selection: no detections")
+        for position, choice in enumerate(choices):
+            result.candidates.append(_selection_row(choice, "candidate", task, frames, result, f"c{position}"))
+        for key, position in (("object", 0), ("target", 1)):
+            if position < len(result.candidates):
+                result.selections[key] = {**result.candidates[position], "role": key}
+    return result
+
+
+_DETECTORS: dict[str, object] = {}
+
+
+def _detector(spec: str):
+    """One detector per process (the Something-Else file is parsed once)."""
+    if spec not in _DETECTORS:
+        _DETECTORS[spec] = load_detector(spec)
+    return _DETECTORS[spec]
+
+
+def _analyse_star(args: tuple[ClipTask, PredictSettings]) -> ClipAnalysis:
+    return analyse_clip(*args)
+
+
+# ---- stage 2: names, action, command, in the main process ------------------------------------------
+@dataclass(frozen=True)
+class ClipContext:
+    """What the clips table says about a clip: its label primitive and template preposition."""
+
+    primitive: str | None
+    preposition: str | None
+
+
+def _action_of(clip_id: str, context: ClipContext, actions: dict[str, dict] | None) -> dict:
+    if actions is not None:
+        found = actions.get(clip_id)
+        if found is not None:
+            return {**found, "action_source": "model"}
+        return {"action": None, "action_score": None, "action_topk": None, "action_source": "none"}
+    if context.primitive:
+        topk = [{"action": context.primitive, "score": 1.0}]
+        return {"action": context.primitive, "action_score": 1.0, "action_topk": topk, "action_source": "label"}
+    return {"action": None, "action_score": None, "action_topk": None, "action_source": "none"}
+
+
+def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | None, run: str, named: bool) -> dict:
+    """The PREDICTIONS row of one analysed (and named) clip."""
+    reason, detail = analysis.reason, list(analysis.detail)
+    action = _action_of(analysis.clip_id, context, actions)
+    object_sel, target_sel = analysis.selections.get("object"), analysis.selections.get("target")
+    if object_sel is not None and not named and reason is None:
+        reason = "no_namer" if analysis.crops else "no_video"
+        detail.append("no namer given (--vlm or --namer)" if analysis.crops else "no crop to name")
+    object_name = object_sel.get("name") if object_sel else None
+    if object_sel is not None and named and object_name is None and reason is None:
+        reason = "unnamed"
+        detail.append(f"the namer's answer {object_sel.get('answer')!r} names no object")
+    if action["action"] is None and reason is None:
+        reason = "no_action"
+        detail.append("no action: give --action, or the clip has no label primitive")
+    command = preposition = target = None
+    if action["action"] and object_name:
+        if action["action"] in schema.TRANSFER_PRIMITIVES and target_sel and target_sel.get("name"):
+            target = target_sel["name"]
+            same = action["action"] == context.primitive and context.preposition
+            preposition = context.preposition if same else DEFAULT_PREPOSITIONS[action["action"]]
+        command = commands.render_command(action["action"], object_name, preposition, target)
+    if command is not None:
+        status = "ok" if reason is None else "partial"
+    else:
+        status = "partial" if object_sel is not None else "failed"
+    return {
+        "clip_id": analysis.clip_id,
+        "run": run,
+        "status": status,
+        "reason": reason,
+        "detail": "; ".join(detail) or None,
+        "num_frames": analysis.num_frames,
+        "width": analysis.width,
+        "height": analysis.height,
+        "keyframes": analysis.keyframes,
+        "tracks": analysis.tracks,
+        "object_selection": object_sel,
+        "target_selection": target_sel,
+        "candidates": analysis.candidates,
+        **action,
+        "object": object_name,
+        "preposition": preposition,
+        "target": target,
+        "command": command,
+    }
+
+
+def name_analyses(analyses: list[ClipAnalysis], namer) -> None:
+    """Fill ``answer``/``name``/``name_set`` of every selection with a crop, in one batched namer call."""
+    if namer is None:
+        return
+    keys = [(a, key) for a in analyses for key in a.crops]
+    answers = namer.name_crops([a.crops[key] for a, key in keys]) if keys else []
+    for (analysis, key), answer in zip(keys, answers, strict=True):
+        normal = normalize(answer)
+        names = {"answer": answer, "name": normal.name, "name_set": normal.set}
+        if key in ("object", "target") and analysis.selections.get(key) is not None:
+            analysis.selections[key].update(names)
+        elif key.startswith("c"):
+            position = int(key[1:])
+            analysis.candidates[position].update(names)
+            selection_key = {0: "object", 1: "target"}.get(position)
+            if selection_key and analysis.selections.get(selection_key) is not None:
+                analysis.selections[selection_key].update(names)
+
+
+# ---- the run ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunPaths:
+    """Files of one run under ``WS/predictions/``."""
+
+    table: Path
+    settings: Path
+    parts: Path
+    lock: Path
+
+    @classmethod
+    def of(cls, ws: Workspace, run: str) -> RunPaths:
+        if not run or "/" in run or run.startswith("."):
+            raise PredictError(f"run name {run!r}: use letters, digits, '-' or '_' (no '/', not starting with '.')")
+        base = ws.predictions_dir
+        return cls(base / f"{run}.parquet", base / f"{run}.json", base / f".{run}.parts", base / f".{run}.lock")
+
+
+def load_predictions(workspace: str | Path | Workspace, run: str) -> pa.Table:
+    """The rows of ``run`` so far: ``RUN.parquet`` plus part files of a run in progress (latest wins)."""
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    paths = RunPaths.of(ws, run)
+    tables = [read_parquet(paths.table, schema.PREDICTIONS)]
+    tables += [read_parquet(part, schema.PREDICTIONS) for part in sorted(paths.parts.glob("part-*.parquet"))]
+    table = pa.concat_tables(tables)
+    if not table.num_rows:
+        return table
+    ids = table["clip_id"].to_pylist()
+    last = {clip_id: i for i, clip_id in enumerate(ids)}
+    return table.take(sorted(last.values())).sort_by("clip_id")
+
+
+def load_run_settings(workspace: str | Path | Workspace, run: str) -> dict | None:
+    """The settings stored with ``run`` (``RUN.json``), or None when the run does not exist."""
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    path = RunPaths.of(ws, run).settings
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+
+def _load_actions(spec: str) -> dict[str, dict]:
+    path = Path(spec)
+    if path.suffix == ".parquet":
+        table = read_parquet(path, schema.ACTION_PREDICTIONS)
+        return {
+            row["clip_id"]: {k: row[k] for k in ("action", "action_score", "action_topk")} for row in table.to_pylist()
+        }
+    raise PredictError(
+        f"--action {spec}: expected the action predictions Parquet written by `v2c test-action` "
+        f"(schema ACTION_PREDICTIONS, a .parquet file)"
+    )
+
+
+def _write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
+    from v2c_data.workspace import write_parquet_atomic
+
+    table = schema.from_rows(rows, schema.PREDICTIONS, str(paths.parts))
+    write_parquet_atomic(paths.parts / f"part-{number:06d}.parquet", table, schema.PREDICTIONS)
+
+
+def _merge(ws: Workspace, paths: RunPaths, run_settings: dict) -> pa.Table:
+    from v2c_data.workspace import atomic_path
+
+    table = schema.validate(load_predictions(ws, paths.table.stem), schema.PREDICTIONS, str(paths.table))
+    table = table.replace_schema_metadata({b"v2c.run": json.dumps(run_settings, sort_keys=True).encode()})
+    with atomic_path(paths.table) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    for part in paths.parts.glob("part-*.parquet"):
+        part.unlink()
+    if paths.parts.exists():
+        paths.parts.rmdir()
+    return table
+
+
+def _tasks(ws: Workspace, clips: pa.Table, done: set[str], run: str) -> Iterator[tuple[ClipTask, ClipContext]]:
+    for row in clips.select(["clip_id", "video_path", "primitive", "preposition"]).to_pylist():
+        if row["clip_id"] in done:
+            continue
+        video = row["video_path"]
+        if video is not None and not Path(video).is_absolute():
+            video = str(ws.root / video)
+        media = ws.clip_media_dir(row["clip_id"])
+        task = ClipTask(row["clip_id"], video, str(ws.media_dir), f"{media.relative_to(ws.media_dir)}/crops/{run}")
+        yield task, ClipContext(row["primitive"], row["preposition"])
+
+
+def _analyses(tasks: list[ClipTask], settings: PredictSettings) -> Iterable[ClipAnalysis]:
+    if settings.jobs <= 1:
+        return (analyse_clip(task, settings) for task in tasks)
+    pool = ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
+    return _pooled(pool, tasks, settings)
+
+
+def _pooled(pool: ProcessPoolExecutor, tasks: list[ClipTask], settings: PredictSettings) -> Iterator[ClipAnalysis]:
+    with pool:
+        yield from pool.map(_analyse_star, [(task, settings) for task in tasks], chunksize=4)
+
+
+def predict(
+    workspace: str | Path,
+    settings: PredictSettings = PredictSettings(),
+    clip_ids: list[str] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run the pipeline over the workspace's clips (or ``clip_ids``); return a report dict.
+
+    Clips already in the run are skipped. Raises :class:`PredictError` when the run exists with other
+    settings or is being written by another process.
+    """
+    ws = Workspace.open(workspace)
+    paths = RunPaths.of(ws, settings.run)
+    paths.parts.parent.mkdir(parents=True, exist_ok=True)
+    lock = filelock.FileLock(str(paths.lock), timeout=0)
+    try:
+        lock.acquire()
+    except filelock.Timeout as err:
+        raise WorkspaceLocked(f"{paths.table}: another `v2c predict --run {settings.run}` is writing it") from err
+    try:
+        return _predict_locked(ws, paths, settings, clip_ids, progress)
+    finally:
+        lock.release()
+
+
+def _run_settings(settings: PredictSettings) -> dict:
+    detector = load_detector(settings.detector)
+    from v2c_data import __version__
+
+    return {
+        **settings.identity(),
+        "detector_settings": detector.settings(),
+        "prompt": None if settings.namer is None or settings.namer.startswith("clip:") else _prompt(),
+        "v2c_version": __version__,
+        "schema_version": schema.SCHEMA_VERSION,
+    }
+
+
+def _prompt() -> str:
+    from v2c_data.pipeline.vlm import PROMPT
+
+    return PROMPT
+
+
+def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
+    run_settings = _run_settings(settings)
+    if paths.settings.is_file():
+        stored = json.loads(paths.settings.read_text(encoding="utf-8"))
+        mismatched = sorted(k for k in settings.identity() if stored.get(k) != run_settings.get(k))
+        if mismatched:
+            raise PredictError(
+                f"run {settings.run!r} ({paths.settings}) was made with other settings ({', '.join(mismatched)}); "
+                f"resume it with the same options or start another --run"
+            )
+    write_json_atomic(paths.settings, run_settings)
+    actions = _load_actions(settings.action) if settings.action else None
+    from v2c_data.pipeline.vlm import load_namer
+
+    namer = load_namer(settings.namer)
+    clips = ws.load_clips()
+    if clip_ids is not None:
+        unknown = sorted(set(clip_ids) - set(clips["clip_id"].to_pylist()))
+        if unknown:
+            raise WorkspaceError(f"{ws.clips_path}: no clips {unknown[:5]}")
+        clips = clips.filter(pa.compute.is_in(clips["clip_id"], value_set=pa.array(clip_ids)))
+    done = set(load_predictions(ws, settings.run)["clip_id"].to_pylist())
+    pending = list(_tasks(ws, clips, done, settings.run))
+    contexts = {task.clip_id: context for task, context in pending}
+    part_number = len(list(paths.parts.glob("part-*.parquet")))
+    batch: list[ClipAnalysis] = []
+
+    def flush() -> None:
+        nonlocal part_number
+        if not batch:
+            return
+        name_analyses(batch, namer)
+        rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, namer is not None) for a in batch]
+        _write_part(paths, rows, part_number)
+        part_number += 1
+        batch.clear()
+
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        job = bar.add_task(f"predict {settings.run}", total=len(pending))
+        for analysis in _analyses([task for task, _ in pending], settings):
+            batch.append(analysis)
+            if len(batch) >= settings.flush_every:
+                flush()
+            bar.advance(job)
+        flush()
+    table = _merge(ws, paths, run_settings)
+    statuses = table["status"].to_pylist()
+    reasons = [r for r in table["reason"].to_pylist() if r]
+    return {
+        "run": settings.run,
+        "path": str(paths.table),
+        "clips": table.num_rows,
+        "new": len(pending),
+        "skipped": len(done),
+        "statuses": {s: statuses.count(s) for s in schema.PREDICTION_STATUSES if s in statuses},
+        "reasons": {r: reasons.count(r) for r in sorted(set(reasons))},
+    }
