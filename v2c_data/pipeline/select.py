@@ -18,8 +18,8 @@ divided by the clip's largest ``B`` so both terms lie in [0, 1] and ``alpha = be
 equally, as the paper intends (set ``normalize_blur=False`` for raw variances).
 
 The object of the command is the best P1 instance and the target the best P2 instance. When no track is
-pickable (a push or a slide: the object moves but does not rise) the best P2 instance is the object and
-there is no target. The method handles at most two interacting objects: a clip with more than
+pickable (a push or a slide: the object moves but does not rise) the object is the best instance of the
+track that moved most, and there is no target. The method handles at most two interacting objects: a clip with more than
 ``max_objects`` usable tracks that touch a hand box is reported as ``too_many_objects`` and nothing is
 chosen; a clip whose object tracks are all shorter than ``min_track_boxes`` as ``no_usable_track``.
 
@@ -261,7 +261,9 @@ def select_batch(clip: np.ndarray, tracks: Tracks, params: SelectionParams = Sel
     p2_rows = rows[active & usable[group_sorted] & ~pickable[group_sorted]]
     best_p1 = _best_row(p1_rows, clip, quality, num_clips)
     best_p2 = _best_row(p2_rows, clip, quality, num_clips)
-    object_row = np.where(best_p1 >= 0, best_p1, best_p2)
+    mover = usable & (displacement == max_d[track_clip])  # the track that moved most (push, pull, slide)
+    best_mover = _best_row(rows[active & mover[group_sorted]], clip, quality, num_clips)
+    object_row = np.where(best_p1 >= 0, best_p1, best_mover)
     target_row = np.where(best_p1 >= 0, best_p2, -1)
     return BatchSelection(
         status=status,

@@ -1,0 +1,59 @@
+"""IoU + Hungarian tracking."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from v2c_data.pipeline.track import iou_matrix, track
+from v2c_data.pipeline.tracks import Tracks
+
+
+def _moving(num_frames: int, start: tuple[float, float], step: tuple[float, float], size: float = 20.0):
+    return [(start[0] + step[0] * f, start[1] + step[1] * f, start[0] + step[0] * f + size,
+             start[1] + step[1] * f + size) for f in range(num_frames)]  # fmt: skip
+
+
+def test_two_crossing_free_objects_keep_their_ids_and_hands_are_separate():
+    a, b, hand = _moving(5, (0, 0), (4, 0)), _moving(5, (100, 0), (-4, 2)), _moving(5, (0, 0), (4, 0))
+    frames, boxes, kinds = [], [], []
+    for f in range(5):  # shuffled order within a frame must not matter
+        frames += [f, f, f]
+        boxes += [b[f], hand[f], a[f]] if f % 2 else [a[f], b[f], hand[f]]
+        kinds += ["object", "hand", "object"] if f % 2 else ["object", "object", "hand"]
+    linked = track(Tracks.from_boxes(frames, boxes, kinds))
+    assert linked.num_tracks == 3
+    for kind in ("hand", "object"):
+        part = linked[linked.kind == kind]
+        for tid in np.unique(part.track_id):
+            xs = part[part.track_id == tid].xyxy[:, 0]
+            assert np.all(np.abs(np.diff(np.sort(xs))) <= 4.0 + 1e-9)  # one smooth trajectory per id
+    # a hand box exactly on top of an object is never linked into the object's track
+    assert set(linked.track_id[linked.is_hand]).isdisjoint(linked.track_id[linked.is_object])
+
+
+def test_gap_and_min_iou():
+    # the first object is missed in frames 1 and 2 (visited: the other object is seen there)
+    boxes = [[0, 0, 10, 10], [90, 90, 99, 99], [90, 90, 99, 99], [1, 0, 11, 10]]
+    tracks = Tracks.from_boxes([0, 1, 2, 3], boxes, ["object"] * 4)
+    assert track(tracks, max_gap=2).track_id.tolist() == [0, 1, 1, 0]
+    assert track(tracks, max_gap=1).track_id.tolist() == [0, 1, 1, 2]
+    far = Tracks.from_boxes([0, 1], [[0, 0, 10, 10], [9, 0, 19, 10]], ["object"] * 2)
+    assert track(far, min_iou=0.1).track_id.tolist() == [0, 1]  # IoU 1/19 below the threshold
+    assert track(far, min_iou=0.01).track_id.tolist() == [0, 0]
+
+
+def test_known_identities_are_kept_and_new_ids_start_above_them():
+    boxes = [[0, 0, 5, 5], [50, 50, 60, 60], [51, 50, 61, 60]]
+    tracks = Tracks.from_boxes([0, 0, 1], boxes, ["object", "hand", "hand"], track_id=[7, -1, -1])
+    assert track(tracks).track_id.tolist() == [7, 8, 8]
+
+
+def test_iou_matrix_values():
+    iou = iou_matrix(np.array([[0, 0, 10, 10]]), np.array([[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30]]))
+    assert iou.round(4).tolist() == [[1.0, 0.3333, 0.0]]
+
+
+def test_bad_parameters():
+    with pytest.raises(ValueError, match="min_iou"):
+        track(Tracks.empty(), min_iou=2)
