@@ -222,3 +222,19 @@ def test_cli_main_prints_one_line_errors(ws: Workspace, capsys: pytest.CaptureFi
         main(["export", str(ws.root), "--name", "v1"])
     assert exit_info.value.code == 1
     assert "export 'v1' exists" in capsys.readouterr().err
+
+
+def test_export_of_the_built_sample_workspace(sample_workspace: Workspace):
+    clips = sample_workspace.load_clips().to_pandas()
+    train_ids = clips.loc[clips["split"].eq("train"), "clip_id"].tolist()
+    with ReviewStore.open(sample_workspace) as store:
+        store.record(train_ids[0], "ana", "corrected", action="pick", object="a bunch of grapes")
+        store.record(train_ids[1], "ana", "rejected")
+    result = export_workspace(sample_workspace, "sample")
+    labelled = clips["split"].isin(schema.EXPORT_SPLITS)
+    assert sum(result.rows.values()) == int(labelled.sum()) - 1  # the rejected clip is left out
+    tables = {split: load_export(result.path, split).to_pandas() for split in schema.EXPORT_SPLITS}
+    assert not tables["train"]["object_set"].eq("novel").any()
+    assert tables["test_novel"].set_index("clip_id").loc[train_ids[0], "command"] == "pick grape"
+    card = (result.path / "README.md").read_text()
+    assert '"profile": "strict"' in card and "train -> test_novel: 1" in card

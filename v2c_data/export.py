@@ -35,6 +35,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,7 +47,7 @@ import pyarrow.parquet as pq
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
-from v2c_data.objects import clip_object_set
+from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
 from v2c_data.workspace import Workspace, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 
@@ -68,7 +69,7 @@ class GroundTruth:
 
     splits: dict[str, pa.Table]
     rejected: list[str]
-    flagged: pd.DataFrame  # clip_id, reviewer, note, exported
+    flagged: list[dict]  # clip_id, reviewer, note, exported (kept from its label)
     moved: dict[str, int]  # "train -> test_novel": n
     decided: dict[str, int]  # effective status -> clips (clips still in the workspace)
     reviewers: dict[str, int]  # reviewer -> exported reviewed rows
@@ -89,11 +90,35 @@ class ExportResult:
     manifest: dict = field(repr=False)
 
 
-def _reviewed_split(source: pd.Series, source_split: pd.Series, object_set: pd.Series) -> np.ndarray:
-    novel = object_set.eq("novel").to_numpy()
-    is_self = source.eq("self").to_numpy()
-    is_train = source_split.eq("train").to_numpy()
-    return np.select([is_self, novel, is_train], ["self", "test_novel", "train"], default="test")
+def _object_sets(objects: pa.ChunkedArray, targets: pa.ChunkedArray) -> pa.Array:
+    """:func:`clip_object_set` of every (object, target) row, looked up once per unique name."""
+    names = pc.unique(pa.chunked_array([*objects.chunks, *targets.chunks], pa.string()).drop_null())
+    sets = np.array([*(object_set_of(n) for n in names.to_pylist()), "other"], dtype=object)
+    missing = len(names)
+    of_object = sets[pc.fill_null(pc.index_in(objects, value_set=names), missing).to_numpy()]
+    of_target = sets[pc.fill_null(pc.index_in(targets, value_set=names), missing).to_numpy()]
+    novel = (of_object == "novel") | (of_target == "novel")
+    return pa.array(np.select([novel, of_object == "standard"], ["novel", "standard"], "other"), pa.string())
+
+
+def _strings(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    return column.to_numpy(zero_copy_only=False) if len(column) else np.array([], dtype=object)
+
+
+def _is(column: pa.ChunkedArray, values: str | frozenset | tuple) -> pa.ChunkedArray:
+    """Boolean mask, null cells False."""
+    value_set = pa.array(sorted(values) if not isinstance(values, str) else [values], pa.string())
+    return pc.is_in(column, value_set=value_set, skip_nulls=True)
+
+
+def _is_sorted(column: pa.ChunkedArray) -> bool:
+    values = _strings(column)
+    return bool(np.all(values[:-1] < values[1:])) if len(values) > 1 else True
+
+
+def _counts_of(column: pa.ChunkedArray | pa.Array) -> dict[str, int]:
+    counts = pc.value_counts(column.drop_null()).to_pylist() if len(column) else []
+    return {c["values"]: c["counts"] for c in sorted(counts, key=lambda c: c["values"])}
 
 
 def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
@@ -109,63 +134,67 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
     >>> gt.splits["test_novel"].select(["command", "provenance", "revision"]).to_pylist(), gt.moved
     ([{'command': 'pick carrot', 'provenance': 'reviewed', 'revision': 7}], {'train -> test_novel': 1})
     """
-    df = clips.select(_CLIP_COLUMNS).to_pandas()
-    dec = decisions.select(["clip_id", "revision", "reviewer", "status", "action", "object", "preposition",
-                            "target", "command", "note", "conflict", "created_at"]).to_pandas()  # fmt: skip
-    orphans = int((~dec["clip_id"].isin(df["clip_id"])).sum())
-    df = df.merge(dec.add_prefix("r_"), left_on="clip_id", right_on="r_clip_id", how="left")
-    kept = df["split"].ne("excluded")
+    fields_used = ["revision", "reviewer", "status", "action", "object", "preposition", "target", "command",
+                   "note", "conflict", "created_at"]  # fmt: skip
+    # clips.parquet is sorted by clip id; look each clip's decision up by position, keeping that order.
+    position = pc.index_in(clips["clip_id"], value_set=decisions["clip_id"])
+    orphans = decisions.num_rows - pc.count(position).as_py()
+    df = clips.select(_CLIP_COLUMNS)
+    for name in fields_used:
+        df = df.append_column(f"r_{name}", decisions[name].take(position))
+    if not _is_sorted(df["clip_id"]):
+        df = df.sort_by("clip_id")
     status = df["r_status"]
-    reviewed = status.isin(GROUND_TRUTH_STATUSES) & kept
-    labelled = df["split"].isin(schema.EXPORT_SPLITS) & df["primitive"].notna() & df["command"].notna()
-    from_label = labelled & ~reviewed & status.ne("rejected")
+    reviewed = pc.and_(_is(status, GROUND_TRUTH_STATUSES), pc.invert(_is(df["split"], "excluded")))
+    labelled = pc.and_(_is(df["split"], schema.EXPORT_SPLITS),
+                       pc.and_(pc.is_valid(df["primitive"]), pc.is_valid(df["command"])))  # fmt: skip
+    from_label = pc.and_(labelled, pc.invert(pc.or_(reviewed, _is(status, "rejected"))))
 
-    out = df[from_label | reviewed].copy()
-    is_rev = reviewed[out.index]
-    for column, label_column in [("action", "primitive"), ("object", "object"), ("preposition", "preposition"),
-                                 ("target", "target"), ("command", "command")]:  # fmt: skip
-        out[column] = out[f"r_{column}"].where(is_rev, out[label_column])
-    pairs = out.loc[is_rev, ["object", "target"]].drop_duplicates()
-    set_of = {(o, t): clip_object_set(o, t if isinstance(t, str) else None) for o, t in pairs.itertuples(index=False)}
-    reviewed_sets = [set_of[pair] for pair in zip(out.loc[is_rev, "object"], out.loc[is_rev, "target"], strict=True)]
-    out.loc[is_rev, "object_set"] = reviewed_sets
-    split = np.where(is_rev, _reviewed_split(out["source"], out["source_split"], out["object_set"]), out["split"])
+    out = df.filter(pc.or_(from_label, reviewed))
+    is_rev = pc.fill_null(_is(out["r_status"], GROUND_TRUTH_STATUSES), False)
+    picked = {column: pc.if_else(is_rev, out[f"r_{column}"], out[label])
+              for column, label in [("action", "primitive"), ("object", "object"), ("preposition", "preposition"),
+                                    ("target", "target"), ("command", "command")]}  # fmt: skip
+    object_set = pc.if_else(is_rev, _object_sets(picked["object"], picked["target"]), out["object_set"])
+    rev_np, sets_np, old_split = is_rev.to_numpy(), _strings(object_set), _strings(out["split"])
+    source, source_split = _strings(out["source"]), _strings(out["source_split"])
+    reviewed_split = np.select([source == "self", sets_np == "novel", source_split == "train"],
+                               ["self", "test_novel", "train"], "test")  # fmt: skip
+    split = np.where(rev_np, reviewed_split, old_split)
     # Leakage guard for every row: a novel object or target never stays in train or test.
-    split = np.where(out["object_set"].eq("novel") & np.isin(split, ["train", "test"]), "test_novel", split)
-    changed = (split != out["split"].to_numpy()) & out["split"].isin(schema.EXPORT_SPLITS).to_numpy()
-    moved = pd.Series([f"{a} -> {b}" for a, b in zip(out["split"][changed], split[changed], strict=True)])
-    out["split"] = split
-    out["provenance"] = np.where(is_rev, "reviewed", "label")
-    out["reviewer"] = out["r_reviewer"].where(is_rev, None)
-    out["reviewed_at"] = out["r_created_at"].where(is_rev, None)
-    out["revision"] = out["r_revision"].where(is_rev).astype("Int64")
+    split = np.where((sets_np == "novel") & np.isin(split, ["train", "test"]), "test_novel", split)
+    changed = (split != old_split) & np.isin(old_split, schema.EXPORT_SPLITS)
+    moved = Counter(f"{a} -> {b}" for a, b in zip(old_split[changed], split[changed], strict=True))
+    null_text = pa.scalar(None, pa.string())
+    table = pa.table({
+        "clip_id": out["clip_id"], "video_path": out["video_path"], "split": pa.array(split, pa.string()),
+        "action": picked["action"],
+        "action_id": pc.index_in(picked["action"], value_set=pa.array(schema.PRIMITIVES)),
+        **{k: picked[k] for k in ("object", "preposition", "target", "command")}, "object_set": object_set,
+        "provenance": pa.array(np.where(rev_np, "reviewed", "label"), pa.string()),
+        "reviewer": pc.if_else(is_rev, out["r_reviewer"], null_text),
+        "reviewed_at": pc.if_else(is_rev, out["r_created_at"], null_text),
+        "revision": pc.if_else(is_rev, out["r_revision"], pa.scalar(None, pa.int64())),
+    })  # fmt: skip
+    table = schema.validate(table, schema.EXPORT, "export rows")
+    splits = {split: table.filter(pc.equal(table["split"], split)) for split in schema.EXPORT_SPLITS}
 
-    out = out.sort_values("clip_id", kind="stable")
-    out["action_id"] = out["action"].map({a: i for i, a in enumerate(schema.PRIMITIVES)}).astype("int32")
-    table = pa.Table.from_pandas(out[schema.EXPORT.names], schema=schema.EXPORT, preserve_index=False)
-    splits = {}
-    for split in schema.EXPORT_SPLITS:
-        mask = pc.equal(table["split"], split)
-        splits[split] = schema.validate(table.filter(mask), schema.EXPORT, f"export split {split}")
-
-    flagged_rows = df[status.eq("flagged")]
-    flagged = pd.DataFrame(
-        {
-            "clip_id": flagged_rows["clip_id"],
-            "reviewer": flagged_rows["r_reviewer"],
-            "note": flagged_rows["r_note"],
-            "exported": from_label[status.eq("flagged")],
-        }
-    )
-    decided = status[status.notna() & status.ne("undone")].value_counts()
+    is_flagged = _is(status, "flagged")
+    flagged = df.filter(is_flagged).select(["clip_id", "r_reviewer", "r_note"]).to_pylist()
+    for row, exported in zip(flagged, from_label.filter(is_flagged).to_pylist(), strict=True):
+        row["exported"] = exported
+    decided = status.filter(pc.invert(_is(status, "undone")))
     return GroundTruth(
         splits=splits,
-        rejected=df.loc[status.eq("rejected"), "clip_id"].tolist(),
-        flagged=flagged.reset_index(drop=True),
-        moved={k: int(v) for k, v in moved.value_counts().sort_index().items()},
-        decided={k: int(v) for k, v in decided.items()},
-        reviewers={k: int(v) for k, v in out.loc[is_rev, "reviewer"].value_counts().sort_index().items()},
-        conflicts=int(df.loc[status.notna(), "r_conflict"].astype(bool).sum()),
+        rejected=df.filter(_is(status, "rejected"))["clip_id"].to_pylist(),
+        flagged=[
+            {"clip_id": r["clip_id"], "reviewer": r["r_reviewer"], "note": r["r_note"], "exported": r["exported"]}
+            for r in flagged
+        ],  # fmt: skip
+        moved=dict(sorted(moved.items())),
+        decided=_counts_of(decided),
+        reviewers=_counts_of(table.filter(pc.equal(table["provenance"], "reviewed"))["reviewer"]),
+        conflicts=int(pc.sum(pc.fill_null(df["r_conflict"], False)).as_py() or 0),
         orphan_decisions=orphans,
     )
 
@@ -182,8 +211,8 @@ def _counts(gt: GroundTruth) -> pd.DataFrame:
     """Rows per primitive (index, in PRIMITIVES order) and split (columns)."""
     columns = {}
     for split, table in gt.splits.items():
-        values = pd.Series(table["action"].to_numpy(zero_copy_only=False)).value_counts()
-        columns[split] = [int(values.get(p, 0)) for p in schema.PRIMITIVES]
+        values = _counts_of(table["action"])
+        columns[split] = [values.get(p, 0) for p in schema.PRIMITIVES]
     return pd.DataFrame(columns, index=list(schema.PRIMITIVES))
 
 
@@ -264,8 +293,8 @@ def _card(ws: Workspace, name: str, gt: GroundTruth, counts: pd.DataFrame, creat
     ]  # fmt: skip
     if len(gt.flagged):
         lines += ["| clip | reviewer | exported (label) | note |", "|---|---|---|---|"]
-        lines += [f"| {_cell(r.clip_id)} | {_cell(r.reviewer)} | {'yes' if r.exported else 'no'} | {_cell(r.note)} |"
-                  for r in gt.flagged.itertuples()]  # fmt: skip
+        lines += [f"| {_cell(r['clip_id'])} | {_cell(r['reviewer'])} | {'yes' if r['exported'] else 'no'} | "
+                  f"{_cell(r['note'])} |" for r in gt.flagged]  # fmt: skip
     else:
         lines.append("None.")
     files = ", ".join(f'"{s}": "{s}.parquet"' for s in loadable)

@@ -229,10 +229,10 @@ def test_the_journal_is_wal_with_full_sync_and_indexed(store: ReviewStore):
     conn = sqlite3.connect(store.path)
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     indexes = {row[1] for row in conn.execute("PRAGMA index_list(decisions)")}
-    assert {"decisions_clip", "decisions_reviewer"} <= indexes
+    assert {"decisions_by_clip", "decisions_reviewer"} <= indexes
     plan = " ".join(str(r) for r in conn.execute("EXPLAIN QUERY PLAN SELECT MAX(revision) FROM decisions "
                                                   "WHERE clip_id = 'x'"))  # fmt: skip
-    assert "decisions_clip" in plan
+    assert "decisions_by_clip" in plan
     assert store._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
 
 

@@ -125,10 +125,10 @@ CREATE TABLE IF NOT EXISTS decisions (
     undoes INTEGER,
     created_at TEXT NOT NULL
 );
-CREATE INDEX IF NOT EXISTS decisions_clip ON decisions (clip_id, revision);
+CREATE INDEX IF NOT EXISTS decisions_by_clip ON decisions (clip_id, revision, status);
 CREATE INDEX IF NOT EXISTS decisions_reviewer ON decisions (reviewer, revision);
 """
-# The effective decision per clip: its latest non-skipped row (the (clip_id, revision) index covers it).
+# The effective decision per clip: its latest non-skipped row (the (clip_id, revision, status) index covers it).
 _EFFECTIVE = (
     "SELECT {cols} FROM decisions WHERE revision IN "
     "(SELECT MAX(revision) FROM decisions WHERE status != 'skipped' {where} GROUP BY clip_id)"
