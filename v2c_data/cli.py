@@ -196,16 +196,17 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
 @click.option("--baseline", help="Run NAME the relative gains are computed against.")
 @click.option("--tokenizer", type=click.Choice(["auto", "ptb", "python"]), default="auto", show_default=True,
               help="PTB jar (needs Java) or the Python PTB-equivalent; auto: PTB when Java is present.")
+@click.option("--no-meteor", "meteor", flag_value=False, default=True, help="Skip METEOR (and its JVM start).")
 @click.option("--out", type=WORKSPACE, help="Folder for report.md, report.json, report.csv, confusion matrices.")
 def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: str | None, by: str,
-                     baseline: str | None, tokenizer: str, out: Path | None) -> None:
+                     baseline: str | None, tokenizer: str, meteor: bool, out: Path | None) -> None:
     """Score predictions against ground truth: BLEU-1..4, ROUGE-L, METEOR, CIDEr; top-1/top-5 of actions."""
     from v2c_data.evaluate import evaluate
 
     split_names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
     with console.status("scoring (pycocoevalcap; METEOR's JVM takes a few seconds to start)"):
         report = evaluate(list(predictions), ground_truth, splits=split_names, by=by, baseline=baseline,
-                          out=out, tokenizer=tokenizer)
+                          out=out, tokenizer=tokenizer, meteor=meteor)
     click.echo(report.to_frame().to_string(index=False, float_format=lambda v: f"{v:.3f}", na_rep="-"))
     for note in report.notes + [f"{run.name}: {note}" for run in report.runs for note in run.notes]:
         console.print(f"[yellow]note:[/yellow] {note}", markup=True, highlight=False)
