@@ -682,7 +682,7 @@ class ReviewApp:
                         open_btn = gr.Button("Open", elem_id="v2c-open", size="sm")
                     with gr.Accordion("Keyboard", open=True):
                         gr.HTML(keys_html())
-                    with gr.Accordion("Export", open=False):
+                    with gr.Accordion("Export", open=True):
                         export_name = gr.Textbox(label="Export name", value="review", max_lines=1)
                         export_btn = gr.Button("Export ground truth", elem_id="v2c-export")
                         export_out = gr.HTML(elem_id="v2c-export-result")
