@@ -1,0 +1,195 @@
+"""Training and testing TSM on a tiny generated export (real webm videos, real Parquet, CPU, 32 px)."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from click.testing import CliRunner
+
+from v2c_data import schema
+from v2c_data.cli import cli
+from v2c_data.train import (
+    ExportClips,
+    TrainConfig,
+    TrainError,
+    collate_clips,
+    load_export_split,
+    resolve_video_paths,
+    run_action_test,
+    train_action,
+)
+from v2c_data.video import write_video
+from v2c_data.workspace import read_parquet
+
+# Two classes told apart by colour and by direction of motion: push = red blob to the right,
+# pull = blue blob to the left. 10 frames of 40x56 at 12 fps.
+MOTION = {"push": (1, (0, 0, 230)), "pull": (-1, (230, 0, 0))}
+TINY = TrainConfig(epochs=4, batch_size=4, num_segments=2, crop_size=32, workers=0, lr=0.05)
+
+
+def blob_video(path: Path, action: str, seed: int) -> str:
+    """Write a moving-blob webm for ``action`` and return its path."""
+    direction, colour = MOTION[action]
+    rng = np.random.default_rng(seed)
+    frames = np.full((10, 40, 56, 3), 40, dtype=np.uint8)
+    start = 14 + int(rng.integers(-4, 5))
+    for t in range(10):
+        x = start + direction * 3 * t + 14 * (direction < 0)
+        frames[t, 12:28, max(0, x) : x + 12] = colour
+    return str(write_video(path, frames, fps=12))
+
+
+def export_rows(root: Path, split: str, per_class: int, seed: int) -> list[dict]:
+    rows = []
+    for action in MOTION:
+        for i in range(per_class):
+            clip = f"{split}-{action}-{i}"
+            path = blob_video(root / "videos" / f"{clip}.webm", action, seed + 31 * i + len(action))
+            rows.append({"clip_id": f"ssv2:{clip}", "video_path": str(Path(path).relative_to(root)),
+                         "split": split, "action": action, "action_id": schema.PRIMITIVES.index(action),
+                         "object": "block", "command": f"{action} block", "object_set": "novel",
+                         "provenance": "label"})
+    return rows
+
+
+def write_split(export_dir: Path, split: str, rows: list[dict]) -> None:
+    pq.write_table(schema.from_rows(rows, schema.EXPORT, split), export_dir / f"{split}.parquet")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on a shared CPU, OpenMP threads waiting for each other cost more than they give."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny_export(one_thread, tmp_path_factory) -> Path:
+    """WS/exports/tiny/{train,test}.parquet: train has 1 clip per class, test 2; each has a missing and
+    an undecodable video."""
+    ws = tmp_path_factory.mktemp("ws")
+    export_dir = ws / "exports" / "tiny"
+    export_dir.mkdir(parents=True)
+    (ws / "videos").mkdir()
+    (ws / "videos" / "corrupt.webm").write_bytes(b"not a video")
+    for split, per_class, seed in (("train", 1, 0), ("test", 2, 1000)):
+        rows = export_rows(ws, split, per_class, seed)
+        bad = dict(rows[0], clip_id=f"ssv2:{split}-missing", video_path="videos/missing.webm")
+        corrupt = dict(rows[0], clip_id=f"ssv2:{split}-corrupt", video_path="videos/corrupt.webm")
+        write_split(export_dir, split, rows + [bad, corrupt])
+    return export_dir
+
+
+@pytest.fixture(scope="module")
+def trained_run(one_thread, tiny_export, tmp_path_factory):
+    """Four epochs of one step each (the two readable clips in one batch, the two bad ones skipped)."""
+    return train_action(tiny_export, tmp_path_factory.mktemp("run"), TINY)
+
+
+def test_training_lowers_the_loss_and_skips_bad_clips(trained_run):
+    losses = [epoch[0] for epoch in trained_run.epoch_losses]
+    assert [len(e) for e in trained_run.epoch_losses] == [1, 1, 1, 1]
+    assert losses[-1] < losses[0] - 0.3, losses
+    assert trained_run.num_bad_clips == 2 * 4  # the missing and the corrupt video, every epoch
+    summary = (trained_run.run_dir / "train.json").read_text()
+    assert '"epochs_done": 4' in summary and '"num_bad_clips": 8' in summary
+
+
+def test_resume_gives_identical_next_step_loss(trained_run, tiny_export, tmp_path):
+    run_dir = tmp_path / "resumed"
+    first = train_action(tiny_export, run_dir, replace(TINY, epochs=1))
+    assert first.epoch_losses == trained_run.epoch_losses[:1]  # epoch 0 has the same lr whatever the length
+    resumed = train_action(tiny_export, run_dir, TINY)
+    assert resumed.resumed_from_epoch == 1
+    assert resumed.epoch_losses == trained_run.epoch_losses  # bit-identical after the resume
+    again = train_action(tiny_export, run_dir, TINY)  # a finished run is not trained again
+    assert again.epoch_losses == resumed.epoch_losses and again.epochs_done == 4
+
+
+def test_resume_refuses_another_model_shape(trained_run, tiny_export):
+    with pytest.raises(TrainError, match="trained with num_segments=2, this run asks for 3"):
+        train_action(tiny_export, trained_run.run_dir, replace(TINY, num_segments=3))
+
+
+def test_missing_train_split_names_the_file(tmp_path):
+    with pytest.raises(TrainError, match=r"train.parquet: missing"):
+        train_action(tmp_path, tmp_path / "run", TINY)
+
+
+def test_dataset_items_and_bad_videos(tiny_export):
+    table = load_export_split(tiny_export, "test")
+    paths = resolve_video_paths(table.column("video_path").to_pylist(), tiny_export)
+    labels = table.column("action_id").to_pylist()
+    train_set = ExportClips(paths, labels, num_segments=4, crop_size=32, train=True)
+    frames, label, index, error = train_set[0]
+    assert frames.shape == (4, 3, 32, 32) and label == labels[0] and index == 0 and error is None
+    test_set = ExportClips(paths, labels, num_segments=4, crop_size=32, train=False, num_crops=3, num_clips=2)
+    assert test_set[1][0].shape == (6, 4, 3, 32, 32)
+    batch = collate_clips([test_set[i] for i in range(len(test_set))])
+    assert batch.frames.shape[0] == len(test_set) - 2
+    assert [reason.split(": ", 1)[1] for _, reason in batch.bad] == [
+        "video file not found", "OpenCV cannot open this file as a video"]
+    train_set.set_epoch(1)
+    assert not torch.equal(train_set[0][0], frames)  # another epoch, another random view
+
+
+def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path):
+    out = tmp_path / "preds.parquet"
+    report = run_action_test(trained_run.checkpoint, tiny_export, out=out, num_clips=2, batch_size=3, workers=2)
+    table = read_parquet(out, schema.ACTION_PREDICTIONS)
+    assert table.num_rows == 4 and set(table.column("split").to_pylist()) == {"test"}
+    for row in table.to_pylist():
+        scores = [t["score"] for t in row["action_topk"]]
+        assert len(scores) == 5 and scores == sorted(scores, reverse=True)
+        assert row["action"] == row["action_topk"][0]["action"] and row["action_score"] == scores[0]
+        assert schema.PRIMITIVES[row["action_id"]] == row["action"]
+    metrics = report.metrics["test"]
+    assert metrics["n"] == 4 and metrics["skipped"] == 2 and 0 <= metrics["top1"] <= metrics["top5"] <= 100
+    assert report.metrics_path.exists()
+
+
+def test_cli_train_and_test_action(tiny_export, tmp_path):
+    runner = CliRunner()
+    run_dir = tmp_path / "run"
+    result = runner.invoke(cli, ["train", str(tiny_export), "--out", str(run_dir), "--epochs", "1",
+                                 "--batch-size", "4", "--segments", "2", "--crop-size", "32", "--workers", "0"])
+    assert result.exit_code == 0, result.output
+    assert "no ImageNet weights" in result.output and "trained 1/1 epochs" in result.output
+    assert "skipping clip ssv2:train-missing" in result.output
+    out = tmp_path / "preds.parquet"
+    result = runner.invoke(cli, ["test-action", str(run_dir / "last.pt"), str(tiny_export), "--out", str(out),
+                                 "--crops", "1", "--workers", "0"])
+    assert result.exit_code == 0, result.output
+    assert "test: top-1 " in result.output and "(n=4, skipped 2)" in result.output
+    assert pq.read_table(out).num_rows == 4
+
+
+def test_cli_refuses_a_missing_pretrained_file(tiny_export, tmp_path):
+    result = CliRunner().invoke(cli, ["train", str(tiny_export), "--out", str(tmp_path / "r"),
+                                      "--pretrained", str(tmp_path / "nope.pth")])
+    assert result.exit_code == 2 and "nope.pth" in result.output
+
+
+def test_core_cli_import_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, v2c_data.cli; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_copy_of_export_keeps_relative_paths(tiny_export, tmp_path):
+    # A workspace moved elsewhere still resolves its export's relative video paths.
+    moved = tmp_path / "ws"
+    shutil.copytree(tiny_export.parent.parent, moved)
+    table = load_export_split(moved / "exports" / "tiny", "train")
+    paths = resolve_video_paths(table.column("video_path").to_pylist(), moved / "exports" / "tiny")
+    assert all(p.startswith(str(moved)) for p in paths)

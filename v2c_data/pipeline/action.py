@@ -1,0 +1,278 @@
+"""The action branch: a ResNet-50 with Temporal Shift Modules (TSM) over the ten primitives.
+
+What it is: torchvision's ResNet-50 where every bottleneck's residual branch starts with a
+zero-parameter temporal shift (1/8 of the channels come from frame t+1, 1/8 from t-1, the rest stay,
+zero-filled at the clip's ends, no wrap-around). The identity path is untouched ("residual shift").
+Per-frame scores are averaged over the segments (average consensus); a linear head maps the 2048
+pooled features to the ten :data:`~v2c_data.schema.PRIMITIVES`.
+
+Module names follow the reference implementation (mit-han-lab/temporal-shift-module), so its
+checkpoints load: ``module.base_model.layer1.0.conv1.net.weight`` is this model's
+``base_model.layer1.0.conv1.net.weight`` and ``module.new_fc.weight`` its head.
+
+This module also holds the clip-level frame sampling (TSN segments) and the image transforms, as plain
+functions over NumPy arrays, so that training (:mod:`v2c_data.train`) and prediction share them.
+
+>>> import torch
+>>> x = torch.arange(4.0 * 8).reshape(4, 8, 1, 1)   # one clip: 4 frames x 8 channels
+>>> temporal_shift(x, num_segments=4)[:, :2, 0, 0]  # channel 0 from t+1, channel 1 from t-1
+tensor([[ 8.,  0.],
+        [16.,  1.],
+        [24.,  9.],
+        [ 0., 17.]])
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torchvision
+from torch import nn
+
+from v2c_data.errors import V2CError
+from v2c_data.schema import PRIMITIVES
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+TRAIN_SCALES = (1.0, 0.875, 0.75, 0.66)  # multi-scale crop sides, as fractions of the short side
+
+
+class WeightsError(V2CError):
+    """A weights file cannot be read or does not fit the model."""
+
+
+def temporal_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> torch.Tensor:
+    """Shift ``1/fold_div`` of the channels one frame back and ``1/fold_div`` one frame forward.
+
+    Args:
+        x: features of shape ``(batch * num_segments, C, H, W)``, frames of a clip consecutive.
+        num_segments: frames per clip.
+        fold_div: the shifted share; 8 shifts 1/8 of the channels each way. Raising it shifts fewer
+            channels (less temporal mixing, closer to a plain 2D network); lowering it mixes more
+            and leaves less of each frame's own spatial features.
+
+    Returns:
+        A new tensor of the same shape: channels ``[0, C/fold_div)`` hold frame t+1, channels
+        ``[C/fold_div, 2C/fold_div)`` hold frame t-1, the others frame t; missing neighbours are zero.
+    """
+    frames, channels, height, width = x.shape
+    if frames % num_segments:
+        raise ValueError(f"temporal_shift: {frames} frames is not a multiple of {num_segments} segments")
+    clips = x.view(frames // num_segments, num_segments, channels, height, width)
+    fold = channels // fold_div
+    out = torch.zeros_like(clips)
+    out[:, :-1, :fold] = clips[:, 1:, :fold]
+    out[:, 1:, fold : 2 * fold] = clips[:, :-1, fold : 2 * fold]
+    out[:, :, 2 * fold :] = clips[:, :, 2 * fold :]
+    return out.view(frames, channels, height, width)
+
+
+class TemporalShift(nn.Module):
+    """Wraps ``net`` (a bottleneck's first convolution) so that its input is temporally shifted first.
+
+    Holds no parameters of its own; ``net`` keeps its name so reference checkpoints load.
+    """
+
+    def __init__(self, net: nn.Module, num_segments: int, fold_div: int = 8) -> None:
+        super().__init__()
+        self.net = net
+        self.num_segments = num_segments
+        self.fold_div = fold_div
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Shift, then apply the wrapped module."""
+        return self.net(temporal_shift(x, self.num_segments, self.fold_div))
+
+
+class TSM(nn.Module):
+    """TSM ResNet-50 classifier of clips ``(batch, num_segments, 3, H, W)`` into ``num_classes`` scores.
+
+    It is not a frame classifier: the scores of a clip's frames are averaged before they are returned.
+    Dropout sits where the reference puts it (``base_model.fc``), the head is ``new_fc``.
+
+    >>> model = TSM(num_segments=2)
+    >>> model.eval()(torch.zeros(1, 2, 3, 32, 32)).shape
+    torch.Size([1, 10])
+    """
+
+    def __init__(
+        self,
+        num_segments: int = 8,
+        num_classes: int = len(PRIMITIVES),
+        dropout: float = 0.5,
+        fold_div: int = 8,
+    ) -> None:
+        super().__init__()
+        self.num_segments = num_segments
+        self.base_model = torchvision.models.resnet50(weights=None)
+        feature_dim = self.base_model.fc.in_features
+        self.base_model.fc = nn.Dropout(p=dropout)
+        for layer in (
+            self.base_model.layer1,
+            self.base_model.layer2,
+            self.base_model.layer3,
+            self.base_model.layer4,
+        ):
+            for block in layer:
+                block.conv1 = TemporalShift(block.conv1, num_segments, fold_div)
+        self.new_fc = nn.Linear(feature_dim, num_classes)
+        nn.init.normal_(self.new_fc.weight, 0.0, 0.001)
+        nn.init.zeros_(self.new_fc.bias)
+
+    def forward(self, clips: torch.Tensor) -> torch.Tensor:
+        """Class scores (logits) ``(batch, num_classes)`` of ``clips`` ``(batch, segments, 3, H, W)``."""
+        batch, segments = clips.shape[:2]
+        if segments != self.num_segments:
+            raise ValueError(f"TSM: clips have {segments} frames, the model was built for {self.num_segments}")
+        frames = clips.reshape(batch * segments, *clips.shape[2:])
+        scores = self.new_fc(self.base_model(frames))
+        return scores.view(batch, segments, -1).mean(dim=1)
+
+
+def load_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
+    """Read a state dict (or a checkpoint holding one under ``state_dict`` / ``model``) from ``path``."""
+    try:
+        loaded = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
+        raise WeightsError(f"{path}: cannot read a PyTorch weights file ({err})") from err
+    if isinstance(loaded, Mapping):
+        for key in ("state_dict", "model"):
+            if isinstance(loaded.get(key), Mapping):
+                loaded = loaded[key]
+                break
+    if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
+        raise WeightsError(f"{path}: expected a state dict of tensors, found {type(loaded).__name__}")
+    return dict(loaded)
+
+
+def load_tsm_state(model: TSM, state: Mapping[str, torch.Tensor], where: str) -> None:
+    """Load our own or a reference TSM state dict (``module.`` prefixes stripped) into ``model``.
+
+    Raises:
+        WeightsError: keys or shapes do not match, naming ``where`` and the first offending keys.
+    """
+    state = {key.removeprefix("module."): value for key, value in state.items()}
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise WeightsError(
+            f"{where}: not a TSM ResNet-50 checkpoint: missing keys {missing[:3]}"
+            f"{'...' if len(missing) > 3 else ''}, unexpected keys {unexpected[:3]}"
+            f"{'...' if len(unexpected) > 3 else ''}"
+        )
+    wrong = [k for k, v in state.items() if v.shape != expected[k].shape]
+    if wrong:
+        key = wrong[0]
+        raise WeightsError(
+            f"{where}: {key} has shape {tuple(state[key].shape)}, the model expects "
+            f"{tuple(expected[key].shape)} (a head over {len(PRIMITIVES)} primitives?)"
+        )
+    model.load_state_dict(state)
+
+
+def load_imagenet_backbone(model: TSM, path: str | Path) -> int:
+    """Copy a torchvision ``resnet50`` ImageNet state dict from ``path`` into ``model.base_model``.
+
+    The 1000-class ``fc`` is dropped (the head stays freshly initialised). Returns the tensors copied.
+    """
+    state = load_weights_file(path)
+    target = model.base_model.state_dict()
+    mapped = {}
+    for key, value in state.items():
+        if key.startswith("fc."):
+            continue
+        name = key.replace(".conv1.", ".conv1.net.") if key.startswith("layer") else key
+        mapped[name] = value
+    missing = sorted(set(target) - set(mapped))
+    wrong = [k for k in mapped if k not in target or mapped[k].shape != target[k].shape]
+    if missing or wrong:
+        raise WeightsError(
+            f"{path}: not a torchvision resnet50 state dict (missing {missing[:3]}, "
+            f"unexpected or misshapen {wrong[:3]})"
+        )
+    model.base_model.load_state_dict(mapped, strict=True)
+    return len(mapped)
+
+
+def segment_indices(
+    num_frames: int, num_segments: int, mode: str, rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """TSN sampling: one frame index per equal-length segment of a ``num_frames`` video.
+
+    ``mode`` is ``random`` (training: a random frame inside each segment), ``centre`` (test: the
+    segment's middle frame) or ``start`` (its first frame). Videos shorter than ``num_segments``
+    repeat frames.
+
+    >>> segment_indices(16, 4, "centre").tolist()
+    [2, 6, 10, 14]
+    >>> segment_indices(16, 4, "start").tolist()
+    [0, 4, 8, 12]
+    >>> segment_indices(3, 4, "centre").tolist()
+    [0, 1, 1, 2]
+    """
+    if num_frames < 1:
+        raise ValueError("segment_indices: a video needs at least one frame")
+    tick = num_frames / num_segments
+    starts = np.arange(num_segments) * tick
+    if mode == "random":
+        rng = rng if rng is not None else np.random.default_rng()
+        offsets = starts + rng.random(num_segments) * tick
+    elif mode == "centre":
+        offsets = starts + tick / 2
+    elif mode == "start":
+        offsets = starts
+    else:
+        raise ValueError(f"segment_indices: mode {mode!r}, expected random, centre or start")
+    return np.minimum(offsets.astype(np.int64), num_frames - 1)
+
+
+def resize_short_side(frames: np.ndarray, size: int) -> np.ndarray:
+    """Resize ``(T, H, W, 3)`` frames so that the shorter side is ``size`` pixels (aspect kept)."""
+    height, width = frames.shape[1:3]
+    scale = size / min(height, width)
+    new_wh = (max(size, round(width * scale)), max(size, round(height * scale)))
+    if new_wh == (width, height):
+        return frames
+    return np.stack(
+        [cv2.resize(f, new_wh, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR) for f in frames]
+    )
+
+
+def train_crop(frames: np.ndarray, crop_size: int, rng: np.random.Generator) -> np.ndarray:
+    """Training view: scale the short side to ``crop_size * 8/7``, cut one random multi-scale square
+    (the same for every frame), resize it to ``crop_size``. No horizontal flip: SSv2 labels say left/right."""
+    frames = resize_short_side(frames, crop_size * 8 // 7)
+    height, width = frames.shape[1:3]
+    side = int(min(height, width) * TRAIN_SCALES[rng.integers(len(TRAIN_SCALES))])
+    top = int(rng.integers(height - side + 1))
+    left = int(rng.integers(width - side + 1))
+    crops = frames[:, top : top + side, left : left + side]
+    return np.stack([cv2.resize(c, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR) for c in crops])
+
+
+def eval_crops(frames: np.ndarray, crop_size: int, num_crops: int = 3) -> np.ndarray:
+    """Test views ``(num_crops, T, crop, crop, 3)``: the short side scaled to ``crop_size``, then the centre
+    square (1 crop) or the left, centre and right squares at full height (3 crops; top/middle/bottom
+    for portrait video)."""
+    if num_crops not in (1, 3):
+        raise ValueError(f"eval_crops: num_crops {num_crops}, expected 1 or 3")
+    frames = resize_short_side(frames, crop_size)
+    height, width = frames.shape[1:3]
+    long_extra = max(height, width) - crop_size
+    starts = [long_extra // 2] if num_crops == 1 else [0, long_extra // 2, long_extra]
+    if width >= height:
+        return np.stack([frames[:, :crop_size, s : s + crop_size] for s in starts])
+    return np.stack([frames[:, s : s + crop_size, :crop_size] for s in starts])
+
+
+def to_tensor(frames_bgr: np.ndarray) -> torch.Tensor:
+    """``(..., H, W, 3)`` BGR uint8 -> ``(..., 3, H, W)`` float32, RGB, ImageNet-normalised."""
+    rgb = frames_bgr[..., ::-1].astype(np.float32) / 255.0
+    rgb = (rgb - IMAGENET_MEAN) / IMAGENET_STD
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(rgb, -1, -3)))

@@ -1,0 +1,615 @@
+"""TSM training and testing from an exported dataset (``exports/NAME/{train,test,test_novel,self}.parquet``).
+
+Training follows the paper's recipe by default (SGD, momentum 0.9, lr 0.01 with cosine annealing over
+50 epochs, batch 64, weight decay 5e-4, gradient-norm clipping at 20, dropout 0.5, 8 segments, 224 px),
+with mixed precision on CUDA. Each epoch ends with ``RUN_DIR/last.pt`` (model, optimiser, scaler, RNG
+states, loss history) and ``RUN_DIR/train.json``; rerunning the same command resumes after the last
+finished epoch (and a larger ``epochs`` trains on).
+
+Testing takes 3 crops (left, centre, right at full height) x 1 or 2 clips (segment centres, and also
+segment starts), averages the views' scores, and writes ``schema.ACTION_PREDICTIONS`` with the top-5.
+
+An export row reads like ``{"clip_id": "ssv2:78687", "video_path": "sources/ssv2/videos/78687.webm",
+"split": "train", "action": "put", "action_id": 3, ...}``. Relative video paths are resolved against
+``video_root`` when given, else the workspace (``EXPORT_DIR/../..``), else the export folder. A clip
+whose video is missing or undecodable is skipped with a warning and counted; it never stops an epoch.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import torch
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import Progress
+from torch.utils.data import DataLoader, Dataset
+
+from v2c_data import schema
+from v2c_data.errors import V2CError
+from v2c_data.pipeline.action import (
+    TSM,
+    eval_crops,
+    load_imagenet_backbone,
+    load_tsm_state,
+    load_weights_file,
+    segment_indices,
+    to_tensor,
+    train_crop,
+)
+from v2c_data.video import read_frames
+from v2c_data.workspace import atomic_path, read_parquet, write_json_atomic, write_parquet_atomic
+
+TOP_K = 5
+CHECKPOINT_NAME = "last.pt"
+NO_IMAGENET_MESSAGE = (
+    "no ImageNet weights: training the backbone from random initialisation. The paper's results need "
+    "them: pass --pretrained PATH, a torchvision resnet50 state dict (e.g. resnet50-11ad3fa6.pth), or put "
+    "it in {hub}/checkpoints/. Nothing is downloaded."
+)
+
+
+class TrainError(V2CError):
+    """An export or a checkpoint cannot be used for training or testing."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of :func:`train_action`; the defaults are the paper's recipe."""
+
+    epochs: int = 50
+    batch_size: int = 64
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 5e-4
+    clip_grad: float = 20.0  # max gradient L2 norm; lower clips more often (steadier, slower start)
+    dropout: float = 0.5
+    num_segments: int = 8
+    crop_size: int = 224
+    workers: int = 4
+    seed: int = 0
+    amp: bool = True  # mixed precision, CUDA only
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+
+
+@dataclass
+class TrainReport:
+    """What a :func:`train_action` call did; ``epoch_losses[e]`` lists epoch e's per-step losses."""
+
+    run_dir: Path
+    checkpoint: Path
+    epochs_done: int
+    resumed_from_epoch: int | None
+    pretrained: str | None
+    epoch_losses: list[list[float]] = field(default_factory=list)
+    num_bad_clips: int = 0
+
+
+@dataclass
+class ActionTestReport:
+    """What :func:`run_action_test` did: metrics per split (n, top1, top5, skipped) and the files written."""
+
+    predictions_path: Path
+    metrics_path: Path
+    metrics: dict[str, dict[str, float | int]]
+
+
+class Batch(NamedTuple):
+    """A collated batch: ``frames`` ``(B, [views,] T, 3, H, W)`` or None, and the clips that failed."""
+
+    frames: torch.Tensor | None
+    labels: torch.Tensor
+    indices: torch.Tensor
+    bad: list[tuple[int, str]]
+
+
+# ---- reading an export -----------------------------------------------------------------------------
+def load_export_split(export_dir: Path, split: str, required: bool = False) -> pa.Table:
+    """Read ``EXPORT_DIR/{split}.parquet`` (checked against ``schema.EXPORT``); empty when absent."""
+    path = Path(export_dir) / f"{split}.parquet"
+    if required and not path.exists():
+        raise TrainError(f"{path}: missing; expected an export folder with {split}.parquet (see `v2c export`)")
+    return read_parquet(path, schema.EXPORT)
+
+
+def resolve_video_paths(paths: list[str | None], export_dir: Path, video_root: Path | None = None) -> list[str | None]:
+    """Absolute video paths: relative ones are looked up under ``video_root``, the workspace, the export."""
+    export_dir = Path(export_dir).resolve()
+    roots = [Path(video_root)] if video_root is not None else []
+    roots += [export_dir.parent.parent, export_dir]
+    resolved: list[str | None] = []
+    for path in paths:
+        if path is None or Path(path).is_absolute():
+            resolved.append(path)
+            continue
+        candidates = [root / path for root in roots]
+        resolved.append(str(next((c for c in candidates if c.exists()), candidates[0])))
+    return resolved
+
+
+class ExportClips(Dataset):
+    """The clips of one export split as TSM input; decoding (OpenCV) happens in the DataLoader workers.
+
+    Train items are one view ``(T, 3, crop, crop)`` (a random frame per segment, one random multi-scale
+    crop, no flip); test items are ``(clips * crops, T, 3, crop, crop)``. Not a frame cache: every item
+    decodes its video again. Each item's randomness comes from ``(seed, epoch, index)``, so a resumed
+    run sees the same views. An item whose video cannot be read comes back with ``None`` frames and the
+    reason (see :func:`collate_clips`).
+    """
+
+    def __init__(
+        self,
+        video_paths: list[str | None],
+        labels: list[int | None],
+        *,
+        num_segments: int,
+        crop_size: int,
+        train: bool,
+        num_crops: int = 3,
+        num_clips: int = 1,
+        seed: int = 0,
+    ) -> None:
+        if num_clips not in (1, 2):
+            raise ValueError(f"ExportClips: num_clips {num_clips}, expected 1 (centres) or 2 (+ starts)")
+        self.video_paths = video_paths
+        self.labels = [-1 if label is None else int(label) for label in labels]
+        self.num_segments = num_segments
+        self.crop_size = crop_size
+        self.train = train
+        self.num_crops = num_crops
+        self.num_clips = num_clips
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the epoch whose random views the next iteration draws."""
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.video_paths)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor | None, int, int, str | None]:
+        path = self.video_paths[index]
+        if path is None:
+            return None, self.labels[index], index, "no video_path"
+        if not Path(path).is_file():
+            return None, self.labels[index], index, f"{path}: video file not found"
+        try:
+            video = read_frames(path)
+        except OSError as err:
+            return None, self.labels[index], index, str(err)
+        if self.train:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            picked = video[segment_indices(len(video), self.num_segments, "random", rng)]
+            return to_tensor(train_crop(picked, self.crop_size, rng)), self.labels[index], index, None
+        modes = ("centre", "start")[: self.num_clips]
+        views = [
+            eval_crops(video[segment_indices(len(video), self.num_segments, mode)], self.crop_size, self.num_crops)
+            for mode in modes
+        ]
+        return to_tensor(np.concatenate(views)), self.labels[index], index, None
+
+
+def collate_clips(items: list[tuple[torch.Tensor | None, int, int, str | None]]) -> Batch:
+    """Stack the readable items; list the unreadable ones as ``(index, reason)``."""
+    good = [item for item in items if item[0] is not None]
+    return Batch(
+        frames=torch.stack([item[0] for item in good]) if good else None,
+        labels=torch.tensor([item[1] for item in good], dtype=torch.long),
+        indices=torch.tensor([item[2] for item in good], dtype=torch.long),
+        bad=[(item[2], item[3]) for item in items if item[0] is None],
+    )
+
+
+def _init_worker(_: int) -> None:
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _loader(
+    dataset: ExportClips, batch_size: int, workers: int, shuffle_seed: int | None, device: torch.device
+) -> DataLoader:
+    generator = torch.Generator().manual_seed(shuffle_seed) if shuffle_seed is not None else None
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle_seed is not None,
+        generator=generator,
+        num_workers=workers,
+        collate_fn=collate_clips,
+        worker_init_fn=_init_worker,
+        pin_memory=device.type == "cuda",
+    )
+
+
+# ---- training --------------------------------------------------------------------------------------
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when present, else CPU; anything else as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"device {name!r}: CUDA is not available here (use --device cpu or auto)")
+    return device
+
+
+def find_local_imagenet_weights() -> Path | None:
+    """A torchvision resnet50 ImageNet file already in the torch hub cache, if any (never downloads)."""
+    found = sorted((Path(torch.hub.get_dir()) / "checkpoints").glob("resnet50-*.pth"))
+    return found[-1] if found else None
+
+
+def cosine_lr(base_lr: float, epoch: int, epochs: int) -> float:
+    """Cosine-annealed learning rate of ``epoch`` (0-based) out of ``epochs``, per epoch as the reference.
+
+    >>> cosine_lr(0.01, 0, 50), round(cosine_lr(0.01, 25, 50), 6)
+    (0.01, 0.005)
+    """
+    return 0.5 * base_lr * (1 + math.cos(math.pi * epoch / epochs))
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def train_action(
+    export_dir: str | Path,
+    run_dir: str | Path,
+    config: TrainConfig = TrainConfig(),
+    *,
+    pretrained: str | Path | None = None,
+    video_root: str | Path | None = None,
+    console: Console | None = None,
+) -> TrainReport:
+    """Train TSM on ``EXPORT_DIR/train.parquet``, checkpointing to ``RUN_DIR/last.pt`` after every epoch.
+
+    If ``RUN_DIR/last.pt`` exists the run resumes after its last finished epoch. ``pretrained`` is a
+    torchvision resnet50 state dict; without it the torch hub cache is searched, then a message says the
+    backbone starts from random weights.
+    """
+    console = console or Console(stderr=True)
+    export_dir, run_dir = Path(export_dir), Path(run_dir)
+    table = load_export_split(export_dir, "train", required=True)
+    if table.num_rows == 0:
+        raise TrainError(f"{export_dir / 'train.parquet'}: no rows to train on")
+    labels = table.column("action_id").to_pylist()
+    if None in labels:
+        raise TrainError(
+            f"{export_dir / 'train.parquet'}: clip {table['clip_id'][labels.index(None)]} has no "
+            f"action_id; every training row needs one"
+        )
+    paths = resolve_video_paths(table.column("video_path").to_pylist(), export_dir, video_root)
+    clip_ids = table.column("clip_id").to_pylist()
+    dataset = ExportClips(
+        paths,
+        labels,
+        num_segments=config.num_segments,
+        crop_size=config.crop_size,
+        train=True,
+        seed=config.seed,
+    )
+    device = resolve_device(config.device)
+    use_amp = config.amp and device.type == "cuda"
+
+    torch.manual_seed(config.seed)
+    model = TSM(num_segments=config.num_segments, dropout=config.dropout)
+    checkpoint_path = run_dir / CHECKPOINT_NAME
+    report = TrainReport(run_dir, checkpoint_path, 0, None, None)
+    resume = _load_resume(checkpoint_path)
+    if resume is None:
+        report.pretrained = _load_pretrained(model, pretrained, console)
+    model.to(device)
+    optimizer = torch.optim.SGD(
+        model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+    )
+    scaler = torch.amp.GradScaler(device.type, enabled=use_amp)
+    if resume is not None:
+        _check_resumable(resume, config, checkpoint_path)
+        load_tsm_state(model, resume["model"], str(checkpoint_path))
+        optimizer.load_state_dict(resume["optimizer"])
+        scaler.load_state_dict(resume["scaler"])
+        _set_rng_state(resume["rng"])
+        report.epochs_done = report.resumed_from_epoch = resume["epoch"]
+        report.epoch_losses = resume["epoch_losses"]
+        report.pretrained = resume.get("pretrained")
+        report.num_bad_clips = resume.get("num_bad_clips", 0)
+        console.print(f"resuming {checkpoint_path} after epoch {resume['epoch']}/{config.epochs}")
+        if resume["epoch"] >= config.epochs:
+            console.print(f"nothing to train: {resume['epoch']} of {config.epochs} epochs are done")
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for epoch in range(report.epochs_done, config.epochs):
+        lr = cosine_lr(config.lr, epoch, config.epochs)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        dataset.set_epoch(epoch)
+        loader = _loader(dataset, config.batch_size, config.workers, config.seed * 100_003 + epoch, device)
+        losses: list[float] = []
+        model.train()
+        with Progress(console=console, transient=True) as progress:
+            task = progress.add_task(f"epoch {epoch + 1}/{config.epochs} lr {lr:.5f}", total=len(loader))
+            for batch in loader:
+                report.num_bad_clips += _warn_bad(batch.bad, clip_ids, console)
+                if batch.frames is not None:
+                    losses.append(_train_step(model, optimizer, scaler, batch, device, config.clip_grad, use_amp))
+                    progress.update(task, description=f"epoch {epoch + 1}/{config.epochs} loss {losses[-1]:.4f}")
+                progress.advance(task)
+        report.epoch_losses.append(losses)
+        report.epochs_done = epoch + 1
+        _save_checkpoint(
+            checkpoint_path,
+            {
+                "format": "v2c-tsm",
+                "epoch": epoch + 1,
+                "config": asdict(config),
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scaler": scaler.state_dict(),
+                "rng": _rng_state(),
+                "epoch_losses": report.epoch_losses,
+                "pretrained": report.pretrained,
+                "num_bad_clips": report.num_bad_clips,
+            },
+        )
+        write_json_atomic(run_dir / "train.json", _train_summary(report, config))
+        mean = sum(losses) / len(losses) if losses else float("nan")
+        console.print(f"epoch {epoch + 1}/{config.epochs}: mean loss {mean:.4f} over {len(losses)} steps")
+    return report
+
+
+def _load_resume(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
+        raise TrainError(f"{path}: cannot resume from this checkpoint ({err}); move it away to start over") from err
+
+
+def _load_pretrained(model: TSM, pretrained: str | Path | None, console: Console) -> str | None:
+    path = Path(pretrained) if pretrained is not None else find_local_imagenet_weights()
+    if path is None:
+        console.print(NO_IMAGENET_MESSAGE.format(hub=torch.hub.get_dir()))
+        return None
+    if not path.exists():
+        raise TrainError(f"{path}: ImageNet weights file not found")
+    count = load_imagenet_backbone(model, path)
+    console.print(f"ImageNet weights: {count} tensors from {path}")
+    return str(path)
+
+
+def _check_resumable(checkpoint: dict, config: TrainConfig, path: Path) -> None:
+    saved = checkpoint.get("config", {})
+    for key in ("num_segments", "crop_size", "dropout"):
+        if saved.get(key) != getattr(config, key):
+            raise TrainError(
+                f"{path}: cannot resume: it was trained with {key}={saved.get(key)}, "
+                f"this run asks for {getattr(config, key)} (use another --out)"
+            )
+
+
+def _warn_bad(bad: list[tuple[int, str]], clip_ids: list[str], console: Console) -> int:
+    for index, reason in bad:
+        console.print(
+            f"[yellow]warning:[/yellow] skipping clip {escape(clip_ids[index])}: {escape(reason)}",
+            highlight=False,
+            soft_wrap=True,
+        )
+    return len(bad)
+
+
+def _train_step(
+    model: TSM,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    batch: Batch,
+    device: torch.device,
+    clip_grad: float,
+    use_amp: bool,
+) -> float:
+    frames = batch.frames.to(device, non_blocking=True)
+    labels = batch.labels.to(device, non_blocking=True)
+    with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
+        loss = torch.nn.functional.cross_entropy(model(frames), labels)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.unscale_(optimizer)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip_grad)
+    scaler.step(optimizer)
+    scaler.update()
+    return float(loss.detach())
+
+
+def _train_summary(report: TrainReport, config: TrainConfig) -> dict:
+    return {
+        "config": asdict(config),
+        "epochs_done": report.epochs_done,
+        "pretrained": report.pretrained,
+        "num_bad_clips": report.num_bad_clips,
+        "epoch_mean_loss": [sum(e) / len(e) if e else None for e in report.epoch_losses],
+    }
+
+
+# ---- testing ---------------------------------------------------------------------------------------
+def load_model(checkpoint: str | Path, num_segments: int | None = None) -> tuple[TSM, dict]:
+    """A TSM from our ``last.pt`` or a reference checkpoint, and the training config it carries (or {}).
+
+    ``num_segments`` overrides the checkpoint's (reference checkpoints do not record it: default 8).
+    """
+    checkpoint = Path(checkpoint)
+    try:
+        loaded = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
+        raise TrainError(f"{checkpoint}: cannot read a checkpoint ({err})") from err
+    if isinstance(loaded, dict) and loaded.get("format") == "v2c-tsm":
+        config, state = loaded["config"], loaded["model"]
+    else:
+        config, state = {}, load_weights_file(checkpoint)
+    model = TSM(num_segments=num_segments or config.get("num_segments", 8), dropout=config.get("dropout", 0.5))
+    load_tsm_state(model, state, str(checkpoint))
+    return model, config
+
+
+def run_action_test(
+    checkpoint: str | Path,
+    export_dir: str | Path,
+    *,
+    out: str | Path | None = None,
+    splits: tuple[str, ...] | None = None,
+    num_crops: int = 3,
+    num_clips: int = 1,
+    batch_size: int = 8,
+    workers: int = 4,
+    num_segments: int | None = None,
+    crop_size: int | None = None,
+    device: str = "auto",
+    video_root: str | Path | None = None,
+    console: Console | None = None,
+) -> ActionTestReport:
+    """Predict every clip of ``splits`` (default: the test, test_novel and self files present) and score them.
+
+    Writes ``out`` (default ``CHECKPOINT_DIR/action_predictions.parquet``, ``schema.ACTION_PREDICTIONS``)
+    and its metrics beside it (``.json``): per split n, top1, top5 (over labelled clips) and skipped.
+    """
+    console = console or Console(stderr=True)
+    checkpoint, export_dir = Path(checkpoint), Path(export_dir)
+    out = Path(out) if out is not None else checkpoint.parent / "action_predictions.parquet"
+    model, config = load_model(checkpoint, num_segments)
+    torch_device = resolve_device(device)
+    model.to(torch_device).eval()
+    crop_size = crop_size or config.get("crop_size", 224)
+    splits = splits or tuple(s for s in schema.EXPORT_SPLITS if s != "train" and (export_dir / f"{s}.parquet").exists())
+    if not splits:
+        raise TrainError(f"{export_dir}: no test.parquet, test_novel.parquet or self.parquet to test on")
+    rows: list[dict] = []
+    metrics: dict[str, dict[str, float | int]] = {}
+    for split in splits:
+        table = load_export_split(export_dir, split, required=True)
+        split_rows, skipped = _predict_split(
+            model,
+            table,
+            export_dir,
+            split,
+            num_crops=num_crops,
+            num_clips=num_clips,
+            batch_size=batch_size,
+            workers=workers,
+            crop_size=crop_size,
+            device=torch_device,
+            video_root=video_root,
+            console=console,
+        )
+        rows.extend(split_rows)
+        metrics[split] = topk_accuracy(
+            split_rows, table.column("action_id").to_pylist(), table.column("clip_id").to_pylist()
+        ) | {"skipped": skipped}
+    write_parquet_atomic(out, schema.from_rows(rows, schema.ACTION_PREDICTIONS, str(out)), schema.ACTION_PREDICTIONS)
+    metrics_path = out.with_suffix(".json")
+    write_json_atomic(
+        metrics_path,
+        {
+            "checkpoint": str(checkpoint),
+            "export": str(export_dir),
+            "num_crops": num_crops,
+            "num_clips": num_clips,
+            "splits": metrics,
+        },
+    )
+    return ActionTestReport(out, metrics_path, metrics)
+
+
+@torch.no_grad()
+def _predict_split(
+    model: TSM,
+    table: pa.Table,
+    export_dir: Path,
+    split: str,
+    *,
+    num_crops: int,
+    num_clips: int,
+    batch_size: int,
+    workers: int,
+    crop_size: int,
+    device: torch.device,
+    video_root: str | Path | None,
+    console: Console,
+) -> tuple[list[dict], int]:
+    clip_ids = table.column("clip_id").to_pylist()
+    dataset = ExportClips(
+        resolve_video_paths(table.column("video_path").to_pylist(), export_dir, video_root),
+        table.column("action_id").to_pylist(),
+        num_segments=model.num_segments,
+        crop_size=crop_size,
+        train=False,
+        num_crops=num_crops,
+        num_clips=num_clips,
+    )
+    rows: list[dict] = []
+    skipped = 0
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(f"testing {split}", total=table.num_rows)
+        for batch in _loader(dataset, batch_size, workers, None, device):
+            skipped += _warn_bad(batch.bad, clip_ids, console)
+            progress.advance(task, len(batch.bad))
+            if batch.frames is None:
+                continue
+            frames = batch.frames.to(device, non_blocking=True)
+            views = frames.shape[1]
+            with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
+                logits = model(frames.flatten(0, 1)).float()
+            probs = logits.view(len(frames), views, -1).mean(dim=1).softmax(dim=1).cpu()
+            scores, ids = probs.topk(min(TOP_K, probs.shape[1]), dim=1)
+            for index, top_scores, top_ids in zip(batch.indices.tolist(), scores.tolist(), ids.tolist(), strict=True):
+                topk = [{"action": schema.PRIMITIVES[i], "score": s} for i, s in zip(top_ids, top_scores, strict=True)]
+                rows.append(
+                    {
+                        "clip_id": clip_ids[index],
+                        "split": split,
+                        "action": topk[0]["action"],
+                        "action_id": top_ids[0],
+                        "action_score": top_scores[0],
+                        "action_topk": topk,
+                    }
+                )
+            progress.advance(task, len(frames))
+    return rows, skipped
+
+
+def topk_accuracy(rows: list[dict], action_ids: list[int | None], clip_ids: list[str]) -> dict[str, float | int | None]:
+    """Top-1 / top-5 (percent; None without labelled clips) of prediction ``rows``; unlabelled clips ignored.
+
+    >>> row = {"clip_id": "a", "action_id": 3, "action_topk": [{"action": "put"}, {"action": "pick"}]}
+    >>> topk_accuracy([row], [1], ["a"])
+    {'n': 1, 'top1': 0.0, 'top5': 100.0}
+    """
+    truth = dict(zip(clip_ids, action_ids, strict=True))
+    hits1 = hits5 = n = 0
+    for row in rows:
+        label = truth.get(row["clip_id"])
+        if label is None:
+            continue
+        n += 1
+        hits1 += row["action_id"] == label
+        hits5 += schema.PRIMITIVES[label] in [t["action"] for t in row["action_topk"]]
+    return {"n": n, "top1": 100.0 * hits1 / n if n else None, "top5": 100.0 * hits5 / n if n else None}
