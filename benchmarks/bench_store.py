@@ -7,6 +7,7 @@ printed with a baseline measured in the same run on the same disk, so the ratio 
   ``INSERT`` + commit with the same pragmas (WAL, synchronous=FULL): the fsync floor.
 - export: ``export_workspace`` (read clips + journal, ground truth, 4 Parquet files, chart, card, manifest)
   against reading clips.parquet and writing it back once with pyarrow: the I/O floor.
+- ``v2c export`` in a new process (imports, matplotlib included) against ``v2c --help``: start-up cost.
 
 Run: ``.venv/bin/python benchmarks/bench_store.py [--clips 150000] [--decisions 50000] [--saves 500]``.
 The review UI's own benchmark measures the same through gradio_client against a running app.
@@ -17,6 +18,8 @@ from __future__ import annotations
 import argparse
 import sqlite3
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -140,6 +143,10 @@ def main() -> None:
         raw = bench_raw_saves(Path(tmp) / "raw.sqlite", args.saves)
         export_s = timed(lambda: export_workspace(ws, "bench", force=True))
         floor_s = timed(lambda: pq.write_table(pq.read_table(ws.clips_path), Path(tmp) / "copy.parquet"))
+        v2c = [sys.executable, "-m", "v2c_data.cli"]
+        cli_s = timed(lambda: subprocess.run([*v2c, "export", str(ws.root), "--name", "cli", "--force"],
+                                             check=True, capture_output=True), repeat=2)  # fmt: skip
+        startup_s = timed(lambda: subprocess.run([*v2c, "--help"], check=True, capture_output=True), repeat=2)
 
     print(f"workspace: {args.clips:,} clips, {args.decisions:,} decisions (seeded in {seeded:.1f} s)")
     print(f"{'measure':32} {'v2c':>10} {'baseline':>10} {'ratio':>7}")
@@ -147,6 +154,7 @@ def main() -> None:
         ("save p50 (ms)", 1e3 * statistics.median(saves), 1e3 * statistics.median(raw)),
         ("save p99 (ms)", 1e3 * percentile(saves, 99), 1e3 * percentile(raw, 99)),
         ("export (s)", export_s, floor_s),
+        ("v2c export, new process (s)", cli_s, startup_s),
     ]
     for name, value, base in rows:
         print(f"{name:32} {value:10.2f} {base:10.2f} {value / base:7.2f}")

@@ -28,6 +28,7 @@ renamed into place. An existing export is never overwritten unless ``force=True`
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import html
 import json
@@ -40,7 +41,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -207,38 +207,35 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _counts(gt: GroundTruth) -> pd.DataFrame:
-    """Rows per primitive (index, in PRIMITIVES order) and split (columns)."""
-    columns = {}
-    for split, table in gt.splits.items():
-        values = _counts_of(table["action"])
-        columns[split] = [values.get(p, 0) for p in schema.PRIMITIVES]
-    return pd.DataFrame(columns, index=list(schema.PRIMITIVES))
+def _counts(gt: GroundTruth) -> dict[str, list[int]]:
+    """``{split: rows per primitive}``, primitives in :data:`schema.PRIMITIVES` order."""
+    per_split = {split: _counts_of(table["action"]) for split, table in gt.splits.items()}
+    return {split: [values.get(p, 0) for p in schema.PRIMITIVES] for split, values in per_split.items()}
 
 
-def _write_chart(counts: pd.DataFrame, path: Path) -> None:
-    import matplotlib
+def _write_chart(counts: dict[str, list[int]], path: Path) -> None:
+    """Grouped bars, one group per primitive, one bar per split (matplotlib's Agg canvas, no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(9, 4), dpi=100)
-    width = 0.8 / max(len(counts.columns), 1)
-    x = np.arange(len(counts.index))
-    for k, split in enumerate(counts.columns):
-        ax.bar(x + k * width, counts[split], width, label=split)
-    ax.set_xticks(x + width * (len(counts.columns) - 1) / 2, counts.index, rotation=30)
+    fig = Figure(figsize=(9, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(counts), 1)
+    x = np.arange(len(schema.PRIMITIVES))
+    for k, (split, values) in enumerate(counts.items()):
+        ax.bar(x + k * width, values, width, label=split)
+    ax.set_xticks(x + width * (len(counts) - 1) / 2, schema.PRIMITIVES, rotation=30)
     ax.set_ylabel("clips")
     ax.set_title("Clips per primitive and split")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, format="png", metadata={"Software": None})
-    plt.close(fig)
 
 
 def _cell(text: object) -> str:
     """Reviewer text made safe for a Markdown table cell (HTML escaped, one line, pipes escaped)."""
-    if text is None or (isinstance(text, float) and np.isnan(text)):
+    if text is None:
         return ""
     return html.escape(" ".join(str(text).split())).replace("|", "\\|")
 
@@ -254,7 +251,7 @@ def _mapping_profile(ws: Workspace) -> str:
     return f"`{json.dumps(mapping, sort_keys=True)}`"
 
 
-def _card(ws: Workspace, name: str, gt: GroundTruth, counts: pd.DataFrame, created_at: str) -> str:
+def _card(ws: Workspace, name: str, gt: GroundTruth, counts: dict[str, list[int]], created_at: str) -> str:
     total = gt.num_rows
     reviewed_rows = sum(int(pc.sum(pc.equal(t["provenance"], "reviewed")).as_py() or 0)
                         for t in gt.splits.values())  # fmt: skip
@@ -264,10 +261,11 @@ def _card(ws: Workspace, name: str, gt: GroundTruth, counts: pd.DataFrame, creat
     if loadable:
         front += ["configs:", "- config_name: default", "  data_files:"]
         front += [f"  - split: {s}\n    path: {s}.parquet" for s in loadable]
-    table = ["| primitive | " + " | ".join(counts.columns) + " | all |",
-             "|---|" + "---:|" * (len(counts.columns) + 1)]  # fmt: skip
-    table += [f"| {p} | " + " | ".join(str(v) for v in row) + f" | {sum(row)} |" for p, row in counts.iterrows()]
-    table.append("| **all** | " + " | ".join(str(v) for v in counts.sum()) + f" | {total} |")
+    table = ["| primitive | " + " | ".join(counts) + " | all |", "|---|" + "---:|" * (len(counts) + 1)]
+    for i, primitive in enumerate(schema.PRIMITIVES):
+        row = [values[i] for values in counts.values()]
+        table.append(f"| {primitive} | " + " | ".join(map(str, row)) + f" | {sum(row)} |")
+    table.append("| **all** | " + " | ".join(str(sum(v)) for v in counts.values()) + f" | {total} |")
     share = f"{100 * reviewed_rows / total:.1f}%" if total else "0%"
     decided = ", ".join(f"{s} {n}" for s, n in sorted(gt.decided.items())) or "none"
     reviewers = ", ".join(f"{_cell(r)} ({n})" for r, n in gt.reviewers.items()) or "none"
@@ -328,7 +326,7 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
         with ReviewStore(ws.review_db_path) as store:
             decisions = store.latest()
     gt = ground_truth(clips, decisions)
-    created_at = pd.Timestamp.now(tz="UTC").strftime("%Y-%m-%dT%H:%M:%SZ")
+    created_at = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
     ws.exports_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=ws.exports_dir))
