@@ -269,6 +269,49 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
         click.echo("reasons: " + ", ".join(f"{k} {v}" for k, v in report["reasons"].items()))
 
 
+# ---- v2c ingest / v2c keyframes --------------------------------------------------------------------
+@cli.command("ingest")
+@click.argument("directory", type=EXISTING_DIR)
+@click.option("--workspace", type=WORKSPACE, required=True, help="Workspace folder (created if missing).")
+@click.option("--labels", type=EXISTING_FILE, help="CSV or JSON sidecar: file name -> command (or action/object/...).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=12.0, show_default=True,
+              help="Frame rate of the playable copy and of keyframe scoring (never above the source's).")
+@click.option("--height", type=click.IntRange(min=2), default=240, show_default=True,
+              help="Height in pixels of the playable copy (width keeps the aspect, rounded to even).")
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 2.0).")
+@click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
+              show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
+def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
+    """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
+    from v2c_data.ingest import ingest_recorded, print_report
+    from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
+
+    report = ingest_recorded(tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M, **kwargs)
+    print_report(report)
+
+
+@cli.command("keyframes")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 2.0).")
+@click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--force", is_flag=True, help="Recompute clips that already have keyframes.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
+              show_default=True, help="Seconds one video may take to decode before it is killed.")
+def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
+    """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
+    from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
+
+    report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,
+                            **kwargs)  # fmt: skip
+    click.echo(f"{report['clips_with_video']} clips with a video: {report['done']} done, {report['skipped']} "
+               f"skipped (have keyframes), {report['missing']} video missing, {report['failed']} failed")  # fmt: skip
+    for failure in report["failures"]:
+        click.echo(f"  {failure['clip_id']}: {failure['reason']} ({failure['detail']})")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])

@@ -24,10 +24,15 @@ from dataclasses import asdict, dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from v2c_data.errors import V2CError
+
+# Bad files are recorded with their reason; FFmpeg's own chatter about them ("moov atom not found") only
+# clutters the progress bar. Set these variables yourself to see it.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+import cv2  # noqa: E402 - after the log settings above
 
 WEBM_FOURCC = "VP90"  # VP9 in WebM: what SSv2 ships and every browser plays
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
@@ -346,6 +351,9 @@ def read_frames(path: str | Path, max_frames: int | None = None) -> np.ndarray:
 
 
 # ---- per-file work under a timeout ------------------------------------------------------------------
+MAX_FAILED_STARTS = 3  # workers that die before taking a task: the environment is broken, stop
+
+
 class WorkerCrashed(V2CError, RuntimeError):
     """The worker process died (e.g. a decoder segfault) while working on a task."""
 
@@ -414,6 +422,7 @@ def map_guarded(
     context = multiprocessing.get_context("forkserver")
     pending = list(range(len(tasks)))[::-1]
     workers: list[_Worker] = []
+    failed_starts = 0
     try:
         while pending or any(w.task is not None for w in workers):
             while pending and len(workers) < max(1, jobs):
@@ -438,6 +447,9 @@ def map_guarded(
                     if message is None:
                         worker.kill()
                         workers.remove(worker)
+                        failed_starts += not worker.ready
+                        if failed_starts >= MAX_FAILED_STARTS:
+                            raise WorkerCrashed(f"{failed_starts} worker processes died while starting")
                         if index is not None:
                             yield index, WorkerCrashed(f"task {tasks[index]!r}: worker process died")
                         continue

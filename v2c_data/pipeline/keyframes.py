@@ -26,10 +26,17 @@ at least one keyframe; :func:`keyframes_of` reports whether that happened (``fal
 from __future__ import annotations
 
 import heapq
+from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.compute as pc
+from rich.progress import Progress
+
+from v2c_data import schema, video
+from v2c_data.workspace import Workspace
 
 DEFAULT_TAU = 2.0
 """Threshold on ``Delta_i`` (grey levels, 0-255). Raising it keeps only frames of strong change (fewer
@@ -163,3 +170,171 @@ class StreamingSelector:
         fallback = not chosen
         chosen = sorted(chosen or best[:1], key=lambda item: -item[1])
         return [item[2] for item in chosen], [item[3] for item in chosen], fallback
+
+
+# ---- one pass over a video file: probe, (hash), keyframes, (playable copy, thumbnail) ----------------
+KEYFRAME_DIR = "keyframes"
+MEDIA_NAME = "video.webm"
+THUMBNAIL_NAME = "thumbnail.jpg"
+
+
+@dataclass(frozen=True)
+class VideoScan:
+    """What one pass over a video produced; file names are relative to the ``out_dir`` it was given.
+
+    ``keyframes`` are indices into the *original* video's decoded frames (scored on the frames sampled
+    at ``sample_fps``); ``media_fps`` is the frame rate of the playable copy (None if none was written).
+    """
+
+    info: video.VideoInfo
+    keyframes: list[int]
+    keyframe_files: list[str]
+    fallback: bool
+    sha256: str | None = None
+    media_file: str | None = None
+    media_fps: float | None = None
+    thumbnail_file: str | None = None
+
+
+def scan_video(
+    path: str,
+    out_dir: str,
+    sample_fps: float = 12.0,
+    height: int = 240,
+    tau: float = DEFAULT_TAU,
+    top_m: int = DEFAULT_TOP_M,
+    transcode: bool = False,
+    hash_file: bool = False,
+) -> VideoScan:
+    """Decode ``path`` once: count frames, score motion on frames sampled at ``sample_fps`` (gray, resized to
+    ``height``), keep the top-M as JPEGs under ``out_dir/keyframes/``; with ``transcode`` also write the
+    VP9 WebM copy (``sample_fps`` or the source's lower rate, ``height`` px) and a thumbnail.
+
+    Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used.
+    """
+    out = Path(out_dir)
+    selector = StreamingSelector(tau=tau, top_m=top_m)
+    writer = None
+    with video.VideoReader(path) as reader:
+        try:
+            for index, frame in reader.frames(sample_fps=sample_fps):
+                small = video.resize_to_height(frame, height)
+                if transcode and writer is None:
+                    media_fps = min(float(sample_fps), reader.fps)
+                    writer = video.WebmWriter(out / MEDIA_NAME, media_fps, (small.shape[1], small.shape[0]))
+                if writer is not None:
+                    writer.write(small)
+                selector.add(index, to_gray(small), payload=frame)
+            info = reader.info()
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+    indices, frames, fallback = selector.result()
+    keyframe_dir = out / KEYFRAME_DIR
+    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
+        stale.unlink()
+    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
+    for name, frame in zip(names, frames, strict=True):
+        video.write_jpeg(out / name, frame)
+    thumbnail = None
+    if transcode:
+        writer.close()
+        thumbnail = THUMBNAIL_NAME
+        video.write_jpeg(out / thumbnail, video.resize_to_height(frames[len(frames) // 2], height))
+    return VideoScan(
+        info=info,
+        keyframes=indices,
+        keyframe_files=names,
+        fallback=fallback,
+        sha256=video.sha256_file(path) if hash_file else None,
+        media_file=MEDIA_NAME if transcode else None,
+        media_fps=min(float(sample_fps), info.fps) if transcode else None,
+        thumbnail_file=thumbnail,
+    )
+
+
+# ---- `v2c keyframes`: fill keyframes for every clip with a readable video -------------------------
+PROBE_COLUMNS = ("num_frames", "fps", "width", "height", "duration_s", "codec", "rotation")
+
+
+def _resolve(root: Path, video_path: str) -> Path:
+    path = Path(video_path)
+    return path if path.is_absolute() else root / path
+
+
+def fill_keyframes(
+    workspace: str | Path,
+    tau: float = DEFAULT_TAU,
+    top_m: int = DEFAULT_TOP_M,
+    jobs: int = 1,
+    force: bool = False,
+    sample_fps: float = 12.0,
+    height: int = 240,
+    timeout_s: float | None = 300.0,
+    progress: bool = True,
+) -> dict:
+    """Compute keyframes (indices + JPEGs under ``WS/media/<source>/<id>/keyframes/``) for every clip whose
+    ``video_path`` exists, SSv2 and self alike; probe columns and ``sha256`` are filled where null.
+
+    Resumable: clips that already have keyframes are skipped unless ``force``. Returns the report, also
+    written to ``WS/reports/keyframes.json``.
+    """
+    _check_params(tau, top_m)
+    ws = Workspace.open(workspace)
+    with ws.lock("keyframes"):
+        clips = ws.load_clips()
+        has_video = pc.invert(pc.is_null(clips["video_path"]))
+        rows = clips.filter(has_video).to_pylist()
+        counts, failures, tasks, todo = Counter(), [], [], []
+        for row in rows:
+            if row["keyframes"] and not force:
+                counts["skipped"] += 1
+                continue
+            path = _resolve(ws.root, row["video_path"])
+            if not path.is_file():
+                counts["missing"] += 1
+                continue
+            out_dir = ws.clip_media_dir(row["clip_id"])
+            tasks.append((str(path), str(out_dir), sample_fps, height, tau, top_m, False, row["sha256"] is None))
+            todo.append(row)
+        done: list[dict] = []
+        with Progress(disable=not progress, transient=True) as bar:
+            task_id = bar.add_task("keyframes", total=len(tasks))
+            for index, result in video.map_guarded(scan_video, tasks, jobs=jobs, timeout_s=timeout_s):
+                row = todo[index]
+                bar.advance(task_id)
+                if isinstance(result, BaseException):
+                    reason = getattr(result, "reason", "decode_error")
+                    counts["failed"] += 1
+                    failures.append({"clip_id": row["clip_id"], "reason": reason, "detail": str(result)})
+                    continue
+                prefix = ws.clip_media_dir(row["clip_id"]).relative_to(ws.media_dir).as_posix()
+                info = result.info.to_dict()
+                row = {
+                    **row,
+                    **{c: info[c] if row[c] is None else row[c] for c in PROBE_COLUMNS},
+                    "sha256": row["sha256"] or result.sha256,
+                    "keyframes": result.keyframes,
+                    "keyframe_paths": [f"{prefix}/{name}" for name in result.keyframe_files],
+                }
+                done.append(row)
+                counts["done"] += 1
+                counts["fallback"] += result.fallback
+                if len(done) % 200 == 0:
+                    ws.replace_clips(schema.from_rows(done[-200:], schema.CLIPS, "keyframes"))
+        if len(done) % 200:
+            ws.replace_clips(schema.from_rows(done[-(len(done) % 200) :], schema.CLIPS, "keyframes"))
+        report = {
+            "clips_with_video": len(rows),
+            "done": counts["done"],
+            "skipped": counts["skipped"],
+            "missing": counts["missing"],
+            "failed": counts["failed"],
+            "fallback": counts["fallback"],
+            "tau": tau,
+            "top_m": top_m,
+            "failures": failures,
+        }
+        ws.write_report("keyframes", report)
+    return report

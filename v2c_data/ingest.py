@@ -1,0 +1,420 @@
+"""Self-recorded videos: a folder of demonstrations recorded by the user -> clips of source ``self``.
+
+The source is any folder; every file under it (recursively) whose name ends in .mp4, .mov, .m4v, .webm,
+.mkv or .avi (any case) is one recording. Labels are optional and come in a sidecar file that maps a
+file name (relative to the folder, or the bare name when that is unique) to a command. A CSV sidecar
+contains lines like::
+
+    file,command
+    kitchen/pick_spoon_01.mp4,pick the spoon
+    put_03.MOV,put a red apple into the bowl
+
+or, with the parts in columns, ``file,action,object,preposition,target`` (``put_03.MOV,put,apple,into,bowl``).
+A JSON sidecar is an object ``{"put_03.MOV": "put apple into bowl", ...}`` (values may also be objects with
+``action``/``object``/``preposition``/``target``) or a list of objects with a ``file`` key.
+
+Each new file is hashed (the clip id is ``self:`` + the first 16 hex digits of its sha256, so a copy under
+another name is a duplicate), decoded once in a worker process under a timeout (probe, keyframes, a
+12 fps / 240 px VP9 WebM copy and a thumbnail under ``WS/media/self/<hash>/``), and becomes one row of
+``clips.parquet``: split ``self`` when labelled, ``unlabelled`` when not (label it in the review UI).
+Every file found lands in exactly one count of ``WS/reports/ingest.json``: ingested, duplicates, skipped
+(already ingested from the same path) or rejected (also in ``rejected.parquet`` with its reason).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from v2c_data import schema, video
+from v2c_data.commands import PREPOSITIONS, CommandError, parse_command, render_command
+from v2c_data.errors import V2CError
+from v2c_data.objects import clip_object_set, normalize
+from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, scan_video
+from v2c_data.workspace import Workspace
+
+SOURCE = "self"
+FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
+LABEL_FILE_COLUMNS = ("file", "filename", "video", "path")
+
+
+class LabelError(V2CError, ValueError):
+    """A label sidecar row that cannot be turned into a command; ``field`` names the bad column."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class LabelRow:
+    """One sidecar row: where it was (``line``: 1-based line, ``entry``: 0-based entry), file and fields."""
+
+    line: int | None
+    entry: int
+    file: str
+    fields: dict
+
+
+@dataclass(frozen=True)
+class BadLabel:
+    """A sidecar row that was not used, with its position, reason and explanation."""
+
+    line: int | None
+    entry: int
+    file: str | None
+    field: str | None
+    reason: str
+    detail: str
+
+
+# ---- labels ----------------------------------------------------------------------------------------
+def label_to_columns(fields: dict) -> dict:
+    """The label columns of ``clips.parquet`` for one sidecar entry (``command``, or action/object/...).
+
+    >>> label_to_columns({"command": "put a red apple into the bowl"})["command"]
+    'put apple into bowl'
+    >>> label_to_columns({"action": "pick", "object": "Water Bottle"})["object"]
+    'bottle'
+    >>> label_to_columns({"action": "fly", "object": "kite"})
+    Traceback (most recent call last):
+    ...
+    v2c_data.ingest.LabelError: action 'fly' is not one of the ten primitives (touch, pick, ...)
+    """
+    fields = {str(k).strip().lower(): ("" if v is None else str(v).strip()) for k, v in fields.items()}
+    if fields.get("command"):
+        try:
+            parsed = parse_command(fields["command"])
+        except CommandError as err:
+            raise LabelError(str(err), "command") from err
+        action, object_text, preposition, target_text = parsed.action, parsed.object, parsed.preposition, parsed.target
+    elif fields.get("action"):
+        action, object_text = fields["action"].lower(), fields.get("object", "")
+        preposition, target_text = fields.get("preposition", "").lower() or None, fields.get("target") or None
+        if action not in schema.PRIMITIVES:
+            raise LabelError(f"action {action!r} is not one of the ten primitives (touch, pick, ...)", "action")
+    else:
+        raise LabelError("needs a 'command', or an 'action' and an 'object'", "command")
+    object_name = normalize(object_text).name if object_text else None
+    if object_name is None:
+        raise LabelError(f"no object name in {object_text!r}", "object")
+    target = normalize(target_text).name if target_text and action in schema.TRANSFER_PRIMITIVES else None
+    if target and preposition not in PREPOSITIONS:
+        raise LabelError(f"preposition {preposition!r} is not one of {', '.join(PREPOSITIONS)}", "preposition")
+    return {
+        "primitive": action,
+        "object_text": object_text,
+        "object": object_name,
+        "target_text": target_text if target else None,
+        "target": target,
+        "preposition": preposition if target else None,
+        "command": render_command(action, object_name, preposition, target),
+        "object_set": clip_object_set(object_name, target),
+    }
+
+
+def _file_of(fields: dict) -> str:
+    for key in LABEL_FILE_COLUMNS:
+        if str(fields.get(key) or "").strip():
+            return str(fields[key]).strip()
+    return ""
+
+
+def load_label_rows(path: str | Path) -> list[LabelRow]:
+    """Read a CSV or JSON sidecar into rows; raise :class:`LabelError` naming the file if its shape is wrong."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8-sig")
+    if path.suffix.lower() == ".csv":
+        reader = csv.DictReader(text.splitlines())
+        header = [h.strip().lower() for h in reader.fieldnames or []]
+        if not any(h in LABEL_FILE_COLUMNS for h in header) or not {"command", "action"} & set(header):
+            raise LabelError(f"{path}: line 1: the header needs a file column and 'command' or 'action', got {header}")
+        return [
+            LabelRow(line=reader.line_num, entry=i, file=_file_of({k.strip().lower(): v for k, v in r.items() if k}),
+                     fields={k.strip().lower(): v for k, v in r.items() if k})
+            for i, r in enumerate(reader)
+        ]  # fmt: skip
+    if path.suffix.lower() != ".json":
+        raise LabelError(f"{path}: labels must be a .csv or .json file")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise LabelError(f"{path}: line {err.lineno}: not valid JSON ({err.msg})") from err
+    if isinstance(data, dict):
+        items = [(str(k), v if isinstance(v, dict) else {"command": v}) for k, v in data.items()]
+    elif isinstance(data, list):
+        items = [(_file_of(v) if isinstance(v, dict) else "", v if isinstance(v, dict) else {}) for v in data]
+    else:
+        raise LabelError(f"{path}: expected a JSON object or list, found {type(data).__name__}")
+    lines = text.splitlines()
+    return [LabelRow(line=_json_line(lines, name), entry=i, file=name, fields=f) for i, (name, f) in enumerate(items)]
+
+
+def _json_line(lines: list[str], name: str) -> int | None:
+    """1-based line where the string ``name`` first appears in the JSON text (None if not found)."""
+    needle = json.dumps(name, ensure_ascii=False)
+    return next((n for n, line in enumerate(lines, 1) if name and needle in line), None)
+
+
+def match_labels(rows: list[LabelRow], relative_names: list[str]) -> tuple[dict[str, dict], list[BadLabel]]:
+    """Map each found file (relative name) to its label columns; bad or unmatched rows are returned."""
+    by_relative = {name.lower(): name for name in relative_names}
+    basenames = Counter(Path(name).name.lower() for name in relative_names)
+    by_basename = {Path(name).name.lower(): name for name in relative_names}
+    labels: dict[str, dict] = {}
+    bad: list[BadLabel] = []
+    for row in rows:
+        key = row.file.replace("\\", "/").strip("/").lower()
+        target = by_relative.get(key) or (by_basename.get(key) if basenames.get(key) == 1 else None)
+        if not row.file:
+            bad.append(BadLabel(row.line, row.entry, None, "file", "missing_field", "row names no file"))
+        elif target is None:
+            why = "matches several files; give the path" if basenames.get(key, 0) > 1 else "no such video found"
+            bad.append(BadLabel(row.line, row.entry, row.file, "file", "unknown_file", f"{row.file!r}: {why}"))
+        elif target in labels:
+            bad.append(BadLabel(row.line, row.entry, row.file, "file", "duplicate_label",
+                                f"{row.file!r} is labelled by an earlier row"))  # fmt: skip
+        else:
+            try:
+                labels[target] = label_to_columns(row.fields)
+            except LabelError as err:
+                bad.append(BadLabel(row.line, row.entry, row.file, err.field, "bad_command", str(err)))
+    return labels, bad
+
+
+# ---- files -----------------------------------------------------------------------------------------
+def find_videos(directory: str | Path) -> list[Path]:
+    """Every non-folder entry under ``directory`` with a video suffix (any case), sorted."""
+    root = Path(directory)
+    if not root.is_dir():
+        raise V2CError(f"{root}: not a folder of videos")
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in video.VIDEO_SUFFIXES and not p.is_dir())
+
+
+def _hash_or_reason(path: Path) -> tuple[str | None, str | None, str | None]:
+    """``(sha256, reason, detail)``: the hash, or why the file cannot be read at all."""
+    try:
+        if not path.is_file():
+            return None, "not_a_regular_file", f"{path}: not a regular file"
+        if path.stat().st_size == 0:
+            return None, "empty", f"{path}: empty file (0 bytes)"
+        return video.sha256_file(path), None, None
+    except OSError as err:
+        return None, "unreadable", f"{path}: cannot be read ({err.strerror or err})"
+
+
+def clip_id_of(sha256: str) -> str:
+    """``self:`` + the first 16 hex digits of the file's sha256."""
+    return f"{SOURCE}:{sha256[:16]}"
+
+
+def scan_to_row(clip_id: str, path: Path, scan, media_prefix: str, label: dict | None) -> dict:
+    """One ``clips.parquet`` row of an ingested file (``media_prefix``: the clip's folder under WS/media)."""
+    info = scan.info
+    return {
+        "clip_id": clip_id,
+        "source": SOURCE,
+        "source_split": SOURCE,
+        "video_path": str(path),
+        "video_status": "ok",
+        **(label or {"object_set": clip_object_set(None, None)}),
+        "split": "self" if label else "unlabelled",
+        "sha256": scan.sha256,
+        "num_frames": info.num_frames,
+        "fps": info.fps,
+        "width": info.width,
+        "height": info.height,
+        "duration_s": info.duration_s,
+        "codec": info.codec,
+        "rotation": info.rotation,
+        "media_path": f"{media_prefix}/{scan.media_file}",
+        "thumbnail_path": f"{media_prefix}/{scan.thumbnail_file}",
+        "keyframes": scan.keyframes,
+        "keyframe_paths": [f"{media_prefix}/{name}" for name in scan.keyframe_files],
+    }
+
+
+def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int, tau: float, top_m: int):
+    """Worker task: one pass over a new file (the hash is known already)."""
+    scan = scan_video(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m, transcode=True)
+    return type(scan)(**{**scan.__dict__, "sha256": sha256})
+
+
+# ---- the entry function ----------------------------------------------------------------------------
+def ingest_recorded(
+    directory: str | Path,
+    workspace: str | Path,
+    labels: str | Path | None = None,
+    fps: float = 12.0,
+    height: int = 240,
+    tau: float = DEFAULT_TAU,
+    top_m: int = DEFAULT_TOP_M,
+    jobs: int = 1,
+    timeout_s: float | None = 300.0,
+    progress: bool = True,
+) -> dict:
+    """Ingest every video under ``directory`` into ``workspace`` (created if missing); return the report.
+
+    Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
+    decode in parallel; a file still decoding after ``timeout_s`` seconds is killed and rejected.
+    """
+    if fps <= 0 or height < 2:
+        raise V2CError(f"--fps must be > 0 and --height >= 2, got fps={fps}, height={height}")
+    root = Path(directory).resolve()
+    files = find_videos(root)
+    names = [p.relative_to(root).as_posix() for p in files]
+    label_rows = load_label_rows(labels) if labels else []
+    label_of, bad_labels = match_labels(label_rows, names)
+    ws = Workspace.create(workspace)
+    with ws.lock("ingest"):
+        return _Ingest(ws, root, files, names, label_of, bad_labels, labels, len(label_rows)).run(
+            fps, height, tau, top_m, jobs, timeout_s, progress
+        )
+
+
+class _Ingest:
+    """The state of one ingest run: what was found, decided, written and rejected."""
+
+    def __init__(self, ws, root, files, names, label_of, bad_labels, labels_path, num_label_rows):
+        self.ws, self.root, self.files, self.names = ws, root, files, names
+        self.label_of, self.bad_labels = label_of, bad_labels
+        self.labels_path = str(Path(labels_path).resolve()) if labels_path else None
+        self.num_label_rows = num_label_rows
+        self.pending_rows: list[dict] = []
+        self.rejected: list[dict] = []
+        self.duplicates: list[dict] = []
+        self.counts = Counter()
+
+    def reject(self, path: Path, name: str, reason: str, detail: str) -> None:
+        self.rejected.append({"file": name, "reason": reason, "detail": detail, "source_file": str(path)})
+        self.counts["rejected"] += 1
+
+    def flush(self) -> None:
+        if self.pending_rows:
+            self.ws.replace_clips(schema.from_rows(self.pending_rows, schema.CLIPS, "ingested clips"))
+            self.pending_rows = []
+
+    def run(self, fps, height, tau, top_m, jobs, timeout_s, progress) -> dict:
+        with ThreadPoolExecutor(max(1, jobs)) as pool:
+            hashes = list(pool.map(_hash_or_reason, self.files))
+        clips = self.ws.load_clips()
+        existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
+        tasks, task_files, seen = [], [], {}
+        for path, name, (sha, reason, detail) in zip(self.files, self.names, hashes, strict=True):
+            if sha is None:
+                self.reject(path, name, reason, detail)
+            elif sha in existing and existing[sha]["video_path"] == str(path):
+                self.counts["skipped"] += 1
+                if name in self.label_of:  # a rerun with a (new) sidecar relabels without decoding
+                    self.pending_rows.append({**existing[sha], **self.label_of[name], "split": "self"})
+                    self.counts["labels_applied"] += 1
+            elif sha in existing or sha in seen:
+                first = existing[sha]["video_path"] if sha in existing else str(seen[sha])
+                self.duplicates.append({"file": name, "duplicate_of": first, "clip_id": clip_id_of(sha)})
+                self.counts["duplicates"] += 1
+                if name in self.label_of:
+                    detail = f"{name!r} duplicates {first}; label that file instead"
+                    self.bad_labels.append(BadLabel(None, -1, name, "file", "duplicate_file", detail))
+            else:
+                seen[sha] = path
+                out_dir = self.ws.clip_media_dir(clip_id_of(sha))
+                tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m))
+                task_files.append((path, name, sha))
+        self._decode(tasks, task_files, jobs, timeout_s, progress)
+        self.flush()
+        return self._finish()
+
+    def _decode(self, tasks, task_files, jobs, timeout_s, progress) -> None:
+        columns = [TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[counts]}"),
+                   TimeElapsedColumn()]  # fmt: skip
+        last_flush = time.monotonic()
+        with Progress(*columns, disable=not progress, transient=True) as bar:
+            task_id = bar.add_task("ingest", total=len(tasks), counts="")
+            for index, result in video.map_guarded(_analyse, tasks, jobs=jobs, timeout_s=timeout_s):
+                path, name, sha = task_files[index]
+                clip_id = clip_id_of(sha)
+                if isinstance(result, BaseException):
+                    shutil.rmtree(self.ws.clip_media_dir(clip_id), ignore_errors=True)
+                    self.reject(path, name, getattr(result, "reason", "decode_error"), str(result))
+                else:
+                    prefix = self.ws.clip_media_dir(clip_id).relative_to(self.ws.media_dir).as_posix()
+                    self.pending_rows.append(scan_to_row(clip_id, path, result, prefix, self.label_of.get(name)))
+                    self.counts["ingested"] += 1
+                    self.counts["labels_applied"] += name in self.label_of
+                if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
+                    self.flush()
+                    last_flush = time.monotonic()
+                done = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
+                bar.update(task_id, advance=1, counts=done)
+
+    def _finish(self) -> dict:
+        rows = [
+            {"source": SOURCE, "source_file": r["source_file"], "entry_id": r["file"], "reason": r["reason"],
+             "detail": r["detail"]}
+            for r in self.rejected
+        ] + [
+            {"source": SOURCE, "source_file": str(dup_path), "entry_id": d["file"], "reason": "duplicate",
+             "detail": f"same bytes as {d['duplicate_of']} (clip {d['clip_id']})"}
+            for d, dup_path in ((d, self.root / d["file"]) for d in self.duplicates)
+        ]  # fmt: skip
+        if self.labels_path:
+            rows += [
+                {"source": SOURCE, "source_file": self.labels_path, "entry_index": b.entry if b.entry >= 0 else None,
+                 "entry_id": b.file, "field": b.field, "reason": b.reason,
+                 "detail": (f"line {b.line}: " if b.line else "") + b.detail}
+                for b in self.bad_labels
+            ]  # fmt: skip
+        touched = [str(p) for p in self.files] + ([self.labels_path] if self.labels_path else [])
+        self.ws.replace_rejected(SOURCE, schema.from_rows(rows, schema.REJECTED, "ingest rejections"),
+                                 source_files=touched)  # fmt: skip
+        clips = self.ws.load_clips()
+        mine = clips.filter(pc.is_in(clips["video_path"], value_set=pa.array([str(p) for p in self.files])))
+        report = {
+            "directory": str(self.root),
+            "files_found": len(self.files),
+            "ingested": self.counts["ingested"],
+            "duplicates": self.counts["duplicates"],
+            "skipped": self.counts["skipped"],
+            "rejected": self.counts["rejected"],
+            "rejected_by_reason": dict(Counter(r["reason"] for r in self.rejected)),
+            "rejected_files": [{k: r[k] for k in ("file", "reason", "detail")} for r in self.rejected],
+            "duplicate_files": self.duplicates,
+            "splits": dict(Counter(mine["split"].to_pylist())),
+            "labels": {
+                "file": self.labels_path,
+                "rows": self.num_label_rows,
+                "applied": self.counts["labels_applied"],
+                "bad_rows": [
+                    {"line": b.line, "entry": b.entry, "file": b.file, "field": b.field, "reason": b.reason,
+                     "detail": b.detail}
+                    for b in self.bad_labels
+                ],
+            },
+        }  # fmt: skip
+        self.ws.write_report("ingest", report)
+        return report
+
+
+def print_report(report: dict) -> None:
+    """Print the counts of an ingest report, then each rejected file and bad label row."""
+    print(
+        f"{report['files_found']} files: {report['ingested']} ingested, {report['duplicates']} duplicates, "
+        f"{report['skipped']} skipped (already ingested), {report['rejected']} rejected"
+    )
+    for row in report["rejected_files"]:
+        print(f"  rejected {row['file']}: {row['reason']} ({row['detail']})")
+    for row in report["duplicate_files"]:
+        print(f"  duplicate {row['file']} of {row['duplicate_of']}")
+    for row in report["labels"]["bad_rows"]:
+        where = f"line {row['line']}" if row["line"] else f"entry {row['entry']}"
+        print(f"  bad label {where} ({row['file']}): {row['reason']}: {row['detail']}")
