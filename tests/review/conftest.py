@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import shutil
 import socket
-from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -86,8 +85,3 @@ def running_app(review_workspace):
     finally:
         demo.close()
         app.close()
-
-
-def video_source(ws: Workspace, clip_id: str) -> Path:
-    row = next(c for c in ws.load_clips().to_pylist() if c["clip_id"] == clip_id)
-    return Path(row["video_path"])
