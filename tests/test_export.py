@@ -9,12 +9,15 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from v2c_data import export as export_module
 from v2c_data import schema
 from v2c_data.cli import cli
-from v2c_data.export import ExportError, export_workspace, load_export
-from v2c_data.review.store import ReviewStore
+from v2c_data.export import ExportError, export_workspace, ground_truth, load_export
+from v2c_data.objects import clip_object_set
+from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.workspace import Workspace
 
 
@@ -238,3 +241,66 @@ def test_export_of_the_built_sample_workspace(sample_workspace: Workspace):
     assert tables["test_novel"].set_index("clip_id").loc[train_ids[0], "command"] == "pick grape"
     card = (result.path / "README.md").read_text()
     assert '"profile": "strict"' in card and "train -> test_novel: 1" in card
+
+
+def test_decisions_of_clips_no_longer_in_the_workspace_are_counted_not_exported(ws: Workspace):
+    with ReviewStore(ws.review_db_path) as store:  # no clip check: a journal from an older build
+        store.record("ssv2:gone", "ana", "accepted", action="pick", object="cup")
+    result = export_workspace(ws, "v1")
+    assert "ssv2:gone" not in {cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)}
+    assert "decisions of clips no longer in the workspace (ignored): 1" in (result.path / "README.md").read_text()
+
+
+NAMES = ["cup", "box", "apple", "carrot", "lemon", "pot", "pen"]
+SPLITS = [("train", "train"), ("test", "validation"), ("test_novel", "train"), ("test_novel", "validation"),
+          ("excluded", "train"), ("unlabelled", "test"), ("self", "self"), ("unlabelled", "self")]  # fmt: skip
+
+
+@st.composite
+def clips_and_decisions(draw):
+    clips, decisions = [], []
+    for i in range(draw(st.integers(1, 12))):
+        split, source_split = draw(st.sampled_from(SPLITS))
+        obj, target = draw(st.sampled_from(NAMES)), draw(st.sampled_from([None, *NAMES]))
+        prefix = "self:h" if source_split == "self" else "ssv2:"
+        labelled = split not in ("excluded", "unlabelled")
+        object_set = clip_object_set(obj, target)
+        if labelled and split != "self":  # the build's own rule, so the label rows are consistent
+            split = "test_novel" if object_set == "novel" else {"train": "train", "validation": "test"}[source_split]
+        clip = _clip(f"{prefix}{i}", split, source_split, *(("put", obj, "into", target) if labelled else ()),
+                     object_set=object_set)  # fmt: skip
+        clips.append(clip)
+        status = draw(st.sampled_from([None, "accepted", "corrected", "rejected", "flagged", "undone"]))
+        if status:
+            fields = ({"action": draw(st.sampled_from(schema.PRIMITIVES)), "object": draw(st.sampled_from(NAMES)),
+                       "target": draw(st.sampled_from([None, *NAMES]))} if status in ("accepted", "corrected")
+                      else {})  # fmt: skip
+            decisions.append({"revision": i + 1, "clip_id": clip["clip_id"], "reviewer": "ana", "status": status,
+                              "conflict": False, "created_at": "2024-01-01T00:00:00Z", **fields})  # fmt: skip
+    return clips, decisions
+
+
+@settings(max_examples=60, deadline=None)
+@given(clips_and_decisions())
+def test_ground_truth_invariants(case):
+    clips, decisions = case
+    gt = ground_truth(schema.from_rows(clips, schema.CLIPS, "clips"), schema.from_rows(decisions, DECISIONS, "d"))
+    by_id = {c["clip_id"]: c for c in clips}
+    status = {d["clip_id"]: d["status"] for d in decisions}
+    seen = []
+    for split, table in gt.splits.items():
+        for row in table.to_pylist():
+            seen.append(row["clip_id"])
+            clip = by_id[row["clip_id"]]
+            assert row["split"] == split and clip["split"] != "excluded"
+            assert status.get(row["clip_id"]) != "rejected"
+            assert row["object_set"] == clip_object_set(row["object"], row["target"])
+            assert not (split in ("train", "test") and row["object_set"] == "novel")  # no novel leakage
+            assert (split == "self") == (clip["source"] == "self")
+            assert row["provenance"] == ("reviewed" if status.get(row["clip_id"]) in ("accepted", "corrected")
+                                         else "label")  # fmt: skip
+            assert schema.PRIMITIVES[row["action_id"]] == row["action"]
+    assert len(seen) == len(set(seen))
+    expected = {cid for cid, c in by_id.items() if c["split"] != "excluded" and status.get(cid) != "rejected"
+                and (c["primitive"] or status.get(cid) in ("accepted", "corrected"))}  # fmt: skip
+    assert set(seen) == expected

@@ -122,7 +122,10 @@ def _counts_of(column: pa.ChunkedArray | pa.Array) -> dict[str, int]:
 
 
 def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
-    """Combine ``clips`` (schema.CLIPS) with effective ``decisions`` (store.DECISIONS) into export rows.
+    """Combine ``clips`` (schema.CLIPS) with effective ``decisions`` into export rows (pure, no disk).
+
+    ``decisions`` has :data:`DECISIONS` columns and at most one row per clip, as
+    :meth:`ReviewStore.latest` returns them.
 
     A reviewer corrects a train clip's object to a novel one (carrot): the row moves to test_novel.
 

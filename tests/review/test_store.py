@@ -52,14 +52,10 @@ def test_fields_follow_the_grammar(store: ReviewStore, action, target, expected)
 @pytest.mark.parametrize(
     ("clip_id", "kwargs", "match"),
     [
-        pytest.param(
-            "ssv2:999", {"status": "accepted"}, "'ssv2:999' is not in this workspace", id="unknown-clip"
-        ),
+        pytest.param("ssv2:999", {"status": "accepted"}, "'ssv2:999' is not in this workspace", id="unknown-clip"),
         pytest.param("../etc", {"status": "rejected"}, "is not in this workspace", id="path-like-clip"),
         pytest.param("ssv2:1", {"status": "done"}, "status 'done' is not one of", id="bad-status"),
-        pytest.param(
-            "ssv2:1", {"status": "undone"}, "status 'undone' is not one of", id="undone-is-undo-only"
-        ),
+        pytest.param("ssv2:1", {"status": "undone"}, "status 'undone' is not one of", id="undone-is-undo-only"),
         pytest.param(
             "ssv2:1",
             {"status": "accepted", "action": "throw", "object": "cup"},
@@ -92,13 +88,9 @@ def test_fields_follow_the_grammar(store: ReviewStore, action, target, expected)
             id="forged-command",
         ),  # fmt: skip
         pytest.param("ssv2:1", {"status": "rejected", "reviewer": " "}, "reviewer name", id="blank-reviewer"),
-        pytest.param(
-            "ssv2:1", {"status": "rejected", "reviewer": "a\nb"}, "printable", id="control-in-reviewer"
-        ),
+        pytest.param("ssv2:1", {"status": "rejected", "reviewer": "a\nb"}, "printable", id="control-in-reviewer"),
         pytest.param("ssv2:1", {"status": "flagged", "note": "x" * 2001}, "at most 2000", id="long-note"),
-        pytest.param(
-            "ssv2:1", {"status": "flagged", "base_revision": "3"}, "base_revision must be", id="str-base"
-        ),
+        pytest.param("ssv2:1", {"status": "flagged", "base_revision": "3"}, "base_revision must be", id="str-base"),
     ],
 )
 def test_bad_decisions_are_refused_and_nothing_is_written(store: ReviewStore, clip_id, kwargs, match):
@@ -116,9 +108,7 @@ def test_a_matching_client_command_is_accepted(store: ReviewStore):
 def test_latest_wins_and_history_is_kept(store: ReviewStore):
     first = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
     store.record("ssv2:2", "ana", "rejected", note="blurry")
-    second = store.record(
-        "ssv2:1", "ana", "corrected", action="push", object="cup", base_revision=first.revision
-    )
+    second = store.record("ssv2:1", "ana", "corrected", action="push", object="cup", base_revision=first.revision)
     skipped = store.record("ssv2:1", "ana", "skipped", base_revision=second.revision)
     latest = store.latest()
     assert latest.schema == DECISIONS
@@ -152,9 +142,7 @@ def test_a_stale_second_save_is_kept_and_flagged_as_conflict(store: ReviewStore)
 
 def test_undo_restores_the_previous_state_append_only(store: ReviewStore):
     first = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
-    second = store.record(
-        "ssv2:1", "ana", "corrected", action="push", object="box", base_revision=first.revision
-    )
+    second = store.record("ssv2:1", "ana", "corrected", action="push", object="box", base_revision=first.revision)
     undo = store.undo_last("ana")
     assert (undo.status, undo.command, undo.undoes, undo.conflict) == (
         "accepted",
@@ -174,9 +162,7 @@ def test_undo_restores_the_previous_state_append_only(store: ReviewStore):
 def test_undo_is_refused_when_someone_else_decided_later(store: ReviewStore):
     mine = store.record("ssv2:3", "ana", "accepted", action="pick", object="cup")
     store.record("ssv2:3", "ben", "rejected", base_revision=mine.revision)
-    with pytest.raises(
-        ReviewError, match=r"clip ssv2:3: 'ben' decided it at revision 2 after your revision 1"
-    ):
+    with pytest.raises(ReviewError, match=r"clip ssv2:3: 'ben' decided it at revision 2 after your revision 1"):
         store.undo_last("ana")
     assert store.latest_decision("ssv2:3").reviewer == "ben"
 

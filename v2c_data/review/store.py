@@ -203,9 +203,7 @@ def normalize_fields(
         raise ReviewError(f"{where}: status {status!r} is not one of {', '.join(RECORD_STATUSES)}")
     action = _clean_text(action, "action", where, 20)
     if action is not None and action not in PRIMITIVES:
-        raise ReviewError(
-            f"{where}: action {action!r} is not one of the ten primitives ({PRIMITIVES[0]}, ...)"
-        )
+        raise ReviewError(f"{where}: action {action!r} is not one of the ten primitives ({PRIMITIVES[0]}, ...)")
     object_name = normalize(_clean_text(object_text, "object", where, 200) or "").name
     target = normalize(_clean_text(target_text, "target", where, 200) or "").name
     preposition = _clean_text(preposition, "preposition", where, 30)
@@ -215,9 +213,7 @@ def normalize_fields(
             raise ReviewError(f"{where}: preposition {preposition!r} is not one of {', '.join(PREPOSITIONS)}")
     if status in GROUND_TRUTH_STATUSES:
         if action is None:
-            raise ReviewError(
-                f"{where}: a {status} decision needs an action (one of {', '.join(PRIMITIVES)})"
-            )
+            raise ReviewError(f"{where}: a {status} decision needs an action (one of {', '.join(PRIMITIVES)})")
         if object_name is None:
             raise ReviewError(f"{where}: a {status} decision needs an object name, got {object_text!r}")
     if action is None or action not in TRANSFER_PRIMITIVES or object_name is None or target is None:
@@ -245,9 +241,7 @@ class ReviewStore:
     v2c_data.review.store.ReviewError: clip 'ssv2:404' is not in this workspace
     """
 
-    def __init__(
-        self, path: str | os.PathLike, *, clip_ids: Collection[str] | Callable[[str], bool] | None = None
-    ):
+    def __init__(self, path: str | os.PathLike, *, clip_ids: Collection[str] | Callable[[str], bool] | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if clip_ids is None or callable(clip_ids):
@@ -292,7 +286,7 @@ class ReviewStore:
         status: str,
         *,
         action: str | None = None,
-        object: str | None = None,  # noqa: A002 - the column's name
+        object: str | None = None,  # the column's name, though it shadows the builtin
         preposition: str | None = None,
         target: str | None = None,
         command: str | None = None,
@@ -371,9 +365,7 @@ class ReviewStore:
             )
         return name
 
-    def _validate(
-        self, clip_id, reviewer, status, action, object_text, preposition, target, command, note
-    ) -> dict:
+    def _validate(self, clip_id, reviewer, status, action, object_text, preposition, target, command, note) -> dict:
         if not isinstance(clip_id, str) or (self._is_clip is not None and not self._is_clip(clip_id)):
             raise ReviewError(f"clip {clip_id!r} is not in this workspace")
         where = f"clip {clip_id}"
@@ -381,9 +373,7 @@ class ReviewStore:
         parts = normalize_fields(clip_id, status, action, object_text, preposition, target)
         sent = _clean_text(command, "command", where, 400)
         if sent is not None and " ".join(sent.split()) != parts["command"]:
-            raise ReviewError(
-                f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}"
-            )
+            raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")
         note = _clean_text(note, "note", where, MAX_NOTE_CHARS)
         return {
             "clip_id": clip_id,
@@ -401,12 +391,8 @@ class ReviewStore:
         return revision
 
     def _insert(self, row: dict, base_revision: int | None) -> Decision:
-        if base_revision is not None and (
-            isinstance(base_revision, bool) or not isinstance(base_revision, int)
-        ):
-            raise ReviewError(
-                f"clip {row['clip_id']}: base_revision must be an integer or None, got {base_revision!r}"
-            )
+        if base_revision is not None and (isinstance(base_revision, bool) or not isinstance(base_revision, int)):
+            raise ReviewError(f"clip {row['clip_id']}: base_revision must be an integer or None, got {base_revision!r}")
         current = self._effective_revision(row["clip_id"])
         conflict = row["status"] != "skipped" and current != base_revision
         values = {**row, "base_revision": base_revision, "conflict": int(conflict), "created_at": _now()}
@@ -455,9 +441,7 @@ class ReviewStore:
         else:
             table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=""))
             if clip_ids is not None:
-                table = table.filter(
-                    pc.is_in(table["clip_id"], value_set=pa.array(list(clip_ids), pa.string()))
-                )
+                table = table.filter(pc.is_in(table["clip_id"], value_set=pa.array(list(clip_ids), pa.string())))
         return table.sort_by("clip_id")
 
     def latest_decision(self, clip_id: str) -> Decision | None:
