@@ -139,6 +139,8 @@ def test_export_loads_with_datasets_and_pandas(ws: Workspace):
     assert {split: loaded[split].num_rows for split in loaded} == {"train": 2, "test": 2, "test_novel": 3, "self": 2}
     assert loaded["train"].column_names == schema.EXPORT.names
     assert loaded["test_novel"]["command"] == ["put carrot into bowl", "pick carrot", "move lemon to plate"]
+    from_card = datasets.load_dataset(str(result.path), cache_dir=str(ws.root / "hf-cache-card"))  # card's configs
+    assert {split: from_card[split]["clip_id"] for split in from_card} == {s: loaded[s]["clip_id"] for s in loaded}
     frame = pd.read_parquet(result.path / "test.parquet")
     assert frame["clip_id"].tolist() == ["ssv2:4", "ssv2:7"] and frame["action_id"].tolist() == [4, 1]
 
