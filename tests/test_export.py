@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -306,3 +311,26 @@ def test_ground_truth_invariants(case):
     expected = {cid for cid, c in by_id.items() if c["split"] != "excluded" and status.get(cid) != "rejected"
                 and (c["primitive"] or status.get(cid) in ("accepted", "corrected"))}  # fmt: skip
     assert set(seen) == expected
+
+
+def test_kill_9_during_an_export_never_leaves_a_partial_folder(tmp_path: Path):
+    ws = Workspace.create(tmp_path / "ws")
+    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(5_000)]
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    export_workspace(ws, "v1")
+    before = (ws.exports_dir / "v1" / "manifest.json").read_bytes()
+    proc = subprocess.Popen([sys.executable, "-m", "v2c_data.cli", "export", str(ws.root), "--name", "v1", "--force"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not any(p.name.startswith(".v1.") for p in ws.exports_dir.iterdir()) and proc.poll() is None:
+        assert time.monotonic() < deadline, "the export never started writing"
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    manifest = json.loads((ws.exports_dir / "v1" / "manifest.json").read_text())  # old or new, never half
+    for split in schema.EXPORT_SPLITS:
+        load_export(ws.exports_dir / "v1", split)  # every checksum matches
+    assert manifest["rows"]["train"] == 5_000
+    if proc.returncode == -signal.SIGKILL:  # killed while writing the hidden folder: the old export is intact
+        assert (ws.exports_dir / "v1" / "manifest.json").read_bytes() == before
+    assert [p.name for p in ws.exports_dir.iterdir() if not p.name.startswith(".")] == ["v1"]

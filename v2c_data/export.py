@@ -23,7 +23,9 @@ which sends them to test_novel. So a correction can never put a novel object int
 the clips a review moved.
 
 The folder appears whole or not at all: everything is written into a hidden temp folder beside it, then
-renamed into place. An existing export is never overwritten unless ``force=True``.
+renamed into place. An existing export is never overwritten unless ``force=True``; then the old folder is
+renamed aside (``.NAME.old-PID``) just before the new one takes its name, and deleted after, so a crash in
+between those two renames leaves the old export there, whole.
 """
 
 from __future__ import annotations
