@@ -5,7 +5,9 @@ estimates it. In every requested frame, pixels that differ from the background b
 ``diff_threshold`` form the moving foreground; its connected regions that touch the frame edge are the
 hand (arms enter from the edge), and the rest are objects. Where the hand holds an object the two
 regions merge; skin-coloured pixels (YCrCb range) of an edge region are then the hand and the rest of it,
-when large enough, the object. Static objects that the hand reaches (a container being put into) differ
+when large enough, the object. A region that matches both the first and the last frame is a "ghost"
+(background the median got wrong, e.g. where the arm rested half the clip) and is dropped. Static objects
+that the hand reaches (a container being put into) differ
 from the background's large-scale smooth version; they are reported once per frame as objects when a
 moving region comes within ``reach_px`` of them.
 
@@ -56,15 +58,17 @@ class MotionDetector:
         statics = self._static_boxes(background, min_area)
         parts = []
         for frame_index in np.asarray(frame_indices, dtype=np.int64):
-            moving = self._frame_boxes(frames[frame_index], background, min_area)
+            moving = self._frame_boxes(frames[frame_index], background, min_area, (frames[0], frames[-1]))
             near = [s for s in statics if any(_near(s, box, self.reach_px) for box, _ in moving)]
             rows = moving + [(box, "object") for box in near if not _covered(box, moving)]
             if rows:
                 parts.append(Tracks.from_boxes([frame_index] * len(rows), [r[0] for r in rows], [r[1] for r in rows]))
         return Tracks.merge(parts)
 
-    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float) -> list:
+    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
         diff = cv2.absdiff(frame, background).max(axis=2)
+        same_as_ends = np.minimum.reduce([cv2.absdiff(frame, end).max(axis=2) for end in ends]) < self.diff_threshold
+        same_as_ends &= np.maximum.reduce([cv2.absdiff(frame, end).max(axis=2) for end in ends]) < self.diff_threshold
         mask = cv2.morphologyEx((diff > self.diff_threshold).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5)))
         skin = cv2.inRange(cv2.cvtColor(frame, cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
@@ -76,19 +80,21 @@ class MotionDetector:
             if area < min_area:
                 continue
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
+            region = labels == label
+            if _is_ghost(region, same_as_ends):
+                continue
             if not at_edge:
                 rows.append(((x, y, x + w, y + h), "object"))
                 continue
-            region = labels == label
             hand = region & skin
             rows.append((_box(hand if hand.any() else region), "hand"))
             rest = (region & ~skin).astype(np.uint8)
             rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, np.ones((5, 5)))
-            sub_count, _, sub_stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=8)
+            sub_count, sub_labels, sub_stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=8)
             for sub in range(1, sub_count):
                 sx, sy, sw, sh, sub_area = sub_stats[sub]
                 touches_edge = sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height
-                if sub_area >= min_area and not touches_edge:
+                if sub_area >= min_area and not touches_edge and not _is_ghost(sub_labels == sub, same_as_ends):
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
@@ -98,6 +104,12 @@ class MotionDetector:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((5, 5)))
         count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         return [(x, y, x + w, y + h) for x, y, w, h, area in stats[1:count] if area >= min_area]
+
+
+def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:
+    """A region that looks like the first and the last frame there is background the median got wrong
+    (an arm that rested there half the clip), not something present now."""
+    return bool(same_as_ends[region].mean() > 0.8)
 
 
 def _odd(value: int) -> int:

@@ -1,0 +1,166 @@
+"""v2c predict end to end on the generated sample: rows per clip, crops, names, resume, ablations, CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from v2c_data import schema
+from v2c_data.cli import cli
+from v2c_data.pipeline.predict import PredictError, PredictSettings, load_predictions, load_run_settings, predict
+from v2c_data.sample import HEIGHT, NUM_FRAMES, _object_path
+
+MOVING = ("pick", "put", "move", "pour", "drop", "push", "pull")
+
+
+@pytest.fixture(scope="module")
+def predicted(sample_workspace_readonly, tmp_path_factory):
+    """One motion run over a copy of the whole sample workspace (no namer: labels give the action)."""
+    root = tmp_path_factory.mktemp("predict") / "ws"
+    shutil.copytree(sample_workspace_readonly.root, root)
+    report = predict(root, PredictSettings(run="motion", jobs=2, flush_every=16), progress=False)  # 2 processes
+    return root, report
+
+
+def _true_centre(primitive: str, frame: int, width: int) -> np.ndarray:
+    start, target = np.array([width * 0.55, HEIGHT * 0.62]), np.array([width * 0.22, HEIGHT * 0.66])
+    t = frame / (NUM_FRAMES - 1)
+    if primitive == "drop" and t <= 0.3:
+        return start + np.array([0, -90.0])
+    return _object_path(primitive, min(1.0, max(0.0, (t - 0.3) / 0.5)), start, target)[0]
+
+
+@pytest.mark.slow
+def test_one_valid_row_per_clip_with_reasons(predicted):
+    root, report = predicted
+    from v2c_data.workspace import Workspace
+
+    clips = Workspace.open(root).load_clips()
+    table = pq.read_table(root / "predictions" / "motion.parquet")
+    assert schema.validate(table, schema.PREDICTIONS, "run").num_rows == clips.num_rows == report["clips"]
+    assert json.loads(table.schema.metadata[b"v2c.run"])["detector"] == "motion"
+    rows = table.to_pylist()
+    assert all(r["status"] in schema.PREDICTION_STATUSES for r in rows)
+    assert all(r["reason"] in schema.PREDICTION_REASONS for r in rows if r["reason"])
+    assert all(r["reason"] is None for r in rows if r["status"] == "ok")
+    selected = [r for r in rows if r["object_selection"]]
+    assert selected and all(r["reason"] == "no_namer" and r["command"] is None for r in selected)
+    for r in selected:
+        assert (root / "media" / r["object_selection"]["crop_path"]).is_file()
+        assert r["object_selection"]["crop_path"].startswith(r["clip_id"].replace(":", "/") + "/crops/")
+    labelled = [r for r in rows if r["action"]]
+    assert labelled and all(r["action_source"] == "label" for r in labelled)
+    assert load_run_settings(root, "motion")["selection"] is True
+
+
+@pytest.mark.slow
+def test_the_moving_object_is_chosen_in_every_generated_clip(predicted):
+    root, _ = predicted
+    from v2c_data.workspace import Workspace
+
+    clips = {r["clip_id"]: r for r in Workspace.open(root).load_clips().to_pylist()}
+    checked = 0
+    for row in load_predictions(root, "motion").to_pylist():
+        primitive = clips[row["clip_id"]]["primitive"]
+        if primitive not in MOVING or clips[row["clip_id"]]["video_path"] is None:
+            continue
+        chosen = row["object_selection"]
+        assert chosen is not None, row["clip_id"]
+        x1, y1, x2, y2 = chosen["xyxy"]
+        cx, cy = _true_centre(primitive, chosen["frame_index"], row["width"])
+        assert x1 <= cx <= x2 and y1 <= cy <= y2, (row["clip_id"], primitive, chosen)
+        track = next(t for t in row["tracks"] if t["track_id"] == chosen["track_id"])
+        if primitive in ("pick", "put", "move", "pour", "drop"):
+            assert track["role"] == "P1", (row["clip_id"], primitive)
+        checked += 1
+    assert checked >= 20
+
+
+def test_resume_skips_done_clips_and_other_settings_are_refused(sample_workspace):
+    ids = sample_workspace.load_clips()["clip_id"].to_pylist()[:6]
+    first = predict(sample_workspace.root, PredictSettings(run="resume"), clip_ids=ids[:4], progress=False)
+    assert first["new"] == 4
+    part_dir = sample_workspace.predictions_dir / ".resume.parts"
+    table = load_predictions(sample_workspace, "resume")
+    # an interrupted run: one finished part file beside the merged table
+    from v2c_data.workspace import write_parquet_atomic
+
+    write_parquet_atomic(part_dir / "part-000000.parquet", table.slice(0, 1), schema.PREDICTIONS)
+    report = predict(sample_workspace.root, PredictSettings(run="resume"), clip_ids=ids, progress=False)
+    assert report["skipped"] == 4 and report["new"] == 2 and report["clips"] == 6
+    assert not part_dir.exists()  # merged and cleaned up
+    assert predict(sample_workspace.root, PredictSettings(run="resume"), clip_ids=ids, progress=False)["new"] == 0
+    with pytest.raises(PredictError, match="other settings .*top_m"):
+        predict(sample_workspace.root, PredictSettings(run="resume", top_m=3), progress=False)
+
+
+def test_vlm_names_crops_and_composes_commands(sample_workspace, tiny_llava):
+    clips = sample_workspace.load_clips().to_pylist()
+    picks = [c["clip_id"] for c in clips if c["primitive"] in ("put", "pick") and c["video_path"]][:3]
+    predict(sample_workspace.root, PredictSettings(run="vlm", namer=str(tiny_llava)), clip_ids=picks, progress=False)
+    rows = load_predictions(sample_workspace, "vlm").to_pylist()
+    assert [r["clip_id"] for r in rows] == sorted(picks)
+    for row in rows:
+        selection = row["object_selection"]
+        assert isinstance(selection["answer"], str) and selection["name_set"] in schema.OBJECT_SETS
+        if selection["name"]:
+            assert row["command"].startswith(f"{row['action']} {selection['name']}")
+            assert row["status"] in ("ok", "partial")
+        else:
+            assert row["reason"] == "unnamed" and row["command"] is None
+
+
+def test_action_parquet_and_ablations(sample_workspace, tiny_clip, tmp_path):
+    clips = sample_workspace.load_clips().to_pylist()
+    ids = [c["clip_id"] for c in clips if c["primitive"] == "put" and c["video_path"]][:2]
+    actions = schema.from_rows(
+        [{"clip_id": ids[0], "split": "test", "action": "pour", "action_id": 8, "action_score": 0.7,
+          "action_topk": [{"action": "pour", "score": 0.7}, {"action": "put", "score": 0.2}]}],
+        schema.ACTION_PREDICTIONS, "actions",
+    )  # fmt: skip
+    pq.write_table(actions, tmp_path / "actions.parquet")
+    settings = PredictSettings(run="ablation", namer=f"clip:{tiny_clip}", action=str(tmp_path / "actions.parquet"),
+                               keyframes=False, selection=False, top_m=5)  # fmt: skip
+    predict(sample_workspace.root, settings, clip_ids=ids, progress=False)
+    rows = {r["clip_id"]: r for r in load_predictions(sample_workspace, "ablation").to_pylist()}
+    first, second = rows[ids[0]], rows[ids[1]]
+    assert (
+        first["action"] == "pour" and first["action_source"] == "model" and first["action_topk"][1]["action"] == "put"
+    )
+    assert second["action"] is None and second["action_source"] == "none" and second["reason"] == "no_action"
+    assert len(first["keyframes"]) == 5 and first["keyframes"][0] == 0  # uniform frames
+    assert first["candidates"] and all(c["role"] == "candidate" and c["name"] for c in first["candidates"])
+    assert first["object"] == first["candidates"][0]["name"]
+    if first["target"]:  # pour is a transfer primitive: a default preposition (the clip's template is put's)
+        assert first["preposition"] == "into" and first["command"] == f"pour {first['object']} into {first['target']}"
+    stored = load_run_settings(sample_workspace, "ablation")
+    assert stored["keyframes"] is False and stored["selection"] is False and stored["namer"].startswith("clip:")
+
+
+def test_clip_without_video_gets_a_row_saying_so(sample_workspace):
+    clips = sample_workspace.load_clips()
+    first = clips["clip_id"][0].as_py()
+    video = clips["video_path"].to_pylist()
+    sample_workspace.write_clips(clips.set_column(clips.schema.get_field_index("video_path"), "video_path",
+                                                  pa.array([None] + video[1:], pa.string())))  # fmt: skip
+    predict(sample_workspace.root, PredictSettings(run="novideo"), clip_ids=[first], progress=False)
+    row = load_predictions(sample_workspace, "novideo").to_pylist()[0]
+    assert row["status"] == "failed" and row["reason"] == "no_video" and "video_path is null" in row["detail"]
+
+
+def test_cli_predict_and_usage_errors(sample_workspace):
+    clip_id = sample_workspace.load_clips()["clip_id"][0].as_py()
+    runner = CliRunner()
+    result = runner.invoke(cli, ["predict", str(sample_workspace.root), "--run", "cli", "--clip", clip_id])
+    assert result.exit_code == 0, result.output
+    assert "1 clips (1 new, 0 already done)" in result.output
+    result = runner.invoke(cli, ["predict", str(sample_workspace.root), "--vlm", "a", "--namer", "clip:b"])
+    assert result.exit_code == 2 and "not both" in result.output
+    result = runner.invoke(cli, ["predict", str(sample_workspace.root), "--detector", "yolo"])
+    assert result.exit_code == 1 and "unknown detector 'yolo'" in str(result.exception)
