@@ -61,7 +61,7 @@ class PredictSettings:
     run: str = "default"
     detector: str = "motion"
     namer: str | None = None  # vlm model / folder, ``clip:MODEL``, or None
-    action: str | None = None  # ACTION_PREDICTIONS Parquet (or a checkpoint the action module scores)
+    action: str | None = None  # ACTION_PREDICTIONS Parquet written by `v2c test-action`
     keyframes: bool = True
     tau: float = DEFAULT_TAU
     top_m: int = DEFAULT_TOP_M
