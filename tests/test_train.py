@@ -154,6 +154,15 @@ def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path)
     metrics = report.metrics["test"]
     assert metrics["n"] == 4 and metrics["skipped"] == 2 and 0 <= metrics["top1"] <= metrics["top5"] <= 100
     assert report.metrics_path.exists()
+    # `v2c evaluate` reads the same file and agrees on top-1 / top-5 over the predicted clips.
+    from v2c_data.evaluate import action_metrics, load_predictions
+
+    predictions = load_predictions(out)
+    export = load_export_split(tiny_export, "test")
+    truth = dict(zip(export.column("clip_id").to_pylist(), export.column("action").to_pylist(), strict=True))
+    theirs = action_metrics([truth[c] for c in predictions["clip_id"]], list(predictions["topk"]))
+    assert theirs["top1"] * 100 == pytest.approx(metrics["top1"]) and theirs["top5"] * 100 == pytest.approx(
+        metrics["top5"])
 
 
 def test_cli_train_and_test_action(tiny_export, tmp_path):

@@ -40,6 +40,7 @@ from v2c_data.pipeline.action import (
     load_imagenet_backbone,
     load_tsm_state,
     load_weights_file,
+    normalize,
     segment_indices,
     to_tensor,
     train_crop,
@@ -319,7 +320,7 @@ def train_action(
     resume = _load_resume(checkpoint_path)
     if resume is None:
         report.pretrained = _load_pretrained(model, pretrained, console)
-    model.to(device)
+    model.to(device, memory_format=torch.channels_last if device.type == "cuda" else torch.contiguous_format)
     optimizer = torch.optim.SGD(
         model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
     )
@@ -428,7 +429,7 @@ def _train_step(
     clip_grad: float,
     use_amp: bool,
 ) -> float:
-    frames = batch.frames.to(device, non_blocking=True)
+    frames = normalize(batch.frames.to(device, non_blocking=True))
     labels = batch.labels.to(device, non_blocking=True)
     with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
         loss = torch.nn.functional.cross_entropy(model(frames), labels)
@@ -574,7 +575,7 @@ def _predict_split(
             progress.advance(task, len(batch.bad))
             if batch.frames is None:
                 continue
-            frames = batch.frames.to(device, non_blocking=True)
+            frames = normalize(batch.frames.to(device, non_blocking=True))
             views = frames.shape[1]
             with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
                 logits = model(frames.flatten(0, 1)).float()

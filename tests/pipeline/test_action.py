@@ -15,6 +15,7 @@ from v2c_data.pipeline.action import (
     load_imagenet_backbone,
     load_tsm_state,
     load_weights_file,
+    normalize,
     segment_indices,
     temporal_shift,
     to_tensor,
@@ -109,6 +110,20 @@ def test_consensus_averages_frame_scores(model):
         model(torch.zeros(1, 2, 3, 32, 32))
 
 
+def test_channels_last_gives_the_same_scores(model):
+    # On CUDA, training runs the model channels-last; the shift must see the same frames either way.
+    clips = torch.randn(1, 3, 3, 32, 32)
+    with torch.no_grad():
+        expected = model(clips)
+        model.to(memory_format=torch.channels_last)
+        try:
+            torch.testing.assert_close(model(clips), expected, rtol=1e-4, atol=1e-5)
+            shifted = temporal_shift(clips[0].contiguous(memory_format=torch.channels_last), 3)
+            torch.testing.assert_close(shifted, temporal_shift(clips[0], 3), rtol=0, atol=0)
+        finally:
+            model.to(memory_format=torch.contiguous_format)
+
+
 def test_reference_checkpoint_loads(model, tmp_path):
     # The reference saves {'epoch', 'arch', 'state_dict', 'best_prec1'} from a DataParallel model.
     state = {f"module.{key}": value.clone() for key, value in model.state_dict().items()}
@@ -180,5 +195,8 @@ def test_train_crop_and_tensor_layout():
     crop = train_crop(frames, crop_size=32, rng=np.random.default_rng(1))
     assert crop.shape == (3, 32, 32, 3)
     tensor = to_tensor(crop)
-    assert tensor.shape == (3, 3, 32, 32) and tensor.dtype == torch.float32
-    torch.testing.assert_close(tensor[:, 0], torch.full((3, 32, 32), (1 - 0.485) / 0.229))  # R channel first
+    assert tensor.shape == (3, 3, 32, 32) and tensor.dtype == torch.uint8
+    assert (tensor[:, 0] == 255).all() and (tensor[:, 1:] == 0).all()  # R channel first
+    normalized = normalize(tensor)
+    torch.testing.assert_close(normalized[:, 0], torch.full((3, 32, 32), (1 - 0.485) / 0.229))
+    torch.testing.assert_close(normalized[:, 2], torch.full((3, 32, 32), (0 - 0.406) / 0.225))

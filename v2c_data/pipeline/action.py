@@ -272,7 +272,13 @@ def eval_crops(frames: np.ndarray, crop_size: int, num_crops: int = 3) -> np.nda
 
 
 def to_tensor(frames_bgr: np.ndarray) -> torch.Tensor:
-    """``(..., H, W, 3)`` BGR uint8 -> ``(..., 3, H, W)`` float32, RGB, ImageNet-normalised."""
-    rgb = frames_bgr[..., ::-1].astype(np.float32) / 255.0
-    rgb = (rgb - IMAGENET_MEAN) / IMAGENET_STD
-    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(rgb, -1, -3)))
+    """``(..., H, W, 3)`` BGR uint8 -> ``(..., 3, H, W)`` RGB uint8 (4x less to pass between processes
+    than float; :func:`normalize` runs on the model's device)."""
+    return torch.from_numpy(np.ascontiguousarray(frames_bgr[..., ::-1])).movedim(-1, -3)
+
+
+def normalize(frames: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, H, W)`` RGB uint8 -> float32 scaled to [0, 1] and ImageNet-normalised, on the same device."""
+    mean = torch.tensor(IMAGENET_MEAN, device=frames.device).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=frames.device).view(3, 1, 1)
+    return frames.float().div_(255).sub_(mean).div_(std)

@@ -1,0 +1,138 @@
+"""Throughput of the TSM action model: forward clips/s on CPU, training and inference clips/s on CUDA.
+
+Usage: ``python benchmarks/bench_action.py [--segments 8] [--size 224] [--iters 3] [--cuda-batch 32]``
+
+What it measures, each against a baseline run in the same process:
+- CPU forward (inference) clips/s of 8 x 224 x 224 clips, TSM vs the same ResNet-50 without the shift
+  (a TSN baseline): the ratio is the cost of the temporal shift.
+- Data clips/s of one loader process (decode a 4 s, 12 fps, 240 px-high webm like SSv2's, sample 8
+  segments, 3-crop) vs model clips/s: how many DataLoader workers keep the model fed.
+- On CUDA (when present): training clips/s (SGD step, fp16 mixed precision vs fp32) and inference clips/s
+  (fp16 autocast vs fp32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from v2c_data.pipeline.action import TSM, TemporalShift
+from v2c_data.train import ExportClips
+from v2c_data.video import write_video
+
+
+def plain_resnet(model: TSM) -> TSM:
+    """The same network with every shift removed (TSN): the baseline of the shift's cost."""
+    for layer in (model.base_model.layer1, model.base_model.layer2, model.base_model.layer3,
+                  model.base_model.layer4):
+        for block in layer:
+            if isinstance(block.conv1, TemporalShift):
+                block.conv1 = block.conv1.net
+    return model
+
+
+def clips_per_s(step, clips_per_step: int, iters: int, sync=lambda: None) -> float:
+    """Run ``step`` once to warm up, then ``iters`` times; clips per second of the timed runs."""
+    step()
+    sync()
+    start = time.perf_counter()
+    for _ in range(iters):
+        step()
+    sync()
+    return clips_per_step * iters / (time.perf_counter() - start)
+
+
+def bench_cpu_forward(segments: int, size: int, iters: int) -> dict[str, float]:
+    clips = torch.randn(1, segments, 3, size, size)
+    results = {}
+    for name, model in (("tsm", TSM(segments).eval()), ("tsn_baseline", plain_resnet(TSM(segments)).eval())):
+        with torch.inference_mode():
+            results[name] = clips_per_s(lambda m=model: m(clips), 1, iters)
+    return results
+
+
+def synthetic_ssv2_frames(rng: np.random.Generator, num_frames: int = 48) -> np.ndarray:
+    """An SSv2-like clip: 4 s at 12 fps, 240 x 427, a smooth textured scene with a moving hand-sized blob."""
+    yy, xx = np.mgrid[0:240, 0:427]
+    scene = np.stack([(xx * 0.5) % 256, (yy * 0.9) % 256, ((xx + yy) * 0.3) % 256], axis=-1).astype(np.int16)
+    frames = np.empty((num_frames, 240, 427, 3), dtype=np.uint8)
+    for t in range(num_frames):
+        frame = scene + rng.integers(-8, 9, scene.shape, dtype=np.int16)
+        frame[80:160, 40 + 6 * t : 120 + 6 * t] = (30, 90, 200)
+        frames[t] = np.clip(frame, 0, 255)
+    return frames
+
+
+def bench_data(segments: int, size: int, iters: int) -> float:
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        frames = synthetic_ssv2_frames(rng)
+        path = write_video(Path(tmp) / "clip.webm", frames, fps=12)
+        dataset = ExportClips([str(path)], [0], num_segments=segments, crop_size=size, train=False, num_crops=3)
+        return clips_per_s(lambda: dataset[0], 1, iters)
+
+
+def bench_cuda(segments: int, size: int, iters: int, batch: int) -> dict[str, float]:
+    device = torch.device("cuda")
+    sync = torch.cuda.synchronize
+    torch.backends.cudnn.benchmark = True
+    model = TSM(segments).to(device).to(memory_format=torch.channels_last)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9, weight_decay=5e-4)
+    clips = torch.randn(batch, segments, 3, size, size, device=device)
+    labels = torch.randint(0, 10, (batch,), device=device)
+    results = {}
+    for amp in (False, True):
+        scaler = torch.amp.GradScaler("cuda", enabled=amp)
+
+        def train_step(amp=amp, scaler=scaler):
+            with torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+                loss = torch.nn.functional.cross_entropy(model(clips), labels)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 20.0)
+            scaler.step(optimizer)
+            scaler.update()
+
+        model.train()
+        results[f"train_{'amp' if amp else 'fp32'}"] = clips_per_s(train_step, batch, iters, sync)
+        model.eval()
+        with torch.inference_mode(), torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+            results[f"infer_{'amp' if amp else 'fp32'}"] = clips_per_s(lambda: model(clips), batch, iters, sync)
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--segments", type=int, default=8)
+    parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--iters", type=int, default=3, help="Timed runs (after one warm-up) per figure.")
+    parser.add_argument("--cuda-iters", type=int, default=10)
+    parser.add_argument("--cuda-batch", type=int, default=32)
+    args = parser.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, clips of {args.segments} x "
+          f"{args.size} x {args.size}")
+    cpu = bench_cpu_forward(args.segments, args.size, args.iters)
+    print(f"CPU forward: TSM {cpu['tsm']:.2f} clips/s, plain ResNet-50 (TSN) {cpu['tsn_baseline']:.2f} clips/s, "
+          f"TSM/TSN {cpu['tsm'] / cpu['tsn_baseline']:.2f}x")
+    data = bench_data(args.segments, args.size, args.iters)
+    print(f"data (decode + 8 segments + 3 crops, 1 process): {data:.1f} clips/s = "
+          f"{data / cpu['tsm'] * 3:.1f}x the CPU model's 3-crop test rate")
+    if not torch.cuda.is_available():
+        print("CUDA: not available here; training/inference GPU figures not measured")
+        return
+    gpu = bench_cuda(args.segments, args.size, args.cuda_iters, args.cuda_batch)
+    print(f"CUDA ({torch.cuda.get_device_name()}, batch {args.cuda_batch}): "
+          f"train fp32 {gpu['train_fp32']:.1f}, train AMP {gpu['train_amp']:.1f} clips/s "
+          f"({gpu['train_amp'] / gpu['train_fp32']:.2f}x); infer fp32 {gpu['infer_fp32']:.1f}, "
+          f"infer AMP {gpu['infer_amp']:.1f} clips/s ({gpu['infer_amp'] / gpu['infer_fp32']:.2f}x); "
+          f"data needs ~{gpu['train_amp'] / data:.0f} workers to feed training")
+
+
+if __name__ == "__main__":
+    main()
