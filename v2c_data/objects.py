@@ -102,20 +102,34 @@ def vocabulary() -> Vocabulary:
 
 
 def _clean(text: str) -> str:
-    text = unicodedata.normalize("NFKC", text)
-    text = "".join(ch for ch in text if unicodedata.category(ch)[0] != "C")
-    text = _NOT_WORD.sub(" ", text.lower())
+    text = _NOT_WORD.sub(" ", unicodedata.normalize("NFKC", text).lower())
     tokens = [tok.strip("'-") for tok in text.split()]
     return " ".join(tok for tok in tokens if tok)
 
 
-def _lemma(word: str, known: dict[str, str]) -> str:
-    if word in known:
+IRREGULAR_PLURALS = frozenset("mice men women children feet teeth geese people dice lice oxen".split())
+
+
+@functools.lru_cache(maxsize=50_000)
+def _lemma(word: str) -> str:
+    """Singular of a head noun (lemminflect), preferring a known category when there are several."""
+    known = vocabulary().aliases
+    if word in known or not (word.endswith("s") or word in IRREGULAR_PLURALS):
         return word
     lemmas = getLemma(word, upos="NOUN")
     if not lemmas or word in lemmas:
         return word
     return next((lem for lem in lemmas if lem in known), lemmas[0])
+
+
+@functools.lru_cache(maxsize=50_000)
+def _fuzzy(head: str) -> str | None:
+    """The category whose name or alias is within typo distance of ``head``, if any."""
+    if len(head) < FUZZY_MIN_LENGTH:
+        return None
+    aliases = vocabulary().aliases
+    match = process.extractOne(head, aliases.keys(), scorer=fuzz.ratio, score_cutoff=FUZZY_MIN_SCORE)
+    return aliases[match[0]] if match and match[0][0] == head[0] else None
 
 
 def _head_phrase(tokens: list[str]) -> list[str]:
@@ -138,18 +152,14 @@ def _normalize_cached(text: str) -> tuple[str | None, str]:
     tokens = _head_phrase(_clean(text).split())
     if not tokens:
         return None, "other"
-    head = _lemma(tokens[-1], vocab.aliases)
+    head = _lemma(tokens[-1])
     tokens = [*tokens[:-1], head]
     for k in range(len(tokens), 0, -1):
         name = vocab.aliases.get(" ".join(tokens[-k:]))
         if name:
             return name, vocab.sets[name]
-    if len(head) >= FUZZY_MIN_LENGTH:
-        match = process.extractOne(head, vocab.aliases.keys(), scorer=fuzz.ratio, score_cutoff=FUZZY_MIN_SCORE)
-        if match and match[0][0] == head[0]:
-            name = vocab.aliases[match[0]]
-            return name, vocab.sets[name]
-    return head, "other"
+    name = _fuzzy(head)
+    return (name, vocab.sets[name]) if name else (head, "other")
 
 
 def normalize(text: str) -> ObjectName:

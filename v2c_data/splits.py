@@ -52,6 +52,8 @@ def check_no_leakage(clips: pa.Table) -> None:
             examples = ", ".join(f"{c} ({o})" for c, o in zip(leaked["clip_id"][:5].to_pylist(),
                                                               leaked[column][:5].to_pylist(), strict=True))
             raise LeakageError(f"{leaked.num_rows} train clips have a novel {column}: {examples}")
+    if pc.count_distinct(clips["clip_id"]).as_py() == clips.num_rows:
+        return
     counts = pc.value_counts(clips["clip_id"])
     duplicated = counts.filter(pc.greater(counts.field("counts"), 1))
     if len(duplicated):

@@ -21,8 +21,11 @@ Every input entry lands in exactly one place: a split, ``excluded`` (template no
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import gc
 import hashlib
+import itertools
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -162,23 +165,111 @@ class _Rejection(Exception):
         self.field, self.reason, self.detail = field, reason, detail
 
 
+_DERIVED = ("primitive", "excluded_reason", "object", "target", "preposition", "command", "object_set")
+_UNLABELLED = (None, None, None, None, None, None, "other")
+_BAD = object()  # cache value of a placeholder that makes its entry a rejection
+
+
 class _EntryReader:
-    """Turns entries into clip rows or rejections; caches per unique template and placeholder."""
+    """Turns entries into clip rows or rejections.
+
+    Each entry costs a few dict look-ups on the fast path: rules are cached per template string, checks
+    and names per placeholder string, and the derived columns (command, object set ...) per (template,
+    object, target). Anything unusual drops to :meth:`_read_checked`, which names what is wrong.
+    A row is ``(video_id, source_split, template_key, label, placeholders, object_text, target_text,
+    derived_key)``; the template and derived columns are expanded with ``take`` in :meth:`to_table`.
+    """
 
     def __init__(self, rules: dict[str, TemplateRule], videos: Path | None):
         self.rules = rules
         self.videos = videos
-        self.video_names = {p.name for p in videos.iterdir()} if videos else set()
         self.seen_ids: set[str] = set()
-        self.names: dict[str, tuple[str | None, str]] = {}
+        self.rows: list[tuple] = []
+        self._templates: dict[str, tuple[int, TemplateRule]] = {}  # template string -> (key, rule)
+        self._placeholders: dict[str, str | None] = {}  # text -> canonical name (None: names nothing), or _BAD
+        self._derived: dict[tuple, int] = {(None, None, None): 0}
+        self._derived_rows: list[tuple] = [_UNLABELLED]
 
-    def _name(self, text: str) -> str | None:
-        if text not in self.names:
-            result = normalize(text)
-            self.names[text] = (result.name, result.set)
-        return self.names[text][0]
+    def read(self, entries: list, source_split: str, on_bad) -> None:
+        """Read ``entries`` of one file; ``on_bad(index, entry, rejection)`` gets every bad one."""
+        templates, placeholders_cache, derived, seen = self._templates, self._placeholders, self._derived, self.seen_ids
+        append, control = self.rows.append, _CONTROL.search
+        for index, entry in enumerate(entries):
+            try:
+                video_id = entry["id"]
+                key, rule = templates[entry["template"]]
+                placeholders, label = entry["placeholders"], entry["label"]
+                names = [placeholders_cache[text] for text in placeholders]
+                object_slot, target_slot = rule.object_slot, rule.target_slot
+                fast = (
+                    type(video_id) is str and video_id.isdigit() and video_id not in seen
+                    and type(placeholders) is list and len(placeholders) == rule.num_slots
+                    and type(label) is str and not control(label) and _BAD not in names
+                    and (object_slot is None or names[object_slot - 1] is not None)
+                    and (target_slot is None or names[target_slot - 1] is not None)
+                )  # fmt: skip
+            except (KeyError, TypeError):
+                fast = False
+            if not fast:
+                try:
+                    self._read_checked(entry, source_split)
+                except _Rejection as bad:
+                    on_bad(index, entry, bad)
+                continue
+            object_name = names[object_slot - 1] if object_slot else None
+            target_name = names[target_slot - 1] if target_slot else None
+            derived_key = derived.get((key, object_name, target_name))
+            if derived_key is None:
+                derived_key = self._derive(key, rule, object_name, target_name)
+            seen.add(video_id)
+            append((video_id, source_split, key, label, placeholders,
+                    placeholders[object_slot - 1] if object_slot else None,
+                    placeholders[target_slot - 1] if target_slot else None, derived_key))  # fmt: skip
 
-    def _id(self, entry: object) -> str:
+    def read_unlabelled(self, entries: list, on_bad) -> None:
+        """Read the ids-only test list."""
+        for index, entry in enumerate(entries):
+            try:
+                video_id = self._checked_id(entry)
+            except _Rejection as bad:
+                on_bad(index, entry, bad)
+                continue
+            self.seen_ids.add(video_id)
+            self.rows.append((video_id, "test", None, None, None, None, None, 0))
+
+    def _derive(self, key: int, rule: TemplateRule, object_name: str | None, target_name: str | None) -> int:
+        if rule.primitive is None:
+            values = (None, rule.excluded_reason, None, None, None, None, "other")
+        else:
+            values = (rule.primitive, None, object_name, target_name, rule.preposition if target_name else None,
+                      render_command(rule.primitive, object_name, rule.preposition, target_name),
+                      clip_object_set(object_name, target_name))  # fmt: skip
+        self._derived[(key, object_name, target_name)] = len(self._derived_rows)
+        self._derived_rows.append(values)
+        return len(self._derived_rows) - 1
+
+    def _template(self, template: str) -> tuple[int, TemplateRule]:
+        if template not in self._templates:
+            rule = self.rules.get(class_name_of(template))
+            if rule is None:
+                near = process.extractOne(class_name_of(template), self.rules.keys())
+                detail = f"{template!r} is not an SSv2 template; the nearest is {near[0]!r}"
+                raise _Rejection("template", "unknown_template", detail)
+            self._templates[template] = (len(self._templates), rule)
+        return self._templates[template]
+
+    def _placeholder(self, text: str) -> tuple[str | None, str | None]:
+        """(problem, canonical name) of one placeholder; names are cached per unique string."""
+        if _CONTROL.search(text):
+            problem, name = "control_characters", None
+        elif not text.strip() or text.strip().lower() == "something":
+            problem, name = "empty_placeholder", None
+        else:
+            problem, name = None, normalize(text).name
+        self._placeholders[text] = _BAD if problem else name
+        return problem, name
+
+    def _checked_id(self, entry: object) -> str:
         if not isinstance(entry, dict):
             raise _Rejection("entry", "wrong_type", f"expected an object, found {type(entry).__name__}")
         if "id" not in entry:
@@ -186,26 +277,14 @@ class _EntryReader:
         raw = entry["id"]
         if isinstance(raw, bool) or not isinstance(raw, str | int) or not str(raw).strip().isdigit():
             raise _Rejection("id", "wrong_type", f"id must be a string of digits, found {raw!r}")
-        clip_id = str(raw).strip()
-        if clip_id in self.seen_ids:
-            raise _Rejection("id", "duplicate_id", f"id {clip_id} appears more than once")
-        return clip_id
+        video_id = str(raw).strip()
+        if video_id in self.seen_ids:
+            raise _Rejection("id", "duplicate_id", f"id {video_id} appears more than once")
+        return video_id
 
-    def _video(self, video_id: str) -> tuple[str | None, str | None]:
-        if self.videos is None:
-            return None, None
-        name = f"{video_id}.webm"
-        return str(self.videos / name), "ok" if name in self.video_names else "missing"
-
-    def read_unlabelled(self, entry: object) -> dict:
-        video_id = self._id(entry)
-        self.seen_ids.add(video_id)
-        video_path, status = self._video(video_id)
-        return {"clip_id": f"ssv2:{video_id}", "source": "ssv2", "source_split": "test",
-                "video_path": video_path, "video_status": status, "object_set": "other"}  # fmt: skip
-
-    def read_labelled(self, entry: object, source_split: str) -> dict:
-        video_id = self._id(entry)
+    def _read_checked(self, entry: object, source_split: str) -> None:
+        """The slow path: check every field, fill the caches, append the row or raise :class:`_Rejection`."""
+        video_id = self._checked_id(entry)
         for field in ("template", "placeholders", "label"):
             if field not in entry:
                 raise _Rejection(field, "missing_field", f"entry has no {field!r}")
@@ -217,46 +296,109 @@ class _EntryReader:
         if not isinstance(placeholders, list) or not all(isinstance(p, str) for p in placeholders):
             found = f"found {placeholders!r}"
             raise _Rejection("placeholders", "wrong_type", f"placeholders must be a list of strings, {found}")
-        rule = self.rules.get(class_name_of(template))
-        if rule is None:
-            near = process.extractOne(class_name_of(template), self.rules.keys())
-            detail = f"{template!r} is not an SSv2 template; the nearest is {near[0]!r}"
-            raise _Rejection("template", "unknown_template", detail)
+        key, rule = self._template(template)
         if len(placeholders) != rule.num_slots:
-            raise _Rejection("placeholders", "placeholder_count",
-                             f"{len(placeholders)} placeholders for {rule.num_slots} slots of {template!r}")
+            detail = f"{len(placeholders)} placeholders for {rule.num_slots} slots of {template!r}"
+            raise _Rejection("placeholders", "placeholder_count", detail)
+        names = []
         for i, text in enumerate(placeholders):
-            if _CONTROL.search(text):
-                raise _Rejection(f"placeholders[{i}]", "control_characters", f"control character in {text!r}")
-            named_slot = i + 1 in (rule.object_slot, rule.target_slot)
-            if not text.strip() or text.strip().lower() == "something" or (named_slot and self._name(text) is None):
-                raise _Rejection(f"placeholders[{i}]", "empty_placeholder", f"placeholder {text!r} names no object")
+            problem, name = self._placeholder(text)
+            if problem is None and name is None and i + 1 in (rule.object_slot, rule.target_slot):
+                problem = "empty_placeholder"
+            if problem is not None:
+                what = "control character in" if problem == "control_characters" else "no object named by"
+                raise _Rejection(f"placeholders[{i}]", problem, f"{what} placeholder {text!r}")
+            names.append(name)
         if _CONTROL.search(label):
             raise _Rejection("label", "control_characters", f"control character in {label!r}")
+        object_name = names[rule.object_slot - 1] if rule.object_slot else None
+        target_name = names[rule.target_slot - 1] if rule.target_slot else None
+        derived_key = self._derived.get((key, object_name, target_name))
+        if derived_key is None:
+            derived_key = self._derive(key, rule, object_name, target_name)
         self.seen_ids.add(video_id)
-        return self._row(video_id, source_split, template, label, placeholders, rule)
+        self.rows.append((video_id, source_split, key, label, placeholders,
+                          placeholders[rule.object_slot - 1] if rule.object_slot else None,
+                          placeholders[rule.target_slot - 1] if rule.target_slot else None, derived_key))  # fmt: skip
 
-    def _row(self, video_id: str, source_split: str, template: str, label: str, placeholders: list[str],
-             rule: TemplateRule) -> dict:  # fmt: skip
-        video_path, status = self._video(video_id)
-        row = {"clip_id": f"ssv2:{video_id}", "source": "ssv2", "source_split": source_split,
-               "video_path": video_path, "video_status": status, "template_id": rule.template_id,
-               "template": template, "label": label, "placeholders": placeholders,
-               "excluded_reason": rule.excluded_reason}  # fmt: skip
-        if rule.primitive is None:
-            row["object_set"] = "other"
-            return row
-        object_text = placeholders[rule.object_slot - 1]
-        target_text = placeholders[rule.target_slot - 1] if rule.target_slot else None
-        object_name = self._name(object_text)
-        target_name = self._name(target_text) if target_text is not None else None
-        row.update(
-            primitive=rule.primitive, object_text=object_text, object=object_name, target_text=target_text,
-            target=target_name, preposition=rule.preposition if target_name else None,
-            command=render_command(rule.primitive, object_name, rule.preposition, target_name),
-            object_set=clip_object_set(object_name, target_name),
-        )  # fmt: skip
-        return row
+    def to_table(self) -> pa.Table:
+        """The clips table (``schema.CLIPS``) of every row read."""
+        n = len(self.rows)
+        columns = list(zip(*self.rows, strict=True)) if self.rows else [()] * 8
+        video_ids, source_split, template_key, label, placeholders, object_text, target_text, derived_key = columns
+        by_key = sorted(self._templates.items(), key=lambda item: item[1][0])
+        templates = pa.table({"template_id": pa.array([rule.template_id for _, (_, rule) in by_key], pa.int32()),
+                              "template": pa.array([text for text, _ in by_key], pa.string())})  # fmt: skip
+        templates = templates.take(pa.array(template_key, pa.int32()))
+        derived_columns = zip(*self._derived_rows, strict=True)
+        derived = pa.table(
+            {name: pa.array(values, pa.string()) for name, values in zip(_DERIVED, derived_columns, strict=True)}
+        ).take(pa.array(derived_key, pa.int32()))
+        ids = pa.array(video_ids, pa.string())
+        arrays = {
+            "clip_id": pc.binary_join_element_wise("ssv2:", ids, ""),
+            "source": pa.array(["ssv2"] * n, pa.string()),
+            "source_split": pa.array(source_split, pa.string()),
+            "template_id": templates["template_id"], "template": templates["template"],
+            "label": pa.array(label, pa.string()), "placeholders": _string_lists(placeholders),
+            "object_text": pa.array(object_text, pa.string()), "target_text": pa.array(target_text, pa.string()),
+            **{name: derived[name] for name in _DERIVED},
+        }  # fmt: skip
+        if self.videos is not None:
+            names = pc.binary_join_element_wise(ids, ".webm", "")
+            arrays["video_path"] = pc.binary_join_element_wise(str(self.videos) + "/", names, "")
+            present = pc.is_in(names, value_set=pa.array(sorted(p.name for p in self.videos.iterdir()), pa.string()))
+            arrays["video_status"] = pc.if_else(present, "ok", "missing")
+        table = pa.table({f.name: arrays.get(f.name, pa.nulls(n, f.type)) for f in schema.CLIPS})
+        return schema.validate(table, schema.CLIPS, "ssv2 clips")
+
+
+def _string_lists(lists: tuple[list[str] | None, ...]) -> pa.Array:
+    """``pa.array(lists, list<string>)``, built from flat values and offsets (10x faster for 200k rows)."""
+    lengths = [len(values) if values is not None else 0 for values in lists]
+    offsets = pa.array([0, *itertools.accumulate(lengths)], pa.int32())
+    flat = pa.array(list(itertools.chain.from_iterable(v for v in lists if v is not None)), pa.string())
+    mask = pa.array([values is None for values in lists], pa.bool_())
+    return pa.ListArray.from_arrays(offsets, flat, mask=mask)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """Pause the cyclic garbage collector: parsed JSON makes no cycles, and collecting while millions of
+    small objects are alive costs a third of the build."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_inputs(
+    reader: _EntryReader, train: Path, validation: Path, test: Path | None, strict_entries: bool
+) -> tuple[pa.Table, list[dict]]:
+    """Read the train, validation and (optional) test files into a clips table and a list of rejections."""
+    rejections: list[dict] = []
+    inputs = [(train, "train"), (validation, "validation")] + ([(test, "test")] if test else [])
+    for path, source_split in inputs:
+        entries = _load_json(path)
+        if not isinstance(entries, list):
+            raise BuildError(f"{path}: expected a list of entries, found {type(entries).__name__}")
+
+        def on_bad(index: int, entry: object, bad: _Rejection, path: Path = path) -> None:
+            entry_id = str(entry.get("id")) if isinstance(entry, dict) and "id" in entry else None
+            if strict_entries:
+                raise BuildError(f"{path}: entry {index} (id {entry_id}): field {bad.field}: {bad.detail}")
+            rejections.append({"source": "ssv2", "source_file": str(path), "entry_index": index,
+                               "entry_id": entry_id, "field": bad.field, "reason": bad.reason,
+                               "detail": bad.detail})  # fmt: skip
+
+        if source_split == "test":
+            reader.read_unlabelled(entries, on_bad)
+        else:
+            reader.read(entries, source_split, on_bad)
+    return reader.to_table(), rejections
 
 
 def build_ssv2(
@@ -283,36 +425,15 @@ def build_ssv2(
     rules = load_templates(templates_path)
     _check_labels(_load_json(Path(labels)), Path(labels), rules)
     reader = _EntryReader(rules, Path(videos) if videos is not None else None)
-    rows: list[dict] = []
-    rejections: list[dict] = []
-    inputs = [(Path(train), "train"), (Path(validation), "validation")] + ([(Path(test), "test")] if test else [])
-    for path, source_split in inputs:
-        entries = _load_json(path)
-        if not isinstance(entries, list):
-            raise BuildError(f"{path}: expected a list of entries, found {type(entries).__name__}")
-        for index, entry in enumerate(entries):
-            try:
-                if source_split == "test":
-                    rows.append(reader.read_unlabelled(entry))
-                else:
-                    rows.append(reader.read_labelled(entry, source_split))
-            except _Rejection as bad:
-                entry_id = str(entry.get("id")) if isinstance(entry, dict) and "id" in entry else None
-                if strict_entries:
-                    where = f"{path}: entry {index} (id {entry_id}): field {bad.field}"
-                    raise BuildError(f"{where}: {bad.detail}") from None
-                rejections.append({"source": "ssv2", "source_file": str(path), "entry_index": index,
-                                   "entry_id": entry_id, "field": bad.field, "reason": bad.reason,
-                                   "detail": bad.detail})  # fmt: skip
-    clips = schema.from_rows(rows, schema.CLIPS, "ssv2 clips")
+    with _gc_paused():
+        clips, rejections = _read_inputs(reader, Path(train), Path(validation), test and Path(test), strict_entries)
     clips = clips.set_column(clips.schema.get_field_index("split"), "split", assign_splits(clips))
     check_no_leakage(clips)
-    report = _report(clips, rejections, num_inputs=len(rows) + len(rejections),
+    report = _report(clips, rejections, num_inputs=clips.num_rows + len(rejections),
                      profile=profile if templates is None else str(templates_path))  # fmt: skip
     ws = Workspace.create(workspace)
     with ws.lock("ssv2 build"):
-        current = ws.load_clips()
-        ws.replace_clips(clips, drop=pc.equal(current["source"], "ssv2"))
+        ws.replace_clips(clips, drop_source="ssv2")
         ws.replace_rejected("ssv2", schema.from_rows(rejections, schema.REJECTED, "ssv2 rejections"))
         ws.update_meta(mapping={"profile": report["mapping"]["profile"], "templates": str(templates_path),
                                 "sha256": hashlib.sha256(templates_path.read_bytes()).hexdigest()})  # fmt: skip
@@ -320,21 +441,27 @@ def build_ssv2(
     return report
 
 
+def _counts(table: pa.Table, *keys: str) -> dict:
+    """``{value: n}`` (or ``{(v1, v2): n}``) of the non-null ``keys`` of ``table``, sorted."""
+    grouped = table.select(list(keys)).drop_null().group_by(list(keys)).aggregate([([], "count_all")])
+    columns = [grouped[k].to_pylist() for k in keys]
+    values = zip(*columns, strict=True) if len(keys) > 1 else columns[0]
+    return dict(sorted(zip(values, grouped["count_all"].to_pylist(), strict=True)))
+
+
 def _report(clips: pa.Table, rejections: list[dict], num_inputs: int, profile: str) -> dict:
-    split_counts = Counter(clips["split"].to_pylist())
-    kept = clips.filter(pc.is_valid(clips["primitive"]))
-    per_primitive: dict[str, dict[str, int]] = {}
-    for split, primitive in zip(kept["split"].to_pylist(), kept["primitive"].to_pylist(), strict=True):
-        per_primitive.setdefault(primitive, Counter())[split] += 1
-    missing = pc.sum(pc.equal(clips["video_status"], "missing")).as_py() or 0
+    per_primitive: dict[str, dict[str, int]] = {p: {} for p in schema.PRIMITIVES}
+    for (primitive, split), n in _counts(clips, "primitive", "split").items():
+        per_primitive[primitive][split] = n
     report = {
         "input_entries": num_inputs,
-        "splits": dict(sorted(split_counts.items())),
-        "excluded": dict(sorted(Counter(r for r in clips["excluded_reason"].to_pylist() if r).items())),
+        "splits": _counts(clips, "split"),
+        "excluded": _counts(clips, "excluded_reason"),
         "rejected": dict(sorted(Counter(r["reason"] for r in rejections).items())),
-        "per_primitive": {p: dict(sorted(per_primitive.get(p, {}).items())) for p in schema.PRIMITIVES},
-        "object_sets": dict(sorted(Counter(kept["object_set"].to_pylist()).items())),
-        "videos": {"checked": clips["video_status"].null_count != clips.num_rows, "missing": missing},
+        "per_primitive": per_primitive,
+        "object_sets": _counts(clips.filter(pc.is_valid(clips["primitive"])), "object_set"),
+        "videos": {"checked": clips["video_status"].null_count != clips.num_rows,
+                   "missing": _counts(clips, "video_status").get("missing", 0)},  # fmt: skip
         "paper": PAPER_FIGURES,
         "mapping": {"profile": profile},
     }

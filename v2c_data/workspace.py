@@ -219,23 +219,23 @@ class Workspace:
         return read_parquet(self.rejected_path, schema.REJECTED)
 
     def write_clips(self, clips: pa.Table) -> None:
-        """Replace ``clips.parquet`` with ``clips`` sorted by clip id (so equal inputs give equal bytes)."""
-        clips = schema.validate(clips, schema.CLIPS, str(self.clips_path))
-        write_parquet_atomic(self.clips_path, clips.sort_by("clip_id"), schema.CLIPS)
+        """Replace ``clips.parquet`` with ``clips``, in the given order (equal inputs give equal bytes)."""
+        write_parquet_atomic(self.clips_path, clips, schema.CLIPS)
 
-    def replace_clips(self, new: pa.Table, *, drop: pa.ChunkedArray | pa.Array | None = None) -> pa.Table:
-        """Upsert ``new`` rows by clip id; rows matching the boolean mask ``drop`` are removed first.
+    def replace_clips(self, new: pa.Table, *, drop_source: str | None = None) -> pa.Table:
+        """Upsert ``new`` rows by clip id; with ``drop_source`` every row of that source is removed first.
 
-        Returns the table written.
+        Kept rows stay in their order and ``new`` rows follow in theirs, so the same history of writes
+        gives the same file. Returns the table written.
         """
         current = self.load_clips()
-        if drop is not None:
-            current = current.filter(pc.invert(drop))
+        if drop_source is not None:
+            current = current.filter(pc.not_equal(current["source"], drop_source))
         new = schema.validate(new, schema.CLIPS, "new clips")
         keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
         merged = pa.concat_tables([current.filter(keep), new])
         self.write_clips(merged)
-        return merged.sort_by("clip_id")
+        return merged
 
     def replace_rejected(
         self,
