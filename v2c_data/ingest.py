@@ -166,12 +166,16 @@ def _json_line(lines: list[str], name: str) -> int | None:
     return next((n for n, line in enumerate(lines, 1) if name and needle in line), None)
 
 
-def match_labels(rows: list[LabelRow], relative_names: list[str]) -> tuple[dict[str, dict], list[BadLabel]]:
-    """Map each found file (relative name) to its label columns; bad or unmatched rows are returned."""
+def match_labels(
+    rows: list[LabelRow], relative_names: list[str]
+) -> tuple[dict[str, dict], dict[str, LabelRow], list[BadLabel]]:
+    """Map each found file (relative name) to its label columns and to its sidecar row; bad or unmatched
+    rows are returned too."""
     by_relative = {name.lower(): name for name in relative_names}
     basenames = Counter(Path(name).name.lower() for name in relative_names)
     by_basename = {Path(name).name.lower(): name for name in relative_names}
     labels: dict[str, dict] = {}
+    used: dict[str, LabelRow] = {}
     bad: list[BadLabel] = []
     for row in rows:
         key = row.file.replace("\\", "/").strip("/").lower()
@@ -187,9 +191,10 @@ def match_labels(rows: list[LabelRow], relative_names: list[str]) -> tuple[dict[
         else:
             try:
                 labels[target] = label_to_columns(row.fields)
+                used[target] = row
             except LabelError as err:
                 bad.append(BadLabel(row.line, row.entry, row.file, err.field, "bad_command", str(err)))
-    return labels, bad
+    return labels, used, bad
 
 
 # ---- files -----------------------------------------------------------------------------------------
@@ -274,10 +279,11 @@ def ingest_recorded(
     files = find_videos(root)
     names = [p.relative_to(root).as_posix() for p in files]
     label_rows = load_label_rows(labels) if labels else []
-    label_of, bad_labels = match_labels(label_rows, names)
+    label_of, label_rows_of, bad_labels = match_labels(label_rows, names)
     ws = Workspace.create(workspace)
     with ws.lock("ingest"):
-        return _Ingest(ws, root, files, names, label_of, bad_labels, labels, len(label_rows)).run(
+        state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
+        return state.run(
             fps, height, tau, top_m, jobs, timeout_s, progress
         )
 
@@ -285,9 +291,9 @@ def ingest_recorded(
 class _Ingest:
     """The state of one ingest run: what was found, decided, written and rejected."""
 
-    def __init__(self, ws, root, files, names, label_of, bad_labels, labels_path, num_label_rows):
+    def __init__(self, ws, root, files, names, matched_labels, labels_path, num_label_rows):
         self.ws, self.root, self.files, self.names = ws, root, files, names
-        self.label_of, self.bad_labels = label_of, bad_labels
+        self.label_of, self.label_rows_of, self.bad_labels = matched_labels
         self.labels_path = str(Path(labels_path).resolve()) if labels_path else None
         self.num_label_rows = num_label_rows
         self.pending_rows: list[dict] = []
@@ -301,7 +307,8 @@ class _Ingest:
 
     def flush(self) -> None:
         if self.pending_rows:
-            self.ws.replace_clips(schema.from_rows(self.pending_rows, schema.CLIPS, "ingested clips"))
+            rows = sorted(self.pending_rows, key=lambda row: row["clip_id"])  # same files, same order
+            self.ws.replace_clips(schema.from_rows(rows, schema.CLIPS, "ingested clips"))
             self.pending_rows = []
 
     def run(self, fps, height, tau, top_m, jobs, timeout_s, progress) -> dict:
@@ -310,21 +317,26 @@ class _Ingest:
         clips = self.ws.load_clips()
         existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
         tasks, task_files, seen = [], [], {}
-        for path, name, (sha, reason, detail) in zip(self.files, self.names, hashes, strict=True):
+        # labelled files first, so that of two copies of one video the labelled one is kept
+        order = sorted(range(len(self.files)), key=lambda i: (self.names[i] not in self.label_of, self.names[i]))
+        for path, name, (sha, reason, detail) in ((self.files[i], self.names[i], hashes[i]) for i in order):
             if sha is None:
                 self.reject(path, name, reason, detail)
             elif sha in existing and existing[sha]["video_path"] == str(path):
                 self.counts["skipped"] += 1
                 if name in self.label_of:  # a rerun with a (new) sidecar relabels without decoding
-                    self.pending_rows.append({**existing[sha], **self.label_of[name], "split": "self"})
                     self.counts["labels_applied"] += 1
+                    relabelled = {**existing[sha], **self.label_of[name], "split": "self"}
+                    if relabelled != existing[sha]:
+                        self.pending_rows.append(relabelled)
             elif sha in existing or sha in seen:
                 first = existing[sha]["video_path"] if sha in existing else str(seen[sha])
                 self.duplicates.append({"file": name, "duplicate_of": first, "clip_id": clip_id_of(sha)})
                 self.counts["duplicates"] += 1
                 if name in self.label_of:
+                    row = self.label_rows_of[name]
                     detail = f"{name!r} duplicates {first}; label that file instead"
-                    self.bad_labels.append(BadLabel(None, -1, name, "file", "duplicate_file", detail))
+                    self.bad_labels.append(BadLabel(row.line, row.entry, name, "file", "duplicate_file", detail))
             else:
                 seen[sha] = path
                 out_dir = self.ws.clip_media_dir(clip_id_of(sha))

@@ -146,6 +146,7 @@ def test_fill_keyframes_on_the_sample_workspace_resumes(sample_workspace):
             assert row["num_frames"] > 0 and row["sha256"]
             assert all((ws.media_dir / p).is_file() for p in row["keyframe_paths"])
             assert row["keyframe_paths"][0].startswith("ssv2/")
+    assert ws.load_clips()["clip_id"].to_pylist() == clips["clip_id"].to_pylist()  # rows stay where they were
     again = fill_keyframes(ws.root, tau=1.0, top_m=3, progress=False)
     assert again["done"] == 0 and again["skipped"] == first["done"]
     result = CliRunner().invoke(cli, ["keyframes", str(ws.root), "--force", "--top-m", "1"])

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 from rich.progress import Progress
 
@@ -258,6 +259,20 @@ def scan_video(
 PROBE_COLUMNS = ("num_frames", "fps", "width", "height", "duration_s", "codec", "rotation")
 
 
+FLUSH_EVERY = 200  # clips; clips.parquet is rewritten this often, so an interrupted run loses little
+
+
+def _update_in_place(ws: Workspace, rows: list[dict]) -> None:
+    """Replace the clips of ``rows`` (by id) where they stand, keeping the table's row order."""
+    current = ws.load_clips()
+    new = schema.from_rows(rows, schema.CLIPS, "keyframes")
+    keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
+    kept = current.filter(keep).append_column("_position", pc.indices_nonzero(keep))
+    position = pc.index_in(new["clip_id"], value_set=current["clip_id"]).cast(pa.uint64())
+    merged = pa.concat_tables([kept, new.append_column("_position", position)])
+    ws.write_clips(merged.sort_by("_position").drop_columns(["_position"]))
+
+
 def _resolve(root: Path, video_path: str) -> Path:
     path = Path(video_path)
     return path if path.is_absolute() else root / path
@@ -321,10 +336,10 @@ def fill_keyframes(
                 done.append(row)
                 counts["done"] += 1
                 counts["fallback"] += result.fallback
-                if len(done) % 200 == 0:
-                    ws.replace_clips(schema.from_rows(done[-200:], schema.CLIPS, "keyframes"))
-        if len(done) % 200:
-            ws.replace_clips(schema.from_rows(done[-(len(done) % 200) :], schema.CLIPS, "keyframes"))
+                if len(done) % FLUSH_EVERY == 0:
+                    _update_in_place(ws, done[-FLUSH_EVERY:])
+        if len(done) % FLUSH_EVERY:
+            _update_in_place(ws, done[-(len(done) % FLUSH_EVERY) :])
         report = {
             "clips_with_video": len(rows),
             "done": counts["done"],
