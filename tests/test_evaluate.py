@@ -294,14 +294,23 @@ def test_workspace_run_predictions(tmp_path) -> None:
     rows = [{"clip_id": c, "run": "r1", "status": "ok", "command": cmd, "action": cmd.split()[0],
              "action_topk": [{"action": cmd.split()[0], "score": 1.0}]}
             for c, cmd in zip(frame["clip_id"], frame["command"], strict=True)]  # fmt: skip
-    rows[0].update(status="failed", command=None, action=None, action_topk=None)
+    for row in rows:
+        row["action_source"] = "model"
+    rows[0].update(status="failed", command=None, action=None, action_topk=None, action_source="none")
+    rows[1]["action_source"] = "label"  # the pipeline copied the label: not a prediction
     path = tmp_path / "predictions" / "r1.parquet"
     path.parent.mkdir()
     pq.write_table(schema.from_rows(rows, schema.PREDICTIONS, "p"), path)
     run = ev.evaluate([path], gt, tokenizer="python", meteor=False).runs[0]
     assert run.name == "r1" and run.sets["overall"]["n"] == 5
     assert any("1 clips have no predicted command" in note for note in run.notes)
-    assert run.action["top1"] == pytest.approx(0.8)
+    assert run.action["n"] == 4 and run.action["top1"] == pytest.approx(0.75)  # row 0 wrong, row 1 left out
+    assert any("1 clips have their label's action" in note for note in run.notes)
+    for row in rows:
+        row["action_source"] = "label"
+    pq.write_table(schema.from_rows(rows, schema.PREDICTIONS, "p"), path)
+    run = ev.evaluate([path], gt, tokenizer="python", meteor=False).runs[0]
+    assert run.action is None and any("actions come from the clips' labels" in note for note in run.notes)
 
 
 @pytest.mark.parametrize(

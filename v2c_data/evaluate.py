@@ -187,8 +187,8 @@ class CommandScorer:
     """BLEU-1..4, ROUGE-L, METEOR and CIDEr of command pairs, by pycocoevalcap, cached per unique string.
 
     Not a tokenizer-free scorer: references and hypotheses are sanitised and tokenised first (see the
-    module note). The METEOR JVM starts on the first :meth:`score` and stops at :meth:`close`; use the
-    scorer as a context manager and reuse it for every set and run of an evaluation.
+    module note). The METEOR JVM starts with the scorer (it loads in the background) and stops at
+    :meth:`close`; use the scorer as a context manager and reuse it for every set and run of an evaluation.
 
     Args:
         tokenizer: ``"auto"`` (PTB jar when Java is present, else Python), ``"ptb"`` or ``"python"``.
@@ -213,7 +213,9 @@ class CommandScorer:
         elif meteor is False:
             self.notes.append("METEOR not requested: reported as missing")
         self.with_meteor = meteor and has_java
-        self._jar: _MeteorJar | None = None
+        # Started now: the JVM loads METEOR's paraphrase table while the strings are tokenised and cooked.
+        self._jar: _MeteorJar | None = _MeteorJar() if self.with_meteor else None
+        self._closed = False
         self._tokens: dict[str, str] = {}
         self._bleu_refs: dict[str, tuple] = {}
         self._bleu_tests: dict[tuple[str, str], dict] = {}
@@ -228,10 +230,11 @@ class CommandScorer:
         self.close()
 
     def close(self) -> None:
-        """Stop the METEOR JVM, if it was started."""
+        """Stop the METEOR JVM; the scorer cannot compute METEOR afterwards."""
         if self._jar is not None:
             self._jar.close()
             self._jar = None
+        self.with_meteor, self._closed = False, True
 
     def tokenize(self, texts: Sequence[str | None]) -> list[str]:
         """Sanitised, tokenised ``texts`` (each unique string tokenised once per scorer)."""
@@ -256,6 +259,8 @@ class CommandScorer:
         A missing or empty hypothesis scores 0 on its clip; a set of no clips has None metrics. References
         must be non-empty (raise :class:`EvaluationError` otherwise).
         """
+        if self._closed:
+            raise EvaluationError("this CommandScorer is closed; make a new one")
         if len(references) != len(hypotheses):
             raise EvaluationError(f"{len(references)} references but {len(hypotheses)} hypotheses")
         refs = self.tokenize(references)
@@ -285,10 +290,7 @@ class CommandScorer:
                     self._cider_counts[text] = cider_scorer.precook(text)
             self._rouge[ref, hyp] = rouge.calc_score([hyp], [ref])
         if self.with_meteor:
-            todo = [p for p in new_pairs if p not in self._meteor_stats]
-            if todo:
-                if self._jar is None:
-                    self._jar = _MeteorJar()
+            if todo := [p for p in new_pairs if p not in self._meteor_stats]:
                 self._meteor_stats.update(zip(todo, self._jar.stats(todo), strict=True))
 
     def _score_set(self, pairs: Sequence[tuple[str, str]]) -> dict[str, float | int | None]:
@@ -304,7 +306,7 @@ class CommandScorer:
         bleu_scores, _ = bleu.compute_score(option="closest", verbose=0)
         result.update(zip(("bleu1", "bleu2", "bleu3", "bleu4"), map(float, bleu_scores), strict=True))
         result["rouge_l"] = float(np.mean(np.array([self._rouge[pair] for pair in pairs])))
-        if self.with_meteor and self._jar is not None:
+        if self.with_meteor:
             result["meteor"] = self._jar.corpus_score([self._meteor_stats[pair] for pair in pairs])[0]
         cider = CiderScorer(n=4, sigma=6.0)  # what Cider().compute_score builds
         cider.crefs = [[self._cider_counts[ref]] for ref, _ in pairs]
@@ -453,9 +455,11 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
 
     Reads a workspace run (``WS/predictions/RUN.parquet``), ``v2c test-action`` output (no command: action
     metrics only) or any Parquet/JSONL/CSV with ``clip_id`` and ``command`` and/or ``action_topk``/``action``.
+    A row whose ``action_source`` is ``label`` (the pipeline copied the clip's label primitive) has ``topk``
+    None: it is not a model's prediction and must not count as one.
     """
     path = Path(path)
-    frame = _check_ids(read_table(path, ["clip_id", "command", "action", "action_topk"]), str(path))
+    frame = _check_ids(read_table(path, ["clip_id", "command", "action", "action_topk", "action_source"]), str(path))
     if "command" not in frame.columns and "action_topk" not in frame.columns and "action" not in frame.columns:
         raise EvaluationError(f"{path}: needs a 'command' or 'action_topk' column (found {list(frame.columns)})")
     out = frame[["clip_id"]].copy()
@@ -471,6 +475,9 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
         out["topk"] = [[a] if isinstance(a, str) and a else [] for a in frame["action"]]
     if "topk" in out.columns:
         _check_actions(out["topk"].map(lambda t: t[0] if t else None), out["clip_id"], f"{path}: field 'action'")
+        if "action_source" in frame.columns:
+            from_label = (frame["action_source"] == "label").to_numpy()
+            out["topk"] = [None if label else t for t, label in zip(out["topk"], from_label, strict=True)]
     return out
 
 
@@ -756,16 +763,31 @@ def _score_run(scorer: CommandScorer, name: str, path: Path, truth: pd.DataFrame
                 notes.append(f"set {set_name} has no clips: its metrics are missing")
     else:
         notes.append("predictions have no 'command' column (action predictions only): command metrics not computed")
-    action = None
-    if "topk" in joined.columns and "action" in joined.columns and joined["action"].notna().all():
-        action = action_metrics(joined["action"].tolist(), joined["topk"].tolist())
-        action["sets"] = {}
-        for set_name, positions in rows.items():
-            part = action_metrics(joined["action"].iloc[positions].tolist(), joined["topk"].iloc[positions].tolist())
-            action["sets"][set_name] = {k: part[k] for k in ("n", "top1", "top5")}
-    elif "topk" in joined.columns:
-        notes.append("ground truth has no 'action' for every clip: action metrics not computed")
+    action = _score_actions(joined, rows, notes) if "topk" in joined.columns else None
     return RunResult(name=name, path=str(path), sets=sets, action=action, missing=missing, notes=notes)
+
+
+def _score_actions(joined: pd.DataFrame, rows: Mapping[str, np.ndarray], notes: list[str]) -> dict | None:
+    """Action metrics of the clips whose action came from a model, overall and per set."""
+    if "action" not in joined.columns or joined["action"].isna().any():
+        notes.append("ground truth has no 'action' for every clip: action metrics not computed")
+        return None
+    by_model = np.array([t is not None for t in joined["topk"]], dtype=bool)
+    if not by_model.any():
+        notes.append("actions come from the clips' labels (action_source = label), not from a model: "
+                     "action metrics not computed")  # fmt: skip
+        return None
+    if not by_model.all():
+        notes.append(f"{int((~by_model).sum())} clips have their label's action (action_source = label): "
+                     "left out of the action metrics")  # fmt: skip
+    truth, topk = joined["action"].to_numpy(), joined["topk"].to_numpy()
+    action = action_metrics(truth[by_model].tolist(), topk[by_model].tolist())
+    action["sets"] = {}
+    for set_name, positions in rows.items():
+        keep = positions[by_model[positions]]
+        part = action_metrics(truth[keep].tolist(), topk[keep].tolist())
+        action["sets"][set_name] = {k: part[k] for k in ("n", "top1", "top5")}
+    return action
 
 
 def _relative_gains(run: RunResult, base: RunResult) -> dict[str, dict[str, float | None]]:
@@ -813,8 +835,8 @@ def evaluate(
         raise EvaluationError(f"two predictions files are named {duplicated[0]!r}; name them with NAME=PATH")
     if baseline is not None and baseline not in names:
         raise EvaluationError(f"baseline {baseline!r} is not one of the runs ({', '.join(names)})")
-    truth = load_ground_truth(ground_truth, splits)
-    with CommandScorer(tokenizer=tokenizer, meteor=meteor) as scorer:
+    with CommandScorer(tokenizer=tokenizer, meteor=meteor) as scorer:  # METEOR's JVM loads meanwhile
+        truth = load_ground_truth(ground_truth, splits)
         runs = [_score_run(scorer, name, Path(path), truth, by) for name, path in runs_in]
         tokenizer_used, notes = scorer.tokenizer, list(scorer.notes)
     if baseline is not None:
