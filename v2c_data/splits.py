@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -30,16 +29,19 @@ class LeakageError(V2CError):
 
 def assign_splits(clips: pa.Table) -> pa.Array:
     """The split of every row, from ``source_split``, ``excluded_reason``, ``primitive`` and ``object_set``."""
-    source = clips["source_split"].to_numpy(zero_copy_only=False).astype(object)
-    excluded = clips["excluded_reason"].is_valid().to_numpy(zero_copy_only=False)
-    labelled = clips["primitive"].is_valid().to_numpy(zero_copy_only=False)
-    novel = pc.fill_null(pc.equal(clips["object_set"], "novel"), False).to_numpy(zero_copy_only=False)
-    split = np.select(
-        [excluded, ~labelled, source == "self", novel, source == "train", source == "validation"],
-        ["excluded", "unlabelled", "self", "test_novel", "train", "test"],
-        default="unlabelled",
-    )
-    return pa.array(split.tolist(), pa.string())
+    source = clips["source_split"]
+    rules = [  # the first rule that holds gives the split
+        (pc.is_valid(clips["excluded_reason"]), "excluded"),
+        (pc.is_null(clips["primitive"]), "unlabelled"),
+        (pc.equal(source, "self"), "self"),
+        (pc.equal(clips["object_set"], "novel"), "test_novel"),
+        (pc.equal(source, "train"), "train"),
+        (pc.equal(source, "validation"), "test"),
+    ]
+    split = pa.scalar("unlabelled")
+    for condition, name in reversed(rules):
+        split = pc.if_else(pc.fill_null(condition, False), name, split)
+    return split.combine_chunks() if isinstance(split, pa.ChunkedArray) else split
 
 
 def check_no_leakage(clips: pa.Table) -> None:

@@ -25,7 +25,6 @@ import contextlib
 import csv
 import gc
 import hashlib
-import itertools
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -340,7 +339,7 @@ class _EntryReader:
             "source": pa.array(["ssv2"] * n, pa.string()),
             "source_split": pa.array(source_split, pa.string()),
             "template_id": templates["template_id"], "template": templates["template"],
-            "label": pa.array(label, pa.string()), "placeholders": _string_lists(placeholders),
+            "label": pa.array(label, pa.string()), "placeholders": pa.array(placeholders, pa.list_(pa.string())),
             "object_text": pa.array(object_text, pa.string()), "target_text": pa.array(target_text, pa.string()),
             **{name: derived[name] for name in _DERIVED},
         }  # fmt: skip
@@ -351,15 +350,6 @@ class _EntryReader:
             arrays["video_status"] = pc.if_else(present, "ok", "missing")
         table = pa.table({f.name: arrays.get(f.name, pa.nulls(n, f.type)) for f in schema.CLIPS})
         return schema.validate(table, schema.CLIPS, "ssv2 clips")
-
-
-def _string_lists(lists: tuple[list[str] | None, ...]) -> pa.Array:
-    """``pa.array(lists, list<string>)``, built from flat values and offsets (10x faster for 200k rows)."""
-    lengths = [len(values) if values is not None else 0 for values in lists]
-    offsets = pa.array([0, *itertools.accumulate(lengths)], pa.int32())
-    flat = pa.array(list(itertools.chain.from_iterable(v for v in lists if v is not None)), pa.string())
-    mask = pa.array([values is None for values in lists], pa.bool_())
-    return pa.ListArray.from_arrays(offsets, flat, mask=mask)
 
 
 @contextlib.contextmanager
@@ -427,6 +417,7 @@ def build_ssv2(
     reader = _EntryReader(rules, Path(videos) if videos is not None else None)
     with _gc_paused():
         clips, rejections = _read_inputs(reader, Path(train), Path(validation), test and Path(test), strict_entries)
+        del reader
     clips = clips.set_column(clips.schema.get_field_index("split"), "split", assign_splits(clips))
     check_no_leakage(clips)
     report = _report(clips, rejections, num_inputs=clips.num_rows + len(rejections),
