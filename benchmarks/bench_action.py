@@ -3,8 +3,8 @@
 Usage: ``python benchmarks/bench_action.py [--segments 8] [--size 224] [--iters 3] [--cuda-batch 32]``
 
 What it measures, each against a baseline run in the same process:
-- CPU forward (inference) clips/s of 8 x 224 x 224 clips, TSM vs the same ResNet-50 without the shift
-  (a TSN baseline): the ratio is the cost of the temporal shift.
+- CPU forward (inference) clips/s of 8 x 224 x 224 clips (best of ``--iters``), TSM vs the same
+  ResNet-50 without the shift (a TSN baseline), timed alternately: the ratio is the cost of the shift.
 - Data clips/s of one loader process (decode a 4 s, 12 fps, 240 px-high webm like SSv2's, sample 8
   segments, 3-crop) vs model clips/s: how many DataLoader workers keep the model fed.
 - On CUDA (when present): training clips/s (SGD step, fp16 mixed precision vs fp32) and inference clips/s
@@ -48,12 +48,20 @@ def clips_per_s(step, clips_per_step: int, iters: int, sync=lambda: None) -> flo
 
 
 def bench_cpu_forward(segments: int, size: int, iters: int) -> dict[str, float]:
+    """Best-of-``iters`` forward clips/s, TSM and TSN timed alternately so that load from other jobs on a
+    shared machine hits both alike."""
     clips = torch.randn(1, segments, 3, size, size)
-    results = {}
-    for name, model in (("tsm", TSM(segments).eval()), ("tsn_baseline", plain_resnet(TSM(segments)).eval())):
-        with torch.inference_mode():
-            results[name] = clips_per_s(lambda m=model: m(clips), 1, iters)
-    return results
+    models = {"tsm": TSM(segments).eval(), "tsn_baseline": plain_resnet(TSM(segments)).eval()}
+    best = dict.fromkeys(models, float("inf"))
+    with torch.inference_mode():
+        for model in models.values():
+            model(clips)  # warm-up
+        for _ in range(iters):
+            for name, model in models.items():
+                start = time.perf_counter()
+                model(clips)
+                best[name] = min(best[name], time.perf_counter() - start)
+    return {name: 1.0 / seconds for name, seconds in best.items()}
 
 
 def synthetic_ssv2_frames(rng: np.random.Generator, num_frames: int = 48) -> np.ndarray:
@@ -111,7 +119,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--segments", type=int, default=8)
     parser.add_argument("--size", type=int, default=224)
-    parser.add_argument("--iters", type=int, default=3, help="Timed runs (after one warm-up) per figure.")
+    parser.add_argument("--iters", type=int, default=5, help="Timed runs (after one warm-up) per CPU figure.")
     parser.add_argument("--cuda-iters", type=int, default=10)
     parser.add_argument("--cuda-batch", type=int, default=32)
     args = parser.parse_args()

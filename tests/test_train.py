@@ -202,3 +202,23 @@ def test_copy_of_export_keeps_relative_paths(tiny_export, tmp_path):
     table = load_export_split(moved / "exports" / "tiny", "train")
     paths = resolve_video_paths(table.column("video_path").to_pylist(), moved / "exports" / "tiny")
     assert all(p.startswith(str(moved)) for p in paths)
+
+
+def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_path):
+    # The real chain: SSv2-format sample -> build -> export -> decode -> predict -> predictions Parquet.
+    from v2c_data.export import export_workspace
+    from v2c_data.pipeline.action import TSM
+
+    export_dir = export_workspace(sample_workspace, "v1").path
+    train = load_export_split(export_dir, "train")
+    paths = resolve_video_paths(train.column("video_path").to_pylist(), export_dir)
+    dataset = ExportClips(paths, train.column("action_id").to_pylist(), num_segments=2, crop_size=32, train=True)
+    frames, _, _, error = dataset[0]
+    assert error is None and frames.shape == (2, 3, 32, 32)
+    weights = tmp_path / "tsm.pth"
+    torch.save(TSM(num_segments=2).state_dict(), weights)
+    report = run_action_test(weights, export_dir, splits=("test",), num_crops=1, num_segments=2, crop_size=32,
+                             workers=0, batch_size=16)
+    test = load_export_split(export_dir, "test")
+    assert report.metrics["test"]["n"] + report.metrics["test"]["skipped"] == test.num_rows
+    assert read_parquet(report.predictions_path, schema.ACTION_PREDICTIONS).num_rows == report.metrics["test"]["n"]

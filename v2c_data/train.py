@@ -121,10 +121,11 @@ def load_export_split(export_dir: Path, split: str, required: bool = False) -> p
 
 
 def resolve_video_paths(paths: list[str | None], export_dir: Path, video_root: Path | None = None) -> list[str | None]:
-    """Absolute video paths: relative ones are looked up under ``video_root``, the workspace, the export."""
+    """Absolute video paths: relative ones are looked up under ``video_root``, the workspace, the export
+    folder and the current folder, in that order (the first that exists wins)."""
     export_dir = Path(export_dir).resolve()
     roots = [Path(video_root)] if video_root is not None else []
-    roots += [export_dir.parent.parent, export_dir]
+    roots += [export_dir.parent.parent, export_dir, Path.cwd()]
     resolved: list[str | None] = []
     for path in paths:
         if path is None or Path(path).is_absolute():

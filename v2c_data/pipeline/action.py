@@ -65,9 +65,11 @@ def temporal_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> tor
         raise ValueError(f"temporal_shift: {frames} frames is not a multiple of {num_segments} segments")
     clips = x.view(frames // num_segments, num_segments, channels, height, width)
     fold = channels // fold_div
-    out = torch.zeros_like(clips)
+    out = torch.empty_like(clips)  # one pass over the features: each element written once
     out[:, :-1, :fold] = clips[:, 1:, :fold]
+    out[:, -1, :fold] = 0
     out[:, 1:, fold : 2 * fold] = clips[:, :-1, fold : 2 * fold]
+    out[:, 0, fold : 2 * fold] = 0
     out[:, :, 2 * fold :] = clips[:, :, 2 * fold :]
     return out.view(frames, channels, height, width)
 
