@@ -615,10 +615,10 @@ class EvaluationReport:
         rule = "|---|---:|" + "---:|" * len(METRICS)
         for set_name in dict.fromkeys(s for run in self.runs for s in run.sets):
             lines += [f"## {SET_TITLES.get(set_name, set_name)}", "", header, rule]
-            for run in self.runs:
-                scores = run.sets.get(set_name, {})
+            for run in (run for run in self.runs if set_name in run.sets):
+                scores = run.sets[set_name]
                 cells = [_fmt(scores.get(m)) for m in METRICS]
-                lines.append(f"| {run.name} | {scores.get('n', '')} | " + " | ".join(cells) + " |")
+                lines.append(f"| {run.name} | {scores['n']} | " + " | ".join(cells) + " |")
             gains = [run for run in self.runs if run.gain and set_name in run.gain]
             if gains:
                 lines += ["", f"Relative gain over `{self.baseline}`:", "", header, rule]
