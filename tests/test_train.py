@@ -222,3 +222,13 @@ def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_pa
     test = load_export_split(export_dir, "test")
     assert report.metrics["test"]["n"] + report.metrics["test"]["skipped"] == test.num_rows
     assert read_parquet(report.predictions_path, schema.ACTION_PREDICTIONS).num_rows == report.metrics["test"]["n"]
+    # A workspace instead of an export: its clips, the unlabelled ones too (predicted, not scored).
+    result = CliRunner().invoke(cli, ["test-action", str(weights), str(sample_workspace.root), "--split", "test",
+                                      "--split", "unlabelled", "--segments", "2", "--crop-size", "32", "--crops", "1",
+                                      "--workers", "0", "--batch-size", "16", "--out", str(tmp_path / "ws.parquet")])
+    assert result.exit_code == 0, result.output
+    predicted = read_parquet(tmp_path / "ws.parquet", schema.ACTION_PREDICTIONS)
+    clips = sample_workspace.load_clips().to_pandas()
+    unlabelled = set(clips.loc[clips["split"] == "unlabelled", "clip_id"])
+    assert unlabelled and unlabelled <= set(predicted.column("clip_id").to_pylist())
+    assert "unlabelled: top-1 -  top-5 -  (n=0" in result.output

@@ -157,8 +157,9 @@ def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, vide
 @click.argument("export_dir", type=EXISTING_DIR)
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
               help="Predictions Parquet [CHECKPOINT_DIR/action_predictions.parquet]; metrics go beside it (.json).")
-@click.option("--split", "splits", multiple=True, type=click.Choice(["train", "test", "test_novel", "self"]),
-              help="Splits to test (repeatable) [test, test_novel, self where present].")
+@click.option("--split", "splits", multiple=True,
+              type=click.Choice(["train", "test", "test_novel", "self", "unlabelled"]),
+              help="Splits to test (repeatable) [test, test_novel, self (+ unlabelled for a workspace) present].")
 @click.option("--crops", "num_crops", type=click.Choice(["1", "3"]), default="3", show_default=True,
               help="Centre crop, or left/centre/right at full height.")
 @click.option("--clips", "num_clips", type=click.Choice(["1", "2"]), default="1", show_default=True,
@@ -171,7 +172,10 @@ def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, vide
 @click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
 def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, ...], num_crops: str,
                         num_clips: str, **options) -> None:
-    """Test a TSM checkpoint on EXPORT_DIR: top-1 / top-5 per split and a top-5 predictions Parquet."""
+    """Test a TSM checkpoint on EXPORT_DIR: top-1 / top-5 per split and a top-5 predictions Parquet.
+
+    EXPORT_DIR may also be a workspace: its clips (unlabelled ones too) are predicted for `v2c predict --action`.
+    """
     from v2c_data.train import run_action_test
 
     report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import torch
 from rich.console import Console
 from rich.markup import escape
@@ -46,9 +47,11 @@ from v2c_data.pipeline.action import (
     train_crop,
 )
 from v2c_data.video import read_frames
-from v2c_data.workspace import atomic_path, read_parquet, write_json_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, atomic_path, read_parquet, write_json_atomic, write_parquet_atomic
 
 TOP_K = 5
+EXPORT_TEST_SPLITS = ("test", "test_novel", "self")
+WORKSPACE_TEST_SPLITS = ("test", "test_novel", "self", "unlabelled")
 CHECKPOINT_NAME = "last.pt"
 NO_IMAGENET_MESSAGE = (
     "no ImageNet weights: training the backbone from random initialisation. The paper's results need "
@@ -120,12 +123,30 @@ def load_export_split(export_dir: Path, split: str, required: bool = False) -> p
     return read_parquet(path, schema.EXPORT)
 
 
+def is_workspace(path: Path) -> bool:
+    """Whether ``path`` is a workspace (has ``clips.parquet``) rather than an export folder."""
+    return (Path(path) / "clips.parquet").is_file()
+
+
+def load_test_split(source: Path, split: str) -> pa.Table:
+    """``clip_id, video_path, action_id`` of one split of an export folder, or of a workspace's clips
+    (its ``primitive`` as the label, null for unlabelled clips): what :func:`run_action_test` predicts."""
+    if not is_workspace(source):
+        return load_export_split(source, split, required=True).select(["clip_id", "video_path", "action_id"])
+    clips = Workspace.open(source).load_clips()
+    clips = clips.filter(pc.equal(clips["split"], split))
+    ids = [None if p is None else schema.PRIMITIVES.index(p) for p in clips["primitive"].to_pylist()]
+    return pa.table({"clip_id": clips["clip_id"], "video_path": clips["video_path"],
+                     "action_id": pa.array(ids, pa.int32())})  # fmt: skip
+
+
 def resolve_video_paths(paths: list[str | None], export_dir: Path, video_root: Path | None = None) -> list[str | None]:
     """Absolute video paths: relative ones are looked up under ``video_root``, the workspace, the export
     folder and the current folder, in that order (the first that exists wins)."""
     export_dir = Path(export_dir).resolve()
+    workspace = export_dir if is_workspace(export_dir) else export_dir.parent.parent
     roots = [Path(video_root)] if video_root is not None else []
-    roots += [export_dir.parent.parent, export_dir, Path.cwd()]
+    roots += [workspace, export_dir, Path.cwd()]
     resolved: list[str | None] = []
     for path in paths:
         if path is None or Path(path).is_absolute():
@@ -489,8 +510,11 @@ def run_action_test(
     video_root: str | Path | None = None,
     console: Console | None = None,
 ) -> ActionTestReport:
-    """Predict every clip of ``splits`` (default: the test, test_novel and self files present) and score them.
+    """Predict every clip of ``splits`` of an export folder or a workspace, and score the labelled ones.
 
+    ``export_dir`` is an export folder (default splits: the test, test_novel and self files present) or a
+    workspace (its clips.parquet; default splits: test, test_novel, self, unlabelled), which gives action
+    predictions for clips that have no label yet, for ``v2c predict --action``.
     Writes ``out`` (default ``CHECKPOINT_DIR/action_predictions.parquet``, ``schema.ACTION_PREDICTIONS``)
     and its metrics beside it (``.json``): per split n, top1, top5 (over labelled clips) and skipped.
     """
@@ -501,13 +525,11 @@ def run_action_test(
     torch_device = resolve_device(device)
     model.to(torch_device).eval()
     crop_size = crop_size or config.get("crop_size", 224)
-    splits = splits or tuple(s for s in schema.EXPORT_SPLITS if s != "train" and (export_dir / f"{s}.parquet").exists())
-    if not splits:
-        raise TrainError(f"{export_dir}: no test.parquet, test_novel.parquet or self.parquet to test on")
+    splits = splits or _default_test_splits(export_dir)
     rows: list[dict] = []
     metrics: dict[str, dict[str, float | int]] = {}
     for split in splits:
-        table = load_export_split(export_dir, split, required=True)
+        table = load_test_split(export_dir, split)
         split_rows, skipped = _predict_split(
             model,
             table,
@@ -539,6 +561,18 @@ def run_action_test(
         },
     )
     return ActionTestReport(out, metrics_path, metrics)
+
+
+def _default_test_splits(source: Path) -> tuple[str, ...]:
+    if is_workspace(source):
+        present = set(Workspace.open(source).load_clips().column("split").to_pylist())
+        splits = tuple(s for s in WORKSPACE_TEST_SPLITS if s in present)
+    else:
+        splits = tuple(s for s in EXPORT_TEST_SPLITS if (source / f"{s}.parquet").exists())
+    if not splits:
+        raise TrainError(f"{source}: no {', '.join(WORKSPACE_TEST_SPLITS)} clips (workspace) or "
+                         f"{', '.join(s + '.parquet' for s in EXPORT_TEST_SPLITS)} (export) to test on")  # fmt: skip
+    return splits
 
 
 @torch.no_grad()
