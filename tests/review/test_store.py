@@ -326,3 +326,31 @@ def test_a_busy_journal_waits_for_the_other_writer(tmp_path: Path):
         release.join()
         other.close()
         assert decision.revision == 2 and decision.conflict  # it saw the other writer's row
+
+
+def test_changes_since_gives_exactly_the_rows_appended_after_a_revision(store: ReviewStore):
+    assert store.head_revision() == 0 and store.changes_since(0) == []
+    store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+    store.record("ssv2:2", "ben", "skipped")
+    store.undo_last("ana")
+    assert store.changes_since(0) == [("ssv2:1", "accepted", "ana", 1), ("ssv2:2", "skipped", "ben", 2),
+                                      ("ssv2:1", "undone", "ana", 3)]  # fmt: skip
+    assert store.changes_since(2) == [("ssv2:1", "undone", "ana", 3)]
+    assert store.changes_since(3) == [] and store.head_revision() == 3
+
+
+def test_reads_do_not_wait_for_another_writers_lock(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    with ReviewStore(path) as store:
+        store.record("ssv2:1", "ana", "rejected")
+        other = sqlite3.connect(path, isolation_level=None)
+        other.execute("BEGIN IMMEDIATE")
+        other.execute("INSERT INTO decisions (clip_id, reviewer, status, created_at) VALUES ('ssv2:2', 'x', "
+                      "'rejected', 'now')")  # fmt: skip
+        # The other process holds the write lock with an uncommitted row: queries answer at once, with
+        # the last committed state only.
+        assert store.head_revision() == 1 and store.changes_since(0) == [("ssv2:1", "rejected", "ana", 1)]
+        assert [d.revision for d in store.history("ssv2:1")] == [1]
+        other.execute("COMMIT")
+        other.close()
+        assert store.changes_since(1) == [("ssv2:2", "rejected", "x", 2)]

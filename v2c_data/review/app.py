@@ -398,7 +398,6 @@ class ReviewApp:
         self.auth = auth
 
     def close(self) -> None:
-        self.queue.close()
         self.store.close()
 
     # ---- helpers ---------------------------------------------------------------------------------
@@ -631,6 +630,17 @@ class ReviewApp:
         login = getattr(request, "username", None) if request is not None else None
         return render_progress(self.queue.progress(), login or (reviewer or "").strip())
 
+    def sidebar(self, reviewer, page, split, primitive, object_set, status, disagree, order,
+                request: gr.Request | None = None):  # fmt: skip
+        """The progress line and the queue page in one answer (one round trip after every change)."""
+        return self.progress(reviewer, request), *self.queue_page(page, split, primitive, object_set, status,
+                                                                   disagree, order)  # fmt: skip
+
+    @staticmethod
+    def ping() -> str:
+        """A no-op: tells a client the app answers, and is the benchmark's baseline round trip."""
+        return "ok"
+
     def export(self, name, request: gr.Request | None = None) -> str:
         from v2c_data.export import export_workspace
 
@@ -649,7 +659,7 @@ class ReviewApp:
     def build(self) -> gr.Blocks:  # noqa: PLR0915 - one layout, read top to bottom
         """The Blocks: queue on the left, the clip and its edit fields on the right."""
         any_of = [ANY]
-        with gr.Blocks(title=f"v2c review · {self.ws.root.name}") as demo:
+        with gr.Blocks(title=f"v2c review · {self.ws.root.name}", analytics_enabled=False) as demo:
             gr.HTML(vocabulary_datalist(), elem_classes="v2c-hidden")
             progress = gr.HTML(elem_id="v2c-progress-box")
             with gr.Row():
@@ -734,24 +744,27 @@ class ReviewApp:
                 where,
             ]
             fields = [clip_id, base_revision, action, object_box, preposition, target, note, reviewer]
-            private = {"api_visibility": "private"}
+            # Every event but the export skips Gradio's queue: the browser then sends one HTTP POST
+            # (/gradio_api/run/NAME, behind the same login) and gets the answer in its response, instead of
+            # joining the queue and waiting for the result on the event stream. The handlers are short and
+            # thread-safe (the store serialises writes), so they need no queue to limit their concurrency.
+            fast = {"queue": False, "show_progress": "hidden"}
+            private = {"api_visibility": "private", **fast}
 
             def then_refresh(event):
-                """Chain the progress line and the queue page after ``event``."""
-                event.then(self.progress, [reviewer], progress, **private).then(
-                    self.queue_page, [page, *filters], [table, page_info], **private
-                )
+                """Chain the progress line and the queue page after ``event`` (one round trip)."""
+                event.then(self.sidebar, [reviewer, page, *filters], [progress, table, page_info], **private)
 
             load = demo.load(self.login_name, [reviewer], reviewer, **private)
-            then_refresh(load.then(self.first, filters, view, api_name="first"))
+            then_refresh(load.then(self.first, filters, view, api_name="first", **fast))
             for component in filters:
                 reset = component.input(lambda: 1, None, page, **private)
                 then_refresh(reset.then(self.first, filters, view, **private))
-            page.submit(self.queue_page, [page, *filters], [table, page_info], api_name="queue")
+            page.submit(self.queue_page, [page, *filters], [table, page_info], api_name="queue", **fast)
             table.select(_selected_clip, None, jump, **private).then(self.open_clip, [jump, *filters], view, **private)
-            open_btn.click(self.open_clip, [jump, *filters], view, api_name="open")
-            nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next")
-            previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous")
+            open_btn.click(self.open_clip, [jump, *filters], view, api_name="open", **fast)
+            nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next", **fast)
+            previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous", **fast)
             for button, fn in (
                 (accept, self.accept),
                 (correct, self.correct),
@@ -759,18 +772,20 @@ class ReviewApp:
                 (flag, self.flag),
                 (skip, self.skip),
             ):
-                saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__)
+                saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__, **fast)
                 then_refresh(saving.success(self._advance, [clip_id, saved, *filters], view, **private))
-            then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo"))
+            then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo", **fast))
             for i, box in enumerate((action, object_box, preposition, target)):
                 box.input(
                     self.compose,
                     [clip_id, action, object_box, preposition, target],
                     command,
                     trigger_mode="always_last",
-                    **({"api_name": "compose"} if i == 0 else private),
+                    **({"api_name": "compose", **fast} if i == 0 else private),
                 )
-            export_btn.click(self.export, [export_name], export_out, api_name="export")
+            # The export stays on the queue (seconds long, one at a time) and shows its progress.
+            export_btn.click(self.export, [export_name], export_out, api_name="export", concurrency_limit=1)
+            gr.api(self.ping, api_name="ping", queue=False)
         return demo
 
     def _advance(self, clip_id, message, *filters):
@@ -795,6 +810,11 @@ def launch(
     users = load_users(auth_file) if auth_file else None
     app = ReviewApp(Workspace.open(workspace), run=run, auth=users)
     demo = app.build()
+    # Gradio's queue recomputes a pandas summary of its last 10,000 events after every queued event (for
+    # its monitoring page, which this app does not use): that grows to tens of ms per call. Keep a short
+    # history and recompute rarely, unless the user set these themselves.
+    os.environ.setdefault("GRADIO_ANALYTICS_MAX_EVENTS", "100")
+    os.environ.setdefault("GRADIO_ANALYTICS_CACHE_FREQUENCY", "1000")
     demo.queue(default_concurrency_limit=4)
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")

@@ -2,8 +2,11 @@
 
 The clips table is loaded once into a few numpy columns (150,000 clips are a few MB); every query is a
 boolean mask over them plus a precomputed order, so filtering, paging and "next clip" cost milliseconds
-and never render the whole table. Review statuses come from the journal (:mod:`v2c_data.review.store`):
-read in full once, then only the rows appended since (by this app or by another process).
+and never render the whole table. The clips of a queue (and their ranks) are cached until the journal
+changes, so "next" and "where am I" are binary searches. Review statuses come from the journal
+(:mod:`v2c_data.review.store`): read in full once, then only the rows appended since
+(:meth:`ReviewStore.changes_since`, by this app or by another process); progress counts are kept up to date
+with them.
 
 Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
 no score last); order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the
@@ -26,8 +29,8 @@ SSv2 label-derived one (both present).
 
 from __future__ import annotations
 
-import sqlite3
 import threading
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +50,7 @@ ORDERS: tuple[str, ...] = ("uncertainty", "id")
 
 _CLIP_COLUMNS = ["clip_id", "split", "primitive", "object_set", "command"]
 _PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
+_CACHED_QUEUES = 16  # filters whose clip positions are kept (the cache is emptied when the journal changes)
 
 
 class QueueError(V2CError, ValueError):
@@ -114,8 +118,11 @@ class ReviewQueue:
         self._status = np.zeros(n, dtype=np.int8)  # index into QUEUE_STATUSES
         self._reviewer = np.full(n, None, dtype=object)
         self._revision = np.zeros(n, dtype=np.int64)  # effective revision, 0 when none
+        self._status_counts = np.zeros(len(QUEUE_STATUSES), dtype=np.int64)
+        self._status_counts[0] = n
+        self._reviewed_by: Counter[str] = Counter()  # reviewer -> clips whose effective decision is theirs
         self._seen_revision = 0
-        self._reader = sqlite3.connect(f"file:{store.path}?mode=ro", uri=True, check_same_thread=False)
+        self._cache: dict[QueueFilter, tuple[np.ndarray, np.ndarray]] = {}
         self._load_statuses()
 
     # ---- loading -------------------------------------------------------------------------------
@@ -138,8 +145,8 @@ class ReviewQueue:
         return table, rows
 
     def _load_statuses(self) -> None:
-        # Max first: a row appended while latest() runs is then taken in again by refresh().
-        (max_revision,) = self._reader.execute("SELECT MAX(revision) FROM decisions").fetchone()
+        # Head first: a row appended while latest() runs is then taken in again by refresh().
+        head = self.store.head_revision()
         latest = self.store.latest()
         self._apply(
             _strings(latest["clip_id"]),
@@ -147,20 +154,24 @@ class ReviewQueue:
             _strings(latest["reviewer"]),
             latest["revision"].to_numpy(),
         )
-        self._seen_revision = int(max_revision or 0)
+        self._seen_revision = head
 
     def _apply(self, clip_ids, statuses, reviewers, revisions) -> None:
         for clip_id, status, reviewer, revision in zip(clip_ids, statuses, reviewers, revisions, strict=True):
             row = self._row_of.get(clip_id)
             if row is None or status == "skipped" or revision < self._revision[row]:
                 continue
-            self._status[row] = QUEUE_STATUSES.index(status) if status in QUEUE_STATUSES else 0
-            self._reviewer[row] = reviewer if status in QUEUE_STATUSES else None
+            new = QUEUE_STATUSES.index(status) if status in QUEUE_STATUSES else 0
+            old, old_reviewer = self._status[row], self._reviewer[row]
+            self._status_counts[old] -= 1
+            self._status_counts[new] += 1
+            if old > 0:
+                self._reviewed_by[old_reviewer] -= 1
+            if new > 0:
+                self._reviewed_by[reviewer] += 1
+            self._status[row] = new
+            self._reviewer[row] = reviewer if new > 0 else None
             self._revision[row] = revision
-
-    def close(self) -> None:
-        with self._lock:
-            self._reader.close()
 
     def refresh(self) -> None:
         """Take in journal rows appended since the last look (by anyone); cheap when there are none.
@@ -168,19 +179,15 @@ class ReviewQueue:
         Every query calls it, so the queue reflects other reviewers' saves without a reload.
         """
         with self._lock:
-            # A read-only look at the journal's documented table: rows are append-only, so
-            # "revision > seen" is exactly what is new.
-            rows = self._reader.execute(
-                "SELECT clip_id, status, reviewer, revision FROM decisions WHERE revision > ? ORDER BY revision",
-                (self._seen_revision,),
-            ).fetchall()
+            rows = self.store.changes_since(self._seen_revision)
             if rows:
                 self._apply(*zip(*rows, strict=True))
                 self._seen_revision = rows[-1][3]
+                self._cache.clear()
 
     # ---- queries -------------------------------------------------------------------------------
     def _mask(self, f: QueueFilter) -> np.ndarray:
-        self.refresh()
+        """Which rows match ``f`` now (the caller holds the lock, after :meth:`refresh`)."""
         mask = np.ones(len(self.clip_ids), dtype=bool)
         for value, column in ((f.split, self._split), (f.primitive, self._primitive),
                               (f.object_set, self._object_set)):  # fmt: skip
@@ -194,15 +201,31 @@ class ReviewQueue:
             mask &= self._disagree
         return mask
 
-    def _positions(self, f: QueueFilter) -> np.ndarray:
-        """Rows matching ``f``, in queue order."""
+    def _queue(self, f: QueueFilter) -> tuple[np.ndarray, np.ndarray]:
+        """Rows matching ``f`` in queue order, and their ranks in the full order (ascending); cached.
+
+        :meth:`refresh` empties the cache whenever the journal changed, so an entry is never stale.
+        """
         if f.order not in self._orders:
             raise QueueError(f"order {f.order!r} is not one of {', '.join(ORDERS)}")
-        order = self._orders[f.order]
-        return order[self._mask(f)[order]]
+        self.refresh()
+        with self._lock:
+            cached = self._cache.get(f)
+            if cached is None:
+                order = self._orders[f.order]
+                positions = order[self._mask(f)[order]]
+                cached = (positions, self._ranks[f.order][positions])
+                if len(self._cache) >= _CACHED_QUEUES:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[f] = cached
+            return cached
+
+    def _positions(self, f: QueueFilter) -> np.ndarray:
+        """Rows matching ``f``, in queue order."""
+        return self._queue(f)[0]
 
     def count(self, f: QueueFilter) -> int:
-        return int(self._mask(f).sum())
+        return len(self._positions(f))
 
     def ids(self, f: QueueFilter, offset: int = 0, limit: int | None = None) -> list[str]:
         """Clip ids of one page of the queue."""
@@ -232,14 +255,12 @@ class ReviewQueue:
         ``clip_id`` need not match ``f`` (it may just have been decided out of an "unreviewed" queue): its
         place is its rank in the full order. With ``clip_id`` None, the queue's first clip. None at the end.
         """
-        positions = self._positions(f)
+        positions, queue_ranks = self._queue(f)
         if not len(positions):
             return None
         if clip_id is None or clip_id not in self._row_of:
             return str(self.clip_ids[positions[0]])
-        ranks = self._ranks[f.order]
-        here = ranks[self._row_of[clip_id]]
-        queue_ranks = ranks[positions]  # ascending
+        here = self._ranks[f.order][self._row_of[clip_id]]
         if step > 0:
             at = int(np.searchsorted(queue_ranks, here, side="right")) + step - 1
         else:
@@ -248,12 +269,13 @@ class ReviewQueue:
 
     def position(self, f: QueueFilter, clip_id: str) -> tuple[int | None, int]:
         """1-based place of ``clip_id`` in queue ``f`` (None when it is not in it) and the queue's length."""
-        positions = self._positions(f)
+        positions, queue_ranks = self._queue(f)
         row = self._row_of.get(clip_id)
         if row is None:
             return None, len(positions)
-        found = np.nonzero(positions == row)[0]
-        return (int(found[0]) + 1 if len(found) else None), len(positions)
+        at = int(np.searchsorted(queue_ranks, self._ranks[f.order][row]))
+        found = at < len(positions) and positions[at] == row
+        return (at + 1 if found else None), len(positions)
 
     # ---- one clip --------------------------------------------------------------------------------
     def has_clip(self, clip_id: str) -> bool:
@@ -280,12 +302,12 @@ class ReviewQueue:
     def progress(self) -> dict:
         """``total`` clips, ``reviewed`` (any status but unreviewed), ``by_status`` and ``by_reviewer``."""
         self.refresh()
-        counts = np.bincount(self._status, minlength=len(QUEUE_STATUSES))
-        reviewed = self._status > 0
-        names, per = np.unique(self._reviewer[reviewed].astype(str), return_counts=True)
+        with self._lock:
+            counts = self._status_counts.tolist()
+            people = {name: n for name, n in self._reviewed_by.items() if n > 0}
         return {
             "total": len(self.clip_ids),
-            "reviewed": int(reviewed.sum()),
-            "by_status": {s: int(c) for s, c in zip(QUEUE_STATUSES, counts, strict=True)},
-            "by_reviewer": {str(n): int(c) for n, c in zip(names, per, strict=True)},
+            "reviewed": len(self.clip_ids) - counts[0],
+            "by_status": dict(zip(QUEUE_STATUSES, counts, strict=True)),
+            "by_reviewer": dict(sorted(people.items())),
         }

@@ -32,7 +32,8 @@ Durability: :meth:`ReviewStore.record` returns only after the transaction is com
 a caller (the UI) may say "saved" exactly then; a kill at any moment loses at most the decision in
 flight. Writers from several threads share one connection behind a lock; writers from several processes
 serialise on SQLite's write lock (``BEGIN IMMEDIATE``, 10 s busy timeout), so the conflict check and the
-insert are one atomic step.
+insert are one atomic step. Queries use a second connection with its own lock: in WAL mode they read the
+last committed state and never wait for a write in progress (an fsync, or another process's lock).
 
 >>> import tempfile, os
 >>> path = os.path.join(tempfile.mkdtemp(), "review.sqlite")
@@ -249,7 +250,8 @@ class ReviewStore:
         else:
             known = frozenset(clip_ids)
             self._is_clip = known.__contains__
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # the writer connection
+        self._read_lock = threading.Lock()  # the reader connection
         self._conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
                                      check_same_thread=False)  # fmt: skip
         try:
@@ -259,6 +261,8 @@ class ReviewStore:
         except sqlite3.DatabaseError as err:
             self._conn.close()
             raise ReviewError(f"{self.path}: not a readable review journal ({err})") from err
+        self._reader = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
+                                       check_same_thread=False)  # fmt: skip
 
     @classmethod
     def open(cls, ws: Workspace) -> ReviewStore:
@@ -271,6 +275,8 @@ class ReviewStore:
     def close(self) -> None:
         with self._lock:
             self._conn.close()
+        with self._read_lock:
+            self._reader.close()
 
     def __enter__(self) -> ReviewStore:
         return self
@@ -420,9 +426,12 @@ class ReviewStore:
         self._conn.execute("COMMIT")
 
     # ---- reading -------------------------------------------------------------------------------
+    def _read(self, sql: str, params: Iterable = ()) -> list[tuple]:
+        with self._read_lock:
+            return self._reader.execute(sql, list(params)).fetchall()
+
     def _table(self, sql: str, params: Iterable = ()) -> pa.Table:
-        with self._lock:
-            rows = self._conn.execute(sql, list(params)).fetchall()
+        rows = self._read(sql, params)
         columns = list(zip(*rows, strict=True)) if rows else [[] for _ in DECISIONS.names]
         arrays = {name: list(col) for name, col in zip(DECISIONS.names, columns, strict=True)}
         arrays["conflict"] = [bool(v) for v in arrays["conflict"]]
@@ -446,26 +455,44 @@ class ReviewStore:
 
     def latest_decision(self, clip_id: str) -> Decision | None:
         """The effective decision of one clip, or None when it has none."""
-        with self._lock:
-            row = self._conn.execute(
+        with self._read_lock:
+            row = self._reader.execute(
                 f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? AND status != 'skipped' "
                 "ORDER BY revision DESC LIMIT 1",
                 (clip_id,),
             ).fetchone()
         return Decision.from_row(row) if row else None
 
+    def head_revision(self) -> int:
+        """The newest revision in the journal (0 when it is empty), by any writer."""
+        with self._read_lock:
+            (revision,) = self._reader.execute("SELECT MAX(revision) FROM decisions").fetchone()
+        return int(revision or 0)
+
+    def changes_since(self, revision: int) -> list[tuple[str, str, str, int]]:
+        """``(clip_id, status, reviewer, revision)`` of every row appended after ``revision``, oldest first.
+
+        Rows are never changed, so this is exactly what is new since a reader last looked (rows written
+        by other processes included). Lean on purpose: a UI calls it on every query, mostly to get [].
+        """
+        with self._read_lock:
+            return self._reader.execute(
+                "SELECT clip_id, status, reviewer, revision FROM decisions WHERE revision > ? ORDER BY revision",
+                (int(revision),),
+            ).fetchall()
+
     def history(self, clip_id: str) -> list[Decision]:
         """Every row of ``clip_id``, oldest first."""
-        with self._lock:
-            rows = self._conn.execute(
+        with self._read_lock:
+            rows = self._reader.execute(
                 f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? ORDER BY revision", (clip_id,)
             ).fetchall()
         return [Decision.from_row(r) for r in rows]
 
     def conflicts(self) -> list[Decision]:
         """Every row saved from a stale view (``conflict`` True), newest first."""
-        with self._lock:
-            rows = self._conn.execute(
+        with self._read_lock:
+            rows = self._reader.execute(
                 f"SELECT {_COLUMNS} FROM decisions WHERE conflict = 1 ORDER BY revision DESC"
             ).fetchall()
         return [Decision.from_row(r) for r in rows]
@@ -475,11 +502,11 @@ class ReviewStore:
 
         ``undone`` clips are not counted as reviewed; ``decisions`` is the number of journal rows.
         """
-        with self._lock:
-            rows = self._conn.execute(
+        with self._read_lock:
+            rows = self._reader.execute(
                 _EFFECTIVE.format(cols="reviewer, status, COUNT(*)", where="") + " GROUP BY reviewer, status"
             ).fetchall()
-            (total_rows,) = self._conn.execute("SELECT COUNT(*) FROM decisions").fetchone()
+            (total_rows,) = self._reader.execute("SELECT COUNT(*) FROM decisions").fetchone()
         by_status: dict[str, int] = {}
         by_reviewer: dict[str, dict[str, int]] = {}
         for reviewer, status, n in rows:
@@ -496,5 +523,5 @@ class ReviewStore:
 
     def integrity_check(self) -> str:
         """SQLite's ``PRAGMA integrity_check`` answer (``'ok'`` when the file is sound)."""
-        with self._lock:
-            return self._conn.execute("PRAGMA integrity_check").fetchone()[0]
+        with self._read_lock:
+            return self._reader.execute("PRAGMA integrity_check").fetchone()[0]

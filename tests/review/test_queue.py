@@ -1,0 +1,84 @@
+"""The review queue over a small workspace: filters, order, neighbours, cached positions and progress."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from v2c_data import schema
+from v2c_data.review.queue import QueueError, QueueFilter, ReviewQueue
+from v2c_data.review.store import ReviewStore
+from v2c_data.workspace import Workspace
+
+N = 12
+
+
+@pytest.fixture
+def ws(tmp_path: Path) -> Workspace:
+    ws = Workspace.create(tmp_path / "ws")
+    rows = [{"clip_id": f"ssv2:{i:02d}", "source": "ssv2", "split": "train" if i % 2 else "test",
+             "primitive": "pick" if i % 3 else "open", "command": "pick cup", "object_set": "standard"}
+            for i in range(1, N + 1)]  # fmt: skip
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    return ws
+
+
+def test_neighbour_and_position_follow_the_queue_as_decisions_change(ws: Workspace):
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        unreviewed = QueueFilter(status="unreviewed", order="id")
+        assert queue.neighbour(unreviewed, None, +1) == "ssv2:01"
+        assert queue.position(unreviewed, "ssv2:03") == (3, N)
+        store.record("ssv2:02", "ana", "rejected")  # written past the queue: it must notice
+        assert queue.position(unreviewed, "ssv2:03") == (2, N - 1)
+        assert queue.position(unreviewed, "ssv2:02") == (None, N - 1)
+        assert queue.neighbour(unreviewed, "ssv2:01", +1) == "ssv2:03"
+        assert queue.neighbour(unreviewed, "ssv2:02", +1) == "ssv2:03"  # a decided clip keeps its place
+        assert queue.neighbour(unreviewed, "ssv2:03", -1) == "ssv2:01"
+        assert queue.neighbour(unreviewed, "ssv2:12", +1) is None
+        train_picks = QueueFilter(split="train", primitive="pick", order="id")
+        assert queue.ids(train_picks) == ["ssv2:01", "ssv2:05", "ssv2:07", "ssv2:11"]
+        with pytest.raises(QueueError, match="status filter 'done'"):
+            queue.ids(QueueFilter(status="done"))
+
+
+def test_progress_is_kept_up_to_date_and_matches_the_store(ws: Workspace):
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        store.record("ssv2:01", "ana", "accepted", action="pick", object="cup")
+        store.record("ssv2:02", "ana", "flagged", note="?")
+        store.record("ssv2:03", "ben", "rejected")
+        store.record("ssv2:03", "ana", "accepted", action="open", object="box", base_revision=3)  # ben -> ana
+        store.record("ssv2:04", "ben", "skipped")
+        store.record("ssv2:05", "ben", "rejected")
+        store.undo_last("ben")  # ssv2:05 unreviewed again
+        progress = queue.progress()
+        assert progress == {
+            "total": N,
+            "reviewed": 3,
+            "by_status": {"unreviewed": N - 3, "accepted": 2, "corrected": 0, "rejected": 0, "flagged": 1},
+            "by_reviewer": {"ana": 3},
+        }
+        decided = {status: n for status, n in progress["by_status"].items() if n and status != "unreviewed"}
+        assert decided == store.progress()["by_status"]
+        # A fresh queue loaded from the journal agrees with the one kept up to date row by row.
+        assert ReviewQueue(ws, store).progress() == progress
+
+
+def test_another_process_s_decisions_reach_the_queue(ws: Workspace):
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        accepted = QueueFilter(status="accepted", order="id")
+        assert queue.ids(accepted) == []
+        script = textwrap.dedent(f"""
+            from v2c_data.review.store import ReviewStore
+            with ReviewStore({str(ws.review_db_path)!r}) as store:
+                store.record("ssv2:07", "carl", "accepted", action="pick", object="cup")
+        """)
+        subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
+        assert queue.ids(accepted) == ["ssv2:07"]
+        assert queue.status_of("ssv2:07") == ("accepted", 1)
