@@ -100,7 +100,7 @@ def test_clip_rows(ingested, recordings):
         assert row["num_frames"] == 24, name
         assert row["media_path"] == f"self/{row['sha256'][:16]}/video.webm"
         copy = probe(ws.media_dir / row["media_path"])
-        assert copy.height == HEIGHT and copy.width % 2 == 0 and copy.codec == "VP90"
+        assert copy.height == HEIGHT and copy.width % 2 == 0 and copy.codec == "VP80"
         assert copy.fps == min(12.0, row["fps"])
         assert (ws.media_dir / row["thumbnail_path"]).is_file()
         assert 1 <= len(row["keyframes"]) <= 8 and row["keyframes"] == sorted(row["keyframes"])
@@ -234,11 +234,12 @@ def test_cli_ingest(tmp_path):
     write_video(src / "a.webm", scene(), 12)
     (src / "b.mp4").write_text("text")
     result = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--height", "48",
-                                      "--jobs", "2", "--top-m", "2"])  # fmt: skip
+                                      "--jobs", "2", "--top-m", "2", "--codec", "vp9"])  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "2 files: 1 ingested, 0 duplicates, 0 skipped (already ingested), 1 rejected" in result.output
     assert "rejected b.mp4: not_a_video" in result.output
     [row] = Workspace.open(tmp_path / "ws").load_clips().to_pylist()
     assert len(row["keyframes"]) <= 2
+    assert probe(tmp_path / "ws" / "media" / row["media_path"]).codec == "VP90"
     usage = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--fps", "0"])
     assert usage.exit_code == 2 and "--fps" in usage.output

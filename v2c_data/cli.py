@@ -284,6 +284,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
               help="Height in pixels of the playable copy (width keeps the aspect, rounded to even).")
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 2.0).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
+@click.option("--codec", type=click.Choice(["vp8", "vp9"]), default="vp8", show_default=True,
+              help="WebM codec of the playable copy: vp8 encodes ~9x faster, vp9 files are ~1.7x smaller.")
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")

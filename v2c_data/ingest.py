@@ -249,9 +249,10 @@ def scan_to_row(clip_id: str, path: Path, scan, media_prefix: str, label: dict |
     }
 
 
-def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int, tau: float, top_m: int):
+def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int, tau: float, top_m: int, fourcc: str):
     """Worker task: one pass over a new file (the hash is known already)."""
-    scan = scan_video(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m, transcode=True)
+    scan = scan_video(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m, transcode=True,
+                      fourcc=fourcc)  # fmt: skip
     return type(scan)(**{**scan.__dict__, "sha256": sha256})
 
 
@@ -267,14 +268,20 @@ def ingest_recorded(
     jobs: int = 1,
     timeout_s: float | None = 300.0,
     progress: bool = True,
+    codec: str = "vp8",
 ) -> dict:
     """Ingest every video under ``directory`` into ``workspace`` (created if missing); return the report.
+
+    The playable copies are WebM in ``codec`` (``vp8``, fast, or ``vp9``, smaller; see
+    :data:`~v2c_data.video.MEDIA_CODECS`).
 
     Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
     decode in parallel; a file still decoding after ``timeout_s`` seconds is killed and rejected.
     """
     if fps <= 0 or height < 2:
         raise V2CError(f"--fps must be > 0 and --height >= 2, got fps={fps}, height={height}")
+    if codec not in video.MEDIA_CODECS:
+        raise V2CError(f"codec {codec!r} is not one of {sorted(video.MEDIA_CODECS)}")
     root = Path(directory).resolve()
     files = find_videos(root)
     names = [p.relative_to(root).as_posix() for p in files]
@@ -284,7 +291,7 @@ def ingest_recorded(
     with ws.lock("ingest"):
         state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
         return state.run(
-            fps, height, tau, top_m, jobs, timeout_s, progress
+            fps, height, tau, top_m, jobs, timeout_s, progress, video.MEDIA_CODECS[codec]
         )
 
 
@@ -311,7 +318,7 @@ class _Ingest:
             self.ws.replace_clips(schema.from_rows(rows, schema.CLIPS, "ingested clips"))
             self.pending_rows = []
 
-    def run(self, fps, height, tau, top_m, jobs, timeout_s, progress) -> dict:
+    def run(self, fps, height, tau, top_m, jobs, timeout_s, progress, fourcc) -> dict:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             hashes = list(pool.map(_hash_or_reason, self.files))
         clips = self.ws.load_clips()
@@ -340,7 +347,7 @@ class _Ingest:
             else:
                 seen[sha] = path
                 out_dir = self.ws.clip_media_dir(clip_id_of(sha))
-                tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m))
+                tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m, fourcc))
                 task_files.append((path, name, sha))
         self._decode(tasks, task_files, jobs, timeout_s, progress)
         self.flush()

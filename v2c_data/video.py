@@ -35,6 +35,9 @@ os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 import cv2  # noqa: E402 - after the log settings above
 
 WEBM_FOURCC = "VP90"  # VP9 in WebM: what SSv2 ships and every browser plays
+MEDIA_CODECS = {"vp8": "VP80", "vp9": "VP90"}
+"""Codecs of the playable copies, both WebM that every browser plays. OpenCV's libvpx encodes VP8 about 9x
+faster than VP9 here (320x240: 0.4 s vs 3.7 s per 120 frames), for files about 1.7x larger."""
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
 TRUNCATED_RATIO = 0.75
 """A file that decodes to fewer than this share of the frames its container declares is ``truncated``.
@@ -359,7 +362,12 @@ class WorkerCrashed(V2CError, RuntimeError):
 
 
 def _serve(conn) -> None:
-    """Worker loop: receive ``(fn, args)``, send ``("ok", result)`` or ``("error", exception)``."""
+    """Worker loop: receive ``(fn, args)``, send ``("ok", result)`` or ``("error", exception)``.
+
+    One OpenCV thread per worker: the parallelism is the workers', and OpenCV's own thread pool on small
+    frames mostly competes with the decoder's threads (measured in ``benchmarks/bench_ingest.py``).
+    """
+    cv2.setNumThreads(1)
     conn.send("ready")
     while (task := conn.recv()) is not None:
         fn, args = task

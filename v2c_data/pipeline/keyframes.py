@@ -206,10 +206,11 @@ def scan_video(
     top_m: int = DEFAULT_TOP_M,
     transcode: bool = False,
     hash_file: bool = False,
+    fourcc: str = video.WEBM_FOURCC,
 ) -> VideoScan:
-    """Decode ``path`` once: count frames, score motion on frames sampled at ``sample_fps`` (gray, resized to
-    ``height``), keep the top-M as JPEGs under ``out_dir/keyframes/``; with ``transcode`` also write the
-    VP9 WebM copy (``sample_fps`` or the source's lower rate, ``height`` px) and a thumbnail.
+    """Decode ``path`` once: count frames, score motion on the frames sampled at ``sample_fps`` (grayscale, full
+    resolution), keep the top-M as JPEGs under ``out_dir/keyframes/``; with ``transcode`` also write the WebM
+    copy (``fourcc`` VP80 or VP90, at ``sample_fps`` or the source's lower rate, ``height`` px) and a thumbnail.
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used.
     """
@@ -219,13 +220,14 @@ def scan_video(
     with video.VideoReader(path) as reader:
         try:
             for index, frame in reader.frames(sample_fps=sample_fps):
-                small = video.resize_to_height(frame, height)
-                if transcode and writer is None:
-                    media_fps = min(float(sample_fps), reader.fps)
-                    writer = video.WebmWriter(out / MEDIA_NAME, media_fps, (small.shape[1], small.shape[0]))
-                if writer is not None:
+                if transcode:
+                    small = video.resize_to_height(frame, height)
+                    if writer is None:
+                        media_fps = min(float(sample_fps), reader.fps)
+                        size_wh = (small.shape[1], small.shape[0])
+                        writer = video.WebmWriter(out / MEDIA_NAME, media_fps, size_wh, fourcc=fourcc)
                     writer.write(small)
-                selector.add(index, to_gray(small), payload=frame)
+                selector.add(index, to_gray(frame), payload=frame)
             info = reader.info()
         except BaseException:
             if writer is not None:
