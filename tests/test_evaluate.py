@@ -193,6 +193,14 @@ def test_one_meteor_jvm_per_evaluation(tmp_path, monkeypatch) -> None:
     assert starts[0].meteor_p.poll() is not None  # stopped when the evaluation ended
 
 
+@needs_java
+def test_a_dead_meteor_jar_is_a_clear_error() -> None:
+    with ev.CommandScorer(tokenizer="python") as scorer:
+        scorer._jar._proc.kill()
+        with pytest.raises(ev.MeteorError, match=r"METEOR jar exited .*--no-meteor"):
+            scorer.score(["pick spoon"], ["pick cup"])
+
+
 def test_without_java_meteor_is_missing(tmp_path, monkeypatch) -> None:
     gt, _ = write_ground_truth(tmp_path)
     pred = write_predictions(tmp_path / "run.jsonl")
@@ -337,6 +345,15 @@ def test_bad_predictions_name_the_input(tmp_path, content: str, suffix: str, mat
     path.write_text(content)
     with pytest.raises(ev.EvaluationError, match=match):
         ev.evaluate([path], gt, tokenizer="python", meteor=False)
+
+
+def test_punctuation_only_reference_names_the_clip(tmp_path) -> None:
+    gt = tmp_path / "gt.csv"
+    gt.write_text("clip_id,command\na,pick spoon\nb,...\n")
+    pred = tmp_path / "run.csv"
+    pred.write_text("clip_id,command\na,pick spoon\nb,pick cup\n")
+    with pytest.raises(ev.EvaluationError, match=r"1 commands are empty once tokenised: \['b'\]"):
+        ev.evaluate([pred], gt, tokenizer="python", meteor=False)
 
 
 def test_bad_ground_truth_names_the_input(tmp_path) -> None:

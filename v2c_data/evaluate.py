@@ -157,7 +157,10 @@ class _MeteorJar:
                 if not reply:
                     self._proc.kill()
                     err = self._proc.stderr.read().decode("utf-8", "replace").strip()[-500:]
-                    raise MeteorError(f"METEOR jar exited (code {self._proc.wait()}): {err}")
+                    raise MeteorError(
+                        f"METEOR jar exited (code {self._proc.wait()}): {err or 'no message'}; "
+                        "skip METEOR with --no-meteor (meteor=False)"
+                    )
                 replies.append(reply.decode().strip())
             writer.join()
         return replies
@@ -201,9 +204,9 @@ class CommandScorer:
             raise EvaluationError(f"tokenizer must be auto, ptb or python, not {tokenizer!r}")
         if tokenizer == PTB_TOKENIZER and not has_java:
             raise EvaluationError("tokenizer 'ptb' needs Java ('java' is not on PATH); install a JRE")
-        self.tokenizer = PTB_TOKENIZER if tokenizer == "auto" and has_java else tokenizer
-        if self.tokenizer == "auto":
-            self.tokenizer = PYTHON_TOKENIZER
+        if tokenizer == "auto":
+            tokenizer = PTB_TOKENIZER if has_java else PYTHON_TOKENIZER
+        self.tokenizer = tokenizer
         self.notes: list[str] = []
         if not has_java:
             self.notes.append(
@@ -751,6 +754,8 @@ def _score_run(scorer: CommandScorer, name: str, path: Path, truth: pd.DataFrame
                      f"{len(missing['ground_truth'])} predictions are not in the ground truth (listed)")  # fmt: skip
     sets: dict[str, dict] = {}
     if "command_predicted" in joined.columns:
+        if empty := [c for c, t in zip(joined["clip_id"], scorer.tokenize(joined["command"]), strict=True) if not t]:
+            raise EvaluationError(f"ground truth: {len(empty)} commands are empty once tokenised: {empty[:5]}")
         hypotheses = joined["command_predicted"].tolist()
         if num_empty := sum(not sanitize(h) for h in hypotheses):
             notes.append(f"{num_empty} clips have no predicted command: each scores 0 on that clip")
