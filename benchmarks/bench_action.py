@@ -122,7 +122,10 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="Timed runs (after one warm-up) per CPU figure.")
     parser.add_argument("--cuda-iters", type=int, default=10)
     parser.add_argument("--cuda-batch", type=int, default=32)
+    parser.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice).")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, clips of {args.segments} x "
           f"{args.size} x {args.size}")
     cpu = bench_cpu_forward(args.segments, args.size, args.iters)

@@ -119,6 +119,16 @@ def test_resume_refuses_another_model_shape(trained_run, tiny_export):
         train_action(tiny_export, trained_run.run_dir, replace(TINY, num_segments=3))
 
 
+def test_no_readable_video_stops_with_the_reason(tiny_export, tmp_path):
+    rows = load_export_split(tiny_export, "train").to_pylist()
+    export_dir = tmp_path / "exports" / "moved"
+    export_dir.mkdir(parents=True)
+    write_split(export_dir, "train", rows)  # relative paths that do not exist beside this export
+    with pytest.raises(TrainError, match=r"train.parquet: none of its 4 videos could be read \(clip ssv2:train-"):
+        train_action(export_dir, tmp_path / "run", TINY)
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
 def test_missing_train_split_names_the_file(tmp_path):
     with pytest.raises(TrainError, match=r"train.parquet: missing"):
         train_action(tmp_path, tmp_path / "run", TINY)

@@ -369,15 +369,21 @@ def train_action(
         dataset.set_epoch(epoch)
         loader = _loader(dataset, config.batch_size, config.workers, config.seed * 100_003 + epoch, device)
         losses: list[float] = []
+        first_bad: tuple[int, str] | None = None
         model.train()
         with Progress(console=console, transient=True) as progress:
             task = progress.add_task(f"epoch {epoch + 1}/{config.epochs} lr {lr:.5f}", total=len(loader))
             for batch in loader:
                 report.num_bad_clips += _warn_bad(batch.bad, clip_ids, console)
+                first_bad = first_bad or (batch.bad[0] if batch.bad else None)
                 if batch.frames is not None:
                     losses.append(_train_step(model, optimizer, scaler, batch, device, config.clip_grad, use_amp))
                     progress.update(task, description=f"epoch {epoch + 1}/{config.epochs} loss {losses[-1]:.4f}")
                 progress.advance(task)
+        if not losses:
+            index, reason = first_bad
+            raise TrainError(f"{export_dir / 'train.parquet'}: none of its {len(dataset)} videos could be read "
+                             f"(clip {clip_ids[index]}: {reason}); check video_path or give --video-root")  # fmt: skip
         report.epoch_losses.append(losses)
         report.epochs_done = epoch + 1
         _save_checkpoint(

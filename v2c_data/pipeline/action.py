@@ -6,6 +6,10 @@ zero-filled at the clip's ends, no wrap-around). The identity path is untouched 
 Per-frame scores are averaged over the segments (average consensus); a linear head maps the 2048
 pooled features to the ten :data:`~v2c_data.schema.PRIMITIVES`.
 
+The paper's equation writes C/4 channels per direction, the first group from t-1; this module follows
+the issue and the reference code instead (``fold_div=8``, the first group from t+1), which is what
+reference checkpoints were trained with. ``TSM(fold_div=4)`` gives the equation's shares.
+
 Module names follow the reference implementation (mit-han-lab/temporal-shift-module), so its
 checkpoints load: ``module.base_model.layer1.0.conv1.net.weight`` is this model's
 ``base_model.layer1.0.conv1.net.weight`` and ``module.new_fc.weight`` its head.
