@@ -175,6 +175,25 @@ def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path)
         metrics["top5"])
 
 
+def test_action_test_reuses_its_parts(trained_run, tiny_export, tmp_path):
+    out = tmp_path / "preds.parquet"
+    run_action_test(trained_run.checkpoint, tiny_export, out=out, num_crops=1, workers=0, chunk_size=2)
+    parts = sorted((tmp_path / ".preds.parquet.parts").glob("test-*.parquet"))
+    assert len(parts) == 3  # 6 test rows in chunks of 2; one chunk holds the 2 bad videos (an empty part)
+    # A part already there is read, not predicted again: mark one and see the mark come through.
+    marked = read_parquet(parts[0], schema.ACTION_PREDICTIONS).to_pylist()
+    marked[0]["action_score"] = 0.125
+    pq.write_table(schema.from_rows(marked, schema.ACTION_PREDICTIONS, "part"), parts[0])
+    parts[1].unlink()  # as if interrupted before this chunk
+    report = run_action_test(trained_run.checkpoint, tiny_export, out=out, num_crops=1, workers=0, chunk_size=2)
+    scores = dict(zip(*read_parquet(out, schema.ACTION_PREDICTIONS).select(["clip_id", "action_score"]).to_pydict()
+                      .values(), strict=True))
+    assert scores[marked[0]["clip_id"]] == 0.125 and len(scores) == 4 and report.metrics["test"]["skipped"] == 2
+    # Other settings: the parts are dropped and everything is predicted again.
+    run_action_test(trained_run.checkpoint, tiny_export, out=out, num_crops=3, workers=0, chunk_size=2)
+    assert read_parquet(out, schema.ACTION_PREDICTIONS).to_pylist()[0]["action_score"] != 0.125
+
+
 def test_cli_train_and_test_action(tiny_export, tmp_path):
     runner = CliRunner()
     run_dir = tmp_path / "run"

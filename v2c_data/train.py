@@ -17,8 +17,11 @@ whose video is missing or undecodable is skipped with a warning and counted; it 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import pickle
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -31,7 +34,7 @@ import torch
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import Progress
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
@@ -514,6 +517,7 @@ def run_action_test(
     crop_size: int | None = None,
     device: str = "auto",
     video_root: str | Path | None = None,
+    chunk_size: int = 512,
     console: Console | None = None,
 ) -> ActionTestReport:
     """Predict every clip of ``splits`` of an export folder or a workspace, and score the labelled ones.
@@ -523,6 +527,8 @@ def run_action_test(
     predictions for clips that have no label yet, for ``v2c predict --action``.
     Writes ``out`` (default ``CHECKPOINT_DIR/action_predictions.parquet``, ``schema.ACTION_PREDICTIONS``)
     and its metrics beside it (``.json``): per split n, top1, top5 (over labelled clips) and skipped.
+    Every ``chunk_size`` clips are kept in ``.OUT.parts/``, so an interrupted run resumes and a rerun with the
+    same checkpoint and settings reads them instead of predicting again.
     """
     console = console or Console(stderr=True)
     checkpoint, export_dir = Path(checkpoint), Path(export_dir)
@@ -532,6 +538,9 @@ def run_action_test(
     model.to(torch_device).eval()
     crop_size = crop_size or config.get("crop_size", 224)
     splits = splits or _default_test_splits(export_dir)
+    parts_dir = _parts_dir(out, checkpoint, {"num_crops": num_crops, "num_clips": num_clips,
+                                             "crop_size": crop_size, "num_segments": model.num_segments},
+                           console)  # fmt: skip
     rows: list[dict] = []
     metrics: dict[str, dict[str, float | int]] = {}
     for split in splits:
@@ -541,6 +550,8 @@ def run_action_test(
             table,
             export_dir,
             split,
+            parts_dir=parts_dir,
+            chunk_size=chunk_size,
             num_crops=num_crops,
             num_clips=num_clips,
             batch_size=batch_size,
@@ -569,6 +580,21 @@ def run_action_test(
     return ActionTestReport(out, metrics_path, metrics)
 
 
+def _parts_dir(out: Path, checkpoint: Path, settings: dict, console: Console) -> Path:
+    """``.OUT.parts/`` for these settings; parts made from another checkpoint or settings are removed."""
+    parts_dir = out.with_name(f".{out.name}.parts")
+    stat = checkpoint.stat()
+    settings = settings | {"checkpoint": str(checkpoint.resolve()), "checkpoint_size": stat.st_size,
+                           "checkpoint_mtime_ns": stat.st_mtime_ns}  # fmt: skip
+    settings_path = parts_dir / "settings.json"
+    if settings_path.exists() and json.loads(settings_path.read_text(encoding="utf-8")) != settings:
+        console.print(f"{parts_dir}: made with another checkpoint or settings; predicting again")
+        shutil.rmtree(parts_dir)
+    if not settings_path.exists():
+        write_json_atomic(settings_path, settings)
+    return parts_dir
+
+
 def _default_test_splits(source: Path) -> tuple[str, ...]:
     if is_workspace(source):
         present = set(Workspace.open(source).load_clips().column("split").to_pylist())
@@ -581,13 +607,14 @@ def _default_test_splits(source: Path) -> tuple[str, ...]:
     return splits
 
 
-@torch.no_grad()
 def _predict_split(
     model: TSM,
     table: pa.Table,
     export_dir: Path,
     split: str,
     *,
+    parts_dir: Path,
+    chunk_size: int,
     num_crops: int,
     num_clips: int,
     batch_size: int,
@@ -597,6 +624,7 @@ def _predict_split(
     video_root: str | Path | None,
     console: Console,
 ) -> tuple[list[dict], int]:
+    """Rows of ``split``'s readable clips and the number skipped; chunks already in ``parts_dir`` are reused."""
     clip_ids = table.column("clip_id").to_pylist()
     dataset = ExportClips(
         resolve_video_paths(table.column("video_path").to_pylist(), export_dir, video_root),
@@ -607,35 +635,48 @@ def _predict_split(
         num_crops=num_crops,
         num_clips=num_clips,
     )
+    key = hashlib.sha256("\n".join(clip_ids).encode()).hexdigest()[:12]  # a changed split gets new parts
     rows: list[dict] = []
     skipped = 0
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task(f"testing {split}", total=table.num_rows)
-        for batch in _loader(dataset, batch_size, workers, None, device):
-            skipped += _warn_bad(batch.bad, clip_ids, console)
-            progress.advance(task, len(batch.bad))
-            if batch.frames is None:
-                continue
-            frames = normalize(batch.frames.to(device, non_blocking=True))
-            views = frames.shape[1]
-            with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
-                logits = model(frames.flatten(0, 1)).float()
-            probs = logits.view(len(frames), views, -1).mean(dim=1).softmax(dim=1).cpu()
-            scores, ids = probs.topk(min(TOP_K, probs.shape[1]), dim=1)
-            for index, top_scores, top_ids in zip(batch.indices.tolist(), scores.tolist(), ids.tolist(), strict=True):
-                topk = [{"action": schema.PRIMITIVES[i], "score": s} for i, s in zip(top_ids, top_scores, strict=True)]
-                rows.append(
-                    {
-                        "clip_id": clip_ids[index],
-                        "split": split,
-                        "action": topk[0]["action"],
-                        "action_id": top_ids[0],
-                        "action_score": top_scores[0],
-                        "action_topk": topk,
-                    }
-                )
-            progress.advance(task, len(frames))
+        for number, start in enumerate(range(0, len(dataset), chunk_size)):
+            indices = range(start, min(start + chunk_size, len(dataset)))
+            part = parts_dir / f"{split}-{key}-{number:06d}.parquet"
+            if part.exists():
+                chunk = read_parquet(part, schema.ACTION_PREDICTIONS).to_pylist()
+            else:
+                loader = _loader(Subset(dataset, indices), batch_size, workers, None, device)
+                chunk = []
+                for batch in loader:
+                    skipped_now = _warn_bad(batch.bad, clip_ids, console)
+                    if batch.frames is not None:
+                        chunk += _predict_batch(model, batch, [clip_ids[i] for i in batch.indices.tolist()], split,
+                                                device)  # fmt: skip
+                    progress.advance(task, skipped_now + len(batch.indices))
+                write_parquet_atomic(part, schema.from_rows(chunk, schema.ACTION_PREDICTIONS, str(part)),
+                                     schema.ACTION_PREDICTIONS)  # fmt: skip
+            progress.update(task, completed=indices.stop)
+            rows += chunk
+            skipped += len(indices) - len(chunk)
     return rows, skipped
+
+
+@torch.no_grad()
+def _predict_batch(model: TSM, batch: Batch, clip_ids: list[str], split: str, device: torch.device) -> list[dict]:
+    """ACTION_PREDICTIONS rows of one batch: the views' logits averaged, softmaxed, top-5 best first."""
+    frames = normalize(batch.frames.to(device, non_blocking=True))
+    views = frames.shape[1]
+    with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
+        logits = model(frames.flatten(0, 1)).float()
+    probs = logits.view(len(frames), views, -1).mean(dim=1).softmax(dim=1).cpu()
+    scores, ids = probs.topk(min(TOP_K, probs.shape[1]), dim=1)
+    rows = []
+    for clip_id, top_scores, top_ids in zip(clip_ids, scores.tolist(), ids.tolist(), strict=True):
+        topk = [{"action": schema.PRIMITIVES[i], "score": s} for i, s in zip(top_ids, top_scores, strict=True)]
+        rows.append({"clip_id": clip_id, "split": split, "action": topk[0]["action"], "action_id": top_ids[0],
+                     "action_score": top_scores[0], "action_topk": topk})  # fmt: skip
+    return rows
 
 
 def topk_accuracy(rows: list[dict], action_ids: list[int | None], clip_ids: list[str]) -> dict[str, float | int | None]:
