@@ -748,23 +748,28 @@ class ReviewApp:
             # (/gradio_api/run/NAME, behind the same login) and gets the answer in its response, instead of
             # joining the queue and waiting for the result on the event stream. The handlers are short and
             # thread-safe (the store serialises writes), so they need no queue to limit their concurrency.
+            # Inputs are always preprocessed (that checks choices such as the action); outputs that are
+            # plain text and numbers skip postprocessing, which would only copy them, one thread hop each.
             fast = {"queue": False, "show_progress": "hidden"}
-            private = {"api_visibility": "private", **fast}
+            plain = {**fast, "postprocess": False}
+            private, private_plain = {"api_visibility": "private", **fast}, {"api_visibility": "private", **plain}
 
             def then_refresh(event):
                 """Chain the progress line and the queue page after ``event`` (one round trip)."""
                 event.then(self.sidebar, [reviewer, page, *filters], [progress, table, page_info], **private)
 
-            load = demo.load(self.login_name, [reviewer], reviewer, **private)
-            then_refresh(load.then(self.first, filters, view, api_name="first", **fast))
+            load = demo.load(self.login_name, [reviewer], reviewer, **private_plain)
+            then_refresh(load.then(self.first, filters, view, api_name="first", **plain))
             for component in filters:
-                reset = component.input(lambda: 1, None, page, **private)
-                then_refresh(reset.then(self.first, filters, view, **private))
+                reset = component.input(lambda: 1, None, page, **private_plain)
+                then_refresh(reset.then(self.first, filters, view, **private_plain))
             page.submit(self.queue_page, [page, *filters], [table, page_info], api_name="queue", **fast)
-            table.select(_selected_clip, None, jump, **private).then(self.open_clip, [jump, *filters], view, **private)
-            open_btn.click(self.open_clip, [jump, *filters], view, api_name="open", **fast)
-            nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next", **fast)
-            previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous", **fast)
+            table.select(_selected_clip, None, jump, **private_plain).then(
+                self.open_clip, [jump, *filters], view, **private_plain
+            )
+            open_btn.click(self.open_clip, [jump, *filters], view, api_name="open", **plain)
+            nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next", **plain)
+            previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous", **plain)
             for button, fn in (
                 (accept, self.accept),
                 (correct, self.correct),
@@ -772,16 +777,16 @@ class ReviewApp:
                 (flag, self.flag),
                 (skip, self.skip),
             ):
-                saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__, **fast)
-                then_refresh(saving.success(self._advance, [clip_id, saved, *filters], view, **private))
-            then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo", **fast))
+                saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__, **plain)
+                then_refresh(saving.success(self._advance, [clip_id, saved, *filters], view, **private_plain))
+            then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo", **plain))
             for i, box in enumerate((action, object_box, preposition, target)):
                 box.input(
                     self.compose,
                     [clip_id, action, object_box, preposition, target],
                     command,
                     trigger_mode="always_last",
-                    **({"api_name": "compose", **fast} if i == 0 else private),
+                    **({"api_name": "compose", **plain} if i == 0 else private_plain),
                 )
             # The export stays on the queue (seconds long, one at a time) and shows its progress.
             export_btn.click(self.export, [export_name], export_out, api_name="export", concurrency_limit=1)

@@ -79,6 +79,13 @@ def _strings(column: pa.ChunkedArray) -> np.ndarray:
     return np.asarray(column.to_pylist(), dtype=object)
 
 
+def _codes(values: np.ndarray) -> tuple[dict[str, int], np.ndarray]:
+    """Small integer codes of a string column (None is a value too), for filters that compare integers."""
+    keys = ["" if v is None else str(v) for v in values]
+    names, codes = np.unique(np.asarray(keys, dtype=object), return_inverse=True)
+    return {str(name): i for i, name in enumerate(names)}, codes.astype(np.int32)
+
+
 class ReviewQueue:
     """Filtered, ordered views of a workspace's clips with their review status. Thread-safe.
 
@@ -97,6 +104,7 @@ class ReviewQueue:
         self._split = _strings(self.clips["split"])
         self._primitive = _strings(self.clips["primitive"])
         self._object_set = _strings(self.clips["object_set"])
+        self._filter_codes = {name: _codes(getattr(self, f"_{name}")) for name in ("split", "primitive", "object_set")}
         label_command = _strings(self.clips["command"])
         self.run_path = Path(run) if run is not None else latest_run(ws)
         self.predictions, pred_rows = self._load_predictions(ids)
@@ -189,10 +197,10 @@ class ReviewQueue:
     def _mask(self, f: QueueFilter) -> np.ndarray:
         """Which rows match ``f`` now (the caller holds the lock, after :meth:`refresh`)."""
         mask = np.ones(len(self.clip_ids), dtype=bool)
-        for value, column in ((f.split, self._split), (f.primitive, self._primitive),
-                              (f.object_set, self._object_set)):  # fmt: skip
+        for name, (code_of, codes) in self._filter_codes.items():
+            value = getattr(f, name)
             if value:
-                mask &= column == value
+                mask &= codes == code_of.get(value, -1)
         if f.status:
             if f.status not in QUEUE_STATUSES:
                 raise QueueError(f"status filter {f.status!r} is not one of {', '.join(QUEUE_STATUSES)}")
