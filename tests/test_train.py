@@ -216,6 +216,24 @@ def test_cli_refuses_a_missing_pretrained_file(tiny_export, tmp_path):
     assert result.exit_code == 2 and "nope.pth" in result.output
 
 
+@pytest.mark.parametrize("content", [pytest.param(b"hi\n", id="short-text"), pytest.param(b"", id="empty"),
+                                     pytest.param(b"PK\x03\x04 broken zip", id="broken-zip")])
+def test_unreadable_checkpoint_is_one_line_naming_it(tiny_export, tmp_path, content, capsys):
+    from v2c_data.cli import main
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(content)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["test-action", str(bad), str(tiny_export)])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert "bad.pt: cannot read as a PyTorch weights file" in err and "Traceback" not in err
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "last.pt").write_bytes(content)
+    with pytest.raises(TrainError, match=r"cannot resume: .*last.pt: cannot read as a PyTorch weights file"):
+        train_action(tiny_export, tmp_path / "run", TINY)
+
+
 def test_core_cli_import_does_not_import_torch():
     import subprocess
     import sys

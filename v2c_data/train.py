@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import pickle
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,11 +39,13 @@ from v2c_data import schema
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.action import (
     TSM,
+    WeightsError,
     eval_crops,
     load_imagenet_backbone,
     load_tsm_state,
     load_weights_file,
     normalize,
+    read_torch_file,
     segment_indices,
     to_tensor,
     train_crop,
@@ -414,9 +415,9 @@ def _load_resume(path: Path) -> dict | None:
     if not path.exists():
         return None
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
-        raise TrainError(f"{path}: cannot resume from this checkpoint ({err}); move it away to start over") from err
+        return read_torch_file(path)
+    except WeightsError as err:
+        raise TrainError(f"cannot resume: {err}; move it away to start over") from err
 
 
 def _load_pretrained(model: TSM, pretrained: str | Path | None, console: Console) -> str | None:
@@ -490,10 +491,7 @@ def load_model(checkpoint: str | Path, num_segments: int | None = None) -> tuple
     ``num_segments`` overrides the checkpoint's (reference checkpoints do not record it: default 8).
     """
     checkpoint = Path(checkpoint)
-    try:
-        loaded = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
-        raise TrainError(f"{checkpoint}: cannot read a checkpoint ({err})") from err
+    loaded = read_torch_file(checkpoint)
     if isinstance(loaded, dict) and loaded.get("format") == "v2c-tsm":
         config, state = loaded["config"], loaded["model"]
     else:

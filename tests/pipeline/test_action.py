@@ -159,7 +159,7 @@ def test_imagenet_backbone_loads_into_the_wrapped_convolutions(tmp_path):
 def test_bad_weights_files_are_named(tmp_path):
     text = tmp_path / "notes.pth"
     text.write_text("not weights")
-    with pytest.raises(WeightsError, match="notes.pth: cannot read a PyTorch weights file"):
+    with pytest.raises(WeightsError, match="notes.pth: cannot read as a PyTorch weights file"):
         load_weights_file(text)
     other = tmp_path / "resnet18.pth"
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), other)

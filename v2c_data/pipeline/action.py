@@ -140,12 +140,21 @@ class TSM(nn.Module):
         return scores.view(batch, segments, -1).mean(dim=1)
 
 
+# What torch.load's weights-only unpickler raises on a file that is not a (safe) PyTorch file.
+_UNREADABLE = (OSError, RuntimeError, EOFError, ValueError, KeyError, IndexError, TypeError, pickle.UnpicklingError)
+
+
+def read_torch_file(path: str | Path) -> object:
+    """``torch.load`` of ``path`` on the CPU, tensors and plain containers only (no code runs)."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except _UNREADABLE as err:
+        raise WeightsError(f"{path}: cannot read as a PyTorch weights file ({type(err).__name__}: {err})") from err
+
+
 def load_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a state dict (or a checkpoint holding one under ``state_dict`` / ``model``) from ``path``."""
-    try:
-        loaded = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
-        raise WeightsError(f"{path}: cannot read a PyTorch weights file ({err})") from err
+    loaded = read_torch_file(path)
     if isinstance(loaded, Mapping):
         for key in ("state_dict", "model"):
             if isinstance(loaded.get(key), Mapping):
