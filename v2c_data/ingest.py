@@ -358,7 +358,7 @@ class _Ingest:
                    TimeElapsedColumn()]  # fmt: skip
         last_flush = time.monotonic()
         with Progress(*columns, disable=not progress, transient=True) as bar:
-            task_id = bar.add_task("ingest", total=len(tasks), counts="")
+            task_id = bar.add_task("ingest", total=len(tasks), counts=self._counts_text())
             for index, result in video.map_guarded(_analyse, tasks, jobs=jobs, timeout_s=timeout_s):
                 path, name, sha = task_files[index]
                 clip_id = clip_id_of(sha)
@@ -373,8 +373,11 @@ class _Ingest:
                 if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
                     self.flush()
                     last_flush = time.monotonic()
-                done = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
-                bar.update(task_id, advance=1, counts=done)
+                bar.update(task_id, advance=1, counts=self._counts_text())
+
+    def _counts_text(self) -> str:
+        shown = ("ingested", "skipped", "duplicates", "rejected")
+        return ", ".join(f"{key} {self.counts[key]}" for key in shown)
 
     def _finish(self) -> dict:
         rows = [

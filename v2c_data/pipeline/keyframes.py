@@ -53,7 +53,7 @@ def frame_motion(previous_gray: np.ndarray, gray: np.ndarray) -> float:
     """``Delta`` of ``gray`` against ``previous_gray``: mean absolute grey-level change (float)."""
     if previous_gray.shape != gray.shape:
         raise ValueError(f"frame shapes differ: {previous_gray.shape} vs {gray.shape}")
-    return float(cv2.mean(cv2.absdiff(previous_gray, gray))[0])
+    return cv2.norm(previous_gray, gray, cv2.NORM_L1) / gray.size  # sum |a - b| / (H W), in one pass
 
 
 def to_gray(frame_bgr: np.ndarray) -> np.ndarray:
