@@ -209,19 +209,21 @@ class ExportClips(Dataset):
         if not Path(path).is_file():
             return None, self.labels[index], index, f"{path}: video file not found"
         try:
-            video = read_frames(path)
-        except OSError as err:
-            return None, self.labels[index], index, str(err)
+            return self._views(read_frames(path), index), self.labels[index], index, None
+        except (OSError, cv2.error) as err:  # undecodable, or frames OpenCV cannot resize
+            return None, self.labels[index], index, str(err).strip()
+
+    def _views(self, video: np.ndarray, index: int) -> torch.Tensor:
         if self.train:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             picked = video[segment_indices(len(video), self.num_segments, "random", rng)]
-            return to_tensor(train_crop(picked, self.crop_size, rng)), self.labels[index], index, None
+            return to_tensor(train_crop(picked, self.crop_size, rng))
         modes = ("centre", "start")[: self.num_clips]
         views = [
             eval_crops(video[segment_indices(len(video), self.num_segments, mode)], self.crop_size, self.num_crops)
             for mode in modes
         ]
-        return to_tensor(np.concatenate(views)), self.labels[index], index, None
+        return to_tensor(np.concatenate(views))
 
 
 def collate_clips(items: list[tuple[torch.Tensor | None, int, int, str | None]]) -> Batch:
