@@ -385,9 +385,9 @@ class _Ingest:
              "detail": r["detail"]}
             for r in self.rejected
         ] + [
-            {"source": SOURCE, "source_file": str(dup_path), "entry_id": d["file"], "reason": "duplicate",
+            {"source": SOURCE, "source_file": str(self.root / d["file"]), "entry_id": d["file"], "reason": "duplicate",
              "detail": f"same bytes as {d['duplicate_of']} (clip {d['clip_id']})"}
-            for d, dup_path in ((d, self.root / d["file"]) for d in self.duplicates)
+            for d in self.duplicates
         ]  # fmt: skip
         if self.labels_path:
             rows += [
