@@ -374,20 +374,11 @@ def train_action(
             group["lr"] = lr
         dataset.set_epoch(epoch)
         loader = _loader(dataset, config.batch_size, config.workers, config.seed * 100_003 + epoch, device)
-        losses: list[float] = []
-        first_bad: tuple[int, str] | None = None
-        model.train()
-        with Progress(console=console, transient=True) as progress:
-            task = progress.add_task(f"epoch {epoch + 1}/{config.epochs} lr {lr:.5f}", total=len(loader))
-            for batch in loader:
-                report.num_bad_clips += _warn_bad(batch.bad, clip_ids, console)
-                first_bad = first_bad or (batch.bad[0] if batch.bad else None)
-                if batch.frames is not None:
-                    losses.append(_train_step(model, optimizer, scaler, batch, device, config.clip_grad, use_amp))
-                    progress.update(task, description=f"epoch {epoch + 1}/{config.epochs} loss {losses[-1]:.4f}")
-                progress.advance(task)
+        label = f"epoch {epoch + 1}/{config.epochs}"
+        losses, bad = _run_epoch(model, optimizer, scaler, loader, device, config, clip_ids, label, console)
+        report.num_bad_clips += len(bad)
         if not losses:
-            index, reason = first_bad
+            index, reason = bad[0]
             raise TrainError(f"{export_dir / 'train.parquet'}: none of its {len(dataset)} videos could be read "
                              f"(clip {clip_ids[index]}: {reason}); check video_path or give --video-root")  # fmt: skip
         report.epoch_losses.append(losses)
@@ -408,9 +399,28 @@ def train_action(
             },
         )
         write_json_atomic(run_dir / "train.json", _train_summary(report, config))
-        mean = sum(losses) / len(losses) if losses else float("nan")
-        console.print(f"epoch {epoch + 1}/{config.epochs}: mean loss {mean:.4f} over {len(losses)} steps")
+        console.print(f"{label}: mean loss {sum(losses) / len(losses):.4f} over {len(losses)} steps")
     return report
+
+
+def _run_epoch(model: TSM, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, loader: DataLoader,
+               device: torch.device, config: TrainConfig, clip_ids: list[str], label: str, console: Console
+               ) -> tuple[list[float], list[tuple[int, str]]]:  # fmt: skip
+    """One pass over ``loader``: the per-step losses and the ``(index, reason)`` of each unreadable clip."""
+    use_amp = config.amp and device.type == "cuda"
+    losses: list[float] = []
+    bad: list[tuple[int, str]] = []
+    model.train()
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(f"{label} lr {optimizer.param_groups[0]['lr']:.5f}", total=len(loader))
+        for batch in loader:
+            _warn_bad(batch.bad, clip_ids, console)
+            bad += batch.bad
+            if batch.frames is not None:
+                losses.append(_train_step(model, optimizer, scaler, batch, device, config.clip_grad, use_amp))
+                progress.update(task, description=f"{label} loss {losses[-1]:.4f}")
+            progress.advance(task)
+    return losses, bad
 
 
 def _load_resume(path: Path) -> dict | None:
