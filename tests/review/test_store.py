@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -14,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from v2c_data import schema
+from v2c_data.review import store as store_module
 from v2c_data.review.store import DECISIONS, Decision, ReviewError, ReviewStore
 from v2c_data.workspace import Workspace
 
@@ -354,3 +356,18 @@ def test_reads_do_not_wait_for_another_writers_lock(tmp_path: Path):
         other.execute("COMMIT")
         other.close()
         assert store.changes_since(1) == [("ssv2:2", "rejected", "x", 2)]
+
+
+def test_the_wal_is_checkpointed_in_the_background(tmp_path: Path, monkeypatch):
+    monkeypatch.setattr(store_module, "CHECKPOINT_EVERY", 3)
+    path = tmp_path / "review.sqlite"
+    with ReviewStore(path) as store:
+        assert store._conn.execute("PRAGMA wal_autocheckpoint").fetchone() == (store_module.WAL_SAFETY_PAGES,)
+        for i in range(1, 4):
+            store.record(f"ssv2:{i}", "ana", "rejected")
+        store._checkpointer.join()  # started by the third commit
+        main_file_only = tmp_path / "copy.sqlite"
+        shutil.copyfile(path, main_file_only)  # without the -wal file: only what was checkpointed
+        conn = sqlite3.connect(main_file_only)
+        assert conn.execute("SELECT COUNT(*) FROM decisions").fetchone() == (3,)
+        conn.close()

@@ -33,7 +33,11 @@ a caller (the UI) may say "saved" exactly then; a kill at any moment loses at mo
 flight. Writers from several threads share one connection behind a lock; writers from several processes
 serialise on SQLite's write lock (``BEGIN IMMEDIATE``, 10 s busy timeout), so the conflict check and the
 insert are one atomic step. Queries use a second connection with its own lock: in WAL mode they read the
-last committed state and never wait for a write in progress (an fsync, or another process's lock).
+last committed state and never wait for a write in progress (an fsync, or another process's lock). WAL
+checkpoints (copying committed pages into the main file) run in a background thread every
+:data:`CHECKPOINT_EVERY` commits instead of inside the commit that crosses SQLite's threshold, so no save
+pays for one (SQLite's own remains as a safety net at :data:`WAL_SAFETY_PAGES`); they change nothing about
+durability, which the WAL's fsync at commit gives.
 
 >>> import tempfile, os
 >>> path = os.path.join(tempfile.mkdtemp(), "review.sqlite")
@@ -87,6 +91,8 @@ GROUND_TRUTH_STATUSES: frozenset[str] = frozenset({"accepted", "corrected"})
 MAX_REVIEWER_CHARS = 100
 MAX_NOTE_CHARS = 2000
 BUSY_TIMEOUT_S = 10.0  # how long a writer waits for another process's write lock before failing
+CHECKPOINT_EVERY = 200  # commits between background WAL checkpoints (SQLite's own: every ~1000 WAL pages)
+WAL_SAFETY_PAGES = 10_000  # WAL pages after which a commit checkpoints itself (background ones fell behind)
 
 DECISIONS = pa.schema(
     [
@@ -257,12 +263,17 @@ class ReviewStore:
         try:
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=FULL")
+            # Checkpoints run in the background (see checkpoint()); SQLite's own, inside a commit, only
+            # when those cannot keep up (a tight write loop) and the WAL passes ~40 MB.
+            self._conn.execute(f"PRAGMA wal_autocheckpoint={WAL_SAFETY_PAGES}")
             self._conn.executescript(_DDL)
         except sqlite3.DatabaseError as err:
             self._conn.close()
             raise ReviewError(f"{self.path}: not a readable review journal ({err})") from err
         self._reader = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
                                        check_same_thread=False)  # fmt: skip
+        self._commits = 0  # since the last background checkpoint
+        self._checkpointer: threading.Thread | None = None
 
     @classmethod
     def open(cls, ws: Workspace) -> ReviewStore:
@@ -273,6 +284,8 @@ class ReviewStore:
         return cls(ws.review_db_path, clip_ids=clip_ids)
 
     def close(self) -> None:
+        if self._checkpointer is not None:
+            self._checkpointer.join()
         with self._lock:
             self._conn.close()
         with self._read_lock:
@@ -424,6 +437,23 @@ class ReviewStore:
             self._conn.execute("ROLLBACK")
             raise
         self._conn.execute("COMMIT")
+        self._commits += 1
+        if self._commits >= CHECKPOINT_EVERY and not (self._checkpointer and self._checkpointer.is_alive()):
+            self._commits = 0
+            self._checkpointer = threading.Thread(target=self.checkpoint, name="review-checkpoint", daemon=True)
+            self._checkpointer.start()
+
+    def checkpoint(self) -> tuple[int, int, int]:
+        """Copy committed WAL pages into the journal's main file; return SQLite's (busy, log, copied) frames.
+
+        PASSIVE: it waits for no one and blocks no writer; what it cannot copy now, the next one will.
+        Runs on its own connection, so it may run in any thread while saves go on.
+        """
+        conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None)
+        try:
+            return tuple(conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone())
+        finally:
+            conn.close()
 
     # ---- reading -------------------------------------------------------------------------------
     def _read(self, sql: str, params: Iterable = ()) -> list[tuple]:
