@@ -255,6 +255,9 @@ def _loader(
         collate_fn=collate_clips,
         worker_init_fn=_init_worker,
         pin_memory=device.type == "cuda",
+        # Forked workers deadlock when the parent already runs OpenMP/OpenCV threads (as a server or a
+        # test session does); spawned ones start clean.
+        multiprocessing_context="spawn" if workers > 0 else None,
     )
 
 
