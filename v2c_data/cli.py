@@ -245,7 +245,7 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
               "default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
 @click.option("--no-selection", is_flag=True, help="Ablation: name every detected object, no role/quality selection.")
-@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change (default 0.5).")
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="Keyframes (or uniform frames) per clip (default 8).")
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
 @click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
@@ -282,7 +282,7 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
               help="Frame rate of the playable copy and of keyframe scoring (never above the source's).")
 @click.option("--height", type=click.IntRange(min=2), default=240, show_default=True,
               help="Height in pixels of the playable copy (width keeps the aspect, rounded to even).")
-@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 2.0).")
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
 @click.option("--codec", type=click.Choice(["vp8", "vp9"]), default="vp8", show_default=True,
               help="WebM codec of the playable copy: vp8 encodes ~9x faster, vp9 files are ~1.7x smaller.")
@@ -300,7 +300,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 
 @cli.command("keyframes")
 @click.argument("workspace", type=EXISTING_DIR)
-@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 2.0).")
+@click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
 @click.option("--force", is_flag=True, help="Recompute clips that already have keyframes.")

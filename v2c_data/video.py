@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -274,6 +275,21 @@ def resize_to_height(frame: np.ndarray, target_height: int) -> np.ndarray:
     return cv2.resize(frame, size, interpolation=interpolation)
 
 
+def _open_writer(path: Path, fourcc: str, fps: float, size_wh: tuple[int, int]) -> cv2.VideoWriter:
+    """``cv2.VideoWriter`` without its notice that WebM has no codec tags (printed straight to fd 2 by
+    OpenCV's FFmpeg backend at every open, before it falls back to the right codec). Callers check
+    ``isOpened()`` and raise their own error naming the file."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            return cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), size_wh)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 class WebmWriter:
     """Writes a browser-playable VP9 WebM atomically: frames go to a hidden temp file renamed on close.
 
@@ -284,7 +300,7 @@ class WebmWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.tmp{self.path.suffix}")
-        self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*fourcc), float(fps), size_wh)
+        self._writer = _open_writer(self._tmp, fourcc, fps, size_wh)
         if not self._writer.isOpened():
             raise OSError(f"{self.path}: OpenCV cannot write {fourcc} video here")
         self.num_frames = 0
@@ -323,7 +339,7 @@ def write_video(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     height, width = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (width, height))
+    writer = _open_writer(path, fourcc, fps, (width, height))
     if not writer.isOpened():
         raise OSError(f"{path}: OpenCV cannot write {fourcc} video here")
     try:

@@ -39,10 +39,12 @@ from rich.progress import Progress
 from v2c_data import schema, video
 from v2c_data.workspace import Workspace
 
-DEFAULT_TAU = 2.0
-"""Threshold on ``Delta_i`` (grey levels, 0-255). Raising it keeps only frames of strong change (fewer
-keyframes, more often the fallback on calm clips); lowering it lets near-static frames (sensor noise,
-compression flicker is ~0.5-1.5) compete for the top M."""
+DEFAULT_TAU = 0.75
+"""Threshold on ``Delta_i`` (mean absolute grey change, 0-255), used by ingest, ``v2c keyframes`` and
+``v2c predict`` alike. A hand moving a small object on a still table changes few pixels: the sample's
+clips peak at 1-2.3, static ones stay under 0.7 (compression flicker). Raising it keeps only frames of
+strong change (fewer keyframes, more often the single-frame fallback on calm clips); lowering it lets
+near-static frames compete for the top M."""
 
 DEFAULT_TOP_M = 8
 """How many keyframes at most. Raising it gives the detector more views (slower, more redundant views of

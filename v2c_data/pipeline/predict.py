@@ -35,19 +35,13 @@ from v2c_data import commands, schema
 from v2c_data.errors import V2CError
 from v2c_data.objects import normalize
 from v2c_data.pipeline.detect import load_detector
-from v2c_data.pipeline.keyframes import keyframes_of
+from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, track
 from v2c_data.pipeline.tracks import Tracks
 from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
 
 DEFAULT_PREPOSITIONS = {"put": "onto", "pour": "into", "move": "to"}
-DEFAULT_TAU = 0.5
-"""Keyframe threshold on ``Delta`` (mean absolute grey change). Lower than the keyframe module's default
-because a small object moving on a still table changes few pixels (the sample's clips peak near 1-2);
-raising it keeps fewer frames (a single fallback frame gives tracks of one box: no roles); lowering it
-admits compression flicker (~0.05-0.3 here)."""
-DEFAULT_TOP_M = 8
 
 
 class PredictError(V2CError, RuntimeError):
