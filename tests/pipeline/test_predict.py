@@ -164,3 +164,25 @@ def test_cli_predict_and_usage_errors(sample_workspace):
     assert result.exit_code == 2 and "not both" in result.output
     result = runner.invoke(cli, ["predict", str(sample_workspace.root), "--detector", "yolo"])
     assert result.exit_code == 1 and "unknown detector 'yolo'" in str(result.exception)
+
+
+@pytest.mark.slow
+def test_action_checkpoint_is_scored_over_the_workspace_first(sample_workspace):
+    import torch
+
+    from v2c_data.pipeline.action import TSM
+
+    clips = sample_workspace.load_clips()
+    keep = [c for c in clips.to_pylist() if c["primitive"] == "pick" and c["video_status"] == "ok"][:1]
+    keep += [c for c in clips.to_pylist() if c["split"] == "unlabelled" and c["video_status"] == "ok"][:1]
+    sample_workspace.write_clips(pa.Table.from_pylist(keep, schema=clips.schema))
+    torch.manual_seed(0)
+    checkpoint = sample_workspace.root / "tsm.pth"
+    torch.save(TSM().state_dict(), checkpoint)
+    predict(sample_workspace.root, PredictSettings(run="tsm", action=str(checkpoint)), progress=False)
+    rows = load_predictions(sample_workspace, "tsm").to_pylist()
+    assert sorted(r["clip_id"] for r in rows) == sorted(c["clip_id"] for c in keep)
+    for row in rows:
+        assert row["action_source"] == "model" and row["action"] in schema.PRIMITIVES
+        assert len(row["action_topk"]) == 5 and row["action_topk"][0]["action"] == row["action"]
+    assert (sample_workspace.predictions_dir / "tsm.actions.parquet").is_file()

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -55,7 +56,7 @@ class PredictSettings:
     run: str = "default"
     detector: str = "motion"
     namer: str | None = None  # vlm model / folder, ``clip:MODEL``, or None
-    action: str | None = None  # ACTION_PREDICTIONS Parquet written by `v2c test-action`
+    action: str | None = None  # TSM checkpoint, or ACTION_PREDICTIONS Parquet written by `v2c test-action`
     keyframes: bool = True
     tau: float = DEFAULT_TAU
     top_m: int = DEFAULT_TOP_M
@@ -392,16 +393,29 @@ def load_run_settings(workspace: str | Path | Workspace, run: str) -> dict | Non
     return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
 
 
-def _load_actions(spec: str) -> dict[str, dict]:
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
+
+
+def _load_actions(spec: str, ws: Workspace, run: str) -> dict[str, dict]:
+    """Action top-k per clip from ``--action``: a ``v2c test-action`` Parquet, or a TSM checkpoint, which is
+    first run over every labelled-or-not split of the workspace into ``predictions/RUN.actions.parquet``
+    (resumable, like ``v2c test-action WS``)."""
     path = Path(spec)
+    if path.suffix in CHECKPOINT_SUFFIXES:
+        from v2c_data.train import run_action_test  # torch: only when a checkpoint is given
+
+        present = set(ws.load_clips()["split"].to_pylist()) - {"excluded"}
+        path = ws.predictions_dir / f"{run}.actions.parquet"
+        splits = tuple(s for s in (*schema.EXPORT_SPLITS, "unlabelled") if s in present)
+        run_action_test(spec, ws.root, out=path, splits=splits, workers=min(4, os.cpu_count() or 1))
     if path.suffix == ".parquet":
         table = read_parquet(path, schema.ACTION_PREDICTIONS)
         return {
             row["clip_id"]: {k: row[k] for k in ("action", "action_score", "action_topk")} for row in table.to_pylist()
         }
     raise PredictError(
-        f"--action {spec}: expected the action predictions Parquet written by `v2c test-action` "
-        f"(schema ACTION_PREDICTIONS, a .parquet file)"
+        f"--action {spec}: expected a TSM checkpoint ({', '.join(CHECKPOINT_SUFFIXES)}, `v2c train`) or the action "
+        f"predictions Parquet written by `v2c test-action` (schema ACTION_PREDICTIONS)"
     )
 
 
@@ -505,7 +519,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
                 f"resume it with the same options or start another --run"
             )
     write_json_atomic(paths.settings, run_settings)
-    actions = _load_actions(settings.action) if settings.action else None
+    actions = _load_actions(settings.action, ws, settings.run) if settings.action else None
     from v2c_data.pipeline.vlm import load_namer
 
     namer = load_namer(settings.namer)
