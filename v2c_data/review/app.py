@@ -816,10 +816,11 @@ def launch(
     app = ReviewApp(Workspace.open(workspace), run=run, auth=users)
     demo = app.build()
     # Gradio's queue recomputes a pandas summary of its last 10,000 events after every queued event (for
-    # its monitoring page, which this app does not use): that grows to tens of ms per call. Keep a short
-    # history and recompute rarely, unless the user set these themselves.
+    # its monitoring page, which this app does not use): tens of ms of CPU per call, in the server, while
+    # the next request waits. Keep a short history and (practically) never recompute it, unless the user
+    # set these themselves.
     os.environ.setdefault("GRADIO_ANALYTICS_MAX_EVENTS", "100")
-    os.environ.setdefault("GRADIO_ANALYTICS_CACHE_FREQUENCY", "1000")
+    os.environ.setdefault("GRADIO_ANALYTICS_CACHE_FREQUENCY", "1000000")
     demo.queue(default_concurrency_limit=4)
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")
