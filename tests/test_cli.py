@@ -40,3 +40,20 @@ def test_bad_input_exits_1_with_one_line(tmp_path, capsys):
 def test_env_lists_versions():
     result = CliRunner().invoke(cli, ["env"])
     assert result.exit_code == 0 and "pyarrow:" in result.output
+
+
+def test_a_second_process_writing_the_workspace_gets_a_lock_error(tmp_path):
+    import subprocess
+    import sys
+
+    from v2c_data.workspace import Workspace
+
+    paths = write_sample(tmp_path / "ws", num_train=2, num_validation=1, num_test=0)
+    args = [sys.executable, "-m", "v2c_data.cli", "ssv2", "build", "--labels", str(paths.labels),
+            "--train", str(paths.train), "--validation", str(paths.validation), "--workspace", str(tmp_path / "ws")]
+    with Workspace.create(tmp_path / "ws").lock():
+        blocked = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert blocked.returncode == 1
+    assert "another v2c process is writing this workspace" in blocked.stderr
+    assert not (tmp_path / "ws" / "clips.parquet").exists()
+    assert subprocess.run(args, capture_output=True, text=True, timeout=120).returncode == 0
