@@ -1,5 +1,5 @@
 # v2c-data: two commands to get going.
-#   make demo   build the bundled sample workspace and open it in the review UI
+#   make demo   build the bundled sample workspace, pre-annotate it and open it in the review UI
 #   make test   run the whole test suite (installs what it needs)
 PYTHON ?= python3.11
 VENV   ?= .venv
@@ -27,6 +27,7 @@ demo: $(VENV)/.core
 	  --labels $(WS)/sources/ssv2/labels.json --train $(WS)/sources/ssv2/train.json \
 	  --validation $(WS)/sources/ssv2/validation.json --test $(WS)/sources/ssv2/test.json \
 	  --videos $(WS)/sources/ssv2/videos
+	$(VENV)/bin/v2c predict $(WS) --jobs 2
 	$(VENV)/bin/v2c review $(WS)
 
 test: $(VENV)/.test
