@@ -157,6 +157,8 @@ BAD_ENTRIES = [
                  id="literal-something"),
     pytest.param(entry(5, "Closing [something]", "  "), "placeholders[0]", "empty_placeholder", id="blank"),
     pytest.param("not an object", "entry", "wrong_type", id="not-an-object"),
+    pytest.param({**entry(5, "Closing [something]", "box"), "id": "\u0661\u0662"}, "id", "wrong_type",
+                 id="non-ascii-digits"),
 ]  # fmt: skip
 
 

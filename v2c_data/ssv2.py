@@ -201,7 +201,7 @@ class _EntryReader:
                 names = [placeholders_cache[text] for text in placeholders]
                 object_slot, target_slot = rule.object_slot, rule.target_slot
                 fast = (
-                    type(video_id) is str and video_id.isdigit() and video_id not in seen
+                    type(video_id) is str and video_id.isascii() and video_id.isdigit() and video_id not in seen
                     and type(placeholders) is list and len(placeholders) == rule.num_slots
                     and type(label) is str and not control(label) and _BAD not in names
                     and (object_slot is None or names[object_slot - 1] is not None)
@@ -274,9 +274,10 @@ class _EntryReader:
         if "id" not in entry:
             raise _Rejection("id", "missing_field", "entry has no 'id'")
         raw = entry["id"]
-        if isinstance(raw, bool) or not isinstance(raw, str | int) or not str(raw).strip().isdigit():
+        text = str(raw).strip()
+        if isinstance(raw, bool) or not isinstance(raw, str | int) or not (text.isascii() and text.isdigit()):
             raise _Rejection("id", "wrong_type", f"id must be a string of digits, found {raw!r}")
-        video_id = str(raw).strip()
+        video_id = text
         if video_id in self.seen_ids:
             raise _Rejection("id", "duplicate_id", f"id {video_id} appears more than once")
         return video_id
