@@ -17,6 +17,14 @@ from v2c_data.pipeline.predict import PredictError, PredictSettings, load_predic
 from v2c_data.sample import HEIGHT, NUM_FRAMES, _object_path
 
 MOVING = ("pick", "put", "move", "pour", "drop", "push", "pull")
+OBJECT_SIZE = (34, 26)  # the sample's object, px
+
+
+def _iou(a, b) -> float:
+    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - w * h
+    return w * h / union if union > 0 else 0.0
 
 
 @pytest.fixture(scope="module")
@@ -80,6 +88,34 @@ def test_the_moving_object_is_chosen_in_every_generated_clip(predicted):
             assert track["role"] == "P1", (row["clip_id"], primitive)
         checked += 1
     assert checked >= 20
+
+
+@pytest.mark.slow
+def test_the_bowl_is_the_target_of_transfer_clips(predicted):
+    """Put/move/pour carry the object to a static bowl: the target is the bowl, not the object's last stretch."""
+    root, _ = predicted
+    from v2c_data.workspace import Workspace
+
+    clips = {r["clip_id"]: r for r in Workspace.open(root).load_clips().to_pylist()}
+    at_bowl = with_target = 0
+    for row in load_predictions(root, "motion").to_pylist():
+        primitive = clips[row["clip_id"]]["primitive"]
+        if primitive not in ("put", "move", "pour") or not row["target_selection"]:
+            continue
+        with_target += 1
+        obj, target = row["object_selection"], row["target_selection"]
+        x1, y1, x2, y2 = target["xyxy"]
+        bowl = np.array([int(row["width"] * 0.22), int(HEIGHT * 0.66)])  # as drawn by the sample
+        centre_error = np.hypot((x1 + x2) / 2 - bowl[0], (y1 + y2) / 2 - bowl[1])
+        at_bowl += bool(centre_error <= 30 and x2 - x1 > OBJECT_SIZE[0] + 10)
+        assert obj["track_id"] != target["track_id"], row["clip_id"]
+        # the target box is not the object: little overlap with where the object is in the target's frame
+        cx, cy = _true_centre(primitive, target["frame_index"], row["width"])
+        half_w, half_h = OBJECT_SIZE[0] / 2, OBJECT_SIZE[1] / 2
+        true_object = (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
+        assert _iou(target["xyxy"], true_object) < 0.5, (row["clip_id"], target)
+    print(f"\ntargets at the bowl: {at_bowl}/{with_target} transfer clips with a target")
+    assert with_target >= 20 and at_bowl >= 0.9 * with_target, (at_bowl, with_target)
 
 
 def test_resume_skips_done_clips_and_other_settings_are_refused(sample_workspace):

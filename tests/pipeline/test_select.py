@@ -100,3 +100,14 @@ def test_blur_scores_sharp_beats_flat():
     tracks = Tracks.from_boxes([0, 0, 0], [[0, 0, 40, 40], [40, 0, 80, 40], [79, 39, 80, 40]], ["object"] * 3)
     sharp, flat, tiny = blur_scores(frames, tracks)
     assert sharp > 1000 and flat == 0.0 and np.isnan(tiny)
+
+
+def test_instances_restrict_the_chosen_boxes_but_not_d_and_v():
+    tracks = make_tracks(num_frames=6)
+    keyframes = np.isin(tracks.frame_index, [4, 5]) & (tracks.track_id != 2)  # the container has no keyframe box
+    full, restricted = select(tracks), select(tracks, instances=keyframes)
+    assert restricted.object.frame_index in (4, 5) and restricted.object.track_id == 1
+    assert restricted.target.track_id == 2  # a track without a marked box offers all of its boxes
+    assert restricted.stats.displacement.tolist() == full.stats.displacement.tolist()
+    with pytest.raises(ValueError, match="instances must have shape"):
+        select(tracks, instances=np.ones(3, bool))

@@ -37,9 +37,10 @@ def test_gap_and_min_iou():
     boxes = [[0, 0, 10, 10], [90, 90, 99, 99], [90, 90, 99, 99], [1, 0, 11, 10]]
     tracks = Tracks.from_boxes([0, 1, 2, 3], boxes, ["object"] * 4)
     assert track(tracks, max_gap=2).track_id.tolist() == [0, 1, 1, 0]
-    assert track(tracks, max_gap=1).track_id.tolist() == [0, 1, 1, 2]
+    assert track(tracks, max_gap=1, stitch_gap=0).track_id.tolist() == [0, 1, 1, 2]
+    assert track(tracks, max_gap=1).track_id.tolist() == [0, 1, 1, 0]  # fragments of one object stitched
     far = Tracks.from_boxes([0, 1], [[0, 0, 10, 10], [9, 0, 19, 10]], ["object"] * 2)
-    assert track(far, min_iou=0.1).track_id.tolist() == [0, 1]  # IoU 1/19 below the threshold
+    assert track(far, min_iou=0.1, stitch_gap=0).track_id.tolist() == [0, 1]  # IoU 1/19 below the threshold
     assert track(far, min_iou=0.01).track_id.tolist() == [0, 0]
 
 
@@ -57,3 +58,21 @@ def test_iou_matrix_values():
 def test_bad_parameters():
     with pytest.raises(ValueError, match="min_iou"):
         track(Tracks.empty(), min_iou=2)
+
+
+def test_fragments_are_stitched_only_within_the_size_motion_and_colour_gates():
+    # an object carried fast (missed for two frames) and left still: one trajectory, not a second object
+    xs = [0, 4, 30, 31, 31]
+    carried = Tracks.from_boxes([0, 1, 4, 5, 6], [[x, 0, x + 20, 10] for x in xs], ["object"] * 5)
+    assert track(carried).track_id.tolist() == [0] * 5
+    bigger = Tracks.from_boxes([0, 1, 4, 5], [[0, 0, 20, 10], [4, 0, 24, 10], [30, 0, 80, 30], [30, 0, 80, 30]],
+                               ["object"] * 4)  # fmt: skip
+    assert track(bigger).track_id.tolist() == [0, 0, 1, 1]  # another size: a container, not the object
+    far = Tracks.from_boxes([0, 1, 3, 4], [[0, 0, 20, 10], [4, 0, 24, 10], [150, 0, 170, 10], [150, 0, 170, 10]],
+                            ["object"] * 4)  # fmt: skip
+    assert track(far).track_id.tolist() == [0, 0, 1, 1]  # too far for two frames
+    frames = np.zeros((7, 20, 60, 3), np.uint8)
+    frames[4:, :, 25:] = 200  # the box after the gap has another colour
+    assert track(carried, frames=frames).track_id.tolist() == [0, 0, 1, 1, 1]
+    with pytest.raises(ValueError, match="stitch_gap"):
+        track(carried, stitch_gap=-1)

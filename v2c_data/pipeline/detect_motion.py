@@ -7,9 +7,12 @@ hand (arms enter from the edge), and the rest are objects. Where the hand holds 
 regions merge; skin-coloured pixels (YCrCb range) of an edge region are then the hand and the rest of it,
 when large enough, the object. A region that matches both the first and the last frame is a "ghost"
 (background the median got wrong, e.g. where the arm rested half the clip) and is dropped. Static objects
-that the hand reaches (a container being put into) differ
-from the background's large-scale smooth version; they are reported once per frame as objects when a
-moving region comes within ``reach_px`` of them.
+(a container being put into) are part of the median background; they differ from its large-scale smooth
+version. Such a static region is reported as an object in every requested frame (unless a moving object
+box covers it there) once a moving region, the hand or the carried object, comes within ``reach_px`` of
+it in any frame of the clip, so the container the hand approaches has a track over the whole clip. A
+static region must also be there in the first and the last frame: otherwise it is something that stayed
+put for half the clip (a resting arm), not a fixture of the scene.
 
 It is a fallback for offline use: good on a fixed camera and a plain table, not a replacement for a
 hand-object detector in cluttered scenes.
@@ -55,12 +58,16 @@ class MotionDetector:
         background = np.median(frames, axis=0).astype(np.uint8)
         height, width = frames.shape[1:3]
         min_area = self.min_area_frac * height * width
-        statics = self._static_boxes(background, min_area)
+        ends = (frames[0], frames[-1])
+        statics = self._static_boxes(background, min_area, ends)
+        requested = [int(i) for i in np.asarray(frame_indices, dtype=np.int64)]
+        visited = sorted(set(requested) | (set(range(len(frames))) if statics else set()))
+        moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends) for i in visited}
+        reached = [s for s in statics if any(_near(s, box, self.reach_px) for m in moving_at.values() for box, _ in m)]
         parts = []
-        for frame_index in np.asarray(frame_indices, dtype=np.int64):
-            moving = self._frame_boxes(frames[frame_index], background, min_area, (frames[0], frames[-1]))
-            near = [s for s in statics if any(_near(s, box, self.reach_px) for box, _ in moving)]
-            rows = moving + [(box, "object") for box in near if not _covered(box, moving)]
+        for frame_index in requested:
+            moving = moving_at[frame_index]
+            rows = moving + [(box, "object") for box in reached if not _covered(box, moving)]
             if rows:
                 parts.append(Tracks.from_boxes([frame_index] * len(rows), [r[0] for r in rows], [r[1] for r in rows]))
         return Tracks.merge(parts)
@@ -98,12 +105,17 @@ class MotionDetector:
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
-    def _static_boxes(self, background: np.ndarray, min_area: float) -> list:
+    def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
         smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
         mask = (cv2.absdiff(background, smooth).max(axis=2) > self.diff_threshold).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((5, 5)))
-        count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        return [(x, y, x + w, y + h) for x, y, w, h, area in stats[1:count] if area >= min_area]
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        in_ends = np.minimum.reduce([cv2.absdiff(end, background).max(axis=2) < self.diff_threshold for end in ends])
+        return [
+            (x, y, x + w, y + h)
+            for label, (x, y, w, h, area) in enumerate(stats[1:count], start=1)
+            if area >= min_area and in_ends[labels == label].mean() > 0.5
+        ]
 
 
 def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:

@@ -3,8 +3,13 @@
 Per clip: decode the video, pick keyframes (or uniform frames with ``keyframes=False``), detect hands and
 objects, link them into tracks, select the object (P1) and the target (P2) with their crops, name the
 crops (VLM or CLIP), take the action (the ``--action`` predictions, else the clip's label primitive), and
-compose the command. One row per clip lands in ``WS/predictions/RUN.parquet`` (:data:`schema.PREDICTIONS`)
-whatever happens, with ``status``/``reason``/``detail`` saying what it has and why.
+compose the command. With ``dense_tracking`` (the default) detection and tracking run on every decoded
+frame, so an object keeps one trajectory while it moves fast or is briefly hidden (keyframes can be many
+frames apart, and a carried object split at release would otherwise come back as its own target); D(o)
+and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) are still keyframe boxes.
+``dense_tracking=False`` detects on the keyframes only, as the paper describes. One row per clip lands in
+``WS/predictions/RUN.parquet`` (:data:`schema.PREDICTIONS`) whatever happens, with
+``status``/``reason``/``detail`` saying what it has and why.
 
 Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
 clips and merged atomically into ``RUN.parquet`` at the end; a rerun skips clips already in either. Clip
@@ -38,7 +43,7 @@ from v2c_data.objects import normalize
 from v2c_data.pipeline.detect import load_detector
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
-from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, track
+from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
 from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
 
@@ -62,8 +67,10 @@ class PredictSettings:
     top_m: int = DEFAULT_TOP_M
     selection: bool = True
     selection_params: SelectionParams = field(default_factory=SelectionParams)
+    dense_tracking: bool = True
     min_iou: float = DEFAULT_MIN_IOU
     max_gap: int = DEFAULT_MAX_GAP
+    stitch_gap: int = DEFAULT_STITCH_GAP
     jobs: int = 1
     flush_every: int = 32
 
@@ -180,14 +187,16 @@ def _selection_row(choice, role: str, task: ClipTask, frames, result: ClipAnalys
     return row
 
 
-def _unselected(tracks: Tracks) -> list:
-    """``--no-selection``: every object track, at its highest-scoring box (earliest on ties), by track id."""
+def _unselected(tracks: Tracks, instances: np.ndarray) -> list:
+    """``--no-selection``: every object track, at its highest-scoring box (earliest on ties) among the
+    ``instances`` (keyframe) boxes, or among all of them when none is one, by track id."""
     from v2c_data.pipeline.select import Choice, hand_overlap
 
     iou = hand_overlap(np.zeros(len(tracks), np.int64), tracks)
     choices = []
     for tid in np.unique(tracks.track_id[tracks.is_object]):
         rows = np.flatnonzero(tracks.is_object & (tracks.track_id == tid))
+        rows = rows[instances[rows]] if instances[rows].any() else rows
         row = int(rows[np.argmax(tracks.score[rows])])
         blur = None if tracks.blur is None or np.isnan(tracks.blur[row]) else float(tracks.blur[row])
         choices.append(
@@ -221,17 +230,19 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
         indices = detector.frame_indices(task.clip_id)
         result.num_frames = int(indices.max()) + 1 if indices.size else None
     result.keyframes = [int(i) for i in indices]
+    detect_at = np.arange(len(frames)) if frames is not None and settings.dense_tracking else indices
     try:
-        boxes = detector.detect(frames, indices, task.clip_id)
+        boxes = detector.detect(frames, detect_at, task.clip_id)
     except V2CError as err:
         result.reason = result.reason or "detector_error"
         result.detail.append(f"detector {settings.detector}: {err}")
         return result
-    tracks = track(boxes, settings.min_iou, settings.max_gap)
+    tracks = track(boxes, settings.min_iou, settings.max_gap, settings.stitch_gap, frames)
     if frames is not None:
         tracks = with_blur(tracks, frames)
+    instances = np.isin(tracks.frame_index, indices)
     if settings.selection:
-        selection = select(tracks, settings.selection_params)
+        selection = select(tracks, settings.selection_params, instances)
         result.tracks = _track_rows(tracks, selection.stats)
         if selection.status != "ok":
             result.reason = result.reason or selection.status
@@ -240,7 +251,7 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
             result.selections[key] = _selection_row(choice, key, task, frames, result, key) if choice else None
     else:
         result.tracks = _track_rows(tracks, None)
-        choices = _unselected(tracks)
+        choices = _unselected(tracks, instances)
         if not choices:
             result.reason = result.reason or "no_detections"
             result.detail.append("selection: no detections")

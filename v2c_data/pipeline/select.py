@@ -15,7 +15,10 @@ at all (the absolute floors); an object is P1 alongside it only if it moves comp
 ``alpha * B(o) - beta * IoU(o, h)`` is chosen, where ``B`` is the variance of the Laplacian of the crop
 (sharpness) and ``IoU(o, h)`` the largest IoU with a hand box in the same frame (occlusion). ``B`` is
 divided by the clip's largest ``B`` so both terms lie in [0, 1] and ``alpha = beta = 1`` weighs them
-equally, as the paper intends (set ``normalize_blur=False`` for raw variances).
+equally, as the paper intends (set ``normalize_blur=False`` for raw variances). Trajectories may be
+tracked over more frames than the keyframes (``v2c predict`` tracks every decoded frame so that fast or
+briefly hidden objects keep one identity); ``instances`` then restricts the candidate instances to the
+keyframe boxes, and a track with no box at a keyframe offers all of its boxes.
 
 The object of the command is the best P1 instance and the target the best P2 instance. When no track is
 pickable (a push or a slide: the object moves but does not rise) the object is the best instance of the
@@ -190,15 +193,25 @@ def _best_row(rows: np.ndarray, clip: np.ndarray, quality: np.ndarray, num_clips
     return best
 
 
-def select_batch(clip: np.ndarray, tracks: Tracks, params: SelectionParams = SelectionParams()) -> BatchSelection:
+def select_batch(
+    clip: np.ndarray,
+    tracks: Tracks,
+    params: SelectionParams = SelectionParams(),
+    instances: np.ndarray | None = None,
+) -> BatchSelection:
     """Select object and target for every clip at once; ``clip`` (n,) gives each box's clip index 0..C-1.
 
     ``tracks`` are the linked boxes of all clips concatenated (track ids are per clip); a ``blur`` column
-    is used when present (nan or absent = unknown, counted as 0).
+    is used when present (nan or absent = unknown, counted as 0). ``instances`` (n,) bool marks the boxes
+    that may be chosen (e.g. those at keyframes; None: all); D and V always use every box of a track.
     """
     clip = np.asarray(clip, dtype=np.int64)
     if clip.shape != (len(tracks),):
         raise ValueError(f"clip must have shape ({len(tracks)},), got {clip.shape}")
+    if instances is not None:
+        instances = np.asarray(instances, dtype=bool)
+        if instances.shape != (len(tracks),):
+            raise ValueError(f"instances must have shape ({len(tracks)},), got {instances.shape}")
     num_clips = int(clip.max()) + 1 if clip.size else 0
     hand_iou = hand_overlap(clip, tracks)
     objects = np.flatnonzero(tracks.is_object & (tracks.track_id >= 0))
@@ -257,6 +270,9 @@ def select_batch(clip: np.ndarray, tracks: Tracks, params: SelectionParams = Sel
     status[num_object_boxes == 0] = "no_detections"
     status[num_interacting > params.max_objects] = "too_many_objects"
     active = status[clip[rows]] == "ok"
+    if instances is not None:  # a track without a marked box offers all of its boxes
+        marked = instances[rows]
+        active &= marked | (np.bincount(group_sorted, weights=marked, minlength=num_groups) == 0)[group_sorted]
     p1_rows = rows[active & pickable[group_sorted]]
     p2_rows = rows[active & usable[group_sorted] & ~pickable[group_sorted]]
     best_p1 = _best_row(p1_rows, clip, quality, num_clips)
@@ -295,9 +311,12 @@ def _choice(tracks: Tracks, batch: BatchSelection, row: int, role: str) -> Choic
     )
 
 
-def select(tracks: Tracks, params: SelectionParams = SelectionParams()) -> Selection:
-    """Select the object and the target of one clip's linked ``tracks`` (see the module docstring)."""
-    batch = select_batch(np.zeros(len(tracks), np.int64), tracks, params)
+def select(
+    tracks: Tracks, params: SelectionParams = SelectionParams(), instances: np.ndarray | None = None
+) -> Selection:
+    """Select the object and the target of one clip's linked ``tracks`` (see the module docstring);
+    ``instances`` as in :func:`select_batch`."""
+    batch = select_batch(np.zeros(len(tracks), np.int64), tracks, params, instances)
     stats = TrackStats(
         track_id=batch.track_id,
         displacement=batch.displacement,
