@@ -245,6 +245,8 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
               "or action predictions Parquet (`v2c test-action`); default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
 @click.option("--no-selection", is_flag=True, help="Ablation: name every detected object, no role/quality selection.")
+@click.option("--sparse-tracking", is_flag=True,
+              help="Detect and track on the keyframes only (the paper's wording; cheaper, loses fast objects).")
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="Keyframes (or uniform frames) per clip (default 8).")
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
@@ -252,6 +254,7 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
 def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyframes: bool, no_selection: bool,
+                    sparse_tracking: bool,
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
@@ -263,7 +266,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     defaults = PredictSettings()
     settings = PredictSettings(
         namer=vlm or namer, action=str(action) if action else None, keyframes=not no_keyframes,
-        selection=not no_selection, tau=defaults.tau if tau is None else tau, top_m=top_m or defaults.top_m,
+        selection=not no_selection, dense_tracking=not sparse_tracking,
+        tau=defaults.tau if tau is None else tau, top_m=top_m or defaults.top_m,
         selection_params=SelectionParams(alpha=alpha, beta=beta), **options,
     )  # fmt: skip
     report = predict(workspace, settings, clip_ids=list(clip_ids) or None)
