@@ -8,8 +8,9 @@ The rule, in order: clean (lower case, control characters and punctuation droppe
 articles and quantities, ``X of Y`` -> X (or Y when X is a measure such as ``piece`` or ``pair``), cut
 trailing modifiers (``cup with water`` -> cup), lemmatise the head noun (lemminflect: ``knives`` ->
 knife), then match the longest suffix against the categories and their aliases (so ``water bottle`` is a
-bottle and ``bottle cap`` a cap), then a fuzzy match of the head noun for typos (rapidfuzz), else the
-cleaned head noun itself in set ``other``. Results are cached per unique string.
+bottle and ``bottle cap`` a cap), then a fuzzy match of the head noun for typos (rapidfuzz; only for heads
+that are no English noun, so ``sauce`` is not taken for ``saucer``), else the cleaned head noun itself in
+set ``other``. Results are cached per unique string.
 
 >>> normalize("a box of tissues")
 ObjectName(text='a box of tissues', name='box', set='standard')
@@ -31,6 +32,7 @@ from pathlib import Path
 import yaml
 from lemminflect import getLemma
 from rapidfuzz import fuzz, process
+from rapidfuzz.distance import DamerauLevenshtein
 
 OBJECTS_YAML = Path(str(resources.files("v2c_data") / "annotations" / "objects.yaml"))
 
@@ -48,6 +50,7 @@ MODIFIER_WORDS = frozenset(
 )
 FUZZY_MIN_SCORE = 88  # rapidfuzz ratio 0-100; lower catches more typos but also maps real words wrongly
 FUZZY_MIN_LENGTH = 4  # shorter words (pen/pan, cap/cup) are too close to fuzz safely
+FUZZY_EDIT_MIN_LENGTH = 6  # from 6 letters one edit or transposition is a typo (not at 5: spool/spoon)
 
 _NOT_WORD = re.compile(r"[^a-z0-9'\- ]+")
 
@@ -124,11 +127,13 @@ def _lemma(word: str) -> str:
 
 @functools.lru_cache(maxsize=50_000)
 def _fuzzy(head: str) -> str | None:
-    """The category whose name or alias is within typo distance of ``head``, if any."""
-    if len(head) < FUZZY_MIN_LENGTH:
-        return None
+    """The category whose name or alias is within typo distance of ``head``, if ``head`` is no English noun."""
+    if len(head) < FUZZY_MIN_LENGTH or getLemma(head, upos="NOUN", lemmatize_oov=False):
+        return None  # a real English noun (speaker, cooler, market) is not a typo of a category
     aliases = vocabulary().aliases
     match = process.extractOne(head, aliases.keys(), scorer=fuzz.ratio, score_cutoff=FUZZY_MIN_SCORE)
+    if match is None and len(head) >= FUZZY_EDIT_MIN_LENGTH:  # one edit or swap: "botlle", "bottel"
+        match = process.extractOne(head, aliases.keys(), scorer=DamerauLevenshtein.distance, score_cutoff=1)
     return aliases[match[0]] if match and match[0][0] == head[0] else None
 
 
@@ -155,7 +160,8 @@ def _normalize_cached(text: str) -> tuple[str | None, str]:
     head = _lemma(tokens[-1])
     tokens = [*tokens[:-1], head]
     for k in range(len(tokens), 0, -1):
-        name = vocab.aliases.get(" ".join(tokens[-k:]))
+        phrase = " ".join(tokens[-k:])
+        name = vocab.aliases.get(phrase) or vocab.aliases.get(phrase.replace("-", " "))  # frying-pan
         if name:
             return name, vocab.sets[name]
     name = _fuzzy(head)
