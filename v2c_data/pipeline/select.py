@@ -41,8 +41,6 @@ import numpy as np
 
 from v2c_data.pipeline.tracks import Tracks
 
-SELECTION_STATUSES = ("ok", "no_detections", "no_usable_track", "too_many_objects")
-
 
 @dataclass(frozen=True)
 class SelectionParams:
