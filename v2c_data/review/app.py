@@ -557,43 +557,18 @@ class ReviewApp:
             )
         return text, decision.revision
 
-    def accept(
-        self, clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-    ):
-        """Accept the fields shown (a correction when they differ from the suggestion)."""
-        return self.decide(
-            "accepted", clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request
-        )
+    def _decision_handler(self, name: str, status: str, doc: str, keep_fields: bool = True):
+        """One Gradio event handler per decision button (``/accept``, ``/correct`` ...), all over :meth:`decide`."""
 
-    def correct(
-        self, clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-    ):
-        """Save the edited fields (an acceptance when they equal the suggestion)."""
-        return self.decide(
-            "accepted", clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request
-        )
+        def handler(
+            clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
+        ):
+            fields = (action, object_text, preposition, target_text) if keep_fields else (None,) * 4
+            return self.decide(status, clip_id, base_revision, *fields, note, reviewer, request)
 
-    def reject(
-        self, clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-    ):
-        """Reject the clip (unusable); the fields are kept for the record when given."""
-        return self.decide(
-            "rejected", clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request
-        )
-
-    def flag(
-        self, clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-    ):
-        """Flag the clip for a second look, with the note."""
-        return self.decide(
-            "flagged", clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request
-        )
-
-    def skip(
-        self, clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-    ):
-        """Skip: recorded for the audit trail; the clip's status does not change."""
-        return self.decide("skipped", clip_id, base_revision, None, None, None, None, note, reviewer, request)
+        handler.__name__ = handler.__qualname__ = name
+        handler.__doc__ = doc
+        return handler
 
     def undo(self, reviewer, split, primitive, object_set, status, disagree, order, request: gr.Request | None = None):
         who = self._reviewer(reviewer, request)
@@ -771,12 +746,16 @@ class ReviewApp:
             nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next", **plain)
             previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous", **plain)
             for button, fn in (
-                (accept, self.accept),
-                (correct, self.correct),
-                (reject, self.reject),
-                (flag, self.flag),
-                (skip, self.skip),
-            ):
+                (accept, self._decision_handler("accept", "accepted", "Accept the fields shown (a correction when "
+                                                "they differ from the suggestion).")),
+                (correct, self._decision_handler("correct", "accepted", "Save the edited fields (an acceptance "
+                                                 "when they equal the suggestion).")),
+                (reject, self._decision_handler("reject", "rejected", "Reject the clip (unusable); the fields are "
+                                                "kept for the record when given.")),
+                (flag, self._decision_handler("flag", "flagged", "Flag the clip for a second look, with the note.")),
+                (skip, self._decision_handler("skip", "skipped", "Skip: recorded for the audit trail; the clip's "
+                                              "status does not change.", keep_fields=False)),
+            ):  # fmt: skip
                 saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__, **plain)
                 then_refresh(saving.success(self._advance, [clip_id, saved, *filters], view, **private_plain))
             then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo", **plain))
