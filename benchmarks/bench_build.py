@@ -1,19 +1,20 @@
-"""Benchmark: `v2c ssv2 build` on a synthetic 220,847-entry SSv2 set vs parsing the same JSON with orjson.
+"""Speed of `v2c ssv2 build` on a synthetic 220,847-entry SSv2 set vs parsing the same JSON with orjson.
 
 Writes a synthetic set in the official format (train 168,913 / validation 24,777 / test 27,157 entries,
 templates drawn uniformly from the 174, placeholders from a Zipf-distributed pool of ~8,000 distinct
 crowd-style strings with articles, plurals, colours and compounds), then measures in child processes:
   parse: orjson.loads of the three files (the fastest JSON parser we use),
   build: the full build (parse, checks, names, splits, Parquet + report written).
-Prints both CPU times (process time, best of 3 alternating runs: robust on a shared machine), the
-ratio (target <= 3x) and the build's peak memory (target < 2 GB).
+Reports the build's CPU time (process time, best of ``--repeats`` alternating runs: robust on a shared
+machine) against the parse's (target <= 3x) and the build's peak memory (target < 2 GB).
 
-    python benchmarks/bench_build.py [--out DIR]
+    python benchmarks/bench_build.py [--out DIR] [--repeats 3] [--json PATH]
+
+``--smoke``: 1,000 / 150 / 150 entries, one run.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import shutil
@@ -24,11 +25,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import Report, make_parser
 
 from v2c_data.ssv2 import PROFILES, load_templates
 
-REPEATS = 3
 SIZES = {"train": 168_913, "validation": 24_777, "test": 27_157}
+SMOKE_SIZES = {"train": 1_000, "validation": 150, "test": 150}
 NOUNS = ("pen cup bottle box book glass phone remote spoon knife plate apple orange banana lemon carrot block "
          "grape pot pan kettle egg spatula marker pencil wallet bag bowl scissors pillow toy mouse candle coin "
          "laptop key notebook towel shoe stapler lighter container chair battery tissue drawer comb can socket "
@@ -47,7 +49,7 @@ def placeholder_pool(rng: np.random.Generator) -> list[str]:
     return pool + ["something"]
 
 
-def write_synthetic(root: Path, seed: int = 0) -> dict[str, Path]:
+def write_synthetic(root: Path, sizes: dict[str, int], seed: int = 0) -> dict[str, Path]:
     rng = np.random.default_rng(seed)
     rules = list(load_templates(PROFILES["strict"]).values())
     pool = placeholder_pool(rng)
@@ -57,7 +59,7 @@ def write_synthetic(root: Path, seed: int = 0) -> dict[str, Path]:
     (root / "labels.json").write_text(json.dumps(labels, indent=1))
     paths = {"labels": root / "labels.json"}
     next_id = 1
-    for split, size in SIZES.items():
+    for split, size in sizes.items():
         lines = []
         picks = rng.integers(0, len(rules), size)
         words = rng.choice(len(pool), size=(size, 3), p=zipf)
@@ -81,23 +83,23 @@ def write_synthetic(root: Path, seed: int = 0) -> dict[str, Path]:
 def run_child(code: str) -> tuple[float, float]:
     """Run ``code`` in a fresh interpreter; return (seconds reported by the child, its peak RSS in MB)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if child.returncode:
+        raise SystemExit(f"benchmark child failed (exit {child.returncode}):\n{child.stderr.strip()}")
+    out = child.stdout
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return float(out.strip().splitlines()[-1]), max(peak, before) / 1024
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, help="Folder for the synthetic files (default: a temp folder).")
-    args = parser.parse_args()
-    root = args.out or Path(tempfile.mkdtemp(prefix="v2c-bench-build-"))
-    root.mkdir(parents=True, exist_ok=True)
+def measure(root: Path, sizes: dict[str, int], repeats: int) -> tuple[list[float], list[float], list[float]]:
+    """Write the synthetic set under ``root``, then time parse and build alternately ``repeats`` times:
+    (parse CPU seconds, build CPU seconds, build peak RSS in MB) per run."""
     started = time.perf_counter()
-    paths = write_synthetic(root)
-    print(f"synthetic set: {sum(SIZES.values()):,} entries in {root} ({time.perf_counter() - started:.1f} s)")
+    paths = write_synthetic(root, sizes)
+    print(f"synthetic set: {sum(sizes.values()):,} entries in {root} ({time.perf_counter() - started:.1f} s)")
     parse_code = (
         "import orjson, time\n"
-        f"paths = {[str(paths[s]) for s in SIZES]!r}\n"
+        f"paths = {[str(paths[s]) for s in sizes]!r}\n"
         "t = time.process_time()\n"
         "for p in paths:\n    orjson.loads(open(p, 'rb').read())\n"
         "print(time.process_time() - t)"
@@ -110,16 +112,34 @@ def main() -> None:
         "print(time.process_time() - t)"
     )
     parse_runs, build_runs, peaks = [], [], []
-    for _ in range(REPEATS):  # alternate, keep the best of each: the machine is shared
+    for _ in range(repeats):  # alternate, keep the best of each: the machine is shared
         parse_runs.append(run_child(parse_code)[0])
         shutil.rmtree(root / "ws", ignore_errors=True)
         seconds, peak = run_child(build_code)
         build_runs.append(seconds)
         peaks.append(peak)
-    parse_s, build_s, build_mb = min(parse_runs), min(build_runs), max(peaks)
-    print(f"parse only (orjson): {parse_s:.2f} s CPU")
-    print(f"v2c ssv2 build:      {build_s:.2f} s CPU   ratio {build_s / parse_s:.2f}x (target <= 3x)")
-    print(f"build peak memory:   {build_mb:,.0f} MB (target < 2,048 MB)")
+    return parse_runs, build_runs, peaks
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--out", type=Path, help="Folder for the synthetic files (default: a temp folder, removed).")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating parse/build runs; the best counts")
+    args = parser.parse_args()
+    sizes = SIZES
+    if args.smoke:
+        sizes, args.repeats = SMOKE_SIZES, 1
+    report = Report("build", args)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        parse_runs, build_runs, peaks = measure(args.out, sizes, args.repeats)
+    else:
+        with tempfile.TemporaryDirectory(prefix="v2c-bench-build-") as tmp:
+            parse_runs, build_runs, peaks = measure(Path(tmp), sizes, args.repeats)
+    report.add("build_ssv2, CPU time", min(build_runs), "s", baseline=min(parse_runs),
+               baseline_name="orjson.loads of the three files", target="<= 3x parse")  # fmt: skip
+    report.add("build peak memory (RSS)", max(peaks), "MB", target="< 2,048 MB")
+    report.finish()
 
 
 if __name__ == "__main__":

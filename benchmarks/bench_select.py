@@ -1,18 +1,19 @@
-"""Object selection over the box trajectories of many clips: vectorised vs a per-track Python loop.
+"""Object selection over the box trajectories of many clips: vectorised select_batch vs a per-track Python loop.
 
-Run: ``.venv/bin/python benchmarks/bench_select.py [--clips 10000]``. Each synthetic clip has a hand, a
-lifted object and a static container over 8 keyframes (3 tracks, 24 boxes). Prints the absolute time of
-:func:`v2c_data.pipeline.select.select_batch` (the target: under 2 s for 10,000 clips) and its speed-up
-over the baseline, which computes D, V, roles and the quality argmax track by track in Python and checks
-that both choose the same object and target boxes.
+Run: ``python benchmarks/bench_select.py [--clips 10000] [--baseline-clips 1000] [--json PATH]``. Each
+synthetic clip has a hand, a lifted object and a static container over 8 keyframes (3 tracks, 24 boxes).
+Reports the time of :func:`v2c_data.pipeline.select.select_batch` over all clips (target: under 2 s for
+10,000 clips) against the baseline, which computes D, V, roles and the quality argmax track by track in
+Python (timed on ``--baseline-clips`` clips and scaled to all), and checks that both choose the same
+object and target boxes. ``--smoke``: 300 clips, 100 for the loop.
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
+from _common import Report, make_parser
 
 from v2c_data.pipeline.select import SelectionParams, select_batch
 from v2c_data.pipeline.tracks import Tracks
@@ -89,10 +90,13 @@ def _iou(a, b) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clips", type=int, default=10_000)
+    parser = make_parser(__doc__)
+    parser.add_argument("--clips", type=int, default=10_000, help="clips selected in one batch (default 10,000)")
     parser.add_argument("--baseline-clips", type=int, default=1_000, help="the loop is timed on fewer clips")
     args = parser.parse_args()
+    if args.smoke:
+        args.clips, args.baseline_clips = 300, 100
+    report = Report("select", args)
     clip, tracks = make_batch(args.clips)
     params = SelectionParams()
     select_batch(clip[:240], tracks[:240], params)  # warm up
@@ -104,11 +108,12 @@ def main() -> None:
     start = time.perf_counter()
     objects, targets = loop_baseline(clip[rows], tracks[rows], params)
     loop = (time.perf_counter() - start) * args.clips / n_base
-    assert objects == batch.object_row[:n_base].tolist() and targets == batch.target_row[:n_base].tolist()
-    print(f"clips: {args.clips}, boxes: {len(tracks)}")
-    print(f"vectorised select_batch: {vectorised:.3f} s ({args.clips / vectorised:,.0f} clips/s)")
-    print(f"per-track Python loop:   {loop:.1f} s (timed on {n_base} clips, scaled)")
-    print(f"speed-up: {loop / vectorised:.0f}x; same choices as the loop on {n_base} clips")
+    if objects != batch.object_row[:n_base].tolist() or targets != batch.target_row[:n_base].tolist():
+        raise SystemExit(f"select_batch and the per-track loop chose different boxes on the first {n_base} clips")
+    print(f"clips: {args.clips:,}, boxes: {len(tracks):,}; same choices as the loop on {n_base:,} clips")
+    report.add("select_batch, all clips", vectorised, "s", baseline=loop,
+               baseline_name=f"per-track Python loop, timed on {n_base:,} clips, scaled", target="< 2 s")  # fmt: skip
+    report.finish()
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Review journal and export at scale: save p99, latest-per-clip and export time, on the library directly.
+"""Review journal and export at scale: save p99, latest-per-clip and export time, through the library.
 
 A synthetic workspace of 150,000 clips and 50,000 decisions (issue 3's target size). Each figure is
 printed with a baseline measured in the same run on the same disk, so the ratio is what to compare:
@@ -9,13 +9,13 @@ printed with a baseline measured in the same run on the same disk, so the ratio 
   against reading clips.parquet and writing it back once with pyarrow: the I/O floor.
 - ``v2c export`` in a new process (imports, matplotlib included) against ``v2c --help``: start-up cost.
 
-Run: ``.venv/bin/python benchmarks/bench_store.py [--clips 150000] [--decisions 50000] [--saves 500]``.
-The review UI's own benchmark measures the same through gradio_client against a running app.
+Run: ``python benchmarks/bench_store.py [--clips 150000] [--decisions 50000] [--saves 500] [--json PATH]``
+(``--smoke``: 2,000 clips, 500 decisions, 20 saves, one repeat). The review UI's own benchmark measures
+the same through gradio_client against a running app.
 """
 
 from __future__ import annotations
 
-import argparse
 import sqlite3
 import statistics
 import subprocess
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from _common import Report, make_parser
 
 from v2c_data import schema
 from v2c_data.commands import render_command
@@ -122,11 +123,15 @@ def timed(fn, repeat: int = 3) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clips", type=int, default=150_000)
-    parser.add_argument("--decisions", type=int, default=50_000)
-    parser.add_argument("--saves", type=int, default=500)
+    parser = make_parser(__doc__)
+    parser.add_argument("--clips", type=int, default=150_000, help="clips in the synthetic workspace")
+    parser.add_argument("--decisions", type=int, default=50_000, help="decisions already in the journal")
+    parser.add_argument("--saves", type=int, default=500, help="timed saves (and bare SQLite inserts)")
     args = parser.parse_args()
+    repeat = 3
+    if args.smoke:
+        args.clips, args.decisions, args.saves, repeat = 2_000, 500, 20, 1
+    report = Report("store", args)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory(prefix="v2c-bench-") as tmp:
         ws = Workspace.create(Path(tmp) / "ws")
@@ -138,28 +143,28 @@ def main() -> None:
             seed_decisions(store, clip_ids, args.decisions, rng)
             seeded = time.perf_counter() - started
             saves = bench_saves(store, clip_ids, args.saves, rng)
-            latest_s = timed(store.latest)
+            latest_s = timed(store.latest, repeat)
             one_s = timed(lambda: store.latest_decision(clip_ids[7]), repeat=50)
         raw = bench_raw_saves(Path(tmp) / "raw.sqlite", args.saves)
-        export_s = timed(lambda: export_workspace(ws, "bench", force=True))
-        floor_s = timed(lambda: pq.write_table(pq.read_table(ws.clips_path), Path(tmp) / "copy.parquet"))
+        export_s = timed(lambda: export_workspace(ws, "bench", force=True), repeat)
+        floor_s = timed(lambda: pq.write_table(pq.read_table(ws.clips_path), Path(tmp) / "copy.parquet"), repeat)
         v2c = [sys.executable, "-m", "v2c_data.cli"]
         cli_s = timed(lambda: subprocess.run([*v2c, "export", str(ws.root), "--name", "cli", "--force"],
-                                             check=True, capture_output=True), repeat=2)  # fmt: skip
-        startup_s = timed(lambda: subprocess.run([*v2c, "--help"], check=True, capture_output=True), repeat=2)
+                                             check=True, capture_output=True), min(repeat, 2))  # fmt: skip
+        startup_s = timed(lambda: subprocess.run([*v2c, "--help"], check=True, capture_output=True), min(repeat, 2))
 
     print(f"workspace: {args.clips:,} clips, {args.decisions:,} decisions (seeded in {seeded:.1f} s)")
-    print(f"{'measure':32} {'v2c':>10} {'baseline':>10} {'ratio':>7}")
-    rows = [
-        ("save p50 (ms)", 1e3 * statistics.median(saves), 1e3 * statistics.median(raw)),
-        ("save p99 (ms)", 1e3 * percentile(saves, 99), 1e3 * percentile(raw, 99)),
-        ("export (s)", export_s, floor_s),
-        ("v2c export, new process (s)", cli_s, startup_s),
-    ]
-    for name, value, base in rows:
-        print(f"{name:32} {value:10.2f} {base:10.2f} {value / base:7.2f}")
-    print(f"{'latest() over all clips (ms)':32} {1e3 * latest_s:10.1f}")
-    print(f"{'latest_decision(one clip) (ms)':32} {1e3 * one_s:10.3f}")
+    fsync_floor = "bare SQLite insert + commit, same pragmas"
+    report.add("save p50 (record, fsync'd commit)", 1e3 * statistics.median(saves), "ms",
+               baseline=1e3 * statistics.median(raw), baseline_name=fsync_floor)  # fmt: skip
+    report.add("save p99 (record, fsync'd commit)", 1e3 * percentile(saves, 99), "ms",
+               baseline=1e3 * percentile(raw, 99), baseline_name=fsync_floor, target="< 50 ms")  # fmt: skip
+    report.add("export (export_workspace)", export_s, "s", baseline=floor_s,
+               baseline_name="read + write clips.parquet once", target="< 5 s")  # fmt: skip
+    report.add("v2c export, new process", cli_s, "s", baseline=startup_s, baseline_name="v2c --help")
+    report.add("latest() over all clips", 1e3 * latest_s, "ms")
+    report.add("latest_decision(one clip)", 1e3 * one_s, "ms")
+    report.finish()
 
 
 if __name__ == "__main__":
