@@ -117,8 +117,8 @@ class Report:
 
     def finish(self) -> None:
         """Print the table (marked as a smoke run when it is one) and write the JSON file if asked."""
-        title = f"== {self.name}" + (" (smoke run: sizes too small for the figures to mean anything)" if self.smoke else "")
-        print(title)
+        smoke_note = " (smoke run: sizes too small for the figures to mean anything)" if self.smoke else ""
+        print(f"== {self.name}{smoke_note}")
         print(self.table())
         if self.json_path is not None:
             self.json_path.parent.mkdir(parents=True, exist_ok=True)

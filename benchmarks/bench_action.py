@@ -1,27 +1,30 @@
 """Throughput of the TSM action model: forward clips/s on CPU, training and inference clips/s on CUDA.
 
-Usage: ``python benchmarks/bench_action.py [--segments 8] [--size 224] [--iters 3] [--cuda-batch 32]``
+Usage: ``python benchmarks/bench_action.py [--segments 8] [--size 224] [--iters 5] [--cuda-batch 32]
+[--threads N] [--json PATH]`` (``--smoke``: 2 segments of 32 x 32, one timed run, a 12-frame video).
 
 What it measures, each against a baseline run in the same process:
 - CPU forward (inference) clips/s of 8 x 224 x 224 clips (best of ``--iters``), TSM vs the same
   ResNet-50 without the shift (a TSN baseline), timed alternately: the ratio is the cost of the shift.
+- The temporal shift alone on layer1's input (segments x 256 x size/4 x size/4), the one-pass
+  ``temporal_shift`` vs the reference's ``zeros_like`` + 3 copies (checked equal), best of ``--iters``.
 - Data clips/s of one loader process (decode a 4 s, 12 fps, 240 px-high webm like SSv2's, sample 8
-  segments, 3-crop) vs model clips/s: how many DataLoader workers keep the model fed.
+  segments, 3-crop) vs the CPU model's 3-crop test rate: how many DataLoader workers keep the model fed.
 - On CUDA (when present): training clips/s (SGD step, fp16 mixed precision vs fp32) and inference clips/s
   (fp16 autocast vs fp32).
 """
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _common import Report, make_parser
 
-from v2c_data.pipeline.action import TSM, TemporalShift
+from v2c_data.pipeline.action import TSM, TemporalShift, temporal_shift
 from v2c_data.train import ExportClips
 from v2c_data.video import write_video
 
@@ -64,6 +67,33 @@ def bench_cpu_forward(segments: int, size: int, iters: int) -> dict[str, float]:
     return {name: 1.0 / seconds for name, seconds in best.items()}
 
 
+def reference_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> torch.Tensor:
+    """The TSM reference's shift (``zeros_like``, then three slice copies): the baseline of ours."""
+    frames, channels, height, width = x.shape
+    clips = x.view(frames // num_segments, num_segments, channels, height, width)
+    fold = channels // fold_div
+    out = torch.zeros_like(clips)
+    out[:, :-1, :fold] = clips[:, 1:, :fold]
+    out[:, 1:, fold : 2 * fold] = clips[:, :-1, fold : 2 * fold]
+    out[:, :, 2 * fold :] = clips[:, :, 2 * fold :]
+    return out.view(frames, channels, height, width)
+
+
+def bench_shift(segments: int, size: int, iters: int) -> dict[str, float]:
+    """Best-of-``iters`` milliseconds of one shift of layer1's input, ours and the reference's alternately."""
+    x = torch.randn(segments, 256, size // 4, size // 4)
+    shifts = {"ours": temporal_shift, "reference": reference_shift}
+    if not torch.equal(temporal_shift(x, segments), reference_shift(x, segments)):
+        raise SystemExit("temporal_shift differs from the reference shift")
+    best = dict.fromkeys(shifts, float("inf"))
+    for _ in range(iters):
+        for name, shift in shifts.items():
+            start = time.perf_counter()
+            shift(x, segments)
+            best[name] = min(best[name], time.perf_counter() - start)
+    return {name: 1e3 * seconds for name, seconds in best.items()}
+
+
 def synthetic_ssv2_frames(rng: np.random.Generator, num_frames: int = 48) -> np.ndarray:
     """An SSv2-like clip: 4 s at 12 fps, 240 x 427, a smooth textured scene with a moving hand-sized blob."""
     yy, xx = np.mgrid[0:240, 0:427]
@@ -76,13 +106,20 @@ def synthetic_ssv2_frames(rng: np.random.Generator, num_frames: int = 48) -> np.
     return frames
 
 
-def bench_data(segments: int, size: int, iters: int) -> float:
+def bench_data(segments: int, size: int, iters: int, num_frames: int = 48) -> float:
+    """Clips/s of one loader process reading a test item (decode, sample, 3 crops) of an SSv2-like webm."""
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        frames = synthetic_ssv2_frames(rng)
+        frames = synthetic_ssv2_frames(rng, num_frames)
         path = write_video(Path(tmp) / "clip.webm", frames, fps=12)
         dataset = ExportClips([str(path)], [0], num_segments=segments, crop_size=size, train=False, num_crops=3)
-        return clips_per_s(lambda: dataset[0], 1, iters)
+
+        def read() -> None:
+            views, _, _, error = dataset[0]
+            if views is None:
+                raise SystemExit(f"the loader could not read its own test video: {error}")
+
+        return clips_per_s(read, 1, iters)
 
 
 def bench_cuda(segments: int, size: int, iters: int, batch: int) -> dict[str, float]:
@@ -116,33 +153,43 @@ def bench_cuda(segments: int, size: int, iters: int, batch: int) -> dict[str, fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--segments", type=int, default=8)
-    parser.add_argument("--size", type=int, default=224)
+    parser = make_parser(__doc__)
+    parser.add_argument("--segments", type=int, default=8, help="frames per clip")
+    parser.add_argument("--size", type=int, default=224, help="crop size in pixels")
     parser.add_argument("--iters", type=int, default=5, help="Timed runs (after one warm-up) per CPU figure.")
-    parser.add_argument("--cuda-iters", type=int, default=10)
-    parser.add_argument("--cuda-batch", type=int, default=32)
+    parser.add_argument("--cuda-iters", type=int, default=10, help="timed steps per CUDA figure")
+    parser.add_argument("--cuda-batch", type=int, default=32, help="clips per CUDA step")
     parser.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice).")
     args = parser.parse_args()
+    video_frames = 48
+    if args.smoke:
+        args.segments, args.size, args.iters, args.cuda_iters, args.cuda_batch = 2, 32, 1, 1, 2
+        video_frames = 12
+    report = Report("action", args)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, clips of {args.segments} x "
           f"{args.size} x {args.size}")
     cpu = bench_cpu_forward(args.segments, args.size, args.iters)
-    print(f"CPU forward: TSM {cpu['tsm']:.2f} clips/s, plain ResNet-50 (TSN) {cpu['tsn_baseline']:.2f} clips/s, "
-          f"TSM/TSN {cpu['tsm'] / cpu['tsn_baseline']:.2f}x")
-    data = bench_data(args.segments, args.size, args.iters)
-    print(f"data (decode + 8 segments + 3 crops, 1 process): {data:.1f} clips/s = "
-          f"{data / cpu['tsm'] * 3:.1f}x the CPU model's 3-crop test rate")
+    report.add(f"CPU forward, TSM, {torch.get_num_threads()} threads", cpu["tsm"], "clips/s",
+               baseline=cpu["tsn_baseline"], baseline_name="same ResNet-50 without the shift (TSN)")  # fmt: skip
+    shift = bench_shift(args.segments, args.size, args.iters)
+    report.add("temporal shift alone (layer1 input)", shift["ours"], "ms", baseline=shift["reference"],
+               baseline_name="zeros_like + 3 copies")  # fmt: skip
+    data = bench_data(args.segments, args.size, args.iters, video_frames)
+    report.add("data: decode + sample + 3 crops, 1 process", data, "clips/s", baseline=cpu["tsm"] / 3,
+               baseline_name="CPU TSM 3-crop test rate")  # fmt: skip
     if not torch.cuda.is_available():
         print("CUDA: not available here; training/inference GPU figures not measured")
-        return
-    gpu = bench_cuda(args.segments, args.size, args.cuda_iters, args.cuda_batch)
-    print(f"CUDA ({torch.cuda.get_device_name()}, batch {args.cuda_batch}): "
-          f"train fp32 {gpu['train_fp32']:.1f}, train AMP {gpu['train_amp']:.1f} clips/s "
-          f"({gpu['train_amp'] / gpu['train_fp32']:.2f}x); infer fp32 {gpu['infer_fp32']:.1f}, "
-          f"infer AMP {gpu['infer_amp']:.1f} clips/s ({gpu['infer_amp'] / gpu['infer_fp32']:.2f}x); "
-          f"data needs ~{gpu['train_amp'] / data:.0f} workers to feed training")
+    else:
+        gpu = bench_cuda(args.segments, args.size, args.cuda_iters, args.cuda_batch)
+        device = f"CUDA {torch.cuda.get_device_name()}, batch {args.cuda_batch}"
+        report.add(f"{device}: train AMP", gpu["train_amp"], "clips/s", baseline=gpu["train_fp32"],
+                   baseline_name="train fp32")  # fmt: skip
+        report.add(f"{device}: infer AMP", gpu["infer_amp"], "clips/s", baseline=gpu["infer_fp32"],
+                   baseline_name="infer fp32")  # fmt: skip
+        report.add("loader processes to feed AMP training", gpu["train_amp"] / data, "processes")
+    report.finish()
 
 
 if __name__ == "__main__":

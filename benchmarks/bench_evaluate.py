@@ -16,7 +16,6 @@ Run: ``.venv/bin/python benchmarks/bench_evaluate.py [--pairs 12480] [--repeat 1
 
 from __future__ import annotations
 
-import argparse
 import random
 import resource
 import tempfile
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _common import Report, make_parser
 
 from v2c_data.commands import render_command
 from v2c_data.evaluate import CommandScorer, evaluate, java_path
@@ -89,10 +89,13 @@ def timed(fn) -> tuple[float, float, object]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=int, default=12_480)
-    parser.add_argument("--repeat", type=int, default=1)
+    parser = make_parser(__doc__)
+    parser.add_argument("--pairs", type=int, default=12_480, help="generated (reference, hypothesis) pairs")
+    parser.add_argument("--repeat", type=int, default=1, help="rounds of all four runs; the best counts")
     args = parser.parse_args()
+    if args.smoke:
+        args.pairs, args.repeat = 40, 1
+    report = Report("evaluate", args)
     if java_path() is None:
         raise SystemExit("needs Java (METEOR and the PTB tokenizer): install a JRE")
     frame = generate(args.pairs)
@@ -104,7 +107,8 @@ def main() -> None:
         gt_path, pred_path = Path(tmp) / "gt.parquet", Path(tmp) / "run.parquet"
         frame[["clip_id", "command", "object_set"]].to_parquet(gt_path)
         frame[["clip_id", "predicted"]].rename(columns={"predicted": "command"}).to_parquet(pred_path)
-        direct(refs[:5], hyps[:5], {"overall": np.arange(5)})  # warm the jars into the page cache, untimed
+        if not args.smoke:  # warm the jars into the page cache, untimed
+            direct(refs[:5], hyps[:5], {"overall": np.arange(5)})
         best: dict[str, tuple[float, float]] = {}
         for _ in range(args.repeat):
             runs = {
@@ -113,20 +117,26 @@ def main() -> None:
                 "ours: CommandScorer.score (3 sets)": lambda: _ours(refs, hyps, sets),
                 "ours: evaluate() files -> report": lambda: evaluate([pred_path], gt_path, out=Path(tmp) / "out"),
             }
+            if args.smoke:  # each run starts METEOR's JVM (seconds): smoke runs the fewest that check ours
+                del runs["direct per set (3 sets)"]
             results = {}
             for name, fn in runs.items():
                 wall, cpu, results[name] = timed(fn)
                 best[name] = min(best.get(name, (float("inf"), 0.0)), (wall, cpu))
         ours = results["ours: CommandScorer.score (3 sets)"]
-        reference = results["direct per set (3 sets)"]
-        for name in sets:
+        reference = results.get("direct per set (3 sets)") or results["direct (overall only)"]
+        for name in reference:
             for metric, value in reference[name].items():
-                assert ours[name][metric] == value, (name, metric, ours[name][metric], value)
-    base_wall, base_cpu = best["direct (overall only)"]
-    print(f"{args.pairs} pairs, best of {args.repeat} by wall time; scores equal to direct pycocoevalcap calls")
-    print(f"  {'':38s} {'wall':>8s} {'ratio':>6s} {'cpu':>8s} {'ratio':>6s}")
+                if ours[name][metric] != value:
+                    raise SystemExit(f"{name} {metric}: ours {ours[name][metric]} != direct {value}")
+    print(f"{args.pairs:,} pairs, best of {args.repeat} by wall time; scores equal to direct pycocoevalcap calls")
+    base_name = "direct (overall only)"
+    base_wall, base_cpu = best.pop(base_name)
     for name, (wall, cpu) in best.items():
-        print(f"  {name:38s} {wall:7.2f}s {wall / base_wall:5.2f}x {cpu:7.2f}s {cpu / base_cpu:5.2f}x")
+        target = "<= 1.5x" if name.startswith("ours") else None
+        report.add(f"{name}, wall", wall, "s", baseline=base_wall, baseline_name=base_name, target=target)
+        report.add(f"{name}, CPU incl. JVMs", cpu, "s", baseline=base_cpu, baseline_name=base_name, target=target)
+    report.finish()
 
 
 def _ours(refs: list[str], hyps: list[str], sets: dict[str, np.ndarray]) -> dict:
