@@ -7,7 +7,8 @@ What it measures, each against a baseline run in the same process:
 - CPU forward (inference) clips/s of 8 x 224 x 224 clips (best of ``--iters``), TSM vs the same
   ResNet-50 without the shift (a TSN baseline), timed alternately: the ratio is the cost of the shift.
 - The temporal shift alone on layer1's input (segments x 256 x size/4 x size/4), the one-pass
-  ``temporal_shift`` vs the reference's ``zeros_like`` + 3 copies (checked equal), best of ``--iters``.
+  ``temporal_shift`` vs the reference's ``zeros_like`` + 3 copies (checked equal), alternately, best of
+  20 x ``--iters`` (a few ms each: load from other jobs on a shared machine needs many tries to miss).
 - Data clips/s of one loader process (decode a 4 s, 12 fps, 240 px-high webm like SSv2's, sample 8
   segments, 3-crop) vs the CPU model's 3-crop test rate: how many DataLoader workers keep the model fed.
 - On CUDA (when present): training clips/s (SGD step, fp16 mixed precision vs fp32) and inference clips/s
@@ -80,13 +81,13 @@ def reference_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> to
 
 
 def bench_shift(segments: int, size: int, iters: int) -> dict[str, float]:
-    """Best-of-``iters`` milliseconds of one shift of layer1's input, ours and the reference's alternately."""
+    """Best-of-``20 * iters`` milliseconds of one shift of layer1's input, ours and the reference's alternately."""
     x = torch.randn(segments, 256, size // 4, size // 4)
     shifts = {"ours": temporal_shift, "reference": reference_shift}
     if not torch.equal(temporal_shift(x, segments), reference_shift(x, segments)):
         raise SystemExit("temporal_shift differs from the reference shift")
     best = dict.fromkeys(shifts, float("inf"))
-    for _ in range(iters):
+    for _ in range(20 * iters):
         for name, shift in shifts.items():
             start = time.perf_counter()
             shift(x, segments)
