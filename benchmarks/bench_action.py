@@ -172,7 +172,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads, clips of {args.segments} x "
           f"{args.size} x {args.size}")
     cpu = bench_cpu_forward(args.segments, args.size, args.iters)
-    report.add(f"CPU forward, TSM, {torch.get_num_threads()} threads", cpu["tsm"], "clips/s",
+    threads = torch.get_num_threads()
+    report.add(f"CPU forward, TSM, {threads} thread{'s' * (threads > 1)}", cpu["tsm"], "clips/s",
                baseline=cpu["tsn_baseline"], baseline_name="same ResNet-50 without the shift (TSN)")  # fmt: skip
     shift = bench_shift(args.segments, args.size, args.iters)
     report.add("temporal shift alone (layer1 input)", shift["ours"], "ms", baseline=shift["reference"],
