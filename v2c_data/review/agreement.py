@@ -1,0 +1,640 @@
+"""Team review, computed from the journal: agreement between reviewers, per-reviewer statistics, the
+double-review sample, the adjudicate set and the effective decision when adjudications exist.
+
+Everything here reads the journal (:meth:`ReviewStore.to_table`, one row per decision) and never writes
+it. The rules the review UI needs for double review and adjudication are plain functions over that table,
+so they are tested without a browser:
+
+- :func:`double_review_sample`: the deterministic share of clips a second reviewer gets (seeded by clip id,
+  stratified by split and primitive).
+- :func:`second_review_ids` and :func:`blind_view`: which of those a reviewer may get (never a clip they
+  decided themselves) and what their page may hold (nothing of the first decision).
+- :func:`adjudicate_set`: clips with a conflict or a double-review disagreement, not yet adjudicated.
+- :func:`effective_decisions`: one decision per clip, where a (not undone) ``adjudicated`` row wins over
+  any later one, otherwise the latest row that is not ``skipped`` (the journal's rule).
+
+**Judgements.** A reviewer's judgement of a clip is their own latest ``accepted`` / ``corrected`` /
+``rejected`` / ``flagged`` row of it, leaving out undo rows (copies of an earlier state) and rows that
+were undone. A clip is *double-reviewed* when two or more reviewers have a judgement of it. Its label for
+kappa is the action of an accepted / corrected judgement, else the status (``rejected``, ``flagged``); its
+*verdict* (for exact match) is the whole command, else the status.
+
+**Agreement** (:func:`agreement`): per reviewer pair and over all pairs, Cohen's kappa on those labels
+(scikit-learn's ``cohen_kappa_score``) with a 95% percentile bootstrap interval over clips, the exact-match
+rate of verdicts, object agreement (pairs where both gave a command) and target agreement (of those, pairs
+where at least one named a target); overall also Krippendorff's alpha (nominal), which takes any number of
+reviewers per clip, and a confusion matrix (earlier judgement in rows, later in columns).
+
+**Per reviewer** (:func:`reviewer_stats`): clips per hour of active time (the gaps between a reviewer's
+consecutive rows, where a gap over :data:`IDLE_GAP_S` counts as idle and is cut), median time per clip
+(the gap before each judgement, idle gaps left out), and per field the share of their accepted / corrected
+judgements whose value differs from what the clip proposed (the newest prediction run's, else the label).
+
+A constructed case: ana and ben judge three clips; they agree on two commands.
+
+>>> import datetime as _dt
+>>> rows = [dict(revision=i + 1, clip_id=c, reviewer=r, status="corrected", action=a, object=o, command=f"{a} {o}",
+...              conflict=False, created_at=f"2026-01-01T10:00:{i:02d}.000Z")
+...         for i, (c, r, a, o) in enumerate([("ssv2:1", "ana", "pick", "cup"), ("ssv2:1", "ben", "pick", "cup"),
+...             ("ssv2:2", "ana", "push", "box"), ("ssv2:2", "ben", "push", "box"),
+...             ("ssv2:3", "ana", "pick", "cup"), ("ssv2:3", "ben", "push", "cup")])]
+>>> from v2c_data import schema
+>>> result = agreement(schema.from_rows(rows, DECISIONS, "journal"))
+>>> result.overall.clips, round(result.overall.exact_match, 3), result.overall.object_agreement
+(3, 0.667, 1.0)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import warnings
+from collections.abc import Collection, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from v2c_data import schema
+from v2c_data.errors import V2CError
+from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
+from v2c_data.workspace import Workspace, write_bytes_atomic, write_json_atomic
+
+ADJUDICATED = "adjudicated"
+"""Status of an adjudicator's final decision (fields like ``corrected``; see :func:`effective_decisions`)."""
+
+JUDGEMENT_STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged")
+"""Statuses of a reviewer's own judgement of a clip (what agreement compares)."""
+
+IDLE_GAP_S = 300.0
+"""A gap between a reviewer's consecutive rows longer than this is idle time, not work on a clip."""
+
+BOOTSTRAP_SAMPLES = 1000
+CORRECTION_FIELDS: tuple[str, ...] = ("action", "object", "preposition", "target")
+REPORT_NAME = "agreement"
+_VERDICT_FIELDS = ["clip_id", "reviewer", "status", "action", "object", "target", "command", "revision", "created_at"]
+
+
+class AgreementError(V2CError, ValueError):
+    """A double-review or agreement request that cannot be answered (bad share, unreadable journal...)."""
+
+
+# ---- reading ----------------------------------------------------------------------------------------
+def read_journal(ws: Workspace) -> pa.Table:
+    """Every journal row of ``ws`` (:data:`DECISIONS`, oldest first); empty when there is no journal yet."""
+    if not ws.review_db_path.exists():
+        return schema.empty(DECISIONS)
+    with ReviewStore(ws.review_db_path) as store:
+        return store.to_table()
+
+
+def _frame(journal: pa.Table) -> pd.DataFrame:
+    df = journal.to_pandas()
+    return df.sort_values("revision", kind="stable").reset_index(drop=True)
+
+
+def _undone(df: pd.DataFrame) -> np.ndarray:
+    """Mask of rows that a later undo row undid."""
+    return df["revision"].isin(df["undoes"].dropna().astype("int64")).to_numpy()
+
+
+def judgements(journal: pa.Table) -> pd.DataFrame:
+    """Each reviewer's own latest judgement per clip (see the module docstring), sorted by revision.
+
+    Columns: clip_id, reviewer, status, action, object, target, command, revision, created_at, label, verdict.
+    """
+    df = _frame(journal)
+    own = df["status"].isin(JUDGEMENT_STATUSES).to_numpy() & df["undoes"].isna().to_numpy() & ~_undone(df)
+    df = df.loc[own, _VERDICT_FIELDS].drop_duplicates(["clip_id", "reviewer"], keep="last")
+    gives_command = df["status"].isin(GROUND_TRUTH_STATUSES)
+    df["label"] = df["action"].where(gives_command & df["action"].notna(), df["status"])
+    df["verdict"] = df["command"].where(gives_command & df["command"].notna(), "<" + df["status"] + ">")
+    return df.reset_index(drop=True)
+
+
+# ---- effective decisions and adjudication -----------------------------------------------------------
+def effective_decisions(journal: pa.Table) -> pa.Table:
+    """One row per clip (:data:`DECISIONS`, sorted by clip id): the decision the export takes.
+
+    A clip's latest ``adjudicated`` row that was not undone wins, even over later rows (an adjudication is
+    final until an adjudicator records another or undoes it); otherwise its latest row that is not
+    ``skipped`` (as :meth:`ReviewStore.latest`). Same shape as ``latest()``, so :func:`v2c_data.export.ground_truth`
+    takes it as it is.
+    """
+    df = _frame(journal)
+    if df.empty:
+        return schema.empty(DECISIONS)
+    decided = df[df["status"] != "skipped"]
+    latest = decided.drop_duplicates("clip_id", keep="last")
+    adjudicated = decided[(decided["status"] == ADJUDICATED).to_numpy() & ~_undone(df)[decided.index]]
+    winner = pd.concat([latest[~latest["clip_id"].isin(adjudicated["clip_id"])],
+                        adjudicated.drop_duplicates("clip_id", keep="last")])  # fmt: skip
+    table = pa.Table.from_pandas(winner.sort_values("clip_id"), preserve_index=False)
+    return schema.validate(table, DECISIONS, "effective decisions")
+
+
+def adjudicate_set(journal: pa.Table) -> list[dict]:
+    """Clips that need an adjudicator, sorted by clip id, with every reviewer's judgement side by side.
+
+    A clip is in the set when one of its rows was saved from a stale view (``conflict``) or two reviewers'
+    judgements differ in verdict, and its effective decision (:func:`effective_decisions`) is not
+    ``adjudicated``. Each entry: ``clip_id``, ``reasons`` (``conflict``, ``disagreement``) and
+    ``judgements`` (reviewer, status, command, revision, created_at; oldest first).
+    """
+    if journal.num_rows == 0:
+        return []
+    df = _frame(journal)
+    conflicted = set(df.loc[df["conflict"].astype(bool), "clip_id"])
+    marks = judgements(journal)
+    verdicts = marks.groupby("clip_id")["verdict"].nunique()
+    disagreeing = set(verdicts.index[verdicts.to_numpy() > 1])
+    effective = effective_decisions(journal)
+    settled = set(effective.filter(pc.equal(effective["status"], ADJUDICATED))["clip_id"].to_pylist())
+    wanted = sorted((conflicted | disagreeing) - settled)
+    by_clip = {cid: group for cid, group in marks[marks["clip_id"].isin(wanted)].groupby("clip_id", sort=False)}
+    out = []
+    for clip_id in wanted:
+        reasons = [r for r, s in (("conflict", conflicted), ("disagreement", disagreeing)) if clip_id in s]
+        group = by_clip.get(clip_id)
+        rows = [] if group is None else group[["reviewer", "status", "command", "revision", "created_at"]]
+        out.append({"clip_id": clip_id, "reasons": reasons,
+                    "judgements": [] if group is None else _records(rows)})  # fmt: skip
+    return out
+
+
+def _records(df: pd.DataFrame) -> list[dict]:
+    return _clean(df.astype(object).where(df.notna(), None).to_dict("records"))
+
+
+# ---- double review ----------------------------------------------------------------------------------
+def _unit(seed: int, text: str) -> float:
+    """A uniform number in [0, 1) fixed by ``seed`` and ``text`` (blake2b: the same on every machine)."""
+    digest = hashlib.blake2b(f"{seed}\x00{text}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big") / 2**64
+
+
+def double_review_sample(clips: pa.Table, share: float, seed: int = 0) -> list[str]:
+    """The clip ids queued for a second review: a deterministic ``share`` of each (split, primitive) stratum.
+
+    Each clip gets a number fixed by ``seed`` and its clip id; a stratum of n clips sends its
+    ``floor(share * n + u)`` lowest-numbered clips, ``u`` being the stratum's own number, so the expected
+    count is exactly ``share * n`` and every stratum is within one clip of it. Excluded clips are never
+    sampled. The same clips, share and seed give the same sample; a new clip moves at most a few others.
+
+    >>> clips = pa.table({"clip_id": [f"ssv2:{i}" for i in range(100)], "split": ["train"] * 100,
+    ...                   "primitive": ["pick", "push"] * 50})
+    >>> sample = double_review_sample(clips, 0.1, seed=3)
+    >>> len(sample), sample == double_review_sample(clips, 0.1, seed=3)
+    (10, True)
+    """
+    if isinstance(share, bool) or not isinstance(share, int | float) or not 0 <= share <= 1:
+        raise AgreementError(f"double-review share {share!r}: expected a number from 0 to 1 (0.1 = one clip in ten)")
+    for column in ("clip_id", "split", "primitive"):
+        if column not in clips.column_names:
+            raise AgreementError(f"clips table: column {column!r} is missing (needs clip_id, split, primitive)")
+    ids = clips["clip_id"].to_pylist()
+    splits = clips["split"].to_pylist()
+    primitives = clips["primitive"].to_pylist()
+    strata: dict[tuple[str, str], list[tuple[float, str]]] = {}
+    for clip_id, split, primitive in zip(ids, splits, primitives, strict=True):
+        if split == "excluded":
+            continue
+        strata.setdefault((split or "", primitive or ""), []).append((_unit(seed, clip_id), clip_id))
+    chosen: list[str] = []
+    for (split, primitive), members in strata.items():
+        take = math.floor(share * len(members) + _unit(seed, f"stratum\x00{split}\x00{primitive}"))
+        chosen += [clip_id for _, clip_id in sorted(members)[:take]]
+    return sorted(chosen)
+
+
+def first_deciders(journal: pa.Table) -> dict[str, str]:
+    """``{clip_id: reviewer}`` of each clip's first judgement that was not undone."""
+    marks = judgements(journal).sort_values("revision")
+    first = marks.drop_duplicates("clip_id", keep="first")
+    return dict(zip(first["clip_id"], first["reviewer"], strict=True))
+
+
+def second_review_ids(journal: pa.Table, sample: Collection[str], reviewer: str) -> list[str]:
+    """The sampled clips ``reviewer`` may take for second review, sorted by clip id.
+
+    A clip qualifies when exactly one reviewer, someone else, has judged it (so never its first decider,
+    and never a clip already double-reviewed). Claiming (two second reviewers never starting on the same
+    clip) is the queue's job: it hands each of these to one reviewer at a time.
+    """
+    marks = judgements(journal)
+    marks = marks[marks["clip_id"].isin(set(sample))]
+    reviewers = marks.groupby("clip_id")["reviewer"].agg(set)
+    return sorted(cid for cid, names in reviewers.items() if len(names) == 1 and reviewer not in names)
+
+
+BLIND_KEYS: frozenset[str] = frozenset({"decision", "history", "status", "reviewer", "revision", "base_revision",
+                                        "note", "conflict", "conflicts", "reviewed_at", "created_at", "undoes"})
+"""Keys of a clip view that carry a decision; :func:`blind_view` drops them."""
+
+
+def blind_view(view: Mapping, first: Mapping | None = None, shown: Collection[str] = ()) -> dict:
+    """The clip view a second reviewer may see: ``view`` without :data:`BLIND_KEYS`, at any depth.
+
+    The clip's own data (video, label, prediction) stays. With ``first`` (the first decision, a
+    :class:`~v2c_data.review.store.Decision` as a dict), raises :class:`AgreementError` when the view
+    still shows its reviewer, note or revision, or its command where that is not in ``shown`` (the label's
+    and prediction's commands, which the page shows anyway). The server keeps the first decision's
+    revision to save the second review with (``base_revision``), so the pair is not a stale-view conflict.
+
+    >>> blind_view({"clip_id": "ssv2:1", "label": "pick cup", "decision": {"reviewer": "ana"}, "history": [1]})
+    {'clip_id': 'ssv2:1', 'label': 'pick cup'}
+    """
+    def strip(value):
+        if isinstance(value, Mapping):
+            return {k: strip(v) for k, v in value.items() if k not in BLIND_KEYS}
+        if isinstance(value, list | tuple):
+            return [strip(v) for v in value]
+        return value
+
+    blind = strip(view)
+    if first is not None:
+        leaks = leaked_fields(blind, first, shown)
+        if leaks:
+            raise AgreementError(f"clip {first.get('clip_id')}: blind view still shows the first decision's "
+                                 f"{', '.join(leaks)}")  # fmt: skip
+    return blind
+
+
+def leaked_fields(payload: object, first: Mapping, shown: Collection[str] = ()) -> list[str]:
+    """Which of the first decision's reviewer, note, revision and command appear in ``payload`` (JSON-able).
+
+    ``shown`` are the commands the page may show anyway (the label's, the prediction's): the first
+    decision's command leaks only when it is none of them. For the UI's tests of what the page sends.
+    """
+    text = json.dumps(payload, default=str)
+    found = [key for key in ("reviewer", "note") if first.get(key) and json.dumps(first[key]) in text]
+    if first.get("revision") is not None and re.search(rf'"revision": {int(first["revision"])}\b', text):
+        found.append("revision")
+    command = first.get("command")
+    if command and command not in shown and json.dumps(command) in text:
+        found.append("command")
+    return found
+
+
+# ---- agreement --------------------------------------------------------------------------------------
+@dataclass
+class PairAgreement:
+    """Agreement of one reviewer pair (or of all pairs, ``reviewers = ("all",)``) over their shared clips."""
+
+    reviewers: tuple[str, ...]
+    clips: int
+    kappa: float | None
+    kappa_low: float | None
+    kappa_high: float | None
+    exact_match: float | None
+    object_agreement: float | None
+    object_pairs: int
+    target_agreement: float | None
+    target_pairs: int
+
+
+@dataclass
+class AgreementResult:
+    """What :func:`agreement` computes; :meth:`to_dict` is reports/agreement.json."""
+
+    double_reviewed: int
+    reviewers: list[str]
+    overall: PairAgreement
+    pairs: list[PairAgreement]
+    labels: list[str]
+    confusion: list[list[int]]  # rows: earlier judgement, columns: later, in ``labels`` order
+    krippendorff_alpha: float | None
+    more_than_two: int  # clips judged by three or more reviewers
+    adjudicate: int = 0
+    reviewer_stats: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return _clean(asdict(self))
+
+
+def _clean(value):
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, np.generic):
+        return _clean(value.item())
+    return value
+
+
+def _kappas(a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
+    """Cohen's kappa of each row of the integer label matrices ``a``, ``b`` (shape resamples x clips)."""
+    rows, n = a.shape
+    cells = np.bincount((np.arange(rows)[:, None] * (k * k) + a * k + b).ravel(), minlength=rows * k * k)
+    confusion = cells.reshape(rows, k, k).astype(float)
+    observed = np.trace(confusion, axis1=1, axis2=2) / n
+    expected = (confusion.sum(axis=2) * confusion.sum(axis=1)).sum(axis=1) / n**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(expected < 1, (observed - expected) / (1 - expected), np.nan)
+
+
+def _kappa_interval(a: np.ndarray, b: np.ndarray, k: int, seed: int) -> tuple[float | None, float | None]:
+    """95% percentile bootstrap interval of kappa, resampling clips (vectorised; batches of <= 2M cells)."""
+    n = len(a)
+    if n < 2:
+        return None, None
+    rng = np.random.default_rng(seed)
+    batch = max(1, min(BOOTSTRAP_SAMPLES, 2_000_000 // n))
+    values = []
+    for start in range(0, BOOTSTRAP_SAMPLES, batch):
+        idx = rng.integers(0, n, size=(min(batch, BOOTSTRAP_SAMPLES - start), n))
+        values.append(_kappas(a[idx], b[idx], k))
+    found = np.concatenate(values)
+    found = found[np.isfinite(found)]
+    if not len(found):
+        return None, None
+    low, high = np.percentile(found, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def _share(mask: np.ndarray) -> float | None:
+    return float(mask.mean()) if len(mask) else None
+
+
+def _pair_agreement(name: tuple[str, ...], pairs: pd.DataFrame, labels: list[str], seed: int) -> PairAgreement:
+    from sklearn.metrics import cohen_kappa_score  # lazy: scikit-learn takes a second to import
+
+    n = len(pairs)
+    kappa = low = high = None
+    if n:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # one label on both sides: undefined, reported as None
+            kappa = float(cohen_kappa_score(pairs["label_a"], pairs["label_b"], labels=labels))
+        codes = {label: i for i, label in enumerate(labels)}
+        a = pairs["label_a"].map(codes).to_numpy()
+        b = pairs["label_b"].map(codes).to_numpy()
+        low, high = _kappa_interval(a, b, len(labels), seed)
+    both = (pairs["status_a"].isin(GROUND_TRUTH_STATUSES) & pairs["status_b"].isin(GROUND_TRUTH_STATUSES)).to_numpy()
+    objects = pairs.loc[both, ["object_a", "object_b"]]
+    targets = pairs.loc[both, ["target_a", "target_b"]]
+    targets = targets[targets["target_a"].notna() | targets["target_b"].notna()]
+    return PairAgreement(
+        reviewers=name, clips=n, kappa=kappa, kappa_low=low, kappa_high=high,
+        exact_match=_share((pairs["verdict_a"] == pairs["verdict_b"]).to_numpy()),
+        object_agreement=_share((objects["object_a"] == objects["object_b"]).to_numpy()), object_pairs=len(objects),
+        target_agreement=_share((targets["target_a"] == targets["target_b"]).to_numpy()), target_pairs=len(targets),
+    )  # fmt: skip
+
+
+def judgement_pairs(journal: pa.Table) -> pd.DataFrame:
+    """Every pair of two reviewers' judgements of one clip: columns ``*_a`` (earlier) and ``*_b`` (later)."""
+    marks = judgements(journal)
+    shared = marks[marks["clip_id"].duplicated(keep=False)]
+    pairs = shared.merge(shared, on="clip_id", suffixes=("_a", "_b"))
+    return pairs[pairs["revision_a"] < pairs["revision_b"]].reset_index(drop=True)
+
+
+def agreement(journal: pa.Table, *, seed: int = 0) -> AgreementResult:
+    """Agreement between reviewers over the double-reviewed clips of ``journal`` (see the module docstring)."""
+    pairs = judgement_pairs(journal)
+    labels = [*schema.PRIMITIVES, *(s for s in JUDGEMENT_STATUSES if s not in GROUND_TRUTH_STATUSES)]
+    low_high = np.where(pairs["reviewer_a"] < pairs["reviewer_b"], 0, 1) if len(pairs) else np.array([], int)
+    first = np.where(low_high == 0, pairs["reviewer_a"], pairs["reviewer_b"]) if len(pairs) else []
+    second = np.where(low_high == 0, pairs["reviewer_b"], pairs["reviewer_a"]) if len(pairs) else []
+    per_pair = []
+    if len(pairs):
+        keyed = pairs.assign(first=first, second=second)
+        for (one, two), group in keyed.groupby(["first", "second"], sort=True):
+            per_pair.append(_pair_agreement((one, two), group, labels, seed))
+    overall = _pair_agreement(("all",), pairs, labels, seed)
+    codes = {label: i for i, label in enumerate(labels)}
+    k = len(labels)
+    confusion = np.zeros((k, k), dtype=int)
+    if len(pairs):
+        cells = pairs["label_a"].map(codes).to_numpy() * k + pairs["label_b"].map(codes).to_numpy()
+        confusion = np.bincount(cells, minlength=k * k).reshape(k, k)
+    marks = judgements(journal)
+    per_clip = marks.groupby("clip_id")["reviewer"].nunique()
+    multi = set(per_clip.index[per_clip.to_numpy() >= 2])
+    return AgreementResult(
+        double_reviewed=len(multi),
+        reviewers=sorted(set(marks["reviewer"])),
+        overall=overall,
+        pairs=per_pair,
+        labels=labels,
+        confusion=confusion.tolist(),
+        krippendorff_alpha=_alpha(marks[marks["clip_id"].isin(multi)], codes),
+        more_than_two=int((per_clip.to_numpy() > 2).sum()),
+    )
+
+
+def _alpha(marks: pd.DataFrame, codes: dict[str, int]) -> float | None:
+    """Krippendorff's alpha (nominal) over reviewers x clips; None with fewer than two values to compare."""
+    if marks.empty:
+        return None
+    import krippendorff
+
+    table = marks.assign(code=marks["label"].map(codes).astype(float)).pivot(
+        index="reviewer", columns="clip_id", values="code")
+    if len(np.unique(table.to_numpy()[np.isfinite(table.to_numpy())])) < 2:
+        return None  # one value everywhere: alpha is undefined
+    return float(krippendorff.alpha(reliability_data=table.to_numpy(), level_of_measurement="nominal"))
+
+
+# ---- per-reviewer statistics ------------------------------------------------------------------------
+def _proposals(ws: Workspace) -> pd.DataFrame:
+    """Per clip, the fields the review proposed: the newest prediction run's where present, else the label."""
+    clips = pq.read_table(ws.clips_path, columns=["clip_id", "primitive", "object", "preposition", "target"])
+    label = clips.to_pandas().rename(columns={"primitive": "action"}).set_index("clip_id")
+    runs = sorted(ws.predictions_dir.glob("*.parquet"), key=lambda p: (p.stat().st_mtime, p.name))
+    if runs:
+        predicted = pq.read_table(runs[-1], columns=["clip_id", *CORRECTION_FIELDS]).to_pandas()
+        predicted = predicted[predicted["action"].notna()].drop_duplicates("clip_id", keep="last")
+        label.loc[label.index.intersection(predicted["clip_id"])] = predicted.set_index("clip_id")
+    return label
+
+
+def reviewer_stats(journal: pa.Table, proposals: pd.DataFrame | None = None) -> list[dict]:
+    """Per reviewer, sorted by name: decisions, clips, by_status, active hours, clips per hour, median
+    seconds per clip and ``corrected_share`` per field (against ``proposals``: clip_id index, fields)."""
+    df = _frame(journal)
+    if df.empty:
+        return []
+    df["t"] = pd.to_datetime(df["created_at"], utc=True, format="ISO8601")
+    df = df.sort_values(["reviewer", "t", "revision"], kind="stable")
+    gap = df.groupby("reviewer")["t"].diff().dt.total_seconds()
+    working = gap.where(gap <= IDLE_GAP_S)
+    own = df["status"].isin(JUDGEMENT_STATUSES) & df["undoes"].isna()
+    df = df.assign(gap=working, own=own)
+    out = []
+    for reviewer, rows in df.groupby("reviewer", sort=True):
+        active_s = float(rows["gap"].sum())
+        mine = rows[rows["own"]]
+        clips = int(mine["clip_id"].nunique())
+        times = mine["gap"].dropna()
+        entry = {
+            "reviewer": reviewer, "decisions": len(rows), "clips": clips,
+            "by_status": {k: int(v) for k, v in rows["status"].value_counts().sort_index().items()},
+            "active_hours": active_s / 3600,
+            "clips_per_hour": clips / (active_s / 3600) if active_s > 0 else None,
+            "median_seconds_per_clip": float(times.median()) if len(times) else None,
+            "corrected_share": {},
+        }  # fmt: skip
+        if proposals is not None:
+            decided = mine[mine["status"].isin(GROUND_TRUTH_STATUSES)].drop_duplicates("clip_id", keep="last")
+            decided = decided[decided["clip_id"].isin(proposals.index)]
+            shown = proposals.reindex(decided["clip_id"])
+            for name in CORRECTION_FIELDS:
+                mine_values, proposed = decided[name].to_numpy(dtype=object), shown[name].to_numpy(dtype=object)
+                differs = [not (_same(x, y)) for x, y in zip(mine_values, proposed, strict=True)]
+                entry["corrected_share"][name] = _share(np.array(differs, dtype=bool))
+        out.append(entry)
+    return out
+
+
+def _same(x: object, y: object) -> bool:
+    missing_x, missing_y = x is None or x != x, y is None or y != y  # NaN != NaN
+    return (missing_x and missing_y) or (not missing_x and not missing_y and x == y)
+
+
+# ---- report -----------------------------------------------------------------------------------------
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else f"{value:.{digits}f}"
+
+
+def _kappa_text(p: PairAgreement) -> str:
+    interval = f" [{_fmt(p.kappa_low)}, {_fmt(p.kappa_high)}]" if p.kappa_low is not None else ""
+    return _fmt(p.kappa) + interval
+
+
+def reviewer_stats_markdown(stats: list[dict]) -> list[str]:
+    """Markdown lines (a table) of :func:`reviewer_stats`, for agreement.md and the dataset card."""
+    if not stats:
+        return ["No review decisions yet."]
+    lines = ["| reviewer | clips | decisions | clips/hour | median s/clip | corrected: action | object | "
+             "preposition | target |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for s in stats:
+        shares = [_fmt(s["corrected_share"].get(f), 2) for f in CORRECTION_FIELDS]
+        name = " ".join(str(s["reviewer"]).split()).replace("|", "\\|").replace("<", "&lt;")
+        lines.append(f"| {name} | {s['clips']} | {s['decisions']} | {_fmt(s['clips_per_hour'], 1)} | "
+                     f"{_fmt(s['median_seconds_per_clip'], 1)} | " + " | ".join(shares) + " |")  # fmt: skip
+    return lines
+
+
+def card_section(ws: Workspace | str | os.PathLike) -> list[str]:
+    """The dataset card's "Reviewers" section: per-reviewer statistics and the agreement summary."""
+    ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
+    journal = read_journal(ws)
+    stats = reviewer_stats(journal, _proposals(ws) if ws.clips_path.exists() else None)
+    result = agreement(journal)
+    lines = ["## Reviewers", "", *reviewer_stats_markdown(stats), ""]
+    lines.append(f"Double-reviewed clips: {result.double_reviewed}; Cohen's kappa on actions "
+                 f"{_kappa_text(result.overall)}; exact match on commands {_fmt(result.overall.exact_match)} "
+                 "(`v2c agreement` writes the full report).")  # fmt: skip
+    return [*lines, ""]
+
+
+def _markdown(result: AgreementResult) -> str:
+    o = result.overall
+    lines = ["# Review agreement", "",
+             f"- double-reviewed clips: {result.double_reviewed} (judged by three or more reviewers: "
+             f"{result.more_than_two})",
+             f"- Cohen's kappa on actions (95% bootstrap interval): {_kappa_text(o)}",
+             f"- exact match on whole commands: {_fmt(o.exact_match)}",
+             f"- object agreement: {_fmt(o.object_agreement)} ({o.object_pairs} pairs with two commands)",
+             f"- target agreement: {_fmt(o.target_agreement)} ({o.target_pairs} pairs naming a target)",
+             f"- Krippendorff's alpha (nominal, any number of reviewers): {_fmt(result.krippendorff_alpha)}",
+             f"- clips waiting for adjudication (conflict or disagreement): {result.adjudicate}", "",
+             "## Per reviewer pair", "",
+             "| reviewers | clips | kappa [95% CI] | exact match | object | target |",
+             "|---|---:|---|---:|---:|---:|"]  # fmt: skip
+    for p in result.pairs:
+        names = " / ".join(p.reviewers).replace("|", "\\|")
+        lines.append(f"| {names} | {p.clips} | {_kappa_text(p)} | {_fmt(p.exact_match)} | "
+                     f"{_fmt(p.object_agreement)} | {_fmt(p.target_agreement)} |")  # fmt: skip
+    if not result.pairs:
+        lines.append("| (no clip judged by two reviewers) | 0 | - | - | - | - |")
+    lines += ["", f"Confusion matrix (earlier judgement in rows, later in columns): "
+              f"[{REPORT_NAME}_confusion.csv]({REPORT_NAME}_confusion.csv), "
+              f"![confusion]({REPORT_NAME}_confusion.png)", "", "## Per reviewer", "",
+              *reviewer_stats_markdown(result.reviewer_stats), "",
+              f"Clips per hour count active time only: gaps over {IDLE_GAP_S / 60:.0f} minutes between a "
+              "reviewer's decisions are cut. Corrected shares compare accepted / corrected decisions with the "
+              "proposed fields (newest prediction run, else the label).", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def _confusion_png(result: AgreementResult, path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    matrix = np.array(result.confusion)
+    fig = Figure(figsize=(7, 6), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    image = ax.imshow(matrix, cmap="Blues")
+    ax.set_xticks(range(len(result.labels)), result.labels, rotation=45, ha="right")
+    ax.set_yticks(range(len(result.labels)), result.labels)
+    ax.set_xlabel("later judgement")
+    ax.set_ylabel("earlier judgement")
+    ax.set_title(f"Reviewer confusion ({result.overall.clips} pairs)")
+    for (i, j), n in np.ndenumerate(matrix):
+        if n:
+            ax.text(j, i, str(n), ha="center", va="center", fontsize=7,
+                    color="white" if n > matrix.max() / 2 else "black")  # fmt: skip
+    fig.colorbar(image, ax=ax)
+    fig.tight_layout()
+    fig.savefig(path, format="png", metadata={"Software": None})
+
+
+@dataclass(frozen=True)
+class AgreementReport:
+    """What :func:`write_agreement` computed and where it wrote it."""
+
+    result: AgreementResult
+    paths: dict[str, Path]
+
+
+def write_agreement(ws: Workspace | str | os.PathLike, out: str | os.PathLike | None = None, *,
+                    seed: int = 0) -> AgreementReport:  # fmt: skip
+    """``v2c agreement``: compute agreement and per-reviewer statistics of ``ws``'s journal and write
+    ``agreement.json``, ``agreement.md``, ``agreement_confusion.csv`` and ``.png`` into ``out``
+    (default ``WS/reports``)."""
+    ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
+    journal = read_journal(ws)
+    result = agreement(journal, seed=seed)
+    result.adjudicate = len(adjudicate_set(journal))
+    result.reviewer_stats = reviewer_stats(journal, _proposals(ws) if ws.clips_path.exists() else None)
+    folder = Path(out) if out is not None else ws.reports_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {kind: folder / f"{REPORT_NAME}{suffix}" for kind, suffix in
+             [("json", ".json"), ("md", ".md"), ("csv", "_confusion.csv"), ("png", "_confusion.png")]}  # fmt: skip
+    write_json_atomic(paths["json"], result.to_dict())
+    write_bytes_atomic(paths["md"], _markdown(result).encode("utf-8"))
+    csv = ["earlier \\ later," + ",".join(result.labels)]
+    csv += [f"{label}," + ",".join(map(str, row)) for label, row in zip(result.labels, result.confusion, strict=True)]
+    write_bytes_atomic(paths["csv"], ("\n".join(csv) + "\n").encode("utf-8"))
+    tmp = paths["png"].with_name(f".{paths['png'].name}.tmp")
+    _confusion_png(result, tmp)
+    os.replace(tmp, paths["png"])
+    return AgreementReport(result=result, paths=paths)
+
+
+def summary_lines(result: AgreementResult) -> list[str]:
+    """A few terminal lines of :func:`write_agreement`'s result (the CLI prints them)."""
+    o = result.overall
+    lines = [f"double-reviewed clips: {result.double_reviewed}",
+             f"kappa on actions: {_kappa_text(o)}   exact match: {_fmt(o.exact_match)}   "
+             f"object: {_fmt(o.object_agreement)}   target: {_fmt(o.target_agreement)}",
+             f"waiting for adjudication: {result.adjudicate}"]  # fmt: skip
+    for p in result.pairs:
+        lines.append(f"  {' / '.join(p.reviewers)}: {p.clips} clips, kappa {_kappa_text(p)}, "
+                     f"exact {_fmt(p.exact_match)}")  # fmt: skip
+    for s in result.reviewer_stats:
+        lines.append(f"  {s['reviewer']}: {s['clips']} clips, {_fmt(s['clips_per_hour'], 1)} clips/hour, "
+                     f"median {_fmt(s['median_seconds_per_clip'], 1)} s/clip")  # fmt: skip
+    return lines
