@@ -109,8 +109,29 @@ def objects_normalize_command(texts: tuple[str, ...], file, as_json: bool) -> No
             click.echo(f"{result.text}\t{result.name if result.name is not None else ''}\t{result.set}")
 
 
-# ---- v2c export ------------------------------------------------------------------------------------
-@cli.command("export")
+# ---- v2c export / v2c export diff -------------------------------------------------------------------
+class _ExportGroup(click.Group):
+    """``v2c export WS --name NAME`` runs the hidden ``write`` command; ``v2c export diff A B`` compares."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        help_only = args[:1] in (["-h"], ["--help"])
+        workspace_named_like_a_command = bool(args) and "--name" in args and Path(args[0], "workspace.json").is_file()
+        if not help_only and (not args or args[0] not in self.commands or workspace_named_like_a_command):
+            args = ["write", *args]
+        return super().parse_args(ctx, args)
+
+
+@cli.group("export", cls=_ExportGroup)
+def export_group() -> None:
+    """Write an export, or compare two.
+
+    \b
+    v2c export WORKSPACE --name NAME [--force]   write exports/NAME/ (v2c export write --help)
+    v2c export diff A B [--workspace WS]         what changed from export A to export B
+    """
+
+
+@export_group.command("write", hidden=True)
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--name", required=True, help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -).")
 @click.option("--force", is_flag=True, help="Replace an existing export of that name.")
@@ -121,6 +142,42 @@ def export_command(workspace: Path, name: str, force: bool) -> None:
     result = export_workspace(workspace, name, force=force)
     rows = ", ".join(f"{split} {n}" for split, n in result.rows.items())
     click.echo(f"exported to {result.path} ({rows})")
+
+
+@export_group.command("diff")
+@click.argument("a")
+@click.argument("b")
+@click.option("--workspace", type=EXISTING_DIR, help="Workspace whose exports/ A and B name (else A, B are folders).")
+@click.option("--out", type=WORKSPACE, help="Folder for export_diff.json and export_diff.parquet (one row per change).")
+@click.option("--limit", type=click.IntRange(0), default=30, show_default=True, help="Changed clips listed here.")
+def export_diff_command(a: str, b: str, workspace: Path | None, out: Path | None, limit: int) -> None:
+    """Clips added, removed and changed per split from export A to B, with who decided each change."""
+    from v2c_data.export_diff import diff_exports, print_diff
+
+    diff = diff_exports(a, b, workspace)
+    print_diff(diff, limit=limit)
+    if out is not None:
+        paths = diff.write(out)
+        click.echo(f"diff written to {paths['json']} and {paths['parquet']}")
+
+
+# ---- v2c agreement ---------------------------------------------------------------------------------
+@cli.command("agreement")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--out", type=WORKSPACE, help="Report folder [WORKSPACE/reports].")
+@click.option("--seed", default=0, show_default=True, help="Seed of the bootstrap intervals.")
+def agreement_command(workspace: Path, out: Path | None, seed: int) -> None:
+    """Reviewer agreement (kappa with 95% bootstrap CI, exact match, objects, targets) and per-reviewer stats.
+
+    Writes agreement.json, agreement.md, agreement_confusion.csv and .png.
+    """
+    from v2c_data.review.agreement import summary_lines, write_agreement
+
+    with console.status("reading the journal and computing agreement"):
+        report = write_agreement(workspace, out, seed=seed)
+    for line in summary_lines(report.result):
+        click.echo(line)
+    click.echo(f"report written to {report.paths['md']} (and .json, _confusion.csv, _confusion.png)")
 
 
 # ---- v2c train / v2c test-action -------------------------------------------------------------------

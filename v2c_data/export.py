@@ -342,7 +342,12 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
             files[f"{split}.parquet"] = {"rows": table.num_rows}
         counts = _counts(gt)
         _write_chart(counts, tmp / CHART_NAME)
-        write_bytes_atomic(tmp / CARD_NAME, _card(ws, name, gt, counts, created_at).encode("utf-8"))
+        from v2c_data import export_diff
+        from v2c_data.review import agreement
+
+        card = "\n".join([_card(ws, name, gt, counts, created_at), *agreement.card_section(ws),
+                          *export_diff.card_section(ws, name, gt.splits, decisions)])  # fmt: skip
+        write_bytes_atomic(tmp / CARD_NAME, card.encode("utf-8"))
         for file_name in [*files, CHART_NAME, CARD_NAME]:
             path = tmp / file_name
             files[file_name] = {

@@ -455,7 +455,7 @@ def _proposals(ws: Workspace) -> pd.DataFrame:
         predicted = pq.read_table(runs[-1], columns=["clip_id", *CORRECTION_FIELDS]).to_pandas()
         predicted = predicted[predicted["action"].notna()].drop_duplicates("clip_id", keep="last")
         label.loc[label.index.intersection(predicted["clip_id"])] = predicted.set_index("clip_id")
-    return label
+    return label[label["action"].notna()]  # clips with nothing proposed are not counted
 
 
 def reviewer_stats(journal: pa.Table, proposals: pd.DataFrame | None = None) -> list[dict]:

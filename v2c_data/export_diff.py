@@ -1,0 +1,289 @@
+"""Export diff: what changed between two exports, clip by clip, and who changed it.
+
+``diff_exports(a, b)`` compares two export folders (``WS/exports/NAME`` or any folder that
+:func:`v2c_data.export.load_export` reads; checksums verified) by clip id over all splits:
+
+- ``added``: in B, not in A (counted under B's split); ``removed``: in A, not in B (under A's split);
+- ``changed``: in both with a different value in one of :data:`DIFF_FIELDS` (under B's split; a clip that
+  moved split is changed, its ``split`` field says from where to where).
+
+Each change carries the reviewer, time and journal revision of the decision behind it: B's row when it
+comes from a review, else (a clip rejected, or its review undone) the clip's effective decision in the
+workspace journal when a workspace is given. :data:`DIFF` is the long form, one row per changed field
+(one row per added or removed clip, with the command), written as Parquet; :meth:`ExportDiff.to_dict`
+groups it per clip for JSON.
+
+>>> import pyarrow as pa
+>>> def rows(*commands):
+...     return schema.from_rows([{"clip_id": f"ssv2:{i}", "split": "train", "action": c.split()[0],
+...         "object": c.split()[1], "command": c, "object_set": "standard", "provenance": "label"}
+...         for i, c in enumerate(commands)], schema.EXPORT, "rows")
+>>> diff = diff_tables(rows("pick cup", "push box"), rows("pick cup", "push cup", "drop egg"))
+>>> diff.select(["clip_id", "change", "field", "before", "after"]).to_pylist()  # doctest: +NORMALIZE_WHITESPACE
+[{'clip_id': 'ssv2:1', 'change': 'changed', 'field': 'object', 'before': 'box', 'after': 'cup'},
+ {'clip_id': 'ssv2:1', 'change': 'changed', 'field': 'command', 'before': 'push box', 'after': 'push cup'},
+ {'clip_id': 'ssv2:2', 'change': 'added', 'field': None, 'before': None, 'after': 'drop egg'}]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from v2c_data import schema
+from v2c_data.errors import V2CError
+from v2c_data.workspace import Workspace, write_json_atomic, write_parquet_atomic
+
+DIFF_FIELDS: tuple[str, ...] = ("split", "action", "object", "preposition", "target", "command", "object_set",
+                                "video_path")  # fmt: skip
+"""Export columns whose change makes a clip ``changed`` (provenance, reviewer and time are not content)."""
+
+CHANGES: tuple[str, ...] = ("added", "removed", "changed")
+
+DIFF = pa.schema(
+    [
+        ("clip_id", pa.string()),
+        ("change", pa.string()),  # added | removed | changed
+        ("split_before", pa.string()),  # null when added
+        ("split_after", pa.string()),  # null when removed
+        ("field", pa.string()),  # one of DIFF_FIELDS; null for added / removed rows
+        ("before", pa.string()),  # the field's value in A (the command for a removed clip)
+        ("after", pa.string()),  # the field's value in B (the command for an added clip)
+        ("reviewer", pa.string()),  # who made the decision behind the change (null: none known)
+        ("decided_at", pa.string()),  # ISO 8601 UTC
+        ("revision", pa.int64()),  # journal revision of that decision
+        ("status", pa.string()),  # that decision's status (accepted, corrected, rejected, ...)
+    ]
+)
+"""One row of ``export_diff.parquet``, sorted by clip id then field order."""
+
+_INFO = ["reviewer", "decided_at", "revision", "status"]
+
+
+class ExportDiffError(V2CError, ValueError):
+    """An export to compare cannot be found or read."""
+
+
+@dataclass(frozen=True)
+class ExportDiff:
+    """The difference from export ``a`` to export ``b``: per-split counts and the :data:`DIFF` rows."""
+
+    a: str
+    b: str
+    summary: dict[str, dict[str, int]]  # split -> {added, removed, changed} (clips)
+    rows: pa.Table
+
+    @property
+    def totals(self) -> dict[str, int]:
+        return {c: sum(s[c] for s in self.summary.values()) for c in CHANGES}
+
+    def clips(self) -> list[dict]:
+        """One entry per clip: clip_id, change, split_before/after, fields {name: {before, after}}, decision."""
+        out: list[dict] = []
+        for row in self.rows.to_pylist():
+            if not out or out[-1]["clip_id"] != row["clip_id"]:
+                out.append({"clip_id": row["clip_id"], "change": row["change"], "split_before": row["split_before"],
+                            "split_after": row["split_after"], "fields": {},
+                            **{k: row[k] for k in _INFO}})  # fmt: skip
+            if row["field"] is not None:
+                out[-1]["fields"][row["field"]] = {"before": row["before"], "after": row["after"]}
+            else:
+                out[-1]["command"] = row["after"] if row["change"] == "added" else row["before"]
+        return out
+
+    def to_dict(self) -> dict:
+        return {"a": self.a, "b": self.b, "summary": self.summary, "totals": self.totals, "clips": self.clips()}
+
+    def write(self, out: str | os.PathLike) -> dict[str, Path]:
+        """Write ``export_diff.json`` and ``export_diff.parquet`` into folder ``out``; return their paths."""
+        folder = Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        paths = {"json": folder / "export_diff.json", "parquet": folder / "export_diff.parquet"}
+        write_json_atomic(paths["json"], self.to_dict())
+        write_parquet_atomic(paths["parquet"], self.rows, DIFF)
+        return paths
+
+
+# ---- reading ----------------------------------------------------------------------------------------
+def resolve_export(ref: str | os.PathLike, workspace: Workspace | str | os.PathLike | None = None) -> Path:
+    """The folder of export ``ref``: a name under ``workspace``'s exports/ (when given), else a folder path."""
+    from v2c_data.export import MANIFEST_NAME
+
+    candidates = []
+    if workspace is not None:
+        ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+        candidates.append(ws.exports_dir / str(ref))
+    candidates.append(Path(ref))
+    for path in candidates:
+        if (path / MANIFEST_NAME).is_file():
+            return path
+    where = f" (looked in {candidates[0].parent} and for a folder {Path(ref)})" if workspace is not None else ""
+    raise ExportDiffError(f"export {str(ref)!r}: no export folder with a {MANIFEST_NAME} found{where}")
+
+
+def read_export(path: str | os.PathLike) -> pa.Table:
+    """Every row of an export folder (all its splits, checksums verified), :data:`schema.EXPORT`."""
+    from v2c_data.export import MANIFEST_NAME, load_export
+
+    path = Path(path)
+    try:
+        files = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["files"]
+    except (OSError, KeyError, json.JSONDecodeError) as err:
+        raise ExportDiffError(f"{path / MANIFEST_NAME}: not a readable export manifest ({err})") from err
+    tables = [load_export(path, split) for split in schema.EXPORT_SPLITS if f"{split}.parquet" in files]
+    return pa.concat_tables(tables) if tables else schema.empty(schema.EXPORT)
+
+
+# ---- comparing --------------------------------------------------------------------------------------
+def _differs(a: pa.ChunkedArray, b: pa.ChunkedArray) -> pa.ChunkedArray:
+    """Null-safe inequality: null vs value differs, null vs null does not."""
+    valid_a, valid_b = pc.is_valid(a), pc.is_valid(b)
+    return pc.if_else(pc.and_(valid_a, valid_b), pc.not_equal(a, b), pc.xor(valid_a, valid_b))
+
+
+def diff_tables(a: pa.Table, b: pa.Table, decisions: pa.Table | None = None) -> pa.Table:
+    """The :data:`DIFF` rows from export rows ``a`` to ``b`` (both :data:`schema.EXPORT`; pure, no disk).
+
+    ``decisions`` (effective decisions, :data:`v2c_data.review.store.DECISIONS`) names the decision behind a
+    change where B's row does not (removed clips, clips back to their label).
+    """
+    keep = ["clip_id", *DIFF_FIELDS, "provenance", "reviewer", "reviewed_at", "revision"]
+    left = a.select(keep).rename_columns([keep[0], *(f"{n}_a" for n in keep[1:])])
+    right = b.select(keep).rename_columns([keep[0], *(f"{n}_b" for n in keep[1:])])
+    joined = left.join(right, keys="clip_id", join_type="full outer").sort_by("clip_id")
+    in_a, in_b = pc.is_valid(joined["split_a"]), pc.is_valid(joined["split_b"])
+    both = pc.and_(in_a, in_b)
+    reviewed_b = pc.fill_null(pc.equal(joined["provenance_b"], "reviewed"), False)
+    null_s, null_i = pa.scalar(None, pa.string()), pa.scalar(None, pa.int64())
+    info = {
+        "reviewer": pc.if_else(reviewed_b, joined["reviewer_b"], null_s),
+        "decided_at": pc.if_else(reviewed_b, joined["reviewed_at_b"], null_s),
+        "revision": pc.if_else(reviewed_b, joined["revision_b"], null_i),
+        "status": pc.if_else(reviewed_b, pa.scalar("reviewed"), null_s),
+    }
+    if decisions is not None and decisions.num_rows:
+        at = pc.index_in(joined["clip_id"], value_set=decisions["clip_id"])
+        use = pc.and_(pc.invert(reviewed_b), pc.is_valid(at))
+        journal = {"reviewer": "reviewer", "decided_at": "created_at", "revision": "revision", "status": "status"}
+        for key, column in journal.items():
+            info[key] = pc.if_else(use, decisions[column].take(at), info[key])
+        # B's reviewed rows: take the status of the decision with that revision when it is the effective one.
+        same = pc.and_(reviewed_b, pc.equal(decisions["revision"].take(at), joined["revision_b"]))
+        info["status"] = pc.if_else(pc.fill_null(same, False), decisions["status"].take(at), info["status"])
+    parts = []
+
+    def part(mask, change: str, field: str | None, before, after) -> None:
+        rows = {"clip_id": joined["clip_id"], "change": pa.array([change] * joined.num_rows, pa.string()),
+                "split_before": joined["split_a"], "split_after": joined["split_b"],
+                "field": pa.array([field] * joined.num_rows, pa.string()), "before": before, "after": after,
+                **info, "_order": pa.array([len(parts)] * joined.num_rows, pa.int32())}  # fmt: skip
+        parts.append(pa.table(rows).filter(mask))
+
+    part(pc.invert(in_a), "added", None, pa.nulls(joined.num_rows, pa.string()), joined["command_b"])
+    part(pc.invert(in_b), "removed", None, joined["command_a"], pa.nulls(joined.num_rows, pa.string()))
+    for name in DIFF_FIELDS:
+        mask = pc.and_(both, _differs(joined[f"{name}_a"], joined[f"{name}_b"]))
+        part(mask, "changed", name, joined[f"{name}_a"], joined[f"{name}_b"])
+    rows = pa.concat_tables(parts).sort_by([("clip_id", "ascending"), ("_order", "ascending")])
+    return schema.validate(rows.drop_columns(["_order"]), DIFF, "export diff")
+
+
+def summarise(rows: pa.Table) -> dict[str, dict[str, int]]:
+    """``{split: {added, removed, changed}}`` clip counts of :data:`DIFF` rows, every export split listed."""
+    summary = {split: dict.fromkeys(CHANGES, 0) for split in schema.EXPORT_SPLITS}
+    for change in CHANGES:
+        picked = rows.filter(pc.equal(rows["change"], change))
+        split_column = "split_before" if change == "removed" else "split_after"
+        per_clip = picked.group_by(["clip_id", split_column]).aggregate([])
+        for entry in pc.value_counts(per_clip[split_column]).to_pylist():
+            summary.setdefault(entry["values"], dict.fromkeys(CHANGES, 0))[change] = entry["counts"]
+    return summary
+
+
+def diff_exports(a: str | os.PathLike, b: str | os.PathLike,
+                 workspace: Workspace | str | os.PathLike | None = None) -> ExportDiff:  # fmt: skip
+    """``v2c export diff A B``: compare two exports (names under ``workspace``'s exports/, or folders)."""
+    from v2c_data.review.agreement import effective_decisions, read_journal
+
+    ws = Workspace.open(workspace) if workspace is not None and not isinstance(workspace, Workspace) else workspace
+    path_a, path_b = resolve_export(a, ws), resolve_export(b, ws)
+    if ws is None:  # two folders of one workspace (WS/exports/NAME): its journal names who decided
+        parent = path_b.resolve().parent
+        if parent.name == "exports" and (parent.parent / "workspace.json").is_file():
+            ws = Workspace.open(parent.parent)
+    decisions = effective_decisions(read_journal(ws)) if ws is not None else None
+    rows = diff_tables(read_export(path_a), read_export(path_b), decisions)
+    return ExportDiff(a=str(a), b=str(b), summary=summarise(rows), rows=rows)
+
+
+# ---- the dataset card -------------------------------------------------------------------------------
+def previous_export(ws: Workspace, name: str) -> Path | None:
+    """The newest export of ``ws`` other than ``name`` (by its manifest's created_at, then folder time)."""
+    from v2c_data.export import MANIFEST_NAME
+
+    found = []
+    for folder in ws.exports_dir.glob("*") if ws.exports_dir.is_dir() else []:
+        if folder.name == name or folder.name.startswith(".") or not (folder / MANIFEST_NAME).is_file():
+            continue
+        try:
+            created = json.loads((folder / MANIFEST_NAME).read_text(encoding="utf-8")).get("created_at", "")
+        except (OSError, json.JSONDecodeError):
+            continue
+        found.append((str(created), folder.stat().st_mtime_ns, folder))
+    return max(found)[2] if found else None
+
+
+def card_section(ws: Workspace, name: str, splits: dict[str, pa.Table], decisions: pa.Table | None = None) -> list[str]:
+    """The card's "Changes since the previous export" lines for new export ``name`` with rows ``splits``."""
+    previous = previous_export(ws, name)
+    lines = ["## Changes since the previous export", ""]
+    if previous is None:
+        return [*lines, "None: this is the workspace's first export.", ""]
+    try:
+        rows = diff_tables(read_export(previous), pa.concat_tables(list(splits.values())), decisions)
+    except V2CError as err:
+        return [*lines, f"Previous export `{previous.name}` could not be read ({err}).", ""]
+    summary, totals = summarise(rows), {c: 0 for c in CHANGES}
+    for counts in summary.values():
+        for change in CHANGES:
+            totals[change] += counts[change]
+    lines += [f"Compared with `{previous.name}`: {totals['added']} clips added, {totals['removed']} removed, "
+              f"{totals['changed']} changed (`v2c export diff {previous.name} {name}` lists them).", "",
+              "| split | added | removed | changed |", "|---|---:|---:|---:|"]  # fmt: skip
+    lines += [f"| {split} | {c['added']} | {c['removed']} | {c['changed']} |" for split, c in summary.items()]
+    return [*lines, ""]
+
+
+# ---- the terminal -----------------------------------------------------------------------------------
+def print_diff(diff: ExportDiff, *, limit: int = 30, console=None) -> None:
+    """Print the per-split counts and the first ``limit`` changed clips as tables (rich)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    counts = Table(title=f"export diff {diff.a} -> {diff.b}")
+    for column in ("split", *CHANGES):
+        counts.add_column(column, justify="left" if column == "split" else "right")
+    for split, c in diff.summary.items():
+        counts.add_row(split, *(str(c[k]) for k in CHANGES))
+    counts.add_row("all", *(str(v) for v in diff.totals.values()), style="bold")
+    console.print(counts)
+    clips = diff.clips()
+    if not clips or not limit:
+        return
+    shown = {c["clip_id"] for c in clips[:limit]}
+    detail = Table(title=f"changes (first {len(shown)} of {len(clips)} clips; --out writes them all)")
+    for column in ("clip", "change", "field", "before", "after", "decided by", "at"):
+        detail.add_column(column, overflow="fold")
+    for row in diff.rows.filter(pc.is_in(diff.rows["clip_id"], pa.array(sorted(shown)))).to_pylist():
+        field = row["field"] or "command"
+        at = (row["decided_at"] or "")[:19].replace("T", " ")
+        revision = f" (r{row['revision']})" if row["revision"] is not None else ""
+        detail.add_row(row["clip_id"], row["change"], field, row["before"] or "-", row["after"] or "-",
+                       (row["reviewer"] or "-") + revision, at)  # fmt: skip
+    console.print(detail)
