@@ -160,8 +160,8 @@ def test_reviewer_stats_cut_idle_gaps():
         ("ssv2:5", "ana", "rejected", None, None, "10:30:20"),  # 20 s
         ("ssv2:1", "ben", "accepted", "pick", "cup", "11:00:00"),
     )
-    proposals = pd.DataFrame({"action": ["pick"] * 5, "object": ["cup"] * 5, "preposition": [None] * 5,
-                              "target": [None] * 5}, index=[f"ssv2:{i}" for i in range(1, 6)])  # fmt: skip
+    proposals = pd.DataFrame({"clip_id": [f"ssv2:{i}" for i in range(1, 6)], "action": ["pick"] * 5,
+                              "object": ["cup"] * 5, "preposition": [None] * 5, "target": [None] * 5})  # fmt: skip
     ana, ben = ag.reviewer_stats(journal, proposals)
     assert ana["reviewer"] == "ana" and ana["clips"] == 4 and ana["decisions"] == 5
     assert ana["active_hours"] == pytest.approx(110 / 3600)

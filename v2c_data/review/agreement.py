@@ -79,7 +79,8 @@ IDLE_GAP_S = 300.0
 BOOTSTRAP_SAMPLES = 1000
 CORRECTION_FIELDS: tuple[str, ...] = ("action", "object", "preposition", "target")
 REPORT_NAME = "agreement"
-_VERDICT_FIELDS = ["clip_id", "reviewer", "status", "action", "object", "target", "command", "revision", "created_at"]
+_VERDICT_FIELDS = ["clip_id", "reviewer", "status", "action", "object", "preposition", "target", "command", "revision",
+                   "created_at"]  # fmt: skip
 
 
 class AgreementError(V2CError, ValueError):
@@ -95,9 +96,24 @@ def read_journal(ws: Workspace) -> pa.Table:
         return store.to_table()
 
 
-def _frame(journal: pa.Table) -> pd.DataFrame:
-    df = journal.to_pandas()
-    return df.sort_values("revision", kind="stable").reset_index(drop=True)
+def _pandas(table: pa.Table) -> pd.DataFrame:
+    """``table`` as a DataFrame with object strings (pandas 3's Arrow strings make ``isin`` a Python loop)."""
+    return pd.DataFrame({
+        name: (pd.Series(np.asarray(column.to_numpy(zero_copy_only=False), dtype=object), dtype=object)
+               if pa.types.is_string(column.type) else column.to_pandas())
+        for name, column in zip(table.column_names, table.columns, strict=True)
+    })  # fmt: skip
+
+
+def journal_frame(journal: pa.Table | pd.DataFrame) -> pd.DataFrame:
+    """The journal as a DataFrame sorted by revision; every function here takes it in place of the table,
+    so a caller asking several questions converts it once. A DataFrame is returned as it is."""
+    if isinstance(journal, pd.DataFrame):
+        return journal
+    return _pandas(journal).sort_values("revision", kind="stable").reset_index(drop=True)
+
+
+_frame = journal_frame
 
 
 def _undone(df: pd.DataFrame) -> np.ndarray:
@@ -105,10 +121,11 @@ def _undone(df: pd.DataFrame) -> np.ndarray:
     return df["revision"].isin(df["undoes"].dropna().astype("int64")).to_numpy()
 
 
-def judgements(journal: pa.Table) -> pd.DataFrame:
+def judgements(journal: pa.Table | pd.DataFrame) -> pd.DataFrame:
     """Each reviewer's own latest judgement per clip (see the module docstring), sorted by revision.
 
-    Columns: clip_id, reviewer, status, action, object, target, command, revision, created_at, label, verdict.
+    Columns: clip_id, reviewer, status, action, object, preposition, target, command, revision, created_at,
+    label, verdict.
     """
     df = _frame(journal)
     own = df["status"].isin(JUDGEMENT_STATUSES).to_numpy() & df["undoes"].isna().to_numpy() & ~_undone(df)
@@ -120,7 +137,7 @@ def judgements(journal: pa.Table) -> pd.DataFrame:
 
 
 # ---- effective decisions and adjudication -----------------------------------------------------------
-def effective_decisions(journal: pa.Table) -> pa.Table:
+def effective_decisions(journal: pa.Table | pd.DataFrame) -> pa.Table:
     """One row per clip (:data:`DECISIONS`, sorted by clip id): the decision the export takes.
 
     A clip's latest ``adjudicated`` row that was not undone wins, even over later rows (an adjudication is
@@ -140,37 +157,33 @@ def effective_decisions(journal: pa.Table) -> pa.Table:
     return schema.validate(table, DECISIONS, "effective decisions")
 
 
-def adjudicate_set(journal: pa.Table) -> list[dict]:
+def adjudicate_set(journal: pa.Table | pd.DataFrame, marks: pd.DataFrame | None = None) -> list[dict]:
     """Clips that need an adjudicator, sorted by clip id, with every reviewer's judgement side by side.
 
     A clip is in the set when one of its rows was saved from a stale view (``conflict``) or two reviewers'
-    judgements differ in verdict, and its effective decision (:func:`effective_decisions`) is not
-    ``adjudicated``. Each entry: ``clip_id``, ``reasons`` (``conflict``, ``disagreement``) and
-    ``judgements`` (reviewer, status, command, revision, created_at; oldest first).
+    judgements differ in verdict, and it has no ``adjudicated`` row that was not undone (then its effective
+    decision is adjudicated, :func:`effective_decisions`). Each entry: ``clip_id``, ``reasons``
+    (``conflict``, ``disagreement``) and ``judgements`` (reviewer, status, command, revision, created_at;
+    oldest first). ``marks``: :func:`judgements` of the journal, when the caller has them already.
     """
-    if journal.num_rows == 0:
-        return []
     df = _frame(journal)
+    if df.empty:
+        return []
     conflicted = set(df.loc[df["conflict"].astype(bool), "clip_id"])
-    marks = judgements(journal)
-    verdicts = marks.groupby("clip_id")["verdict"].nunique()
-    disagreeing = set(verdicts.index[verdicts.to_numpy() > 1])
-    effective = effective_decisions(journal)
-    settled = set(effective.filter(pc.equal(effective["status"], ADJUDICATED))["clip_id"].to_pylist())
+    marks = judgements(df) if marks is None else marks
+    shared = marks[marks["clip_id"].duplicated(keep=False)]
+    verdicts = shared.drop_duplicates(["clip_id", "verdict"])["clip_id"]
+    disagreeing = set(verdicts[verdicts.duplicated()])
+    settled = set(df.loc[(df["status"] == ADJUDICATED).to_numpy() & ~_undone(df), "clip_id"])
     wanted = sorted((conflicted | disagreeing) - settled)
-    by_clip = {cid: group for cid, group in marks[marks["clip_id"].isin(wanted)].groupby("clip_id", sort=False)}
-    out = []
-    for clip_id in wanted:
-        reasons = [r for r, s in (("conflict", conflicted), ("disagreement", disagreeing)) if clip_id in s]
-        group = by_clip.get(clip_id)
-        rows = [] if group is None else group[["reviewer", "status", "command", "revision", "created_at"]]
-        out.append({"clip_id": clip_id, "reasons": reasons,
-                    "judgements": [] if group is None else _records(rows)})  # fmt: skip
-    return out
-
-
-def _records(df: pd.DataFrame) -> list[dict]:
-    return _clean(df.astype(object).where(df.notna(), None).to_dict("records"))
+    side_by_side: dict[str, list[dict]] = {clip_id: [] for clip_id in wanted}
+    shown = marks.loc[marks["clip_id"].isin(side_by_side), ["clip_id", "reviewer", "status", "command", "revision",
+                                                            "created_at"]]  # fmt: skip
+    for row in _clean(shown.astype(object).where(shown.notna(), None).to_dict("records")):
+        side_by_side[row.pop("clip_id")].append(row)
+    return [{"clip_id": clip_id, "reasons": [r for r, s in (("conflict", conflicted), ("disagreement", disagreeing))
+                                             if clip_id in s], "judgements": side_by_side[clip_id]}
+            for clip_id in wanted]  # fmt: skip
 
 
 # ---- double review ----------------------------------------------------------------------------------
@@ -214,14 +227,14 @@ def double_review_sample(clips: pa.Table, share: float, seed: int = 0) -> list[s
     return sorted(chosen)
 
 
-def first_deciders(journal: pa.Table) -> dict[str, str]:
+def first_deciders(journal: pa.Table | pd.DataFrame) -> dict[str, str]:
     """``{clip_id: reviewer}`` of each clip's first judgement that was not undone."""
     marks = judgements(journal).sort_values("revision")
     first = marks.drop_duplicates("clip_id", keep="first")
     return dict(zip(first["clip_id"], first["reviewer"], strict=True))
 
 
-def second_review_ids(journal: pa.Table, sample: Collection[str], reviewer: str) -> list[str]:
+def second_review_ids(journal: pa.Table | pd.DataFrame, sample: Collection[str], reviewer: str) -> list[str]:
     """The sampled clips ``reviewer`` may take for second review, sorted by clip id.
 
     A clip qualifies when exactly one reviewer, someone else, has judged it (so never its first decider,
@@ -331,29 +344,34 @@ def _clean(value):
     return value
 
 
-def _kappas(a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
-    """Cohen's kappa of each row of the integer label matrices ``a``, ``b`` (shape resamples x clips)."""
-    rows, n = a.shape
-    cells = np.bincount((np.arange(rows)[:, None] * (k * k) + a * k + b).ravel(), minlength=rows * k * k)
-    confusion = cells.reshape(rows, k, k).astype(float)
+def _kappas_of(confusion: np.ndarray) -> np.ndarray:
+    """Cohen's kappa of each k x k confusion matrix in ``confusion`` (shape samples x k x k)."""
+    n = confusion.sum(axis=(1, 2))
     observed = np.trace(confusion, axis1=1, axis2=2) / n
     expected = (confusion.sum(axis=2) * confusion.sum(axis=1)).sum(axis=1) / n**2
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(expected < 1, (observed - expected) / (1 - expected), np.nan)
 
 
+def _kappas(a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
+    """Cohen's kappa of each row of the integer label matrices ``a``, ``b`` (shape samples x clips)."""
+    rows = a.shape[0]
+    cells = np.bincount((np.arange(rows)[:, None] * (k * k) + a * k + b).ravel(), minlength=rows * k * k)
+    return _kappas_of(cells.reshape(rows, k, k).astype(float))
+
+
 def _kappa_interval(a: np.ndarray, b: np.ndarray, k: int, seed: int) -> tuple[float | None, float | None]:
-    """95% percentile bootstrap interval of kappa, resampling clips (vectorised; batches of <= 2M cells)."""
+    """95% percentile bootstrap interval of kappa over clips.
+
+    Kappa depends only on the confusion counts, and resampling n clips with replacement draws those counts
+    from a multinomial over the observed cells, so each bootstrap sample is one multinomial draw.
+    """
     n = len(a)
     if n < 2:
         return None, None
-    rng = np.random.default_rng(seed)
-    batch = max(1, min(BOOTSTRAP_SAMPLES, 2_000_000 // n))
-    values = []
-    for start in range(0, BOOTSTRAP_SAMPLES, batch):
-        idx = rng.integers(0, n, size=(min(batch, BOOTSTRAP_SAMPLES - start), n))
-        values.append(_kappas(a[idx], b[idx], k))
-    found = np.concatenate(values)
+    cells = np.bincount(a * k + b, minlength=k * k)
+    counts = np.random.default_rng(seed).multinomial(n, cells / n, size=BOOTSTRAP_SAMPLES)
+    found = _kappas_of(counts.reshape(-1, k, k).astype(float))
     found = found[np.isfinite(found)]
     if not len(found):
         return None, None
@@ -365,69 +383,70 @@ def _share(mask: np.ndarray) -> float | None:
     return float(mask.mean()) if len(mask) else None
 
 
-def _pair_agreement(name: tuple[str, ...], pairs: pd.DataFrame, labels: list[str], seed: int) -> PairAgreement:
+def _pair_agreement(name: tuple[str, ...], pairs: pd.DataFrame, k: int, seed: int) -> PairAgreement:
+    """Agreement over ``pairs`` (:func:`judgement_pairs` rows plus integer label codes ``code_a``, ``code_b``)."""
     from sklearn.metrics import cohen_kappa_score  # lazy: scikit-learn takes a second to import
 
     n = len(pairs)
     kappa = low = high = None
     if n:
+        a, b = pairs["code_a"].to_numpy(), pairs["code_b"].to_numpy()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # one label on both sides: undefined, reported as None
-            kappa = float(cohen_kappa_score(pairs["label_a"], pairs["label_b"], labels=labels))
-        codes = {label: i for i, label in enumerate(labels)}
-        a = pairs["label_a"].map(codes).to_numpy()
-        b = pairs["label_b"].map(codes).to_numpy()
-        low, high = _kappa_interval(a, b, len(labels), seed)
-    both = (pairs["status_a"].isin(GROUND_TRUTH_STATUSES) & pairs["status_b"].isin(GROUND_TRUTH_STATUSES)).to_numpy()
-    objects = pairs.loc[both, ["object_a", "object_b"]]
-    targets = pairs.loc[both, ["target_a", "target_b"]]
-    targets = targets[targets["target_a"].notna() | targets["target_b"].notna()]
+            kappa = float(cohen_kappa_score(a, b, labels=np.arange(k)))  # codes: sklearn's checks are slow on text
+        kappa = None if math.isnan(kappa) else kappa
+        low, high = _kappa_interval(a, b, k, seed)
+    column = {c: pairs[c].to_numpy(dtype=object) for c in ("verdict_a", "verdict_b", "object_a", "object_b",
+                                                           "target_a", "target_b", "status_a", "status_b")}
+    both = np.isin(column["status_a"], list(GROUND_TRUTH_STATUSES)) & np.isin(column["status_b"],
+                                                                              list(GROUND_TRUTH_STATUSES))
+    named = both & (pd.notna(column["target_a"]) | pd.notna(column["target_b"]))
     return PairAgreement(
         reviewers=name, clips=n, kappa=kappa, kappa_low=low, kappa_high=high,
-        exact_match=_share((pairs["verdict_a"] == pairs["verdict_b"]).to_numpy()),
-        object_agreement=_share((objects["object_a"] == objects["object_b"]).to_numpy()), object_pairs=len(objects),
-        target_agreement=_share((targets["target_a"] == targets["target_b"]).to_numpy()), target_pairs=len(targets),
+        exact_match=_share(column["verdict_a"] == column["verdict_b"]),
+        object_agreement=_share((column["object_a"] == column["object_b"])[both]), object_pairs=int(both.sum()),
+        target_agreement=_share((column["target_a"] == column["target_b"])[named]), target_pairs=int(named.sum()),
     )  # fmt: skip
 
 
-def judgement_pairs(journal: pa.Table) -> pd.DataFrame:
-    """Every pair of two reviewers' judgements of one clip: columns ``*_a`` (earlier) and ``*_b`` (later)."""
-    marks = judgements(journal)
+def judgement_pairs(marks: pd.DataFrame) -> pd.DataFrame:
+    """Every pair of two reviewers' :func:`judgements` of one clip: columns ``*_a`` (earlier), ``*_b`` (later)."""
     shared = marks[marks["clip_id"].duplicated(keep=False)]
     pairs = shared.merge(shared, on="clip_id", suffixes=("_a", "_b"))
     return pairs[pairs["revision_a"] < pairs["revision_b"]].reset_index(drop=True)
 
 
-def agreement(journal: pa.Table, *, seed: int = 0) -> AgreementResult:
-    """Agreement between reviewers over the double-reviewed clips of ``journal`` (see the module docstring)."""
-    pairs = judgement_pairs(journal)
+def agreement(journal: pa.Table | pd.DataFrame, *, seed: int = 0, marks: pd.DataFrame | None = None) -> AgreementResult:
+    """Agreement between reviewers over the double-reviewed clips of ``journal`` (see the module docstring).
+
+    ``marks``: :func:`judgements` of the journal, when the caller has them already.
+    """
+    marks = judgements(journal) if marks is None else marks
+    pairs = judgement_pairs(marks)
     labels = [*schema.PRIMITIVES, *(s for s in JUDGEMENT_STATUSES if s not in GROUND_TRUTH_STATUSES)]
-    low_high = np.where(pairs["reviewer_a"] < pairs["reviewer_b"], 0, 1) if len(pairs) else np.array([], int)
-    first = np.where(low_high == 0, pairs["reviewer_a"], pairs["reviewer_b"]) if len(pairs) else []
-    second = np.where(low_high == 0, pairs["reviewer_b"], pairs["reviewer_a"]) if len(pairs) else []
-    per_pair = []
-    if len(pairs):
-        keyed = pairs.assign(first=first, second=second)
-        for (one, two), group in keyed.groupby(["first", "second"], sort=True):
-            per_pair.append(_pair_agreement((one, two), group, labels, seed))
-    overall = _pair_agreement(("all",), pairs, labels, seed)
     codes = {label: i for i, label in enumerate(labels)}
     k = len(labels)
+    per_pair = []
     confusion = np.zeros((k, k), dtype=int)
+    pairs = pairs.assign(code_a=pairs["label_a"].map(codes).to_numpy(dtype=np.int64) if len(pairs) else [],
+                         code_b=pairs["label_b"].map(codes).to_numpy(dtype=np.int64) if len(pairs) else [])  # fmt: skip
     if len(pairs):
-        cells = pairs["label_a"].map(codes).to_numpy() * k + pairs["label_b"].map(codes).to_numpy()
-        confusion = np.bincount(cells, minlength=k * k).reshape(k, k)
-    marks = judgements(journal)
-    per_clip = marks.groupby("clip_id")["reviewer"].nunique()
-    multi = set(per_clip.index[per_clip.to_numpy() >= 2])
+        a_first = (pairs["reviewer_a"] < pairs["reviewer_b"]).to_numpy()
+        keyed = pairs.assign(first=np.where(a_first, pairs["reviewer_a"], pairs["reviewer_b"]),
+                             second=np.where(a_first, pairs["reviewer_b"], pairs["reviewer_a"]))  # fmt: skip
+        for (one, two), group in keyed.groupby(["first", "second"], sort=True):
+            per_pair.append(_pair_agreement((one, two), group, k, seed))
+        confusion = np.bincount(pairs["code_a"] * k + pairs["code_b"], minlength=k * k).reshape(k, k)
+    per_clip = marks["clip_id"].value_counts()  # one judgement per reviewer and clip: reviewers per clip
+    multi = per_clip.index[per_clip.to_numpy() >= 2]
     return AgreementResult(
         double_reviewed=len(multi),
         reviewers=sorted(set(marks["reviewer"])),
-        overall=overall,
+        overall=_pair_agreement(("all",), pairs, k, seed),
         pairs=per_pair,
         labels=labels,
         confusion=confusion.tolist(),
-        krippendorff_alpha=_alpha(marks[marks["clip_id"].isin(multi)], codes),
+        krippendorff_alpha=_alpha(marks[marks["clip_id"].isin(set(multi))], codes),
         more_than_two=int((per_clip.to_numpy() > 2).sum()),
     )
 
@@ -446,59 +465,79 @@ def _alpha(marks: pd.DataFrame, codes: dict[str, int]) -> float | None:
 
 
 # ---- per-reviewer statistics ------------------------------------------------------------------------
-def _proposals(ws: Workspace) -> pd.DataFrame:
-    """Per clip, the fields the review proposed: the newest prediction run's where present, else the label."""
+def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
+    """Fields the review proposed for ``clip_ids`` (columns clip_id + :data:`CORRECTION_FIELDS`): the newest
+    prediction run's where it has an action, else the label. Clips with nothing proposed are left out; None
+    without a clips table."""
+    if not ws.clips_path.exists():
+        return None
+    wanted = pa.array(sorted(set(clip_ids)), pa.string())  # (is_in filters: a pyarrow join is ~20x slower)
     clips = pq.read_table(ws.clips_path, columns=["clip_id", "primitive", "object", "preposition", "target"])
-    label = clips.to_pandas().rename(columns={"primitive": "action"}).set_index("clip_id")
+    proposed = _pandas(clips.filter(pc.is_in(clips["clip_id"], value_set=wanted)))
+    proposed.columns = ["clip_id", *CORRECTION_FIELDS]
     runs = sorted(ws.predictions_dir.glob("*.parquet"), key=lambda p: (p.stat().st_mtime, p.name))
     if runs:
-        predicted = pq.read_table(runs[-1], columns=["clip_id", *CORRECTION_FIELDS]).to_pandas()
-        predicted = predicted[predicted["action"].notna()].drop_duplicates("clip_id", keep="last")
-        label.loc[label.index.intersection(predicted["clip_id"])] = predicted.set_index("clip_id")
-    return label[label["action"].notna()]  # clips with nothing proposed are not counted
+        run = pq.read_table(runs[-1], columns=["clip_id", *CORRECTION_FIELDS])
+        run = _pandas(run.filter(pc.and_(pc.is_in(run["clip_id"], value_set=wanted), pc.is_valid(run["action"]))))
+        run = run.drop_duplicates("clip_id", keep="last")
+        proposed = pd.concat([proposed[~proposed["clip_id"].isin(set(run["clip_id"]))], run], ignore_index=True)
+    return proposed[proposed["action"].notna()]
 
 
-def reviewer_stats(journal: pa.Table, proposals: pd.DataFrame | None = None) -> list[dict]:
+def _differs(a: pd.Series, b: pd.Series) -> np.ndarray:
+    """Null-safe inequality of two aligned object columns (None and NaN are both "no value")."""
+    a_missing, b_missing = a.isna().to_numpy(), b.isna().to_numpy()
+    equal = a.to_numpy(dtype=object) == b.to_numpy(dtype=object)
+    return ~((a_missing & b_missing) | (~a_missing & ~b_missing & equal))
+
+
+def reviewer_stats(journal: pa.Table | pd.DataFrame, proposals: pd.DataFrame | None = None,
+                   marks: pd.DataFrame | None = None) -> list[dict]:  # fmt: skip
     """Per reviewer, sorted by name: decisions, clips, by_status, active hours, clips per hour, median
-    seconds per clip and ``corrected_share`` per field (against ``proposals``: clip_id index, fields)."""
+    seconds per clip and ``corrected_share`` per field: the share of the reviewer's accepted / corrected
+    :func:`judgements` (``marks``, computed when not given) whose field differs from ``proposals``
+    (columns clip_id + fields; clips it lacks are not counted)."""
     df = _frame(journal)
     if df.empty:
         return []
-    df["t"] = pd.to_datetime(df["created_at"], utc=True, format="ISO8601")
+    df = df.assign(t=pd.to_datetime(df["created_at"], utc=True, format="ISO8601"))
     df = df.sort_values(["reviewer", "t", "revision"], kind="stable")
     gap = df.groupby("reviewer")["t"].diff().dt.total_seconds()
-    working = gap.where(gap <= IDLE_GAP_S)
-    own = df["status"].isin(JUDGEMENT_STATUSES) & df["undoes"].isna()
-    df = df.assign(gap=working, own=own)
+    df = df.assign(gap=gap.where(gap <= IDLE_GAP_S), own=df["status"].isin(JUDGEMENT_STATUSES) & df["undoes"].isna())
+    shares: dict[str, dict] = {}
+    if proposals is not None:
+        marks = judgements(df) if marks is None else marks
+        decided = marks[marks["status"].isin(GROUND_TRUTH_STATUSES)]
+        both = decided.merge(proposals, on="clip_id", suffixes=("", "_proposed"))
+        differs = pd.DataFrame({f: _differs(both[f], both[f"{f}_proposed"]) for f in CORRECTION_FIELDS})
+        means = differs.groupby(both["reviewer"].to_numpy()).mean()
+        shares = {name: {f: float(row[f]) for f in CORRECTION_FIELDS} for name, row in means.iterrows()}
     out = []
     for reviewer, rows in df.groupby("reviewer", sort=True):
         active_s = float(rows["gap"].sum())
         mine = rows[rows["own"]]
         clips = int(mine["clip_id"].nunique())
         times = mine["gap"].dropna()
-        entry = {
+        out.append({
             "reviewer": reviewer, "decisions": len(rows), "clips": clips,
             "by_status": {k: int(v) for k, v in rows["status"].value_counts().sort_index().items()},
             "active_hours": active_s / 3600,
             "clips_per_hour": clips / (active_s / 3600) if active_s > 0 else None,
             "median_seconds_per_clip": float(times.median()) if len(times) else None,
-            "corrected_share": {},
-        }  # fmt: skip
-        if proposals is not None:
-            decided = mine[mine["status"].isin(GROUND_TRUTH_STATUSES)].drop_duplicates("clip_id", keep="last")
-            decided = decided[decided["clip_id"].isin(proposals.index)]
-            shown = proposals.reindex(decided["clip_id"])
-            for name in CORRECTION_FIELDS:
-                mine_values, proposed = decided[name].to_numpy(dtype=object), shown[name].to_numpy(dtype=object)
-                differs = [not (_same(x, y)) for x, y in zip(mine_values, proposed, strict=True)]
-                entry["corrected_share"][name] = _share(np.array(differs, dtype=bool))
-        out.append(entry)
+            "corrected_share": shares.get(reviewer, dict.fromkeys(CORRECTION_FIELDS) if proposals is not None else {}),
+        })  # fmt: skip
     return out
 
 
-def _same(x: object, y: object) -> bool:
-    missing_x, missing_y = x is None or x != x, y is None or y != y  # NaN != NaN
-    return (missing_x and missing_y) or (not missing_x and not missing_y and x == y)
+def team_review(ws: Workspace | str | os.PathLike, *, seed: int = 0) -> AgreementResult:
+    """Agreement, adjudicate count and per-reviewer statistics of ``ws``'s journal (read once)."""
+    ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
+    frame = journal_frame(read_journal(ws))
+    marks = judgements(frame)
+    result = agreement(frame, seed=seed, marks=marks)
+    result.adjudicate = len(adjudicate_set(frame, marks))
+    result.reviewer_stats = reviewer_stats(frame, _proposals(ws, marks["clip_id"]), marks)
+    return result
 
 
 # ---- report -----------------------------------------------------------------------------------------
@@ -527,11 +566,8 @@ def reviewer_stats_markdown(stats: list[dict]) -> list[str]:
 
 def card_section(ws: Workspace | str | os.PathLike) -> list[str]:
     """The dataset card's "Reviewers" section: per-reviewer statistics and the agreement summary."""
-    ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
-    journal = read_journal(ws)
-    stats = reviewer_stats(journal, _proposals(ws) if ws.clips_path.exists() else None)
-    result = agreement(journal)
-    lines = ["## Reviewers", "", *reviewer_stats_markdown(stats), ""]
+    result = team_review(ws)
+    lines = ["## Reviewers", "", *reviewer_stats_markdown(result.reviewer_stats), ""]
     lines.append(f"Double-reviewed clips: {result.double_reviewed}; Cohen's kappa on actions "
                  f"{_kappa_text(result.overall)}; exact match on commands {_fmt(result.overall.exact_match)} "
                  "(`v2c agreement` writes the full report).")  # fmt: skip
@@ -569,26 +605,33 @@ def _markdown(result: AgreementResult) -> str:
 
 
 def _confusion_png(result: AgreementResult, path: Path) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    """The confusion matrix as a heat map with counts (OpenCV: a matplotlib figure with 144 labels takes ~1 s)."""
+    import cv2
 
     matrix = np.array(result.confusion)
-    fig = Figure(figsize=(7, 6), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    image = ax.imshow(matrix, cmap="Blues")
-    ax.set_xticks(range(len(result.labels)), result.labels, rotation=45, ha="right")
-    ax.set_yticks(range(len(result.labels)), result.labels)
-    ax.set_xlabel("later judgement")
-    ax.set_ylabel("earlier judgement")
-    ax.set_title(f"Reviewer confusion ({result.overall.clips} pairs)")
+    k, cell, margin = len(result.labels), 44, 90
+    image = np.full((margin + k * cell + 30, margin + k * cell + 10, 3), 255, np.uint8)
+    top = matrix.max() or 1
+    font = cv2.FONT_HERSHEY_SIMPLEX
     for (i, j), n in np.ndenumerate(matrix):
+        shade = int(245 - 200 * n / top)
+        x, y = margin + j * cell, margin + i * cell
+        cv2.rectangle(image, (x, y), (x + cell - 1, y + cell - 1), (255, shade, shade), -1)  # BGR: white -> blue
+        cv2.rectangle(image, (x, y), (x + cell - 1, y + cell - 1), (200, 200, 200), 1)
         if n:
-            ax.text(j, i, str(n), ha="center", va="center", fontsize=7,
-                    color="white" if n > matrix.max() / 2 else "black")  # fmt: skip
-    fig.colorbar(image, ax=ax)
-    fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})
+            colour = (255, 255, 255) if n > top / 2 else (0, 0, 0)
+            cv2.putText(image, str(n), (x + 4, y + cell // 2 + 5), font, 0.38, colour, 1, cv2.LINE_AA)
+    for i, label in enumerate(result.labels):
+        cv2.putText(image, label[:10], (4, margin + i * cell + cell // 2 + 5), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        column = np.full((cell, margin - 6, 3), 255, np.uint8)
+        cv2.putText(column, label[:10], (2, cell // 2 + 5), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        image[4 : margin - 2, margin + i * cell : margin + (i + 1) * cell] = np.rot90(column)[: margin - 6]
+    cv2.putText(image, f"rows: earlier judgement, columns: later ({result.overall.clips} pairs)",
+                (4, image.shape[0] - 10), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)  # fmt: skip
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise AgreementError(f"{path}: could not encode the confusion matrix PNG")
+    write_bytes_atomic(path, data.tobytes())
 
 
 @dataclass(frozen=True)
@@ -605,10 +648,7 @@ def write_agreement(ws: Workspace | str | os.PathLike, out: str | os.PathLike | 
     ``agreement.json``, ``agreement.md``, ``agreement_confusion.csv`` and ``.png`` into ``out``
     (default ``WS/reports``)."""
     ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
-    journal = read_journal(ws)
-    result = agreement(journal, seed=seed)
-    result.adjudicate = len(adjudicate_set(journal))
-    result.reviewer_stats = reviewer_stats(journal, _proposals(ws) if ws.clips_path.exists() else None)
+    result = team_review(ws, seed=seed)
     folder = Path(out) if out is not None else ws.reports_dir
     folder.mkdir(parents=True, exist_ok=True)
     paths = {kind: folder / f"{REPORT_NAME}{suffix}" for kind, suffix in
@@ -618,9 +658,7 @@ def write_agreement(ws: Workspace | str | os.PathLike, out: str | os.PathLike | 
     csv = ["earlier \\ later," + ",".join(result.labels)]
     csv += [f"{label}," + ",".join(map(str, row)) for label, row in zip(result.labels, result.confusion, strict=True)]
     write_bytes_atomic(paths["csv"], ("\n".join(csv) + "\n").encode("utf-8"))
-    tmp = paths["png"].with_name(f".{paths['png'].name}.tmp")
-    _confusion_png(result, tmp)
-    os.replace(tmp, paths["png"])
+    _confusion_png(result, paths["png"])
     return AgreementReport(result=result, paths=paths)
 
 
