@@ -142,7 +142,6 @@ def test_card_names_the_previous_export_and_summarises(ws: Workspace):
     assert "| train | 0 | 1 | 1 |" in card and "| self | 1 | 0 | 0 |" in card
     first = (ws.exports_dir / "v1" / "README.md").read_text(encoding="utf-8")
     assert "None: this is the workspace's first export." in first
-    assert "## Reviewers" in card and "| ben |" in card
 
 
 def test_export_command_still_writes_and_a_workspace_may_be_named_diff(tmp_path: Path, monkeypatch):

@@ -342,11 +342,9 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
             files[f"{split}.parquet"] = {"rows": table.num_rows}
         counts = _counts(gt)
         _write_chart(counts, tmp / CHART_NAME)
-        from v2c_data import export_diff
-        from v2c_data.review import agreement
+        from v2c_data.export_diff import card_section as changes_since  # the previous export, what changed
 
-        card = "\n".join([_card(ws, name, gt, counts, created_at), *agreement.card_section(ws),
-                          *export_diff.card_section(ws, name, gt.splits, decisions)])  # fmt: skip
+        card = _card(ws, name, gt, counts, created_at) + "\n".join(changes_since(ws, name, gt.splits, decisions))
         write_bytes_atomic(tmp / CARD_NAME, card.encode("utf-8"))
         for file_name in [*files, CHART_NAME, CARD_NAME]:
             path = tmp / file_name

@@ -32,12 +32,13 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
-from v2c_data.workspace import Workspace, write_json_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, write_bytes_atomic, write_parquet_atomic
 
 DIFF_FIELDS: tuple[str, ...] = ("split", "action", "object", "preposition", "target", "command", "object_set",
                                 "video_path")  # fmt: skip
@@ -104,7 +105,7 @@ class ExportDiff:
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
         paths = {"json": folder / "export_diff.json", "parquet": folder / "export_diff.parquet"}
-        write_json_atomic(paths["json"], self.to_dict())
+        write_bytes_atomic(paths["json"], orjson.dumps(self.to_dict(), option=orjson.OPT_INDENT_2) + b"\n")
         write_parquet_atomic(paths["parquet"], self.rows, DIFF)
         return paths
 
@@ -153,10 +154,15 @@ def diff_tables(a: pa.Table, b: pa.Table, decisions: pa.Table | None = None) -> 
     change where B's row does not (removed clips, clips back to their label).
     """
     keep = ["clip_id", *DIFF_FIELDS, "provenance", "reviewer", "reviewed_at", "revision"]
-    left = a.select(keep).rename_columns([keep[0], *(f"{n}_a" for n in keep[1:])])
-    right = b.select(keep).rename_columns([keep[0], *(f"{n}_b" for n in keep[1:])])
-    joined = left.join(right, keys="clip_id", join_type="full outer").sort_by("clip_id")
-    in_a, in_b = pc.is_valid(joined["split_a"]), pc.is_valid(joined["split_b"])
+    # Every clip id of either export, sorted; each side's rows looked up by position (index_in hashes once,
+    # ~20x faster here than pyarrow's hash join).
+    ids = pc.unique(pa.chunked_array([*a["clip_id"].chunks, *b["clip_id"].chunks], pa.string()))
+    ids = ids.take(pc.sort_indices(ids))
+    at_a, at_b = pc.index_in(ids, value_set=a["clip_id"]), pc.index_in(ids, value_set=b["clip_id"])
+    joined = pa.table({"clip_id": ids,
+                       **{f"{n}_a": a[n].take(at_a) for n in keep[1:]},
+                       **{f"{n}_b": b[n].take(at_b) for n in keep[1:]}})  # fmt: skip
+    in_a, in_b = pc.is_valid(at_a), pc.is_valid(at_b)
     both = pc.and_(in_a, in_b)
     reviewed_b = pc.fill_null(pc.equal(joined["provenance_b"], "reviewed"), False)
     null_s, null_i = pa.scalar(None, pa.string()), pa.scalar(None, pa.int64())
@@ -175,20 +181,27 @@ def diff_tables(a: pa.Table, b: pa.Table, decisions: pa.Table | None = None) -> 
         # B's reviewed rows: take the status of the decision with that revision when it is the effective one.
         same = pc.and_(reviewed_b, pc.equal(decisions["revision"].take(at), joined["revision_b"]))
         info["status"] = pc.if_else(pc.fill_null(same, False), decisions["status"].take(at), info["status"])
+    info_table = pa.table(info)
     parts = []
 
-    def part(mask, change: str, field: str | None, before, after) -> None:
-        rows = {"clip_id": joined["clip_id"], "change": pa.array([change] * joined.num_rows, pa.string()),
-                "split_before": joined["split_a"], "split_after": joined["split_b"],
-                "field": pa.array([field] * joined.num_rows, pa.string()), "before": before, "after": after,
-                **info, "_order": pa.array([len(parts)] * joined.num_rows, pa.int32())}  # fmt: skip
-        parts.append(pa.table(rows).filter(mask))
+    def part(mask, change: str, field: str | None, before: str | None, after: str | None) -> None:
+        rows = pc.indices_nonzero(mask)
+        n = len(rows)
+        parts.append(pa.table({
+            "clip_id": joined["clip_id"].take(rows), "change": pa.repeat(pa.scalar(change), n),
+            "split_before": joined["split_a"].take(rows), "split_after": joined["split_b"].take(rows),
+            "field": pa.repeat(pa.scalar(field, pa.string()), n),
+            "before": joined[before].take(rows) if before else pa.nulls(n, pa.string()),
+            "after": joined[after].take(rows) if after else pa.nulls(n, pa.string()),
+            **{k: v.take(rows) for k, v in zip(info_table.column_names, info_table.columns, strict=True)},
+            "_order": pa.repeat(pa.scalar(len(parts), pa.int32()), n),
+        }))  # fmt: skip
 
-    part(pc.invert(in_a), "added", None, pa.nulls(joined.num_rows, pa.string()), joined["command_b"])
-    part(pc.invert(in_b), "removed", None, joined["command_a"], pa.nulls(joined.num_rows, pa.string()))
+    part(pc.invert(in_a), "added", None, None, "command_b")
+    part(pc.invert(in_b), "removed", None, "command_a", None)
     for name in DIFF_FIELDS:
-        mask = pc.and_(both, _differs(joined[f"{name}_a"], joined[f"{name}_b"]))
-        part(mask, "changed", name, joined[f"{name}_a"], joined[f"{name}_b"])
+        part(pc.and_(both, _differs(joined[f"{name}_a"], joined[f"{name}_b"])), "changed", name, f"{name}_a",
+             f"{name}_b")  # fmt: skip
     rows = pa.concat_tables(parts).sort_by([("clip_id", "ascending"), ("_order", "ascending")])
     return schema.validate(rows.drop_columns(["_order"]), DIFF, "export diff")
 
