@@ -30,6 +30,16 @@ consecutive rows, where a gap over :data:`IDLE_GAP_S` counts as idle and is cut)
 (the gap before each judgement, idle gaps left out), and per field the share of their accepted / corrected
 judgements whose value differs from what the clip proposed (the newest prediction run's, else the label).
 
+**What the journal and the export still need for adjudication** (not done here: they are other modules).
+``store.py``: add ``adjudicated`` to ``STATUSES`` and ``RECORD_STATUSES`` (the UI lets only the adjudicator
+role record it) and to ``GROUND_TRUTH_STATUSES`` (it needs an action and an object, like ``corrected``), and
+make ``latest()`` / ``latest_decision()`` follow :func:`effective_decisions` (an adjudication wins over later
+rows), or have ``export.py`` call ``effective_decisions(store.to_table())`` instead of ``store.latest()``.
+``export.py`` then needs nothing else: an adjudicated row becomes ``provenance = reviewed`` with the
+adjudicator as ``reviewer`` and its time as ``reviewed_at``. A blind second review must be saved with the
+first decision's revision as ``base_revision`` (the server keeps it; the page never sees it), or every
+double review is recorded as a stale-view conflict.
+
 A constructed case: ana and ben judge three clips; they agree on two commands.
 
 >>> import datetime as _dt
@@ -376,8 +386,10 @@ def _kappa_interval(a: np.ndarray, b: np.ndarray, k: int, seed: int) -> tuple[fl
     if n < 2:
         return None, None
     cells = np.bincount(a * k + b, minlength=k * k)
-    counts = np.random.default_rng(seed).multinomial(n, cells / n, size=BOOTSTRAP_SAMPLES)
-    found = _kappas_of(counts.reshape(-1, k, k).astype(float))
+    seen = np.flatnonzero(cells)  # draw only the observed cells (the others have probability 0)
+    counts = np.zeros((BOOTSTRAP_SAMPLES, k * k))
+    counts[:, seen] = np.random.default_rng(seed).multinomial(n, cells[seen] / n, size=BOOTSTRAP_SAMPLES)
+    found = _kappas_of(counts.reshape(-1, k, k))
     found = found[np.isfinite(found)]
     if not len(found):
         return None, None
@@ -477,17 +489,21 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     without a clips table."""
     if not ws.clips_path.exists():
         return None
-    wanted = pa.array(sorted(set(clip_ids)), pa.string())  # (is_in filters: a pyarrow join is ~20x slower)
+    wanted = pc.unique(pa.array(np.asarray(clip_ids, dtype=object), pa.string()))  # is_in: joins are slower
     clips = pq.read_table(ws.clips_path, columns=["clip_id", "primitive", "object", "preposition", "target"])
-    proposed = _pandas(clips.filter(pc.is_in(clips["clip_id"], value_set=wanted)))
-    proposed.columns = ["clip_id", *CORRECTION_FIELDS]
+    proposed = clips.filter(pc.is_in(clips["clip_id"], value_set=wanted)).rename_columns(["clip_id",
+                                                                                          *CORRECTION_FIELDS])
     runs = sorted(ws.predictions_dir.glob("*.parquet"), key=lambda p: (p.stat().st_mtime, p.name))
     if runs:
         run = pq.read_table(runs[-1], columns=["clip_id", *CORRECTION_FIELDS])
-        run = _pandas(run.filter(pc.and_(pc.is_in(run["clip_id"], value_set=wanted), pc.is_valid(run["action"]))))
-        run = run.drop_duplicates("clip_id", keep="last")
-        proposed = pd.concat([proposed[~proposed["clip_id"].isin(set(run["clip_id"]))], run], ignore_index=True)
-    return proposed[proposed["action"].notna()]
+        run = run.filter(pc.and_(pc.is_in(run["clip_id"], value_set=wanted), pc.is_valid(run["action"])))
+        if len(pc.unique(run["clip_id"])) < run.num_rows:  # a clip twice in one run: its last row counts
+            run = pa.Table.from_pandas(_pandas(run).drop_duplicates("clip_id", keep="last"), preserve_index=False)
+        at = pc.index_in(proposed["clip_id"], value_set=run["clip_id"])
+        predicted = pc.is_valid(at)
+        proposed = pa.table({"clip_id": proposed["clip_id"],
+                             **{f: pc.if_else(predicted, run[f].take(at), proposed[f]) for f in CORRECTION_FIELDS}})
+    return _pandas(proposed.filter(pc.is_valid(proposed["action"])))
 
 
 def _differs(a: pd.Series, b: pd.Series) -> np.ndarray:
