@@ -106,11 +106,11 @@ def test_three_reviewers_give_every_pair(ws: Workspace):
 def test_vectorised_kappa_matches_scikit_learn(pairs):
     from sklearn.metrics import cohen_kappa_score
 
-    a, b = (np.array(x)[None, :] for x in zip(*pairs, strict=True))
+    a, b = (np.array(x) for x in zip(*pairs, strict=True))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        expected = cohen_kappa_score(a[0], b[0], labels=[0, 1, 2, 3])
-    found = ag._kappas(a, b, 4)[0]
+        expected = cohen_kappa_score(a, b, labels=[0, 1, 2, 3])
+    found = ag._kappas_of(np.bincount(a * 4 + b, minlength=16).reshape(1, 4, 4).astype(float))[0]  # the bootstrap's
     assert (np.isnan(found) and np.isnan(expected)) or found == pytest.approx(expected)
 
 

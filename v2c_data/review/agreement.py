@@ -369,13 +369,6 @@ def _kappas_of(confusion: np.ndarray) -> np.ndarray:
         return np.where(expected < 1, (observed - expected) / (1 - expected), np.nan)
 
 
-def _kappas(a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
-    """Cohen's kappa of each row of the integer label matrices ``a``, ``b`` (shape samples x clips)."""
-    rows = a.shape[0]
-    cells = np.bincount((np.arange(rows)[:, None] * (k * k) + a * k + b).ravel(), minlength=rows * k * k)
-    return _kappas_of(cells.reshape(rows, k, k).astype(float))
-
-
 def _kappa_interval(a: np.ndarray, b: np.ndarray, k: int, seed: int) -> tuple[float | None, float | None]:
     """95% percentile bootstrap interval of kappa over clips.
 
