@@ -13,7 +13,16 @@ from click.testing import CliRunner
 from v2c_data import schema
 from v2c_data.cli import cli
 from v2c_data.export import ExportError, export_workspace
-from v2c_data.export_diff import DIFF, ExportDiffError, diff_exports, previous_export
+from v2c_data.export_diff import (
+    DIFF,
+    ExportDiffError,
+    change_counts,
+    diff_exports,
+    diff_tables,
+    previous_export,
+    read_export,
+    summarise,
+)
 from v2c_data.review.store import ReviewStore
 from v2c_data.workspace import Workspace
 
@@ -91,6 +100,9 @@ def test_a_moved_clip_is_changed_with_its_split(ws: Workspace):
     assert clip["split_before"] == "train" and clip["split_after"] == "test_novel"
     assert set(clip["fields"]) == {"split", "object", "command", "object_set"} and clip["reviewer"] == "cara"
     assert diff.summary["test_novel"]["changed"] == 1 and diff.summary["train"]["changed"] == 0
+    for a, b in [("v1", "v2"), ("v2", "v3"), ("v1", "v3"), ("v3", "v1")]:  # the card's counting shortcut
+        rows_a, rows_b = read_export(ws.exports_dir / a), read_export(ws.exports_dir / b)
+        assert change_counts(rows_a, rows_b) == summarise(diff_tables(rows_a, rows_b))
 
 
 def test_json_parquet_and_cli_from_another_folder(ws: Workspace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):

@@ -344,7 +344,7 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
         _write_chart(counts, tmp / CHART_NAME)
         from v2c_data.export_diff import card_section as changes_since  # the previous export, what changed
 
-        card = _card(ws, name, gt, counts, created_at) + "\n".join(changes_since(ws, name, gt.splits, decisions))
+        card = _card(ws, name, gt, counts, created_at) + "\n".join(changes_since(ws, name, gt.splits))
         write_bytes_atomic(tmp / CARD_NAME, card.encode("utf-8"))
         for file_name in [*files, CHART_NAME, CARD_NAME]:
             path = tmp / file_name

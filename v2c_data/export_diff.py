@@ -251,20 +251,32 @@ def previous_export(ws: Workspace, name: str) -> Path | None:
     return max(found)[2] if found else None
 
 
-def card_section(ws: Workspace, name: str, splits: dict[str, pa.Table], decisions: pa.Table | None = None) -> list[str]:
+def change_counts(a: pa.Table, b: pa.Table) -> dict[str, dict[str, int]]:
+    """:func:`summarise` of :func:`diff_tables`, counted without building the rows (for the card)."""
+    at_b, at_a = pc.index_in(a["clip_id"], value_set=b["clip_id"]), pc.index_in(b["clip_id"], value_set=a["clip_id"])
+    summary = {split: dict.fromkeys(CHANGES, 0) for split in schema.EXPORT_SPLITS}
+    changed = pa.repeat(pa.scalar(False), b.num_rows)
+    for name in DIFF_FIELDS:
+        changed = pc.or_(changed, pc.fill_null(_differs(a[name].take(at_a), b[name]), False))
+    counted = [("removed", a["split"].filter(pc.is_null(at_b))), ("added", b["split"].filter(pc.is_null(at_a))),
+               ("changed", b["split"].filter(pc.and_(pc.is_valid(at_a), changed)))]  # fmt: skip
+    for change, split_column in counted:
+        for entry in pc.value_counts(split_column).to_pylist() if len(split_column) else []:
+            summary.setdefault(entry["values"], dict.fromkeys(CHANGES, 0))[change] = entry["counts"]
+    return summary
+
+
+def card_section(ws: Workspace, name: str, splits: dict[str, pa.Table]) -> list[str]:
     """The card's "Changes since the previous export" lines for new export ``name`` with rows ``splits``."""
     previous = previous_export(ws, name)
     lines = ["## Changes since the previous export", ""]
     if previous is None:
         return [*lines, "None: this is the workspace's first export.", ""]
     try:
-        rows = diff_tables(read_export(previous), pa.concat_tables(list(splits.values())), decisions)
+        summary = change_counts(read_export(previous), pa.concat_tables(list(splits.values())))
     except V2CError as err:
         return [*lines, f"Previous export `{previous.name}` could not be read ({err}).", ""]
-    summary, totals = summarise(rows), {c: 0 for c in CHANGES}
-    for counts in summary.values():
-        for change in CHANGES:
-            totals[change] += counts[change]
+    totals = {c: sum(counts[c] for counts in summary.values()) for c in CHANGES}
     lines += [f"Compared with `{previous.name}`: {totals['added']} clips added, {totals['removed']} removed, "
               f"{totals['changed']} changed (`v2c export diff {previous.name} {name}` lists them).", "",
               "| split | added | removed | changed |", "|---|---:|---:|---:|"]  # fmt: skip
