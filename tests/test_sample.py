@@ -31,5 +31,5 @@ def test_sample_videos_decode_at_ssv2_size(tmp_path):
 
 def test_sample_workspace_build_has_every_kind_of_place(sample_workspace_readonly):
     report = json.loads((sample_workspace_readonly.reports_dir / "build.json").read_text())
-    assert {"train", "test", "test_novel", "unlabelled", "excluded"} <= set(report["splits"])
+    assert {"train", "test", "test_novel", "unlabelled"} <= set(report["splits"]) and "excluded" not in report["splits"]
     assert report["rejected"] and report["excluded"] and report["videos"]["missing"] == 0

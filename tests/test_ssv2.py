@@ -130,7 +130,7 @@ def test_commands_objects_and_splits(tmp_path):
     assert clips.loc["ssv2:7", "excluded_reason"] == "physics" and pd.isna(clips.loc["ssv2:7", "command"])
     assert clips.loc["ssv2:8", ["command", "split"]].tolist() == ["push bottle", "test"]
     assert clips.loc["ssv2:9", ["split", "source_split"]].tolist() == ["unlabelled", "test"]
-    assert report["splits"] == {"excluded": 2, "test": 1, "test_novel": 1, "train": 4, "unlabelled": 1}
+    assert report["splits"] == {"test": 1, "test_novel": 1, "train": 4, "unlabelled": 1}
     assert report["per_primitive"]["put"] == {"train": 2}
 
 

@@ -34,8 +34,17 @@ PREPOSITIONS: tuple[str, ...] = (
 """Prepositions a transfer command may use (the union of those in ``annotations/ssv2_templates.csv``)."""
 
 
+DEFAULT_PREPOSITIONS: dict[str, str] = {"put": "onto", "pour": "into", "move": "to"}
+"""The preposition of a transfer command that names a target but no preposition: the most frequent one of
+that primitive's SSv2 templates with a target. The one policy of ingest sidecars, reviews and predictions."""
+
+
 class CommandError(V2CError, ValueError):
-    """Text that is not a command of the grammar."""
+    """Text or fields that are not a command of the grammar; ``field`` names the bad field, when one is."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass(frozen=True)
@@ -97,3 +106,48 @@ def parse_command(text: str) -> Command:
     if action not in TRANSFER_PRIMITIVES:
         preposition = target = None
     return Command(action=action, object=object_name, preposition=preposition if target else None, target=target)
+
+
+def _text(value: object) -> str | None:
+    text = " ".join(str(value).split()) if value is not None else ""
+    return text or None
+
+
+def from_fields(
+    action: str | None, object_text: str | None, preposition: str | None = None, target_text: str | None = None
+) -> Command:
+    """The command of separate fields (free text allowed), or :class:`CommandError` naming the bad field.
+
+    Object and target are reduced to canonical names; a single-object action drops preposition and target;
+    a transfer action with a target but no preposition takes :data:`DEFAULT_PREPOSITIONS`; a preposition
+    without a target is dropped.
+
+    >>> from_fields("Put", "a red apple", None, "the bowl").text
+    'put apple onto bowl'
+    >>> from_fields("push", "box", "onto", "plate").text
+    'push box'
+    >>> from_fields("put", "cup", "beside", "bowl")
+    Traceback (most recent call last):
+    ...
+    v2c_data.commands.CommandError: preposition 'beside' is not one of into, onto, on, in, next to, ...
+    """
+    action_name = (_text(action) or "").lower()
+    if not action_name:
+        raise CommandError("a command needs an action (one of the ten primitives)", "action")
+    if action_name not in PRIMITIVES:
+        near = process.extractOne(action_name, PRIMITIVES, score_cutoff=70)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        raise CommandError(f"action {action_name!r} is not one of the ten primitives (touch, pick, ...){hint}", "action")
+    object_name = normalize(_text(object_text) or "").name
+    if object_name is None:
+        raise CommandError(f"no object name in {object_text!r}", "object")
+    target = _text(target_text) if action_name in TRANSFER_PRIMITIVES else None
+    if target is None:
+        return Command(action_name, object_name)
+    target_name = normalize(target).name
+    if target_name is None:
+        raise CommandError(f"no object name in target {target_text!r}", "target")
+    prep = (_text(preposition) or DEFAULT_PREPOSITIONS[action_name]).lower()
+    if prep not in PREPOSITIONS:
+        raise CommandError(f"preposition {prep!r} is not one of {', '.join(PREPOSITIONS[:5])}, ...", "preposition")
+    return Command(action_name, object_name, prep, target_name)

@@ -37,9 +37,9 @@ import pyarrow.compute as pc
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from v2c_data import schema, video
-from v2c_data.commands import PREPOSITIONS, CommandError, parse_command, render_command
+from v2c_data.commands import CommandError, from_fields, parse_command
 from v2c_data.errors import V2CError
-from v2c_data.objects import clip_object_set, normalize
+from v2c_data.objects import clip_object_set
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, scan_video
 from v2c_data.workspace import Workspace
 
@@ -92,33 +92,28 @@ def label_to_columns(fields: dict) -> dict:
     v2c_data.ingest.LabelError: action 'fly' is not one of the ten primitives (touch, pick, ...)
     """
     fields = {str(k).strip().lower(): ("" if v is None else str(v).strip()) for k, v in fields.items()}
-    if fields.get("command"):
-        try:
+    try:
+        if fields.get("command"):
             parsed = parse_command(fields["command"])
-        except CommandError as err:
-            raise LabelError(str(err), "command") from err
-        action, object_text, preposition, target_text = parsed.action, parsed.object, parsed.preposition, parsed.target
-    elif fields.get("action"):
-        action, object_text = fields["action"].lower(), fields.get("object", "")
-        preposition, target_text = fields.get("preposition", "").lower() or None, fields.get("target") or None
-        if action not in schema.PRIMITIVES:
-            raise LabelError(f"action {action!r} is not one of the ten primitives (touch, pick, ...)", "action")
-    else:
-        raise LabelError("needs a 'command', or an 'action' and an 'object'", "command")
-    object_name = normalize(object_text).name if object_text else None
-    if object_name is None:
-        raise LabelError(f"no object name in {object_text!r}", "object")
-    target = normalize(target_text).name if target_text and action in schema.TRANSFER_PRIMITIVES else None
-    if target and preposition not in PREPOSITIONS:
-        raise LabelError(f"preposition {preposition!r} is not one of {', '.join(PREPOSITIONS)}", "preposition")
+            texts = (parsed.object, parsed.target)
+            command = from_fields(parsed.action, parsed.object, parsed.preposition, parsed.target)
+        elif fields.get("action"):
+            texts = (fields.get("object"), fields.get("target"))
+            command = from_fields(fields["action"], *texts[:1], fields.get("preposition"), texts[1])
+        else:
+            raise LabelError("needs a 'command', or an 'action' and an 'object'", "command")
+    except CommandError as err:
+        raise LabelError(str(err), "command" if fields.get("command") else err.field) from err
+    action, object_name, preposition, target = command.action, command.object, command.preposition, command.target
+    object_text, target_text = texts[0], texts[1] if target else None
     return {
         "primitive": action,
         "object_text": object_text,
         "object": object_name,
-        "target_text": target_text if target else None,
+        "target_text": target_text,
         "target": target,
-        "preposition": preposition if target else None,
-        "command": render_command(action, object_name, preposition, target),
+        "preposition": preposition,
+        "command": command.text,
         "object_set": clip_object_set(object_name, target),
     }
 
@@ -133,17 +128,17 @@ def _file_of(fields: dict) -> str:
 def load_label_rows(path: str | Path) -> list[LabelRow]:
     """Read a CSV or JSON sidecar into rows; raise :class:`LabelError` naming the file if its shape is wrong."""
     path = Path(path)
-    text = path.read_text(encoding="utf-8-sig")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise LabelError(f"{path}: not UTF-8 text (byte {err.start}: {err.reason}); save the labels as UTF-8") from err
+    except OSError as err:
+        raise LabelError(f"{path}: cannot read the labels ({err.strerror or err})") from err
     if path.suffix.lower() == ".csv":
-        reader = csv.DictReader(text.splitlines())
-        header = [h.strip().lower() for h in reader.fieldnames or []]
-        if not any(h in LABEL_FILE_COLUMNS for h in header) or not {"command", "action"} & set(header):
-            raise LabelError(f"{path}: line 1: the header needs a file column and 'command' or 'action', got {header}")
-        return [
-            LabelRow(line=reader.line_num, entry=i, file=_file_of({k.strip().lower(): v for k, v in r.items() if k}),
-                     fields={k.strip().lower(): v for k, v in r.items() if k})
-            for i, r in enumerate(reader)
-        ]  # fmt: skip
+        try:
+            return _csv_label_rows(path, text)
+        except csv.Error as err:
+            raise LabelError(f"{path}: not a readable CSV file ({err})") from err
     if path.suffix.lower() != ".json":
         raise LabelError(f"{path}: labels must be a .csv or .json file")
     try:
@@ -158,6 +153,19 @@ def load_label_rows(path: str | Path) -> list[LabelRow]:
         raise LabelError(f"{path}: expected a JSON object or list, found {type(data).__name__}")
     lines = text.splitlines()
     return [LabelRow(line=_json_line(lines, name), entry=i, file=name, fields=f) for i, (name, f) in enumerate(items)]
+
+
+def _csv_label_rows(path: Path, text: str) -> list[LabelRow]:
+    """The rows of a CSV sidecar (a header with a file column and `command` or `action`)."""
+    reader = csv.DictReader(text.splitlines(), strict=True)
+    header = [h.strip().lower() for h in reader.fieldnames or []]
+    if not any(h in LABEL_FILE_COLUMNS for h in header) or not {"command", "action"} & set(header):
+        raise LabelError(f"{path}: line 1: the header needs a file column and 'command' or 'action', got {header}")
+    return [
+        LabelRow(line=reader.line_num, entry=i, file=_file_of({k.strip().lower(): v for k, v in r.items() if k}),
+                 fields={k.strip().lower(): v for k, v in r.items() if k})
+        for i, r in enumerate(reader)
+    ]  # fmt: skip
 
 
 def _json_line(lines: list[str], name: str) -> int | None:
@@ -223,14 +231,15 @@ def clip_id_of(sha256: str) -> str:
     return f"{SOURCE}:{sha256[:16]}"
 
 
-def scan_to_row(clip_id: str, path: Path, scan, media_prefix: str, label: dict | None) -> dict:
-    """One ``clips.parquet`` row of an ingested file (``media_prefix``: the clip's folder under WS/media)."""
+def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: dict | None) -> dict:
+    """One ``clips.parquet`` row of an ingested file (``video_path`` as stored, ``Workspace.stored_path``;
+    ``media_prefix``: the clip's folder under WS/media)."""
     info = scan.info
     return {
         "clip_id": clip_id,
         "source": SOURCE,
         "source_split": SOURCE,
-        "video_path": str(path),
+        "video_path": video_path,
         "video_status": "ok",
         **(label or {"object_set": clip_object_set(None, None)}),
         "split": "self" if label else "unlabelled",
@@ -329,7 +338,7 @@ class _Ingest:
         for path, name, (sha, reason, detail) in ((self.files[i], self.names[i], hashes[i]) for i in order):
             if sha is None:
                 self.reject(path, name, reason, detail)
-            elif sha in existing and existing[sha]["video_path"] == str(path):
+            elif sha in existing and self.ws.resolve_video(existing[sha]) == path:
                 self.counts["skipped"] += 1
                 if name in self.label_of:  # a rerun with a (new) sidecar relabels without decoding
                     self.counts["labels_applied"] += 1
@@ -367,7 +376,8 @@ class _Ingest:
                     self.reject(path, name, getattr(result, "reason", "decode_error"), str(result))
                 else:
                     prefix = self.ws.clip_media_dir(clip_id).relative_to(self.ws.media_dir).as_posix()
-                    self.pending_rows.append(scan_to_row(clip_id, path, result, prefix, self.label_of.get(name)))
+                    self.pending_rows.append(scan_to_row(clip_id, self.ws.stored_path(path), result, prefix,
+                                                         self.label_of.get(name)))  # fmt: skip)
                     self.counts["ingested"] += 1
                     self.counts["labels_applied"] += name in self.label_of
                 if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
@@ -400,7 +410,8 @@ class _Ingest:
         self.ws.replace_rejected(SOURCE, schema.from_rows(rows, schema.REJECTED, "ingest rejections"),
                                  source_files=touched)  # fmt: skip
         clips = self.ws.load_clips()
-        mine = clips.filter(pc.is_in(clips["video_path"], value_set=pa.array([str(p) for p in self.files])))
+        stored = [self.ws.stored_path(p) for p in self.files] + [str(p) for p in self.files]
+        mine = clips.filter(pc.is_in(clips["video_path"], value_set=pa.array(stored, pa.string())))
         report = {
             "directory": str(self.root),
             "files_found": len(self.files),

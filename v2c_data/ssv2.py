@@ -41,7 +41,7 @@ from v2c_data.commands import PREPOSITIONS, render_command
 from v2c_data.errors import V2CError
 from v2c_data.objects import clip_object_set, normalize
 from v2c_data.splits import assign_splits, check_no_leakage
-from v2c_data.workspace import Workspace
+from v2c_data.workspace import Workspace, relative_or_absolute
 
 ANNOTATIONS = Path(str(resources.files("v2c_data") / "annotations"))
 PROFILES = {"strict": ANNOTATIONS / "ssv2_templates.csv", "broad": ANNOTATIONS / "ssv2_templates_broad.csv"}
@@ -179,9 +179,10 @@ class _EntryReader:
     derived_key)``; the template and derived columns are expanded with ``take`` in :meth:`to_table`.
     """
 
-    def __init__(self, rules: dict[str, TemplateRule], videos: Path | None):
+    def __init__(self, rules: dict[str, TemplateRule], videos: Path | None, videos_prefix: str | None = None):
         self.rules = rules
         self.videos = videos
+        self.videos_prefix = videos_prefix  # how clips.parquet names the videos folder (Workspace.stored_path)
         self.seen_ids: set[str] = set()
         self.rows: list[tuple] = []
         self._templates: dict[str, tuple[int, TemplateRule]] = {}  # template string -> (key, rule)
@@ -346,7 +347,7 @@ class _EntryReader:
         }  # fmt: skip
         if self.videos is not None:
             names = pc.binary_join_element_wise(ids, ".webm", "")
-            arrays["video_path"] = pc.binary_join_element_wise(str(self.videos) + "/", names, "")
+            arrays["video_path"] = pc.binary_join_element_wise(self.videos_prefix + "/", names, "")
             present = pc.is_in(names, value_set=pa.array(sorted(p.name for p in self.videos.iterdir()), pa.string()))
             arrays["video_status"] = pc.if_else(present, "ok", "missing")
         table = pa.table({f.name: arrays.get(f.name, pa.nulls(n, f.type)) for f in schema.CLIPS})
@@ -415,7 +416,8 @@ def build_ssv2(
     templates_path = Path(templates) if templates is not None else PROFILES[profile]
     rules = load_templates(templates_path)
     _check_labels(_load_json(Path(labels)), Path(labels), rules)
-    reader = _EntryReader(rules, Path(videos) if videos is not None else None)
+    prefix = relative_or_absolute(videos, Path(workspace)) if videos is not None else None
+    reader = _EntryReader(rules, Path(videos) if videos is not None else None, prefix)
     with _gc_paused():
         clips, rejections = _read_inputs(reader, Path(train), Path(validation), test and Path(test), strict_entries)
         del reader
@@ -447,7 +449,7 @@ def _report(clips: pa.Table, rejections: list[dict], num_inputs: int, profile: s
         per_primitive[primitive][split] = n
     report = {
         "input_entries": num_inputs,
-        "splits": _counts(clips, "split"),
+        "splits": {split: n for split, n in _counts(clips, "split").items() if split != "excluded"},
         "excluded": _counts(clips, "excluded_reason"),
         "rejected": dict(sorted(Counter(r["reason"] for r in rejections).items())),
         "per_primitive": per_primitive,
@@ -457,8 +459,7 @@ def _report(clips: pa.Table, rejections: list[dict], num_inputs: int, profile: s
         "paper": PAPER_FIGURES,
         "mapping": {"profile": profile},
     }
-    accounted = sum(report["splits"].values()) - report["splits"].get("excluded", 0)
-    accounted += sum(report["excluded"].values()) + sum(report["rejected"].values())
+    accounted = sum(report["splits"].values()) + sum(report["excluded"].values()) + sum(report["rejected"].values())
     if accounted != num_inputs:
         raise BuildError(f"internal accounting error: {accounted} entries placed, {num_inputs} read")
     return report
@@ -474,8 +475,7 @@ def print_report(report: dict) -> None:
     places.add_column("place")
     places.add_column("entries", justify="right")
     for split, n in report["splits"].items():
-        if split != "excluded":
-            places.add_row(f"split {split}", f"{n:,}")
+        places.add_row(f"split {split}", f"{n:,}")
     for reason, n in report["excluded"].items():
         places.add_row(f"excluded: {reason}", f"{n:,}")
     for reason, n in report["rejected"].items():

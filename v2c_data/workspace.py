@@ -11,6 +11,13 @@ Layout (see DESIGN.md)::
     WS/exports/NAME/             evaluation-ready datasets
     WS/reports/                  build / ingest reports (JSON)
 
+Paths stored in tables (``video_path``) are relative to the workspace root when the file is inside it and
+absolute otherwise (:meth:`Workspace.stored_path`), so a workspace can be moved or copied whole; only
+:meth:`Workspace.resolve_video` turns them back into files. ``workspace.json`` says so with
+``"paths": "workspace"``; a workspace written before that rule (relative paths meant relative to the
+folder the build ran in) is read where its paths resolve, and otherwise gets an error naming the fix
+(``v2c doctor WS --fix-paths``, or a rebuild).
+
 Every write is atomic (temp file in the same folder, fsync, rename), so a reader never sees a half
 file. Writers take an exclusive lock on ``WS/.lock``; a second writer gets :class:`WorkspaceLocked`
 at once instead of waiting or interleaving.
@@ -45,6 +52,26 @@ class WorkspaceError(V2CError, RuntimeError):
 
 class WorkspaceLocked(WorkspaceError):
     """Another process is writing this workspace."""
+
+
+PATH_RULE = "workspace"
+"""``workspace.json``'s ``paths``: stored paths are relative to the workspace root when inside it."""
+
+
+def resolve_under(stored: str | os.PathLike, root: Path) -> Path:
+    """``stored`` as a file: an absolute path as is, a relative one under ``root``."""
+    path = Path(stored)
+    return path if path.is_absolute() else Path(root) / path
+
+
+def relative_or_absolute(path: str | os.PathLike, root: Path) -> str:
+    """How a table stores ``path``: POSIX and relative to ``root`` when inside it, else absolute.
+
+    >>> relative_or_absolute("/data/ws/sources/1.webm", Path("/data/ws")), relative_or_absolute("/x/1.webm", Path("/data/ws"))
+    ('sources/1.webm', '/x/1.webm')
+    """
+    absolute, root = Path(path).resolve(), Path(root).resolve()
+    return absolute.relative_to(root).as_posix() if absolute.is_relative_to(root) else str(absolute)
 
 
 @contextlib.contextmanager
@@ -162,8 +189,9 @@ class Workspace:
         if not ws.meta_path.exists():
             write_json_atomic(
                 ws.meta_path,
-                {"name": name or ws.root.name, "schema_version": schema.SCHEMA_VERSION, "sources": {}},
-            )
+                {"name": name or ws.root.name, "schema_version": schema.SCHEMA_VERSION, "sources": {},
+                 "paths": PATH_RULE},
+            )  # fmt: skip
         return ws.open(ws.root)
 
     @classmethod
@@ -211,6 +239,76 @@ class Workspace:
         finally:
             lock.release()
 
+    # ---- stored paths --------------------------------------------------------------------------
+    @property
+    def legacy_paths(self) -> bool:
+        """Whether this workspace was written before the workspace-relative path rule."""
+        return self.load_meta().get("paths") != PATH_RULE
+
+    def stored_path(self, path: str | os.PathLike) -> str:
+        """How a table stores ``path`` (a file named relative to the current folder, or absolute)."""
+        return relative_or_absolute(path, self.root)
+
+    def resolve_video(self, row: dict | str | None, video_root: str | os.PathLike | None = None) -> Path | None:
+        """The video file of a clip row (or of a stored ``video_path``); None when it has none.
+
+        A relative path is under ``video_root`` when given (the override for videos kept elsewhere), else
+        under the workspace root. The file may be missing (the caller reports that). In a workspace written
+        with the old path rule a relative path that is not under the root raises :class:`WorkspaceError`
+        saying how to fix it.
+        """
+        stored = row.get("video_path") if isinstance(row, dict) else row
+        if not stored:
+            return None
+        if video_root is not None:
+            return resolve_under(stored, Path(video_root))
+        path = resolve_under(stored, self.root)
+        if not Path(stored).is_absolute() and not path.exists() and self.legacy_paths:
+            raise WorkspaceError(
+                f"{self.clips_path}: video_path {stored!r} is not under the workspace; it was written by an "
+                f"older v2c, which stored paths relative to the folder the build ran in. Fix it with "
+                f"`v2c doctor {self.root} --fix-paths` (run from that folder), or rebuild the workspace"
+            )
+        return path
+
+    def fix_paths(self, search: list[Path] | None = None) -> dict:
+        """Rewrite every ``video_path`` by the current rule and mark the workspace; return counts.
+
+        A relative path that is not under the root is looked for under each of ``search`` (default: the
+        current folder), then as the part of it after the workspace folder's own name
+        (``demo-workspace/sources/x.webm`` -> ``sources/x.webm``). Paths found nowhere are left as they are
+        and counted as ``missing``.
+        """
+        search = [Path.cwd()] if search is None else [Path(p) for p in search]
+        with self.lock("path fix"):
+            clips = self.load_clips()
+            counts = {"clips": clips.num_rows, "unchanged": 0, "rewritten": 0, "missing": 0, "no_video": 0}
+            fixed: list[str | None] = []
+            for stored in clips["video_path"].to_pylist():
+                if not stored:
+                    counts["no_video"] += 1
+                    fixed.append(stored)
+                    continue
+                found = self._find(stored, search)
+                new = self.stored_path(found) if found is not None else stored
+                counts["missing" if found is None else "unchanged" if new == stored else "rewritten"] += 1
+                fixed.append(new)
+            if counts["rewritten"]:
+                index = clips.schema.get_field_index("video_path")
+                self.write_clips(clips.set_column(index, "video_path", pa.array(fixed, pa.string())))
+            self.update_meta(paths=PATH_RULE)
+        return counts
+
+    def _find(self, stored: str, search: list[Path]) -> Path | None:
+        path = Path(stored)
+        if path.is_absolute():
+            return path if path.exists() else None
+        candidates = [self.root / path, *(base / path for base in search)]
+        parts = path.parts
+        if self.root.name in parts:
+            candidates.append(self.root.joinpath(*parts[parts.index(self.root.name) + 1 :]))
+        return next((c.resolve() for c in candidates if c.exists()), None)
+
     # ---- tables --------------------------------------------------------------------------------
     def load_clips(self) -> pa.Table:
         return read_parquet(self.clips_path, schema.CLIPS)
@@ -233,9 +331,26 @@ class Workspace:
             current = current.filter(pc.not_equal(current["source"], drop_source))
         new = schema.validate(new, schema.CLIPS, "new clips")
         keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
-        merged = pa.concat_tables([current.filter(keep), new])
+        kept = current.filter(keep)
+        merged = pa.concat_tables([kept, new])
         self.write_clips(merged)
+        if self.legacy_paths and all(Path(p).is_absolute() or (self.root / p).exists()
+                                     for p in kept["video_path"].drop_null().to_pylist()):  # fmt: skip
+            self.update_meta(paths=PATH_RULE)  # every row left follows the rule now: a rebuild fixes the paths
         return merged
+
+    def update_clips(self, rows: list[dict], where: str = "updated clips") -> None:
+        """Replace the clips of ``rows`` (by id) where they stand, keeping the table's row order."""
+        current = self.load_clips()
+        new = schema.from_rows(rows, schema.CLIPS, where)
+        unknown = pc.invert(pc.is_in(new["clip_id"], value_set=current["clip_id"]))
+        if pc.any(unknown).as_py():
+            raise WorkspaceError(f"{self.clips_path}: {where}: no clip {new['clip_id'].filter(unknown)[0]}")
+        keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
+        kept = current.filter(keep).append_column("_position", pc.indices_nonzero(keep))
+        position = pc.index_in(new["clip_id"], value_set=current["clip_id"]).cast(pa.uint64())
+        merged = pa.concat_tables([kept, new.append_column("_position", position)])
+        self.write_clips(merged.sort_by("_position").drop_columns(["_position"]))
 
     def replace_rejected(
         self,
