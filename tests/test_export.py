@@ -22,6 +22,7 @@ from v2c_data import schema
 from v2c_data.cli import cli
 from v2c_data.export import ExportError, export_workspace, ground_truth, load_export
 from v2c_data.objects import clip_object_set
+from v2c_data.schema import SchemaError
 from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.workspace import Workspace
 
@@ -205,11 +206,32 @@ def test_load_export_detects_a_changed_file(ws: Workspace):
     result = export_workspace(ws, "v1")
     path = result.path / "train.parquet"
     path.chmod(0o644)
-    path.write_bytes(path.read_bytes() + b"\0")
-    with pytest.raises(ExportError, match=r"train.parquet: sha256 .* does not match the manifest"):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one changed byte, same size
+    path.write_bytes(bytes(data))
+    with pytest.raises(ExportError, match=r"train.parquet: changed since it was exported \(sha256 .*manifest"):
         load_export(result.path, "train")
+    assert load_export(result.path, "test").num_rows == result.rows["test"]  # the others still read
     with pytest.raises(ExportError, match="split 'dev' is not one of"):
         load_export(result.path, "dev")
+    (result.path / "test.parquet").unlink()
+    with pytest.raises(ExportError, match=r"test.parquet: missing from the export"):
+        load_export(result.path, "test")
+    (result.path / "manifest.json").write_bytes(b"\xff\xfe not json")
+    with pytest.raises(ExportError, match=r"manifest.json: not a readable export manifest"):
+        load_export(result.path, "self")
+
+
+def test_load_export_without_verify_still_checks_the_schema(ws: Workspace):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    result = export_workspace(ws, "v1")
+    path = result.path / "train.parquet"
+    path.chmod(0o644)
+    pq.write_table(pa.table({"clip_id": ["ssv2:1"]}), path)
+    with pytest.raises(SchemaError, match=r"train.parquet: missing columns"):
+        load_export(result.path, "train", verify=False)
 
 
 def test_cli_export(ws: Workspace):

@@ -489,6 +489,21 @@ NO_ACTION = "none"
 """Confusion-matrix column of clips with no predicted action."""
 
 
+def topk_accuracy(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict[str, float | None]:
+    """Top-1 and top-5 accuracy (fractions; None without clips): the one top-k rule of ``v2c evaluate`` and
+    ``v2c test-action``. ``topk`` holds each clip's predicted primitives, best first (empty: counted wrong).
+
+    >>> topk_accuracy(["put", "pick"], [["put", "pick"], ["move", "put", "pick"]])
+    {'top1': 0.5, 'top5': 1.0}
+    """
+    n = len(true_actions)
+    if not n:
+        return {"top1": None, "top5": None}
+    pairs = list(zip(true_actions, topk, strict=True))
+    return {"top1": sum(bool(len(k)) and k[0] == t for t, k in pairs) / n,
+            "top5": sum(t in list(k)[:5] for t, k in pairs) / n}  # fmt: skip
+
+
 def action_metrics(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict:
     """Top-1/top-5 accuracy, per-primitive precision/recall and the confusion matrix.
 
@@ -513,8 +528,7 @@ def action_metrics(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -
                                     "recall": hits / support if support else None, "support": support}  # fmt: skip
     return {
         "n": n,
-        "top1": float(np.trace(counts[:, : len(PRIMITIVES)]) / n) if n else None,
-        "top5": float(np.mean([t in list(k)[:5] for t, k in zip(true_actions, topk, strict=True)])) if n else None,
+        **topk_accuracy(true_actions, topk),
         "per_primitive": per_primitive,
         "confusion": {"true": list(PRIMITIVES), "predicted": columns, "counts": counts.tolist()},
     }

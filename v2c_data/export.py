@@ -45,13 +45,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
 from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
-from v2c_data.workspace import Workspace, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, read_parquet, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 CHART_NAME = "counts.png"
@@ -336,27 +335,31 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     ws.exports_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=ws.exports_dir))
     try:
-        files: dict[str, dict] = {}
         for split, table in gt.splits.items():
             write_parquet_atomic(tmp / f"{split}.parquet", table, schema.EXPORT)
-            files[f"{split}.parquet"] = {"rows": table.num_rows}
         counts = _counts(gt)
         _write_chart(counts, tmp / CHART_NAME)
         write_bytes_atomic(tmp / CARD_NAME, _card(ws, name, gt, counts, created_at).encode("utf-8"))
-        for file_name in [*files, CHART_NAME, CARD_NAME]:
-            path = tmp / file_name
-            files[file_name] = {
-                **files.get(file_name, {}),
-                "sha256": _sha256(path),
-                "size": path.stat().st_size,
-            }
-        manifest = {"name": name, "created_at": created_at, "schema_version": schema.SCHEMA_VERSION,
-                    "rows": {s: t.num_rows for s, t in gt.splits.items()}, "files": files}  # fmt: skip
-        write_json_atomic(tmp / MANIFEST_NAME, manifest)
+        manifest = write_manifest(tmp, name, {s: t.num_rows for s, t in gt.splits.items()}, created_at)
         _move_into_place(tmp, final, force)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return ExportResult(path=final, rows=manifest["rows"], manifest=manifest)
+
+
+def write_manifest(folder: Path, name: str, rows: dict[str, int], created_at: str | None = None) -> dict:
+    """Write ``folder/manifest.json``: sha256 and size of every split file, chart and card there, rows per split."""
+    created_at = created_at or dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    files: dict[str, dict] = {}
+    for file_name in [*(f"{split}.parquet" for split in rows), CHART_NAME, CARD_NAME]:
+        path = Path(folder) / file_name
+        if path.is_file():
+            split_rows = {"rows": rows[path.stem]} if path.suffix == ".parquet" else {}
+            files[file_name] = {**split_rows, "sha256": _sha256(path), "size": path.stat().st_size}
+    manifest = {"name": name, "created_at": created_at, "schema_version": schema.SCHEMA_VERSION, "rows": rows,
+                "files": files}  # fmt: skip
+    write_json_atomic(Path(folder) / MANIFEST_NAME, manifest)
+    return manifest
 
 
 def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
@@ -381,28 +384,51 @@ def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _manifest(path: Path) -> dict:
+    file = path / MANIFEST_NAME
+    if not file.is_file():
+        raise ExportError(f"{path}: not an export folder (no {MANIFEST_NAME}); write one with `v2c export`")
+    try:
+        manifest = json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ExportError(f"{file}: not a readable export manifest ({err})") from err
+    if not isinstance(manifest, dict) or not all(isinstance(manifest.get(k), dict) for k in ("rows", "files")):
+        raise ExportError(f"{file}: not an export manifest (expected an object with 'rows' and 'files')")
+    return manifest
+
+
 def data_files(path: str | os.PathLike) -> dict[str, str]:
     """``{split: file}`` of an export's splits that have rows, for ``datasets.load_dataset("parquet", ...)``."""
     path = Path(path)
-    try:
-        rows = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["rows"]
-    except (OSError, KeyError, json.JSONDecodeError) as err:
-        raise ExportError(f"{path / MANIFEST_NAME}: not a readable export manifest ({err})") from err
+    rows = _manifest(path)["rows"]
     return {split: str(path / f"{split}.parquet") for split in schema.EXPORT_SPLITS if rows.get(split)}
 
 
 def load_export(path: str | os.PathLike, split: str, *, verify: bool = True) -> pa.Table:
-    """Read one split of an export folder (schema.EXPORT), checking its sha256 against the manifest."""
+    """Read one split of an export folder (schema.EXPORT): the one reader of exports.
+
+    The file's sha256 and size are checked against the manifest (``verify``), so a changed, truncated or
+    missing file is an :class:`ExportError` naming it.
+    """
     path = Path(path)
     if split not in schema.EXPORT_SPLITS:
         raise ExportError(f"{path}: split {split!r} is not one of {', '.join(schema.EXPORT_SPLITS)}")
     file = path / f"{split}.parquet"
+    manifest = _manifest(path)
+    if not file.is_file():
+        raise ExportError(f"{file}: missing from the export (the manifest lists {sorted(manifest['files'])})")
     if verify:
-        try:
-            expected = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["files"][file.name]["sha256"]
-        except (OSError, KeyError, json.JSONDecodeError) as err:
-            raise ExportError(f"{path / MANIFEST_NAME}: no readable checksum for {file.name} ({err})") from err
+        expected = manifest["files"].get(file.name, {}).get("sha256")
+        if expected is None:
+            raise ExportError(f"{path / MANIFEST_NAME}: no checksum for {file.name}")
         found = _sha256(file)
         if found != expected:
-            raise ExportError(f"{file}: sha256 {found[:12]}... does not match the manifest's {expected[:12]}...")
-    return schema.validate(pq.read_table(file), schema.EXPORT, str(file))
+            raise ExportError(f"{file}: changed since it was exported (sha256 {found[:12]}..., the manifest "
+                              f"says {expected[:12]}...); export again with `v2c export --force`")  # fmt: skip
+    return read_parquet(file, schema.EXPORT)
+
+
+def workspace_of_export(path: str | os.PathLike) -> Workspace | None:
+    """The workspace of an export folder (``WS/exports/NAME`` -> ``WS``), or None when it was moved out."""
+    root = Path(path).resolve().parent.parent
+    return Workspace.open(root) if (root / "workspace.json").is_file() else None

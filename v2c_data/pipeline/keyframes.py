@@ -32,11 +32,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow as pa
 import pyarrow.compute as pc
 from rich.progress import Progress
 
-from v2c_data import schema, video
+from v2c_data import video
 from v2c_data.workspace import Workspace
 
 DEFAULT_TAU = 0.75
@@ -266,22 +265,6 @@ PROBE_COLUMNS = ("num_frames", "fps", "width", "height", "duration_s", "codec", 
 FLUSH_EVERY = 200  # clips; clips.parquet is rewritten this often, so an interrupted run loses little
 
 
-def _update_in_place(ws: Workspace, rows: list[dict]) -> None:
-    """Replace the clips of ``rows`` (by id) where they stand, keeping the table's row order."""
-    current = ws.load_clips()
-    new = schema.from_rows(rows, schema.CLIPS, "keyframes")
-    keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
-    kept = current.filter(keep).append_column("_position", pc.indices_nonzero(keep))
-    position = pc.index_in(new["clip_id"], value_set=current["clip_id"]).cast(pa.uint64())
-    merged = pa.concat_tables([kept, new.append_column("_position", position)])
-    ws.write_clips(merged.sort_by("_position").drop_columns(["_position"]))
-
-
-def _resolve(root: Path, video_path: str) -> Path:
-    path = Path(video_path)
-    return path if path.is_absolute() else root / path
-
-
 def fill_keyframes(
     workspace: str | Path,
     tau: float = DEFAULT_TAU,
@@ -310,7 +293,7 @@ def fill_keyframes(
             if row["keyframes"] and not force:
                 counts["skipped"] += 1
                 continue
-            path = _resolve(ws.root, row["video_path"])
+            path = ws.resolve_video(row)
             if not path.is_file():
                 counts["missing"] += 1
                 continue
@@ -341,9 +324,9 @@ def fill_keyframes(
                 counts["done"] += 1
                 counts["fallback"] += result.fallback
                 if len(done) % FLUSH_EVERY == 0:
-                    _update_in_place(ws, done[-FLUSH_EVERY:])
+                    ws.update_clips(done[-FLUSH_EVERY:], "keyframes")
         if len(done) % FLUSH_EVERY:
-            _update_in_place(ws, done[-(len(done) % FLUSH_EVERY) :])
+            ws.update_clips(done[-(len(done) % FLUSH_EVERY) :], "keyframes")
         report = {
             "clips_with_video": len(rows),
             "done": counts["done"],

@@ -12,14 +12,14 @@ and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) 
 ``status``/``reason``/``detail`` saying what it has and why.
 
 Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
-clips and merged atomically into ``RUN.parquet`` at the end; a rerun skips clips already in either. Clip
+clips and merged atomically into ``RUN.parquet`` at the end (:mod:`v2c_data.pipeline.runs` owns these files); a rerun skips clips already in either. Clip
 analysis runs in ``jobs`` processes; naming runs in the main process, batched over many clips' crops.
 The run's settings are kept in ``RUN.json`` and in the Parquet metadata (``b"v2c.run"``); resuming a run
 with other settings is an error.
 
 The preposition of a transfer command is the clip's template preposition when the predicted action is the
-clip's own primitive, else :data:`DEFAULT_PREPOSITIONS` (the most frequent preposition of that primitive's
-templates with a target).
+clip's own primitive, else :data:`v2c_data.commands.DEFAULT_PREPOSITIONS` (the one policy of
+:func:`v2c_data.commands.from_fields`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from pathlib import Path
 import filelock
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from v2c_data import commands, schema
 from v2c_data.errors import V2CError
@@ -45,10 +44,8 @@ from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
+from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
 from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
-
-DEFAULT_PREPOSITIONS = {"put": "onto", "pour": "into", "move": "to"}
-
 
 class PredictError(V2CError, RuntimeError):
     """A run cannot start or resume."""
@@ -315,11 +312,11 @@ def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | No
         detail.append("no action: give --action, or the clip has no label primitive")
     command = preposition = target = None
     if action["action"] and object_name:
-        if action["action"] in schema.TRANSFER_PRIMITIVES and target_sel and target_sel.get("name"):
-            target = target_sel["name"]
-            same = action["action"] == context.primitive and context.preposition
-            preposition = context.preposition if same else DEFAULT_PREPOSITIONS[action["action"]]
-        command = commands.render_command(action["action"], object_name, preposition, target)
+        target_name = target_sel.get("name") if target_sel else None
+        same = action["action"] == context.primitive
+        composed = commands.from_fields(action["action"], object_name, context.preposition if same else None,
+                                        target_name)  # fmt: skip
+        command, preposition, target = composed.text, composed.preposition, composed.target
     if command is not None:
         status = "ok" if reason is None else "partial"
     else:
@@ -366,44 +363,6 @@ def name_analyses(analyses: list[ClipAnalysis], namer) -> None:
 
 
 # ---- the run ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class RunPaths:
-    """Files of one run under ``WS/predictions/``."""
-
-    table: Path
-    settings: Path
-    parts: Path
-    lock: Path
-
-    @classmethod
-    def of(cls, ws: Workspace, run: str) -> RunPaths:
-        if not run or "/" in run or run.startswith("."):
-            raise PredictError(f"run name {run!r}: use letters, digits, '-' or '_' (no '/', not starting with '.')")
-        base = ws.predictions_dir
-        return cls(base / f"{run}.parquet", base / f"{run}.json", base / f".{run}.parts", base / f".{run}.lock")
-
-
-def load_predictions(workspace: str | Path | Workspace, run: str) -> pa.Table:
-    """The rows of ``run`` so far: ``RUN.parquet`` plus part files of a run in progress (latest wins)."""
-    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
-    paths = RunPaths.of(ws, run)
-    tables = [read_parquet(paths.table, schema.PREDICTIONS)]
-    tables += [read_parquet(part, schema.PREDICTIONS) for part in sorted(paths.parts.glob("part-*.parquet"))]
-    table = pa.concat_tables(tables)
-    if not table.num_rows:
-        return table
-    ids = table["clip_id"].to_pylist()
-    last = {clip_id: i for i, clip_id in enumerate(ids)}
-    return table.take(sorted(last.values())).sort_by("clip_id")
-
-
-def load_run_settings(workspace: str | Path | Workspace, run: str) -> dict | None:
-    """The settings stored with ``run`` (``RUN.json``), or None when the run does not exist."""
-    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
-    path = RunPaths.of(ws, run).settings
-    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
-
-
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
 
@@ -430,34 +389,12 @@ def _load_actions(spec: str, ws: Workspace, run: str) -> dict[str, dict]:
     )
 
 
-def _write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
-    from v2c_data.workspace import write_parquet_atomic
-
-    table = schema.from_rows(rows, schema.PREDICTIONS, str(paths.parts))
-    write_parquet_atomic(paths.parts / f"part-{number:06d}.parquet", table, schema.PREDICTIONS)
-
-
-def _merge(ws: Workspace, paths: RunPaths, run_settings: dict) -> pa.Table:
-    from v2c_data.workspace import atomic_path
-
-    table = schema.validate(load_predictions(ws, paths.table.stem), schema.PREDICTIONS, str(paths.table))
-    table = table.replace_schema_metadata({b"v2c.run": json.dumps(run_settings, sort_keys=True).encode()})
-    with atomic_path(paths.table) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    for part in paths.parts.glob("part-*.parquet"):
-        part.unlink()
-    if paths.parts.exists():
-        paths.parts.rmdir()
-    return table
-
-
 def _tasks(ws: Workspace, clips: pa.Table, done: set[str], run: str) -> Iterator[tuple[ClipTask, ClipContext]]:
     for row in clips.select(["clip_id", "video_path", "primitive", "preposition"]).to_pylist():
         if row["clip_id"] in done:
             continue
-        video = row["video_path"]
-        if video is not None and not Path(video).is_absolute():
-            video = str(ws.root / video)
+        video = ws.resolve_video(row)
+        video = str(video) if video is not None else None
         media = ws.clip_media_dir(row["clip_id"])
         task = ClipTask(row["clip_id"], video, str(ws.media_dir), f"{media.relative_to(ws.media_dir)}/crops/{run}")
         yield task, ClipContext(row["primitive"], row["preposition"])
@@ -543,7 +480,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
     done = set(load_predictions(ws, settings.run)["clip_id"].to_pylist())
     pending = list(_tasks(ws, clips, done, settings.run))
     contexts = {task.clip_id: context for task, context in pending}
-    part_number = len(list(paths.parts.glob("part-*.parquet")))
+    part_number = len(paths.part_files())
     batch: list[ClipAnalysis] = []
 
     def flush() -> None:
@@ -552,7 +489,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
             return
         name_analyses(batch, namer)
         rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, namer is not None) for a in batch]
-        _write_part(paths, rows, part_number)
+        write_part(paths, rows, part_number)
         part_number += 1
         batch.clear()
 
@@ -566,7 +503,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
                 flush()
             bar.advance(job)
         flush()
-    table = _merge(ws, paths, run_settings)
+    table = merge_run(paths, run_settings)
     statuses = table["status"].to_pylist()
     reasons = [r for r in table["reason"].to_pylist() if r]
     return {
