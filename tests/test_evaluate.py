@@ -9,6 +9,7 @@ import random
 import numpy as np
 import orjson
 import pandas as pd
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from pycocoevalcap.bleu.bleu import Bleu
@@ -21,7 +22,9 @@ from v2c_data import evaluate as ev
 from v2c_data import schema
 from v2c_data.cli import main
 from v2c_data.commands import render_command
+from v2c_data.export import ExportError, write_manifest
 from v2c_data.objects import object_set_of, vocabulary
+from v2c_data.schema import SchemaError
 
 needs_java = pytest.mark.skipif(ev.java_path() is None, reason="needs Java for PTBTokenizer and METEOR")
 
@@ -281,6 +284,7 @@ def test_export_folder_and_action_only_predictions(tmp_path) -> None:
                  "action_id": schema.PRIMITIVES.index(refs[i].split()[0]), "command": refs[i],
                  "object_set": sets[i], "provenance": "label"} for i in part]  # fmt: skip
         pq.write_table(schema.from_rows(rows, schema.EXPORT, split), export / f"{split}.parquet")
+    write_manifest(export, "v1", {split: len(part) for split, part in parts.items()})
     topk = [{"action": "pick", "score": 0.6}, {"action": "put", "score": 0.3}]
     rows = [{"clip_id": f"c{i}", "split": "test", "action": "pick", "action_id": 1, "action_score": 0.6,
              "action_topk": topk} for i in range(12)]  # fmt: skip
@@ -356,12 +360,30 @@ def test_punctuation_only_reference_names_the_clip(tmp_path) -> None:
         ev.evaluate([pred], gt, tokenizer="python", meteor=False)
 
 
+def test_workspace_runs_are_read_by_their_owner(tmp_path) -> None:
+    from v2c_data.pipeline.runs import RunPaths, write_part
+    from v2c_data.workspace import Workspace
+
+    gt, frame = write_ground_truth(tmp_path, n=3)
+    ws = Workspace.create(tmp_path / "ws")
+    paths = RunPaths.of(ws, "r1")
+    rows = [{"clip_id": c, "run": "r1", "status": "ok", "command": cmd} for c, cmd in zip(frame["clip_id"],
+                                                                                       frame["command"], strict=True)]
+    write_part(paths, rows, 0)
+    with pytest.raises(ev.EvaluationError, match=r"r1.parquet: run 'r1' is in progress or interrupted \(3 clips"):
+        ev.evaluate([paths.table], gt, tokenizer="python", meteor=False)
+    paths.parts.joinpath("part-000000.parquet").unlink()
+    pq.write_table(pa.table({"clip_id": frame["clip_id"], "command": frame["command"]}), paths.table)
+    with pytest.raises(SchemaError, match=r"predictions/r1.parquet: missing columns \['run', 'status'"):
+        ev.evaluate([paths.table], gt, tokenizer="python", meteor=False)
+
+
 def test_bad_ground_truth_names_the_input(tmp_path) -> None:
     path = tmp_path / "gt.csv"
     path.write_text("clip_id,command\na,pick spoon\nb,\nc,push block\n")
     with pytest.raises(ev.EvaluationError, match=r"gt\.csv: 1 clips have no ground-truth command: \['b'\]"):
         ev.load_ground_truth(path)
-    with pytest.raises(ev.EvaluationError, match="no test.parquet; is this an export folder"):
+    with pytest.raises(ExportError, match="not an export folder"):
         ev.load_ground_truth(tmp_path)
     with pytest.raises(ev.EvaluationError, match="'validation' is not an export split"):
         ev.load_ground_truth(tmp_path, splits=["validation"])

@@ -14,18 +14,11 @@ from click.testing import CliRunner
 
 from v2c_data import schema
 from v2c_data.cli import cli
-from v2c_data.train import (
-    ExportClips,
-    TrainConfig,
-    TrainError,
-    collate_clips,
-    load_export_split,
-    resolve_video_paths,
-    run_action_test,
-    train_action,
-)
+from v2c_data.export import ExportError, load_export, write_manifest
+from v2c_data.pipeline.action_test import ActionError, ExportClips, collate_clips, resolve_videos, run_action_test
+from v2c_data.train import TrainConfig, TrainError, train_action
 from v2c_data.video import write_video
-from v2c_data.workspace import read_parquet
+from v2c_data.workspace import Workspace, read_parquet
 
 # Two classes told apart by colour and by direction of motion: push = red blob to the right,
 # pull = blue blob to the left. 10 frames of 40x56 at 12 fps.
@@ -59,7 +52,10 @@ def export_rows(root: Path, split: str, per_class: int, seed: int) -> list[dict]
 
 
 def write_split(export_dir: Path, split: str, rows: list[dict]) -> None:
+    """Write one split and (re)write the manifest over the splits there, as `v2c export` would."""
     pq.write_table(schema.from_rows(rows, schema.EXPORT, split), export_dir / f"{split}.parquet")
+    present = {p.stem: pq.read_metadata(p).num_rows for p in export_dir.glob("*.parquet")}
+    write_manifest(export_dir, export_dir.name, present)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -75,7 +71,7 @@ def one_thread():
 def tiny_export(one_thread, tmp_path_factory) -> Path:
     """WS/exports/tiny/{train,test}.parquet: train has 1 clip per class, test 2; each has a missing and
     an undecodable video."""
-    ws = tmp_path_factory.mktemp("ws")
+    ws = Workspace.create(tmp_path_factory.mktemp("ws")).root
     export_dir = ws / "exports" / "tiny"
     export_dir.mkdir(parents=True)
     (ws / "videos").mkdir()
@@ -120,7 +116,8 @@ def test_resume_refuses_another_model_shape(trained_run, tiny_export):
 
 
 def test_no_readable_video_stops_with_the_reason(tiny_export, tmp_path):
-    rows = load_export_split(tiny_export, "train").to_pylist()
+    rows = load_export(tiny_export, "train").to_pylist()
+    Workspace.create(tmp_path)
     export_dir = tmp_path / "exports" / "moved"
     export_dir.mkdir(parents=True)
     write_split(export_dir, "train", rows)  # relative paths that do not exist beside this export
@@ -129,14 +126,30 @@ def test_no_readable_video_stops_with_the_reason(tiny_export, tmp_path):
     assert not (tmp_path / "run" / "last.pt").exists()
 
 
-def test_missing_train_split_names_the_file(tmp_path):
-    with pytest.raises(TrainError, match=r"train.parquet: missing"):
+def test_missing_or_changed_train_split_names_the_file(tiny_export, tmp_path):
+    with pytest.raises(ExportError, match=r"not an export folder \(no manifest.json\)"):
         train_action(tmp_path, tmp_path / "run", TINY)
+    copy = tmp_path / "ws" / "exports" / "tiny"
+    shutil.copytree(tiny_export.parent.parent, tmp_path / "ws")
+    (copy / "train.parquet").unlink()
+    with pytest.raises(ExportError, match=r"tiny/train.parquet: missing from the export"):
+        train_action(copy, tmp_path / "run", TINY)
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_an_export_moved_out_of_its_workspace_needs_video_root(tiny_export, tmp_path):
+    alone = tmp_path / "alone"
+    shutil.copytree(tiny_export, alone)
+    paths = load_export(alone, "train").column("video_path").to_pylist()
+    with pytest.raises(ActionError, match=r"alone: this export is not inside its workspace .* give --video-root"):
+        resolve_videos(alone, paths)
+    found = resolve_videos(alone, paths, video_root=tiny_export.parent.parent)
+    assert found[0] == str(tiny_export.parent.parent / paths[0]) and Path(found[0]).is_file()
 
 
 def test_dataset_items_and_bad_videos(tiny_export):
-    table = load_export_split(tiny_export, "test")
-    paths = resolve_video_paths(table.column("video_path").to_pylist(), tiny_export)
+    table = load_export(tiny_export, "test")
+    paths = resolve_videos(tiny_export, table.column("video_path").to_pylist())
     labels = table.column("action_id").to_pylist()
     train_set = ExportClips(paths, labels, num_segments=4, crop_size=32, train=True)
     frames, label, index, error = train_set[0]
@@ -168,7 +181,7 @@ def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path)
     from v2c_data.evaluate import action_metrics, load_predictions
 
     predictions = load_predictions(out)
-    export = load_export_split(tiny_export, "test")
+    export = load_export(tiny_export, "test")
     truth = dict(zip(export.column("clip_id").to_pylist(), export.column("action").to_pylist(), strict=True))
     theirs = action_metrics([truth[c] for c in predictions["clip_id"]], list(predictions["topk"]))
     assert theirs["top1"] * 100 == pytest.approx(metrics["top1"]) and theirs["top5"] * 100 == pytest.approx(
@@ -246,8 +259,8 @@ def test_copy_of_export_keeps_relative_paths(tiny_export, tmp_path):
     # A workspace moved elsewhere still resolves its export's relative video paths.
     moved = tmp_path / "ws"
     shutil.copytree(tiny_export.parent.parent, moved)
-    table = load_export_split(moved / "exports" / "tiny", "train")
-    paths = resolve_video_paths(table.column("video_path").to_pylist(), moved / "exports" / "tiny")
+    table = load_export(moved / "exports" / "tiny", "train")
+    paths = resolve_videos(moved / "exports" / "tiny", table.column("video_path").to_pylist())
     assert all(p.startswith(str(moved)) for p in paths)
 
 
@@ -257,8 +270,8 @@ def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_pa
     from v2c_data.pipeline.action import TSM
 
     export_dir = export_workspace(sample_workspace, "v1").path
-    train = load_export_split(export_dir, "train")
-    paths = resolve_video_paths(train.column("video_path").to_pylist(), export_dir)
+    train = load_export(export_dir, "train")
+    paths = resolve_videos(export_dir, train.column("video_path").to_pylist())
     dataset = ExportClips(paths, train.column("action_id").to_pylist(), num_segments=2, crop_size=32, train=True)
     frames, _, _, error = dataset[0]
     assert error is None and frames.shape == (2, 3, 32, 32)
@@ -266,7 +279,7 @@ def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_pa
     torch.save(TSM(num_segments=2).state_dict(), weights)
     report = run_action_test(weights, export_dir, splits=("test",), num_crops=1, num_segments=2, crop_size=32,
                              workers=0, batch_size=16)
-    test = load_export_split(export_dir, "test")
+    test = load_export(export_dir, "test")
     assert report.metrics["test"]["n"] + report.metrics["test"]["skipped"] == test.num_rows
     assert read_parquet(report.predictions_path, schema.ACTION_PREDICTIONS).num_rows == report.metrics["test"]["n"]
     # A workspace instead of an export: its clips, the unlabelled ones too (predicted, not scored).

@@ -176,7 +176,7 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
 
     EXPORT_DIR may also be a workspace: its clips (unlabelled ones too) are predicted for `v2c predict --action`.
     """
-    from v2c_data.train import run_action_test
+    from v2c_data.pipeline.action_test import run_action_test
 
     report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),
                              num_clips=int(num_clips), console=console, **options)
@@ -320,6 +320,31 @@ def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **k
                f"skipped (have keyframes), {report['missing']} video missing, {report['failed']} failed")  # fmt: skip
     for failure in report["failures"]:
         click.echo(f"  {failure['clip_id']}: {failure['reason']} ({failure['detail']})")
+
+
+# ---- v2c doctor ------------------------------------------------------------------------------------
+@cli.command("doctor")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--fix-paths", is_flag=True,
+              help="Rewrite video paths by the current rule (relative to the workspace when inside it, else "
+                   "absolute), finding old ones relative to the current folder; run it where the build ran.")  # fmt: skip
+def doctor_command(workspace: Path, fix_paths: bool) -> None:
+    """Check WORKSPACE: how its clips' video paths resolve (and, with --fix-paths, repair old ones)."""
+    from v2c_data.workspace import Workspace
+
+    ws = Workspace.open(workspace)
+    if fix_paths:
+        fixed = ws.fix_paths()
+        click.echo(f"{ws.clips_path}: {fixed['rewritten']} video paths rewritten, {fixed['unchanged']} already "
+                   f"right, {fixed['missing']} not found anywhere, {fixed['no_video']} clips without a video")  # fmt: skip
+    check = ws.check_paths()
+    click.echo(f"{ws.root}: {check['clips']} clips; video paths {check['rule']}: {check['found']} found, "
+               f"{check['missing']} missing, {check['no_video']} without a video")  # fmt: skip
+    if check["missing"]:
+        click.echo("missing, e.g.: " + ", ".join(check["examples"]))
+        if ws.legacy_paths:
+            click.echo(f"this workspace was written by an older v2c; run `v2c doctor {workspace} --fix-paths` from "
+                       "the folder the build ran in, or rebuild it")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -137,7 +137,8 @@ def from_fields(
     if action_name not in PRIMITIVES:
         near = process.extractOne(action_name, PRIMITIVES, score_cutoff=70)
         hint = f"; did you mean {near[0]!r}?" if near else ""
-        raise CommandError(f"action {action_name!r} is not one of the ten primitives (touch, pick, ...){hint}", "action")
+        message = f"action {action_name!r} is not one of the ten primitives (touch, pick, ...){hint}"
+        raise CommandError(message, "action")
     object_name = normalize(_text(object_text) or "").name
     if object_name is None:
         raise CommandError(f"no object name in {object_text!r}", "object")

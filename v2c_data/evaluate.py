@@ -42,6 +42,8 @@ import numpy as np
 import pandas as pd
 
 from v2c_data.errors import V2CError
+from v2c_data.export import load_export
+from v2c_data.pipeline.runs import load_run_file, run_of_file
 from v2c_data.schema import EXPORT_SPLITS, OBJECT_SETS, PRIMITIVES
 
 METRICS: tuple[str, ...] = ("bleu1", "bleu2", "bleu3", "bleu4", "rouge_l", "meteor", "cider")
@@ -401,9 +403,8 @@ def load_ground_truth(path: str | os.PathLike, splits: Sequence[str] | None = No
         for split in names:
             if split not in EXPORT_SPLITS:
                 raise EvaluationError(f"split {split!r} is not an export split ({', '.join(EXPORT_SPLITS)})")
-            if not (path / f"{split}.parquet").is_file():
-                raise EvaluationError(f"{path}: no {split}.parquet; is this an export folder (v2c export)?")
-            frames.append(read_table(path / f"{split}.parquet", wanted).assign(split=split))
+            table = load_export(path, split)
+            frames.append(table.select([c for c in wanted if c in table.column_names]).to_pandas().assign(split=split))
         frame = pd.concat(frames, ignore_index=True)
     else:
         frame = read_table(path, wanted)
@@ -462,7 +463,15 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
     None: it is not a model's prediction and must not count as one.
     """
     path = Path(path)
-    frame = _check_ids(read_table(path, ["clip_id", "command", "action", "action_topk", "action_source"]), str(path))
+    wanted = ["clip_id", "command", "action", "action_topk", "action_source"]
+    if run_of_file(path) is not None:  # a workspace run: read (and checked) by its owner
+        table, info = load_run_file(path)
+        if info is not None and info.in_progress:
+            raise EvaluationError(f"{path}: run {info.name!r} is in progress or interrupted ({table.num_rows} clips "
+                                  f"so far, {info.num_parts} parts); let `v2c predict` finish it")  # fmt: skip
+        frame = _check_ids(table.select(wanted).to_pandas(), str(path))
+    else:
+        frame = _check_ids(read_table(path, wanted), str(path))
     if "command" not in frame.columns and "action_topk" not in frame.columns and "action" not in frame.columns:
         raise EvaluationError(f"{path}: needs a 'command' or 'action_topk' column (found {list(frame.columns)})")
     out = frame[["clip_id"]].copy()

@@ -34,6 +34,8 @@ from lemminflect import getLemma
 from rapidfuzz import fuzz, process
 from rapidfuzz.distance import DamerauLevenshtein
 
+from v2c_data.errors import V2CError
+
 OBJECTS_YAML = Path(str(resources.files("v2c_data") / "annotations" / "objects.yaml"))
 
 DETERMINERS = frozenset(
@@ -80,20 +82,29 @@ class Vocabulary:
         return sorted(n for n, s in self.sets.items() if s == object_set)
 
 
+class VocabularyError(V2CError, ValueError):
+    """A categories file that cannot be read or contradicts itself."""
+
+
 def load_vocabulary(path: str | Path = OBJECTS_YAML) -> Vocabulary:
     """Read a categories file (same shape as ``annotations/objects.yaml``)."""
-    data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise VocabularyError(f"{path}: not a readable categories file ({' '.join(str(err).split())})") from err
+    if not isinstance(data, dict):
+        raise VocabularyError(f"{path}: expected a mapping of standard / novel / other categories")
     aliases: dict[str, str] = {}
     sets: dict[str, str] = {}
     for object_set in ("standard", "novel", "other"):
         for name, names in (data.get(object_set) or {}).items():
             if name in sets:
-                raise ValueError(f"{path}: category {name!r} is listed twice ({sets[name]} and {object_set})")
+                raise VocabularyError(f"{path}: category {name!r} is listed twice ({sets[name]} and {object_set})")
             sets[name] = object_set
             for alias in [name, *(names or [])]:
                 key = _clean(alias)
                 if aliases.get(key, name) != name:
-                    raise ValueError(f"{path}: alias {alias!r} names both {aliases[key]!r} and {name!r}")
+                    raise VocabularyError(f"{path}: alias {alias!r} names both {aliases[key]!r} and {name!r}")
                 aliases[key] = name
     return Vocabulary(aliases=aliases, sets=sets, version=int(data.get("version", 1)))
 

@@ -67,7 +67,8 @@ def resolve_under(stored: str | os.PathLike, root: Path) -> Path:
 def relative_or_absolute(path: str | os.PathLike, root: Path) -> str:
     """How a table stores ``path``: POSIX and relative to ``root`` when inside it, else absolute.
 
-    >>> relative_or_absolute("/data/ws/sources/1.webm", Path("/data/ws")), relative_or_absolute("/x/1.webm", Path("/data/ws"))
+    >>> root = Path("/data/ws")
+    >>> relative_or_absolute("/data/ws/sources/1.webm", root), relative_or_absolute("/x/1.webm", root)
     ('sources/1.webm', '/x/1.webm')
     """
     absolute, root = Path(path).resolve(), Path(root).resolve()
@@ -270,6 +271,23 @@ class Workspace:
                 f"`v2c doctor {self.root} --fix-paths` (run from that folder), or rebuild the workspace"
             )
         return path
+
+    def check_paths(self) -> dict:
+        """How the clips' ``video_path`` values resolve: counts, and the first few that find no file."""
+        legacy = self.legacy_paths
+        counts = {"rule": "old (relative to the build's folder)" if legacy else "relative to the workspace",
+                  "clips": 0, "no_video": 0, "found": 0, "missing": 0, "examples": []}  # fmt: skip
+        for stored in self.load_clips()["video_path"].to_pylist():
+            counts["clips"] += 1
+            if not stored:
+                counts["no_video"] += 1
+            elif resolve_under(stored, self.root).exists():
+                counts["found"] += 1
+            else:
+                counts["missing"] += 1
+                if len(counts["examples"]) < 3:
+                    counts["examples"].append(stored)
+        return counts
 
     def fix_paths(self, search: list[Path] | None = None) -> dict:
         """Rewrite every ``video_path`` by the current rule and mark the workspace; return counts.

@@ -21,7 +21,7 @@ from v2c_data.pipeline.action import (
     to_tensor,
     train_crop,
 )
-from v2c_data.train import load_model
+from v2c_data.pipeline.action_test import load_model
 
 
 @pytest.fixture(scope="module")

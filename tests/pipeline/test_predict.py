@@ -13,7 +13,8 @@ from click.testing import CliRunner
 
 from v2c_data import schema
 from v2c_data.cli import cli
-from v2c_data.pipeline.predict import PredictError, PredictSettings, load_predictions, load_run_settings, predict
+from v2c_data.pipeline.predict import PredictError, PredictSettings, predict
+from v2c_data.pipeline.runs import load_predictions, load_run_settings
 from v2c_data.sample import HEIGHT, NUM_FRAMES, _object_path
 
 MOVING = ("pick", "put", "move", "pour", "drop", "push", "pull")

@@ -36,6 +36,7 @@ import pyarrow.compute as pc
 from rich.progress import Progress
 
 from v2c_data import video
+from v2c_data.errors import V2CError
 from v2c_data.workspace import Workspace
 
 DEFAULT_TAU = 0.75
@@ -73,11 +74,15 @@ def motion_scores(gray: np.ndarray) -> np.ndarray:
     return scores
 
 
+class KeyframeError(V2CError, ValueError):
+    """Keyframe settings out of range."""
+
+
 def _check_params(tau: float, top_m: int) -> None:
     if top_m < 1:
-        raise ValueError(f"top_m must be >= 1, got {top_m}")
+        raise KeyframeError(f"--top-m must be >= 1, got {top_m}")
     if not np.isfinite(tau):
-        raise ValueError(f"tau must be a finite number, got {tau}")
+        raise KeyframeError(f"--tau must be a finite number, got {tau}")
 
 
 def select_keyframes(scores: np.ndarray, tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M) -> np.ndarray:

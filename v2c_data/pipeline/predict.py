@@ -12,8 +12,9 @@ and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) 
 ``status``/``reason``/``detail`` saying what it has and why.
 
 Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
-clips and merged atomically into ``RUN.parquet`` at the end (:mod:`v2c_data.pipeline.runs` owns these files); a rerun skips clips already in either. Clip
-analysis runs in ``jobs`` processes; naming runs in the main process, batched over many clips' crops.
+clips and merged atomically into ``RUN.parquet`` at the end (:mod:`v2c_data.pipeline.runs` owns these files);
+a rerun skips clips already in either. Clip analysis runs in ``jobs`` processes; naming runs in the main
+process, batched over many clips' crops.
 The run's settings are kept in ``RUN.json`` and in the Parquet metadata (``b"v2c.run"``); resuming a run
 with other settings is an error.
 
@@ -41,11 +42,12 @@ from v2c_data.errors import V2CError
 from v2c_data.objects import normalize
 from v2c_data.pipeline.detect import load_detector
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
+from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
-from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
 from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
+
 
 class PredictError(V2CError, RuntimeError):
     """A run cannot start or resume."""
@@ -372,7 +374,7 @@ def _load_actions(spec: str, ws: Workspace, run: str) -> dict[str, dict]:
     (resumable, like ``v2c test-action WS``)."""
     path = Path(spec)
     if path.suffix in CHECKPOINT_SUFFIXES:
-        from v2c_data.train import run_action_test  # torch: only when a checkpoint is given
+        from v2c_data.pipeline.action_test import run_action_test  # torch: only when a checkpoint is given
 
         present = set(ws.load_clips()["split"].to_pylist()) - {"excluded"}
         path = ws.predictions_dir / f"{run}.actions.parquet"

@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from v2c_data.pipeline.tracks import Tracks
+from v2c_data.pipeline.tracks import Tracks, TracksError
 
 DEFAULT_MIN_IOU = 0.1
 """Least IoU to link a box to a trajectory. Raising it splits fast-moving objects (keyframes can be far
@@ -87,11 +87,11 @@ def track(
     (T, H, W, 3), when given, adds the colour gate.
     """
     if not 0.0 <= min_iou <= 1.0:
-        raise ValueError(f"min_iou must be in [0, 1], got {min_iou}")
+        raise TracksError(f"min_iou must be in [0, 1], got {min_iou}")
     if max_gap < 0:
-        raise ValueError(f"max_gap must be >= 0, got {max_gap}")
+        raise TracksError(f"max_gap must be >= 0, got {max_gap}")
     if stitch_gap < 0:
-        raise ValueError(f"stitch_gap must be >= 0, got {stitch_gap}")
+        raise TracksError(f"stitch_gap must be >= 0, got {stitch_gap}")
     linked = _link(tracks, min_iou, max_gap)
     if stitch_gap:
         linked = _stitch(linked, tracks.track_id < 0, stitch_gap, frames)

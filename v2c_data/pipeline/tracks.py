@@ -27,6 +27,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from v2c_data.errors import V2CError
+
 KINDS: tuple[str, ...] = ("hand", "object")
 CONTACT_STATES: tuple[str, ...] = ("none", "self", "other", "portable", "stationary")
 """Shan et al.'s hand contact states, in the order of their class ids 0..4."""
@@ -36,7 +38,7 @@ SIDES: tuple[str, ...] = ("left", "right")
 _OPTIONAL = ("contact", "side", "label", "blur")
 
 
-class TracksError(ValueError):
+class TracksError(V2CError, ValueError):
     """Columns of a :class:`Tracks` do not fit together."""
 
 
