@@ -327,7 +327,7 @@ def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **k
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--fix-paths", is_flag=True,
               help="Rewrite video paths by the current rule (relative to the workspace when inside it, else "
-                   "absolute), finding old ones relative to the current folder; run it where the build ran.")  # fmt: skip
+                   "absolute), finding old ones relative to the current folder (run it where the build ran).")
 def doctor_command(workspace: Path, fix_paths: bool) -> None:
     """Check WORKSPACE: how its clips' video paths resolve (and, with --fix-paths, repair old ones)."""
     from v2c_data.workspace import Workspace
@@ -336,7 +336,7 @@ def doctor_command(workspace: Path, fix_paths: bool) -> None:
     if fix_paths:
         fixed = ws.fix_paths()
         click.echo(f"{ws.clips_path}: {fixed['rewritten']} video paths rewritten, {fixed['unchanged']} already "
-                   f"right, {fixed['missing']} not found anywhere, {fixed['no_video']} clips without a video")  # fmt: skip
+                   f"right, {fixed['missing']} not found anywhere, {fixed['no_video']} clips without a video")
     check = ws.check_paths()
     click.echo(f"{ws.root}: {check['clips']} clips; video paths {check['rule']}: {check['found']} found, "
                f"{check['missing']} missing, {check['no_video']} without a video")  # fmt: skip
