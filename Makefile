@@ -1,12 +1,13 @@
 # v2c-data: two commands to get going.
 #   make demo   build the bundled sample workspace, pre-annotate it and open it in the review UI
 #   make test   run the whole test suite (installs what it needs)
+#   make demo-check   the demo's steps, then a check of the review UI instead of serving it (CI)
 PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 WS     ?= demo-workspace
 
-.PHONY: demo test lint bench clean
+.PHONY: demo demo-check demo-build demo-predict test lint bench clean
 
 $(VENV)/.core:
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }
@@ -21,14 +22,23 @@ $(VENV)/.test: $(VENV)/.core pyproject.toml
 	  { (apt-get update -qq && apt-get install -y -qq chromium) || echo "warning: could not install Debian chromium; browser tests will skip"; }
 	touch $@
 
-demo: $(VENV)/.core
+# demo = demo-build + demo-predict + the review UI; demo-check runs the same steps, then starts the UI,
+# fetches the page and the first clip's video (HTTP 200) and stops it (what CI runs).
+demo: demo-build demo-predict
+	$(VENV)/bin/v2c review $(WS)
+
+demo-check: demo-build demo-predict
+	$(PY) tests/demo_check.py $(WS)
+
+demo-build: $(VENV)/.core
 	$(VENV)/bin/v2c sample $(WS)
 	$(VENV)/bin/v2c ssv2 build --workspace $(WS) \
 	  --labels $(WS)/sources/ssv2/labels.json --train $(WS)/sources/ssv2/train.json \
 	  --validation $(WS)/sources/ssv2/validation.json --test $(WS)/sources/ssv2/test.json \
 	  --videos $(WS)/sources/ssv2/videos
+
+demo-predict: $(VENV)/.core
 	$(VENV)/bin/v2c predict $(WS) --jobs 2
-	$(VENV)/bin/v2c review $(WS)
 
 test: $(VENV)/.test
 	$(PY) -m pytest -q

@@ -1,0 +1,135 @@
+"""Check a demo workspace the way a newcomer uses it: `make demo-check` runs this after the demo's steps.
+
+``python tests/demo_check.py WS [--port P]`` checks that no clip of the default run failed with
+``no_video``, starts ``v2c review WS`` (the same command `make demo` ends with) on a free port, fetches the
+page and the first clip's video over HTTP (both must answer 200, the video with WebM bytes), and stops
+the server. Exit 0 when all is well, else 1 with one line saying what failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from html import unescape
+from pathlib import Path
+
+ANY_FILTERS = ["any", "any", "any", "any", False, "uncertainty"]
+MEDIA = 2  # position of the media HTML in the review view's outputs
+WEBM_MAGIC = b"\x1a\x45\xdf\xa3"
+
+
+class DemoCheckError(Exception):
+    """What a newcomer would see go wrong."""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def http_get(url: str, timeout: float = 30) -> tuple[int, bytes]:
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as response:
+            return response.status, response.read()
+    except urllib.error.HTTPError as err:
+        return err.code, err.read()
+
+
+def check_predictions(workspace: Path, run: str = "default") -> int:
+    """The number of clips predicted; raise if any has ``no_video`` or the run is missing."""
+    from v2c_data.pipeline.runs import load_predictions, run_info
+
+    info = run_info(workspace, run)
+    if info is None or info.in_progress:
+        raise DemoCheckError(f"{workspace}: run {run!r} is {'missing' if info is None else 'not finished'}")
+    table = load_predictions(workspace, run)
+    no_video = [row["clip_id"] for row in table.select(["clip_id", "reason"]).to_pylist()
+                if row["reason"] == "no_video"]  # fmt: skip
+    if no_video:
+        raise DemoCheckError(f"{workspace}: {len(no_video)} of {table.num_rows} clips failed with no_video "
+                             f"(first: {no_video[0]})")  # fmt: skip
+    return table.num_rows
+
+
+def start_review(workspace: Path, port: int, v2c: list[str]) -> subprocess.Popen:
+    """``v2c review WS --port PORT`` in its own process group."""
+    return subprocess.Popen([*v2c, "review", str(workspace), "--port", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+
+
+def stop(server: subprocess.Popen) -> None:
+    if server.poll() is None:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
+
+
+def check_review(url: str, server: subprocess.Popen, timeout_s: float = 180) -> dict:
+    """Wait for the page, open the first clip through the app's API and fetch its video; return what was seen."""
+    from gradio_client import Client
+
+    deadline = time.monotonic() + timeout_s
+    status = None
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            detail = server.stderr.read().decode()[-500:]
+            raise DemoCheckError(f"`v2c review` exited with {server.returncode}: {detail}")
+        try:
+            status, page = http_get(url + "/", timeout=5)
+            if status == 200:
+                break
+        except OSError:
+            pass
+        time.sleep(0.5)
+    if status != 200:
+        raise DemoCheckError(f"{url}/: no page after {timeout_s:.0f} s (last status {status})")
+    view = Client(url, verbose=False).predict(*ANY_FILTERS, api_name="/first")
+    found = re.search(r'<video[^>]* src="([^"]+)"', view[MEDIA])
+    if not found:
+        raise DemoCheckError(f"first clip {view[0]}: no playable video on its page ({view[MEDIA][:200]})")
+    video_url = url + unescape(found.group(1))
+    status, data = http_get(video_url)
+    if status != 200 or not data.startswith(WEBM_MAGIC):
+        raise DemoCheckError(f"first clip {view[0]}: GET {video_url} answered {status} ({len(data)} bytes)")
+    return {"clip_id": view[0], "page_bytes": len(page), "video_url": video_url, "video_bytes": len(data)}
+
+
+def demo_check(workspace: Path, port: int | None = None, v2c: list[str] | None = None) -> dict:
+    """Every check above; the server is stopped whatever happens."""
+    workspace = Path(workspace)
+    predicted = check_predictions(workspace)
+    port = port or free_port()
+    server = start_review(workspace, port, v2c or [sys.executable, "-m", "v2c_data.cli"])
+    try:
+        return {"predicted": predicted, **check_review(f"http://127.0.0.1:{port}", server)}
+    finally:
+        stop(server)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("workspace", type=Path)
+    parser.add_argument("--port", type=int)
+    args = parser.parse_args()
+    try:
+        seen = demo_check(args.workspace, args.port)
+    except DemoCheckError as err:
+        print(f"demo check failed: {err}", file=sys.stderr)
+        sys.exit(1)
+    print(f"demo check passed: {seen['predicted']} clips predicted, none without a video; page 200; first clip "
+          f"{seen['clip_id']}'s video 200 ({seen['video_bytes']:,} bytes)")
+
+
+if __name__ == "__main__":
+    main()
