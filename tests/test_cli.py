@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from click.testing import CliRunner
 
 from v2c_data.cli import cli, main
@@ -29,12 +30,12 @@ def test_bad_input_exits_1_with_one_line(tmp_path, capsys):
     bad.write_text("{not json")
     args = ["ssv2", "build", "--labels", str(bad), "--train", str(bad), "--validation", str(bad),
             "--workspace", str(tmp_path / "ws")]  # fmt: skip
-    try:
+    with pytest.raises(SystemExit) as exit_:
         main(args)
-    except SystemExit as exit_:
-        assert exit_.code == 1
+    assert exit_.value.code == 1
     err = capsys.readouterr().err
-    assert "labels.json: not valid JSON" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "labels.json: not valid JSON" in err
+    assert not (tmp_path / "ws").exists()  # nothing was written for a build that could not start
 
 
 def test_env_lists_versions():

@@ -2,13 +2,46 @@
 
 >>> make_tracks().num_tracks
 3
+>>> clips = make_clips({"object": "carrot"}, {"primitive": "put", "object": "apple", "target": "bowl"})
+>>> clips["command"].to_pylist(), clips["object_set"].to_pylist()
+(['pick carrot', 'put apple onto bowl'], ['novel', 'standard'])
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
+from v2c_data import schema
+from v2c_data.commands import from_fields
+from v2c_data.objects import clip_object_set
 from v2c_data.pipeline.tracks import Tracks
+
+
+def make_clips(*rows: dict, **defaults: object) -> pa.Table:
+    """A clips table (:data:`schema.CLIPS`), one row per dict: each names only what matters to the test.
+
+    Unnamed columns of row ``i`` default to a labelled SSv2 train clip: ``clip_id`` ``ssv2:<i+1>``,
+    ``pick cup``, ``video_path`` ``sources/ssv2/videos/<id>.webm``; ``defaults`` override those for every row.
+    ``command``, ``preposition`` and ``object_set`` follow from the fields (:func:`commands.from_fields`)
+    unless given; a row with ``primitive`` None is unlabelled (or excluded, with an ``excluded_reason``).
+    """
+    out = []
+    for i, given in enumerate(rows or ({},)):
+        row = {"clip_id": f"ssv2:{i + 1}", "source": "ssv2", "source_split": "train", "split": "train",
+               "primitive": "pick", "object": "cup", **defaults, **given}  # fmt: skip
+        source, _, key = row["clip_id"].partition(":")
+        row.setdefault("video_path", f"sources/{source}/videos/{key}.webm")
+        row["source"] = given.get("source", defaults.get("source", source))
+        if row["primitive"] is not None and "command" not in row:
+            command = from_fields(row["primitive"], row["object"], row.get("preposition"), row.get("target"))
+            row.update(object=command.object, preposition=command.preposition, target=command.target,
+                       command=command.text)  # fmt: skip
+        if row["primitive"] is None and "object" not in given and "object" not in defaults:
+            row["object"] = None
+        row.setdefault("object_set", clip_object_set(row.get("object"), row.get("target")))
+        out.append(row)
+    return schema.from_rows(out, schema.CLIPS, "make_clips")
 
 
 def make_tracks(num_frames: int = 6, lift: float = 40.0, slide: float = 0.0, with_hand: bool = True) -> Tracks:

@@ -15,10 +15,31 @@ def _crops(n: int) -> list[np.ndarray]:
     return [rng.integers(0, 255, (20 + 7 * i, 30, 3), dtype=np.uint8) for i in range(n)]
 
 
+def _greedy_by_hand(namer: VLMNamer, crop: np.ndarray, steps: int) -> str:
+    """The answer to one crop by argmax over the model's logits, one token at a time (no ``generate``)."""
+    import torch
+    from PIL import Image
+
+    image = Image.fromarray(np.ascontiguousarray(crop[..., ::-1]))
+    inputs = namer._processor(images=[image], text=[namer.prompt_text()], return_tensors="pt")
+    ids, new = inputs["input_ids"], []
+    with torch.inference_mode():
+        for _ in range(steps):
+            logits = namer._model(input_ids=ids, attention_mask=torch.ones_like(ids),
+                                  pixel_values=inputs["pixel_values"]).logits  # fmt: skip
+            token = logits[0, -1].argmax().item()
+            if token == namer._processor.tokenizer.eos_token_id:
+                break
+            new.append(token)
+            ids = torch.cat([ids, torch.tensor([[token]])], dim=1)
+    return namer._processor.tokenizer.decode(new, skip_special_tokens=True).strip()
+
+
 def test_vlm_names_a_batch_greedily_with_left_padding(tiny_llava):
     namer = VLMNamer(str(tiny_llava), batch_size=2, max_new_tokens=3)
-    answers = namer.name_crops(_crops(3))
-    assert len(answers) == 3 and all(isinstance(a, str) for a in answers)
+    crops = _crops(3)
+    answers = namer.name_crops(crops)
+    assert answers == [_greedy_by_hand(namer, crop, 3) for crop in crops]  # padding changes no answer
     assert namer._processor.tokenizer.padding_side == "left"
     assert PROMPT.split()[0].lower() in namer.prompt_text().lower()
     assert namer.name_crops(_crops(3)) == answers  # greedy: deterministic
@@ -38,12 +59,15 @@ def test_clip_namer_answers_a_vocabulary_category(tiny_clip):
 
 
 @pytest.mark.parametrize(
-    ("spec", "kind"),
-    [pytest.param("clip:m", ClipNamer, id="clip"), pytest.param("vlm:m", VLMNamer, id="vlm"),
-     pytest.param("llava-hf/llava-1.5-7b-hf", VLMNamer, id="bare-hub-id")],
+    ("spec", "kind", "model"),
+    [pytest.param("clip:m", "clip", "m", id="clip"), pytest.param("vlm:org/m", "vlm", "org/m", id="vlm"),
+     pytest.param("llava-hf/llava-1.5-7b-hf", "vlm", "llava-hf/llava-1.5-7b-hf", id="bare-hub-id"),
+     pytest.param("C:/models/m", "vlm", "C:/models/m", id="colon-in-a-path")],
 )  # fmt: skip
-def test_load_namer_by_name(spec, kind):
-    assert isinstance(load_namer(spec), kind)
+def test_load_namer_by_name(spec, kind, model):
+    settings = load_namer(spec).settings()  # what the run stores: the kind and the model named, nothing loaded
+    assert (settings["kind"], settings["model"]) == (kind, model)
+    assert settings.get("prompt", PROMPT) == PROMPT
 
 
 def test_missing_model_folder_is_a_clear_error(tmp_path):
