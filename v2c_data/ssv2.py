@@ -31,9 +31,11 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.json as pa_json
 from rapidfuzz import process
 
 from v2c_data import schema
@@ -164,6 +166,15 @@ class _Rejection(Exception):
         self.field, self.reason, self.detail = field, reason, detail
 
 
+ENTRY_SCHEMA = pa.schema([("id", pa.string()), ("label", pa.string()), ("template", pa.string()),
+                          ("placeholders", pa.list_(pa.string()))])  # fmt: skip
+"""An entry of the train / validation files, as columns."""
+TEST_ENTRY_SCHEMA = pa.schema([("id", pa.string())])
+"""An entry of the ids-only test list."""
+ROW_SCHEMA = pa.schema([("video_id", pa.string()), ("source_split", pa.string()), ("template_key", pa.int32()),
+                        ("label", pa.string()), ("placeholders", pa.list_(pa.string())), ("object_text", pa.string()),
+                        ("target_text", pa.string()), ("derived_key", pa.int32())])  # fmt: skip
+"""A row read, before the template and derived columns are expanded (see :meth:`_EntryReader.to_table`)."""
 _DERIVED = ("primitive", "excluded_reason", "object", "target", "preposition", "command", "object_set")
 _UNLABELLED = (None, None, None, None, None, None, "other")
 _BAD = object()  # cache value of a placeholder that makes its entry a rejection
@@ -184,7 +195,9 @@ class _EntryReader:
         self.videos = videos
         self.videos_prefix = videos_prefix  # how clips.parquet names the videos folder (Workspace.stored_path)
         self.seen_ids: set[str] = set()
-        self.rows: list[tuple] = []
+        self.rows: list[tuple] = []  # rows of the entry-by-entry path, moved into ``blocks`` per file
+        self.blocks: list[pa.Table] = []  # rows as columns (ROW_SCHEMA), in input order
+        self._unseen: list[pa.ChunkedArray] = []  # ids of blocks not yet in seen_ids (added when needed)
         self._templates: dict[str, tuple[int, TemplateRule]] = {}  # template string -> (key, rule)
         self._placeholders: dict[str, str | None] = {}  # text -> canonical name (None: names nothing), or _BAD
         self._derived: dict[tuple, int] = {(None, None, None): 0}
@@ -192,6 +205,7 @@ class _EntryReader:
 
     def read(self, entries: list, source_split: str, on_bad) -> None:
         """Read ``entries`` of one file; ``on_bad(index, entry, rejection)`` gets every bad one."""
+        self._sync_seen()
         templates, placeholders_cache, derived, seen = self._templates, self._placeholders, self._derived, self.seen_ids
         append, control = self.rows.append, _CONTROL.search
         for index, entry in enumerate(entries):
@@ -226,8 +240,143 @@ class _EntryReader:
                     placeholders[object_slot - 1] if object_slot else None,
                     placeholders[target_slot - 1] if target_slot else None, derived_key))  # fmt: skip
 
+    def end_file(self, order: list[int] | None = None, fast: pa.Table | None = None) -> None:
+        """Move the rows read entry by entry into a block; with ``fast`` rows (and the input positions of
+        both in ``order`` / ``fast["_order"]``), merge them back into input order."""
+        columns = list(zip(*self.rows, strict=True)) if self.rows else [()] * len(ROW_SCHEMA)
+        block = pa.table([pa.array(c, f.type) for c, f in zip(columns, ROW_SCHEMA, strict=True)], schema=ROW_SCHEMA)
+        self.rows = []
+        if fast is not None:
+            block = block.append_column("_order", pa.array(order or [], pa.int64()))
+            block = pa.concat_tables([fast, block]).sort_by("_order").drop_columns(["_order"])
+        self.blocks.append(block)
+
+    def read_columns(self, table: pa.Table, source_split: str, entry_at, on_bad) -> None:
+        """Read the entries of one file given as columns (``ENTRY_SCHEMA``): every check of :meth:`read`'s
+        fast path, vectorised; entries that fail one go through :meth:`_read_checked` (``entry_at(i)`` gives
+        entry ``i`` as parsed JSON), so rows, rejections and their order are those of :meth:`read`."""
+        n = table.num_rows
+        ids, templates, labels = (table[c].combine_chunks() for c in ("id", "template", "label"))
+        lists = table["placeholders"].combine_chunks()
+        ok = pc.fill_null(pc.match_substring_regex(ids, "^[0-9]+$"), False).to_numpy(zero_copy_only=False)
+        id_codes = pc.fill_null(ids.dictionary_encode().indices, -1).to_numpy(zero_copy_only=False)
+        first = np.zeros(n, bool)
+        first[np.unique(id_codes, return_index=True)[1]] = True
+        ok &= first  # a repeated id: the entry-by-entry path says which one is the duplicate
+        seen = [block["video_id"].combine_chunks() for block in self.blocks]
+        if seen:
+            ok &= ~pc.fill_null(pc.is_in(ids, value_set=pa.concat_arrays(seen)), False).to_numpy(zero_copy_only=False)
+        ok &= ~pc.fill_null(pc.match_substring_regex(labels, _CONTROL.pattern), True).to_numpy(zero_copy_only=False)
+        # templates: rule columns per unique template string
+        encoded = templates.dictionary_encode()
+        rules = []
+        for text in encoded.dictionary.to_pylist():
+            try:
+                key, rule = self._template(text)
+                rules.append((key, rule.num_slots, rule.object_slot or 0, rule.target_slot or 0))
+            except _Rejection:
+                rules.append((-1, -1, 0, 0))
+        rules_np = np.array(rules + [(-1, -1, 0, 0)], dtype=np.int64).reshape(-1, 4)
+        t_codes = pc.fill_null(encoded.indices, len(rules)).to_numpy(zero_copy_only=False)
+        key, num_slots, object_slot, target_slot = rules_np[t_codes].T
+        ok &= key >= 0
+        # placeholders: checks and names per unique string
+        lengths = pc.fill_null(pc.list_value_length(lists), -1).to_numpy(zero_copy_only=False)
+        ok &= lengths == num_slots
+        values = lists.flatten()
+        texts = values.dictionary_encode()
+        cache, names, bad = self._placeholders, [], []
+        for text in texts.dictionary.to_pylist():
+            if text not in cache:
+                self._placeholder(text)
+            bad.append(cache[text] is _BAD)
+            names.append(None if bad[-1] else cache[text])
+        p_codes = pc.fill_null(texts.indices, len(names)).to_numpy(zero_copy_only=False)
+        p_bad = np.array(bad + [True], bool)[p_codes]
+        starts = np.concatenate([[0], np.cumsum(np.maximum(lengths, 0))])[:-1]
+        row_of_value = np.repeat(np.arange(n), np.maximum(lengths, 0))
+        ok &= ~np.bincount(row_of_value, weights=p_bad, minlength=n).astype(bool)
+        named = np.array([name is not None for name in names] + [False], bool)
+        slots = {}
+        for role, slot in (("object", object_slot), ("target", target_slot)):
+            at = np.where(ok & (slot > 0), starts + slot - 1, -1)
+            code = np.where(at >= 0, p_codes[np.maximum(at, 0)] if len(p_codes) else -1, len(names))
+            ok &= (slot == 0) | named[code]
+            slots[role] = (at, code)
+        # derived columns per unique (template, object, target), as in read()
+        combos = (key * (len(names) + 1) + slots["object"][1]) * (len(names) + 1) + slots["target"][1]
+        unique, inverse = np.unique(np.where(ok, combos, -1), return_inverse=True)
+        derived = np.zeros(len(unique), np.int64)
+        rule_of_key = {k: r for k, r in self._templates.values()}
+        for u, combo in enumerate(unique.tolist()):
+            if combo < 0:
+                continue
+            rest, t = divmod(combo, len(names) + 1)
+            k, o = divmod(rest, len(names) + 1)
+            object_name = names[o] if o < len(names) else None
+            target_name = names[t] if t < len(names) else None
+            found = self._derived.get((k, object_name, target_name))
+            derived[u] = found if found is not None else self._derive(k, rule_of_key[k], object_name, target_name)
+        keep = np.flatnonzero(ok)
+        taken = {role: pc.take(values, pa.array(at[keep], mask=at[keep] < 0)) for role, (at, _) in slots.items()}
+        fast = pa.table([ids.take(keep), pa.array([source_split], pa.string()).take(np.zeros(len(keep), np.int64)),
+                         pa.array(key[keep], pa.int32()), labels.take(keep), lists.take(keep), taken["object"],
+                         taken["target"], pa.array(derived[inverse[keep]], pa.int32())], schema=ROW_SCHEMA)  # fmt: skip
+        slow = np.flatnonzero(~ok).tolist()
+        self._unseen.append(fast["video_id"])
+        if slow:  # the entry-by-entry checks need every id accepted so far
+            self._sync_seen()
+        order = []
+        for index in slow:
+            entry = entry_at(index)
+            before = len(self.rows)
+            try:
+                self._read_checked(entry, source_split)
+            except _Rejection as bad_entry:
+                on_bad(index, entry, bad_entry)
+            if len(self.rows) > before:
+                order.append(index)
+        self.end_file(order, fast.append_column("_order", pa.array(keep, pa.int64())))
+
+    def read_unlabelled_columns(self, table: pa.Table, entry_at, on_bad) -> None:
+        """:meth:`read_unlabelled` over the ids-only test list given as columns (``TEST_ENTRY_SCHEMA``)."""
+        ids = table["id"].combine_chunks()
+        ok = pc.fill_null(pc.match_substring_regex(ids, "^[0-9]+$"), False).to_numpy(zero_copy_only=False)
+        codes = pc.fill_null(ids.dictionary_encode().indices, -1).to_numpy(zero_copy_only=False)
+        first = np.zeros(len(ids), bool)
+        first[np.unique(codes, return_index=True)[1]] = True
+        ok &= first
+        seen = [block["video_id"].combine_chunks() for block in self.blocks]
+        if seen:
+            ok &= ~pc.fill_null(pc.is_in(ids, value_set=pa.concat_arrays(seen)), False).to_numpy(zero_copy_only=False)
+        keep = np.flatnonzero(ok)
+        n = len(keep)
+        fast = pa.table([ids.take(keep), pa.array(["test"], pa.string()).take(np.zeros(n, np.int64)),
+                         pa.nulls(n, pa.int32()), pa.nulls(n, pa.string()), pa.nulls(n, pa.list_(pa.string())),
+                         pa.nulls(n, pa.string()), pa.nulls(n, pa.string()), pa.array(np.zeros(n, np.int32))],
+                        schema=ROW_SCHEMA)  # fmt: skip
+        self._unseen.append(fast["video_id"])
+        order = np.flatnonzero(~ok).tolist()
+        if order:
+            self._sync_seen()
+            accepted = []
+            for index in order:
+                before = len(self.rows)
+                self.read_unlabelled([entry_at(index)], lambda _, entry, bad, index=index: on_bad(index, entry, bad))
+                if len(self.rows) > before:
+                    accepted.append(index)
+            order = accepted
+        self.end_file(order, fast.append_column("_order", pa.array(keep, pa.int64())))
+
+    def _sync_seen(self) -> None:
+        """Add the ids of column-read blocks to ``seen_ids`` (kept as columns until a check needs them)."""
+        for ids in self._unseen:
+            self.seen_ids.update(ids.to_pylist())
+        self._unseen.clear()
+
     def read_unlabelled(self, entries: list, on_bad) -> None:
         """Read the ids-only test list."""
+        self._sync_seen()
         for index, entry in enumerate(entries):
             try:
                 video_id = self._checked_id(entry)
@@ -324,25 +473,26 @@ class _EntryReader:
 
     def to_table(self) -> pa.Table:
         """The clips table (``schema.CLIPS``) of every row read."""
-        n = len(self.rows)
-        columns = list(zip(*self.rows, strict=True)) if self.rows else [()] * 8
-        video_ids, source_split, template_key, label, placeholders, object_text, target_text, derived_key = columns
+        if self.rows:
+            self.end_file()
+        rows = pa.concat_tables(self.blocks) if self.blocks else ROW_SCHEMA.empty_table()
+        n = rows.num_rows
         by_key = sorted(self._templates.items(), key=lambda item: item[1][0])
         templates = pa.table({"template_id": pa.array([rule.template_id for _, (_, rule) in by_key], pa.int32()),
                               "template": pa.array([text for text, _ in by_key], pa.string())})  # fmt: skip
-        templates = templates.take(pa.array(template_key, pa.int32()))
+        templates = templates.take(rows["template_key"])
         derived_columns = zip(*self._derived_rows, strict=True)
         derived = pa.table(
             {name: pa.array(values, pa.string()) for name, values in zip(_DERIVED, derived_columns, strict=True)}
-        ).take(pa.array(derived_key, pa.int32()))
-        ids = pa.array(video_ids, pa.string())
+        ).take(rows["derived_key"])
+        ids = rows["video_id"]
         arrays = {
             "clip_id": pc.binary_join_element_wise("ssv2:", ids, ""),
             "source": pa.array(["ssv2"] * n, pa.string()),
-            "source_split": pa.array(source_split, pa.string()),
+            "source_split": rows["source_split"],
             "template_id": templates["template_id"], "template": templates["template"],
-            "label": pa.array(label, pa.string()), "placeholders": pa.array(placeholders, pa.list_(pa.string())),
-            "object_text": pa.array(object_text, pa.string()), "target_text": pa.array(target_text, pa.string()),
+            "label": rows["label"], "placeholders": rows["placeholders"],
+            "object_text": rows["object_text"], "target_text": rows["target_text"],
             **{name: derived[name] for name in _DERIVED},
         }  # fmt: skip
         if self.videos is not None:
@@ -367,6 +517,45 @@ def _gc_paused():
             gc.enable()
 
 
+def _load_columns(path: Path, entry_schema: pa.Schema = ENTRY_SCHEMA) -> tuple[pa.Table, bytes] | None:
+    """A file laid out as published (``[``, one entry per line, ``]``) read as columns (``entry_schema``) by
+    Arrow's JSON reader, with its entries as JSON lines; None when the file is laid out or typed otherwise
+    (the caller then parses it entry by entry)."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise BuildError(f"{path}: cannot read ({err})") from err
+    start, end = data.find(b"["), data.rfind(b"]")
+    if start < 0 or end <= start or data[:start].strip(b" \t\r\n\xef\xbb\xbf") or data[end + 1 :].strip():
+        return None
+    lines = data[start + 1 : end].replace(b"},\r\n{", b"}\n{")
+    if b"},\n{" in lines:
+        lines = lines.replace(b"},\n{", b"}\n{")
+    if not lines.strip():
+        return None
+    try:
+        table = pa_json.read_json(
+            pa.py_buffer(lines),
+            read_options=pa_json.ReadOptions(block_size=1 << 26),
+            parse_options=pa_json.ParseOptions(explicit_schema=entry_schema, unexpected_field_behavior="error"),
+        )
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    return (table, lines) if table.num_rows == lines.strip().count(b"\n") + 1 else None
+
+
+def _line_reader(text: bytes):
+    """``entry_at(i)``: entry ``i`` of JSON lines ``text``, parsed (the lines are split on first use)."""
+    lines: list[bytes] = []
+
+    def entry_at(index: int) -> object:
+        if not lines:
+            lines.extend(text.strip().split(b"\n"))
+        return orjson.loads(lines[index])
+
+    return entry_at
+
+
 def _read_inputs(
     reader: _EntryReader, train: Path, validation: Path, test: Path | None, strict_entries: bool
 ) -> tuple[pa.Table, list[dict]]:
@@ -374,8 +563,9 @@ def _read_inputs(
     rejections: list[dict] = []
     inputs = [(train, "train"), (validation, "validation")] + ([(test, "test")] if test else [])
     for path, source_split in inputs:
-        entries = _load_json(path)
-        if not isinstance(entries, list):
+        columns = _load_columns(path, TEST_ENTRY_SCHEMA if source_split == "test" else ENTRY_SCHEMA)
+        entries = _load_json(path) if columns is None else None
+        if columns is None and not isinstance(entries, list):
             raise BuildError(f"{path}: expected a list of entries, found {type(entries).__name__}")
 
         def on_bad(index: int, entry: object, bad: _Rejection, path: Path = path) -> None:
@@ -386,10 +576,19 @@ def _read_inputs(
                                "entry_id": entry_id, "field": bad.field, "reason": bad.reason,
                                "detail": bad.detail})  # fmt: skip
 
-        if source_split == "test":
+        if columns is not None:
+            table, text = columns
+            entry_at = _line_reader(text)
+            if source_split == "test":
+                reader.read_unlabelled_columns(table, entry_at, on_bad)
+            else:
+                reader.read_columns(table, source_split, entry_at, on_bad)
+        elif source_split == "test":
             reader.read_unlabelled(entries, on_bad)
+            reader.end_file()
         else:
             reader.read(entries, source_split, on_bad)
+            reader.end_file()
     return reader.to_table(), rejections
 
 
