@@ -528,10 +528,11 @@ def _load_columns(path: Path, entry_schema: pa.Schema = ENTRY_SCHEMA) -> tuple[p
     start, end = data.find(b"["), data.rfind(b"]")
     if start < 0 or end <= start or data[:start].strip(b" \t\r\n\xef\xbb\xbf") or data[end + 1 :].strip():
         return None
-    lines = data[start + 1 : end].replace(b"},\r\n{", b"}\n{")
+    lines = data[start + 1 : end].strip().replace(b"},\r\n{", b"}\n{")
     if b"},\n{" in lines:
         lines = lines.replace(b"},\n{", b"}\n{")
-    if not lines.strip():
+    # Arrow's reader is only given lines that are each one object ({...}): other top-level values crash it.
+    if lines[:1] != b"{" or lines[-1:] != b"}" or lines.count(b"\n") != lines.count(b"}\n{"):
         return None
     try:
         table = pa_json.read_json(
@@ -541,7 +542,7 @@ def _load_columns(path: Path, entry_schema: pa.Schema = ENTRY_SCHEMA) -> tuple[p
         )
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
-    return (table, lines) if table.num_rows == lines.strip().count(b"\n") + 1 else None
+    return (table, lines) if table.num_rows == lines.count(b"\n") + 1 else None
 
 
 def _line_reader(text: bytes):
@@ -550,7 +551,7 @@ def _line_reader(text: bytes):
 
     def entry_at(index: int) -> object:
         if not lines:
-            lines.extend(text.strip().split(b"\n"))
+            lines.extend(text.split(b"\n"))
         return orjson.loads(lines[index])
 
     return entry_at
