@@ -22,8 +22,8 @@ from v2c_data import schema
 from v2c_data.cli import cli
 from v2c_data.export import ExportError, export_workspace, ground_truth, load_export
 from v2c_data.objects import clip_object_set
-from v2c_data.schema import SchemaError
 from v2c_data.review.store import DECISIONS, ReviewStore
+from v2c_data.schema import SchemaError
 from v2c_data.workspace import Workspace
 
 
