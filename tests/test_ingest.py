@@ -243,3 +243,21 @@ def test_cli_ingest(tmp_path):
     assert probe(tmp_path / "ws" / "media" / row["media_path"]).codec == "VP90"
     usage = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--fps", "0"])
     assert usage.exit_code == 2 and "--fps" in usage.output
+
+
+@pytest.mark.parametrize(("name", "content", "message"), [
+    pytest.param("labels.csv", "file,command\nclip.webm,pick cup caf\xe9\n".encode("latin-1"), "not UTF-8 text",
+                 id="latin-1-csv"),
+    pytest.param("labels.json", b"\xff\xfe{}", "not UTF-8 text", id="utf-16-bom-json"),
+    pytest.param("labels.csv", b'file,command\n"clip.webm,pick cup\n', "not a readable CSV file", id="open-quote"),
+])  # fmt: skip
+def test_unreadable_sidecar_is_one_line_naming_it(tmp_path, capsys, name, content, message):
+    from v2c_data.cli import main
+
+    (tmp_path / "videos").mkdir()
+    (tmp_path / name).write_bytes(content)
+    with pytest.raises(SystemExit) as exit_:
+        main(["ingest", str(tmp_path / "videos"), "--workspace", str(tmp_path / "ws"),
+              "--labels", str(tmp_path / name)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert exit_.value.code == 1 and err.count("\n") == 1 and f"{name}: {message}" in err, err

@@ -112,16 +112,19 @@ def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -
     """Validate ``table`` against ``table_schema`` and write it atomically (deterministic bytes)."""
     table = schema.validate(table, table_schema, str(path))
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=64_000)
+        pq.write_table(table, tmp, compression="zstd", row_group_size=64_000, write_page_checksum=True)
 
 
 def read_parquet(path: Path, table_schema: pa.Schema) -> pa.Table:
-    """Read ``path`` and check it against ``table_schema``; a missing file is an empty table."""
+    """Read ``path`` and check it against ``table_schema``; a missing file is an empty table.
+
+    Pages written with checksums (every table written here) are verified, so a changed byte is an error.
+    """
     path = Path(path)
     if not path.exists():
         return schema.empty(table_schema)
     try:
-        table = pq.read_table(path)
+        table = pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as err:
         raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
     return schema.validate(table, table_schema, str(path))

@@ -166,7 +166,7 @@ def merge_run(paths: RunPaths, run_settings: dict) -> pa.Table:
     table = load_predictions(paths.table.parent.parent, paths.table.stem)
     table = table.replace_schema_metadata({SETTINGS_KEY: json.dumps(run_settings, sort_keys=True).encode()})
     with atomic_path(paths.table) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
     for part in paths.part_files():
         part.unlink()
     if paths.parts.exists():
