@@ -80,9 +80,9 @@ class KeyframeError(V2CError, ValueError):
 
 def _check_params(tau: float, top_m: int) -> None:
     if top_m < 1:
-        raise KeyframeError(f"--top-m must be >= 1, got {top_m}")
+        raise KeyframeError(f"top_m (--top-m) must be >= 1, got {top_m}")
     if not np.isfinite(tau):
-        raise KeyframeError(f"--tau must be a finite number, got {tau}")
+        raise KeyframeError(f"tau (--tau) must be a finite number, got {tau}")
 
 
 def select_keyframes(scores: np.ndarray, tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M) -> np.ndarray:
