@@ -407,8 +407,8 @@ def data_files(path: str | os.PathLike) -> dict[str, str]:
 def load_export(path: str | os.PathLike, split: str, *, verify: bool = True) -> pa.Table:
     """Read one split of an export folder (schema.EXPORT): the one reader of exports.
 
-    The file's sha256 and size are checked against the manifest (``verify``), so a changed, truncated or
-    missing file is an :class:`ExportError` naming it.
+    The file's sha256 is checked against the manifest (``verify``), so a changed, truncated or missing file
+    is an :class:`ExportError` naming it; the schema is checked either way.
     """
     path = Path(path)
     if split not in schema.EXPORT_SPLITS:
