@@ -140,7 +140,7 @@ def test_bad_exports_are_named(ws: Workspace):
         diff_exports("v1", "v9", ws)
     with (ws.exports_dir / "v2" / "train.parquet").open("ab") as fh:
         fh.write(b"tampered")
-    with pytest.raises(ExportError, match="train.parquet: sha256 .* does not match the manifest"):
+    with pytest.raises(ExportError, match="train.parquet: changed since it was exported"):
         diff_exports("v1", "v2", ws)
     result = CliRunner().invoke(cli, ["export", "diff", "v1", "nope", "--workspace", str(ws.root)])
     assert result.exit_code == 1 and "export 'nope'" in str(result.exception)

@@ -42,6 +42,8 @@ import numpy as np
 import pandas as pd
 
 from v2c_data.errors import V2CError
+from v2c_data.export import load_export
+from v2c_data.pipeline.runs import load_run_file, run_of_file
 from v2c_data.schema import EXPORT_SPLITS, OBJECT_SETS, PRIMITIVES
 
 METRICS: tuple[str, ...] = ("bleu1", "bleu2", "bleu3", "bleu4", "rouge_l", "meteor", "cider")
@@ -401,9 +403,8 @@ def load_ground_truth(path: str | os.PathLike, splits: Sequence[str] | None = No
         for split in names:
             if split not in EXPORT_SPLITS:
                 raise EvaluationError(f"split {split!r} is not an export split ({', '.join(EXPORT_SPLITS)})")
-            if not (path / f"{split}.parquet").is_file():
-                raise EvaluationError(f"{path}: no {split}.parquet; is this an export folder (v2c export)?")
-            frames.append(read_table(path / f"{split}.parquet", wanted).assign(split=split))
+            table = load_export(path, split)
+            frames.append(table.select([c for c in wanted if c in table.column_names]).to_pandas().assign(split=split))
         frame = pd.concat(frames, ignore_index=True)
     else:
         frame = read_table(path, wanted)
@@ -462,7 +463,15 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
     None: it is not a model's prediction and must not count as one.
     """
     path = Path(path)
-    frame = _check_ids(read_table(path, ["clip_id", "command", "action", "action_topk", "action_source"]), str(path))
+    wanted = ["clip_id", "command", "action", "action_topk", "action_source"]
+    if run_of_file(path) is not None:  # a workspace run: read (and checked) by its owner
+        table, info = load_run_file(path)
+        if info is not None and info.in_progress:
+            raise EvaluationError(f"{path}: run {info.name!r} is in progress or interrupted ({table.num_rows} clips "
+                                  f"so far, {info.num_parts} parts); let `v2c predict` finish it")  # fmt: skip
+        frame = _check_ids(table.select(wanted).to_pandas(), str(path))
+    else:
+        frame = _check_ids(read_table(path, wanted), str(path))
     if "command" not in frame.columns and "action_topk" not in frame.columns and "action" not in frame.columns:
         raise EvaluationError(f"{path}: needs a 'command' or 'action_topk' column (found {list(frame.columns)})")
     out = frame[["clip_id"]].copy()
@@ -489,6 +498,21 @@ NO_ACTION = "none"
 """Confusion-matrix column of clips with no predicted action."""
 
 
+def topk_accuracy(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict[str, float | None]:
+    """Top-1 and top-5 accuracy (fractions; None without clips): the one top-k rule of ``v2c evaluate`` and
+    ``v2c test-action``. ``topk`` holds each clip's predicted primitives, best first (empty: counted wrong).
+
+    >>> topk_accuracy(["put", "pick"], [["put", "pick"], ["move", "put", "pick"]])
+    {'top1': 0.5, 'top5': 1.0}
+    """
+    n = len(true_actions)
+    if not n:
+        return {"top1": None, "top5": None}
+    pairs = list(zip(true_actions, topk, strict=True))
+    return {"top1": sum(bool(len(k)) and k[0] == t for t, k in pairs) / n,
+            "top5": sum(t in list(k)[:5] for t, k in pairs) / n}  # fmt: skip
+
+
 def action_metrics(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict:
     """Top-1/top-5 accuracy, per-primitive precision/recall and the confusion matrix.
 
@@ -513,8 +537,7 @@ def action_metrics(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -
                                     "recall": hits / support if support else None, "support": support}  # fmt: skip
     return {
         "n": n,
-        "top1": float(np.trace(counts[:, : len(PRIMITIVES)]) / n) if n else None,
-        "top5": float(np.mean([t in list(k)[:5] for t, k in zip(true_actions, topk, strict=True)])) if n else None,
+        **topk_accuracy(true_actions, topk),
         "per_primitive": per_primitive,
         "confusion": {"true": list(PRIMITIVES), "predicted": columns, "counts": counts.tolist()},
     }

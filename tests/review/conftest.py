@@ -32,7 +32,7 @@ def add_predictions(ws: Workspace) -> list[str]:
     rows, updated = [], []
     for i, row in enumerate(labelled):
         clip = SimpleNamespace(**row)
-        frames = read_frames(clip.video_path, max_frames=8)
+        frames = read_frames(ws.resolve_video(row), max_frames=8)
         height, width = frames.shape[1:3]
         media = ws.clip_media_dir(clip.clip_id)
         media.mkdir(parents=True, exist_ok=True)

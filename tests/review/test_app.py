@@ -26,7 +26,7 @@ def free_port() -> int:
 
 
 def video_source(ws, clip_id: str) -> Path:
-    return Path(next(c for c in ws.load_clips().to_pylist() if c["clip_id"] == clip_id)["video_path"])
+    return ws.resolve_video(next(c for c in ws.load_clips().to_pylist() if c["clip_id"] == clip_id))
 
 
 ANY = ["any", "any", "any", "any", False, "uncertainty"]
