@@ -14,16 +14,16 @@ import pytest
 from v2c_data import video
 from v2c_data.video import VideoError, VideoReader, VideoTimeout, map_guarded, probe, write_video
 
-CODECS = [
-    pytest.param("webm", "VP90", "VP90", id="webm-vp9"),
-    pytest.param("webm", "VP80", "VP80", id="webm-vp8"),
-    pytest.param("mp4", "mp4v", "FMP4", id="mp4-mpeg4"),
-    pytest.param("mov", "mp4v", "FMP4", id="mov-mpeg4"),
-    pytest.param("m4v", "mp4v", "FMP4", id="m4v-mpeg4"),
-    pytest.param("avi", "MJPG", "MJPG", id="avi-mjpeg"),
-    pytest.param("avi", "XVID", "FMP4", id="avi-xvid"),
-    pytest.param("mkv", "XVID", "FMP4", id="mkv-xvid"),
-    pytest.param("mkv", "VP90", "VP90", id="mkv-vp9"),
+CODECS = [  # OpenCV writes them; the codec is FFmpeg's name of what PyAV decodes
+    pytest.param("webm", "VP90", "vp9", id="webm-vp9"),
+    pytest.param("webm", "VP80", "vp8", id="webm-vp8"),
+    pytest.param("mp4", "mp4v", "mpeg4", id="mp4-mpeg4"),
+    pytest.param("mov", "mp4v", "mpeg4", id="mov-mpeg4"),
+    pytest.param("m4v", "mp4v", "mpeg4", id="m4v-mpeg4"),
+    pytest.param("avi", "MJPG", "mjpeg", id="avi-mjpeg"),
+    pytest.param("avi", "XVID", "mpeg4", id="avi-xvid"),
+    pytest.param("mkv", "XVID", "mpeg4", id="mkv-xvid"),
+    pytest.param("mkv", "VP90", "vp9", id="mkv-vp9"),
 ]
 
 

@@ -1,16 +1,24 @@
-"""Probing, decoding and writing video with OpenCV, and running per-file decode work under a timeout.
+"""Probing, decoding, remuxing and transcoding video with PyAV (FFmpeg); OpenCV for image operations.
 
-Frame counts come from decoding, never from the container (OpenCV's frame-count property is unreliable
-on webm); the container's claim is kept only to spot truncated files. Rotation metadata (phones write a
-display matrix instead of rotating pixels) is applied on decode, so every frame this module yields is
+Frame counts come from decoding, never from the container alone; the container's claim is kept only to
+spot truncated files. Rotation (phones store landscape pixels and a display matrix) is read from the
+decoded frames' display matrix and applied on decode, so every frame :class:`VideoReader` yields is
 upright and :class:`VideoInfo` reports the upright width and height.
 
+What a browser plays (:func:`playable_policy`): H.264, VP8, VP9 and AV1 in 8-bit 4:2:0, in MP4 or WebM.
+Such a file is kept as it is (one video stream, MP4 index at the front or WebM) or remuxed without
+re-encoding (video stream only, MP4 with ``movflags=faststart``); anything else (HEVC, MPEG-4 Part 2,
+MJPEG, 10-bit, ...) is transcoded to H.264 by :class:`H264Writer` (libx264, CRF :data:`TRANSCODE_CRF`,
+preset :data:`TRANSCODE_PRESET`, yuv420p).
+
 >>> import tempfile, pathlib
->>> path = pathlib.Path(tempfile.mkdtemp()) / "grey.webm"
->>> _ = write_video(path, np.full((6, 32, 48, 3), 128, np.uint8), fps=12)
+>>> path = pathlib.Path(tempfile.mkdtemp()) / "grey.mp4"
+>>> _ = encode_video(path, np.full((6, 32, 48, 3), 128, np.uint8), fps=12)
 >>> info = probe(path)
 >>> info.num_frames, info.fps, (info.width, info.height), info.codec, info.rotation
-(6, 12.0, (48, 32), 'VP90', 0)
+(6, 12.0, (48, 32), 'h264', 0)
+>>> playable_policy(info)   # H.264, but the MP4 index is at the end: copied to a new MP4, not re-encoded
+'remux'
 """
 
 from __future__ import annotations
@@ -18,10 +26,12 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
+from fractions import Fraction
 from multiprocessing.connection import wait
 from pathlib import Path
 
@@ -33,23 +43,40 @@ from v2c_data.errors import V2CError
 # clutters the progress bar. Set these variables yourself to see it.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+import av  # noqa: E402
 import cv2  # noqa: E402 - after the log settings above
 
-WEBM_FOURCC = "VP90"  # VP9 in WebM: what SSv2 ships and every browser plays
-MEDIA_CODECS = {"vp8": "VP80", "vp9": "VP90"}
-"""Codecs of the playable copies, both WebM that every browser plays. OpenCV's libvpx encodes VP8 about 9x
-faster than VP9 here (320x240: 0.4 s vs 3.7 s per 120 frames), for files about 1.7x larger."""
+WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
 TRUNCATED_RATIO = 0.75
 """A file that decodes to fewer than this share of the frames its container declares is ``truncated``.
 Raising it flags files that lost only a few frames (and variable-frame-rate phone videos whose nominal
 count overshoots); lowering it accepts more damaged files as they are."""
 
-_MAGIC = {  # container signatures: a file with one of these that OpenCV cannot open is corrupt, not text
+PLAYABLE_CODECS: tuple[str, ...] = ("h264", "vp8", "vp9", "av1")
+"""Codecs every current browser decodes (Chromium, Firefox, Safari 17+ for AV1); HEVC is not among them
+(Chromium on Linux has no HEVC decoder)."""
+PLAYABLE_PIXEL_FORMATS: tuple[str, ...] = ("yuv420p", "yuvj420p")
+"""8-bit 4:2:0; browsers refuse or mis-show 10-bit and 4:2:2/4:4:4 H.264, so those are transcoded."""
+MP4_FORMAT, WEBM_FORMAT = "mp4", "webm"
+TRANSCODE_CRF = 23
+"""libx264 constant rate factor of transcoded copies: 23 is x264's default, visually clean at 240 px
+(about 150-300 kbit/s at 12 fps). Lower is better quality and larger files (18 is near transparent);
+higher is smaller and blockier."""
+TRANSCODE_PRESET = "veryfast"
+"""libx264 speed preset: ``veryfast`` encodes 240 px at several hundred frames/s per core with files
+about 10-20 % larger than ``medium``; slower presets only shrink the file."""
+DEFAULT_MEDIA_HEIGHT = 240  # px, like SSv2's videos
+
+av.logging.set_level(av.logging.PANIC)  # the reasons are recorded; FFmpeg's log would only interleave
+
+_MAGIC = {  # container signatures: a file with one of these that FFmpeg cannot open is corrupt, not text
     "mp4/mov": lambda head: head[4:8] in (b"ftyp", b"moov", b"mdat", b"free", b"wide", b"skip"),
     "matroska/webm": lambda head: head[:4] == b"\x1a\x45\xdf\xa3",
     "avi": lambda head: head[:4] == b"RIFF" and head[8:12] == b"AVI ",
 }
+_CODEC_NAMES = {"libdav1d": "av1", "libaom-av1": "av1", "libvpx": "vp8", "libvpx-vp9": "vp9"}
+_ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
 
 
 class VideoError(V2CError, OSError):
@@ -74,8 +101,11 @@ class VideoTimeout(VideoError):
 class VideoInfo:
     """What probing one video found: frames counted by decoding, fps as a float, upright size.
 
-    ``rotation`` (0/90/180/270) is the container's display rotation, already applied to the frames and to
-    ``width``/``height``; ``declared_frames`` is the container's own (untrusted) count, 0 if unknown.
+    ``rotation`` (0/90/180/270, clockwise) is the container's display rotation, already applied to the
+    frames and to ``width``/``height``; ``declared_frames`` is the container's own (untrusted) count, 0 if
+    unknown. ``codec`` is FFmpeg's codec name (``h264``, ``hevc``, ``vp9``, ...), ``container`` the
+    demuxer's (``mov,mp4,m4a,3gp,3g2,mj2``, ``matroska,webm``, ``avi``), ``pixel_format`` the decoded one,
+    ``streams`` the number of streams of all kinds (audio, data, ...) in the file.
     """
 
     path: str
@@ -87,6 +117,10 @@ class VideoInfo:
     codec: str
     rotation: int
     declared_frames: int = 0
+    container: str = ""
+    pixel_format: str = ""
+    streams: int = 1
+    moov_first: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -108,38 +142,52 @@ def container_of(path: str | Path) -> str | None:
     return next((name for name, matches in _MAGIC.items() if matches(head)), None)
 
 
-def _mp4_truncated(path: Path) -> bool:
-    """True if a top-level MP4/MOV box claims to run past the end of the file."""
-    size, offset = path.stat().st_size, 0
+def _mp4_boxes(path: Path) -> tuple[list[bytes], bool]:
+    """The top-level MP4/MOV box types in file order, and True if one claims to run past the file's end."""
+    size, offset, kinds = path.stat().st_size, 0, []
     with open(path, "rb") as fh:
         while offset + 8 <= size:
             fh.seek(offset)
             header = fh.read(16)
             box_size = int.from_bytes(header[:4], "big")
+            kinds.append(header[4:8])
             if box_size == 1 and len(header) >= 16:
                 box_size = int.from_bytes(header[8:16], "big")
             if box_size == 0:  # runs to the end of the file
-                return False
+                return kinds, False
             if box_size < 8 or offset + box_size > size:
-                return True
+                return kinds, True
             offset += box_size
-    return False
+    return kinds, False
 
 
-def _fourcc_text(value: float) -> str:
-    code = int(value)
-    text = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
-    return text if text.isprintable() and code > 0 else ""
+def _moov_first(path: Path) -> bool:
+    """True for an MP4/MOV whose index (``moov``) comes before its media data, so playback starts at once."""
+    kinds, _ = _mp4_boxes(path)
+    return b"moov" in kinds and (b"mdat" not in kinds or kinds.index(b"moov") < kinds.index(b"mdat"))
+
+
+def codec_name(stream) -> str:
+    """FFmpeg's name of a stream's codec, the same whichever decoder library is used (``av1``, ``vp9``)."""
+    name = stream.codec_context.name
+    return _CODEC_NAMES.get(name, name)
+
+
+def upright(image: np.ndarray, rotation: int) -> np.ndarray:
+    """``image`` turned ``rotation`` degrees clockwise (0, 90, 180, 270), as the display matrix asks."""
+    return cv2.rotate(image, _ROTATE[rotation]) if rotation in _ROTATE else image
 
 
 class VideoReader:
-    """Streams the upright BGR frames of one video, counting every frame it decodes.
+    """Streams the frames of one video with PyAV (threaded decode), counting every frame it decodes.
 
-    Not a frame cache: frames are decoded once, in order. Use as a context manager.
+    :meth:`frames` yields upright BGR arrays; :meth:`decoded` yields the raw PyAV frames with their time,
+    for callers that convert only some of them (to gray, or resized). Not a frame cache: frames are
+    decoded once, in order. Use as a context manager.
 
     >>> import tempfile, pathlib
     >>> folder = pathlib.Path(tempfile.mkdtemp())
-    >>> path = write_video(folder / "v.webm", np.zeros((24, 16, 16, 3), np.uint8), fps=24)
+    >>> path = encode_video(folder / "v.mp4", np.zeros((24, 16, 16, 3), np.uint8), fps=24)
     >>> with VideoReader(path) as reader:
     ...     kept = [index for index, _ in reader.frames(sample_fps=12)]
     ...     info = reader.info()
@@ -147,31 +195,47 @@ class VideoReader:
     ([0, 2, 4, 6], 24)
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, threads: bool = True):
         self.path = Path(path)
         self.num_decoded = 0
-        self._shape: tuple[int, int] | None = None
+        self.num_errors = 0
+        self.rotation = 0
+        self._shape: tuple[int, int] | None = None  # stored (not upright) height, width
+        self._start: float | None = None
         if not self.path.is_file():
             raise VideoError(f"{self.path}: not a regular file", "not_a_regular_file")
         if self.path.stat().st_size == 0:
             raise VideoError(f"{self.path}: empty file (0 bytes)", "empty")
-        container = container_of(self.path)  # raises OSError (unreadable) before OpenCV hides it
-        self._capture = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
-        if not self._capture.isOpened():
+        container = container_of(self.path)  # raises OSError (unreadable) before FFmpeg hides it
+        try:
+            self._container = av.open(str(self.path), metadata_errors="ignore")
+        except (av.FFmpegError, UnicodeDecodeError, ValueError) as err:
             if container is None:
-                raise VideoError(f"{self.path}: not a video (no known container signature)", "not_a_video")
-            if container == "mp4/mov" and _mp4_truncated(self.path):
+                raise VideoError(f"{self.path}: not a video (no known container signature)", "not_a_video") from err
+            if container == "mp4/mov" and _mp4_boxes(self.path)[1]:
                 message = f"{self.path}: truncated {container} file (a box runs past its end)"
-                raise VideoError(message, "truncated")
-            raise VideoError(f"{self.path}: {container} file that OpenCV/FFmpeg cannot open", "corrupt")
-        self._capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
-        self.fps = float(self._capture.get(cv2.CAP_PROP_FPS))
+                raise VideoError(message, "truncated") from err
+            raise VideoError(f"{self.path}: {container} file that FFmpeg cannot open ({err})", "corrupt") from err
+        if not self._container.streams.video:
+            self.close()
+            raise VideoError(f"{self.path}: no video stream in this {container or 'file'}", "no_video_stream")
+        self.stream = self._container.streams.video[0]
+        if threads:
+            self.stream.thread_type = "AUTO"
+        rate = self.stream.average_rate or self.stream.guessed_rate or self.stream.base_rate
+        self.fps = float(rate) if rate else 0.0
         if not (np.isfinite(self.fps) and 0 < self.fps <= 1000):
             self.close()
             raise VideoError(f"{self.path}: no usable frame rate (container says {self.fps})", "corrupt")
-        self.codec = _fourcc_text(self._capture.get(cv2.CAP_PROP_FOURCC))
-        self.rotation = int(round(self._capture.get(cv2.CAP_PROP_ORIENTATION_META))) % 360
-        self.declared_frames = max(0, int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT)))
+        self.codec = codec_name(self.stream)
+        self.container_format = self._container.format.name
+        self.pixel_format = self.stream.codec_context.pix_fmt or ""
+        self.num_streams = len(self._container.streams)
+        self.moov_first = container == "mp4/mov" and _moov_first(self.path)
+        declared = self.stream.frames
+        if not declared and self._container.duration:
+            declared = int(round(self._container.duration / av.time_base * self.fps))
+        self.declared_frames = max(0, int(declared or 0))
 
     def __enter__(self) -> VideoReader:
         return self
@@ -180,31 +244,52 @@ class VideoReader:
         self.close()
 
     def close(self) -> None:
-        self._capture.release()
+        self._container.close()
+
+    def decoded(self, on_packet: Callable | None = None) -> Iterator[tuple[int, float, av.VideoFrame]]:
+        """Yield ``(frame_index, time_s, frame)`` for every decoded frame; ``time_s`` counts from the first
+        frame (the index over the fps when the file has no timestamps). ``on_packet(packet)`` sees every
+        video packet after it was decoded (for remuxing). A damaged packet is counted and skipped; reading
+        stops at the first demuxer error (a truncated file)."""
+        packets = self._container.demux(self.stream)
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                break
+            except (av.FFmpegError, OSError):
+                self.num_errors += 1
+                break
+            try:
+                frames = packet.decode()
+            except (av.FFmpegError, ValueError):
+                self.num_errors += 1
+                frames = []
+            if on_packet is not None and packet.size:
+                on_packet(packet)
+            for frame in frames:
+                index = self.num_decoded
+                self.num_decoded += 1
+                if self._shape is None:
+                    self._shape = (frame.height, frame.width)
+                    self.rotation = int(round(-frame.rotation)) % 360
+                time_s = float(frame.time) if frame.time is not None else index / self.fps
+                if self._start is None:
+                    self._start = time_s
+                yield index, time_s - self._start, frame
 
     def frames(self, sample_fps: float | None = None) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(frame_index, frame)``; with ``sample_fps`` below the video's, only one frame per
-        output slot (the others are decoded but not converted, which is cheaper)."""
-        step = self.fps / sample_fps if sample_fps and sample_fps < self.fps else 1.0
-        next_slot = 0.0
-        while self._capture.grab():
-            index = self.num_decoded
-            self.num_decoded += 1
-            if index + 1e-6 < next_slot:
-                continue
-            ok, frame = self._capture.retrieve()
-            if not ok:
-                raise VideoError(f"{self.path}: frame {index} decoded but could not be converted", "corrupt")
-            self._shape = frame.shape[:2]
-            next_slot += step
-            yield index, frame
+        """Yield ``(frame_index, frame)`` upright BGR; with ``sample_fps`` below the video's, only the first
+        frame of each ``1 / sample_fps`` time slot (the others are decoded but not converted)."""
+        slots = SlotSampler(min(sample_fps, self.fps) if sample_fps else None)
+        for index, time_s, frame in self.decoded():
+            if slots.take(time_s) is not None:
+                yield index, upright(frame.to_ndarray(format="bgr24"), self.rotation)
 
     def count_rest(self) -> int:
-        """Decode (without converting) the frames not read yet; return the total decoded."""
-        if self._shape is None:
-            next(self.frames(), None)
-        while self._capture.grab():
-            self.num_decoded += 1
+        """Decode the frames not read yet; return the total decoded."""
+        for _ in self.decoded():
+            pass
         return self.num_decoded
 
     def info(self) -> VideoInfo:
@@ -214,14 +299,15 @@ class VideoReader:
         decoded than the container declares (see :data:`TRUNCATED_RATIO`).
         """
         if self.num_decoded == 0 or self._shape is None:
-            raise VideoError(f"{self.path}: opens as video but no frame decodes", "zero_frames")
+            reason = "corrupt" if self.num_errors else "zero_frames"
+            raise VideoError(f"{self.path}: opens as video but no frame decodes", reason)
         if self.declared_frames and self.num_decoded < TRUNCATED_RATIO * self.declared_frames:
             raise VideoError(
                 f"{self.path}: truncated or corrupt, decoded {self.num_decoded} of the "
                 f"{self.declared_frames} frames the container declares",
                 "truncated",
             )
-        height, width = self._shape
+        height, width = self._shape if self.rotation in (0, 180) else self._shape[::-1]
         return VideoInfo(
             path=str(self.path),
             num_frames=self.num_decoded,
@@ -232,7 +318,38 @@ class VideoReader:
             codec=self.codec,
             rotation=self.rotation,
             declared_frames=self.declared_frames,
+            container=self.container_format,
+            pixel_format=self.pixel_format,
+            streams=self.num_streams,
+            moov_first=self.moov_first,
         )
+
+
+TIME_TOLERANCE_S = 1e-3  # WebM stores times in milliseconds: 333 ms is frame 10 of 30 fps, slot 4 of 12 fps
+
+
+class SlotSampler:
+    """Picks the first frame of each ``1 / fps`` time slot (variable frame rate safe); ``fps=None`` keeps
+    every frame, numbering slots by frame.
+
+    >>> sampler = SlotSampler(12)
+    >>> [sampler.take(i / 30) for i in range(6)]
+    [0, None, None, 1, None, 2]
+    """
+
+    def __init__(self, fps: float | None):
+        self.fps = fps
+        self._last = -1
+        self._count = 0
+
+    def take(self, time_s: float) -> int | None:
+        """The slot number if the frame at ``time_s`` starts a new slot, else None."""
+        slot = int(np.floor((time_s + TIME_TOLERANCE_S) * self.fps)) if self.fps else self._count
+        self._count += 1
+        if slot <= self._last:
+            return None
+        self._last = slot
+        return slot
 
 
 def _probe_here(path: str | Path) -> VideoInfo:
@@ -255,6 +372,132 @@ def probe(path: str | Path, timeout_s: float | None = None) -> VideoInfo:
     return result
 
 
+# ---- the browser-playable copy --------------------------------------------------------------------
+def playable_policy(info: VideoInfo) -> str:
+    """``keep`` (already a clean playable file), ``remux`` (playable codec, other container or extra
+    streams) or ``transcode`` (a codec or pixel format browsers do not play)."""
+    if info.codec not in PLAYABLE_CODECS or info.pixel_format not in PLAYABLE_PIXEL_FORMATS:
+        return "transcode"
+    clean_mp4 = info.container.startswith("mov,mp4") and info.moov_first and info.codec in ("h264", "av1")
+    clean_webm = "webm" in info.container and info.codec in ("vp8", "vp9", "av1")
+    return "keep" if info.streams == 1 and (clean_mp4 or clean_webm) else "remux"
+
+
+def media_format(info: VideoInfo, policy: str) -> str:
+    """``mp4`` or ``webm``: the container of the playable copy (H.264 and transcodes in MP4, VP8/VP9 in
+    WebM, AV1 where it came from)."""
+    if policy == "transcode" or info.codec == "h264":
+        return MP4_FORMAT
+    if info.codec == "av1":
+        return MP4_FORMAT if info.container.startswith("mov,mp4") else WEBM_FORMAT
+    return WEBM_FORMAT
+
+
+def _temp_path(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
+def link_or_copy(source: str | Path, path: str | Path) -> Path:
+    """Hard-link ``source`` at ``path`` (a copy across file systems), atomically replacing ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_path(path)
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(source, tmp)
+    except OSError:
+        shutil.copyfile(source, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+class _AtomicOutput:
+    """A PyAV output container written to a hidden temp file, renamed to ``path`` on :meth:`close`."""
+
+    def __init__(self, path: str | Path, container_format: str):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = _temp_path(self.path)
+        options = {"movflags": "+faststart"} if container_format == MP4_FORMAT else {}
+        self._output = av.open(str(self._tmp), "w", format=container_format, options=options)
+        self.num_frames = 0
+
+    def _finish(self) -> None:
+        pass
+
+    def close(self) -> Path:
+        try:
+            self._finish()
+            self._output.close()
+        except BaseException:
+            self.abort()
+            raise
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._output.close()
+        except (av.FFmpegError, OSError, ValueError):
+            pass
+        self._tmp.unlink(missing_ok=True)
+
+
+class Remuxer(_AtomicOutput):
+    """Copies the packets of one video stream into a new MP4 (index at the front) or WebM, no re-encode;
+    the display matrix travels with the stream parameters."""
+
+    def __init__(self, path: str | Path, stream, container_format: str):
+        super().__init__(path, container_format)
+        self._stream = self._output.add_stream_from_template(stream)
+
+    def add(self, packet) -> None:
+        """Mux one packet of the source stream (call after decoding it: muxing takes its data)."""
+        if packet.dts is None:
+            return
+        packet.stream = self._stream
+        self._output.mux(packet)
+        self.num_frames += 1
+
+
+class H264Writer(_AtomicOutput):
+    """Encodes upright BGR frames to H.264 in MP4 (libx264, CRF :data:`TRANSCODE_CRF`, preset
+    :data:`TRANSCODE_PRESET`, yuv420p, index at the front), frames placed at ``slot / fps`` seconds."""
+
+    def __init__(self, path: str | Path, fps: float, size_wh: tuple[int, int], crf: int = TRANSCODE_CRF,
+                 preset: str = TRANSCODE_PRESET):  # fmt: skip
+        super().__init__(path, MP4_FORMAT)
+        rate = Fraction(fps).limit_denominator(1001)
+        self._stream = self._output.add_stream("libx264", rate=rate, options={"crf": str(crf), "preset": preset})
+        self._stream.width, self._stream.height = size_wh
+        self._stream.pix_fmt = "yuv420p"
+        self._stream.codec_context.time_base = 1 / rate
+        self.size_wh = size_wh
+
+    def write(self, frame_bgr: np.ndarray, slot: int | None = None) -> None:
+        """Encode one frame of size ``size_wh`` at time slot ``slot`` (default: the next one)."""
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame_bgr), format="bgr24")
+        frame.pts = self.num_frames if slot is None else slot
+        frame.time_base = self._stream.codec_context.time_base
+        self._output.mux(self._stream.encode(frame))
+        self.num_frames += 1
+
+    def _finish(self) -> None:
+        self._output.mux(self._stream.encode(None))
+
+
+def even_size(width: int, height: int, target_height: int | None) -> tuple[int, int]:
+    """``(width, height)`` scaled to ``target_height`` (None: the source height), both rounded to even
+    (H.264 in 4:2:0 needs even sides).
+
+    >>> even_size(1080, 1920, 240), even_size(1081, 1919, None)
+    ((136, 240), (1080, 1918))
+    """
+    if target_height is None:
+        return max(2, width // 2 * 2), max(2, height // 2 * 2)
+    return output_size(width, height, max(2, target_height // 2 * 2))
+
+
 def output_size(width: int, height: int, target_height: int) -> tuple[int, int]:
     """``(width, height)`` scaled to ``target_height`` keeping the aspect ratio, width rounded to even.
 
@@ -275,6 +518,61 @@ def resize_to_height(frame: np.ndarray, target_height: int) -> np.ndarray:
     return cv2.resize(frame, size, interpolation=interpolation)
 
 
+def encode_video(
+    path: str | Path,
+    frames: np.ndarray | list[np.ndarray],
+    fps: float,
+    codec: str = "libx264",
+    *,
+    rotation: int = 0,
+    times_s: Sequence[float] | None = None,
+    audio: bool = False,
+    container_format: str | None = None,
+    pixel_format: str = "yuv420p",
+    options: dict[str, str] | None = None,
+) -> Path:
+    """Encode BGR uint8 ``frames`` with PyAV's ``codec`` (``libx264``, ``libx265``, ``libvpx-vp9``,
+    ``libsvtav1``, ``mpeg4``, ``mjpeg``); the container follows the suffix unless ``container_format``.
+
+    ``rotation`` (clockwise degrees) writes the display matrix a phone writes: the frames are stored as
+    given and a player shows them turned. ``times_s`` gives each frame's time (variable frame rate);
+    ``audio`` adds a silent AAC (MP4) or Opus (WebM/MKV) track. Files are written as they are (for
+    tests and samples), not atomically.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    height, width = frames[0].shape[:2]
+    quiet = {"x265-params": "log-level=none"} if codec == "libx265" else {}
+    with av.open(str(path), "w", format=container_format) as output:
+        rate = Fraction(fps).limit_denominator(1001)
+        time_base = Fraction(1, 1000) if times_s is not None else 1 / rate
+        stream = output.add_stream(codec, rate=rate, options={**quiet, **(options or {})})
+        stream.width, stream.height, stream.pix_fmt = width, height, pixel_format
+        stream.codec_context.time_base = time_base
+        if rotation:
+            stream.set_display_rotation(-rotation)
+        sound = None
+        if audio:
+            webm = path.suffix.lower() in (".webm", ".mkv")
+            sound = output.add_stream("libopus" if webm else "aac", rate=48000 if webm else 16000, layout="mono")
+        for i, image in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
+            frame.pts = int(round(times_s[i] * 1000)) if times_s is not None else i
+            frame.time_base = time_base
+            output.mux(stream.encode(frame))
+        output.mux(stream.encode(None))
+        if sound is not None:
+            samples = sound.codec_context.frame_size or 1024
+            seconds = (times_s[-1] if times_s is not None else len(frames) / fps) + 0.1
+            for k in range(int(seconds * sound.rate / samples) + 1):
+                chunk = av.AudioFrame.from_ndarray(np.zeros((1, samples), np.float32), format="fltp", layout="mono")
+                chunk.sample_rate, chunk.pts = sound.rate, k * samples
+                output.mux(sound.encode(chunk))
+            output.mux(sound.encode(None))
+    return path
+
+
+# ---- OpenCV writers and readers of plain files -----------------------------------------------------
 def _open_writer(path: Path, fourcc: str, fps: float, size_wh: tuple[int, int]) -> cv2.VideoWriter:
     """``cv2.VideoWriter`` without its notice that WebM has no codec tags (printed straight to fd 2 by
     OpenCV's FFmpeg backend at every open, before it falls back to the right codec). Callers check
@@ -291,15 +589,13 @@ def _open_writer(path: Path, fourcc: str, fps: float, size_wh: tuple[int, int]) 
 
 
 class WebmWriter:
-    """Writes a browser-playable VP9 WebM atomically: frames go to a hidden temp file renamed on close.
-
-    Frames must already have the size given; :meth:`abort` drops the temp file.
-    """
+    """Writes a VP9 (or ``fourcc``) WebM with OpenCV atomically: frames go to a hidden temp file renamed
+    on close. Frames must already have the size given; :meth:`abort` drops the temp file."""
 
     def __init__(self, path: str | Path, fps: float, size_wh: tuple[int, int], fourcc: str = WEBM_FOURCC):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.tmp{self.path.suffix}")
+        self._tmp = _temp_path(self.path)
         self._writer = _open_writer(self._tmp, fourcc, fps, size_wh)
         if not self._writer.isOpened():
             raise OSError(f"{self.path}: OpenCV cannot write {fourcc} video here")
@@ -335,7 +631,9 @@ def write_jpeg(path: str | Path, frame: np.ndarray, quality: int = 90) -> Path:
 def write_video(
     path: str | Path, frames: np.ndarray | list[np.ndarray], fps: float, fourcc: str = WEBM_FOURCC
 ) -> Path:
-    """Write BGR uint8 ``frames`` (T, H, W, 3) to ``path`` with ``fourcc``; raise OSError if OpenCV cannot."""
+    """Write BGR uint8 ``frames`` (T, H, W, 3) to ``path`` with OpenCV's ``fourcc`` (``VP90``, ``VP80``,
+    ``mp4v``, ``MJPG``, ``XVID``); raise OSError if OpenCV cannot. See :func:`encode_video` for H.264,
+    HEVC, rotation, audio and variable frame rate."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     height, width = frames[0].shape[:2]
@@ -351,21 +649,16 @@ def write_video(
 
 
 def read_frames(path: str | Path, max_frames: int | None = None) -> np.ndarray:
-    """Decode ``path`` into a (T, H, W, 3) BGR uint8 array; raise OSError naming the file if unreadable."""
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise OSError(f"{path}: OpenCV cannot open this file as a video")
+    """Decode ``path`` into a (T, H, W, 3) upright BGR uint8 array; raise :class:`VideoError` (an
+    OSError) naming the file if it cannot be read."""
     frames = []
-    try:
-        while max_frames is None or len(frames) < max_frames:
-            ok, frame = capture.read()
-            if not ok:
-                break
+    with VideoReader(path) as reader:
+        for _, frame in reader.frames():
             frames.append(frame)
-    finally:
-        capture.release()
+            if max_frames is not None and len(frames) >= max_frames:
+                break
     if not frames:
-        raise OSError(f"{path}: no frames could be decoded")
+        raise VideoError(f"{path}: no frames could be decoded", "zero_frames")
     return np.stack(frames)
 
 
