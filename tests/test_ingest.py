@@ -98,14 +98,20 @@ def test_clip_rows(ingested, recordings):
         assert Path(row["video_path"]).is_absolute()
         assert (row["source"], row["source_split"], row["video_status"]) == ("self", "self", "ok")
         assert row["num_frames"] == 24, name
-        assert row["media_path"] == f"self/{row['sha256'][:16]}/video.webm"
         copy = probe(ws.media_dir / row["media_path"])
-        assert copy.height == HEIGHT and copy.width % 2 == 0 and copy.codec == "VP80"
-        assert copy.fps == min(12.0, row["fps"])
+        if name == "pick_spoon.webm":  # VP9 WebM with one stream plays as it is: the file itself, linked
+            assert row["media_path"] == f"self/{row['sha256'][:16]}/video.webm"
+            assert (ws.media_dir / row["media_path"]).read_bytes() == (recordings / name).read_bytes()
+            assert (copy.codec, copy.height, copy.fps) == ("vp9", row["height"], row["fps"])
+        else:  # MPEG-4 Part 2 and MJPEG are transcoded to H.264 at 12 fps (or the source's lower rate)
+            assert row["media_path"] == f"self/{row['sha256'][:16]}/video.mp4"
+            assert (copy.codec, copy.pixel_format, copy.height) == ("h264", "yuv420p", HEIGHT)
+            assert copy.width % 2 == 0 and copy.moov_first
+            assert copy.fps == min(12.0, row["fps"])
         assert (ws.media_dir / row["thumbnail_path"]).is_file()
         assert 1 <= len(row["keyframes"]) <= 8 and row["keyframes"] == sorted(row["keyframes"])
         assert all((ws.media_dir / p).is_file() for p in row["keyframe_paths"])
-    assert rows["pour.MOV"]["fps"] == 30.0 and rows["push_box.avi"]["codec"] == "MJPG"
+    assert rows["pour.MOV"]["fps"] == 30.0 and rows["push_box.avi"]["codec"] == "mjpeg"
     phone = rows["phone.mp4"]
     assert phone["rotation"] == 90 and (phone["width"], phone["height"]) == (72, 96)
     phone_copy = probe(ws.media_dir / phone["media_path"])
@@ -231,15 +237,18 @@ def test_sidecar_shapes_and_errors(tmp_path):
 
 def test_cli_ingest(tmp_path):
     src = tmp_path / "videos"
-    write_video(src / "a.webm", scene(), 12)
+    write_video(src / "a.mp4", scene(), 12, fourcc="mp4v")
     (src / "b.mp4").write_text("text")
     result = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--height", "48",
-                                      "--jobs", "2", "--top-m", "2", "--codec", "vp9"])  # fmt: skip
+                                      "--jobs", "2", "--top-m", "2"])  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "2 files: 1 ingested, 0 duplicates, 0 skipped (already ingested), 1 rejected" in result.output
     assert "rejected b.mp4: not_a_video" in result.output
     [row] = Workspace.open(tmp_path / "ws").load_clips().to_pylist()
     assert len(row["keyframes"]) <= 2
-    assert probe(tmp_path / "ws" / "media" / row["media_path"]).codec == "VP90"
+    copy = probe(tmp_path / "ws" / "media" / row["media_path"])
+    assert (copy.codec, copy.height) == ("h264", 48)
     usage = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--fps", "0"])
     assert usage.exit_code == 2 and "--fps" in usage.output
+    usage = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--height", "tall"])
+    assert usage.exit_code == 2 and "'source'" in usage.output and "'tall'" in usage.output

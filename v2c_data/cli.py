@@ -278,18 +278,26 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
 
 
 # ---- v2c ingest / v2c keyframes --------------------------------------------------------------------
+def _media_height(value: str) -> int | None:
+    if value.strip().lower() == "source":
+        return None
+    if not value.strip().isdigit() or int(value) < 2:
+        raise click.BadParameter(f"expected a height in pixels (>= 2) or 'source', got {value!r}")
+    return int(value)
+
+
 @cli.command("ingest")
 @click.argument("directory", type=EXISTING_DIR)
 @click.option("--workspace", type=WORKSPACE, required=True, help="Workspace folder (created if missing).")
 @click.option("--labels", type=EXISTING_FILE, help="CSV or JSON sidecar: file name -> command (or action/object/...).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=12.0, show_default=True,
-              help="Frame rate of the playable copy and of keyframe scoring (never above the source's).")
-@click.option("--height", type=click.IntRange(min=2), default=240, show_default=True,
-              help="Height in pixels of the playable copy (width keeps the aspect, rounded to even).")
+              help="Frame rate of keyframe scoring and of transcoded copies (never above the source's).")
+@click.option("--height", default="240", show_default=True, callback=lambda ctx, param, value: _media_height(value),
+              help="Height in pixels of transcoded copies (HEVC, MPEG-4, MJPEG, ...; width keeps the aspect), or "
+                   "'source' to keep the source height. Browser-playable files (H.264, VP8, VP9, AV1) are kept "
+                   "or remuxed at their own size, never re-encoded.")  # fmt: skip
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--codec", type=click.Choice(["vp8", "vp9"]), default="vp8", show_default=True,
-              help="WebM codec of the playable copy: vp8 encodes ~9x faster, vp9 files are ~1.7x smaller.")
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")

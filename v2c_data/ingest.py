@@ -15,8 +15,16 @@ A JSON sidecar is an object ``{"put_03.MOV": "put apple into bowl", ...}`` (valu
 
 Each new file is hashed (the clip id is ``self:`` + the first 16 hex digits of its sha256, so a copy under
 another name is a duplicate), decoded once in a worker process under a timeout (probe, keyframes, a
-12 fps / 240 px VP9 WebM copy and a thumbnail under ``WS/media/self/<hash>/``), and becomes one row of
+browser-playable copy and a thumbnail under ``WS/media/self/<hash>/``), and becomes one row of
 ``clips.parquet``: split ``self`` when labelled, ``unlabelled`` when not (label it in the review UI).
+
+The playable copy (:func:`v2c_data.video.playable_policy`) is the file itself, hard-linked, when a browser
+plays it as it is (H.264/AV1 in an MP4 with its index at the front, VP8/VP9/AV1 in WebM, one video
+stream); the same video packets remuxed into a new MP4 (index at the front) or WebM when only the
+container is in the way (phone MP4s with the index at the end, audio tracks, MKV); and otherwise (HEVC
+from iPhones, MPEG-4 Part 2, MJPEG, 10-bit) an H.264 MP4 transcoded at ``fps`` and ``height`` px (240 by
+default, like SSv2; ``height=None``, ``--height source``, keeps the source's). Kept and remuxed copies keep
+every frame at the source's rate and size: nothing is re-encoded.
 Every file found lands in exactly one count of ``WS/reports/ingest.json``: ingested, duplicates, skipped
 (already ingested from the same path) or rejected (also in ``rejected.parquet`` with its reason).
 """
@@ -40,7 +48,14 @@ from v2c_data import schema, video
 from v2c_data.commands import PREPOSITIONS, CommandError, parse_command, render_command
 from v2c_data.errors import V2CError
 from v2c_data.objects import clip_object_set, normalize
-from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, scan_video
+from v2c_data.pipeline.keyframes import (
+    DEFAULT_TAU,
+    DEFAULT_TOP_M,
+    KEYFRAME_DIR,
+    THUMBNAIL_NAME,
+    StreamingSelector,
+    VideoScan,
+)
 from v2c_data.workspace import Workspace
 
 SOURCE = "self"
@@ -249,10 +264,72 @@ def scan_to_row(clip_id: str, path: Path, scan, media_prefix: str, label: dict |
     }
 
 
-def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int, tau: float, top_m: int, fourcc: str):
+def scan_recording(
+    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = video.DEFAULT_MEDIA_HEIGHT,
+    tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
+) -> VideoScan:  # fmt: skip
+    """Read ``path`` once: count its frames, score keyframes on the frames sampled at ``sample_fps`` (gray,
+    full resolution), keep the top-M as JPEGs under ``out_dir/keyframes/``, and write the playable copy
+    (kept, remuxed while decoding, or transcoded to ``height`` px; see the module docstring) and a thumbnail.
+
+    Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
+    half-written is left behind then.
+    """
+    out = Path(out_dir)
+    selector = StreamingSelector(tau=tau, top_m=top_m)
+    with video.VideoReader(path) as reader:
+        policy = video.playable_policy(reader)
+        media_file = f"video.{video.media_format(reader, policy)}"
+        media_fps = min(float(sample_fps), reader.fps) if policy == "transcode" else reader.fps
+        slots = video.SlotSampler(min(float(sample_fps), reader.fps))
+        remuxer = video.Remuxer(out / media_file, reader.stream, video.media_format(reader, policy)) if (
+            policy == "remux") else None  # fmt: skip
+        writer = None
+        try:
+            for index, time_s, frame in reader.decoded(on_packet=remuxer.add if remuxer else None):
+                slot = slots.take(time_s)
+                if slot is None:
+                    continue
+                selector.add(index, frame.to_ndarray(format="gray"), payload=frame)
+                if policy == "transcode":
+                    if writer is None:
+                        upright_wh = (frame.width, frame.height)[:: 1 if reader.rotation in (0, 180) else -1]
+                        size = video.even_size(*upright_wh, height)
+                        writer = video.H264Writer(out / media_file, media_fps, size)
+                    stored = size if reader.rotation in (0, 180) else size[::-1]
+                    small = frame.reformat(width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
+                    writer.write(video.upright(small.to_ndarray(), reader.rotation), slot)
+            info = reader.info()
+            for output in (remuxer, writer):
+                if output is not None:
+                    output.close()
+        except BaseException:
+            for output in (remuxer, writer):
+                if output is not None:
+                    output.abort()
+            raise
+    if policy == "keep":
+        video.link_or_copy(path, out / media_file)
+    for stale in out.glob("video.*"):
+        if stale.name != media_file:
+            stale.unlink()
+    indices, frames, fallback = selector.result()
+    keyframe_dir = out / KEYFRAME_DIR
+    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
+        stale.unlink()
+    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
+    images = [video.upright(frame.to_ndarray(format="bgr24"), info.rotation) for frame in frames]
+    for name, image in zip(names, images, strict=True):
+        video.write_jpeg(out / name, image)
+    middle = images[len(images) // 2]
+    video.write_jpeg(out / THUMBNAIL_NAME, video.resize_to_height(middle, height or video.DEFAULT_MEDIA_HEIGHT))
+    return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
+                     media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
+
+
+def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int | None, tau: float, top_m: int):
     """Worker task: one pass over a new file (the hash is known already)."""
-    scan = scan_video(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m, transcode=True,
-                      fourcc=fourcc)  # fmt: skip
+    scan = scan_recording(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m)
     return type(scan)(**{**scan.__dict__, "sha256": sha256})
 
 
@@ -262,26 +339,23 @@ def ingest_recorded(
     workspace: str | Path,
     labels: str | Path | None = None,
     fps: float = 12.0,
-    height: int = 240,
+    height: int | None = video.DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
     jobs: int = 1,
     timeout_s: float | None = 300.0,
     progress: bool = True,
-    codec: str = "vp8",
 ) -> dict:
     """Ingest every video under ``directory`` into ``workspace`` (created if missing); return the report.
 
-    The playable copies are WebM in ``codec`` (``vp8``, fast, or ``vp9``, smaller; see
-    :data:`~v2c_data.video.MEDIA_CODECS`).
+    ``height`` is the height of transcoded copies (None: the source's); kept and remuxed copies are the
+    source's own frames (see the module docstring).
 
     Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
     decode in parallel; a file still decoding after ``timeout_s`` seconds is killed and rejected.
     """
-    if fps <= 0 or height < 2:
-        raise V2CError(f"--fps must be > 0 and --height >= 2, got fps={fps}, height={height}")
-    if codec not in video.MEDIA_CODECS:
-        raise V2CError(f"codec {codec!r} is not one of {sorted(video.MEDIA_CODECS)}")
+    if fps <= 0 or (height is not None and height < 2):
+        raise V2CError(f"--fps must be > 0 and --height >= 2 (or 'source'), got fps={fps}, height={height}")
     root = Path(directory).resolve()
     files = find_videos(root)
     names = [p.relative_to(root).as_posix() for p in files]
@@ -290,9 +364,7 @@ def ingest_recorded(
     ws = Workspace.create(workspace)
     with ws.lock("ingest"):
         state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
-        return state.run(
-            fps, height, tau, top_m, jobs, timeout_s, progress, video.MEDIA_CODECS[codec]
-        )
+        return state.run(fps, height, tau, top_m, jobs, timeout_s, progress)
 
 
 class _Ingest:
@@ -318,7 +390,7 @@ class _Ingest:
             self.ws.replace_clips(schema.from_rows(rows, schema.CLIPS, "ingested clips"))
             self.pending_rows = []
 
-    def run(self, fps, height, tau, top_m, jobs, timeout_s, progress, fourcc) -> dict:
+    def run(self, fps, height, tau, top_m, jobs, timeout_s, progress) -> dict:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             hashes = list(pool.map(_hash_or_reason, self.files))
         clips = self.ws.load_clips()
@@ -347,7 +419,7 @@ class _Ingest:
             else:
                 seen[sha] = path
                 out_dir = self.ws.clip_media_dir(clip_id_of(sha))
-                tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m, fourcc))
+                tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m))
                 task_files.append((path, name, sha))
         self._decode(tasks, task_files, jobs, timeout_s, progress)
         self.flush()
@@ -369,6 +441,7 @@ class _Ingest:
                     prefix = self.ws.clip_media_dir(clip_id).relative_to(self.ws.media_dir).as_posix()
                     self.pending_rows.append(scan_to_row(clip_id, path, result, prefix, self.label_of.get(name)))
                     self.counts["ingested"] += 1
+                    self.counts[f"copy_{video.playable_policy(result.info)}"] += 1
                     self.counts["labels_applied"] += name in self.label_of
                 if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
                     self.flush()
@@ -412,6 +485,7 @@ class _Ingest:
             "rejected_files": [{k: r[k] for k in ("file", "reason", "detail")} for r in self.rejected],
             "duplicate_files": self.duplicates,
             "splits": dict(Counter(mine["split"].to_pylist())),
+            "playable_copies": {policy: self.counts[f"copy_{policy}"] for policy in ("keep", "remux", "transcode")},
             "labels": {
                 "file": self.labels_path,
                 "rows": self.num_label_rows,

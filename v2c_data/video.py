@@ -103,9 +103,10 @@ class VideoInfo:
 
     ``rotation`` (0/90/180/270, clockwise) is the container's display rotation, already applied to the
     frames and to ``width``/``height``; ``declared_frames`` is the container's own (untrusted) count, 0 if
-    unknown. ``codec`` is FFmpeg's codec name (``h264``, ``hevc``, ``vp9``, ...), ``container`` the
-    demuxer's (``mov,mp4,m4a,3gp,3g2,mj2``, ``matroska,webm``, ``avi``), ``pixel_format`` the decoded one,
-    ``streams`` the number of streams of all kinds (audio, data, ...) in the file.
+    unknown. ``codec`` is FFmpeg's codec name (``h264``, ``hevc``, ``vp9``, ...), ``container_format``
+    the demuxer's (``mov,mp4,m4a,3gp,3g2,mj2``, ``matroska,webm``, ``avi``), ``pixel_format`` the coded
+    one, ``num_streams`` the streams of all kinds (audio, data, ...) in the file, ``moov_first`` whether
+    an MP4's index precedes its data.
     """
 
     path: str
@@ -117,9 +118,9 @@ class VideoInfo:
     codec: str
     rotation: int
     declared_frames: int = 0
-    container: str = ""
+    container_format: str = ""
     pixel_format: str = ""
-    streams: int = 1
+    num_streams: int = 1
     moov_first: bool = False
 
     def to_dict(self) -> dict:
@@ -318,9 +319,9 @@ class VideoReader:
             codec=self.codec,
             rotation=self.rotation,
             declared_frames=self.declared_frames,
-            container=self.container_format,
+            container_format=self.container_format,
             pixel_format=self.pixel_format,
-            streams=self.num_streams,
+            num_streams=self.num_streams,
             moov_first=self.moov_first,
         )
 
@@ -373,23 +374,27 @@ def probe(path: str | Path, timeout_s: float | None = None) -> VideoInfo:
 
 
 # ---- the browser-playable copy --------------------------------------------------------------------
-def playable_policy(info: VideoInfo) -> str:
-    """``keep`` (already a clean playable file), ``remux`` (playable codec, other container or extra
-    streams) or ``transcode`` (a codec or pixel format browsers do not play)."""
+def playable_policy(info: VideoInfo | VideoReader) -> str:
+    """``keep`` (already a clean playable file: one video stream, MP4 with its index at the front, or
+    WebM), ``remux`` (a playable codec in another container, with other streams, or the MP4 index at the
+    end) or ``transcode`` (a codec or pixel format browsers do not play). Known from the container alone,
+    so a :class:`VideoReader` that has not decoded yet can be asked."""
     if info.codec not in PLAYABLE_CODECS or info.pixel_format not in PLAYABLE_PIXEL_FORMATS:
         return "transcode"
-    clean_mp4 = info.container.startswith("mov,mp4") and info.moov_first and info.codec in ("h264", "av1")
-    clean_webm = "webm" in info.container and info.codec in ("vp8", "vp9", "av1")
-    return "keep" if info.streams == 1 and (clean_mp4 or clean_webm) else "remux"
+    mp4 = info.container_format.startswith("mov,mp4")
+    clean_mp4 = mp4 and info.moov_first and info.codec in ("h264", "av1")
+    clean_webm = info.container_format == "matroska,webm" and info.codec in ("vp8", "vp9", "av1") and not (
+        str(info.path).lower().endswith((".mkv", ".mka")))
+    return "keep" if info.num_streams == 1 and (clean_mp4 or clean_webm) else "remux"
 
 
-def media_format(info: VideoInfo, policy: str) -> str:
+def media_format(info: VideoInfo | VideoReader, policy: str) -> str:
     """``mp4`` or ``webm``: the container of the playable copy (H.264 and transcodes in MP4, VP8/VP9 in
     WebM, AV1 where it came from)."""
     if policy == "transcode" or info.codec == "h264":
         return MP4_FORMAT
     if info.codec == "av1":
-        return MP4_FORMAT if info.container.startswith("mov,mp4") else WEBM_FORMAT
+        return MP4_FORMAT if info.container_format.startswith("mov,mp4") else WEBM_FORMAT
     return WEBM_FORMAT
 
 
@@ -530,20 +535,22 @@ def encode_video(
     container_format: str | None = None,
     pixel_format: str = "yuv420p",
     options: dict[str, str] | None = None,
+    faststart: bool = False,
 ) -> Path:
     """Encode BGR uint8 ``frames`` with PyAV's ``codec`` (``libx264``, ``libx265``, ``libvpx-vp9``,
     ``libsvtav1``, ``mpeg4``, ``mjpeg``); the container follows the suffix unless ``container_format``.
 
     ``rotation`` (clockwise degrees) writes the display matrix a phone writes: the frames are stored as
     given and a player shows them turned. ``times_s`` gives each frame's time (variable frame rate);
-    ``audio`` adds a silent AAC (MP4) or Opus (WebM/MKV) track. Files are written as they are (for
-    tests and samples), not atomically.
+    ``audio`` adds a silent AAC (MP4) or Opus (WebM/MKV) track; ``faststart`` puts an MP4's index first.
+    Files are written as they are (for tests and samples), not atomically.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     height, width = frames[0].shape[:2]
     quiet = {"x265-params": "log-level=none"} if codec == "libx265" else {}
-    with av.open(str(path), "w", format=container_format) as output:
+    muxer = {"movflags": "+faststart"} if faststart else {}
+    with av.open(str(path), "w", format=container_format, options=muxer) as output:
         rate = Fraction(fps).limit_denominator(1001)
         time_base = Fraction(1, 1000) if times_s is not None else 1 / rate
         stream = output.add_stream(codec, rate=rate, options={**quiet, **(options or {})})
