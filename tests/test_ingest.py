@@ -15,7 +15,7 @@ from test_video import write_rotated_mp4
 from v2c_data import schema
 from v2c_data.cli import cli
 from v2c_data.ingest import LabelError, clip_id_of, ingest_recorded, label_to_columns, load_label_rows
-from v2c_data.video import probe, sha256_file, write_video
+from v2c_data.video import VideoReader, probe, sha256_file, write_video
 from v2c_data.workspace import Workspace, WorkspaceLocked
 
 HEIGHT = 60  # small playable copies keep the tests fast
@@ -252,3 +252,89 @@ def test_cli_ingest(tmp_path):
     assert usage.exit_code == 2 and "--fps" in usage.output
     usage = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--height", "tall"])
     assert usage.exit_code == 2 and "'source'" in usage.output and "'tall'" in usage.output
+
+
+# ---- phone recordings written with PyAV: what the playable copy is -----------------------------------
+@pytest.fixture(scope="module")
+def phone_recordings(tmp_path_factory) -> Path:
+    """H.264 portrait phone MP4 (rotation, audio), HEVC MP4, VP9 WebM (with and without audio), a
+    variable-frame-rate HEVC, a faststart H.264 with no audio, and a truncated H.264."""
+    from test_video import write_phone_h264
+
+    from v2c_data.video import encode_video
+
+    root = tmp_path_factory.mktemp("phone")
+    write_phone_h264(root / "IMG_0001.MP4")
+    encode_video(root / "IMG_0002.MOV", scene(num_frames=24, seed=11), 30, "libx265", rotation=90)
+    encode_video(root / "clean.webm", scene(seed=12), 24, "libvpx-vp9", options={"deadline": "realtime"})
+    encode_video(root / "talk.webm", scene(seed=13), 24, "libvpx-vp9", audio=True, options={"deadline": "realtime"})
+    encode_video(root / "clean.mp4", scene(seed=14), 25, faststart=True)
+    times = [i / 30 for i in range(12)] + [0.8 + i / 60 for i in range(12)]  # 30 fps, then 60 fps after a gap
+    encode_video(root / "vfr.mp4", scene(num_frames=24, seed=15), 30, "libx265", times_s=times)
+    full = encode_video(root / "whole.mp4", scene(num_frames=60, seed=16), 30, faststart=True).read_bytes()
+    (root / "whole.mp4").unlink()
+    (root / "cut.mp4").write_bytes(full[: len(full) // 2])
+    return root
+
+
+@pytest.fixture(scope="module")
+def phone_ingested(phone_recordings, tmp_path_factory):
+    ws_root = tmp_path_factory.mktemp("phone-ws") / "ws"
+    report = ingest_recorded(phone_recordings, ws_root, jobs=2, progress=False)
+    rows = {Path(r["video_path"]).name: r for r in Workspace.open(ws_root).load_clips().to_pylist()}
+    return Workspace.open(ws_root), report, rows
+
+
+def test_phone_files_are_kept_remuxed_or_transcoded(phone_ingested, phone_recordings):
+    ws, report, rows = phone_ingested
+    assert report["playable_copies"] == {"keep": 2, "remux": 2, "transcode": 2}
+    assert {r["file"]: r["reason"] for r in report["rejected_files"]} == {"cut.mp4": "truncated"}
+    copies = {name: probe(ws.media_dir / row["media_path"]) for name, row in rows.items()}
+    for name in ("clean.webm", "clean.mp4"):  # played as they are: the same bytes, linked
+        assert (ws.media_dir / rows[name]["media_path"]).read_bytes() == (phone_recordings / name).read_bytes()
+    assert Path(rows["clean.mp4"]["media_path"]).name == "video.mp4"
+    assert Path(rows["clean.webm"]["media_path"]).name == "video.webm"
+    phone, talk = copies["IMG_0001.MP4"], copies["talk.webm"]  # remuxed: same frames, video stream only
+    assert (phone.codec, phone.rotation, phone.width, phone.height, phone.fps) == ("h264", 90, 1080, 1920, 30.0)
+    assert phone.num_streams == 1 and phone.moov_first and phone.num_frames == rows["IMG_0001.MP4"]["num_frames"]
+    assert (talk.codec, talk.num_streams, talk.num_frames) == ("vp9", 1, 24)
+    assert Path(rows["talk.webm"]["media_path"]).name == "video.webm"
+    iphone = copies["IMG_0002.MOV"]  # HEVC: transcoded to H.264, upright, 240 px, 12 fps
+    assert (iphone.codec, iphone.pixel_format, iphone.rotation, iphone.height, iphone.fps) == ("h264", "yuv420p", 0,
+                                                                                               240, 12.0)  # fmt: skip
+    assert iphone.width < iphone.height and iphone.num_frames == 10  # 24 frames at 30 fps: 0.8 s at 12 fps
+    row = rows["IMG_0002.MOV"]
+    assert (row["codec"], row["rotation"], row["width"], row["height"]) == ("hevc", 90, 72, 96)
+
+
+def test_variable_frame_rate_copy_keeps_the_timeline(phone_ingested):
+    ws, _, rows = phone_ingested
+    row = rows["vfr.mp4"]
+    assert row["num_frames"] == 24
+    copy = probe(ws.media_dir / row["media_path"])
+    # one frame per 1/12 s slot that has a source frame: 5 in the first 0.4 s, none in the gap, 3 after
+    assert copy.num_frames == 5 + 3
+    with VideoReader(ws.media_dir / row["media_path"]) as reader:
+        times = [round(time_s * 12) for _, time_s, _ in reader.decoded()]
+    assert times == [0, 1, 2, 3, 4, 9, 10, 11]  # 0.75 s onwards is slot 9: the gap is kept, not closed
+
+
+def test_keyframes_and_thumbnail_of_a_portrait_phone_video_are_upright(phone_ingested):
+    import cv2
+
+    ws, _, rows = phone_ingested
+    row = rows["IMG_0001.MP4"]
+    first = cv2.imread(str(ws.media_dir / row["keyframe_paths"][0]))
+    thumbnail = cv2.imread(str(ws.media_dir / row["thumbnail_path"]))
+    assert first.shape == (1920, 1080, 3) and thumbnail.shape[0] == 240 and thumbnail.shape[1] < 240
+
+
+def test_height_source_keeps_the_source_height(tmp_path, phone_recordings):
+    src = tmp_path / "videos"
+    src.mkdir()
+    shutil.copy(phone_recordings / "IMG_0002.MOV", src)
+    result = CliRunner().invoke(cli, ["ingest", str(src), "--workspace", str(tmp_path / "ws"), "--height", "source"])
+    assert result.exit_code == 0, result.output
+    [row] = Workspace.open(tmp_path / "ws").load_clips().to_pylist()
+    copy = probe(tmp_path / "ws" / "media" / row["media_path"])
+    assert (copy.codec, copy.width, copy.height) == ("h264", 72, 96)

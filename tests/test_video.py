@@ -183,3 +183,105 @@ def test_webm_writer_is_atomic(tmp_path):
     aborted.write(moving_square()[0])
     aborted.abort()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.webm"]
+
+
+# ---- real phone-like inputs written with PyAV: H.264, HEVC, VP9, AV1, rotation, audio, VFR --------------
+def phone_frames(num_frames: int = 6, height: int = 1080, width: int = 1920) -> np.ndarray:
+    """Landscape frames as a phone sensor stores them: a white stripe on the left edge, a moving block."""
+    frames = np.full((num_frames, height, width, 3), 60, np.uint8)
+    frames[:, :, : width // 8] = 255
+    for i in range(num_frames):
+        frames[i, height // 3 : height // 2, width // 4 + 12 * i : width // 2 + 12 * i] = (30, 90, 200)
+    return frames
+
+
+def write_phone_h264(path: Path, num_frames: int = 6, audio: bool = True) -> Path:
+    """An iPhone-like H.264 MP4: 30 fps, 1920x1080 stored with a 90-degree display matrix (1080x1920
+    portrait as shown), an AAC track, the index at the end."""
+    return video.encode_video(path, phone_frames(num_frames), 30, "libx264", rotation=90, audio=audio,
+                              options={"preset": "ultrafast"})  # fmt: skip
+
+
+def test_phone_h264_is_portrait_upright_and_ignores_its_audio(tmp_path):
+    path = write_phone_h264(tmp_path / "IMG_0001.MP4")
+    info = probe(path)
+    assert (info.codec, info.fps, info.num_frames, info.rotation) == ("h264", 30.0, 6, 90)
+    assert (info.width, info.height) == (1080, 1920)  # portrait, as the phone shows it
+    assert info.num_streams == 2 and not info.moov_first
+    assert video.playable_policy(info) == "remux" and video.media_format(info, "remux") == "mp4"
+    with VideoReader(path) as reader:
+        _, first = next(reader.frames())
+    assert first.shape == (1920, 1080, 3)
+    assert first[:100, 500, 0].min() > 200 and first[-100:, 500, 0].max() < 100  # left edge -> top
+
+
+@pytest.mark.parametrize(("codec", "suffix", "name", "policy"), [
+    pytest.param("libx265", ".mp4", "hevc", "transcode", id="hevc-mp4"),
+    pytest.param("libvpx-vp9", ".webm", "vp9", "keep", id="vp9-webm"),
+    pytest.param("libsvtav1", ".mp4", "av1", "remux", id="av1-mp4"),
+    pytest.param("mpeg4", ".mov", "mpeg4", "transcode", id="mpeg4-mov"),
+    pytest.param("libx264", ".mkv", "h264", "remux", id="h264-mkv"),
+])  # fmt: skip
+def test_pyav_inputs_probe_and_policy(tmp_path, codec, suffix, name, policy):
+    path = video.encode_video(tmp_path / f"clip{suffix}", moving_square(num_frames=10), 15, codec)
+    info = probe(path)
+    assert (info.codec, info.num_frames, info.fps, info.width, info.height) == (name, 10, 15.0, 64, 48)
+    assert video.playable_policy(info) == policy
+
+
+def test_ten_bit_h264_is_transcoded(tmp_path):
+    path = video.encode_video(tmp_path / "hdr.mp4", moving_square(), 12, pixel_format="yuv420p10le", faststart=True)
+    info = probe(path)
+    assert (info.codec, info.pixel_format) == ("h264", "yuv420p10le")
+    assert video.playable_policy(info) == "transcode"
+
+
+def test_variable_frame_rate_counts_frames_and_samples_by_time(tmp_path):
+    times = [0.0, 0.03, 0.07, 0.10, 0.5, 0.52, 0.9, 1.0]  # bursts and a 0.4 s gap
+    path = video.encode_video(tmp_path / "vfr.mp4", moving_square(num_frames=len(times)), 30, times_s=times)
+    info = probe(path)
+    assert info.num_frames == len(times)
+    with VideoReader(path) as reader:
+        kept = [index for index, _ in reader.frames(sample_fps=10)]
+    assert kept == [0, 3, 4, 6, 7]  # one frame per 0.1 s slot that has any: 0, 0.1, 0.5, 0.9, 1.0
+
+
+def test_remux_copies_packets_and_keeps_the_rotation(tmp_path):
+    source = write_phone_h264(tmp_path / "IMG_0002.MP4", num_frames=4)
+    out = tmp_path / "copy.mp4"
+    with VideoReader(source) as reader:
+        remuxer = video.Remuxer(out, reader.stream, "mp4")
+        original = [frame.to_ndarray(format="bgr24") for _, _, frame in reader.decoded(on_packet=remuxer.add)]
+        remuxer.close()
+    info = probe(out)
+    assert (info.codec, info.rotation, info.width, info.height, info.num_frames) == ("h264", 90, 1080, 1920, 4)
+    assert info.num_streams == 1 and info.moov_first  # audio dropped, index at the front
+    with VideoReader(out) as reader:
+        copied = [frame.to_ndarray(format="bgr24") for _, _, frame in reader.decoded()]
+    assert all(np.array_equal(a, b) for a, b in zip(original, copied, strict=True))  # no re-encode
+    assert video.playable_policy(info) == "keep"
+
+
+def test_h264_writer_is_atomic_and_browser_safe(tmp_path):
+    writer = video.H264Writer(tmp_path / "out.mp4", 12, (64, 48))
+    for slot, frame in enumerate(moving_square()):
+        writer.write(frame, slot)
+    assert not (tmp_path / "out.mp4").exists()
+    writer.close()
+    info = probe(tmp_path / "out.mp4")
+    assert (info.codec, info.pixel_format, info.num_frames, info.fps, info.moov_first) == ("h264", "yuv420p", 16,
+                                                                                           12.0, True)  # fmt: skip
+    aborted = video.H264Writer(tmp_path / "gone.mp4", 12, (64, 48))
+    aborted.write(moving_square()[0])
+    aborted.abort()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mp4"]
+
+
+@pytest.mark.parametrize("faststart", [pytest.param(False, id="index-at-end"), pytest.param(True, id="index-first")])
+def test_truncated_h264_is_a_reason_not_a_crash(tmp_path, faststart):
+    frames = np.random.default_rng(1).integers(0, 255, (30, 48, 64, 3), dtype=np.uint8)
+    good = video.encode_video(tmp_path / "good.mp4", frames, 30, faststart=faststart)
+    cut = _truncated(good, tmp_path / "cut.mp4")
+    with pytest.raises(VideoError, match="cut.mp4") as caught:
+        probe(cut)
+    assert caught.value.reason == "truncated"
