@@ -7,6 +7,9 @@ A detector is chosen by name, ``NAME[:ARG]``:
 - ``something-else:PATH``: the Something-Else box annotations of SSv2 clips (:mod:`.detect_something_else`);
 - ``hand-object:WEIGHTS``: Shan et al. (CVPR 2020) hand-object detector, when its code and weights are
   installed (:mod:`.detect_hand_object`); keeps its contact state and hand side.
+- ``zero-shot:MODEL[,key=value...]``: an open-vocabulary detector of transformers (Grounding DINO, OWLv2,
+  OWL-ViT; a hub id or a local folder) prompted for ``hand`` and the object names
+  (:mod:`.detect_zero_shot`); contact is estimated from hand-object overlap over time.
 
 Every detector is called as ``detector.detect(frames, frame_indices, clip_id) -> Tracks``: ``frames`` is the
 whole decoded clip (T, H, W, 3) BGR, or None when the clip has no video (only detectors with
@@ -31,7 +34,7 @@ import numpy as np
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.tracks import Tracks
 
-DETECTOR_NAMES = ("motion", "something-else:PATH", "hand-object:WEIGHTS")
+DETECTOR_NAMES = ("motion", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL")
 
 
 class DetectorError(V2CError, ValueError):
@@ -54,7 +57,8 @@ class Detector(Protocol):
 
 
 def load_detector(spec: str) -> Detector:
-    """Build the detector named by ``spec`` (``motion``, ``something-else:PATH``, ``hand-object:WEIGHTS``)."""
+    """Build the detector named by ``spec`` (``motion``, ``something-else:PATH``, ``hand-object:WEIGHTS``,
+    ``zero-shot:MODEL``). Models are loaded on first use, not here."""
     name, _, arg = spec.partition(":")
     if name == "motion":
         from v2c_data.pipeline.detect_motion import MotionDetector
@@ -72,4 +76,8 @@ def load_detector(spec: str) -> Detector:
         if not arg:
             raise DetectorError("detector hand-object needs its weights: hand-object:WEIGHTS")
         return HandObjectDetector(arg)
+    if name == "zero-shot":
+        from v2c_data.pipeline.detect_zero_shot import parse_spec
+
+        return parse_spec(arg)
     raise DetectorError(f"unknown detector {spec!r}; expected one of {', '.join(DETECTOR_NAMES)}")
