@@ -1,25 +1,42 @@
-"""Ingest analysis (probe + sha256 + keyframes, no transcoding) against a plain OpenCV decode of the same files.
+"""Whole ingest (probe + sha256 + keyframes + playable copy) against a plain PyAV decode of the same files.
 
-Target (issue 5): analysis <= 1.3x the plain decode. Two generated sets, measured side by side in this run:
-``phone`` (640x360 mp4v at 30 fps, scored at 12 fps) and ``ssv2`` (320x240 VP9 WebM at 12 fps, every frame
-scored). Each timing is the best of ``--repeats`` interleaved runs, in this process, one file at a time.
-The full ingest work (with the default VP8 copy and thumbnail) is printed too, for information.
+Targets (issue 13): <= 1.5x the plain decode on H.264 phone-like files (the copy is a remux) and <= 4x on
+HEVC ones (the copy is transcoded to 240 px H.264). Two generated sets of ``--clips`` files, the same
+frames in both: ``h264`` (libx264 MP4, 30 fps, ``--width`` x ``--height`` stored with a 90-degree display
+matrix, an AAC track, index at the end, as phones write them) and ``hevc`` (the same in libx265). Per set,
+in this run, interleaved, best of ``--repeats``:
 
-    .venv/bin/python benchmarks/bench_ingest.py [--clips 8] [--frames 120] [--repeats 3]
+- plain decode: PyAV decodes every frame (threaded, as the ingest does), nothing else - the baseline;
+- whole ingest: :func:`v2c_data.ingest.ingest_recorded` into a fresh workspace, in this process
+  (``timeout_s=None``: no worker process, whose start is a fixed cost per run, not per file);
+- old OpenCV path: what ingest did before (OpenCV decode, keyframes, a 12 fps / 240 px VP8 WebM with
+  OpenCV, thumbnail, sha256), for comparison;
+- plain OpenCV decode, for information.
+
+    .venv/bin/python benchmarks/bench_ingest.py [--clips 4] [--frames 90] [--width 1920 --height 1080]
 """
 
 from __future__ import annotations
 
-import argparse
+import os
+import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 
-from v2c_data.pipeline.keyframes import scan_video
-from v2c_data.video import write_video
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Report, make_parser  # noqa: E402
+
+from v2c_data import video  # noqa: E402
+from v2c_data.ingest import ingest_recorded  # noqa: E402
+from v2c_data.pipeline.keyframes import StreamingSelector, to_gray  # noqa: E402
+
+TARGETS = {"h264": "<= 1.5x", "hevc": "<= 4x"}
 
 
 def make_clip(num_frames: int, height: int, width: int, seed: int) -> np.ndarray:
@@ -27,68 +44,118 @@ def make_clip(num_frames: int, height: int, width: int, seed: int) -> np.ndarray
     rng = np.random.default_rng(seed)
     background = cv2.GaussianBlur(rng.integers(0, 255, (height, width, 3), dtype=np.uint8), (0, 0), 3)
     frames = np.repeat(background[None], num_frames, axis=0)
+    block_h, block_w = max(height // 6, 4), max(width // 8, 4)
     for i in range(num_frames):
-        x = int((width - 80) * min(max((i - num_frames / 3) / (num_frames / 3), 0), 1))
-        frames[i, height // 3 : height // 3 + 60, x : x + 80] = (40, 200, 240)
+        x = int((width - block_w) * min(max((i - num_frames / 3) / (num_frames / 3), 0), 1))
+        frames[i, height // 3 : height // 3 + block_h, x : x + block_w] = (40, 200, 240)
     return frames
 
 
-def plain_decode(paths: list[Path]) -> int:
-    """The baseline: read every frame with OpenCV, nothing else."""
+def plain_pyav_decode(paths: list[Path]) -> int:
+    """The baseline: PyAV decodes every frame of every file (threaded), nothing else."""
+    total = 0
+    for path in paths:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            total += sum(1 for _ in container.decode(stream))
+    return total
+
+
+def plain_opencv_decode(paths: list[Path]) -> int:
     total = 0
     for path in paths:
         capture = cv2.VideoCapture(str(path))
-        while capture.read()[0]:
+        while capture.grab():
             total += 1
         capture.release()
     return total
 
 
-def analyse(paths: list[Path], out: Path, transcode: bool = False) -> int:
-    total = 0
+def whole_ingest(folder: Path, workspace: Path) -> int:
+    shutil.rmtree(workspace, ignore_errors=True)
+    report = ingest_recorded(folder, workspace, progress=False, timeout_s=None)
+    return report["ingested"]
+
+
+def old_opencv_path(paths: list[Path], out: Path, sample_fps: float = 12.0, height: int = 240) -> int:
+    """The ingest analysis before PyAV: OpenCV decode, keyframes at 12 fps, a VP8 WebM copy, thumbnail, hash."""
+    done = 0
     for i, path in enumerate(paths):
-        scan = scan_video(str(path), str(out / str(i)), sample_fps=12, height=240, transcode=transcode,
-                          hash_file=True, fourcc="VP80")  # fmt: skip
-        total += scan.info.num_frames
-    return total
+        target = out / str(i)
+        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        capture.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
+        fps = capture.get(cv2.CAP_PROP_FPS)
+        step, next_slot, index = fps / sample_fps, 0.0, 0
+        selector, writer = StreamingSelector(), None
+        while capture.grab():
+            index += 1
+            if index - 1 + 1e-6 < next_slot:
+                continue
+            ok, frame = capture.retrieve()
+            next_slot += step
+            small = video.resize_to_height(frame, height)
+            if writer is None:
+                writer = video.WebmWriter(target / "video.webm", min(sample_fps, fps), small.shape[1::-1], "VP80")
+            writer.write(small)
+            selector.add(index - 1, to_gray(frame), payload=frame)
+        capture.release()
+        writer.close()
+        indices, frames, _ = selector.result()
+        for k, frame in zip(indices, frames, strict=True):
+            video.write_jpeg(target / "keyframes" / f"{k:06d}.jpg", frame)
+        video.write_jpeg(target / "thumbnail.jpg", video.resize_to_height(frames[len(frames) // 2], height))
+        video.sha256_file(path)
+        done += 1
+    return done
 
 
-def best_of(repeats: int, fn, *args) -> tuple[float, int]:
-    times, result = [], 0
-    for _ in range(repeats):
-        started = time.perf_counter()
-        result = fn(*args)
-        times.append(time.perf_counter() - started)
-    return min(times), result
+def timed(fn, *args) -> tuple[float, object]:
+    started = time.perf_counter()
+    result = fn(*args)
+    return time.perf_counter() - started, result
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clips", type=int, default=8)
-    parser.add_argument("--frames", type=int, default=120)
+    parser = make_parser(__doc__)
+    parser.add_argument("--clips", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=90)
+    parser.add_argument("--width", type=int, default=1920, help="stored width (the phone's landscape sensor)")
+    parser.add_argument("--height", type=int, default=1080)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    cv2.setNumThreads(1)  # as in the ingest workers (v2c_data.video._serve); applies to both sides
-    sets = {"phone": (360, 640, 30.0, "mp4v", "mp4"), "ssv2": (240, 320, 12.0, "VP90", "webm")}
+    if args.smoke:
+        args.clips, args.frames, args.width, args.height, args.repeats = 2, 12, 320, 180, 1
+    report = Report("ingest", args)
+    cv2.setNumThreads(1)  # as in the ingest workers (v2c_data.video._serve)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        print(f"{args.clips} clips x {args.frames} frames per set, best of {args.repeats}")
-        print(f"{'set':6} {'decode s':>9} {'analysis s':>11} {'ratio':>6} {'+transcode s':>13} {'ratio':>6}")
-        for name, (height, width, fps, fourcc, suffix) in sets.items():
+        for name, codec in (("h264", "libx264"), ("hevc", "libx265")):
+            folder = root / name
             paths = [
-                write_video(root / name / f"{i}.{suffix}", make_clip(args.frames, height, width, i), fps, fourcc)
+                video.encode_video(folder / f"IMG_{i:04d}.MP4", make_clip(args.frames, args.height, args.width, i),
+                                   30, codec, rotation=90, audio=True, options={"preset": "veryfast"})
                 for i in range(args.clips)
-            ]
-            plain_decode(paths)  # warm the page cache and the codec libraries
-            decode_s = analysis_s = full_s = float("inf")
-            for _ in range(args.repeats):  # interleaved, so load changes hit both alike
-                decode_s = min(decode_s, best_of(1, plain_decode, paths)[0])
-                t, frames = best_of(1, analyse, paths, root / "out" / name)
-                analysis_s = min(analysis_s, t)
-                full_s = min(full_s, best_of(1, analyse, paths, root / "full" / name, True)[0])
-            assert frames == args.clips * args.frames, frames
-            print(f"{name:6} {decode_s:9.3f} {analysis_s:11.3f} {analysis_s / decode_s:6.2f} "
-                  f"{full_s:13.3f} {full_s / decode_s:6.2f}")  # fmt: skip
+            ]  # fmt: skip
+            assert plain_pyav_decode(paths) == args.clips * args.frames  # also warms the page cache
+            best = {key: float("inf") for key in ("pyav", "ingest", "old", "opencv")}
+            for _ in range(args.repeats):  # interleaved, so load changes hit all alike
+                best["pyav"] = min(best["pyav"], timed(plain_pyav_decode, paths)[0])
+                seconds, ingested = timed(whole_ingest, folder, root / "ws" / name)
+                assert ingested == args.clips, ingested
+                best["ingest"] = min(best["ingest"], seconds)
+                best["old"] = min(best["old"], timed(old_opencv_path, paths, root / "old" / name)[0])
+                best["opencv"] = min(best["opencv"], timed(plain_opencv_decode, paths)[0])
+            copy = "remux" if name == "h264" else "transcode to 240 px"
+            size = f"{args.clips} x {args.frames} frames {args.width}x{args.height}"
+            report.add(f"{name}: whole ingest ({copy})", best["ingest"], baseline=best["pyav"],
+                       baseline_name="plain PyAV decode", target=TARGETS[name], note=size)  # fmt: skip
+            report.add(f"{name}: old OpenCV path (VP8 copy)", best["old"], baseline=best["pyav"],
+                       baseline_name="plain PyAV decode", note=size)  # fmt: skip
+            report.add(f"{name}: plain OpenCV decode", best["opencv"], baseline=best["pyav"],
+                       baseline_name="plain PyAV decode", note=size)  # fmt: skip
+    report.settings["cpu_threads_available"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    report.finish()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,152 @@
+"""``v2c predict`` per-clip cost by stage: decode, keyframes, detection, tracking, selection, naming.
+
+On the bundled sample's videos (SSv2-like: 240 px, 12 fps, 30 frames), per clip, mean over ``--clips``
+clips, with the stages of :func:`v2c_data.pipeline.predict.analyse_clip` and its defaults (detection and
+tracking on every decoded frame, keyframes for the instances), for two detectors:
+
+- ``motion``: the offline frame-difference detector;
+- ``zero-shot``: :class:`~v2c_data.pipeline.detect_zero_shot.ZeroShotDetector` on a *tiny random* OWLv2
+  (one layer, 32 px input, built here from a config). Its cost is the transformers code path (processor,
+  batching, post-processing), not a real model's: real OWLv2/Grounding DINO cost far more per frame.
+
+Naming runs the CLIP namer on the selected crops with a tiny random CLIP (same caveat). Every figure is
+compared with the decode of the same clips in this run (ratio = stage / decode). The end-to-end
+``analyse_clip`` per clip (all of stage 1, crops written) is reported too.
+
+    .venv/bin/python benchmarks/bench_predict.py [--clips 16]
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Report, make_parser  # noqa: E402
+
+from v2c_data.pipeline.detect import load_detector  # noqa: E402
+from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of  # noqa: E402
+from v2c_data.pipeline.predict import ClipTask, PredictSettings, analyse_clip  # noqa: E402
+from v2c_data.pipeline.select import SelectionParams, select, with_blur  # noqa: E402
+from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track  # noqa: E402
+from v2c_data.sample import write_sample  # noqa: E402
+from v2c_data.video import read_frames  # noqa: E402
+
+WORDS = ["hand", "object", "apple", "cup", "bottle", "box", "spoon", "a", "photo", "of", "."]
+
+
+def _clip_tokenizer(max_length: int):
+    from transformers import CLIPTokenizerFast
+
+    tokens = ["!", "<|startoftext|>", "<|endoftext|>", *"abcdefghijklmnopqrstuvwxyz.", *(w + "</w>" for w in WORDS)]
+    vocab = {t: i for i, t in enumerate(tokens)}
+    return CLIPTokenizerFast(vocab=vocab, merges=[], pad_token="!", model_max_length=max_length)
+
+
+def tiny_owlv2(path: Path) -> Path:
+    """A one-layer OWLv2 with random weights and its processor, saved to ``path``."""
+    import torch
+    from transformers import Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
+
+    tokenizer = _clip_tokenizer(16)
+    layers = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2}
+    config = Owlv2Config(text_config={**layers, "vocab_size": len(tokenizer), "max_position_embeddings": 16,
+                                      "bos_token_id": 1, "eos_token_id": 2, "pad_token_id": 0},
+                         vision_config={**layers, "image_size": 32, "patch_size": 8}, projection_dim=16)  # fmt: skip
+    torch.manual_seed(0)
+    Owlv2ForObjectDetection(config).save_pretrained(path)
+    Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": 32, "width": 32}),
+                   tokenizer=tokenizer).save_pretrained(path)  # fmt: skip
+    return path
+
+
+def tiny_clip(path: Path) -> Path:
+    """A one-layer CLIP with random weights and its processor (for the CLIP namer), saved to ``path``."""
+    import torch
+    from transformers import CLIPConfig, CLIPImageProcessor, CLIPModel, CLIPProcessor
+
+    tokenizer = _clip_tokenizer(64)  # characters: "a photo of a pressure cooker." is long
+    layers = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2}
+    config = CLIPConfig(text_config={**layers, "vocab_size": len(tokenizer), "max_position_embeddings": 64,
+                                     "bos_token_id": 1, "eos_token_id": 2, "pad_token_id": 0},
+                        vision_config={**layers, "image_size": 32, "patch_size": 8}, projection_dim=16)  # fmt: skip
+    torch.manual_seed(0)
+    CLIPModel(config).save_pretrained(path)
+    image_processor = CLIPImageProcessor(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
+    CLIPProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(path)
+    return path
+
+
+def stage_costs(paths: list[Path], detector, namer) -> dict[str, float]:
+    """Mean seconds per clip of each stage over ``paths``."""
+    totals = dict.fromkeys(("decode", "keyframes", "detection", "tracking", "selection", "naming"), 0.0)
+    for path in paths:
+        clock = time.perf_counter()
+        frames = read_frames(path)
+        totals["decode"] += (now := time.perf_counter()) - clock
+        indices = keyframes_of(frames, DEFAULT_TAU, DEFAULT_TOP_M).indices
+        totals["keyframes"] += (clock := time.perf_counter()) - now
+        boxes = detector.detect(frames, np.arange(len(frames)), path.stem)
+        totals["detection"] += (now := time.perf_counter()) - clock
+        tracks = track(boxes, DEFAULT_MIN_IOU, DEFAULT_MAX_GAP, DEFAULT_STITCH_GAP, frames)
+        totals["tracking"] += (clock := time.perf_counter()) - now
+        tracks = with_blur(tracks, frames)
+        selection = select(tracks, SelectionParams(), np.isin(tracks.frame_index, indices))
+        totals["selection"] += (now := time.perf_counter()) - clock
+        crops = []
+        for choice in (selection.object, selection.target):
+            if choice is not None:
+                x1, y1, x2, y2 = (int(round(v)) for v in choice.xyxy)
+                crop = frames[choice.frame_index, max(y1, 0) : y2, max(x1, 0) : x2]
+                if crop.shape[0] >= 2 and crop.shape[1] >= 2:
+                    crops.append(np.ascontiguousarray(crop))
+        namer.name_crops(crops)
+        totals["naming"] += time.perf_counter() - now
+    return {stage: seconds / len(paths) for stage, seconds in totals.items()}
+
+
+def end_to_end(paths: list[Path], spec: str, media: Path) -> float:
+    settings = PredictSettings(detector=spec)
+    started = time.perf_counter()
+    for path in paths:
+        analyse_clip(ClipTask(path.stem, str(path), str(media), f"bench/{path.stem}"), settings)
+    return (time.perf_counter() - started) / len(paths)
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--clips", type=int, default=16)
+    args = parser.parse_args()
+    if args.smoke:
+        args.clips = 1
+    from v2c_data.pipeline.vlm import ClipNamer
+
+    report = Report("predict", args)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        sample = write_sample(root / "sample", num_train=args.clips, num_validation=0, num_test=0)
+        paths = sorted(sample.videos.glob("*.webm"))[: args.clips]
+        namer = ClipNamer(str(tiny_clip(root / "tiny-clip")))
+        owl = tiny_owlv2(root / "tiny-owlv2")
+        detectors = {"motion": "motion", "zero-shot": f"zero-shot:{owl}"}
+        for name, spec in detectors.items():
+            detector = load_detector(spec)
+            if not args.smoke:
+                stage_costs(paths[:1], detector, namer)  # loads the models, warms caches
+            costs = stage_costs(paths, detector, namer)
+            for stage, seconds in costs.items():
+                report.add(f"{name}: {stage}", seconds * 1000, unit="ms/clip", baseline=costs["decode"] * 1000,
+                           baseline_name="decode")  # fmt: skip
+            total = end_to_end(paths, spec, root / "media")
+            report.add(f"{name}: analyse_clip (stage 1, all)", total * 1000, unit="ms/clip",
+                       baseline=costs["decode"] * 1000, baseline_name="decode",
+                       note="tiny random models" if name != "motion" else None)  # fmt: skip
+    report.finish()
+
+
+if __name__ == "__main__":
+    main()
