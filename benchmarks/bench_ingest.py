@@ -18,7 +18,6 @@ in this run, interleaved, best of ``--repeats``:
 
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 import tempfile
@@ -154,7 +153,6 @@ def main() -> None:
                        baseline_name="plain PyAV decode", note=size)  # fmt: skip
             report.add(f"{name}: plain OpenCV decode", best["opencv"], baseline=best["pyav"],
                        baseline_name="plain PyAV decode", note=size)  # fmt: skip
-    report.settings["cpu_threads_available"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     report.finish()
 
 
