@@ -240,3 +240,18 @@ def test_spec_parsing_and_errors(tmp_path):
     missing = ZeroShotDetector(str(tmp_path / "nowhere"))
     with pytest.raises(DetectorError, match="cannot load model .*nowhere"):
         missing.detect(clip_frames(1), np.array([0]), "c")
+
+
+def test_predict_runs_the_zero_shot_detector_on_a_clip(tiny_models, tmp_path):
+    from v2c_data.pipeline.predict import ClipTask, PredictSettings, analyse_clip
+    from v2c_data.video import encode_video
+
+    frames = clip_frames(12, 48, 64)
+    path = encode_video(tmp_path / "clip.mp4", frames, 12)
+    spec = f"zero-shot:{tiny_models['owlv2']},hand_threshold=0,object_threshold=0"
+    settings = PredictSettings(detector=spec, dense_tracking=False)
+    result = analyse_clip(ClipTask("self:clip", str(path), str(tmp_path / "media"), "self/clip/crops/c"), settings)
+    assert result.reason != "detector_error", result.detail
+    assert (result.num_frames, result.width, result.height) == (12, 64, 48)
+    assert result.tracks and {t["kind"] for t in result.tracks} <= {"hand", "object"}
+    assert all(set(t["frame_index"]) <= set(result.keyframes) for t in result.tracks)
