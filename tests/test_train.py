@@ -146,7 +146,7 @@ def test_dataset_items_and_bad_videos(tiny_export):
     batch = collate_clips([test_set[i] for i in range(len(test_set))])
     assert batch.frames.shape[0] == len(test_set) - 2
     assert [reason.split(": ", 1)[1] for _, reason in batch.bad] == [
-        "video file not found", "OpenCV cannot open this file as a video"]
+        "video file not found", "not a video (no known container signature)"]  # video.read_frames (PyAV)
     train_set.set_epoch(1)
     assert not torch.equal(train_set[0][0], frames)  # another epoch, another random view
 

@@ -269,8 +269,9 @@ def scan_recording(
     tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
 ) -> VideoScan:  # fmt: skip
     """Read ``path`` once: count its frames, score keyframes on the frames sampled at ``sample_fps`` (gray,
-    full resolution), keep the top-M as JPEGs under ``out_dir/keyframes/``, and write the playable copy
-    (kept, remuxed while decoding, or transcoded to ``height`` px; see the module docstring) and a thumbnail.
+    full resolution), keep the top-M as JPEGs ``height`` px high (None: the source's; for the review strip)
+    under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding, or transcoded to
+    ``height`` px; see the module docstring) and a 240 px thumbnail.
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
     half-written is left behind then.
@@ -290,15 +291,13 @@ def scan_recording(
                 slot = slots.take(time_s)
                 if slot is None:
                     continue
-                selector.add(index, frame.to_ndarray(format="gray"), payload=frame)
+                selector.add(index, video.frame_gray(frame), payload=frame)
                 if policy == "transcode":
+                    small = video.frame_bgr(frame, reader.rotation, video.even_size(frame.width, frame.height,
+                                                                                    height)[1])  # fmt: skip
                     if writer is None:
-                        upright_wh = (frame.width, frame.height)[:: 1 if reader.rotation in (0, 180) else -1]
-                        size = video.even_size(*upright_wh, height)
-                        writer = video.H264Writer(out / media_file, media_fps, size)
-                    stored = size if reader.rotation in (0, 180) else size[::-1]
-                    small = frame.reformat(width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
-                    writer.write(video.upright(small.to_ndarray(), reader.rotation), slot)
+                        writer = video.H264Writer(out / media_file, media_fps, (small.shape[1], small.shape[0]))
+                    writer.write(small, slot)
             info = reader.info()
             for output in (remuxer, writer):
                 if output is not None:
@@ -318,11 +317,11 @@ def scan_recording(
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
         stale.unlink()
     names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    images = [video.upright(frame.to_ndarray(format="bgr24"), info.rotation) for frame in frames]
-    for name, image in zip(names, images, strict=True):
-        video.write_jpeg(out / name, image)
-    middle = images[len(images) // 2]
-    video.write_jpeg(out / THUMBNAIL_NAME, video.resize_to_height(middle, height or video.DEFAULT_MEDIA_HEIGHT))
+    keyframe_height = min(height or info.height, info.height)
+    for name, frame in zip(names, frames, strict=True):
+        video.write_jpeg(out / name, video.frame_bgr(frame, info.rotation, keyframe_height))
+    thumbnail = video.frame_bgr(frames[len(frames) // 2], info.rotation, min(video.DEFAULT_MEDIA_HEIGHT, info.height))
+    video.write_jpeg(out / THUMBNAIL_NAME, thumbnail)
     return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
                      media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
 

@@ -179,6 +179,32 @@ def upright(image: np.ndarray, rotation: int) -> np.ndarray:
     return cv2.rotate(image, _ROTATE[rotation]) if rotation in _ROTATE else image
 
 
+_LUMA_FIRST = ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21")
+
+
+def frame_gray(frame: av.VideoFrame) -> np.ndarray:
+    """The frame's full-range grayscale (H, W) uint8 as stored (not rotated): for 8-bit YUV the luma plane,
+    read in place and stretched from TV range (16-235) when needed; other formats through swscale."""
+    if frame.format.name not in _LUMA_FIRST:
+        return frame.to_ndarray(format="gray")
+    plane = frame.planes[0]
+    luma = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
+    if frame.format.name.startswith("yuvj") or frame.color_range == 2:  # already full range (JPEG)
+        return luma
+    return cv2.convertScaleAbs(luma, alpha=255 / 219, beta=-16 * 255 / 219)
+
+
+def frame_bgr(frame: av.VideoFrame, rotation: int, height: int | None = None) -> np.ndarray:
+    """The frame as upright BGR, resized to ``height`` px high first (None: as stored; area filter)."""
+    if height is None:
+        return upright(frame.to_ndarray(format="bgr24"), rotation)
+    upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
+    width, height = output_size(*upright_wh, height)
+    stored = (width, height) if rotation in (0, 180) else (height, width)
+    small = frame.reformat(width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
+    return upright(small.to_ndarray(), rotation)
+
+
 class VideoReader:
     """Streams the frames of one video with PyAV (threaded decode), counting every frame it decodes.
 
