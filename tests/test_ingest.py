@@ -326,7 +326,9 @@ def test_keyframes_and_thumbnail_of_a_portrait_phone_video_are_upright(phone_ing
     row = rows["IMG_0001.MP4"]
     first = cv2.imread(str(ws.media_dir / row["keyframe_paths"][0]))
     thumbnail = cv2.imread(str(ws.media_dir / row["thumbnail_path"]))
-    assert first.shape == (1920, 1080, 3) and thumbnail.shape[0] == 240 and thumbnail.shape[1] < 240
+    # 1080x1920 portrait as shown; the strip's JPEGs are 240 px high, like the thumbnail
+    assert first.shape == (240, 136, 3) and thumbnail.shape == (240, 136, 3)
+    assert first[:20, 68, 0].min() > 200 and first[-20:, 68, 0].max() < 100  # the stored left edge is on top
 
 
 def test_height_source_keeps_the_source_height(tmp_path, phone_recordings):

@@ -293,8 +293,9 @@ def scan_recording(
                     continue
                 selector.add(index, video.frame_gray(frame), payload=frame)
                 if policy == "transcode":
-                    small = video.frame_bgr(frame, reader.rotation, video.even_size(frame.width, frame.height,
-                                                                                    height)[1])  # fmt: skip
+                    upright_wh = (frame.width, frame.height) if reader.rotation in (0, 180) else (
+                        frame.height, frame.width)  # fmt: skip
+                    small = video.frame_bgr(frame, reader.rotation, video.even_size(*upright_wh, height)[1])
                     if writer is None:
                         writer = video.H264Writer(out / media_file, media_fps, (small.shape[1], small.shape[0]))
                     writer.write(small, slot)
