@@ -13,7 +13,7 @@ in this run, interleaved, best of ``--repeats``:
   OpenCV, thumbnail, sha256), for comparison;
 - plain OpenCV decode, for information.
 
-    .venv/bin/python benchmarks/bench_ingest.py [--clips 4] [--frames 90] [--width 1920 --height 1080]
+    .venv/bin/python benchmarks/bench_ingest.py [--clips 4] [--frames 90] [--width 1920 --height 1080] [--sets h264]
 """
 
 from __future__ import annotations
@@ -122,6 +122,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1920, help="stored width (the phone's landscape sensor)")
     parser.add_argument("--height", type=int, default=1080)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sets", default="h264,hevc", help="comma-separated: h264, hevc")
     args = parser.parse_args()
     if args.smoke:
         args.clips, args.frames, args.width, args.height, args.repeats = 2, 12, 320, 180, 1
@@ -130,6 +131,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         for name, codec in (("h264", "libx264"), ("hevc", "libx265")):
+            if name not in args.sets.split(","):
+                continue
             folder = root / name
             paths = [
                 video.encode_video(folder / f"IMG_{i:04d}.MP4", make_clip(args.frames, args.height, args.width, i),
