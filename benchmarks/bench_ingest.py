@@ -8,7 +8,8 @@ in this run, interleaved, best of ``--repeats``:
 
 - plain decode: PyAV decodes every frame (threaded, as the ingest does), nothing else - the baseline;
 - whole ingest: :func:`v2c_data.ingest.ingest_recorded` into a fresh workspace, in this process
-  (``timeout_s=None``: no worker process, whose start is a fixed cost per run, not per file);
+  (``timeout_s=None``: no worker process, whose start is a fixed cost per run, not per file), after one
+  untimed warm-up run (imports are a cost per process, not per file);
 - old OpenCV path: what ingest did before (OpenCV decode, keyframes, a 12 fps / 240 px VP8 WebM with
   OpenCV, thumbnail, sha256), for comparison;
 - plain OpenCV decode, for information.
@@ -140,6 +141,8 @@ def main() -> None:
                 for i in range(args.clips)
             ]  # fmt: skip
             assert plain_pyav_decode(paths) == args.clips * args.frames  # also warms the page cache
+            whole_ingest(folder, root / "ws" / name)  # one-time costs of the process (imports), not per file
+            old_opencv_path(paths, root / "old" / name)
             best = {key: float("inf") for key in ("pyav", "ingest", "old", "opencv")}
             for _ in range(args.repeats):  # interleaved, so load changes hit all alike
                 best["pyav"] = min(best["pyav"], timed(plain_pyav_decode, paths)[0])
