@@ -22,7 +22,7 @@ SCRIPTS = sorted(ROOT.glob("benchmarks/bench_*.py"))
 
 # Scripts not yet on benchmarks/_common.py (--smoke, --json): converted on other branches. The lead empties
 # this set when merging them; until then their smoke runs are expected to fail (not strictly: they may pass).
-NOT_YET_CONVERTED = {"bench_review", "bench_ingest"}
+NOT_YET_CONVERTED = {"bench_review"}
 
 HEADER = re.compile(r"^measure\s+value\s+baseline\s+ratio\s+target$")
 
