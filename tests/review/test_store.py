@@ -335,9 +335,9 @@ def test_changes_since_gives_exactly_the_rows_appended_after_a_revision(store: R
     store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
     store.record("ssv2:2", "ben", "skipped")
     store.undo_last("ana")
-    assert store.changes_since(0) == [("ssv2:1", "accepted", "ana", 1), ("ssv2:2", "skipped", "ben", 2),
-                                      ("ssv2:1", "undone", "ana", 3)]  # fmt: skip
-    assert store.changes_since(2) == [("ssv2:1", "undone", "ana", 3)]
+    assert store.changes_since(0) == [("ssv2:1", "accepted", "ana", 1, 0), ("ssv2:2", "skipped", "ben", 2, 0),
+                                      ("ssv2:1", "undone", "ana", 3, 0)]  # fmt: skip
+    assert store.changes_since(2) == [("ssv2:1", "undone", "ana", 3, 0)]
     assert store.changes_since(3) == [] and store.head_revision() == 3
 
 
@@ -351,11 +351,11 @@ def test_reads_do_not_wait_for_another_writers_lock(tmp_path: Path):
                       "'rejected', 'now')")  # fmt: skip
         # The other process holds the write lock with an uncommitted row: queries answer at once, with
         # the last committed state only.
-        assert store.head_revision() == 1 and store.changes_since(0) == [("ssv2:1", "rejected", "ana", 1)]
+        assert store.head_revision() == 1 and store.changes_since(0) == [("ssv2:1", "rejected", "ana", 1, 0)]
         assert [d.revision for d in store.history("ssv2:1")] == [1]
         other.execute("COMMIT")
         other.close()
-        assert store.changes_since(1) == [("ssv2:2", "rejected", "x", 2)]
+        assert store.changes_since(1) == [("ssv2:2", "rejected", "x", 2, 0)]
 
 
 def test_the_wal_is_checkpointed_in_the_background(tmp_path: Path, monkeypatch):

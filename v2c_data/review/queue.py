@@ -9,8 +9,16 @@ changes, so "next" and "where am I" are binary searches. Review statuses come fr
 with them.
 
 Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
-no score last); order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the
-SSv2 label-derived one (both present).
+no score last); only scores of an action model count (``action_source == "model"``): a score copied from the
+label is no confidence, so a run without model scores falls back to id order, and :meth:`ReviewQueue.order_note`
+says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the SSv2
+label-derived one (both present).
+
+The default queue (no split and no status filter) holds reviewable clips only: ``excluded`` clips and
+``rejected`` ones are shown only when the split or status filter names them. Status ``conflict`` is the
+adjudication queue: clips whose effective decision was saved from a stale view. :class:`Claims` keeps two
+reviewers from starting on the same clip: a clip shown to one reviewer is skipped for the others for a
+few minutes.
 
 >>> import tempfile
 >>> from v2c_data import schema
@@ -24,13 +32,15 @@ SSv2 label-derived one (both present).
 ...     queue = ReviewQueue(ws, store)
 ...     _ = store.record("ssv2:2", "ana", "rejected")
 ...     print(queue.ids(QueueFilter(status="unreviewed")), queue.neighbour(QueueFilter(), "ssv2:1", +1))
-['ssv2:1', 'ssv2:3'] ssv2:2
+['ssv2:1', 'ssv2:3'] ssv2:3
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,12 +54,18 @@ from v2c_data.review.store import ReviewStore
 from v2c_data.workspace import Workspace
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged")
-"""What the status filter offers; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
+"""A clip's queue status; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
+
+ADJUDICATION = "conflict"
+FILTER_STATUSES: tuple[str, ...] = (*QUEUE_STATUSES, ADJUDICATION)
+"""What the status filter offers: a queue status, or ``conflict`` (saved from a stale view: adjudicate)."""
+CLAIM_SECONDS = 300.0  # how long a clip shown to one reviewer is skipped for the others
 
 ORDERS: tuple[str, ...] = ("uncertainty", "id")
 
 _CLIP_COLUMNS = ["clip_id", "split", "primitive", "object_set", "command"]
 _PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
+MODEL_SCORE_SOURCE = "model"  # PREDICTIONS.action_source of a score that is a model's confidence
 _CACHED_QUEUES = 16  # filters whose clip positions are kept (the cache is emptied when the journal changes)
 
 
@@ -112,10 +128,18 @@ class ReviewQueue:
         self.prediction_row = pred_rows  # clip row -> prediction row, -1 when none
         has_pred = pred_rows >= 0
         self._score = np.full(n, np.nan)
+        self._score_source = np.full(n, None, dtype=object)  # model | label | none, per clip with a prediction
         pred_command = np.full(n, None, dtype=object)
         if has_pred.any():
             score = self.predictions["action_score"].to_numpy(zero_copy_only=False).astype(float)
-            self._score[has_pred] = score[pred_rows[has_pred]]
+            if "action_source" in self.predictions.column_names:
+                source = _strings(self.predictions["action_source"])
+            else:
+                source = np.full(self.predictions.num_rows, MODEL_SCORE_SOURCE, dtype=object)
+            self._score_source[has_pred] = source[pred_rows[has_pred]]
+            from_model = has_pred.copy()
+            from_model[has_pred] = source[pred_rows[has_pred]] == MODEL_SCORE_SOURCE
+            self._score[from_model] = score[pred_rows[from_model]]
             pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
         both = (pred_command != None) & (label_command != None)  # noqa: E711 - elementwise on objects
         self._disagree = both & (pred_command != label_command)
@@ -126,6 +150,7 @@ class ReviewQueue:
         self._status = np.zeros(n, dtype=np.int8)  # index into QUEUE_STATUSES
         self._reviewer = np.full(n, None, dtype=object)
         self._revision = np.zeros(n, dtype=np.int64)  # effective revision, 0 when none
+        self._conflict = np.zeros(n, dtype=bool)  # effective decision saved from a stale view
         self._status_counts = np.zeros(len(QUEUE_STATUSES), dtype=np.int64)
         self._status_counts[0] = n
         self._reviewed_by: Counter[str] = Counter()  # reviewer -> clips whose effective decision is theirs
@@ -161,11 +186,13 @@ class ReviewQueue:
             _strings(latest["status"]),
             _strings(latest["reviewer"]),
             latest["revision"].to_numpy(),
+            latest["conflict"].to_numpy(zero_copy_only=False),
         )
         self._seen_revision = head
 
-    def _apply(self, clip_ids, statuses, reviewers, revisions) -> None:
-        for clip_id, status, reviewer, revision in zip(clip_ids, statuses, reviewers, revisions, strict=True):
+    def _apply(self, clip_ids, statuses, reviewers, revisions, conflicts) -> None:
+        rows = zip(clip_ids, statuses, reviewers, revisions, conflicts, strict=True)
+        for clip_id, status, reviewer, revision, conflict in rows:
             row = self._row_of.get(clip_id)
             if row is None or status == "skipped" or revision < self._revision[row]:
                 continue
@@ -180,6 +207,7 @@ class ReviewQueue:
             self._status[row] = new
             self._reviewer[row] = reviewer if new > 0 else None
             self._revision[row] = revision
+            self._conflict[row] = bool(conflict)
 
     def refresh(self) -> None:
         """Take in journal rows appended since the last look (by anyone); cheap when there are none.
@@ -201,10 +229,17 @@ class ReviewQueue:
             value = getattr(f, name)
             if value:
                 mask &= codes == code_of.get(value, -1)
-        if f.status:
+        if not f.split:  # excluded clips only on purpose
+            split_codes, codes = self._filter_codes["split"]
+            mask &= codes != split_codes.get("excluded", -1)
+        if f.status == ADJUDICATION:
+            mask &= self._conflict
+        elif f.status:
             if f.status not in QUEUE_STATUSES:
-                raise QueueError(f"status filter {f.status!r} is not one of {', '.join(QUEUE_STATUSES)}")
+                raise QueueError(f"status filter {f.status!r} is not one of {', '.join(FILTER_STATUSES)}")
             mask &= self._status == QUEUE_STATUSES.index(f.status)
+        else:  # rejected clips only on purpose
+            mask &= self._status != QUEUE_STATUSES.index("rejected")
         if f.disagree:
             mask &= self._disagree
         return mask
@@ -252,28 +287,47 @@ class ReviewQueue:
                 "split": self._split[row],
                 "primitive": self._primitive[row],
                 "score": None if np.isnan(score) else round(float(score), 3),
+                "score_source": self._score_source[row],
                 "status": QUEUE_STATUSES[self._status[row]],
                 "reviewer": self._reviewer[row],
+                "conflict": bool(self._conflict[row]),
             })  # fmt: skip
         return rows, len(positions)
 
-    def neighbour(self, f: QueueFilter, clip_id: str | None, step: int) -> str | None:
+    def neighbour(self, f: QueueFilter, clip_id: str | None, step: int,
+                  skip: Callable[[str], bool] | None = None) -> str | None:  # fmt: skip
         """The clip ``step`` places after (+) or before (-) ``clip_id`` in the queue ``f``.
 
         ``clip_id`` need not match ``f`` (it may just have been decided out of an "unreviewed" queue): its
         place is its rank in the full order. With ``clip_id`` None, the queue's first clip. None at the end.
+        Clips for which ``skip`` is true (claimed by another reviewer) are passed over.
         """
         positions, queue_ranks = self._queue(f)
         if not len(positions):
             return None
+        direction = 1 if step > 0 else -1
         if clip_id is None or clip_id not in self._row_of:
-            return str(self.clip_ids[positions[0]])
-        here = self._ranks[f.order][self._row_of[clip_id]]
-        if step > 0:
-            at = int(np.searchsorted(queue_ranks, here, side="right")) + step - 1
+            at, direction = 0, 1
         else:
-            at = int(np.searchsorted(queue_ranks, here, side="left")) + step
-        return str(self.clip_ids[positions[at]]) if 0 <= at < len(positions) else None
+            here = self._ranks[f.order][self._row_of[clip_id]]
+            if step > 0:
+                at = int(np.searchsorted(queue_ranks, here, side="right")) + step - 1
+            else:
+                at = int(np.searchsorted(queue_ranks, here, side="left")) + step
+        while 0 <= at < len(positions):
+            found = str(self.clip_ids[positions[at]])
+            if skip is None or not skip(found):
+                return found
+            at += direction
+        return None
+
+    def order_note(self, f: QueueFilter) -> str | None:
+        """What the reviewer must know about the order of ``f``: None when it is what it says."""
+        if f.order == "uncertainty" and not np.isfinite(self._score).any():
+            sources = sorted({str(s) for s in self._score_source if s is not None})
+            why = f"scores come from {', '.join(sources)}" if sources else "no prediction run"
+            return f"no model scores ({why}): uncertainty order falls back to id order"
+        return None
 
     def position(self, f: QueueFilter, clip_id: str) -> tuple[int | None, int]:
         """1-based place of ``clip_id`` in queue ``f`` (None when it is not in it) and the queue's length."""
@@ -300,6 +354,12 @@ class ReviewQueue:
         row = self.prediction_row[self._row_of[clip_id]] if self.has_clip(clip_id) else -1
         return self.predictions.slice(int(row), 1).to_pylist()[0] if row >= 0 else None
 
+    def score_of(self, clip_id: str) -> tuple[float | None, str | None]:
+        """The clip's top-1 model score (None when not a model's) and where its score came from."""
+        row = self._row_of[clip_id]
+        score = self._score[row]
+        return (None if np.isnan(score) else float(score)), self._score_source[row]
+
     def status_of(self, clip_id: str) -> tuple[str, int | None]:
         """Queue status and effective revision (None when never decided) of ``clip_id``."""
         self.refresh()
@@ -319,3 +379,35 @@ class ReviewQueue:
             "by_status": dict(zip(QUEUE_STATUSES, counts, strict=True)),
             "by_reviewer": dict(sorted(people.items())),
         }
+
+
+class Claims:
+    """Which reviewer has which clip on screen, so two reviewers do not start on (or step onto) the same clip.
+
+    In memory (one app process); a claim lapses after ``seconds`` or when its reviewer moves on.
+
+    >>> claims = Claims()
+    >>> claims.claim("ssv2:1", "ana"); claims.held_by_other("ssv2:1", "ben"), claims.held_by_other("ssv2:1", "ana")
+    (True, False)
+    """
+
+    def __init__(self, seconds: float = CLAIM_SECONDS, clock: Callable[[], float] = time.monotonic):
+        self.seconds = seconds
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._by_clip: dict[str, tuple[str, float]] = {}
+        self._by_reviewer: dict[str, str] = {}
+
+    def claim(self, clip_id: str, reviewer: str) -> None:
+        """``reviewer`` now has ``clip_id`` on screen (their previous claim ends)."""
+        with self._lock:
+            old = self._by_reviewer.get(reviewer)
+            if old is not None and self._by_clip.get(old, ("",))[0] == reviewer:
+                del self._by_clip[old]
+            self._by_clip[clip_id] = (reviewer, self._clock())
+            self._by_reviewer[reviewer] = clip_id
+
+    def held_by_other(self, clip_id: str, reviewer: str) -> bool:
+        with self._lock:
+            holder = self._by_clip.get(clip_id)
+            return holder is not None and holder[0] != reviewer and self._clock() - holder[1] < self.seconds

@@ -19,6 +19,13 @@ conflict   1 when ``base_revision`` was not the clip's effective revision at com
            reviewer saving from a stale view). The row is still stored, and wins as the latest.
 undoes     for an ``undo_last`` row, the revision it undid
 created_at ISO 8601 UTC with milliseconds
+decision_id     the client's id of the decision (unique): a repeated request is answered with the
+           row stored first, never stored twice
+author     whose decision the row's fields are: the reviewer, except for an undo row, which keeps the
+           restored decision's author (None when the clip became unreviewed again)
+new_names  the object/target names outside ``annotations/objects.yaml`` the reviewer confirmed as new
+           (comma separated), None when every name is known
+overrides  for a conflict row, the effective revision it overrode (its reviewer is told)
 ========== =====================================================================================
 
 Statuses: ``accepted`` (the shown command is right), ``corrected`` (the fields were edited),
@@ -27,6 +34,12 @@ export's card), ``skipped`` (recorded for the audit trail, but never changes the
 ``undone`` (written only by :meth:`ReviewStore.undo_last` when the undone decision had no predecessor:
 the clip is unreviewed again). Undo is append-only too: :meth:`ReviewStore.undo_last` appends a copy of
 the state before the reviewer's last decision.
+
+Names: object and target text must be letters, spaces, hyphens and apostrophes only, at most
+:data:`MAX_NAME_WORDS` words and :data:`MAX_NAME_CHARS` characters (checked before normalising, so
+``<b>cup</b>`` or ``apple\nbanana`` are refused, not reduced to a word). A canonical name outside the
+vocabulary is refused with :class:`NewNameError` unless the caller passes ``confirm_new=True``; the row then
+lists it in ``new_names``.
 
 Durability: :meth:`ReviewStore.record` returns only after the transaction is committed and fsynced, so
 a caller (the UI) may say "saved" exactly then; a kill at any moment loses at most the decision in
@@ -43,12 +56,14 @@ durability, which the WAL's fsync at commit gives.
 >>> path = os.path.join(tempfile.mkdtemp(), "review.sqlite")
 >>> with ReviewStore(path, clip_ids={"ssv2:1", "ssv2:2"}) as store:
 ...     first = store.record("ssv2:1", "ana", "accepted", action="put", object="a red apple",
-...                          preposition="into", target="the bowl")
+...                          preposition="into", target="the bowl", decision_id="d1")
 ...     second = store.record("ssv2:1", "ben", "corrected", action="pick", object="apple", base_revision=None)
 ...     print(first.command, first.revision, first.conflict)
-...     print(second.command, second.conflict, store.latest()["status"].to_pylist())
+...     print(second.command, second.conflict, second.overrides, store.latest()["status"].to_pylist())
+...     print(store.record("ssv2:1", "ana", "accepted", action="put", object="apple", decision_id="d1").revision)
 put apple into bowl 1 False
-pick apple True ['corrected']
+pick apple True 1 ['corrected']
+1
 >>> ReviewStore(path).record("ssv2:1", "ana", "accepted", action="fly", object="kite")
 Traceback (most recent call last):
 ...
@@ -73,7 +88,7 @@ import pyarrow.parquet as pq
 
 from v2c_data.commands import PREPOSITIONS, render_command
 from v2c_data.errors import V2CError
-from v2c_data.objects import normalize
+from v2c_data.objects import normalize, vocabulary
 from v2c_data.schema import PRIMITIVES, TRANSFER_PRIMITIVES
 
 if TYPE_CHECKING:
@@ -90,6 +105,10 @@ GROUND_TRUTH_STATUSES: frozenset[str] = frozenset({"accepted", "corrected"})
 
 MAX_REVIEWER_CHARS = 100
 MAX_NOTE_CHARS = 2000
+MAX_NAME_CHARS = 60
+MAX_NAME_WORDS = 5
+MAX_DECISION_ID_CHARS = 100
+MAX_REVISION = 2**63 - 1  # SQLite's INTEGER
 BUSY_TIMEOUT_S = 10.0  # how long a writer waits for another process's write lock before failing
 CHECKPOINT_EVERY = 200  # commits between background WAL checkpoints (SQLite's own: every ~1000 WAL pages)
 WAL_SAFETY_PAGES = 10_000  # WAL pages after which a commit checkpoints itself (background ones fell behind)
@@ -110,6 +129,10 @@ DECISIONS = pa.schema(
         ("conflict", pa.bool_()),
         ("undoes", pa.int64()),
         ("created_at", pa.string()),
+        ("decision_id", pa.string()),
+        ("author", pa.string()),
+        ("new_names", pa.string()),
+        ("overrides", pa.int64()),
     ]
 )
 """Columns of :meth:`ReviewStore.latest`, :meth:`ReviewStore.to_table` (one row per journal row)."""
@@ -135,6 +158,12 @@ CREATE TABLE IF NOT EXISTS decisions (
 CREATE INDEX IF NOT EXISTS decisions_by_clip ON decisions (clip_id, revision, status);
 CREATE INDEX IF NOT EXISTS decisions_reviewer ON decisions (reviewer, revision);
 """
+# Columns added after the first release: journals written before get them (NULL in old rows) on open.
+_ADDED_COLUMNS = {"decision_id": "TEXT", "author": "TEXT", "new_names": "TEXT", "overrides": "INTEGER"}
+_ADDED_DDL = """
+CREATE UNIQUE INDEX IF NOT EXISTS decisions_by_id ON decisions (decision_id) WHERE decision_id IS NOT NULL;
+CREATE INDEX IF NOT EXISTS decisions_conflicts ON decisions (overrides) WHERE overrides IS NOT NULL;
+"""
 # The effective decision per clip: its latest non-skipped row (the (clip_id, revision, status) index covers it).
 _EFFECTIVE = (
     "SELECT {cols} FROM decisions WHERE revision IN "
@@ -144,6 +173,14 @@ _EFFECTIVE = (
 
 class ReviewError(V2CError, ValueError):
     """A decision that cannot be recorded (unknown clip, action outside the ten, bad field...)."""
+
+
+class NewNameError(ReviewError):
+    """Names outside the vocabulary, not confirmed as new (``names``: role -> canonical name)."""
+
+    def __init__(self, message: str, names: dict[str, str]):
+        super().__init__(message)
+        self.names = names
 
 
 @dataclass(frozen=True)
@@ -164,6 +201,10 @@ class Decision:
     conflict: bool
     undoes: int | None
     created_at: str
+    decision_id: str | None = None
+    author: str | None = None
+    new_names: str | None = None
+    overrides: int | None = None
 
     @classmethod
     def from_row(cls, row: tuple) -> Decision:
@@ -190,6 +231,31 @@ def _clean_text(value: str | None, field: str, where: str, max_chars: int) -> st
     return value or None
 
 
+def check_name(text: str | None, field: str, where: str) -> str | None:
+    """``text`` stripped, when it is a name a reviewer may type; :class:`ReviewError` saying what to fix.
+
+    >>> check_name("  water bottle ", "object", "clip ssv2:1")
+    'water bottle'
+    >>> check_name("<b>cup</b>", "object", "clip ssv2:1")
+    Traceback (most recent call last):
+    ...
+    v2c_data.review.store.ReviewError: clip ssv2:1: object '<b>cup</b>' has '<', '>', '/': use letters, spaces, hyphens and apostrophes only
+    """
+    value = _clean_text(text, field, where, 10 * MAX_NAME_CHARS)
+    if value is None:
+        return None
+    bad = sorted({c for c in value if not (c.isalpha() or c in " -'")}, key=value.index)
+    if bad:
+        shown = ", ".join(repr(c) for c in bad[:5])
+        raise ReviewError(f"{where}: {field} {value[:80]!r} has {shown}: use letters, spaces, hyphens and "
+                          "apostrophes only")  # fmt: skip
+    if len(value) > MAX_NAME_CHARS:
+        raise ReviewError(f"{where}: {field} is {len(value)} characters long; at most {MAX_NAME_CHARS} allowed")
+    if len(value.split()) > MAX_NAME_WORDS:
+        raise ReviewError(f"{where}: {field} {value!r} has {len(value.split())} words; at most {MAX_NAME_WORDS}")
+    return value
+
+
 def normalize_fields(
     clip_id: str,
     status: str,
@@ -198,12 +264,16 @@ def normalize_fields(
     preposition: str | None,
     target_text: str | None,
 ) -> dict:
-    """Validate and canonicalise a decision's fields; return action, object, preposition, target, command.
+    """Validate and canonicalise a decision's fields; return action, object, preposition, target, command
+    and ``new_names`` (role -> canonical name, for names outside the vocabulary).
 
     Pure (no database): the UI may call it to show the composed command live.
 
-    >>> normalize_fields("ssv2:1", "corrected", "pour", "Water Bottle", None, "a glass")["command"]
-    'pour bottle to glass'
+    >>> fields = normalize_fields("ssv2:1", "corrected", "pour", "Water Bottle", None, "a glass")
+    >>> fields["command"], fields["new_names"]
+    ('pour bottle to glass', {})
+    >>> normalize_fields("ssv2:1", "corrected", "pick", "zorblat", None, None)["new_names"]
+    {'object': 'zorblat'}
     """
     where = f"clip {clip_id}"
     if status not in RECORD_STATUSES:
@@ -211,8 +281,8 @@ def normalize_fields(
     action = _clean_text(action, "action", where, 20)
     if action is not None and action not in PRIMITIVES:
         raise ReviewError(f"{where}: action {action!r} is not one of the ten primitives ({PRIMITIVES[0]}, ...)")
-    object_name = normalize(_clean_text(object_text, "object", where, 200) or "").name
-    target = normalize(_clean_text(target_text, "target", where, 200) or "").name
+    object_name = normalize(check_name(object_text, "object", where) or "").name
+    target = normalize(check_name(target_text, "target", where) or "").name
     preposition = _clean_text(preposition, "preposition", where, 30)
     if preposition is not None:
         preposition = " ".join(preposition.lower().split())
@@ -228,8 +298,11 @@ def normalize_fields(
     elif preposition is None:
         preposition = "to"
     command = render_command(action, object_name, preposition, target) if action and object_name else None
+    known = vocabulary().sets
+    new_names = {role: name for role, name in (("object", object_name), ("target", target))
+                 if name is not None and name not in known}  # fmt: skip
     return {"action": action, "object": object_name, "preposition": preposition, "target": target,
-            "command": command}  # fmt: skip
+            "command": command, "new_names": new_names}  # fmt: skip
 
 
 class ReviewStore:
@@ -267,6 +340,11 @@ class ReviewStore:
             # when those cannot keep up (a tight write loop) and the WAL passes ~40 MB.
             self._conn.execute(f"PRAGMA wal_autocheckpoint={WAL_SAFETY_PAGES}")
             self._conn.executescript(_DDL)
+            have = {row[1] for row in self._conn.execute("PRAGMA table_info(decisions)")}
+            for name, kind in _ADDED_COLUMNS.items():
+                if name not in have:
+                    self._conn.execute(f"ALTER TABLE decisions ADD COLUMN {name} {kind}")
+            self._conn.executescript(_ADDED_DDL)
         except sqlite3.DatabaseError as err:
             self._conn.close()
             raise ReviewError(f"{self.path}: not a readable review journal ({err})") from err
@@ -311,36 +389,74 @@ class ReviewStore:
         command: str | None = None,
         note: str | None = None,
         base_revision: int | None = None,
+        decision_id: str | None = None,
+        confirm_new: bool = False,
     ) -> Decision:
         """Validate and append one decision in its own durable transaction; return the stored row.
 
         ``command`` is optional: the command is always rendered here from the fields; a given one must
         equal the rendering (a mismatch means the client's view is stale or forged). ``base_revision``
         is the clip's effective revision the client showed (None when it showed no decision); the row's
-        ``conflict`` is True when that is no longer the effective one. Raises :class:`ReviewError`.
+        ``conflict`` is True when that is no longer the effective one. ``decision_id`` (the client's)
+        makes the call idempotent: when a row with that id exists, that row is returned and nothing is
+        stored. Names outside the vocabulary need ``confirm_new`` (:class:`NewNameError` otherwise).
+        Raises :class:`ReviewError`.
         """
-        row = self._validate(clip_id, reviewer, status, action, object, preposition, target, command, note)
+        decision_id = self._check_decision_id(decision_id, clip_id)
+        if decision_id is not None and (stored := self.by_decision_id(decision_id)) is not None:
+            return stored
+        row = self._validate(clip_id, reviewer, status, action, object, preposition, target, command, note,
+                             confirm_new)  # fmt: skip
+        row["decision_id"] = decision_id
         with self._lock, self._transaction():
+            if decision_id is not None:  # a twin request may have committed while this one validated
+                stored = self._conn.execute(f"SELECT {_COLUMNS} FROM decisions WHERE decision_id = ?",
+                                            (decision_id,)).fetchone()  # fmt: skip
+                if stored is not None:
+                    return Decision.from_row(stored)
             return self._insert(row, base_revision)
+
+    def by_decision_id(self, decision_id: str) -> Decision | None:
+        """The row stored under the client's ``decision_id``, or None."""
+        with self._read_lock:
+            row = self._reader.execute(f"SELECT {_COLUMNS} FROM decisions WHERE decision_id = ?",
+                                       (decision_id,)).fetchone()  # fmt: skip
+        return Decision.from_row(row) if row else None
+
+    @staticmethod
+    def _check_decision_id(decision_id: str | None, clip_id: object) -> str | None:
+        if decision_id is None:
+            return None
+        if not isinstance(decision_id, str) or not decision_id.strip() or len(decision_id) > MAX_DECISION_ID_CHARS \
+                or not decision_id.isprintable():
+            raise ReviewError(f"clip {clip_id}: decision_id must be 1-{MAX_DECISION_ID_CHARS} printable characters, "
+                              f"got {str(decision_id)[:40]!r}")  # fmt: skip
+        return decision_id
 
     def record_many(self, decisions: Iterable[dict]) -> list[Decision]:
         """Record several decisions (dicts of :meth:`record`'s arguments) in one transaction: all or none."""
         rows = [
             (self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
-                            d.get("preposition"), d.get("target"), d.get("command"), d.get("note")),
+                            d.get("preposition"), d.get("target"), d.get("command"), d.get("note"),
+                            d.get("confirm_new", False)),
              d.get("base_revision"))
             for d in decisions
         ]  # fmt: skip
         with self._lock, self._transaction():
             return [self._insert(row, base) for row, base in rows]
 
-    def undo_last(self, reviewer: str, clip_id: str | None = None) -> Decision:
+    def undo_last(self, reviewer: str, clip_id: str | None = None, decision_id: str | None = None) -> Decision:
         """Undo ``reviewer``'s latest decision not yet undone (optionally on ``clip_id``); return the new row.
 
-        Appends a copy of the clip's state before that decision (status ``undone`` when there was none).
+        Appends a copy of the clip's state before that decision (status ``undone`` when there was none),
+        stored under ``reviewer`` (who undid) with ``author`` the restored decision's author.
         Refused when someone else decided the clip afterwards: undo would silently drop their work.
+        ``decision_id`` makes it idempotent as in :meth:`record`.
         """
         reviewer = self._check_reviewer(reviewer, f"undo on {clip_id or 'last clip'}")
+        decision_id = self._check_decision_id(decision_id, clip_id)
+        if decision_id is not None and (stored := self.by_decision_id(decision_id)) is not None:
+            return stored
         with self._lock, self._transaction():
             query = (f"SELECT {_COLUMNS} FROM decisions WHERE reviewer = ? AND undoes IS NULL "
                      f"AND status NOT IN ('skipped', 'undone') {'AND clip_id = ?' if clip_id else ''} "
@@ -368,12 +484,14 @@ class ReviewStore:
             ).fetchone()
             if before is None:
                 state = {"status": "undone", "action": None, "object": None, "preposition": None,
-                         "target": None, "command": None, "note": None}  # fmt: skip
+                         "target": None, "command": None, "note": None, "author": None, "new_names": None}
             else:
                 prev = Decision.from_row(before)
                 state = {k: getattr(prev, k) for k in ("status", "action", "object", "preposition", "target",
-                                                       "command", "note")}  # fmt: skip
-            row = {"clip_id": target.clip_id, "reviewer": reviewer, **state, "undoes": target.revision}
+                                                       "command", "note", "new_names")}  # fmt: skip
+                state["author"] = prev.author or prev.reviewer
+            row = {"clip_id": target.clip_id, "reviewer": reviewer, **state, "undoes": target.revision,
+                   "decision_id": decision_id}  # fmt: skip
             return self._insert(row, current)
 
     def _check_reviewer(self, reviewer: str, where: str) -> str:
@@ -384,12 +502,18 @@ class ReviewStore:
             )
         return name
 
-    def _validate(self, clip_id, reviewer, status, action, object_text, preposition, target, command, note) -> dict:
+    def _validate(self, clip_id, reviewer, status, action, object_text, preposition, target, command, note,
+                  confirm_new=False) -> dict:  # fmt: skip
         if not isinstance(clip_id, str) or (self._is_clip is not None and not self._is_clip(clip_id)):
             raise ReviewError(f"clip {clip_id!r} is not in this workspace")
         where = f"clip {clip_id}"
         reviewer = self._check_reviewer(reviewer, where)
         parts = normalize_fields(clip_id, status, action, object_text, preposition, target)
+        new_names = parts.pop("new_names")
+        if new_names and not confirm_new:
+            listed = ", ".join(f"{role} {name!r}" for role, name in new_names.items())
+            raise NewNameError(f"{where}: {listed} not in annotations/objects.yaml: confirm it as a new name, or "
+                               "type a known one", new_names)  # fmt: skip
         sent = _clean_text(command, "command", where, 400)
         if sent is not None and " ".join(sent.split()) != parts["command"]:
             raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")
@@ -401,6 +525,8 @@ class ReviewStore:
             **parts,
             "note": note,
             "undoes": None,
+            "author": reviewer,
+            "new_names": ", ".join(new_names.values()) or None,
         }
 
     def _effective_revision(self, clip_id: str) -> int | None:
@@ -410,11 +536,15 @@ class ReviewStore:
         return revision
 
     def _insert(self, row: dict, base_revision: int | None) -> Decision:
-        if base_revision is not None and (isinstance(base_revision, bool) or not isinstance(base_revision, int)):
-            raise ReviewError(f"clip {row['clip_id']}: base_revision must be an integer or None, got {base_revision!r}")
+        if base_revision is not None and (isinstance(base_revision, bool) or not isinstance(base_revision, int)
+                                          or not 0 < base_revision <= MAX_REVISION):  # fmt: skip
+            raise ReviewError(f"clip {row['clip_id']}: base_revision must be a revision (1-{MAX_REVISION}) or None, "
+                              f"got {str(base_revision)[:40]!r}")  # fmt: skip
         current = self._effective_revision(row["clip_id"])
         conflict = row["status"] != "skipped" and current != base_revision
-        values = {**row, "base_revision": base_revision, "conflict": int(conflict), "created_at": _now()}
+        values = {"decision_id": None, "author": None, "new_names": None, **row, "base_revision": base_revision,
+                  "conflict": int(conflict), "created_at": _now(),
+                  "overrides": current if conflict and current is not None else None}  # fmt: skip
         names = [n for n in DECISIONS.names if n != "revision"]
         cursor = self._conn.execute(
             f"INSERT INTO decisions ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})",
@@ -499,15 +629,16 @@ class ReviewStore:
             (revision,) = self._reader.execute("SELECT MAX(revision) FROM decisions").fetchone()
         return int(revision or 0)
 
-    def changes_since(self, revision: int) -> list[tuple[str, str, str, int]]:
-        """``(clip_id, status, reviewer, revision)`` of every row appended after ``revision``, oldest first.
+    def changes_since(self, revision: int) -> list[tuple[str, str, str, int, int]]:
+        """``(clip_id, status, reviewer, revision, conflict)`` of every row appended after ``revision``, oldest first.
 
         Rows are never changed, so this is exactly what is new since a reader last looked (rows written
         by other processes included). Lean on purpose: a UI calls it on every query, mostly to get [].
         """
         with self._read_lock:
             return self._reader.execute(
-                "SELECT clip_id, status, reviewer, revision FROM decisions WHERE revision > ? ORDER BY revision",
+                "SELECT clip_id, status, reviewer, revision, conflict FROM decisions WHERE revision > ? "
+                "ORDER BY revision",
                 (int(revision),),
             ).fetchall()
 
@@ -518,6 +649,22 @@ class ReviewStore:
                 f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? ORDER BY revision", (clip_id,)
             ).fetchall()
         return [Decision.from_row(r) for r in rows]
+
+    def overridden(self, reviewer: str, after: int = 0) -> list[tuple[Decision, Decision]]:
+        """``(theirs, yours)``: conflict rows after revision ``after`` that overrode a decision of ``reviewer``.
+
+        How the overridden reviewer learns of a conflict on their next action. Oldest first.
+        """
+        cols = ", ".join(f"{alias}.{c}" for alias in ("t", "y") for c in DECISIONS.names)
+        with self._read_lock:
+            rows = self._reader.execute(
+                f"SELECT {cols} FROM decisions t JOIN decisions y ON y.revision = t.overrides "
+                "WHERE t.overrides IS NOT NULL AND t.revision > ? AND y.reviewer = ? AND t.reviewer != ? "
+                "ORDER BY t.revision",
+                (int(after), reviewer, reviewer),
+            ).fetchall()
+        n = len(DECISIONS.names)
+        return [(Decision.from_row(r[:n]), Decision.from_row(r[n:])) for r in rows]
 
     def conflicts(self) -> list[Decision]:
         """Every row saved from a stale view (``conflict`` True), newest first."""
