@@ -65,7 +65,7 @@ def _review(ws: Workspace) -> None:
         store.record("ssv2:2", "ana", "corrected", action="put", object="carrot", preposition="into", target="bowl")
         store.record("ssv2:3", "ben", "rejected", note="not a push")
         store.record("ssv2:4", "ben", "flagged", note="<script>alert(1)</script> | two objects?")
-        store.record("ssv2:6", "ana", "corrected", action="pick", object="cup")  # excluded: never exported
+        store.record("ssv2:6", "ana", "corrected", action="pick", object="cup")  # excluded, reviewed: re-included
         store.record("ssv2:7", "ana", "corrected", action="pick", object="spoon")
         store.record("ssv2:8", "ana", "corrected", action="move", object="lemon", target="plate")
         store.record("self:bb", "ben", "accepted", action="open", object="pot")
@@ -85,6 +85,7 @@ def test_label_only_export(ws: Workspace):
         "clip_id": "ssv2:2", "video_path": "videos/2.webm", "split": "train", "action": "put", "action_id": 3,
         "object": "apple", "preposition": "into", "target": "bowl", "command": "put apple into bowl",
         "object_set": "standard", "provenance": "label", "reviewer": None, "reviewed_at": None, "revision": None,
+        "flag_note": None,
     }  # fmt: skip
     everything = {cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)}
     assert not everything & {"ssv2:6", "ssv2:7", "ssv2:8", "self:bb"}  # excluded and unlabelled stay out
@@ -96,7 +97,8 @@ def test_review_decisions_become_ground_truth(ws: Workspace):
     result = export_workspace(ws, "v2")
     train, test = _rows(result.path, "train"), _rows(result.path, "test")
     novel, own = _rows(result.path, "test_novel"), _rows(result.path, "self")
-    assert sorted(train) == ["ssv2:1", "ssv2:9"]
+    assert sorted(train) == ["ssv2:1", "ssv2:6", "ssv2:9"]
+    assert train["ssv2:6"]["command"] == "pick cup" and train["ssv2:6"]["provenance"] == "reviewed"
     assert train["ssv2:1"]["provenance"] == "reviewed" and train["ssv2:1"]["reviewer"] == "ana"
     assert train["ssv2:1"]["revision"] == 1 and train["ssv2:1"]["reviewed_at"].endswith("Z")
     assert train["ssv2:9"]["provenance"] == "label"  # its rejection was undone
@@ -106,20 +108,22 @@ def test_review_decisions_become_ground_truth(ws: Workspace):
     assert sorted(novel) == ["ssv2:2", "ssv2:5", "ssv2:8"]
     assert sorted(test) == ["ssv2:4", "ssv2:7"]
     assert test["ssv2:4"]["provenance"] == "label"  # flagged: kept from its label, listed in the card
+    assert test["ssv2:4"]["flag_note"] == "<script>alert(1)</script> | two objects?"
+    assert test["ssv2:7"]["flag_note"] is None
     assert test["ssv2:7"]["command"] == "pick spoon"
     assert own["self:bb"]["command"] == "open pot" and own["self:bb"]["object_set"] == "novel"
     assert sorted(own) == ["self:aa", "self:bb"]
     everything = [cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)]
-    assert "ssv2:3" not in everything and "ssv2:6" not in everything  # rejected, excluded
+    assert "ssv2:3" not in everything  # rejected
     assert len(everything) == len(set(everything))
 
     card = (result.path / "README.md").read_text(encoding="utf-8")
-    assert "train -> test_novel: 1" in card
+    assert "train -> test_novel: 1" in card and "excluded -> train: 1" in card
     assert "rejected clips left out: 1" in card
     assert "| ssv2:4 | ben | yes | &lt;script&gt;alert(1)&lt;/script&gt; \\| two objects? |" in card
     assert "<script>" not in card
     assert '"profile": "strict"' in card
-    assert "| **all** | 2 | 2 | 3 | 2 | 9 |" in card
+    assert "| **all** | 3 | 2 | 3 | 2 | 10 |" in card
     assert (result.path / "counts.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -141,7 +145,7 @@ def test_export_loads_with_datasets_and_pandas(ws: Workspace):
     files = export_module.data_files(result.path)
     assert files == {split: str(result.path / f"{split}.parquet") for split in schema.EXPORT_SPLITS}
     loaded = datasets.load_dataset("parquet", data_files=files, cache_dir=str(ws.root / "hf-cache"))
-    assert {split: loaded[split].num_rows for split in loaded} == {"train": 2, "test": 2, "test_novel": 3, "self": 2}
+    assert {split: loaded[split].num_rows for split in loaded} == {"train": 3, "test": 2, "test_novel": 3, "self": 2}
     assert loaded["train"].column_names == schema.EXPORT.names
     assert loaded["test_novel"]["command"] == ["put carrot into bowl", "pick carrot", "move lemon to plate"]
     from_card = datasets.load_dataset(str(result.path), cache_dir=str(ws.root / "hf-cache-card"))  # card's configs
@@ -299,7 +303,8 @@ def test_ground_truth_invariants(case):
         for row in table.to_pylist():
             seen.append(row["clip_id"])
             clip = by_id[row["clip_id"]]
-            assert row["split"] == split and clip["split"] != "excluded"
+            reviewed = status.get(row["clip_id"]) in ("accepted", "corrected")
+            assert row["split"] == split and (clip["split"] != "excluded" or reviewed)
             assert status.get(row["clip_id"]) != "rejected"
             assert row["object_set"] == clip_object_set(row["object"], row["target"])
             assert not (split in ("train", "test") and row["object_set"] == "novel")  # no novel leakage
@@ -308,8 +313,9 @@ def test_ground_truth_invariants(case):
                                          else "label")  # fmt: skip
             assert schema.PRIMITIVES[row["action_id"]] == row["action"]
     assert len(seen) == len(set(seen))
-    expected = {cid for cid, c in by_id.items() if c["split"] != "excluded" and status.get(cid) != "rejected"
-                and (c["primitive"] or status.get(cid) in ("accepted", "corrected"))}  # fmt: skip
+    reviewed = {cid for cid, s in status.items() if s in ("accepted", "corrected")}
+    expected = reviewed | {cid for cid, c in by_id.items() if c["split"] != "excluded" and status.get(cid) != "rejected"
+                           and c["primitive"]}  # fmt: skip
     assert set(seen) == expected
 
 

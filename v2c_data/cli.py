@@ -226,11 +226,15 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
 @click.option("--auth", "auth_file", type=EXISTING_FILE,
               help='users.json: {"name": "password" | "sha256:<hex>"}; every page and API call then needs a login.')
 @click.option("--run", type=EXISTING_FILE, help="Predictions file to review (default: the newest in predictions/).")
-def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None) -> None:
-    """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT."""
+@click.option("--reviewer", help="Your name on every decision (without --auth; else the page asks and keeps it).")
+def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None,
+                   reviewer: str | None) -> None:  # fmt: skip
+    """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT (keys: see the page's / drawer)."""
     from v2c_data.review.app import launch
 
-    launch(workspace, host=host, port=port, auth_file=auth_file, run=run)
+    if reviewer is not None and auth_file is not None:
+        raise click.UsageError("give --reviewer or --auth, not both (with --auth the login is the reviewer)")
+    launch(workspace, host=host, port=port, auth_file=auth_file, run=run, reviewer=reviewer)
 
 
 # ---- v2c predict -----------------------------------------------------------------------------------

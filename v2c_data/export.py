@@ -12,10 +12,10 @@ Where a clip's ground truth comes from (:func:`ground_truth`, vectorised over th
 - its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted`` or ``corrected``
   (``provenance = reviewed``, with reviewer, reviewed_at and revision);
 - else, for a labelled clip (split train / test / test_novel / self), the command derived from its SSv2
-  label in clips.parquet (``provenance = label``); a ``flagged`` clip keeps its label row and is listed in
-  the card;
-- ``rejected`` clips are left out; ``excluded`` clips never appear; ``unlabelled`` clips appear only once
-  reviewed: a self-recorded one goes to ``self``, an SSv2 test-list one to test or test_novel.
+  label in clips.parquet (``provenance = label``); a ``flagged`` clip keeps its label row, with the
+  reviewer's note in ``flag_note``, and is listed in the card;
+- ``rejected`` clips are left out; ``excluded`` and ``unlabelled`` clips appear only once reviewed (accepted
+  or corrected): a self-recorded one goes to ``self``, an SSv2 one to the split the rules below give.
 
 A reviewed clip's split is decided again from the reviewed object and target: SSv2 train clips go to
 train, validation and test-list clips to test, unless the reviewed object or target is a novel category,
@@ -150,7 +150,7 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
     if not _is_sorted(df["clip_id"]):
         df = df.sort_by("clip_id")
     status = df["r_status"]
-    reviewed = pc.and_(_is(status, GROUND_TRUTH_STATUSES), pc.invert(_is(df["split"], "excluded")))
+    reviewed = _is(status, GROUND_TRUTH_STATUSES)  # an excluded clip reviewed on purpose is re-included
     labelled = pc.and_(_is(df["split"], schema.EXPORT_SPLITS),
                        pc.and_(pc.is_valid(df["primitive"]), pc.is_valid(df["command"])))  # fmt: skip
     from_label = pc.and_(labelled, pc.invert(pc.or_(reviewed, _is(status, "rejected"))))
@@ -168,7 +168,7 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
     split = np.where(rev_np, reviewed_split, old_split)
     # Leakage guard for every row: a novel object or target never stays in train or test.
     split = np.where((sets_np == "novel") & np.isin(split, ["train", "test"]), "test_novel", split)
-    changed = (split != old_split) & np.isin(old_split, schema.EXPORT_SPLITS)
+    changed = (split != old_split) & np.isin(old_split, (*schema.EXPORT_SPLITS, "excluded"))
     moved = Counter(f"{a} -> {b}" for a, b in zip(old_split[changed], split[changed], strict=True))
     null_text = pa.scalar(None, pa.string())
     table = pa.table({
@@ -180,6 +180,7 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
         "reviewer": pc.if_else(is_rev, out["r_reviewer"], null_text),
         "reviewed_at": pc.if_else(is_rev, out["r_created_at"], null_text),
         "revision": pc.if_else(is_rev, out["r_revision"], pa.scalar(None, pa.int64())),
+        "flag_note": pc.if_else(pc.fill_null(_is(out["r_status"], "flagged"), False), out["r_note"], null_text),
     })  # fmt: skip
     table = schema.validate(table, schema.EXPORT, "export rows")
     splits = {split: table.filter(pc.equal(table["split"], split)) for split in schema.EXPORT_SPLITS}

@@ -86,6 +86,7 @@ EXPORT = pa.schema(
         ("reviewer", pa.string()),
         ("reviewed_at", pa.string()),  # ISO 8601 UTC, null for label provenance
         ("revision", pa.int64()),  # journal revision the row comes from, null for label provenance
+        ("flag_note", pa.string()),  # the reviewer's note when the clip is flagged (kept from its label), else null
     ]
 )
 """One ground-truth row of ``exports/NAME/{split}.parquet``; training and evaluation read this."""

@@ -1,18 +1,39 @@
-"""The review UI: a Gradio app over the journal, to check and correct predicted commands clip by clip.
+"""The review UI: a Gradio-hosted page over the journal, to check and correct predicted commands clip by clip.
 
 Thin by design: the queue (:mod:`v2c_data.review.queue`) picks clips, the store
 (:mod:`v2c_data.review.store`) validates and durably records decisions, :mod:`v2c_data.export` writes
-the ground truth. This module lays them out, renders one clip, and wires the keyboard.
+the ground truth. This module turns them into a small JSON API and hosts the page.
+
+The page: Gradio serves it (one ``gr.HTML`` holding ``<div id="v2c-root">``); the clip panel is our own
+HTML, CSS and JS (``review/static/``), because stock components fight the keyboard flow (dropdowns on the
+Tab path that re-run queries, focus left in text fields). The JS calls the JSON API mounted on Gradio's
+FastAPI app under ``/v2c/api/``; every route re-checks its input on the server, whoever calls it:
+
+======================= ==========================================================================
+``GET  /v2c/api/config`` reviewer (when fixed by ``--auth`` or ``--reviewer``), vocabulary, choices
+``GET  /v2c/api/ping``   a no-op: the page's (and the benchmark's) baseline round trip
+``POST /v2c/api/view``   ``{clip_id?, step: -1|0|1, filters}``: a clip (the first of the queue without id)
+``POST /v2c/api/decide`` ``{kind, clip_id, base_revision, decision_id, action, object, preposition,
+                        target, note, confirm_new, filters}``: record, then the next clip of the queue
+``POST /v2c/api/undo``   ``{decision_id, filters}``: undo the reviewer's last decision
+``POST /v2c/api/queue``  ``{filters, page}``: one page of the queue list
+``POST /v2c/api/compose`` ``{clip_id, action, object, preposition, target}``: the command the grammar gives
+``POST /v2c/api/export`` ``{name, replace}``: export; an existing name is refused unless ``replace``
+======================= ==========================================================================
+
+Every answer carries ``notices`` (conflicts that overrode the caller's decisions since ``seen_notice``)
+and ``progress``. A refusal is a 4xx with ``{"error": "..."}`` in words that say what to do (409 with
+``new_names`` for names outside the vocabulary, 409 with ``exists`` for an export name in use).
 
 What is served: the workspace's ``media/`` folder only, through Gradio's ``/gradio_api/file=`` route
-(``allowed_paths``); Gradio's own upload and cache folders are blocked, so every other path is a 403.
-SSv2 videos outside ``media/`` are hard-linked (or copied) into ``ws.clip_media_dir(clip_id)`` the first
-time their clip is shown; the source path comes from ``clips.parquet``, never from a request.
+(``allowed_paths``); Gradio's upload route is removed (the app takes no uploads) and its upload and cache
+folders are blocked. SSv2 videos outside ``media/`` are hard-linked (or copied) into
+``ws.clip_media_dir(clip_id)`` the first time their clip is shown; the source path comes from
+``clips.parquet``, never from a request.
 
 With ``auth`` (``users.json``: ``{"ana": "password", "ben": "sha256:<hex of the password>"}``) every page
-and API call needs a login and the reviewer name is the login; without it the reviewer types a name.
-Every event re-checks its inputs on the server (clip in the workspace, action one of the ten), whoever
-calls it. Text typed by reviewers is HTML-escaped wherever it is shown.
+and API call needs a login and the reviewer name is the login; ``reviewer`` fixes the name without a
+login; otherwise the page asks for a name and keeps it in the browser.
 
 >>> import tempfile
 >>> from v2c_data.workspace import Workspace
@@ -24,127 +45,60 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import html
 import json
 import os
 import shutil
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote
 
 import gradio as gr
+from fastapi import Request
 
 from v2c_data import schema
 from v2c_data.commands import PREPOSITIONS
 from v2c_data.errors import V2CError
 from v2c_data.objects import vocabulary
-from v2c_data.review.queue import ORDERS, QUEUE_STATUSES, QueueFilter, ReviewQueue
-from v2c_data.review.store import ReviewStore, normalize_fields
+from v2c_data.review.queue import FILTER_STATUSES, ORDERS, Claims, QueueFilter, ReviewQueue
+from v2c_data.review.store import NewNameError, ReviewStore, normalize_fields
 from v2c_data.workspace import Workspace, WorkspaceError, atomic_path
 
-PAGE_SIZE = 15
-ANY = "any"
+STATIC = Path(__file__).parent / "static"
+STATIC_FILES = {"review.js": "text/javascript", "review.css": "text/css"}
+API = "/v2c/api"
+PAGE_SIZE = 25
+DECISION_KINDS = {"accept": "accepted", "correct": "accepted", "reject": "rejected", "flag": "flagged",
+                  "skip": "skipped"}  # fmt: skip
+"""Decision buttons (API ``kind``) and the status they store (accept/correct: ``corrected`` when edited)."""
 KEYS: tuple[tuple[str, str], ...] = (
     ("Enter", "accept the fields shown (stored as a correction when you changed them)"),
     ("Ctrl+S", "save the correction (works inside text fields too)"),
     ("R", "reject the clip (unusable; left out of exports)"),
-    ("F", "flag: type a note, then Enter (F again with a note flags at once)"),
+    ("F", "flag: type a note, then Enter"),
     ("S", "skip (recorded, status unchanged)"),
-    ("J / → / ↓", "next clip"),
-    ("K / ← / ↑", "previous clip"),
+    ("J / →", "next clip"),
+    ("K / ←", "previous clip"),
     ("1 … 0", "action: " + ", ".join(f"{(i + 1) % 10} {a}" for i, a in enumerate(schema.PRIMITIVES))),
+    ("O / T / N", "edit the object / target / note"),
+    ("Esc", "leave a text field (the keys above work again)"),
     ("Ctrl+Z", "undo your last decision"),
     ("Space", "play / pause"),
     (", / .", "one frame back / forward"),
-    ("[ / ]", "slower / faster"),
-    ("Esc", "leave a text field (so the keys above work again)"),
+    ("[ / ]", "slower / faster (kept across clips)"),
+    ("/", "filters and export (Esc closes)"),
 )
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+MAX_INT = 2**63 - 1
 
-KEYBOARD_JS = """
-<script>
-(() => {
-  const SPEEDS = __SPEEDS__;
-  const byId = (id) => document.getElementById(id);
-  const click = (id) => { const el = byId(id); if (el) el.click(); };
-  const isTyping = (el) => !!el && (el.tagName === 'TEXTAREA' || el.tagName === 'SELECT' || el.isContentEditable ||
-      (el.tagName === 'INPUT' && !['radio', 'checkbox', 'button', 'submit'].includes(el.type)));
-  const step = (video, frames) => {
-    video.pause();
-    const fps = parseFloat(video.dataset.fps) || 12;
-    video.currentTime = Math.max(0, Math.min(video.duration || 1e9, video.currentTime + frames / fps));
-  };
-  const speed = (video, dir) => {
-    const at = SPEEDS.indexOf(video.playbackRate);
-    const next = SPEEDS[Math.max(0, Math.min(SPEEDS.length - 1, (at < 0 ? 2 : at) + dir))];
-    video.playbackRate = next;
-    const label = byId('v2c-rate');
-    if (label) label.textContent = next.toFixed(2);
-  };
-  document.addEventListener('focusin', (e) => {
-    if (e.target.tagName === 'INPUT' && e.target.closest('#v2c-object, #v2c-target')) {
-      e.target.setAttribute('list', 'v2c-vocabulary');
-    }
-  });
-  document.addEventListener('keydown', (e) => {
-    if (!byId('v2c-accept')) return;
-    const key = e.key, mod = e.ctrlKey || e.metaKey;
-    if (mod && (key === 's' || key === 'S')) { e.preventDefault(); click('v2c-correct'); return; }
-    if (isTyping(e.target)) {
-      if (key === 'Escape') { e.target.blur(); }
-      else if (key === 'Enter' && !e.shiftKey && e.target.closest('#v2c-note')) {
-        e.preventDefault(); click('v2c-flag');
-      }
-      else if (key === 'Enter' && e.target.closest('#v2c-jump')) { e.preventDefault(); click('v2c-open'); }
-      return;
-    }
-    if (mod && (key === 'z' || key === 'Z')) { e.preventDefault(); click('v2c-undo'); return; }
-    if (mod || e.altKey || e.repeat) return;
-    const video = byId('v2c-video');
-    const digit = '1234567890'.indexOf(key);
-    let handled = true;
-    if (key === 'Enter') click('v2c-accept');
-    else if (key === 'r' || key === 'R') click('v2c-reject');
-    else if (key === 's' || key === 'S') click('v2c-skip');
-    else if (key === 'f' || key === 'F') {
-      const note = document.querySelector('#v2c-note textarea');
-      if (note && !note.value.trim()) { note.focus(); } else { click('v2c-flag'); }
-    }
-    else if (key === 'j' || key === 'J' || key === 'ArrowRight' || key === 'ArrowDown') click('v2c-next');
-    else if (key === 'k' || key === 'K' || key === 'ArrowLeft' || key === 'ArrowUp') click('v2c-previous');
-    else if (digit >= 0) {
-      const radios = document.querySelectorAll('#v2c-action input[type=radio]');
-      if (radios[digit]) radios[digit].click();
-    }
-    else if (key === ' ' && video) { if (video.paused) video.play(); else video.pause(); }
-    else if (key === ',' && video) step(video, -1);
-    else if (key === '.' && video) step(video, 1);
-    else if (key === '[' && video) speed(video, -1);
-    else if (key === ']' && video) speed(video, 1);
-    else handled = false;
-    if (handled) e.preventDefault();
-  }, true);
-})();
-</script>
-""".replace("__SPEEDS__", json.dumps(SPEEDS))
 
-CSS = """
-.v2c-hidden { display: none !important; }
-.v2c-media video { width: 100%; max-height: 360px; background: #000; }
-.v2c-strip { display: flex; flex-wrap: wrap; gap: 6px; margin-top: 6px; }
-.v2c-strip figure { margin: 0; font-size: 12px; text-align: center; }
-.v2c-frame { position: relative; display: inline-block; }
-.v2c-frame img { height: 96px; display: block; }
-.v2c-box { position: absolute; border: 2px solid #f43f5e; box-sizing: border-box; }
-.v2c-box.target { border-color: #22d3ee; }
-.v2c-info table { font-size: 13px; border-collapse: collapse; }
-.v2c-info td, .v2c-info th { padding: 2px 6px; text-align: left; }
-.v2c-bar { display: inline-block; height: 8px; background: #6366f1; }
-.v2c-conflict { color: #b91c1c; font-weight: 600; }
-.v2c-status-ok { color: #15803d; font-weight: 600; }
-"""
+class ApiError(V2CError):
+    """A request the API refuses: ``status`` (HTTP) and a message saying what to do; ``extra`` for the page."""
+
+    def __init__(self, message: str, status: int = 400, **extra: object):
+        super().__init__(message)
+        self.status = status
+        self.extra = extra
 
 
 # ---- login -------------------------------------------------------------------------------------------
@@ -181,8 +135,9 @@ def check_login(users: dict[str, str]) -> Callable[[str, str], bool]:
 def playable_video(ws: Workspace, clip: dict) -> Path | None:
     """The clip's browser-playable video under ``WS/media`` (linked there on first use), or None.
 
-    ``media_path`` (relative to media) wins; otherwise the original ``video_path`` from clips.parquet is
-    hard-linked (copied across file systems) to ``clip_media_dir/video<suffix>``.
+    The one place the app finds a clip's video. ``media_path`` (relative to media) wins; otherwise the
+    original ``video_path`` from clips.parquet is hard-linked (copied across file systems) to
+    ``clip_media_dir/video<suffix>``.
     """
     media = ws.media_dir.resolve()
     if clip.get("media_path"):
@@ -219,81 +174,12 @@ def media_url(ws: Workspace, relative_or_absolute: str | Path | None) -> str | N
     return f"/gradio_api/file={quote(str(path))}"
 
 
-# ---- rendering ---------------------------------------------------------------------------------------
-def _e(value: object) -> str:
-    return html.escape("" if value is None else str(value))
-
-
-def _box_style(xyxy: list[float] | None, width: int | None, height: int | None) -> str | None:
-    if not xyxy or not width or not height:
-        return None
-    x0, y0, x1, y1 = xyxy
-    return (
-        f"left:{100 * x0 / width:.2f}%;top:{100 * y0 / height:.2f}%;"
-        f"width:{100 * (x1 - x0) / width:.2f}%;height:{100 * (y1 - y0) / height:.2f}%"
-    )
-
-
-def render_media(ws: Workspace, clip: dict, prediction: dict | None) -> str:
-    """Video, keyframes (with the selected boxes drawn on their frame) and crops, as escaped HTML."""
-    parts = ['<div class="v2c-media">']
-    video = playable_video(ws, clip)
-    url = media_url(ws, video) if video else None
-    if url:
-        fps = clip.get("fps") or 12
-        parts.append(
-            f'<video id="v2c-video" src="{_e(url)}" data-fps="{float(fps):g}" controls loop autoplay '
-            'muted playsinline preload="auto"></video>'
-            '<div>speed <span id="v2c-rate">1.00</span>× · Space play · , . frame step · [ ] speed</div>'
-        )
-    else:
-        parts.append(
-            f"<p><b>No playable video</b> for {_e(clip['clip_id'])} "
-            f"(video_path: {_e(clip.get('video_path') or 'none')}).</p>"
-        )
-    selections = []
-    if prediction:
-        for role in ("object", "target"):
-            sel = prediction.get(f"{role}_selection")
-            if sel:
-                selections.append((role, sel))
-    width = (prediction or {}).get("width") or clip.get("width")
-    height = (prediction or {}).get("height") or clip.get("height")
-    frames = list(zip(clip.get("keyframes") or [], clip.get("keyframe_paths") or [], strict=False))
-    if frames:
-        parts.append('<div class="v2c-strip">')
-        for index, path in frames:
-            url = media_url(ws, path)
-            if not url:
-                continue
-            boxes = "".join(
-                f'<div class="v2c-box {role}" style="{style}" title="{_e(role)}"></div>'
-                for role, sel in selections
-                if sel.get("frame_index") == index and (style := _box_style(sel.get("xyxy"), width, height))
-            )
-            parts.append(
-                f'<figure><div class="v2c-frame"><img src="{_e(url)}" alt="frame {index}">{boxes}</div>'
-                f"<figcaption>frame {index}</figcaption></figure>"
-            )
-        parts.append("</div>")
-    crops = [(role, sel, media_url(ws, sel.get("crop_path"))) for role, sel in selections]
-    if any(url for _, _, url in crops):
-        parts.append('<div class="v2c-strip">')
-        for role, sel, url in crops:
-            if url:
-                said = f" (“{_e(sel.get('answer'))}”)" if sel.get("answer") else ""
-                parts.append(
-                    f'<figure><div class="v2c-frame"><img src="{_e(url)}" alt="{_e(role)} crop"></div>'
-                    f"<figcaption>{_e(role)}: {_e(sel.get('name'))}{said} · frame "
-                    f"{_e(sel.get('frame_index'))}</figcaption></figure>"
-                )
-        parts.append("</div>")
-    parts.append("</div>")
-    return "".join(parts)
-
-
+# ---- what a clip shows -------------------------------------------------------------------------------
 def suggestion(clip: dict, prediction: dict | None) -> dict:
-    """What the fields start from without a decision: the prediction when it has a command, else the label."""
+    """What the fields start from without a decision: the prediction when it has a command, else the label.
+
+    The one place the app builds a command from a clip's row (the label) or a prediction.
+    """
     if prediction and prediction.get("command"):
         return {k: prediction.get(k) for k in ("action", "object", "preposition", "target", "command")} | {
             "source": "prediction"
@@ -310,137 +196,96 @@ def suggestion(clip: dict, prediction: dict | None) -> dict:
     return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
-def render_info(clip: dict, prediction: dict | None, history: list, status: str) -> str:
-    """Prediction (top-5), label, current status and the decision history, as escaped HTML."""
-    out = ['<div class="v2c-info">']
-    out.append(
-        f"<p><b>{_e(clip['clip_id'])}</b> · split {_e(clip.get('split'))} · "
-        f"object set {_e(clip.get('object_set'))} · status <b>{_e(status)}</b></p>"
-    )
-    if prediction:
-        detail = f": {prediction['detail']}" if prediction.get("detail") else ""
-        out.append(
-            f"<p>Predicted: <b>{_e(prediction.get('command') or '—')}</b> "
-            f"({_e(prediction.get('status'))}{_e(detail)})</p>"
-        )
-        topk = (prediction.get("action_topk") or [])[:5]
-        if topk:
-            out.append("<table><tr><th>action</th><th>score</th><th></th></tr>")
-            for item in topk:
-                score = float(item.get("score") or 0)
-                out.append(
-                    f"<tr><td>{_e(item.get('action'))}</td><td>{score:.3f}</td>"
-                    f'<td><span class="v2c-bar" style="width:{round(120 * score)}px"></span></td></tr>'
-                )
-            out.append("</table>")
-    else:
-        out.append("<p>Predicted: — (no prediction run for this clip)</p>")
-    out.append(
-        f"<p>Label: <b>{_e(clip.get('command') or '—')}</b> · “{_e(clip.get('label'))}”"
-        f"{' · excluded: ' + _e(clip.get('excluded_reason')) if clip.get('excluded_reason') else ''}</p>"
-    )
-    if history:
-        out.append(
-            "<p>History (newest first):</p><table><tr><th>rev</th><th>time (UTC)</th><th>reviewer</th>"
-            "<th>status</th><th>command</th><th>note</th><th></th></tr>"
-        )
-        for d in reversed(history):
-            flag = '<span class="v2c-conflict">conflict: saved from a stale view</span>' if d.conflict else ""
-            out.append(
-                f"<tr><td>{d.revision}</td><td>{_e(d.created_at)}</td><td>{_e(d.reviewer)}</td>"
-                f"<td>{_e(d.status)}</td><td>{_e(d.command)}</td><td>{_e(d.note)}</td><td>{flag}</td></tr>"
-            )
-        out.append("</table>")
-    out.append("</div>")
-    return "".join(out)
-
-
-def render_progress(progress: dict, reviewer: str | None) -> str:
-    """``reviewed / total`` with counts per status and per reviewer (escaped)."""
-    by_status = " · ".join(f"{_e(s)} {n:,}" for s, n in progress["by_status"].items() if s != "unreviewed")
-    people = " · ".join(f"{_e(name)} {n:,}" for name, n in sorted(progress["by_reviewer"].items()))
-    mine = progress["by_reviewer"].get(reviewer or "", 0)
-    return (
-        f'<div id="v2c-progress">Reviewed <b>{progress["reviewed"]:,} / {progress["total"]:,}</b> '
-        f"({by_status or 'none yet'}) · you ({_e(reviewer or '?')}): {mine:,} · by reviewer: {people or '—'}</div>"
-    )
-
-
-def _selected_clip(evt: gr.SelectData) -> str | None:
-    """The clip id of the queue row the reviewer clicked."""
-    row = evt.row_value or []
-    return str(row[0]) if row else None
-
-
-def keys_html() -> str:
-    rows = "".join(f"<tr><td><kbd>{_e(k)}</kbd></td><td>{_e(v)}</td></tr>" for k, v in KEYS)
-    return f'<table class="v2c-keys">{rows}</table>'
-
-
-def vocabulary_datalist() -> str:
-    options = "".join(f'<option value="{_e(n)}"></option>' for n in vocabulary().names)
-    return f'<datalist id="v2c-vocabulary">{options}</datalist>'
+def _selections(prediction: dict | None) -> list[dict]:
+    """Selected object/target boxes (frame, xyxy in decoded-frame pixels) and their names, for the overlay."""
+    out = []
+    for role in ("object", "target"):
+        sel = (prediction or {}).get(f"{role}_selection")
+        if sel and sel.get("xyxy"):
+            out.append({"role": role, "frame": sel.get("frame_index"), "xyxy": list(sel["xyxy"]),
+                        "name": sel.get("name"), "answer": sel.get("answer"), "crop": sel.get("crop_path")})  # fmt: skip
+    return out
 
 
 # ---- the app -----------------------------------------------------------------------------------------
 class ReviewApp:
-    """The review UI of one workspace: builds the Gradio Blocks and holds the store and queue.
+    """The review UI of one workspace: its JSON API handlers (plain dicts in, dicts out) and the page.
 
     Not a store and not a queue: every decision goes through :meth:`ReviewStore.record`, and what is
-    shown comes from :class:`ReviewQueue`. ``auth`` (``{"name": "password"}``) makes the login the reviewer.
+    shown comes from :class:`ReviewQueue`. ``auth`` (``{"name": "password"}``) makes the login the reviewer;
+    ``reviewer`` fixes the name without a login.
     """
 
-    def __init__(self, ws: Workspace, *, run: str | os.PathLike | None = None, auth: dict[str, str] | None = None):
+    def __init__(self, ws: Workspace, *, run: str | os.PathLike | None = None, auth: dict[str, str] | None = None,
+                 reviewer: str | None = None):  # fmt: skip
         self.ws = ws
         ws.media_dir.mkdir(parents=True, exist_ok=True)
         self.store = ReviewStore.open(ws)
         self.queue = ReviewQueue(ws, self.store, run=run)
+        self.claims = Claims()
         self.auth = auth
+        self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
 
     def close(self) -> None:
         self.store.close()
 
-    # ---- helpers ---------------------------------------------------------------------------------
-    def _reviewer(self, typed: str | None, request: gr.Request | None) -> str:
-        login = getattr(request, "username", None) if request is not None else None
+    # ---- inputs ----------------------------------------------------------------------------------
+    def reviewer_of(self, typed: object, login: str | None) -> str:
+        """Who acts: the login, else ``--reviewer``, else the name the page sent."""
         if self.auth is not None:
             if not login:
-                raise gr.Error("not logged in")
+                raise ApiError("not logged in: reload the page and log in", 401)
             return login
-        name = (typed or "").strip()
+        if self.fixed_reviewer:
+            return self.fixed_reviewer
+        name = typed.strip() if isinstance(typed, str) else ""
         if not name:
-            raise gr.Error("type your name in the Reviewer field first")
+            raise ApiError("type your name in the Reviewer field (top left) first")
         return name
 
     @staticmethod
-    def _filter(split, primitive, object_set, status, disagree, order) -> QueueFilter:
-        def pick(value, allowed, what):
-            if value in (None, "", ANY):
+    def filter_of(raw: object) -> QueueFilter:
+        """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value."""
+        raw = raw if isinstance(raw, dict) else {}
+
+        def pick(name, allowed):
+            value = raw.get(name)
+            if value in (None, "", "any"):
                 return None
             if value not in allowed:
-                raise gr.Error(f"{what} filter {value!r} is not one of {', '.join(allowed)}")
+                raise ApiError(f"{name} filter {str(value)[:40]!r} is not one of {', '.join(allowed)}")
             return value
 
         return QueueFilter(
-            split=pick(split, schema.SPLITS, "split"),
-            primitive=pick(primitive, schema.PRIMITIVES, "primitive"),
-            object_set=pick(object_set, schema.OBJECT_SETS, "object set"),
-            status=pick(status, QUEUE_STATUSES, "status"),
-            disagree=bool(disagree),
-            order=pick(order, ORDERS, "order") or "uncertainty",
+            split=pick("split", schema.SPLITS),
+            primitive=pick("primitive", schema.PRIMITIVES),
+            object_set=pick("object_set", schema.OBJECT_SETS),
+            status=pick("status", FILTER_STATUSES),
+            disagree=raw.get("disagree") is True,
+            order=pick("order", ORDERS) or "uncertainty",
         )
 
-    def _check_clip(self, clip_id: str | None) -> str:
+    def _check_clip(self, clip_id: object) -> str:
         if not isinstance(clip_id, str) or not self.queue.has_clip(clip_id.strip()):
-            raise gr.Error(f"clip {str(clip_id)[:80]!r} is not in this workspace")
+            raise ApiError(f"clip {str(clip_id)[:80]!r} is not in this workspace: pick one from the queue", 404)
         return clip_id.strip()
 
+    @staticmethod
+    def _revision(value: object, what: str) -> int | None:
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_INT:
+            raise ApiError(f"{what} must be a revision number (1-{MAX_INT}) or null, got {str(value)[:40]}")
+        return value
+
     # ---- views -----------------------------------------------------------------------------------
-    def view(self, clip_id: str | None, f: QueueFilter, message: str = "") -> tuple:
-        """Outputs of :data:`VIEW`: everything shown for one clip (or an empty view for None)."""
+    def view(self, clip_id: str | None, f: QueueFilter, reviewer: str | None = None, message: str = "") -> dict:
+        """Everything the page shows for one clip (``clip`` None: the queue is empty)."""
+        note = self.queue.order_note(f)
         if clip_id is None:
-            empty = "<p>No clip matches this queue.</p>"
-            return ("", None, empty, "", None, "", None, "", "", "", message or "queue is empty", "")
+            return {"clip": None, "message": message or "no clip matches this queue", "order_note": note}
+        if reviewer:
+            self.claims.claim(clip_id, reviewer)
         clip = self.queue.clip_row(clip_id)
         prediction = self.queue.prediction(clip_id)
         status, revision = self.queue.status_of(clip_id)
@@ -449,333 +294,305 @@ class ReviewApp:
         fields = suggestion(clip, prediction)
         if effective is not None and effective.action:
             fields = {k: getattr(effective, k) for k in ("action", "object", "preposition", "target", "command")}
+            fields["source"] = f"decision {effective.revision}"
         place, total = self.queue.position(f, clip_id)
-        where = f"{place:,} of {total:,} in this queue" if place else f"not in this queue ({total:,} clips)"
-        return (
-            clip_id,
-            revision,
-            render_media(self.ws, clip, prediction),
-            render_info(clip, prediction, history, status),
-            fields["action"] if fields["action"] in schema.PRIMITIVES else None,
-            fields["object"] or "",
-            fields["preposition"] if fields["preposition"] in PREPOSITIONS else None,
-            fields["target"] or "",
-            fields["command"] or "",
-            "",
-            message,
-            where,
-        )
-
-    def open_clip(self, clip_id, split, primitive, object_set, status, disagree, order):
-        return self.view(self._check_clip(clip_id), self._filter(split, primitive, object_set, status, disagree, order))
-
-    def first(self, split, primitive, object_set, status, disagree, order):
-        """The first unreviewed clip of the queue (where a reviewer left off), else its first clip."""
-        f = self._filter(split, primitive, object_set, status, disagree, order)
-        pending = QueueFilter(**{**f.__dict__, "status": f.status or "unreviewed"})
-        clip_id = self.queue.neighbour(pending, None, +1) or self.queue.neighbour(f, None, +1)
-        return self.view(clip_id, f)
-
-    def _step(self, clip_id, step, filters):
-        f = self._filter(*filters)
-        current = clip_id if isinstance(clip_id, str) and self.queue.has_clip(clip_id) else None
-        found = self.queue.neighbour(f, current, step)
-        if found is None:
-            if current is None:
-                return self.view(None, f)
-            return self.view(current, f, "end of the queue" if step > 0 else "start of the queue")
-        return self.view(found, f)
-
-    def next_clip(self, clip_id, split, primitive, object_set, status, disagree, order):
-        """The clip after ``clip_id`` in the queue."""
-        return self._step(clip_id, +1, (split, primitive, object_set, status, disagree, order))
-
-    def previous_clip(self, clip_id, split, primitive, object_set, status, disagree, order):
-        """The clip before ``clip_id`` in the queue."""
-        return self._step(clip_id, -1, (split, primitive, object_set, status, disagree, order))
-
-    def compose(self, clip_id, action, object_text, preposition, target_text) -> str:
-        """The command the fields give, normalised by the grammar; the reason when they give none."""
-        try:
-            return normalize_fields(str(clip_id or "?"), "corrected", action, object_text, preposition, target_text)[
-                "command"
-            ]
-        except V2CError as err:
-            return f"— ({err})"
-
-    def decide(
-        self,
-        status: str,
-        clip_id,
-        base_revision,
-        action,
-        object_text,
-        preposition,
-        target_text,
-        note,
-        reviewer,
-        request: gr.Request | None = None,
-    ):
-        """Record one decision; return (status message, new revision). Raises gr.Error when refused."""
-        clip_id = self._check_clip(clip_id)
-        who = self._reviewer(reviewer, request)
-        if action not in (None, "") and action not in schema.PRIMITIVES:
-            raise gr.Error(f"clip {clip_id}: action {str(action)[:40]!r} is not one of the ten primitives")
-        base = None if base_revision in (None, "", 0) else int(base_revision)
-        fields = {
-            "action": action or None,
-            "object": object_text,
-            "preposition": preposition or None,
-            "target": target_text,
+        score, score_source = self.queue.score_of(clip_id)
+        video = playable_video(self.ws, clip)
+        following = self.queue.neighbour(f, clip_id, +1, skip=self._held_for(reviewer))
+        next_video = playable_video(self.ws, self.queue.clip_row(following)) if following else None
+        keyframes = [{"frame": int(i), "url": media_url(self.ws, p)}
+                     for i, p in zip(clip.get("keyframes") or [], clip.get("keyframe_paths") or [], strict=False)]
+        selections = _selections(prediction)
+        for sel in selections:
+            sel["crop"] = media_url(self.ws, sel["crop"])
+        return {
+            "clip": clip_id,
+            "revision": revision,
+            "status": status,
+            "split": clip.get("split"),
+            "object_set": clip.get("object_set"),
+            "excluded_reason": clip.get("excluded_reason"),
+            "where": f"{place:,} of {total:,} in this queue" if place else f"not in this queue ({total:,} clips)",
+            "video": media_url(self.ws, video) if video else None,
+            "video_path": clip.get("video_path"),
+            "next_video": media_url(self.ws, next_video) if next_video else None,
+            "fps": float(clip.get("fps") or 12),
+            "num_frames": (prediction or {}).get("num_frames") or clip.get("num_frames"),
+            "width": (prediction or {}).get("width") or clip.get("width"),
+            "height": (prediction or {}).get("height") or clip.get("height"),
+            "keyframes": keyframes,
+            "selections": selections,
+            "predicted": None if prediction is None else {
+                "command": prediction.get("command"), "status": prediction.get("status"),
+                "detail": prediction.get("detail"), "score": score, "score_source": score_source,
+                "topk": [{"action": t.get("action"), "score": t.get("score")}
+                         for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
+            },  # fmt: skip
+            "label": {"command": clip.get("command"), "text": clip.get("label")},
+            "fields": fields,
+            "history": [d.to_dict() for d in reversed(history)],
+            "order_note": note,
+            "message": message,
         }
+
+    def _held_for(self, reviewer: str | None) -> Callable[[str], bool] | None:
+        return (lambda clip_id: self.claims.held_by_other(clip_id, reviewer)) if reviewer else None
+
+    def first(self, f: QueueFilter, reviewer: str | None = None) -> dict:
+        """The first unreviewed clip of the queue no other reviewer has on screen, else its first clip."""
+        pending = QueueFilter(**{**f.__dict__, "status": f.status or "unreviewed"})
+        skip = self._held_for(reviewer)
+        clip_id = (self.queue.neighbour(pending, None, +1, skip=skip) or self.queue.neighbour(f, None, +1, skip=skip)
+                   or self.queue.neighbour(f, None, +1))  # fmt: skip
+        return self.view(clip_id, f, reviewer)
+
+    def step(self, clip_id: str | None, step: int, f: QueueFilter, reviewer: str | None = None,
+             message: str = "") -> dict:  # fmt: skip
+        """The clip ``step`` places from ``clip_id`` (0: that clip; None: the queue's first)."""
+        if clip_id is None:
+            return self.first(f, reviewer)
+        clip_id = self._check_clip(clip_id)
+        if step == 0:
+            return self.view(clip_id, f, reviewer, message)
+        found = self.queue.neighbour(f, clip_id, step, skip=self._held_for(reviewer))
+        if found is None:
+            end = "end of the queue: change the filters (/) for more" if step > 0 else "start of the queue"
+            return self.view(clip_id, f, reviewer, " · ".join(m for m in (message, end) if m))
+        return self.view(found, f, reviewer, message)
+
+    def compose(self, clip_id, action, object_text, preposition, target_text) -> dict:
+        """The command the fields give, normalised by the grammar, or the reason they give none."""
+        try:
+            parts = normalize_fields(str(clip_id or "?"), "corrected", action or None, object_text, preposition or None,
+                                     target_text)  # fmt: skip
+        except V2CError as err:
+            return {"command": None, "error": str(err), "new_names": {}}
+        return {"command": parts["command"], "error": None, "new_names": parts["new_names"]}
+
+    # ---- decisions -------------------------------------------------------------------------------
+    def decide(self, body: dict, reviewer: str) -> dict:
+        """Record one decision (``body`` as ``POST /v2c/api/decide``), then show the next clip of the queue."""
+        kind = body.get("kind")
+        if kind not in DECISION_KINDS:
+            raise ApiError(f"kind {str(kind)[:40]!r} is not one of {', '.join(DECISION_KINDS)}")
+        clip_id = self._check_clip(body.get("clip_id"))
+        f = self.filter_of(body.get("filters"))
+        base = self._revision(body.get("base_revision"), "base_revision")
+        status = DECISION_KINDS[kind]
+        texts = {}
+        for name in ("action", "object", "preposition", "target", "note", "decision_id"):
+            value = body.get(name)
+            if value is not None and not isinstance(value, str):
+                raise ApiError(f"{name} must be text or null, got {type(value).__name__}")
+            texts[name] = value or None
+        if texts["action"] is not None and texts["action"] not in schema.PRIMITIVES:
+            raise ApiError(f"clip {clip_id}: action {texts['action'][:40]!r} is not one of the ten primitives "
+                           f"({', '.join(schema.PRIMITIVES)})")  # fmt: skip
+        if not texts["decision_id"]:
+            raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
+        fields = {k: texts[k] for k in ("action", "object", "preposition", "target")}
         if status == "accepted":
             clip = self.queue.clip_row(clip_id)
             shown = suggestion(clip, self.queue.prediction(clip_id))["command"]
-            try:
-                composed = normalize_fields(clip_id, "corrected", action, object_text, preposition, target_text)
-            except V2CError as err:
-                raise gr.Error(str(err)) from err
+            composed = self.compose(clip_id, *fields.values())
+            if composed["error"]:
+                raise ApiError(composed["error"])
             status = "accepted" if composed["command"] == shown else "corrected"
         if status in ("rejected", "skipped") and not fields["action"]:
-            fields = {"action": None, "object": None, "preposition": None, "target": None}
-        started = time.perf_counter()
+            fields = dict.fromkeys(fields)
+        if status == "skipped":
+            fields = dict.fromkeys(fields)
         try:
-            decision = self.store.record(clip_id, who, status, note=note or None, base_revision=base, **fields)
+            decision = self.store.record(clip_id, reviewer, status, note=texts["note"], base_revision=base,
+                                         decision_id=texts["decision_id"], confirm_new=body.get("confirm_new") is True,
+                                         **fields)  # fmt: skip
+        except NewNameError as err:
+            raise ApiError(str(err), 409, new_names=err.names) from err
         except V2CError as err:
-            raise gr.Error(str(err)) from err
-        elapsed_ms = 1000 * (time.perf_counter() - started)
+            raise ApiError(str(err)) from err
         self.queue.refresh()
         what = f"{decision.status} {decision.command}" if decision.command else decision.status
-        text = (
-            f'<span class="v2c-status-ok" id="v2c-saved" data-revision="{decision.revision}">Saved</span> '
-            f"{_e(clip_id)}: {_e(what)} (revision {decision.revision}, committed in {elapsed_ms:.1f} ms)"
-        )
+        saved = {"clip": clip_id, "revision": decision.revision, "status": decision.status, "command": decision.command,
+                 "text": f"Saved {clip_id}: {what} (revision {decision.revision})", "conflict": None,
+                 "new_names": decision.new_names}  # fmt: skip
         if decision.conflict:
-            text += (
-                ' <span class="v2c-conflict">conflict: someone saved this clip after you opened it; '
-                "both decisions are kept (see its history), yours is the latest</span>"
-            )
-        return text, decision.revision
+            saved["conflict"] = self._conflict_text(decision)
+        shown = self.step(clip_id, +1, f, reviewer)
+        return {"saved": saved, "view": shown}
 
-    def _decision_handler(self, name: str, status: str, doc: str, keep_fields: bool = True):
-        """One Gradio event handler per decision button (``/accept``, ``/correct`` ...), all over :meth:`decide`."""
+    def _conflict_text(self, decision) -> str:
+        overridden = next((d for d in self.store.history(decision.clip_id) if d.revision == decision.overrides), None)
+        other = f"{overridden.reviewer} saved it ({overridden.status}, revision {overridden.revision})" \
+            if overridden else "it was decided"  # fmt: skip
+        return (f"conflict on {decision.clip_id}: {other} after you opened it; both are kept, yours is the latest. "
+                "It waits in the 'conflict' queue for adjudication.")  # fmt: skip
 
-        def handler(
-            clip_id, base_revision, action, object_text, preposition, target_text, note, reviewer, request: gr.Request
-        ):
-            fields = (action, object_text, preposition, target_text) if keep_fields else (None,) * 4
-            return self.decide(status, clip_id, base_revision, *fields, note, reviewer, request)
+    def notices(self, reviewer: str, after: object) -> list[dict]:
+        """Conflicts that overrode ``reviewer``'s decisions after revision ``after``: told on their next action."""
+        after = self._revision(after, "seen_notice") if after not in (None, 0) else 0
+        return [{"revision": theirs.revision, "clip": theirs.clip_id,
+                 "text": f"{theirs.reviewer} saved {theirs.clip_id} ({theirs.status}"
+                         f"{' ' + theirs.command if theirs.command else ''}, revision {theirs.revision}) over your "
+                         f"{yours.status} (revision {yours.revision}) from a stale view: both are kept; check it in "
+                         "the 'conflict' queue"}
+                for theirs, yours in self.store.overridden(reviewer, after)]  # fmt: skip
 
-        handler.__name__ = handler.__qualname__ = name
-        handler.__doc__ = doc
-        return handler
-
-    def undo(self, reviewer, split, primitive, object_set, status, disagree, order, request: gr.Request | None = None):
-        who = self._reviewer(reviewer, request)
+    def undo(self, body: dict, reviewer: str) -> dict:
+        """Undo ``reviewer``'s last decision; show that clip."""
+        decision_id = body.get("decision_id")
+        if not isinstance(decision_id, str) or not decision_id:
+            raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
+        f = self.filter_of(body.get("filters"))
         try:
-            decision = self.store.undo_last(who)
+            decision = self.store.undo_last(reviewer, decision_id=decision_id)
         except V2CError as err:
-            raise gr.Error(str(err)) from err
+            raise ApiError(f"{err}") from err
         self.queue.refresh()
-        message = (
-            f'<span class="v2c-status-ok">Undone</span> revision {decision.undoes} on '
-            f"{_e(decision.clip_id)}: now {_e(decision.status)} (revision {decision.revision})"
-        )
-        return self.view(decision.clip_id, self._filter(split, primitive, object_set, status, disagree, order), message)
+        text = f"Undone revision {decision.undoes} on {decision.clip_id}: now {decision.status} " \
+               f"(revision {decision.revision})"  # fmt: skip
+        saved = {"clip": decision.clip_id, "revision": decision.revision, "status": decision.status,
+                 "command": decision.command, "text": text, "conflict": None, "new_names": None}  # fmt: skip
+        return {"saved": saved, "view": self.view(decision.clip_id, f, reviewer)}
 
-    def queue_page(self, page, split, primitive, object_set, status, disagree, order):
-        f = self._filter(split, primitive, object_set, status, disagree, order)
-        page = max(1, int(page or 1))
+    # ---- lists and export ------------------------------------------------------------------------
+    def queue_page(self, f: QueueFilter, page: object) -> dict:
+        if isinstance(page, bool) or not isinstance(page, int) or not 1 <= page <= MAX_INT:
+            raise ApiError(f"page must be a number from 1, got {str(page)[:40]}")
         rows, total = self.queue.page(f, (page - 1) * PAGE_SIZE, PAGE_SIZE)
         pages = max(1, -(-total // PAGE_SIZE))
-        table = [
-            [
-                r["clip_id"],
-                r["split"],
-                r["primitive"] or "",
-                "" if r["score"] is None else r["score"],
-                r["status"],
-                r["reviewer"] or "",
-            ]
-            for r in rows
-        ]
-        return table, f"page {min(page, pages)} of {pages:,} · {total:,} clips"
+        return {"rows": rows, "total": total, "page": min(page, pages), "pages": pages,
+                "order_note": self.queue.order_note(f)}  # fmt: skip
 
-    def progress(self, reviewer, request: gr.Request | None = None) -> str:
-        login = getattr(request, "username", None) if request is not None else None
-        return render_progress(self.queue.progress(), login or (reviewer or "").strip())
+    def progress(self, reviewer: str | None) -> dict:
+        progress = self.queue.progress()
+        return {**progress, "you": progress["by_reviewer"].get(reviewer or "", 0)}
 
-    def sidebar(self, reviewer, page, split, primitive, object_set, status, disagree, order,
-                request: gr.Request | None = None):  # fmt: skip
-        """The progress line and the queue page in one answer (one round trip after every change)."""
-        return self.progress(reviewer, request), *self.queue_page(page, split, primitive, object_set, status,
-                                                                   disagree, order)  # fmt: skip
+    def export(self, name: object, replace: bool = False) -> dict:
+        """Export the ground truth as ``name``; an existing export is replaced only with ``replace``."""
+        from v2c_data.export import ExportError, export_workspace
 
-    @staticmethod
-    def ping() -> str:
-        """A no-op: tells a client the app answers, and is the benchmark's baseline round trip."""
-        return "ok"
-
-    def export(self, name, request: gr.Request | None = None) -> str:
-        from v2c_data.export import export_workspace
-
+        name = name.strip() if isinstance(name, str) else ""
+        if not name:
+            raise ApiError("type an export name first")
+        if (self.ws.exports_dir / name).exists() and not replace:
+            raise ApiError(f"export {name!r} exists: type another name, or confirm to replace it", 409, exists=True)
         try:
-            result = export_workspace(self.ws, str(name or "").strip(), force=True)
+            result = export_workspace(self.ws, name, force=replace)
+        except ExportError as err:
+            raise ApiError(str(err), 409, exists=True) from err
         except V2CError as err:
-            raise gr.Error(str(err)) from err
+            raise ApiError(str(err)) from err
         rows = ", ".join(f"{split} {n:,}" for split, n in result.rows.items())
-        return f'<span class="v2c-status-ok" id="v2c-exported">Exported</span> {_e(result.path)}: {_e(rows)}'
+        return {"path": str(result.path), "rows": result.rows,
+                "text": f"Exported {result.path}: {rows}{' (replaced the old one)' if replace else ''}"}  # fmt: skip
 
-    def login_name(self, reviewer, request: gr.Request | None = None):
-        login = getattr(request, "username", None) if request is not None else None
-        return login or reviewer
+    def config(self, login: str | None) -> dict:
+        return {
+            "reviewer": login if self.auth is not None else self.fixed_reviewer,
+            "reviewer_fixed": self.auth is not None or self.fixed_reviewer is not None,
+            "workspace": self.ws.root.name,
+            "primitives": list(schema.PRIMITIVES),
+            "prepositions": list(PREPOSITIONS),
+            "splits": list(schema.SPLITS),
+            "object_sets": list(schema.OBJECT_SETS),
+            "statuses": list(FILTER_STATUSES),
+            "orders": list(ORDERS),
+            "vocabulary": vocabulary().names,
+            "keys": [list(k) for k in KEYS],
+            "speeds": list(SPEEDS),
+        }
 
-    # ---- layout ----------------------------------------------------------------------------------
-    def build(self) -> gr.Blocks:  # noqa: PLR0915 - one layout, read top to bottom
-        """The Blocks: queue on the left, the clip and its edit fields on the right."""
-        any_of = [ANY]
+    # ---- HTTP ------------------------------------------------------------------------------------
+    def mount(self, app) -> None:
+        """Add the JSON API and the page's static files to Gradio's FastAPI ``app``; remove its upload route."""
+        from fastapi.concurrency import run_in_threadpool
+        from fastapi.responses import FileResponse, JSONResponse, Response
+
+        app.router.routes[:] = [r for r in app.router.routes
+                                if getattr(r, "path", "") not in ("/gradio_api/upload", "/gradio_api/upload_progress")]
+
+        async def user_of(request) -> str | None:
+            return await app.get_current_user(request) if self.auth is not None else None
+
+        def route(path: str, handler: Callable[[dict, str | None], dict], method: str = "POST") -> None:
+            async def endpoint(request: Request):
+                login = await user_of(request)
+                if self.auth is not None and login is None:
+                    return JSONResponse({"error": "not logged in: reload the page and log in"}, 401)
+                body: object = {}
+                if method == "POST":
+                    try:
+                        body = json.loads(await request.body() or b"{}")
+                    except (ValueError, UnicodeDecodeError) as err:
+                        return JSONResponse({"error": f"request body is not JSON ({err})"}, 400)
+                    if not isinstance(body, dict):
+                        return JSONResponse({"error": "request body must be a JSON object"}, 400)
+                try:
+                    answer = await run_in_threadpool(handler, body, login)
+                except ApiError as err:
+                    return JSONResponse({"error": str(err), **err.extra}, err.status)
+                except V2CError as err:
+                    return JSONResponse({"error": str(err)}, 400)
+                return JSONResponse(answer)
+
+            app.add_api_route(API + path, endpoint, methods=[method], include_in_schema=False)
+
+        def with_extras(reviewer: str | None, body: dict, answer: dict) -> dict:
+            return {**answer, "reviewer": reviewer, "progress": self.progress(reviewer),
+                    "notices": self.notices(reviewer, body.get("seen_notice")) if reviewer else []}  # fmt: skip
+
+        def view(body, login):  # looking needs no name (a decision does)
+            typed = body.get("reviewer")
+            named = self.auth is not None or self.fixed_reviewer or (isinstance(typed, str) and typed.strip())
+            reviewer = self.reviewer_of(typed, login) if named else None
+            step = body.get("step", 0)
+            if step not in (-1, 0, 1):
+                raise ApiError(f"step must be -1, 0 or 1, got {str(step)[:20]}")
+            shown = self.step(body.get("clip_id"), step, self.filter_of(body.get("filters")), reviewer)
+            return with_extras(reviewer, body, {"view": shown})
+
+        def decide(body, login):
+            reviewer = self.reviewer_of(body.get("reviewer"), login)
+            return with_extras(reviewer, body, self.decide(body, reviewer))
+
+        def undo(body, login):
+            reviewer = self.reviewer_of(body.get("reviewer"), login)
+            return with_extras(reviewer, body, self.undo(body, reviewer))
+
+        def queue(body, login):
+            return self.queue_page(self.filter_of(body.get("filters")), body.get("page", 1))
+
+        def compose(body, login):
+            return self.compose(*(body.get(k) for k in ("clip_id", "action", "object", "preposition", "target")))
+
+        def export(body, login):
+            self.reviewer_of(body.get("reviewer"), login)
+            return self.export(body.get("name"), replace=body.get("replace") is True)
+
+        route("/view", view)
+        route("/decide", decide)
+        route("/undo", undo)
+        route("/queue", queue)
+        route("/compose", compose)
+        route("/export", export)
+        route("/config", lambda body, login: self.config(login), "GET")
+        route("/ping", lambda body, login: {"ok": True}, "GET")
+
+        async def static(name: str):
+            if name not in STATIC_FILES:
+                return Response(status_code=404)
+            return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
+
+        app.add_api_route("/v2c/static/{name}", static, methods=["GET"], include_in_schema=False)
+
+    def build(self) -> gr.Blocks:
+        """The Blocks: one HTML element the page's JS fills (``review/static/review.js``)."""
         with gr.Blocks(title=f"v2c review · {self.ws.root.name}", analytics_enabled=False) as demo:
-            gr.HTML(vocabulary_datalist(), elem_classes="v2c-hidden")
-            progress = gr.HTML(elem_id="v2c-progress-box")
-            with gr.Row():
-                with gr.Column(scale=2, min_width=320):
-                    reviewer = gr.Textbox(
-                        label="Reviewer",
-                        value="" if self.auth else os.environ.get("USER", ""),
-                        interactive=self.auth is None,
-                        elem_id="v2c-reviewer",
-                        max_lines=1,
-                    )
-                    split = gr.Dropdown(any_of + list(schema.SPLITS), value=ANY, label="Split")
-                    primitive = gr.Dropdown(any_of + list(schema.PRIMITIVES), value=ANY, label="Primitive")
-                    object_set = gr.Dropdown(any_of + list(schema.OBJECT_SETS), value=ANY, label="Object set")
-                    status = gr.Dropdown(any_of + list(QUEUE_STATUSES), value=ANY, label="Status")
-                    disagree = gr.Checkbox(label="prediction disagrees with label", value=False)
-                    order = gr.Radio(list(ORDERS), value="uncertainty", label="Order (uncertainty: lowest top-1 first)")
-                    filters = [split, primitive, object_set, status, disagree, order]
-                    page = gr.Number(value=1, precision=0, minimum=1, label="Page")
-                    page_info = gr.Markdown()
-                    table = gr.Dataframe(
-                        headers=["clip", "split", "primitive", "score", "status", "reviewer"],
-                        datatype=["str", "str", "str", "str", "str", "str"],
-                        interactive=False,
-                        elem_id="v2c-queue",
-                        wrap=True,
-                    )
-                    with gr.Row():
-                        jump = gr.Textbox(label="Open clip id", max_lines=1, elem_id="v2c-jump")
-                        open_btn = gr.Button("Open", elem_id="v2c-open", size="sm")
-                    with gr.Accordion("Keyboard", open=True):
-                        gr.HTML(keys_html())
-                    with gr.Accordion("Export", open=True):
-                        export_name = gr.Textbox(label="Export name", value="review", max_lines=1)
-                        export_btn = gr.Button("Export ground truth", elem_id="v2c-export")
-                        export_out = gr.HTML(elem_id="v2c-export-result")
-                with gr.Column(scale=5):
-                    with gr.Row():
-                        clip_id = gr.Textbox(label="Clip", interactive=False, elem_id="v2c-clip", scale=2)
-                        where = gr.Textbox(label="Queue", interactive=False, elem_id="v2c-where", scale=2)
-                    base_revision = gr.Number(visible=False, precision=0)
-                    with gr.Row():
-                        media = gr.HTML(elem_id="v2c-media")
-                        info = gr.HTML(elem_id="v2c-info")
-                    action = gr.Radio(
-                        [(f"{(i + 1) % 10} {a}", a) for i, a in enumerate(schema.PRIMITIVES)],
-                        label="Action",
-                        elem_id="v2c-action",
-                    )
-                    with gr.Row():
-                        object_box = gr.Textbox(label="Object", elem_id="v2c-object", max_lines=1)
-                        preposition = gr.Dropdown(list(PREPOSITIONS), label="Preposition", elem_id="v2c-preposition")
-                        target = gr.Textbox(label="Target (transfer actions)", elem_id="v2c-target", max_lines=1)
-                    command = gr.Textbox(
-                        label="Command (composed by the grammar)", interactive=False, elem_id="v2c-command"
-                    )
-                    note = gr.Textbox(label="Note (flag reason; Enter flags)", elem_id="v2c-note", lines=1)
-                    with gr.Row():
-                        accept = gr.Button("Accept (Enter)", variant="primary", elem_id="v2c-accept")
-                        correct = gr.Button("Save correction (Ctrl+S)", elem_id="v2c-correct")
-                        reject = gr.Button("Reject (R)", variant="stop", elem_id="v2c-reject")
-                        flag = gr.Button("Flag (F)", elem_id="v2c-flag")
-                        skip = gr.Button("Skip (S)", elem_id="v2c-skip")
-                    with gr.Row():
-                        previous = gr.Button("◀ Previous (K)", elem_id="v2c-previous")
-                        nxt = gr.Button("Next (J) ▶", elem_id="v2c-next")
-                        undo = gr.Button("Undo (Ctrl+Z)", elem_id="v2c-undo")
-                    saved = gr.HTML(elem_id="v2c-status")
-
-            view = [
-                clip_id,
-                base_revision,
-                media,
-                info,
-                action,
-                object_box,
-                preposition,
-                target,
-                command,
-                note,
-                saved,
-                where,
-            ]
-            fields = [clip_id, base_revision, action, object_box, preposition, target, note, reviewer]
-            # Every event but the export skips Gradio's queue: the browser then sends one HTTP POST
-            # (/gradio_api/run/NAME, behind the same login) and gets the answer in its response, instead of
-            # joining the queue and waiting for the result on the event stream. The handlers are short and
-            # thread-safe (the store serialises writes), so they need no queue to limit their concurrency.
-            # Inputs are always preprocessed (that checks choices such as the action); outputs that are
-            # plain text and numbers skip postprocessing, which would only copy them, one thread hop each.
-            fast = {"queue": False, "show_progress": "hidden"}
-            plain = {**fast, "postprocess": False}
-            private, private_plain = {"api_visibility": "private", **fast}, {"api_visibility": "private", **plain}
-
-            def then_refresh(event):
-                """Chain the progress line and the queue page after ``event`` (one round trip)."""
-                event.then(self.sidebar, [reviewer, page, *filters], [progress, table, page_info], **private)
-
-            load = demo.load(self.login_name, [reviewer], reviewer, **private_plain)
-            then_refresh(load.then(self.first, filters, view, api_name="first", **plain))
-            for component in filters:
-                reset = component.input(lambda: 1, None, page, **private_plain)
-                then_refresh(reset.then(self.first, filters, view, **private_plain))
-            page.submit(self.queue_page, [page, *filters], [table, page_info], api_name="queue", **fast)
-            table.select(_selected_clip, None, jump, **private_plain).then(
-                self.open_clip, [jump, *filters], view, **private_plain
-            )
-            open_btn.click(self.open_clip, [jump, *filters], view, api_name="open", **plain)
-            nxt.click(self.next_clip, [clip_id, *filters], view, api_name="next", **plain)
-            previous.click(self.previous_clip, [clip_id, *filters], view, api_name="previous", **plain)
-            for button, fn in (
-                (accept, self._decision_handler("accept", "accepted", "Accept the fields shown (a correction when "
-                                                "they differ from the suggestion).")),
-                (correct, self._decision_handler("correct", "accepted", "Save the edited fields (an acceptance "
-                                                 "when they equal the suggestion).")),
-                (reject, self._decision_handler("reject", "rejected", "Reject the clip (unusable); the fields are "
-                                                "kept for the record when given.")),
-                (flag, self._decision_handler("flag", "flagged", "Flag the clip for a second look, with the note.")),
-                (skip, self._decision_handler("skip", "skipped", "Skip: recorded for the audit trail; the clip's "
-                                              "status does not change.", keep_fields=False)),
-            ):  # fmt: skip
-                saving = button.click(fn, fields, [saved, base_revision], api_name=fn.__name__, **plain)
-                then_refresh(saving.success(self._advance, [clip_id, saved, *filters], view, **private_plain))
-            then_refresh(undo.click(self.undo, [reviewer, *filters], view, api_name="undo", **plain))
-            for i, box in enumerate((action, object_box, preposition, target)):
-                box.input(
-                    self.compose,
-                    [clip_id, action, object_box, preposition, target],
-                    command,
-                    trigger_mode="always_last",
-                    **({"api_name": "compose", **plain} if i == 0 else private_plain),
-                )
-            # The export stays on the queue (seconds long, one at a time) and shows its progress.
-            export_btn.click(self.export, [export_name], export_out, api_name="export", concurrency_limit=1)
-            gr.api(self.ping, api_name="ping", queue=False)
+            gr.HTML('<div id="v2c-root"><p>Loading the review page…</p></div>', elem_id="v2c-host")
         return demo
 
-    def _advance(self, clip_id, message, *filters):
-        """After a saved decision: the next clip of the queue, keeping the "Saved" message."""
-        shown = self._step(clip_id, +1, filters)
-        return (*shown[:10], message, shown[11])
+
+HEAD = '<link rel="stylesheet" href="/v2c/static/review.css"><script src="/v2c/static/review.js" defer></script>'
 
 
 def launch(
@@ -785,6 +602,7 @@ def launch(
     port: int = 7860,
     auth_file: str | os.PathLike | None = None,
     run: str | os.PathLike | None = None,
+    reviewer: str | None = None,
     block: bool = True,
 ) -> tuple[gr.Blocks, ReviewApp]:
     """Start the review UI of ``workspace`` on ``host:port`` (127.0.0.1 by default: this machine only).
@@ -792,15 +610,8 @@ def launch(
     With ``block`` False it returns at once (tests, benchmarks); close with ``demo.close()``.
     """
     users = load_users(auth_file) if auth_file else None
-    app = ReviewApp(Workspace.open(workspace), run=run, auth=users)
+    app = ReviewApp(Workspace.open(workspace), run=run, auth=users, reviewer=reviewer)
     demo = app.build()
-    # Gradio's queue recomputes a pandas summary of its last 10,000 events after every queued event (for
-    # its monitoring page, which this app does not use): tens of ms of CPU per call, in the server, while
-    # the next request waits. Keep a short history and (practically) never recompute it, unless the user
-    # set these themselves.
-    os.environ.setdefault("GRADIO_ANALYTICS_MAX_EVENTS", "100")
-    os.environ.setdefault("GRADIO_ANALYTICS_CACHE_FREQUENCY", "1000000")
-    demo.queue(default_concurrency_limit=4)
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")
     cache_dir = os.environ.get("GRADIO_EXAMPLES_CACHE") or ".gradio"
@@ -810,10 +621,12 @@ def launch(
         auth=check_login(users) if users else None,
         allowed_paths=[str(app.ws.media_dir.resolve())],
         blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
-        prevent_thread_lock=not block,
+        prevent_thread_lock=True,
         quiet=not block,
-        head=KEYBOARD_JS,
-        css=CSS,
-        footer_links=["api"],
+        head=HEAD,
+        footer_links=[],
     )
+    app.mount(demo.app)
+    if block:
+        demo.block_thread()
     return demo, app

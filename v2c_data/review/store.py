@@ -518,6 +518,8 @@ class ReviewStore:
         if sent is not None and " ".join(sent.split()) != parts["command"]:
             raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")
         note = _clean_text(note, "note", where, MAX_NOTE_CHARS)
+        if status == "flagged" and note is None:
+            raise ReviewError(f"{where}: a flag needs a note saying what to check (type it, then flag)")
         return {
             "clip_id": clip_id,
             "reviewer": reviewer,

@@ -1,0 +1,681 @@
+// The review page (v2c_data/review/app.py serves it; the JSON API under /v2c/api holds every rule).
+// One focus model: review keys act on the clip in view wherever focus is, except inside a text field
+// (Esc leaves it); after every decision focus returns to the clip (#v2c-stage). One request at a time:
+// keys pressed while a save or a clip is in flight are ignored (said on the status line), never applied
+// to another clip. Every decision carries its own id (a retry reuses it) and the clip's own revision.
+(() => {
+  'use strict';
+  const API = '/v2c/api';
+  const TEMPLATE = `
+  <div class="v2c-top">
+    <button id="v2c-drawer-button" tabindex="-1" title="filters, export and keys (/)">☰ Filters &amp; export (/)</button>
+    <label>Reviewer <input id="v2c-reviewer" maxlength="100" autocomplete="off"></label>
+    <span id="v2c-progress"></span>
+  </div>
+  <div class="v2c-main">
+    <div class="v2c-col">
+      <div class="v2c-small" id="v2c-queue-info"></div>
+      <div class="v2c-note-line" id="v2c-order-note"></div>
+      <table id="v2c-queue"><colgroup><col style="width:33%"><col style="width:22%"><col style="width:13%">
+        <col style="width:11%"><col style="width:9%"><col style="width:12%"></colgroup>
+        <thead><tr><th>clip</th><th>split</th><th title="action">act</th><th>score</th>
+        <th title="status: — unreviewed, ok accepted, fix corrected, rej rejected, flag flagged, ! conflict">st</th>
+        <th title="reviewer">by</th></tr></thead>
+        <tbody></tbody></table>
+      <div class="v2c-buttons"><button id="v2c-page-prev" tabindex="-1">◀ page</button>
+        <button id="v2c-page-next" tabindex="-1">page ▶</button></div>
+    </div>
+    <div class="v2c-col">
+      <div id="v2c-stage" tabindex="-1" aria-label="clip in view: review keys act here">
+        <video id="v2c-video" muted loop autoplay playsinline preload="auto"></video>
+        <canvas id="v2c-overlay"></canvas>
+        <div id="v2c-novideo" class="v2c-hidden"></div>
+      </div>
+      <div id="v2c-timeline" title="keyframes (orange); click to seek"><div id="v2c-playhead"></div></div>
+      <div class="v2c-small"><span id="v2c-rate">1.00</span>× · Space play · , . frame · [ ] speed ·
+        <span id="v2c-frame"></span></div>
+      <div class="v2c-strip" id="v2c-strip"></div>
+      <div id="v2c-history"></div>
+    </div>
+    <div class="v2c-col" id="v2c-panel">
+      <div><b id="v2c-clip"></b> · <span id="v2c-where"></span> · <span id="v2c-clip-status"></span></div>
+      <div id="v2c-excluded" class="v2c-hidden"></div>
+      <div class="v2c-cmd">Predicted: <b id="v2c-predicted"></b> <span class="v2c-small" id="v2c-score"></span></div>
+      <div class="v2c-cmd">Label: <b id="v2c-label"></b> <span class="v2c-small" id="v2c-label-text"></span></div>
+      <div id="v2c-actions"></div>
+      <div class="v2c-fields">
+        <label>Object (O)<input id="v2c-object" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
+        <label>Preposition<select id="v2c-preposition"></select></label>
+        <label>Target (T)<input id="v2c-target" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
+      </div>
+      <datalist id="v2c-vocabulary"></datalist>
+      <div class="v2c-field">Command (composed by the grammar)<div id="v2c-command"></div></div>
+      <label class="v2c-field">Note (N; flag reason, Enter flags)<input id="v2c-note" maxlength="2000" autocomplete="off"></label>
+      <div class="v2c-buttons">
+        <button id="v2c-accept" class="primary" data-kind="accept">Accept (Enter)</button>
+        <button id="v2c-correct" data-kind="correct">Save correction (Ctrl+S)</button>
+        <button id="v2c-reject" class="stop" data-kind="reject">Reject (R)</button>
+        <button id="v2c-flag" data-kind="flag">Flag (F)</button>
+        <button id="v2c-skip" data-kind="skip">Skip (S)</button>
+      </div>
+      <div class="v2c-buttons">
+        <button id="v2c-undo" data-do="undo">Undo (Ctrl+Z)</button>
+        <button id="v2c-previous" data-do="previous">◀ Previous (K)</button>
+        <button id="v2c-next" data-do="next">Next (J) ▶</button>
+      </div>
+      <div id="v2c-status" role="status" aria-live="polite"></div>
+      <div id="v2c-notices"></div>
+    </div>
+    <div id="v2c-drawer" role="dialog" aria-label="filters and export">
+      <b>Queue filters</b> <span class="v2c-small">(a filter changes the clip only when its value changes; Esc closes)</span>
+      <label>Split<select data-filter="split"></select></label>
+      <label>Action<select data-filter="primitive"></select></label>
+      <label>Object set<select data-filter="object_set"></select></label>
+      <label>Status (conflict: adjudicate)<select data-filter="status"></select></label>
+      <label>Order<select data-filter="order"></select></label>
+      <label class="inline"><input type="checkbox" data-filter="disagree"> prediction disagrees with label</label>
+      <b>Export ground truth</b>
+      <label>Export name<input id="v2c-export-name" value="review" autocomplete="off"></label>
+      <button id="v2c-export">Export</button>
+      <div id="v2c-export-result" class="v2c-small"></div>
+      <b>Keys</b>
+      <table id="v2c-keys"></table>
+    </div>
+  </div>`;
+
+  const $ = (id) => document.getElementById(id);
+  const state = {
+    cfg: null, view: null, busy: false, filters: {}, page: 1, rate: 1, action: null,
+    retry: null, askNew: null, askReplace: null, seenNotice: 0, composeSeq: 0, notices: [],
+  };
+  const timings = [];
+  window.v2c = {
+    timings, state,
+    ping: async () => { const t = performance.now(); await fetch(API + '/ping'); return performance.now() - t; },
+  };
+
+  const text = (el, value) => { el.textContent = value == null ? '' : String(value); };
+  const isTyping = (el) => !!el && (el.tagName === 'TEXTAREA' || el.tagName === 'SELECT' || el.isContentEditable ||
+    (el.tagName === 'INPUT' && !['radio', 'checkbox', 'button', 'submit'].includes(el.type)));
+  const newId = () => (crypto.randomUUID ? crypto.randomUUID()
+    : `${Date.now()}-${Math.random().toString(16).slice(2)}`);
+  const reviewer = () => $('v2c-reviewer').value.trim();
+  const noticeKey = () => `v2c-seen-notice:${reviewer()}`;
+
+  function setStatus(message, kind = '') {
+    const el = $('v2c-status');
+    text(el, message);
+    el.className = kind;
+  }
+
+  async function api(path, body) {
+    const init = body === undefined ? {} : {
+      method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(body),
+    };
+    const response = await fetch(API + path, init);  // a network error throws: the caller says so
+    let data = {};
+    try { data = await response.json(); } catch (err) { data = {error: `the server answered ${response.status}`}; }
+    return {ok: response.ok, status: response.status, data};
+  }
+
+  function common() {
+    return {reviewer: reviewer(), filters: state.filters, seen_notice: state.seenNotice};
+  }
+
+  function focusStage() {
+    if (document.activeElement && document.activeElement !== document.body) document.activeElement.blur();
+    $('v2c-stage').focus({preventScroll: true});
+  }
+
+  // ---- showing a clip ----------------------------------------------------------------------------
+  function showView(view) {
+    const previous = state.view;
+    state.view = view;
+    state.askNew = null;
+    if (!view.clip) {
+      text($('v2c-clip'), '—'); text($('v2c-where'), view.message || 'no clip');
+      $('v2c-video').removeAttribute('src');
+      return;
+    }
+    text($('v2c-clip'), view.clip);
+    text($('v2c-where'), view.where);
+    text($('v2c-clip-status'), view.status + (view.revision ? ` (revision ${view.revision})` : ''));
+    const ex = $('v2c-excluded');
+    ex.classList.toggle('v2c-hidden', !view.excluded_reason);
+    text(ex, view.excluded_reason ? `Excluded (${view.excluded_reason}): not in the default queue; accepting or ` +
+      'correcting it re-includes it in the export, its split derived by the usual rules.' : '');
+    const pred = view.predicted;
+    text($('v2c-predicted'), pred ? (pred.command || '—') : '— (no prediction run for this clip)');
+    let score = '';
+    if (pred) {
+      if (pred.score != null) score = `top-1 ${pred.score.toFixed(3)}`;
+      else if (pred.score_source === 'label') score = 'score: label (copied from the label, not a confidence)';
+      else score = `score: ${pred.score_source || 'none'}`;
+      if (pred.status && pred.status !== 'ok') score += ` · ${pred.status}${pred.detail ? ': ' + pred.detail : ''}`;
+    }
+    text($('v2c-score'), score);
+    text($('v2c-label'), view.label.command || '—');
+    text($('v2c-label-text'), view.label.text ? `“${view.label.text}”` : '');
+    text($('v2c-order-note'), view.order_note || '');
+    const f = view.fields;
+    setAction(f.action);
+    $('v2c-object').value = f.object || '';
+    $('v2c-preposition').value = f.preposition || '';
+    $('v2c-target').value = f.target || '';
+    $('v2c-note').value = '';
+    showCommand(f.command, null, {});
+    showVideo(view, previous);
+    showHistory(view.history);
+    showStrip(view);
+    history.replaceState(null, '', `?clip=${encodeURIComponent(view.clip)}`);
+    $('v2c-stage').dataset.clip = view.clip;
+  }
+
+  function showVideo(view, previous) {
+    const video = $('v2c-video');
+    const none = $('v2c-novideo');
+    if (view.video) {
+      if (!previous || previous.video !== view.video) video.src = view.video;
+      none.classList.add('v2c-hidden');
+    } else {
+      video.removeAttribute('src'); video.load();
+      none.classList.remove('v2c-hidden');
+      text(none, `No playable video for ${view.clip} (video_path: ${view.video_path || 'none'}).`);
+    }
+    video.defaultPlaybackRate = state.rate;
+    video.playbackRate = state.rate;
+    let pre = $('v2c-prefetch');
+    if (view.next_video) {
+      if (!pre) {
+        pre = document.createElement('video');
+        pre.id = 'v2c-prefetch'; pre.muted = true; pre.preload = 'auto'; pre.className = 'v2c-hidden';
+        document.getElementById('v2c-root').appendChild(pre);
+      }
+      if (pre.getAttribute('src') !== view.next_video) pre.src = view.next_video;
+    }
+    drawMarks();
+  }
+
+  function drawMarks() {
+    const line = $('v2c-timeline');
+    line.querySelectorAll('.v2c-mark').forEach((m) => m.remove());
+    const view = state.view;
+    const video = $('v2c-video');
+    if (!view || !view.clip) return;
+    const duration = video.duration || (view.num_frames ? view.num_frames / view.fps : 0);
+    if (!duration) return;
+    for (const k of view.keyframes) {
+      const mark = document.createElement('div');
+      mark.className = 'v2c-mark';
+      mark.title = `keyframe ${k.frame}`;
+      mark.style.left = `${Math.min(100, 100 * (k.frame / view.fps) / duration)}%`;
+      line.appendChild(mark);
+    }
+  }
+
+  function showStrip(view) {
+    const strip = $('v2c-strip');
+    strip.replaceChildren();
+    for (const sel of view.selections) {
+      if (!sel.crop) continue;
+      const img = document.createElement('img');
+      img.src = sel.crop;
+      img.alt = `${sel.role} crop`;
+      img.title = `${sel.role}: ${sel.name || '?'}${sel.answer ? ` (“${sel.answer}”)` : ''} · frame ${sel.frame}`;
+      strip.appendChild(img);
+    }
+  }
+
+  function showHistory(rows) {
+    const box = $('v2c-history');
+    box.replaceChildren();
+    if (!rows.length) { text(box, 'No decision yet.'); return; }
+    const table = document.createElement('table');
+    const head = table.insertRow();
+    for (const h of ['rev', 'time (UTC)', 'reviewer', 'status', 'command', 'note', '']) {
+      const th = document.createElement('th'); text(th, h); head.appendChild(th);
+    }
+    for (const d of rows) {
+      const tr = table.insertRow();
+      const who = d.author && d.author !== d.reviewer ? `${d.reviewer} (restores ${d.author})` : d.reviewer;
+      const extra = [d.conflict ? 'conflict: saved from a stale view' : '', d.new_names ? `new name: ${d.new_names}` : '',
+        d.undoes ? `undoes ${d.undoes}` : ''].filter(Boolean).join(' · ');
+      for (const v of [d.revision, d.created_at.slice(0, 19).replace('T', ' '), who, d.status, d.command, d.note, extra]) {
+        text(tr.insertCell(), v);
+      }
+      if (d.conflict) tr.cells[6].className = 'v2c-conflict';
+    }
+    box.appendChild(table);
+  }
+
+  function setAction(action) {
+    state.action = action || null;
+    for (const b of $('v2c-actions').children) b.classList.toggle('on', b.dataset.action === state.action);
+  }
+
+  function showCommand(command, error, newNames) {
+    const el = $('v2c-command');
+    const names = Object.entries(newNames || {}).map(([role, n]) => `${role} “${n}”`).join(', ');
+    text(el, error ? error : (command || '—') + (names ? `   (new name: ${names})` : ''));
+    el.classList.toggle('bad', !!error);
+  }
+
+  async function compose() {
+    const view = state.view;
+    if (!view || !view.clip) return;
+    const seq = ++state.composeSeq;
+    const fields = currentFields();
+    try {
+      const {data} = await api('/compose', {clip_id: view.clip, ...fields});
+      if (seq === state.composeSeq && state.view === view) showCommand(data.command, data.error, data.new_names);
+    } catch (err) { /* the next save says it */ }
+  }
+
+  function currentFields() {
+    return {action: state.action, object: $('v2c-object').value, preposition: $('v2c-preposition').value || null,
+      target: $('v2c-target').value};
+  }
+
+  function showNotices(notices) {
+    for (const n of notices || []) {
+      state.seenNotice = Math.max(state.seenNotice, n.revision);
+      state.notices.unshift(n.text);
+    }
+    if (notices && notices.length) localStorage.setItem(noticeKey(), String(state.seenNotice));
+    const box = $('v2c-notices');
+    box.replaceChildren();
+    for (const t of state.notices.slice(0, 2)) { const d = document.createElement('div'); text(d, t); box.appendChild(d); }
+  }
+
+  function showProgress(p) {
+    if (!p) return;
+    const by = Object.entries(p.by_status).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
+    text($('v2c-progress'), `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
+      ` (${by.join(' · ') || 'none yet'}) · you (${reviewer() || '?'}): ${p.you}`);
+  }
+
+  // ---- requests ------------------------------------------------------------------------------------
+  function ignored(what) {
+    const el = $('v2c-status');
+    const note = ` · ${what} ignored: still waiting for the server`;
+    if (!el.textContent.endsWith(note)) el.textContent += note;
+  }
+
+  async function request(path, body, onOk, keyAt) {
+    state.busy = true;
+    try {
+      let answer;
+      try {
+        answer = await api(path, body);
+      } catch (err) {
+        setStatus(`Not saved: the server did not answer (${err.message}). Press the key again to retry; ` +
+          'the retry keeps its decision id, so it is never stored twice.', 'error');
+        return false;
+      }
+      const {ok, status, data} = answer;
+      if (!ok) {
+        if (status === 409 && data.new_names) return 'new_names:' + JSON.stringify(data.new_names);
+        if (status === 409 && data.exists) return 'exists';
+        setStatus(`Refused: ${data.error || status}`, 'error');
+        state.retry = null;
+        return false;
+      }
+      state.retry = null;
+      onOk(data, keyAt);
+      return true;
+    } finally {
+      state.busy = false;
+    }
+  }
+
+  function afterAnswer(data) {
+    showNotices(data.notices);
+    showProgress(data.progress);
+    loadQueue();
+  }
+
+  function show(path, body, keyAt) {
+    if (state.busy) { ignored('key'); return; }
+    return request(path, {...common(), ...body}, (data) => {
+      if (data.view.message) setStatus(data.view.message);
+      showView(data.view);
+      record(keyAt, null);
+      afterAnswer(data);
+    }, keyAt);
+  }
+
+  function record(keyAt, savedAt) {
+    if (keyAt == null) return;
+    timings.push({key: keyAt, saved: savedAt, shown: performance.now(), clip: state.view && state.view.clip});
+  }
+
+  async function decide(kind, keyAt, confirmNew = false) {
+    const view = state.view;
+    if (state.busy) { ignored('key'); return; }
+    if (!view || !view.clip) { setStatus('No clip in view: change the filters (/).', 'error'); return; }
+    const fields = currentFields();
+    const note = $('v2c-note').value;
+    if (kind === 'flag' && !note.trim()) {
+      $('v2c-note').focus();
+      setStatus('Type what needs a second look, then Enter flags the clip (Esc: cancel).', 'ask');
+      return;
+    }
+    const payload = {kind, clip_id: view.clip, base_revision: view.revision ?? null, note: note || null, ...fields,
+      confirm_new: confirmNew};
+    const key = JSON.stringify(payload);
+    const decisionId = state.retry && state.retry.key === key ? state.retry.id : newId();
+    state.retry = {key, id: decisionId};
+    focusStage();
+    setStatus(`Saving ${kind} of ${view.clip}…`);
+    const result = await request('/decide', {...common(), ...payload, decision_id: decisionId}, (data, at) => {
+      const saved = data.saved;
+      setStatus(saved.text + (saved.conflict ? ` · ${saved.conflict}` : ''), saved.conflict ? 'error' : 'ok');
+      const savedAt = performance.now();
+      if (data.view.message) $('v2c-status').textContent += ` · ${data.view.message}`;
+      showView(data.view);
+      record(at, savedAt);
+      afterAnswer(data);
+      focusStage();
+    }, keyAt);
+    if (typeof result === 'string' && result.startsWith('new_names:')) {
+      const names = Object.entries(JSON.parse(result.slice(10))).map(([r, n]) => `${r} “${n}”`).join(', ');
+      state.askNew = {kind};
+      state.retry = null;
+      setStatus(`New name: ${names} is not in annotations/objects.yaml. Enter: save it as a new name · ` +
+        'Esc: go back and edit it.', 'ask');
+    }
+  }
+
+  function undo(keyAt) {
+    if (state.busy) { ignored('undo'); return; }
+    setStatus('Undoing your last decision…');
+    request('/undo', {...common(), decision_id: newId()}, (data) => {
+      setStatus(data.saved.text, 'ok');
+      showView(data.view);
+      afterAnswer(data);
+      focusStage();
+    }, keyAt);
+  }
+
+  function step(n, keyAt) {
+    const view = state.view;
+    show('/view', {clip_id: view && view.clip ? view.clip : null, step: n}, keyAt);
+  }
+
+  async function loadQueue() {
+    const seq = (state.queueSeq = (state.queueSeq || 0) + 1);
+    let answer;
+    try { answer = await api('/queue', {filters: state.filters, page: state.page}); } catch (err) { return; }
+    if (seq !== state.queueSeq || !answer.ok) return;
+    const {rows, total, page, pages, order_note: note} = answer.data;
+    state.page = page;
+    text($('v2c-queue-info'), `page ${page} of ${pages.toLocaleString()} · ${total.toLocaleString()} clips`);
+    text($('v2c-order-note'), note || '');
+    const body = $('v2c-queue').tBodies[0];
+    body.replaceChildren();
+    for (const r of rows) {
+      const tr = body.insertRow();
+      tr.dataset.clip = r.clip_id;
+      if (state.view && r.clip_id === state.view.clip) tr.className = 'here';
+      const score = r.score != null ? r.score.toFixed(2) : (r.score_source === 'label' ? 'label' : '—');
+      const short = {unreviewed: '—', accepted: 'ok', corrected: 'fix', rejected: 'rej', flagged: 'flag'};
+      const status = (short[r.status] || r.status) + (r.conflict ? '!' : '');
+      const cells = [r.clip_id, (r.split || '').replace('test_novel', 'novel').replace('unlabelled', 'unlab.'),
+        r.primitive, score, status, r.reviewer || ''];
+      const titles = [r.clip_id, r.split, r.primitive, score, r.status + (r.conflict ? ' (conflict)' : ''), r.reviewer];
+      cells.forEach((v, i) => { const td = tr.insertCell(); text(td, v); td.title = titles[i] || ''; });
+      tr.cells[4].dataset.status = r.status;
+    }
+  }
+
+  async function exportNow(replace) {
+    const name = $('v2c-export-name').value.trim();
+    const out = $('v2c-export-result');
+    text(out, `Exporting ${name}…`);
+    let answer;
+    try { answer = await api('/export', {reviewer: reviewer(), name, replace}); } catch (err) {
+      text(out, `Export failed: the server did not answer (${err.message})`); return;
+    }
+    if (answer.ok) { state.askReplace = null; text(out, answer.data.text); setStatus(answer.data.text, 'ok'); return; }
+    if (answer.status === 409 && answer.data.exists) {
+      state.askReplace = name;
+      const message = `Export “${name}” exists. Enter: replace it · Esc: keep it (type another name).`;
+      text(out, message); setStatus(message, 'ask');
+      focusStage();
+      return;
+    }
+    text(out, `Refused: ${answer.data.error}`); setStatus(`Refused: ${answer.data.error}`, 'error');
+  }
+
+  // ---- filters -------------------------------------------------------------------------------------
+  function readFilters() {
+    const f = {};
+    for (const el of document.querySelectorAll('#v2c-drawer [data-filter]')) {
+      f[el.dataset.filter] = el.type === 'checkbox' ? el.checked : el.value;
+    }
+    return f;
+  }
+
+  function filtersChanged() {
+    const next = readFilters();
+    if (JSON.stringify(next) === JSON.stringify(state.filters)) return;  // unchanged: the clip stays
+    state.filters = next;
+    state.page = 1;
+    show('/view', {clip_id: null, step: 0}, null);
+  }
+
+  function toggleDrawer(open) {
+    const drawer = $('v2c-drawer');
+    const willOpen = open ?? !drawer.classList.contains('open');
+    drawer.classList.toggle('open', willOpen);
+    if (willOpen) drawer.querySelector('select').focus(); else focusStage();
+  }
+
+  // ---- keys ----------------------------------------------------------------------------------------
+  function stepFrames(video, frames) {
+    video.pause();
+    const fps = (state.view && state.view.fps) || 12;
+    video.currentTime = Math.max(0, Math.min(video.duration || 1e9, video.currentTime + frames / fps));
+  }
+
+  function changeSpeed(dir) {
+    const speeds = state.cfg.speeds;
+    const at = speeds.indexOf(state.rate);
+    state.rate = speeds[Math.max(0, Math.min(speeds.length - 1, (at < 0 ? 2 : at) + dir))];
+    const video = $('v2c-video');
+    video.playbackRate = state.rate; video.defaultPlaybackRate = state.rate;
+    text($('v2c-rate'), state.rate.toFixed(2));
+    localStorage.setItem('v2c-rate', String(state.rate));
+  }
+
+  function buttonAction(button, at) {
+    if (button.dataset.kind) return decide(button.dataset.kind, at);
+    if (button.dataset.do === 'undo') return undo(at);
+    if (button.dataset.do === 'previous') return step(-1, at);
+    if (button.dataset.do === 'next') return step(1, at);
+    if (button.id === 'v2c-export') return exportNow(false);
+    if (button.id === 'v2c-drawer-button') return toggleDrawer();
+    if (button.dataset.action) { setAction(button.dataset.action); compose(); }
+    if (button.id === 'v2c-page-prev') { state.page = Math.max(1, state.page - 1); loadQueue(); }
+    if (button.id === 'v2c-page-next') { state.page += 1; loadQueue(); }
+  }
+
+  function onKey(e) {
+    if (!state.cfg) return;
+    const k = e.key;
+    const lower = k.length === 1 ? k.toLowerCase() : k;
+    const mod = e.ctrlKey || e.metaKey;
+    const t = e.target;
+    const at = e.timeStamp;
+    const inDrawer = t && t.closest && t.closest('#v2c-drawer');
+    if (mod && lower === 's') { e.preventDefault(); decide('correct', at); return; }
+    if (inDrawer) {
+      if (k === 'Escape') { e.preventDefault(); toggleDrawer(false); }
+      else if (k === 'Enter' && t.id === 'v2c-export-name') { e.preventDefault(); exportNow(false); }
+      return;  // the drawer's controls work as usual
+    }
+    if (state.askReplace && !mod) {
+      if (k === 'Enter') { e.preventDefault(); const name = state.askReplace; state.askReplace = null;
+        $('v2c-export-name').value = name; exportNow(true); return; }
+      if (k === 'Escape') { e.preventDefault(); state.askReplace = null; setStatus('Export kept: type another name.');
+        return; }
+    }
+    if (state.askNew && !mod && !isTyping(t)) {
+      if (k === 'Enter') { e.preventDefault(); const {kind} = state.askNew; state.askNew = null; decide(kind, at, true);
+        return; }
+      if (k === 'Escape') { e.preventDefault(); state.askNew = null; setStatus('Not saved: edit the name.');
+        $('v2c-object').focus(); return; }
+    }
+    if (isTyping(t)) {
+      if (k === 'Escape') { e.preventDefault(); focusStage(); }
+      else if (k === 'Enter' && t.id === 'v2c-note') { e.preventDefault(); decide('flag', at); }
+      else if (k === 'Enter' && ['v2c-object', 'v2c-target', 'v2c-preposition'].includes(t.id)) {
+        e.preventDefault(); decide('correct', at);
+      } else if (k === 'Enter' && t.id === 'v2c-reviewer') { e.preventDefault(); focusStage(); }
+      return;
+    }
+    if (mod && lower === 'z') { e.preventDefault(); undo(at); return; }
+    if (mod || e.altKey) return;
+    if (e.repeat) { e.preventDefault(); return; }  // a held key is one press
+    if ((k === 'Enter' || k === ' ') && t && t.tagName === 'BUTTON' && t.closest('#v2c-root')) {
+      e.preventDefault(); buttonAction(t, at); return;  // the focused button, once
+    }
+    const video = $('v2c-video');
+    const digit = '1234567890'.indexOf(k);
+    let handled = true;
+    if (k === 'Enter') decide('accept', at);
+    else if (lower === 'r') decide('reject', at);
+    else if (lower === 'f') decide('flag', at);
+    else if (lower === 's') decide('skip', at);
+    else if (lower === 'j' || k === 'ArrowRight') step(1, at);
+    else if (lower === 'k' || k === 'ArrowLeft') step(-1, at);
+    else if (lower === 'o') $('v2c-object').focus();
+    else if (lower === 't') $('v2c-target').focus();
+    else if (lower === 'n') $('v2c-note').focus();
+    else if (k === '/') toggleDrawer(true);
+    else if (digit >= 0) { setAction(state.cfg.primitives[digit]); compose(); }
+    else if (k === ' ') { if (video.paused) video.play(); else video.pause(); }
+    else if (k === ',') stepFrames(video, -1);
+    else if (k === '.') stepFrames(video, 1);
+    else if (k === '[') changeSpeed(-1);
+    else if (k === ']') changeSpeed(1);
+    else if (k === 'Escape') focusStage();
+    else handled = false;
+    if (handled) e.preventDefault();
+  }
+
+  // ---- overlay -----------------------------------------------------------------------------------
+  function drawOverlay() {
+    const canvas = $('v2c-overlay');
+    const video = $('v2c-video');
+    const view = state.view;
+    if (canvas) {
+      const w = canvas.clientWidth, h = canvas.clientHeight;
+      if (canvas.width !== w) canvas.width = w;
+      if (canvas.height !== h) canvas.height = h;
+      const ctx = canvas.getContext('2d');
+      ctx.clearRect(0, 0, w, h);
+      if (view && view.clip && video.videoWidth) {
+        const fps = view.fps || 12;
+        const frame = Math.round(video.currentTime * fps);
+        text($('v2c-frame'), `frame ${frame}`);
+        const srcW = view.width || video.videoWidth, srcH = view.height || video.videoHeight;
+        const scale = Math.min(w / video.videoWidth, h / video.videoHeight);
+        const dx = (w - video.videoWidth * scale) / 2, dy = (h - video.videoHeight * scale) / 2;
+        const sx = scale * video.videoWidth / srcW, sy = scale * video.videoHeight / srcH;
+        for (const sel of view.selections) {
+          if (sel.frame == null || Math.abs(sel.frame - frame) > 1) continue;
+          const [x0, y0, x1, y1] = sel.xyxy;
+          ctx.strokeStyle = sel.role === 'object' ? '#f43f5e' : '#22d3ee';
+          ctx.lineWidth = 2;
+          ctx.strokeRect(dx + x0 * sx, dy + y0 * sy, (x1 - x0) * sx, (y1 - y0) * sy);
+          ctx.fillStyle = ctx.strokeStyle;
+          ctx.font = '12px system-ui';
+          ctx.fillText(`${sel.role}: ${sel.name || '?'}`, dx + x0 * sx + 2, dy + y0 * sy - 3);
+        }
+        const duration = video.duration || 0;
+        if (duration) $('v2c-playhead').style.left = `${100 * video.currentTime / duration}%`;
+      }
+    }
+    requestAnimationFrame(drawOverlay);
+  }
+
+  // ---- start ---------------------------------------------------------------------------------------
+  function fill(select, values, any) {
+    select.replaceChildren();
+    for (const v of (any ? ['any', ...values] : values)) {
+      const o = document.createElement('option'); o.value = v === 'any' ? 'any' : v; text(o, v); select.appendChild(o);
+    }
+  }
+
+  async function start(root) {
+    root.innerHTML = TEMPLATE;
+    let cfg;
+    try {
+      const answer = await api('/config');
+      if (!answer.ok) throw new Error(answer.data.error || `status ${answer.status}`);
+      cfg = answer.data;
+    } catch (err) {
+      setStatus(`The review server did not answer (${err.message}): reload the page.`, 'error'); return;
+    }
+    state.cfg = cfg;
+    const actions = $('v2c-actions');
+    cfg.primitives.forEach((a, i) => {
+      const b = document.createElement('button');
+      b.tabIndex = -1; b.dataset.action = a; text(b, `${(i + 1) % 10} ${a}`);
+      actions.appendChild(b);
+    });
+    const prep = $('v2c-preposition');
+    fill(prep, cfg.prepositions, false);
+    prep.insertBefore(new Option('—', ''), prep.firstChild);
+    const drawer = $('v2c-drawer');
+    fill(drawer.querySelector('[data-filter=split]'), cfg.splits, true);
+    fill(drawer.querySelector('[data-filter=primitive]'), cfg.primitives, true);
+    fill(drawer.querySelector('[data-filter=object_set]'), cfg.object_sets, true);
+    fill(drawer.querySelector('[data-filter=status]'), cfg.statuses, true);
+    fill(drawer.querySelector('[data-filter=order]'), cfg.orders, false);
+    for (const el of drawer.querySelectorAll('[data-filter]')) el.addEventListener('change', filtersChanged);
+    const list = $('v2c-vocabulary');
+    for (const name of cfg.vocabulary) { const o = document.createElement('option'); o.value = name; list.appendChild(o); }
+    const keys = $('v2c-keys');
+    for (const [k, v] of cfg.keys) { const tr = keys.insertRow(); const kb = document.createElement('kbd'); text(kb, k);
+      tr.insertCell().appendChild(kb); text(tr.insertCell(), v); }
+    state.filters = readFilters();
+    const name = $('v2c-reviewer');
+    if (cfg.reviewer_fixed) { name.value = cfg.reviewer || ''; name.readOnly = true; name.tabIndex = -1; }
+    else name.value = localStorage.getItem('v2c-reviewer') || '';
+    name.addEventListener('input', () => localStorage.setItem('v2c-reviewer', name.value.trim()));
+    state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
+    name.addEventListener('change', () => {
+      state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
+    });
+    state.rate = parseFloat(localStorage.getItem('v2c-rate') || '1') || 1;
+    text($('v2c-rate'), state.rate.toFixed(2));
+    root.addEventListener('click', (e) => {
+      const b = e.target.closest('button');
+      if (b) { e.preventDefault(); buttonAction(b, e.timeStamp); return; }
+      const row = e.target.closest('#v2c-queue tbody tr');
+      if (row) show('/view', {clip_id: row.dataset.clip, step: 0}, null);
+    });
+    for (const id of ['v2c-object', 'v2c-target']) $(id).addEventListener('input', compose);
+    prep.addEventListener('change', compose);
+    const video = $('v2c-video');
+    video.addEventListener('loadedmetadata', () => { video.playbackRate = state.rate; drawMarks(); });
+    $('v2c-timeline').addEventListener('click', (e) => {
+      const box = e.currentTarget.getBoundingClientRect();
+      if (video.duration) video.currentTime = video.duration * (e.clientX - box.left) / box.width;
+    });
+    document.addEventListener('keydown', onKey, true);
+    requestAnimationFrame(drawOverlay);
+    if (!reviewer()) setStatus('Type your name in the Reviewer field (top left), then Esc.', 'ask');
+    const wanted = new URLSearchParams(location.search).get('clip');
+    await show('/view', {clip_id: wanted || null, step: 0}, null);
+    if (!reviewer()) name.focus(); else focusStage();
+    root.dataset.ready = '1';
+  }
+
+  const wait = setInterval(() => {
+    const root = document.getElementById('v2c-root');
+    if (root && !root.dataset.started) { root.dataset.started = '1'; clearInterval(wait); start(root); }
+  }, 20);
+})();
