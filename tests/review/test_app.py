@@ -1,22 +1,29 @@
-"""The review UI through its event API (gradio_client against a running app) and raw HTTP."""
+"""The review UI's JSON API (``/v2c/api``) against a running app, over real HTTP, and its raw file routes.
+
+Every test decides its own clips (``fresh``), so no test depends on another having run first.
+"""
 
 from __future__ import annotations
 
 import http.client
+import itertools
 import json
 import os
-import re
 import socket
+import uuid
 from pathlib import Path
 from urllib.parse import urlparse
 
+import httpx
 import pytest
 from click.testing import CliRunner
-from gradio_client import Client
 
 from v2c_data.cli import cli
+from v2c_data.export import load_export
 from v2c_data.review.app import launch
 from v2c_data.review.store import ReviewStore
+
+_taken = itertools.count()
 
 
 def free_port() -> int:
@@ -25,167 +32,261 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def video_source(ws, clip_id: str) -> Path:
-    return Path(next(c for c in ws.load_clips().to_pylist() if c["clip_id"] == clip_id)["video_path"])
-
-
-ANY = ["any", "any", "any", "any", False, "uncertainty"]
-# view outputs: clip, base_revision, media, info, action, object, preposition, target, command, note, status, where
-CLIP, BASE, MEDIA, INFO, ACTION, OBJECT, PREP, TARGET, COMMAND = range(9)
+@pytest.fixture(scope="module")
+def api(running_app):
+    with httpx.Client(base_url=running_app[0].rstrip("/") + "/v2c/api", timeout=30) as client:
+        yield client
 
 
 @pytest.fixture(scope="module")
-def client(running_app) -> Client:
-    return Client(running_app[0], verbose=False)
+def unpredicted(review_workspace) -> list[str]:
+    """Labelled, reviewable clips without a prediction, in id order (tests take them with ``fresh``)."""
+    clips = review_workspace.load_clips().to_pylist()
+    return [c["clip_id"] for c in clips if c["command"] and c["split"] in ("train", "test", "test_novel")
+            and c["clip_id"] not in review_workspace.predicted]  # fmt: skip
 
 
-def fields_of(view, reviewer="ana", note=""):
-    return (view[CLIP], view[BASE], view[ACTION], view[OBJECT], view[PREP], view[TARGET], note, reviewer)
+def fresh(unpredicted) -> str:
+    """A clip no other test decides."""
+    return unpredicted[next(_taken)]
 
 
-def history_len(ws, clip_id) -> int:
+def post(api, path, **body):
+    return api.post(path, json=body)
+
+
+def view(api, clip, **body) -> dict:
+    answer = post(api, "/view", clip_id=clip, step=0, **body)
+    assert answer.status_code == 200, answer.text
+    return answer.json()["view"]
+
+
+def decide(api, kind, shown, reviewer="ana", **fields) -> httpx.Response:
+    body = {"kind": kind, "clip_id": shown["clip"], "base_revision": shown["revision"], "reviewer": reviewer,
+            "decision_id": str(uuid.uuid4()), **{k: shown["fields"].get(k) for k in ("action", "object", "preposition",
+                                                                                      "target")}}  # fmt: skip
+    return post(api, "/decide", **{**body, **fields})
+
+
+def journal(ws) -> list:
     with ReviewStore(ws.review_db_path) as store:
-        return len(store.history(clip_id))
+        return store.to_table().to_pylist()
 
 
-def get(url: str, path: str) -> tuple[int, bytes]:
-    """GET ``path`` exactly as written (no client-side ``..`` folding)."""
+def get(url: str, path: str, method: str = "GET", body: bytes | None = None) -> tuple[int, bytes]:
+    """``path`` exactly as written (no client-side ``..`` folding)."""
     parsed = urlparse(url)
     conn = http.client.HTTPConnection(parsed.hostname, parsed.port, timeout=10)
-    conn.request("GET", path)
+    conn.request(method, path, body=body, headers={"Content-Type": "multipart/form-data; boundary=x"} if body else {})
     response = conn.getresponse()
     return response.status, response.read()
 
 
-def test_queue_orders_by_uncertainty_and_prefills_the_prediction(client, review_workspace):
-    view = client.predict(*ANY, api_name="/first")
-    assert view[CLIP] == review_workspace.predicted[-1]  # lowest top-1 score
-    assert view[ACTION] == "touch" and view[COMMAND].startswith("touch ")
-    assert "<table>" in view[INFO] and "0.400" in view[INFO]  # top-5 with scores
-    assert 'class="v2c-box object"' in view[MEDIA] and "crop_object.jpg" in view[MEDIA]
-    following = client.predict(view[CLIP], *ANY, api_name="/next")
-    assert following[CLIP] == review_workspace.predicted[-2]
-    assert client.predict(following[CLIP], *ANY, api_name="/previous")[CLIP] == view[CLIP]
-    by_id = client.predict(1, *ANY[:5], "id", api_name="/queue")
-    ids = [row[0] for row in by_id[0]["data"]]
-    assert ids == sorted(ids) and len(ids) == 15 and "77 clips" in by_id[1]
+def test_queue_orders_by_uncertainty_and_prefills_the_prediction(api, review_workspace):
+    first = post(api, "/view", clip_id=None, step=0).json()["view"]
+    assert first["clip"] == review_workspace.predicted[-1]  # lowest top-1 model score
+    assert first["fields"]["action"] == "touch" and first["fields"]["command"].startswith("touch ")
+    assert first["predicted"]["score"] == pytest.approx(0.4) and first["predicted"]["score_source"] == "model"
+    assert first["predicted"]["topk"][0]["score"] == pytest.approx(0.4) and len(first["predicted"]["topk"]) == 5
+    assert first["selections"][0]["role"] == "object" and first["selections"][0]["crop"].endswith("crop_object.jpg")
+    assert first["keyframes"][0]["frame"] == 3 and first["keyframes"][0]["url"].endswith("kf_3.jpg")
+    assert first["order_note"] is None  # the run has model scores
+    following = post(api, "/view", clip_id=first["clip"], step=1).json()["view"]
+    assert following["clip"] == review_workspace.predicted[-2]
+    assert post(api, "/view", clip_id=following["clip"], step=-1).json()["view"]["clip"] == first["clip"]
+    page = post(api, "/queue", filters={"order": "id"}, page=1).json()
+    ids = [row["clip_id"] for row in page["rows"]]
+    default = [c for c in review_workspace.load_clips().to_pylist() if c["split"] != "excluded"]
+    assert ids == sorted(ids) and len(ids) == 25 and page["total"] == len(default)
 
 
-def test_filters_split_primitive_and_disagreement(client, review_workspace):
-    table, info = client.predict(1, "test", "any", "any", "any", False, "id", api_name="/queue")
-    assert {row[1] for row in table["data"]} == {"test"}
-    disagree = client.predict(1, "any", "any", "any", "any", True, "id", api_name="/queue")[0]["data"]
-    assert [row[0] for row in disagree] == [review_workspace.predicted[-1]]
-    first_put = client.predict("any", "put", "any", "any", False, "id", api_name="/first")
-    assert first_put[ACTION] == "put"
+def test_filters_split_primitive_and_disagreement(api, review_workspace):
+    rows = post(api, "/queue", filters={"split": "test", "order": "id"}, page=1).json()["rows"]
+    assert rows and {row["split"] for row in rows} == {"test"}
+    disagree = post(api, "/queue", filters={"disagree": True}, page=1).json()["rows"]
+    assert [row["clip_id"] for row in disagree] == [review_workspace.predicted[-1]]
+    first_put = post(api, "/view", clip_id=None, step=0, filters={"primitive": "put", "order": "id"}).json()["view"]
+    assert first_put["fields"]["action"] == "put"
+    bad = post(api, "/queue", filters={"split": "nowhere"}, page=1)
+    assert bad.status_code == 400 and "split filter 'nowhere' is not one of" in bad.json()["error"]
 
 
-def test_accept_saves_then_shows_saved_history_and_progress(client, running_app, review_workspace):
-    clip = review_workspace.predicted[0]
-    view = client.predict(clip, *ANY, api_name="/open")
-    message, revision = client.predict(*fields_of(view, reviewer="ben"), api_name="/accept")
-    assert message.startswith('<span class="v2c-status-ok" id="v2c-saved"') and f"revision {revision}" in message
+def test_accept_saves_then_shows_saved_history_and_progress(api, review_workspace, unpredicted):
+    clip = fresh(unpredicted)
+    shown = view(api, clip)
+    answer = decide(api, "accept", shown, reviewer="ben")
+    assert answer.status_code == 200, answer.text
+    saved = answer.json()["saved"]
+    assert saved["text"].startswith(f"Saved {clip}: accepted") and saved["status"] == "accepted"
     with ReviewStore(review_workspace.review_db_path) as store:
-        assert store.latest_decision(clip).revision == revision  # committed before "Saved" came back
-    again = client.predict(clip, *ANY, api_name="/open")
-    assert again[BASE] == revision and "ben" in again[INFO] and "accepted" in again[INFO]
-    accepted = client.predict(1, "any", "any", "any", "accepted", False, "id", api_name="/queue")[0]["data"]
-    assert clip in [row[0] for row in accepted]
-    assert "ben" in running_app[1].progress("ben")
+        assert store.latest_decision(clip).revision == saved["revision"]  # committed before "Saved" came back
+    assert answer.json()["view"]["clip"] != clip  # moved on to the next clip
+    again = view(api, clip)
+    assert again["revision"] == saved["revision"] and again["status"] == "accepted"
+    assert again["history"][0]["reviewer"] == "ben" and again["history"][0]["status"] == "accepted"
+    accepted = post(api, "/queue", filters={"status": "accepted", "order": "id"}, page=1).json()["rows"]
+    assert clip in [row["clip_id"] for row in accepted]
+    assert answer.json()["progress"]["you"] >= 1 and answer.json()["progress"]["by_reviewer"]["ben"] >= 1
 
 
-def test_correction_normalises_free_text_and_composes_by_the_grammar(client, review_workspace):
-    clip = review_workspace.predicted[1]
-    view = client.predict(clip, *ANY, api_name="/open")
-    assert (
-        client.predict(clip, "pour", "Water Bottle", "into", "a glass", api_name="/compose") == "pour bottle into glass"
-    )
-    assert client.predict(clip, "pick", "", None, "", api_name="/compose").startswith("— (")
-    message, _ = client.predict(clip, view[BASE], "pour", "Water Bottle", "into", "the cups", "", "ana",
-                                api_name="/correct")  # fmt: skip
-    assert "corrected pour bottle into cup" in message
+def test_correction_normalises_free_text_and_composes_by_the_grammar(api, unpredicted):
+    clip = fresh(unpredicted)
+    composed = post(api, "/compose", clip_id=clip, action="pour", object="Water Bottle", preposition="into",
+                    target="a glass").json()  # fmt: skip
+    assert composed == {"command": "pour bottle into glass", "error": None, "new_names": {}}
+    assert post(api, "/compose", clip_id=clip, action="pick", object="", preposition=None,
+                target="").json()["error"].endswith("needs an object name, got ''")  # fmt: skip
+    answer = decide(api, "correct", view(api, clip), action="pour", object="Water Bottle", preposition="into",
+                    target="the cups")  # fmt: skip
+    assert answer.json()["saved"]["text"] == f"Saved {clip}: corrected pour bottle into cup " \
+        f"(revision {answer.json()['saved']['revision']})"  # fmt: skip
 
 
 @pytest.mark.parametrize(
-    ("clip", "action", "match"),
+    ("clip", "fields", "status", "match"),
     [
-        pytest.param("ssv2:999999", "pick", "not in this workspace", id="unknown-clip"),
-        pytest.param("../../etc/passwd", "pick", "not in this workspace", id="path-as-clip"),
-        pytest.param(None, "pick", "not in this workspace", id="no-clip"),
-        pytest.param("PREDICTED", "fly", "not in the list of choices", id="action-outside-the-ten"),
-        pytest.param("PREDICTED", "undone", "not in the list of choices", id="status-as-action"),
+        pytest.param("ssv2:999999", {}, 404, "'ssv2:999999' is not in this workspace", id="unknown-clip"),
+        pytest.param("../../etc/passwd", {}, 404, "is not in this workspace", id="path-as-clip"),
+        pytest.param(None, {}, 404, "None' is not in this workspace", id="no-clip"),
+        pytest.param("FRESH", {"action": "fly"}, 400, "action 'fly' is not one of the ten", id="action-outside-ten"),
+        pytest.param("FRESH", {"action": "undone"}, 400, "action 'undone' is not one of the ten", id="status-as-action"),
+        pytest.param("FRESH", {"kind": "undone"}, 400, "kind 'undone' is not one of", id="status-as-kind"),
+        pytest.param("FRESH", {"reviewer": " "}, 400, "type your name in the Reviewer field", id="no-reviewer"),
+        pytest.param("FRESH", {"object": "x" * 61}, 400, "at most 60 allowed", id="object-too-long"),
+        pytest.param("FRESH", {"object": "<img src=x onerror=alert(1)>"}, 400,
+                     "object '<img src=x onerror=alert(1)>' has '<', '=', '(', '1', ')': use letters, spaces, hyphens and "
+                     "apostrophes only", id="html-object"),
+        pytest.param("FRESH", {"action": "put", "object": "cup", "target": "<i>bowl</i>"}, 400,
+                     "target '<i>bowl</i>' has '<', '>', '/'", id="html-target"),
+        pytest.param("FRESH", {"object": "apple\nbanana"}, 400, "object 'apple\\nbanana' has '\\n'", id="newline"),
+        pytest.param("FRESH", {"object": "one two three four five six"}, 400, "has 6 words; at most 5", id="6-words"),
+        pytest.param("FRESH", {"base_revision": 10**30}, 400, "base_revision must be a revision number", id="huge"),
+        pytest.param("FRESH", {"base_revision": "3"}, 400, "base_revision must be a revision number", id="text-base"),
+        pytest.param("FRESH", {"decision_id": None}, 400, "decision_id is missing", id="no-decision-id"),
+        pytest.param("FRESH", {"kind": "flag", "note": None}, 400, "a flag needs a note", id="flag-without-note"),
     ],
 )
-def test_event_api_refuses_bad_decisions_and_stores_nothing(client, review_workspace, clip, action, match):
-    clip = review_workspace.predicted[2] if clip == "PREDICTED" else clip
-    before = history_len(review_workspace, review_workspace.predicted[2])
-    with pytest.raises(Exception, match=match):
-        client.predict(clip, None, action, "cup", None, "", "", "ana", api_name="/accept")
-    assert history_len(review_workspace, review_workspace.predicted[2]) == before
+def test_api_refuses_bad_decisions_visibly_and_stores_nothing(api, review_workspace, unpredicted, clip, fields,
+                                                               status, match):  # fmt: skip
+    target = fresh(unpredicted)
+    shown = view(api, target)
+    before = len(journal(review_workspace))
+    body = {**shown, "clip": target if clip == "FRESH" else clip}
+    answer = decide(api, fields.pop("kind", "correct"), body, **fields)
+    assert answer.status_code == status and match in answer.json()["error"]
+    assert len(journal(review_workspace)) == before
 
 
-def test_server_checks_the_action_even_past_the_component(running_app, review_workspace):
-    import gradio as gr
-
-    app = running_app[1]
-    with pytest.raises(gr.Error, match="not one of the ten"):
-        app.decide("accepted", review_workspace.predicted[2], None, "fly", "kite", None, "", "", "ana", None)
-    with pytest.raises(gr.Error, match="not in this workspace"):
-        app.decide("rejected", "self:../../x", None, None, "", None, "", "", "ana", None)
-
-
-def test_reviewer_text_is_escaped_where_shown(client, review_workspace):
-    clip = review_workspace.predicted[3]
-    view = client.predict(clip, *ANY, api_name="/open")
-    evil = "<img src=x onerror=alert(1)>"
-    client.predict(*fields_of(view, reviewer="<script>x</script>", note=evil), api_name="/flag")
-    info = client.predict(clip, *ANY, api_name="/open")[INFO]
-    assert "<script>x" not in info and "&lt;script&gt;x&lt;/script&gt;" in info
-    assert "<img src=x" not in info and "&lt;img src=x onerror=alert(1)&gt;" in info
-    table = client.predict(1, "any", "any", "any", "flagged", False, "id", api_name="/queue")[0]["data"]
-    assert [row[5] for row in table if row[0] == clip] == ["<script>x</script>"]  # a Dataframe shows text, not HTML
+def test_a_name_outside_the_vocabulary_needs_a_confirmation_and_is_recorded_as_new(api, review_workspace, unpredicted):
+    clip = fresh(unpredicted)
+    shown = view(api, clip)
+    refused = decide(api, "correct", shown, action="pick", object="zorblat", target=None, preposition=None)
+    assert refused.status_code == 409 and refused.json()["new_names"] == {"object": "zorblat"}
+    assert "not in annotations/objects.yaml: confirm it as a new name" in refused.json()["error"]
+    saved = decide(api, "correct", shown, action="pick", object="zorblat", target=None, preposition=None,
+                   confirm_new=True)  # fmt: skip
+    assert saved.status_code == 200 and saved.json()["saved"]["new_names"] == "zorblat"
+    assert journal(review_workspace)[-1]["new_names"] == "zorblat"
 
 
-def test_stale_save_is_kept_and_shown_as_a_conflict(client, running_app, review_workspace):
-    clip = review_workspace.predicted[4]
-    seen_by_ana = client.predict(clip, *ANY, api_name="/open")
-    other = Client(running_app[0], verbose=False)
-    other.predict(*fields_of(other.predict(clip, *ANY, api_name="/open"), reviewer="ben"), api_name="/reject")
-    message, _ = client.predict(*fields_of(seen_by_ana, reviewer="ana"), api_name="/accept")
-    assert "conflict" in message
-    info = client.predict(clip, *ANY, api_name="/open")[INFO]
-    assert "conflict: saved from a stale view" in info and "rejected" in info
+def test_a_repeated_decision_id_is_answered_with_the_first_answer(api, review_workspace, unpredicted):
+    clip = fresh(unpredicted)
+    shown = view(api, clip)
+    decision_id = str(uuid.uuid4())
+    first = decide(api, "reject", shown, decision_id=decision_id).json()["saved"]
+    again = decide(api, "reject", shown, decision_id=decision_id).json()["saved"]
+    assert again["revision"] == first["revision"]
+    assert [row["revision"] for row in journal(review_workspace) if row["clip_id"] == clip] == [first["revision"]]
 
 
-def test_undo_reopens_the_clip_as_it_was(client, review_workspace):
-    clip = review_workspace.predicted[5] if len(review_workspace.predicted) > 5 else review_workspace.predicted[0]
-    view = client.predict(clip, *ANY, api_name="/open")
-    client.predict(*fields_of(view, reviewer="carl"), api_name="/reject")
-    undone = client.predict("carl", *ANY, api_name="/undo")
-    assert undone[CLIP] == clip and "Undone" in undone[10]
-    with ReviewStore(review_workspace.review_db_path) as store:
-        assert store.latest_decision(clip).status in ("undone", "accepted", "corrected", "flagged", "rejected")
-        assert store.history(clip)[-1].undoes is not None
+def test_a_stale_save_is_shown_to_both_reviewers_and_waits_for_adjudication(api, review_workspace, unpredicted):
+    clip = fresh(unpredicted)
+    seen_by_ana = view(api, clip)
+    ben = decide(api, "reject", view(api, clip), reviewer="ben").json()
+    ana = decide(api, "accept", seen_by_ana, reviewer="ana").json()
+    assert ana["saved"]["conflict"].startswith(f"conflict on {clip}: ben saved it (rejected, revision "
+                                               f"{ben['saved']['revision']}) after you opened it")  # fmt: skip
+    told = post(api, "/view", clip_id=None, step=0, reviewer="ben", seen_notice=ben["saved"]["revision"]).json()
+    assert [n["clip"] for n in told["notices"]] == [clip]
+    assert "ana saved" in told["notices"][0]["text"] and "over your rejected" in told["notices"][0]["text"]
+    seen = post(api, "/view", clip_id=None, step=0, reviewer="ben", seen_notice=told["notices"][0]["revision"]).json()
+    assert seen["notices"] == []  # told once
+    adjudicate = post(api, "/queue", filters={"status": "conflict", "order": "id"}, page=1).json()["rows"]
+    assert clip in [row["clip_id"] for row in adjudicate]
+    history = view(api, clip)["history"]
+    assert history[0]["conflict"] and history[0]["overrides"] == ben["saved"]["revision"]
 
 
-def test_skip_does_not_change_the_status(client, review_workspace):
-    clip = review_workspace.predicted[0]
-    status_before = client.predict(clip, *ANY, api_name="/open")
-    message, _ = client.predict(*fields_of(status_before, reviewer="ana"), api_name="/skip")
-    assert "skipped" in message
-    accepted = client.predict(1, "any", "any", "any", "accepted", False, "id", api_name="/queue")[0]["data"]
-    assert clip in [row[0] for row in accepted]
+def test_two_reviewers_do_not_start_on_the_same_clip(api):
+    filters = {"split": "test", "order": "id"}
+    first = post(api, "/view", clip_id=None, step=0, reviewer="eve", filters=filters).json()["view"]["clip"]
+    other = post(api, "/view", clip_id=None, step=0, reviewer="fay", filters=filters).json()["view"]["clip"]
+    assert first != other
+    assert post(api, "/view", clip_id=None, step=0, reviewer="eve", filters=filters).json()["view"]["clip"] == first
 
 
-def test_only_media_is_served(client, running_app, review_workspace):
+def test_undo_records_the_undoer_and_keeps_the_restored_decisions_author(api, review_workspace, unpredicted):
+    clip = fresh(unpredicted)
+    by_dan = decide(api, "accept", view(api, clip), reviewer="dan").json()["saved"]
+    decide(api, "reject", view(api, clip), reviewer="carl")
+    undone = post(api, "/undo", reviewer="carl", decision_id=str(uuid.uuid4())).json()
+    assert undone["view"]["clip"] == clip and undone["saved"]["text"].startswith("Undone revision")
+    row = journal(review_workspace)[-1]
+    assert (row["clip_id"], row["reviewer"], row["author"], row["status"]) == (clip, "carl", "dan", "accepted")
+    refused = post(api, "/undo", reviewer="nobody-here", decision_id=str(uuid.uuid4()))
+    assert refused.status_code == 400 and "no decision left to undo" in refused.json()["error"]
+    assert by_dan["status"] == "accepted"
+
+
+def test_skip_does_not_change_the_status(api, unpredicted):
+    clip = fresh(unpredicted)
+    decide(api, "accept", view(api, clip))
+    skipped = decide(api, "skip", view(api, clip)).json()["saved"]
+    assert skipped["status"] == "skipped"
+    assert view(api, clip)["status"] == "accepted"
+
+
+def test_excluded_clips_are_reviewed_only_on_purpose_and_then_exported(api, review_workspace):
+    excluded = [c["clip_id"] for c in review_workspace.load_clips().to_pylist() if c["split"] == "excluded"]
+    assert excluded
+    default = {row["clip_id"] for p in (1, 2, 3, 4) for row in
+               post(api, "/queue", filters={"order": "id"}, page=p).json()["rows"]}  # fmt: skip
+    assert not default & set(excluded)
+    on_purpose = post(api, "/view", clip_id=None, step=0, filters={"split": "excluded"}).json()["view"]
+    assert on_purpose["clip"] in excluded and on_purpose["excluded_reason"]
+    saved = decide(api, "correct", on_purpose, action="pick", object="cup", preposition=None, target=None,
+                   filters={"split": "excluded"})  # fmt: skip
+    assert saved.status_code == 200, saved.text
+    exported = post(api, "/export", reviewer="ana", name="with-excluded").json()
+    rows = {r["clip_id"]: r for split in ("train", "test", "test_novel", "self")
+            for r in load_export(exported["path"], split).to_pylist()}  # fmt: skip
+    assert rows[on_purpose["clip"]]["command"] == "pick cup" and rows[on_purpose["clip"]]["provenance"] == "reviewed"
+    card = (Path(exported["path"]) / "README.md").read_text(encoding="utf-8")
+    assert f"| **all** | {' | '.join(str(n) for n in exported['rows'].values())} | {len(rows)} |" in card
+
+
+def test_export_never_replaces_an_existing_export_silently(api, review_workspace):
+    first = post(api, "/export", reviewer="ana", name="ui-export")
+    assert first.status_code == 200 and first.json()["text"].startswith("Exported")
+    manifest = review_workspace.exports_dir / "ui-export" / "manifest.json"
+    assert set(json.loads(manifest.read_text())["rows"]) == {"train", "test", "test_novel", "self"}
+    before = manifest.stat().st_mtime_ns
+    again = post(api, "/export", reviewer="ana", name="ui-export")
+    assert again.status_code == 409 and again.json()["exists"] and "type another name" in again.json()["error"]
+    assert manifest.stat().st_mtime_ns == before
+    replaced = post(api, "/export", reviewer="ana", name="ui-export", replace=True)
+    assert replaced.status_code == 200 and "replaced the old one" in replaced.json()["text"]
+
+
+def test_only_media_is_served_and_uploads_are_closed(api, running_app, review_workspace):
     url, _ = running_app
     clip = review_workspace.predicted[0]
-    media = client.predict(clip, *ANY, api_name="/open")[MEDIA]
-    video_url = re.search(r'<video id="v2c-video" src="([^"]+)"', media).group(1)
+    video_url = view(api, clip)["video"]
     status, body = get(url, video_url)
+    source = Path(next(c for c in review_workspace.load_clips().to_pylist() if c["clip_id"] == clip)["video_path"])
     linked = review_workspace.clip_media_dir(clip) / "video.webm"
-    assert status == 200 and body == video_source(review_workspace, clip).read_bytes()
-    assert os.stat(linked).st_ino == os.stat(video_source(review_workspace, clip)).st_ino  # hard link
+    assert status == 200 and body == source.read_bytes()
+    assert os.stat(linked).st_ino == os.stat(source).st_ino  # hard link
     root = review_workspace.root
     for path in [
         "/gradio_api/file=../../etc/passwd",
@@ -204,35 +305,33 @@ def test_only_media_is_served(client, running_app, review_workspace):
         status, body = get(url, path)
         assert status == 403, path
         assert b"root:" not in body and b"SQLite" not in body
-    status, body = get(url, "/file=/etc/passwd")  # Gradio 6 has no such route: nothing is served
-    assert status in (403, 404) and b"root:" not in body
+    assert get(url, "/v2c/static/../app.py")[0] == 404 and get(url, "/v2c/static/app.py")[0] == 404
+    upload = b'--x\r\nContent-Disposition: form-data; name="files"; filename="a.txt"\r\n\r\nhello\r\n--x--\r\n'
+    status, _ = get(url, "/gradio_api/upload", "POST", upload)
+    assert status in (404, 405)
 
 
-def test_export_endpoint_writes_the_ground_truth(client, review_workspace):
-    message = client.predict("ui-export", api_name="/export")
-    assert "Exported" in message
-    manifest = json.loads((review_workspace.exports_dir / "ui-export" / "manifest.json").read_text())
-    assert set(manifest["rows"]) == {"train", "test", "test_novel", "self"}
-
-
-def test_auth_requires_a_login_and_names_the_reviewer(review_workspace, tmp_path):
+def test_auth_requires_a_login_and_names_the_reviewer(review_workspace, tmp_path, unpredicted):
     users = tmp_path / "users.json"
     users.write_text(json.dumps({"dana": "s3cret"}))
     port = free_port()
     demo, app = launch(review_workspace.root, port=port, auth_file=users, block=False)
-    url = f"http://127.0.0.1:{port}/"
+    url = f"http://127.0.0.1:{port}"
     try:
         assert demo.server_name == "127.0.0.1"
-        with pytest.raises(Exception):  # noqa: B017 - the client raises different types per version
-            Client(url, verbose=False)
-        assert get(url, "/gradio_api/info")[0] == 401
-        with pytest.raises(Exception):  # noqa: B017
-            Client(url, auth=("dana", "wrong"), verbose=False)
-        logged_in = Client(url, auth=("dana", "s3cret"), verbose=False)
-        clip = review_workspace.predicted[2]
-        view = logged_in.predict(clip, *ANY, api_name="/open")
-        message, revision = logged_in.predict(*fields_of(view, reviewer="mallory"), api_name="/reject")
-        assert "Saved" in message
+        with httpx.Client(base_url=url, timeout=30) as client:
+            refused = client.post("/v2c/api/view", json={"clip_id": None})
+            assert refused.status_code == 401 and "log in" in refused.json()["error"]
+            assert client.get("/gradio_api/info").status_code == 401
+            assert client.post("/login", data={"username": "dana", "password": "wrong"}).status_code == 400
+            assert client.post("/login", data={"username": "dana", "password": "s3cret"}).status_code == 200
+            assert client.get("/v2c/api/config").json()["reviewer"] == "dana"
+            clip = fresh(unpredicted)
+            shown = client.post("/v2c/api/view", json={"clip_id": clip}).json()["view"]
+            saved = client.post("/v2c/api/decide", json={"kind": "reject", "clip_id": clip, "reviewer": "mallory",
+                                                         "base_revision": shown["revision"],
+                                                         "decision_id": str(uuid.uuid4())})  # fmt: skip
+            assert saved.status_code == 200, saved.text
         with ReviewStore(review_workspace.review_db_path) as store:
             assert store.latest_decision(clip).reviewer == "dana"  # from the login, not the field
     finally:
@@ -259,3 +358,4 @@ def test_review_command_rejects_a_bad_users_file(review_workspace, tmp_path, con
 def test_review_command_help_lists_the_options():
     result = CliRunner().invoke(cli, ["review", "--help"])
     assert result.exit_code == 0 and "--host" in result.output and "127.0.0.1" in result.output
+    assert "--reviewer" in result.output

@@ -391,21 +391,21 @@ class ReviewApp:
         if not texts["decision_id"]:
             raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
         fields = {k: texts[k] for k in ("action", "object", "preposition", "target")}
+        clip = self.queue.clip_row(clip_id)
+        prediction = self.queue.prediction(clip_id)
+        suggested = suggestion(clip, prediction)
         if status == "accepted":
-            clip = self.queue.clip_row(clip_id)
-            shown = suggestion(clip, self.queue.prediction(clip_id))["command"]
             composed = self.compose(clip_id, *fields.values())
             if composed["error"]:
                 raise ApiError(composed["error"])
-            status = "accepted" if composed["command"] == shown else "corrected"
-        if status in ("rejected", "skipped") and not fields["action"]:
+            status = "accepted" if composed["command"] == suggested["command"] else "corrected"
+        if status == "skipped" or (status == "rejected" and not fields["action"]):
             fields = dict.fromkeys(fields)
-        if status == "skipped":
-            fields = dict.fromkeys(fields)
+        own_names = {clip.get("object"), clip.get("target"), suggested["object"], suggested["target"]} - {None}
         try:
             decision = self.store.record(clip_id, reviewer, status, note=texts["note"], base_revision=base,
                                          decision_id=texts["decision_id"], confirm_new=body.get("confirm_new") is True,
-                                         **fields)  # fmt: skip
+                                         shown_names=own_names, **fields)  # fmt: skip
         except NewNameError as err:
             raise ApiError(str(err), 409, new_names=err.names) from err
         except V2CError as err:
@@ -508,8 +508,14 @@ class ReviewApp:
         from fastapi.concurrency import run_in_threadpool
         from fastapi.responses import FileResponse, JSONResponse, Response
 
-        app.router.routes[:] = [r for r in app.router.routes
-                                if getattr(r, "path", "") not in ("/gradio_api/upload", "/gradio_api/upload_progress")]
+        from starlette.routing import Route
+
+        def no_uploads(request):
+            return JSONResponse({"error": "this app takes no uploads"}, 404)
+
+        # Matched before Gradio's own routes (the router tries them in order): its upload route is closed.
+        for path in ("/gradio_api/upload", "/gradio_api/upload/", "/gradio_api/upload_progress"):
+            app.router.routes.insert(0, Route(path, no_uploads, methods=["GET", "POST", "PUT"]))
 
         async def user_of(request) -> str | None:
             return await app.get_current_user(request) if self.auth is not None else None

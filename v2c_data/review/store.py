@@ -391,6 +391,7 @@ class ReviewStore:
         base_revision: int | None = None,
         decision_id: str | None = None,
         confirm_new: bool = False,
+        shown_names: Collection[str] = (),
     ) -> Decision:
         """Validate and append one decision in its own durable transaction; return the stored row.
 
@@ -399,14 +400,15 @@ class ReviewStore:
         is the clip's effective revision the client showed (None when it showed no decision); the row's
         ``conflict`` is True when that is no longer the effective one. ``decision_id`` (the client's)
         makes the call idempotent: when a row with that id exists, that row is returned and nothing is
-        stored. Names outside the vocabulary need ``confirm_new`` (:class:`NewNameError` otherwise).
-        Raises :class:`ReviewError`.
+        stored. Names outside the vocabulary need ``confirm_new`` (:class:`NewNameError` otherwise), except
+        ``shown_names``: the clip's own names (its label's or prediction's), which the reviewer only keeps;
+        both are listed in ``new_names``. Raises :class:`ReviewError`.
         """
         decision_id = self._check_decision_id(decision_id, clip_id)
         if decision_id is not None and (stored := self.by_decision_id(decision_id)) is not None:
             return stored
         row = self._validate(clip_id, reviewer, status, action, object, preposition, target, command, note,
-                             confirm_new)  # fmt: skip
+                             confirm_new, shown_names)  # fmt: skip
         row["decision_id"] = decision_id
         with self._lock, self._transaction():
             if decision_id is not None:  # a twin request may have committed while this one validated
@@ -438,7 +440,7 @@ class ReviewStore:
         rows = [
             (self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
                             d.get("preposition"), d.get("target"), d.get("command"), d.get("note"),
-                            d.get("confirm_new", False)),
+                            d.get("confirm_new", False), d.get("shown_names", ())),
              d.get("base_revision"))
             for d in decisions
         ]  # fmt: skip
@@ -503,17 +505,18 @@ class ReviewStore:
         return name
 
     def _validate(self, clip_id, reviewer, status, action, object_text, preposition, target, command, note,
-                  confirm_new=False) -> dict:  # fmt: skip
+                  confirm_new=False, shown_names: Collection[str] = ()) -> dict:  # fmt: skip
         if not isinstance(clip_id, str) or (self._is_clip is not None and not self._is_clip(clip_id)):
             raise ReviewError(f"clip {clip_id!r} is not in this workspace")
         where = f"clip {clip_id}"
         reviewer = self._check_reviewer(reviewer, where)
         parts = normalize_fields(clip_id, status, action, object_text, preposition, target)
         new_names = parts.pop("new_names")
-        if new_names and not confirm_new:
-            listed = ", ".join(f"{role} {name!r}" for role, name in new_names.items())
+        unconfirmed = {role: name for role, name in new_names.items() if name not in shown_names}
+        if unconfirmed and not confirm_new:
+            listed = ", ".join(f"{role} {name!r}" for role, name in unconfirmed.items())
             raise NewNameError(f"{where}: {listed} not in annotations/objects.yaml: confirm it as a new name, or "
-                               "type a known one", new_names)  # fmt: skip
+                               "type a known one", unconfirmed)  # fmt: skip
         sent = _clean_text(command, "command", where, 400)
         if sent is not None and " ".join(sent.split()) != parts["command"]:
             raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")
