@@ -1,15 +1,19 @@
-"""End to end in a real browser: Debian's chromium (headless) driven by Playwright reviews three clips
-with the keyboard, reloads, and finds the decisions in the page and in the export."""
+"""The review page in a real browser: Debian's chromium (headless, 1280x720) driven by Playwright with the
+keyboard only. Each test reproduces one defect of issue 10 and checks the journal (review.sqlite) for what
+was stored, and the page for what the annotator saw."""
 
 from __future__ import annotations
 
 import os
-import tempfile
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from v2c_data.export import load_export
 from v2c_data.review.store import ReviewStore
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -19,126 +23,361 @@ pytestmark = [
 ]
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+VIEWPORT = {"width": 1280, "height": 720}
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
-def browser_page():
+def browser():
     from playwright.sync_api import sync_playwright
 
-    with tempfile.TemporaryDirectory(prefix="v2c-chromium-") as profile, sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            profile, executable_path=str(CHROMIUM), headless=True, args=ARGS, viewport={"width": 1400, "height": 1000}
-        )
+    with sync_playwright() as pw:
+        chromium = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
         try:
-            yield context.new_page()
+            yield chromium
         finally:
-            context.close()
+            chromium.close()
 
 
-def clip_shown(page) -> str:
-    return page.locator("#v2c-clip textarea, #v2c-clip input").first.input_value()
+@pytest.fixture
+def context(browser):
+    """A fresh browser profile (own localStorage) per test."""
+    ctx = browser.new_context(viewport=VIEWPORT)
+    try:
+        yield ctx
+    finally:
+        ctx.close()
 
 
-def wait_for_new_clip(page, previous: str) -> str:
-    page.wait_for_function(
-        "prev => { const el = document.querySelector('#v2c-clip textarea, #v2c-clip input');"
-        " return el && el.value && el.value !== prev; }",
-        arg=previous,
-        timeout=15_000,
-    )
-    return clip_shown(page)
+def open_page(context, url: str, reviewer: str | None = "ana", path: str = ""):
+    """Load the page; type the reviewer name (focus starts in the empty name field) and Esc to the clip."""
+    page = context.new_page()
+    page.goto(url.rstrip("/") + "/" + path)
+    page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
+    if reviewer and page.evaluate("document.activeElement.id") == "v2c-reviewer":
+        page.keyboard.type(reviewer)
+        page.keyboard.press("Enter")
+        page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=15_000)
+    return page
 
 
-def press_and_wait_saved(page, key: str, clip: str) -> str:
-    """Press ``key``, wait for the store's "Saved" for ``clip`` and the next clip; return the next clip id."""
-    page.keyboard.press(key)
-    page.wait_for_function(
-        "clip => { const s = document.querySelector('#v2c-status'); return s && s.innerText.includes('Saved')"
-        " && s.innerText.includes(clip); }",
-        arg=clip,
-        timeout=15_000,
-    )
-    return wait_for_new_clip(page, clip)
+def shown(page) -> str:
+    return page.locator("#v2c-clip").inner_text()
 
 
-def test_review_three_clips_with_the_keyboard_then_reload_and_export(running_app, review_workspace, browser_page):
-    url, app = running_app
-    page = browser_page
-    page.goto(url)
-    page.wait_for_function(
-        "() => { const el = document.querySelector('#v2c-clip textarea, #v2c-clip input'); return el && el.value; }",
-        timeout=30_000,
-    )
-    page.locator("#v2c-reviewer textarea, #v2c-reviewer input").first.fill("ana")
-    page.locator("#v2c-progress").click()  # leave the text field: keys act on the page again
-    first = clip_shown(page)
-    assert first == review_workspace.predicted[-1]  # lowest top-1 score first
-    # the clip's video is served from WS/media and plays
-    page.wait_for_function("() => { const v = document.getElementById('v2c-video'); return v && v.readyState >= 2; }")
-    assert "/media/" in page.locator("#v2c-video").get_attribute("src")
-    assert "&lt;b&gt;shiny" in page.locator("#v2c-media").inner_html()  # the namer's text is escaped
-    assert page.locator("kbd", has_text="Ctrl+Z").count() == 1  # the keys are listed
+def status(page) -> str:
+    return page.locator("#v2c-status").inner_text()
 
-    # 1: Enter accepts the prediction.
-    second = press_and_wait_saved(page, "Enter", first)
 
-    # 2: 4 picks "put"; typing in the object field ("kettle": k and e are not shortcuts there), Ctrl+S saves.
-    page.keyboard.press("4")
-    object_box = page.locator("#v2c-object textarea, #v2c-object input").first
-    object_box.click()
-    object_box.fill("")
-    object_box.type("a kettle")
-    page.locator("#v2c-target textarea, #v2c-target input").first.fill("the plates")
-    page.locator("#v2c-preposition input").first.click()
-    page.locator("#v2c-preposition input").first.fill("onto")
+def wait_status(page, text: str, timeout: float = 15_000) -> str:
+    page.wait_for_function("t => document.getElementById('v2c-status').innerText.includes(t)", arg=text,
+                           timeout=timeout)  # fmt: skip
+    return status(page)
+
+
+def wait_idle(page) -> None:
+    """Until no request of the page is in flight."""
+    page.wait_for_function("() => !window.v2c.state.busy", timeout=15_000)
+    page.wait_for_timeout(300)
+    page.wait_for_function("() => !window.v2c.state.busy", timeout=15_000)
+
+
+def journal(ws, after: int = 0) -> list[dict]:
+    with ReviewStore(ws.review_db_path) as store:
+        return [r for r in store.to_table().to_pylist() if r["revision"] > after]
+
+
+def head(ws) -> int:
+    with ReviewStore(ws.review_db_path) as store:
+        return store.head_revision()
+
+
+def in_viewport(page, selector: str) -> dict:
+    box = page.locator(selector).first.bounding_box()
+    assert box is not None, f"{selector} is not rendered"
+    assert box["x"] >= 0 and box["y"] >= 0, (selector, box)
+    assert box["x"] + box["width"] <= VIEWPORT["width"] + 0.5, (selector, box)
+    assert box["y"] + box["height"] <= VIEWPORT["height"] + 0.5, (selector, box)
+    return box
+
+
+def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, context, tmp_path):
+    page = open_page(context, running_app[0])
+    page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
+    assert in_viewport(page, "#v2c-video")["width"] >= 480
+    for selector in ["#v2c-predicted", "#v2c-label", "#v2c-object", "#v2c-preposition", "#v2c-target",
+                     "#v2c-command", "#v2c-note", "#v2c-accept", "#v2c-correct", "#v2c-reject", "#v2c-flag",
+                     "#v2c-skip", "#v2c-undo", "#v2c-next", "#v2c-previous", "#v2c-status", "#v2c-actions",
+                     "#v2c-timeline", "#v2c-progress", "#v2c-reviewer"]:  # fmt: skip
+        in_viewport(page, selector)
+    page.wait_for_selector("#v2c-queue tbody tr")
+    for th in page.locator("#v2c-queue th").all():  # every column shows, none wraps
+        box = th.bounding_box()
+        assert box["width"] > 10 and box["height"] < 24 and box["x"] + box["width"] <= VIEWPORT["width"]
+    assert page.evaluate("document.documentElement.scrollHeight <= innerHeight + 1")
+    assert page.locator("#v2c-score").inner_text().startswith("top-1 0.400")  # a model's score
+    assert page.locator(".v2c-mark").count() == 1  # the keyframe, on the timeline
+    page.screenshot(path=str(tmp_path / "review-1280x720.png"))
+
+
+def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, context):
+    page = open_page(context, running_app[0])
+    clip = shown(page)
+    page.keyboard.press("o")
+    page.keyboard.press("Control+a")
+    page.keyboard.type("kettle")
+    visited = []
+    for _ in range(16):
+        page.keyboard.press("Tab")
+        visited.append(page.evaluate("(() => { const a = document.activeElement; "
+                                     "return (a.closest('#v2c-drawer') ? 'DRAWER:' : '') + (a.id || a.tagName); })()"))
+    assert not [v for v in visited if v.startswith("DRAWER:")], visited
+    assert "v2c-target" in visited and "v2c-accept" in visited
+    assert shown(page) == clip and page.locator("#v2c-object").input_value() == "kettle"
+    # the page itself is never selected (at most the focused field's own text, as Tab selects it)
+    assert page.evaluate("['', document.activeElement.value].includes(String(getSelection()))")
+
+
+def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_app, context, review_workspace):
+    page = open_page(context, running_app[0])
+    start = head(review_workspace)
+    first = shown(page)
+    for _ in range(5):
+        page.keyboard.press("Enter")
+        page.wait_for_timeout(40)
+    wait_idle(page)
+    rows = journal(review_workspace, start)
+    clips = [r["clip_id"] for r in rows]
+    assert rows and clips[0] == first and len(clips) == len(set(clips)), clips
+    assert all(r["status"] == "accepted" and r["base_revision"] is None and not r["conflict"] for r in rows), rows
+    if len(rows) < 5:
+        assert "ignored: still waiting for the server" in page.evaluate("window.v2c.statusLog.join(' | ')")
+
+
+def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, context, review_workspace):
+    page = open_page(context, running_app[0])
+    start = head(review_workspace)
+    clip = shown(page)
+    page.keyboard.press("f")
+    assert page.evaluate("document.activeElement.id") == "v2c-note"
+    assert "Type what needs a second look" in status(page)
+    page.keyboard.type("two cups?")
     page.keyboard.press("Enter")
-    assert clip_shown(page) == second  # no key fired while typing
-    page.wait_for_function(
-        "() => document.querySelector('#v2c-command textarea, #v2c-command input').value === 'put kettle onto plate'"
-    )
-    third = press_and_wait_saved(page, "Control+s", second)
+    page.keyboard.press("Enter")
+    wait_idle(page)
+    rows = journal(review_workspace, start)
+    assert rows[0]["clip_id"] == clip and rows[0]["status"] == "flagged" and rows[0]["note"] == "two cups?"
+    assert all(r["note"] for r in rows if r["status"] == "flagged")
+    assert all(r["status"] != "flagged" for r in rows[1:])  # the next clip is never flagged by the second Enter
+    assert page.evaluate("document.activeElement.id") == "v2c-stage"  # focus is back on the clip
 
-    # 3: R rejects.
-    page.locator("#v2c-progress").click()
-    fourth = press_and_wait_saved(page, "r", third)
-    assert fourth not in {first, second, third}
 
+@pytest.mark.parametrize(("name", "shown_error"), [
+    ("<img src=x onerror=alert(1)>", "has '<', '=', '(', '1', ')': use letters, spaces, hyphens"),
+    ("<b>cup</b>", "has '<', '>', '/': use letters, spaces, hyphens"),
+])  # fmt: skip
+def test_junk_names_are_refused_visibly(running_app, context, review_workspace, name, shown_error):
+    page = open_page(context, running_app[0])
+    start = head(review_workspace)
+    clip = shown(page)
+    page.keyboard.press("o")
+    page.keyboard.press("Control+a")
+    page.keyboard.type(name)
+    page.keyboard.press("Enter")
+    text = wait_status(page, "Refused:")
+    assert shown_error in text and page.locator("#v2c-status.error").is_visible()
+    in_viewport(page, "#v2c-status")
+    assert shown(page) == clip and journal(review_workspace, start) == []
+    assert not page.evaluate("window.alerted === true")
+
+
+def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_app, context, review_workspace):
+    page = open_page(context, running_app[0])
+    start = head(review_workspace)
+    clip = shown(page)
+    page.keyboard.press("2")  # pick
+    page.keyboard.press("o")
+    page.keyboard.press("Control+a")
+    page.keyboard.type("zorblat")
+    page.keyboard.press("Enter")
+    asked = wait_status(page, "New name:")
+    assert "object “zorblat” is not in annotations/objects.yaml" in asked and journal(review_workspace, start) == []
+    assert page.locator("#v2c-status.ask").is_visible()
+    page.keyboard.press("Enter")
+    wait_status(page, f"Saved {clip}: corrected pick zorblat")
+    rows = journal(review_workspace, start)
+    assert [(r["clip_id"], r["command"], r["new_names"]) for r in rows] == [(clip, "pick zorblat", "zorblat")]
+
+
+def test_excluded_clips_only_on_purpose(running_app, context, review_workspace):
+    excluded = {c["clip_id"] for c in review_workspace.load_clips().to_pylist() if c["split"] == "excluded"}
+    page = open_page(context, running_app[0])
+    page.wait_for_selector("#v2c-queue tbody tr")
+    listed = set(page.locator("#v2c-queue tbody tr").evaluate_all("rows => rows.map(r => r.dataset.clip)"))
+    assert listed and not listed & excluded and shown(page) not in excluded
+    page.keyboard.press("/")  # the drawer: focus on the split filter
+    assert page.evaluate("document.activeElement.dataset.filter") == "split"
+    page.keyboard.type("ex")  # select "excluded"
+    page.wait_for_function("ex => ex.includes(document.getElementById('v2c-clip').innerText)", arg=sorted(excluded))
+    page.keyboard.press("Escape")
+    assert page.locator("#v2c-excluded").is_visible()
+    assert "re-includes it in the export" in page.locator("#v2c-excluded").inner_text()
+    clip = shown(page)
+    start = head(review_workspace)
+    page.keyboard.press("2")
+    page.keyboard.press("o")
+    page.keyboard.press("Control+a")
+    page.keyboard.type("cup")
+    page.keyboard.press("Control+s")
+    wait_status(page, f"Saved {clip}: corrected pick cup")
+    assert [r["clip_id"] for r in journal(review_workspace, start)] == [clip]
+
+
+def test_reload_keeps_the_place_and_the_reviewer(running_app, context):
+    page = open_page(context, running_app[0], reviewer="gil")
+    page.keyboard.press("j")
+    page.wait_for_function("() => !window.v2c.state.busy && location.search.startsWith('?clip=')")
+    page.keyboard.press("j")
+    wait_idle(page)
+    clip = shown(page)
+    assert page.evaluate("decodeURIComponent(location.search)") == f"?clip={clip}"
     page.reload()
-    page.wait_for_function(
-        "() => { const el = document.querySelector('#v2c-clip textarea, #v2c-clip input'); return el && el.value; }",
-        timeout=30_000,
-    )
-    assert clip_shown(page) == fourth  # resumes at the first unreviewed clip
-    assert "Reviewed 3 /" in page.locator("#v2c-progress").inner_text()
-    page.wait_for_function(
-        "clips => { const t = document.querySelector('#v2c-queue').innerText;"
-        " return clips.every(c => t.includes(c)) && t.includes('rejected'); }",
-        arg=[first, second, third],
-        timeout=15_000,
-    )
-    table = page.locator("#v2c-queue").inner_text()
-    assert "accepted" in table and "corrected" in table and "rejected" in table
-    page.locator("#v2c-reviewer textarea, #v2c-reviewer input").first.fill("ana")
-    page.locator("#v2c-progress").click()
-    page.keyboard.press("k")
-    assert wait_for_new_clip(page, fourth) == third
-    assert "rejected" in page.locator("#v2c-info").inner_text()
-    page.keyboard.press("k")
-    assert wait_for_new_clip(page, third) == second
-    assert "put kettle onto plate" in page.locator("#v2c-info").inner_text()
+    page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
+    assert shown(page) == clip and page.locator("#v2c-reviewer").input_value() == "gil"
 
-    # the export button writes the ground truth with the reviewed rows and without the rejected clip
-    page.locator("#v2c-export").click()
-    page.wait_for_selector("#v2c-exported", timeout=30_000)
-    export = review_workspace.exports_dir / "review"
-    rows = {}
-    for split in ("train", "test", "test_novel", "self"):
-        for row in load_export(export, split).to_pylist():
-            rows[row["clip_id"]] = row
-    assert rows[first]["provenance"] == "reviewed" and rows[first]["reviewer"] == "ana"
-    assert rows[second]["command"] == "put kettle onto plate"
-    assert third not in rows
-    with ReviewStore(review_workspace.review_db_path) as store:
-        assert [d.status for d in (store.latest_decision(c) for c in (first, second, third))] == [
-            "accepted", "corrected", "rejected"]  # fmt: skip
-    assert os.stat(review_workspace.clip_media_dir(first) / "video.webm").st_size > 0
+
+def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, browser, review_workspace):
+    contexts = [browser.new_context(viewport=VIEWPORT) for _ in range(2)]
+    try:
+        ana = open_page(contexts[0], running_app[0], reviewer="ana2")
+        ben = open_page(contexts[1], running_app[0], reviewer="ben2")
+        assert shown(ana) != shown(ben)  # two reviewers do not start on the same clip
+        clip = shown(ana)
+        ben.goto(running_app[0] + f"?clip={clip}")
+        ben.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
+        assert shown(ben) == clip
+        ben.keyboard.press("r")
+        wait_status(ben, f"Saved {clip}: rejected")
+        ana.keyboard.press("Enter")  # ana still sees the clip as it was before ben's save
+        told = wait_status(ana, "conflict on")
+        assert f"conflict on {clip}: ben2 saved it (rejected" in told and "'conflict' queue" in told
+        ben.keyboard.press("j")  # ben's next action tells him
+        ben.wait_for_function("c => document.getElementById('v2c-notices').innerText.includes(c)", arg=clip)
+        notice = ben.locator("#v2c-notices").inner_text()
+        assert "ana2 saved" in notice and "over your rejected" in notice
+        in_viewport(ben, "#v2c-notices div")
+        ana.keyboard.press("/")
+        ana.keyboard.press("Tab")
+        ana.keyboard.press("Tab")
+        ana.keyboard.press("Tab")  # split -> action -> object set -> status
+        assert ana.evaluate("document.activeElement.dataset.filter") == "status"
+        ana.keyboard.type("con")  # the adjudication queue (type-ahead passes "corrected" on the way)
+        ana.wait_for_function("() => document.activeElement.value === 'conflict' && !window.v2c.state.busy")
+        wait_idle(ana)
+        assert shown(ana) == clip and ana.locator("#v2c-where").inner_text() == "1 of 1 in this queue"
+    finally:
+        for ctx in contexts:
+            ctx.close()
+
+
+def test_export_on_an_existing_name_asks_before_replacing(running_app, context, review_workspace):
+    page = open_page(context, running_app[0])
+    page.keyboard.press("/")
+    for _ in range(6):
+        page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.id") == "v2c-export-name"
+    page.keyboard.press("Control+a")
+    page.keyboard.type("ui-twice")
+    page.keyboard.press("Enter")
+    wait_status(page, "Exported")
+    manifest = review_workspace.exports_dir / "ui-twice" / "manifest.json"
+    before = manifest.stat().st_mtime_ns
+    page.keyboard.press("/")
+    for _ in range(6):
+        page.keyboard.press("Tab")
+    page.keyboard.press("Enter")
+    asked = wait_status(page, "exists. Enter: replace it")
+    assert "Export “ui-twice” exists" in asked and page.locator("#v2c-status.ask").is_visible()
+    page.keyboard.press("Escape")
+    wait_status(page, "Export kept")
+    assert manifest.stat().st_mtime_ns == before
+    page.keyboard.press("/")
+    for _ in range(6):
+        page.keyboard.press("Tab")
+    page.keyboard.press("Enter")
+    wait_status(page, "exists. Enter: replace it")
+    page.keyboard.press("Enter")
+    wait_status(page, "replaced the old one")
+    assert manifest.stat().st_mtime_ns != before
+
+
+def test_undo_key_restores_and_names_the_undoer(running_app, context, review_workspace):
+    page = open_page(context, running_app[0], reviewer="hal")
+    clip = shown(page)
+    page.keyboard.press("r")
+    wait_status(page, f"Saved {clip}: rejected")
+    page.keyboard.press("Control+z")
+    wait_status(page, "Undone revision")
+    assert shown(page) == clip
+    row = journal(review_workspace)[-1]
+    assert (row["clip_id"], row["reviewer"], row["status"], row["author"]) == (clip, "hal", "undone", None)
+
+
+def start_server(ws_root: Path, port: int) -> subprocess.Popen:
+    code = f"from v2c_data.review.app import launch; launch({str(ws_root)!r}, port={port})"
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    import httpx
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    raise AssertionError(f"review server did not start: {proc.stderr.read().decode()[-2000:]}")
+
+
+def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, context, tmp_path):
+    import shutil
+
+    root = tmp_path / "ws"
+    shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
+    port = free_port()
+    server = start_server(root, port)
+    try:
+        page = open_page(context, f"http://127.0.0.1:{port}/", reviewer="ida")
+        page.evaluate("""() => { window.confirmed = [];
+            new MutationObserver(() => { const t = document.getElementById('v2c-status').innerText;
+              const m = t.match(/^Saved (\\S+): .*\\(revision (\\d+)\\)/);
+              if (m) window.confirmed.push([m[1], Number(m[2])]); })
+            .observe(document.getElementById('v2c-status'), {childList: true, characterData: true, subtree: true}); }""")
+        for i in range(12):
+            page.keyboard.press("Enter")
+            page.wait_for_timeout(60)
+            if i == 6:
+                os.kill(server.pid, signal.SIGKILL)
+        server.wait(timeout=10)
+        wait_idle(page)
+        confirmed = page.evaluate("window.confirmed")
+        assert confirmed, "no decision was confirmed before the kill"
+        assert "Not saved: the server did not answer" in status(page)
+        server = start_server(root, port)
+        with ReviewStore(root / "review.sqlite") as store:
+            stored = {(r["clip_id"], r["revision"]) for r in store.to_table().to_pylist()}
+            assert store.integrity_check() == "ok"
+        assert {tuple(c) for c in confirmed} <= stored
+        clip = shown(page)  # the page goes on against the restarted server
+        page.keyboard.press("Enter")
+        wait_status(page, f"Saved {clip}")
+    finally:
+        server.kill()
+        server.wait(timeout=10)

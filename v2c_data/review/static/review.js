@@ -89,8 +89,9 @@
     retry: null, askNew: null, askReplace: null, seenNotice: 0, composeSeq: 0, notices: [],
   };
   const timings = [];
+  const statusLog = [];
   window.v2c = {
-    timings, state,
+    timings, state, statusLog,
     ping: async () => { const t = performance.now(); await fetch(API + '/ping'); return performance.now() - t; },
   };
 
@@ -106,6 +107,7 @@
     const el = $('v2c-status');
     text(el, message);
     el.className = kind;
+    statusLog.push(message);
   }
 
   async function api(path, body) {
@@ -299,6 +301,7 @@
     const el = $('v2c-status');
     const note = ` · ${what} ignored: still waiting for the server`;
     if (!el.textContent.endsWith(note)) el.textContent += note;
+    statusLog.push(note);
   }
 
   async function request(path, body, onOk, keyAt) {
@@ -436,12 +439,15 @@
     try { answer = await api('/export', {reviewer: reviewer(), name, replace}); } catch (err) {
       text(out, `Export failed: the server did not answer (${err.message})`); return;
     }
-    if (answer.ok) { state.askReplace = null; text(out, answer.data.text); setStatus(answer.data.text, 'ok'); return; }
+    if (answer.ok) {
+      state.askReplace = null; text(out, answer.data.text); setStatus(answer.data.text, 'ok'); toggleDrawer(false);
+      return;
+    }
     if (answer.status === 409 && answer.data.exists) {
       state.askReplace = name;
       const message = `Export “${name}” exists. Enter: replace it · Esc: keep it (type another name).`;
       text(out, message); setStatus(message, 'ask');
-      focusStage();
+      toggleDrawer(false);
       return;
     }
     text(out, `Refused: ${answer.data.error}`); setStatus(`Refused: ${answer.data.error}`, 'error');
@@ -459,6 +465,7 @@
   function filtersChanged() {
     const next = readFilters();
     if (JSON.stringify(next) === JSON.stringify(state.filters)) return;  // unchanged: the clip stays
+    if (state.busy) { setTimeout(filtersChanged, 30); return; }  // applied once the answer in flight is in
     state.filters = next;
     state.page = 1;
     show('/view', {clip_id: null, step: 0}, null);
@@ -527,11 +534,12 @@
         $('v2c-object').focus(); return; }
     }
     if (isTyping(t)) {
-      if (k === 'Escape') { e.preventDefault(); focusStage(); }
+      if (t.id === 'v2c-reviewer' && (k === 'Escape' || k === 'Enter')) { e.preventDefault(); nameEntered(); }
+      else if (k === 'Escape') { e.preventDefault(); focusStage(); }
       else if (k === 'Enter' && t.id === 'v2c-note') { e.preventDefault(); decide('flag', at); }
       else if (k === 'Enter' && ['v2c-object', 'v2c-target', 'v2c-preposition'].includes(t.id)) {
         e.preventDefault(); decide('correct', at);
-      } else if (k === 'Enter' && t.id === 'v2c-reviewer') { e.preventDefault(); focusStage(); }
+      }
       return;
     }
     if (mod && lower === 'z') { e.preventDefault(); undo(at); return; }
@@ -562,6 +570,12 @@
     else if (k === 'Escape') focusStage();
     else handled = false;
     if (handled) e.preventDefault();
+  }
+
+  function nameEntered() {
+    focusStage();
+    if (!reviewer()) { setStatus('Type your name in the Reviewer field (top left) first.', 'error'); return; }
+    if (!state.view) show('/view', {clip_id: null, step: 0}, null);  // the first clip no one else has open
   }
 
   // ---- overlay -----------------------------------------------------------------------------------
@@ -667,10 +681,12 @@
     });
     document.addEventListener('keydown', onKey, true);
     requestAnimationFrame(drawOverlay);
-    if (!reviewer()) setStatus('Type your name in the Reviewer field (top left), then Esc.', 'ask');
     const wanted = new URLSearchParams(location.search).get('clip');
-    await show('/view', {clip_id: wanted || null, step: 0}, null);
-    if (!reviewer()) name.focus(); else focusStage();
+    if (reviewer() || wanted) await show('/view', {clip_id: wanted || null, step: 0}, null);
+    if (!reviewer()) {
+      setStatus('Type your name in the Reviewer field (top left), then Enter.', 'ask');
+      name.focus();
+    } else focusStage();
     root.dataset.ready = '1';
   }
 
