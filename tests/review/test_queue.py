@@ -82,3 +82,53 @@ def test_another_process_s_decisions_reach_the_queue(ws: Workspace):
         subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
         assert queue.ids(accepted) == ["ssv2:07"]
         assert queue.status_of("ssv2:07") == ("accepted", 1)
+
+
+def test_default_queue_holds_reviewable_clips_only_and_conflicts_wait_for_adjudication(tmp_path: Path):
+    ws = Workspace.create(tmp_path / "ws")
+    rows = [{"clip_id": f"ssv2:{i}", "source": "ssv2", "split": "excluded" if i == 1 else "train",
+             "primitive": None if i == 1 else "pick", "command": None if i == 1 else "pick cup",
+             "object_set": "standard"} for i in range(1, 5)]  # fmt: skip
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        store.record("ssv2:2", "ana", "rejected")
+        assert queue.ids(QueueFilter(order="id")) == ["ssv2:3", "ssv2:4"]
+        assert queue.ids(QueueFilter(split="excluded", order="id")) == ["ssv2:1"]  # on purpose
+        assert queue.ids(QueueFilter(status="rejected", order="id")) == ["ssv2:2"]
+        store.record("ssv2:3", "ben", "rejected")
+        store.record("ssv2:3", "ana", "accepted", action="pick", object="cup", base_revision=None)  # stale view
+        assert queue.ids(QueueFilter(status="conflict", order="id")) == ["ssv2:3"]
+        store.record("ssv2:3", "cy", "accepted", action="pick", object="cup", base_revision=3)  # adjudicated
+        assert queue.ids(QueueFilter(status="conflict", order="id")) == []
+
+
+def test_scores_copied_from_the_label_are_no_confidence(ws: Workspace):
+    preds = [{"clip_id": f"ssv2:{i:02d}", "run": "r", "status": "ok", "action": "pick", "action_score": 1.0,
+              "action_source": "label", "command": "pick cup"} for i in range(1, N + 1)]  # fmt: skip
+    ws.predictions_dir.mkdir(parents=True, exist_ok=True)
+    import pyarrow.parquet as pq
+
+    pq.write_table(schema.from_rows(preds, schema.PREDICTIONS, "r"), ws.predictions_dir / "r.parquet")
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        f = QueueFilter()
+        assert queue.order_note(f) == "no model scores (scores come from label): uncertainty order falls back to id order"
+        assert queue.ids(f) == sorted(queue.ids(f))
+        row = queue.page(f, 0, 1)[0][0]
+        assert row["score"] is None and row["score_source"] == "label"
+        assert queue.score_of("ssv2:01") == (None, "label")
+        assert queue.order_note(QueueFilter(order="id")) is None
+
+
+def test_claims_keep_reviewers_apart_until_they_lapse():
+    from v2c_data.review.queue import Claims
+
+    now = [0.0]
+    claims = Claims(seconds=10, clock=lambda: now[0])
+    claims.claim("ssv2:1", "ana")
+    assert claims.held_by_other("ssv2:1", "ben") and not claims.held_by_other("ssv2:1", "ana")
+    claims.claim("ssv2:2", "ana")  # ana moved on: ssv2:1 is free
+    assert not claims.held_by_other("ssv2:1", "ben") and claims.held_by_other("ssv2:2", "ben")
+    now[0] = 11.0
+    assert not claims.held_by_other("ssv2:2", "ben")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -371,3 +372,84 @@ def test_the_wal_is_checkpointed_in_the_background(tmp_path: Path, monkeypatch):
         conn = sqlite3.connect(main_file_only)
         assert conn.execute("SELECT COUNT(*) FROM decisions").fetchone() == (3,)
         conn.close()
+
+
+def test_a_decision_id_makes_a_save_idempotent(store: ReviewStore):
+    first = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup", decision_id="k1")
+    again = store.record("ssv2:1", "ana", "rejected", decision_id="k1")  # a retry: the first answer, nothing stored
+    assert again == first and len(store.history("ssv2:1")) == 1
+    with pytest.raises(ReviewError, match="decision_id must be 1-100 printable characters"):
+        store.record("ssv2:1", "ana", "rejected", decision_id="x" * 101)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        pytest.param("<img src=x onerror=alert(1)>", "has '<', '=', '(', '1', ')'", id="html"),
+        pytest.param("<b>cup</b>", "has '<', '>', '/'", id="tags"),
+        pytest.param("apple\nbanana", "has '\\n'", id="newline"),
+        pytest.param("cup; drop table", "has ';'", id="semicolon"),
+        pytest.param("a b c d e f", "has 6 words; at most 5", id="six-words"),
+        pytest.param("x" * 61, "61 characters long; at most 60", id="long"),
+    ],
+)
+def test_names_outside_the_grammar_are_refused_not_reduced(store: ReviewStore, text, match):
+    with pytest.raises(ReviewError, match=re.escape(match)):
+        store.record("ssv2:1", "ana", "corrected", action="pick", object=text)
+    with pytest.raises(ReviewError, match="target"):
+        store.record("ssv2:1", "ana", "corrected", action="put", object="cup", target=text)
+    assert store.history("ssv2:1") == []
+
+
+def test_a_name_outside_the_vocabulary_needs_confirm_new_and_is_recorded(store: ReviewStore):
+    with pytest.raises(store_module.NewNameError, match="object 'zorblat' not in annotations/objects.yaml") as err:
+        store.record("ssv2:1", "ana", "corrected", action="put", object="zorblat", target="bowl")
+    assert err.value.names == {"object": "zorblat"}
+    saved = store.record("ssv2:1", "ana", "corrected", action="put", object="zorblat", target="bowl",
+                         confirm_new=True)  # fmt: skip
+    assert saved.new_names == "zorblat" and store.history("ssv2:1")[-1].new_names == "zorblat"
+    kept = store.record("ssv2:2", "ana", "accepted", action="pick", object="zorblat", shown_names={"zorblat"})
+    assert kept.new_names == "zorblat"  # the clip's own name: kept without asking, still listed as new
+    assert store.record("ssv2:3", "ana", "accepted", action="pick", object="cup").new_names is None
+
+
+def test_undo_names_the_undoer_and_keeps_the_restored_author(store: ReviewStore):
+    dan = store.record("ssv2:1", "dan", "accepted", action="pick", object="cup")
+    store.record("ssv2:1", "carl", "rejected", base_revision=dan.revision)
+    undo = store.undo_last("carl", decision_id="u1")
+    assert (undo.reviewer, undo.author, undo.status, undo.command) == ("carl", "dan", "accepted", "pick cup")
+    assert store.undo_last("carl", decision_id="u1") == undo  # idempotent too
+    assert dan.author == "dan"
+
+
+def test_a_conflict_records_what_it_overrode_and_tells_that_reviewer(store: ReviewStore):
+    ben = store.record("ssv2:1", "ben", "rejected")
+    ana = store.record("ssv2:1", "ana", "accepted", action="pick", object="cup", base_revision=None)
+    assert ana.conflict and ana.overrides == ben.revision
+    assert store.overridden("ben") == [(ana, ben)]
+    assert store.overridden("ben", after=ana.revision) == [] and store.overridden("ana") == []
+
+
+@pytest.mark.parametrize("base", [10**30, -1, 0, 2**63])
+def test_out_of_range_base_revisions_are_refused_with_a_message(store: ReviewStore, base):
+    with pytest.raises(ReviewError, match=r"base_revision must be a revision \(1-9223372036854775807\) or None"):
+        store.record("ssv2:1", "ana", "rejected", base_revision=base)
+
+
+def test_a_flag_needs_a_note(store: ReviewStore):
+    with pytest.raises(ReviewError, match="a flag needs a note"):
+        store.record("ssv2:1", "ana", "flagged", note="  ")
+
+
+def test_a_journal_of_the_first_release_gets_the_new_columns(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    conn = sqlite3.connect(path)
+    conn.executescript(store_module._DDL)
+    conn.execute("INSERT INTO decisions (clip_id, reviewer, status, created_at) VALUES ('ssv2:1', 'ana', "
+                 "'rejected', '2024-01-01T00:00:00Z')")  # fmt: skip
+    conn.commit()
+    conn.close()
+    with ReviewStore(path) as store:
+        old = store.latest_decision("ssv2:1")
+        assert old.status == "rejected" and old.decision_id is None and old.author is None
+        assert store.record("ssv2:1", "ben", "rejected", base_revision=1, decision_id="d").decision_id == "d"

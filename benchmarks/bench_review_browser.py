@@ -1,0 +1,86 @@
+"""Review page in a real browser: 200 keyboard decisions (Enter) on a 150,000-clip workspace.
+
+Targets (issue 10): key press to the next clip shown p50 <= 50 ms, p99 <= 100 ms; key press to "Saved"
+p99 <= 100 ms. Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
+page to show the next clip; the page itself records each key's event time, when "Saved" was written and
+when the next clip was on screen (``window.v2c.timings``, ``performance.now()`` clock). Baseline, in the same
+run and page: the page's own no-op round trip (``window.v2c.ping()``: ``fetch`` of ``/v2c/api/ping``).
+
+    python benchmarks/bench_review_browser.py [--clips 150000] [--decisions 200] [--smoke] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Report, make_parser  # noqa: E402
+from bench_review import free_port, make_workspace  # noqa: E402
+
+from v2c_data.review.app import launch  # noqa: E402
+from v2c_data.review.store import ReviewStore  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--clips", type=int, default=150_000)
+    parser.add_argument("--decisions", type=int, default=200, help="keyboard decisions (Enter presses)")
+    args = parser.parse_args()
+    if args.smoke:
+        args.clips, args.decisions = 200, 3
+    if not Path(CHROMIUM).exists():
+        raise SystemExit(f"{CHROMIUM} not found: install Debian's chromium (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    report = Report("review_browser", args)
+    with tempfile.TemporaryDirectory(prefix="v2c-bench-browser-") as tmp:
+        ws = make_workspace(Path(tmp) / "ws", args.clips, 0)
+        demo, app = launch(ws.root, port=free_port(), block=False)
+        try:
+            with sync_playwright() as pw:
+                browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+                page = browser.new_page(viewport={"width": 1280, "height": 720})
+                page.goto(f"http://127.0.0.1:{demo.server_port}/")
+                page.wait_for_selector("#v2c-root[data-ready]", timeout=60_000)
+                page.keyboard.type("bench")
+                page.keyboard.press("Enter")
+                page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=60_000)
+                ping = [page.evaluate("window.v2c.ping()") for _ in range(args.decisions)]
+                for i in range(args.decisions):
+                    page.keyboard.press("Enter")
+                    page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
+                                           timeout=30_000)  # fmt: skip
+                timings = page.evaluate("window.v2c.timings")
+                browser.close()
+        finally:
+            demo.close()
+            app.close()
+        with ReviewStore(ws.review_db_path) as store:
+            decided = store.progress()["reviewed"]
+    if decided != args.decisions or len(timings) != args.decisions:
+        raise SystemExit(f"expected {args.decisions} decisions, the journal has {decided}, "
+                         f"page recorded {len(timings)}")  # fmt: skip
+    shown = [t["shown"] - t["key"] for t in timings]
+    saved = [t["saved"] - t["key"] for t in timings]
+    p = {name: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for name, v in
+         (("ping", ping), ("shown", shown), ("saved", saved))}  # fmt: skip
+    report.add("key press -> next clip shown p50", p["shown"][0], "ms", baseline=p["ping"][0],
+               baseline_name="page no-op round trip p50", target="<= 50 ms")  # fmt: skip
+    report.add("key press -> next clip shown p99", p["shown"][1], "ms", baseline=p["ping"][1],
+               baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
+    report.add("key press -> \"Saved\" p50", p["saved"][0], "ms", baseline=p["ping"][0],
+               baseline_name="page no-op round trip p50")  # fmt: skip
+    report.add("key press -> \"Saved\" p99", p["saved"][1], "ms", baseline=p["ping"][1],
+               baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
+    report.finish()
+
+
+if __name__ == "__main__":
+    main()
