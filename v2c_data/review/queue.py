@@ -141,6 +141,11 @@ class ReviewQueue:
             from_model[has_pred] = source[pred_rows[has_pred]] == MODEL_SCORE_SOURCE
             self._score[from_model] = score[pred_rows[from_model]]
             pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
+        self._no_model_scores = None  # what order_note says when no clip has a model score
+        if not np.isfinite(self._score).any():
+            sources = sorted({str(s) for s in set(self._score_source.tolist()) if s is not None})
+            why = f"scores come from {', '.join(sources)}" if sources else "no prediction run"
+            self._no_model_scores = f"no model scores ({why}): uncertainty order falls back to id order"
         both = (pred_command != None) & (label_command != None)  # noqa: E711 - elementwise on objects
         self._disagree = both & (pred_command != label_command)
         # Stable sort keys: NaN scores sort last; ties keep clip-id order.
@@ -323,11 +328,7 @@ class ReviewQueue:
 
     def order_note(self, f: QueueFilter) -> str | None:
         """What the reviewer must know about the order of ``f``: None when it is what it says."""
-        if f.order == "uncertainty" and not np.isfinite(self._score).any():
-            sources = sorted({str(s) for s in self._score_source if s is not None})
-            why = f"scores come from {', '.join(sources)}" if sources else "no prediction run"
-            return f"no model scores ({why}): uncertainty order falls back to id order"
-        return None
+        return self._no_model_scores if f.order == "uncertainty" else None
 
     def position(self, f: QueueFilter, clip_id: str) -> tuple[int | None, int]:
         """1-based place of ``clip_id`` in queue ``f`` (None when it is not in it) and the queue's length."""

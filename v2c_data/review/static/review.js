@@ -334,7 +334,8 @@
   function afterAnswer(data) {
     showNotices(data.notices);
     showProgress(data.progress);
-    loadQueue();
+    clearTimeout(state.queueTimer);  // the list follows once the keys pause, not on every clip
+    state.queueTimer = setTimeout(loadQueue, 250);
   }
 
   function show(path, body, keyAt) {
