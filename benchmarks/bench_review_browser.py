@@ -69,8 +69,9 @@ def main() -> None:
                          f"page recorded {len(timings)}")  # fmt: skip
     shown = [t["shown"] - t["key"] for t in timings]
     saved = [t["saved"] - t["key"] for t in timings]
+    trip = [t["saved"] - t["sent"] for t in timings]  # the decision's request alone, as the page saw it
     p = {name: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for name, v in
-         (("ping", ping), ("shown", shown), ("saved", saved))}  # fmt: skip
+         (("ping", ping), ("shown", shown), ("saved", saved), ("trip", trip))}  # fmt: skip
     report.add("key press -> next clip shown p50", p["shown"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50", target="<= 50 ms")  # fmt: skip
     report.add("key press -> next clip shown p99", p["shown"][1], "ms", baseline=p["ping"][1],
@@ -79,6 +80,8 @@ def main() -> None:
                baseline_name="page no-op round trip p50")  # fmt: skip
     report.add("key press -> \"Saved\" p99", p["saved"][1], "ms", baseline=p["ping"][1],
                baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
+    report.add("of which the /decide request p50", p["trip"][0], "ms", baseline=p["ping"][0],
+               baseline_name="page no-op round trip p50")  # fmt: skip
     report.finish()
 
 

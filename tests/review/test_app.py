@@ -149,13 +149,14 @@ def test_correction_normalises_free_text_and_composes_by_the_grammar(api, unpred
         pytest.param("../../etc/passwd", {}, 404, "is not in this workspace", id="path-as-clip"),
         pytest.param(None, {}, 404, "None' is not in this workspace", id="no-clip"),
         pytest.param("FRESH", {"action": "fly"}, 400, "action 'fly' is not one of the ten", id="action-outside-ten"),
-        pytest.param("FRESH", {"action": "undone"}, 400, "action 'undone' is not one of the ten", id="status-as-action"),
+        pytest.param("FRESH", {"action": "undone"}, 400, "action 'undone' is not one of the ten",
+                     id="status-as-action"),
         pytest.param("FRESH", {"kind": "undone"}, 400, "kind 'undone' is not one of", id="status-as-kind"),
         pytest.param("FRESH", {"reviewer": " "}, 400, "type your name in the Reviewer field", id="no-reviewer"),
         pytest.param("FRESH", {"object": "x" * 61}, 400, "at most 60 allowed", id="object-too-long"),
         pytest.param("FRESH", {"object": "<img src=x onerror=alert(1)>"}, 400,
-                     "object '<img src=x onerror=alert(1)>' has '<', '=', '(', '1', ')': use letters, spaces, hyphens and "
-                     "apostrophes only", id="html-object"),
+                     "object '<img src=x onerror=alert(1)>' has '<', '=', '(', '1', ')': use letters, spaces, "
+                     "hyphens and apostrophes only", id="html-object"),
         pytest.param("FRESH", {"action": "put", "object": "cup", "target": "<i>bowl</i>"}, 400,
                      "target '<i>bowl</i>' has '<', '>', '/'", id="html-target"),
         pytest.param("FRESH", {"object": "apple\nbanana"}, 400, "object 'apple\\nbanana' has '\\n'", id="newline"),

@@ -359,7 +359,8 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
             new MutationObserver(() => { const t = document.getElementById('v2c-status').innerText;
               const m = t.match(/^Saved (\\S+): .*\\(revision (\\d+)\\)/);
               if (m) window.confirmed.push([m[1], Number(m[2])]); })
-            .observe(document.getElementById('v2c-status'), {childList: true, characterData: true, subtree: true}); }""")
+            .observe(document.getElementById('v2c-status'),
+                     {childList: true, characterData: true, subtree: true}); }""")
         for i in range(12):
             page.keyboard.press("Enter")
             page.wait_for_timeout(60)

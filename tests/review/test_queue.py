@@ -113,7 +113,8 @@ def test_scores_copied_from_the_label_are_no_confidence(ws: Workspace):
     with ReviewStore.open(ws) as store:
         queue = ReviewQueue(ws, store)
         f = QueueFilter()
-        assert queue.order_note(f) == "no model scores (scores come from label): uncertainty order falls back to id order"
+        assert queue.order_note(f) == ("no model scores (scores come from label): uncertainty order falls back "
+                                       "to id order")
         assert queue.ids(f) == sorted(queue.ids(f))
         row = queue.page(f, 0, 1)[0][0]
         assert row["score"] is None and row["score_source"] == "label"

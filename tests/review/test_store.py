@@ -93,7 +93,8 @@ def test_fields_follow_the_grammar(store: ReviewStore, action, target, expected)
         pytest.param("ssv2:1", {"status": "rejected", "reviewer": " "}, "reviewer name", id="blank-reviewer"),
         pytest.param("ssv2:1", {"status": "rejected", "reviewer": "a\nb"}, "printable", id="control-in-reviewer"),
         pytest.param("ssv2:1", {"status": "flagged", "note": "x" * 2001}, "at most 2000", id="long-note"),
-        pytest.param("ssv2:1", {"status": "flagged", "note": "n", "base_revision": "3"}, "base_revision must be", id="str-base"),
+        pytest.param("ssv2:1", {"status": "flagged", "note": "n", "base_revision": "3"}, "base_revision must be",
+                     id="str-base"),
     ],
 )
 def test_bad_decisions_are_refused_and_nothing_is_written(store: ReviewStore, clip_id, kwargs, match):

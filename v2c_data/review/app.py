@@ -203,7 +203,8 @@ def _selections(prediction: dict | None) -> list[dict]:
         sel = (prediction or {}).get(f"{role}_selection")
         if sel and sel.get("xyxy"):
             out.append({"role": role, "frame": sel.get("frame_index"), "xyxy": list(sel["xyxy"]),
-                        "name": sel.get("name"), "answer": sel.get("answer"), "crop": sel.get("crop_path")})  # fmt: skip
+                        "name": sel.get("name"), "answer": sel.get("answer"),
+                        "crop": sel.get("crop_path")})  # fmt: skip
     return out
 
 
@@ -507,7 +508,6 @@ class ReviewApp:
         """Add the JSON API and the page's static files to Gradio's FastAPI ``app``; remove its upload route."""
         from fastapi.concurrency import run_in_threadpool
         from fastapi.responses import FileResponse, JSONResponse, Response
-
         from starlette.routing import Route
 
         def no_uploads(request):

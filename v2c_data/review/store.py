@@ -236,10 +236,10 @@ def check_name(text: str | None, field: str, where: str) -> str | None:
 
     >>> check_name("  water bottle ", "object", "clip ssv2:1")
     'water bottle'
-    >>> check_name("<b>cup</b>", "object", "clip ssv2:1")
+    >>> check_name("<b>cup</b>", "object", "clip ssv2:1")  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    v2c_data.review.store.ReviewError: clip ssv2:1: object '<b>cup</b>' has '<', '>', '/': use letters, spaces, hyphens and apostrophes only
+    v2c_data.review.store.ReviewError: clip ssv2:1: object '<b>cup</b>' has '<', '>', '/': use letters, ...
     """
     value = _clean_text(text, field, where, 10 * MAX_NAME_CHARS)
     if value is None:

@@ -16,8 +16,8 @@
     <div class="v2c-col">
       <div class="v2c-small" id="v2c-queue-info"></div>
       <div class="v2c-note-line" id="v2c-order-note"></div>
-      <table id="v2c-queue"><colgroup><col style="width:33%"><col style="width:22%"><col style="width:13%">
-        <col style="width:11%"><col style="width:9%"><col style="width:12%"></colgroup>
+      <table id="v2c-queue"><colgroup><col style="width:31%"><col style="width:14%"><col style="width:14%">
+        <col style="width:14%"><col style="width:10%"><col style="width:17%"></colgroup>
         <thead><tr><th>clip</th><th>split</th><th title="action">act</th><th>score</th>
         <th title="status: — unreviewed, ok accepted, fix corrected, rej rejected, flag flagged, ! conflict">st</th>
         <th title="reviewer">by</th></tr></thead>
@@ -306,6 +306,7 @@
 
   async function request(path, body, onOk, keyAt) {
     state.busy = true;
+    state.sentAt = performance.now();
     try {
       let answer;
       try {
@@ -321,6 +322,9 @@
         if (status === 409 && data.exists) return 'exists';
         setStatus(`Refused: ${data.error || status}`, 'error');
         state.retry = null;
+        // a refused name or note: focus goes where the fix is typed
+        const field = /: (object|target|note) /.exec(data.error || '');
+        if (field) $(`v2c-${field[1]}`).focus();
         return false;
       }
       state.retry = null;
@@ -350,7 +354,8 @@
 
   function record(keyAt, savedAt) {
     if (keyAt == null) return;
-    timings.push({key: keyAt, saved: savedAt, shown: performance.now(), clip: state.view && state.view.clip});
+    timings.push({key: keyAt, handled: state.keyHandled, sent: state.sentAt, saved: savedAt, shown: performance.now(),
+      clip: state.view && state.view.clip});
   }
 
   async function decide(kind, keyAt, confirmNew = false) {
@@ -510,6 +515,7 @@
 
   function onKey(e) {
     if (!state.cfg) return;
+    state.keyHandled = performance.now();
     const k = e.key;
     const lower = k.length === 1 ? k.toLowerCase() : k;
     const mod = e.ctrlKey || e.metaKey;
@@ -544,6 +550,7 @@
       return;
     }
     if (mod && lower === 'z') { e.preventDefault(); undo(at); return; }
+    if (mod && lower === 'a') { e.preventDefault(); return; }  // never select the whole page
     if (mod || e.altKey) return;
     if (e.repeat) { e.preventDefault(); return; }  // a held key is one press
     if ((k === 'Enter' || k === ' ') && t && t.tagName === 'BUTTON' && t.closest('#v2c-root')) {
