@@ -117,9 +117,10 @@ def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, cont
                      "#v2c-timeline", "#v2c-progress", "#v2c-reviewer"]:  # fmt: skip
         in_viewport(page, selector)
     page.wait_for_selector("#v2c-queue tbody tr")
-    for th in page.locator("#v2c-queue th").all():  # every column shows, none wraps
+    for th in page.locator("#v2c-queue th").all():  # every column shows, none wraps or is cut
         box = th.bounding_box()
         assert box["width"] > 10 and box["height"] < 24 and box["x"] + box["width"] <= VIEWPORT["width"]
+        assert th.evaluate("el => el.scrollWidth <= el.clientWidth"), th.inner_text()
     assert page.evaluate("document.documentElement.scrollHeight <= innerHeight + 1")
     assert page.locator("#v2c-score").inner_text().startswith("top-1 0.400")  # a model's score
     assert page.locator(".v2c-mark").count() == 1  # the keyframe, on the timeline
@@ -382,3 +383,10 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
     finally:
         server.kill()
         server.wait(timeout=10)
+
+
+def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, context):
+    page = open_page(context, running_app[0], reviewer=None, path="?clip=ssv2:404404")
+    text = wait_status(page, "Refused: clip 'ssv2:404404' is not in this workspace")
+    assert page.locator("#v2c-status.error").is_visible() and "pick one from the queue" in text
+    assert shown(page).startswith("ssv2:") and shown(page) != "ssv2:404404"

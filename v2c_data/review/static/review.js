@@ -16,8 +16,8 @@
     <div class="v2c-col">
       <div class="v2c-small" id="v2c-queue-info"></div>
       <div class="v2c-note-line" id="v2c-order-note"></div>
-      <table id="v2c-queue"><colgroup><col style="width:31%"><col style="width:14%"><col style="width:14%">
-        <col style="width:14%"><col style="width:10%"><col style="width:17%"></colgroup>
+      <table id="v2c-queue"><colgroup><col style="width:29%"><col style="width:14%"><col style="width:14%">
+        <col style="width:16%"><col style="width:10%"><col style="width:17%"></colgroup>
         <thead><tr><th>clip</th><th>split</th><th title="action">act</th><th>score</th>
         <th title="status: — unreviewed, ok accepted, fix corrected, rej rejected, flag flagged, ! conflict">st</th>
         <th title="reviewer">by</th></tr></thead>
@@ -583,6 +583,8 @@
   function nameEntered() {
     focusStage();
     if (!reviewer()) { setStatus('Type your name in the Reviewer field (top left) first.', 'error'); return; }
+    setStatus(`Reviewing as ${reviewer()}.`);
+    state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
     if (!state.view) show('/view', {clip_id: null, step: 0}, null);  // the first clip no one else has open
   }
 
@@ -690,9 +692,18 @@
     document.addEventListener('keydown', onKey, true);
     requestAnimationFrame(drawOverlay);
     const wanted = new URLSearchParams(location.search).get('clip');
-    if (reviewer() || wanted) await show('/view', {clip_id: wanted || null, step: 0}, null);
+    if (reviewer() || wanted) {
+      const found = await show('/view', {clip_id: wanted || null, step: 0}, null);
+      if (wanted && found !== true) {  // a stale link: say so, then start at the queue's first clip
+        const said = $('v2c-status').textContent;
+        await show('/view', {clip_id: null, step: 0}, null);
+        setStatus(said, 'error');
+      }
+    }
     if (!reviewer()) {
-      setStatus('Type your name in the Reviewer field (top left), then Enter.', 'ask');
+      const ask = 'Type your name in the Reviewer field (top left), then Enter.';
+      const status = $('v2c-status');
+      if (status.className === 'error') setStatus(`${status.textContent} · ${ask}`, 'error'); else setStatus(ask, 'ask');
       name.focus();
     } else focusStage();
     root.dataset.ready = '1';
