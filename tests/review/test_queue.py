@@ -120,6 +120,8 @@ def test_scores_copied_from_the_label_are_no_confidence(ws: Workspace):
         assert row["score"] is None and row["score_source"] == "label"
         assert queue.score_of("ssv2:01") == (None, "label")
         assert queue.order_note(QueueFilter(order="id")) is None
+        assert queue.ids(QueueFilter(disagree=True)) == []  # every predicted command equals its label's
+        assert queue.order_note(QueueFilter(order="id", disagree=True)) is None
 
 
 def test_claims_keep_reviewers_apart_until_they_lapse():
@@ -133,3 +135,17 @@ def test_claims_keep_reviewers_apart_until_they_lapse():
     assert not claims.held_by_other("ssv2:1", "ben") and claims.held_by_other("ssv2:2", "ben")
     now[0] = 11.0
     assert not claims.held_by_other("ssv2:2", "ben")
+
+
+def test_the_disagreement_filter_says_when_it_cannot_match(ws: Workspace):
+    import pyarrow.parquet as pq
+
+    preds = [{"clip_id": f"ssv2:{i:02d}", "run": "r", "status": "partial", "action": "pick", "action_score": 0.5,
+              "action_source": "model", "command": None} for i in range(1, N + 1)]  # fmt: skip
+    ws.predictions_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(schema.from_rows(preds, schema.PREDICTIONS, "r"), ws.predictions_dir / "r.parquet")
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        note = queue.order_note(QueueFilter(order="id", disagree=True))
+        assert note.startswith("no clip has both a predicted and a label command") and "--vlm" in note
+        assert queue.order_note(QueueFilter()) is None  # model scores: uncertainty order is what it says

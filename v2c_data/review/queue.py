@@ -148,6 +148,7 @@ class ReviewQueue:
             self._no_model_scores = f"no model scores ({why}): uncertainty order falls back to id order"
         both = (pred_command != None) & (label_command != None)  # noqa: E711 - elementwise on objects
         self._disagree = both & (pred_command != label_command)
+        self._comparable = int(both.sum())  # clips with a predicted and a label command
         # Stable sort keys: NaN scores sort last; ties keep clip-id order.
         by_score = np.argsort(np.where(np.isnan(self._score), np.inf, self._score), kind="stable")
         self._orders = {"id": np.arange(n), "uncertainty": by_score}
@@ -327,8 +328,12 @@ class ReviewQueue:
         return None
 
     def order_note(self, f: QueueFilter) -> str | None:
-        """What the reviewer must know about the order of ``f``: None when it is what it says."""
-        return self._no_model_scores if f.order == "uncertainty" else None
+        """What the reviewer must know about the order and filters of ``f``: None when they are what they say."""
+        notes = [self._no_model_scores if f.order == "uncertainty" else None]
+        if f.disagree and not self._comparable:
+            notes.append("no clip has both a predicted and a label command (name objects with v2c predict --vlm "
+                         "or --namer): the disagreement filter cannot match")  # fmt: skip
+        return " · ".join(n for n in notes if n) or None
 
     def position(self, f: QueueFilter, clip_id: str) -> tuple[int | None, int]:
         """1-based place of ``clip_id`` in queue ``f`` (None when it is not in it) and the queue's length."""
