@@ -593,6 +593,11 @@
     const canvas = $('v2c-overlay');
     const video = $('v2c-video');
     const view = state.view;
+    // draw only when the frame, the clip or the size changed (the page stays idle while a frame is shown)
+    const key = `${view && view.clip}|${Math.round(video.currentTime * ((view && view.fps) || 12))}|` +
+      `${canvas.clientWidth}x${canvas.clientHeight}|${video.videoWidth}`;
+    if (key === state.drawn) { requestAnimationFrame(drawOverlay); return; }
+    state.drawn = key;
     if (canvas) {
       const w = canvas.clientWidth, h = canvas.clientHeight;
       if (canvas.width !== w) canvas.width = w;
