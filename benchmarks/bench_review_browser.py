@@ -1,7 +1,8 @@
 """Review page in a real browser: 200 keyboard decisions (Enter) on a 150,000-clip workspace.
 
 Targets (issue 10): key press to the next clip shown p50 <= 50 ms, p99 <= 100 ms; key press to "Saved"
-p99 <= 100 ms. Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
+p99 <= 100 ms. Then half as many more with the video paused (Space): browser and server share this
+machine's cores, and the playing video's decoding and compositing takes from the server's share. Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
 page to show the next clip; the page itself records each key's event time, when "Saved" was written and
 when the next clip was on screen (``window.v2c.timings``, ``performance.now()`` clock). Baseline, in the same
 run and page: the page's own no-op round trip (``window.v2c.ping()``: ``fetch`` of ``/v2c/api/ping``).
@@ -34,7 +35,7 @@ def main() -> None:
     parser.add_argument("--decisions", type=int, default=200, help="keyboard decisions (Enter presses)")
     args = parser.parse_args()
     if args.smoke:
-        args.clips, args.decisions = 200, 3
+        args.clips, args.decisions = 200, 4
     if not Path(CHROMIUM).exists():
         raise SystemExit(f"{CHROMIUM} not found: install Debian's chromium (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
@@ -58,20 +59,31 @@ def main() -> None:
                     page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
                                            timeout=30_000)  # fmt: skip
                 timings = page.evaluate("window.v2c.timings")
+                # The same with the video paused (Space): what the playing video costs this machine's cores,
+                # which the browser shares with the server here.
+                page.keyboard.press("Space")
+                paused_from = len(timings)
+                for i in range(paused_from, paused_from + args.decisions // 2):
+                    page.keyboard.press("Enter")
+                    page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
+                                           timeout=30_000)  # fmt: skip
+                paused = page.evaluate("window.v2c.timings")[paused_from:]
                 browser.close()
         finally:
             demo.close()
             app.close()
         with ReviewStore(ws.review_db_path) as store:
             decided = store.progress()["reviewed"]
-    if decided != args.decisions or len(timings) != args.decisions:
-        raise SystemExit(f"expected {args.decisions} decisions, the journal has {decided}, "
-                         f"page recorded {len(timings)}")  # fmt: skip
+    expected = args.decisions + args.decisions // 2
+    if decided != expected or len(timings) + len(paused) != expected:
+        raise SystemExit(f"expected {expected} decisions, the journal has {decided}, "
+                         f"page recorded {len(timings) + len(paused)}")  # fmt: skip
     shown = [t["shown"] - t["key"] for t in timings]
     saved = [t["saved"] - t["key"] for t in timings]
     trip = [t["saved"] - t["sent"] for t in timings]  # the decision's request alone, as the page saw it
+    paused_shown = [t["shown"] - t["key"] for t in paused]
     p = {name: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for name, v in
-         (("ping", ping), ("shown", shown), ("saved", saved), ("trip", trip))}  # fmt: skip
+         (("ping", ping), ("shown", shown), ("saved", saved), ("trip", trip), ("paused", paused_shown))}  # fmt: skip
     report.add("key press -> next clip shown p50", p["shown"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50", target="<= 50 ms")  # fmt: skip
     report.add("key press -> next clip shown p99", p["shown"][1], "ms", baseline=p["ping"][1],
@@ -82,6 +94,10 @@ def main() -> None:
                baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
     report.add("of which the /decide request p50", p["trip"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50")  # fmt: skip
+    report.add("next clip shown p50, video paused", p["paused"][0], "ms", baseline=p["ping"][0],
+               baseline_name="page no-op round trip p50", note=f"{len(paused)} more decisions after Space")
+    report.add("next clip shown p99, video paused", p["paused"][1], "ms", baseline=p["ping"][1],
+               baseline_name="page no-op round trip p99")
     report.finish()
 
 
