@@ -2,7 +2,8 @@
 
 Targets (issue 10): key press to the next clip shown p50 <= 50 ms, p99 <= 100 ms; key press to "Saved"
 p99 <= 100 ms. Then half as many more with the video paused (Space): browser and server share this
-machine's cores, and the playing video's decoding and compositing takes from the server's share. Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
+machine's cores, and the playing video's decoding and compositing takes from the server's share.
+Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
 page to show the next clip; the page itself records each key's event time, when "Saved" was written and
 when the next clip was on screen (``window.v2c.timings``, ``performance.now()`` clock). Baseline, in the same
 run and page: the page's own no-op round trip (``window.v2c.ping()``: ``fetch`` of ``/v2c/api/ping``).
