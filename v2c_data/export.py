@@ -140,7 +140,7 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
     ([{'command': 'pick carrot', 'provenance': 'reviewed', 'revision': 7}], {'train -> test_novel': 1})
     """
     fields_used = ["revision", "reviewer", "status", "action", "object", "preposition", "target", "command",
-                   "note", "conflict", "created_at"]  # fmt: skip
+                   "note", "conflict", "created_at", "author"]  # fmt: skip
     # clips.parquet is sorted by clip id; look each clip's decision up by position, keeping that order.
     position = pc.index_in(clips["clip_id"], value_set=decisions["clip_id"])
     orphans = decisions.num_rows - pc.count(position).as_py()
@@ -177,7 +177,8 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
         "action_id": pc.index_in(picked["action"], value_set=pa.array(schema.PRIMITIVES)),
         **{k: picked[k] for k in ("object", "preposition", "target", "command")}, "object_set": object_set,
         "provenance": pa.array(np.where(rev_np, "reviewed", "label"), pa.string()),
-        "reviewer": pc.if_else(is_rev, out["r_reviewer"], null_text),
+        # an undo row restores another reviewer's decision: the row's author, not the undoer, made it
+        "reviewer": pc.if_else(is_rev, pc.coalesce(out["r_author"], out["r_reviewer"]), null_text),
         "reviewed_at": pc.if_else(is_rev, out["r_created_at"], null_text),
         "revision": pc.if_else(is_rev, out["r_revision"], pa.scalar(None, pa.int64())),
         "flag_note": pc.if_else(pc.fill_null(_is(out["r_status"], "flagged"), False), out["r_note"], null_text),

@@ -454,3 +454,18 @@ def test_a_journal_of_the_first_release_gets_the_new_columns(tmp_path: Path):
         old = store.latest_decision("ssv2:1")
         assert old.status == "rejected" and old.decision_id is None and old.author is None
         assert store.record("ssv2:1", "ben", "rejected", base_revision=1, decision_id="d").decision_id == "d"
+
+
+def test_the_export_credits_the_restored_decisions_author_after_an_undo(tmp_path: Path):
+    from v2c_data.export import ground_truth
+
+    ws = Workspace.create(tmp_path / "ws")
+    ws.write_clips(schema.from_rows([{"clip_id": "ssv2:1", "source": "ssv2", "source_split": "train", "split": "train",
+                                      "primitive": "pick", "object": "cup", "command": "pick cup",
+                                      "object_set": "standard"}], schema.CLIPS, "clips"))  # fmt: skip
+    with ReviewStore.open(ws) as store:
+        dan = store.record("ssv2:1", "dan", "corrected", action="pick", object="spoon")
+        store.record("ssv2:1", "carl", "rejected", base_revision=dan.revision)
+        store.undo_last("carl")
+        rows = ground_truth(ws.load_clips(), store.latest()).splits["train"].to_pylist()
+    assert [(r["command"], r["reviewer"]) for r in rows] == [("pick spoon", "dan")]
