@@ -9,19 +9,16 @@ the server. Exit 0 when all is well, else 1 with one line saying what failed.
 from __future__ import annotations
 
 import argparse
+import json
 import os
-import re
 import signal
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
-from html import unescape
 from pathlib import Path
 
-ANY_FILTERS = ["any", "any", "any", "any", False, "uncertainty"]
-MEDIA = 2  # position of the media HTML in the review view's outputs
 WEBM_MAGIC = b"\x1a\x45\xdf\xa3"
 
 
@@ -77,8 +74,6 @@ def stop(server: subprocess.Popen) -> None:
 
 def check_review(url: str, server: subprocess.Popen, timeout_s: float = 180) -> dict:
     """Wait for the page, open the first clip through the app's API and fetch its video; return what was seen."""
-    from gradio_client import Client
-
     deadline = time.monotonic() + timeout_s
     status = None
     while time.monotonic() < deadline:
@@ -94,15 +89,19 @@ def check_review(url: str, server: subprocess.Popen, timeout_s: float = 180) -> 
         time.sleep(0.5)
     if status != 200:
         raise DemoCheckError(f"{url}/: no page after {timeout_s:.0f} s (last status {status})")
-    view = Client(url, verbose=False).predict(*ANY_FILTERS, api_name="/first")
-    found = re.search(r'<video[^>]* src="([^"]+)"', view[MEDIA])
-    if not found:
-        raise DemoCheckError(f"first clip {view[0]}: no playable video on its page ({view[MEDIA][:200]})")
-    video_url = url + unescape(found.group(1))
+    request = urllib.request.Request(url + "/v2c/api/view", data=json.dumps({"clip_id": None, "step": 0}).encode(),
+                                     headers={"Content-Type": "application/json"})  # fmt: skip
+    with urllib.request.urlopen(request, timeout=60) as response:
+        view = json.loads(response.read())["view"]
+    if not view.get("clip"):
+        raise DemoCheckError(f"{url}: the review queue shows no clip ({view.get('message')})")
+    if not view.get("video"):
+        raise DemoCheckError(f"first clip {view['clip']}: no playable video on its page")
+    video_url = url + view["video"]
     status, data = http_get(video_url)
     if status != 200 or not data.startswith(WEBM_MAGIC):
-        raise DemoCheckError(f"first clip {view[0]}: GET {video_url} answered {status} ({len(data)} bytes)")
-    return {"clip_id": view[0], "page_bytes": len(page), "video_url": video_url, "video_bytes": len(data)}
+        raise DemoCheckError(f"first clip {view['clip']}: GET {video_url} answered {status} ({len(data)} bytes)")
+    return {"clip_id": view["clip"], "page_bytes": len(page), "video_url": video_url, "video_bytes": len(data)}
 
 
 def demo_check(workspace: Path, port: int | None = None, v2c: list[str] | None = None) -> dict:

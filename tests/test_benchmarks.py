@@ -20,10 +20,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(ROOT.glob("benchmarks/bench_*.py"))
 
-# Scripts not yet on benchmarks/_common.py (--smoke, --json): converted on other branches. The lead empties
-# this set when merging them; until then their smoke runs are expected to fail (not strictly: they may pass).
-NOT_YET_CONVERTED = {"bench_review"}
-
 HEADER = re.compile(r"^measure\s+value\s+baseline\s+ratio\s+target$")
 
 # A deliberate break in a scratch copy of the package that a benchmark must notice: (script, file, text in that
@@ -31,7 +27,8 @@ HEADER = re.compile(r"^measure\s+value\s+baseline\s+ratio\s+target$")
 # code it measures changes under it, as a refactor would.
 BREAKAGES = [
     ("bench_select", "v2c_data/pipeline/select.py", "def select_batch(", "def select_batch_renamed(", "select_batch"),
-    ("bench_review", "v2c_data/review/app.py", 'api_name="next"', 'api_name="next_renamed"', "next"),
+    ("bench_review", "v2c_data/review/app.py", "    def decide(self, body: dict, reviewer: str)",
+     "    def decide_renamed(self, body: dict, reviewer: str)", "/decide: HTTP 500"),
 ]
 
 
@@ -43,16 +40,14 @@ def run_benchmark(script: Path, *args: str, pythonpath: Path = ROOT) -> subproce
 
 
 def scripts() -> list:
-    """Every script as a test parameter named after it; the not-yet-converted ones expected to fail."""
-    unconverted = pytest.mark.xfail(reason="not on benchmarks/_common.py yet", strict=False)
-    return [pytest.param(script, id=script.stem, marks=[unconverted] if script.stem in NOT_YET_CONVERTED else [])
-            for script in SCRIPTS]  # fmt: skip
+    """Every script as a test parameter named after it."""
+    return [pytest.param(script, id=script.stem) for script in SCRIPTS]
 
 
-def test_every_script_is_found_and_the_unconverted_list_is_current():
+def test_every_script_is_found():
     names = {script.stem for script in SCRIPTS}
-    assert {"bench_build", "bench_select", "bench_store", "bench_evaluate", "bench_action"} <= names
-    assert NOT_YET_CONVERTED <= names, f"NOT_YET_CONVERTED names scripts that do not exist: {NOT_YET_CONVERTED - names}"
+    assert {"bench_build", "bench_select", "bench_store", "bench_evaluate", "bench_action", "bench_review",
+            "bench_review_browser", "bench_ingest", "bench_predict", "bench_agreement"} <= names  # fmt: skip
 
 
 @pytest.mark.parametrize("script", scripts())
@@ -91,8 +86,6 @@ def test_help_says_what_it_measures(script):
 
 @pytest.mark.parametrize(("name", "path", "old", "new", "named"), BREAKAGES, ids=[b[0] for b in BREAKAGES])
 def test_smoke_run_fails_when_the_measured_code_breaks(name, path, old, new, named, tmp_path):
-    if name in NOT_YET_CONVERTED:
-        pytest.skip(f"{name} is not on _common.py yet")
     shutil.copytree(ROOT / "v2c_data", tmp_path / "v2c_data", ignore=shutil.ignore_patterns("__pycache__"))
     broken = tmp_path / path
     text = broken.read_text(encoding="utf-8")
