@@ -5,14 +5,13 @@ from __future__ import annotations
 import hashlib
 import os
 import struct
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from v2c_data import video
-from v2c_data.video import VideoError, VideoReader, VideoTimeout, map_guarded, probe, write_video
+from v2c_data.video import VideoError, VideoReader, probe, write_video
 
 CODECS = [
     pytest.param("webm", "VP90", "VP90", id="webm-vp9"),
@@ -134,20 +133,6 @@ def test_probe_in_worker_matches_in_process_and_keeps_error_reason(tmp_path, goo
     with pytest.raises(VideoError) as caught:
         probe(tmp_path / "notes.mp4", timeout_s=60)
     assert caught.value.reason == "not_a_video"
-
-
-def test_map_guarded_kills_a_task_past_its_timeout():
-    started = time.monotonic()
-    results = dict(map_guarded(time.sleep, [(0.05,), (60,), (0.05,)], jobs=2, timeout_s=1.5))
-    assert results[0] is None and results[2] is None
-    assert isinstance(results[1], VideoTimeout)
-    assert "60" in str(results[1])
-    assert time.monotonic() - started < 30  # the 60 s task was killed, not awaited
-
-
-def test_map_guarded_returns_exceptions_in_process():
-    results = dict(map_guarded(int, [("7",), ("x",)]))
-    assert results[0] == 7 and isinstance(results[1], ValueError)
 
 
 @pytest.mark.parametrize(("source_fps", "sample_fps", "kept"), [

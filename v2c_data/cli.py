@@ -233,6 +233,15 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
     launch(workspace, host=host, port=port, auth_file=auth_file, run=run)
 
 
+def executor_options(fn):
+    """``--executor`` and ``--ray-address`` (v2c_data.run) of the commands that run per-clip work."""
+    fn = click.option("--ray-address", help="Ray cluster to run on with --executor ray (default: $RAY_ADDRESS, "
+                      "else a Ray started on this machine). The workspace must be on storage every node sees.")(fn)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="local: worker processes on this machine; ray: Ray Data tasks and model actors "
+                        "(pip install 'v2c-data[ray]').")(fn)  # fmt: skip
+
+
 # ---- v2c predict -----------------------------------------------------------------------------------
 @cli.command("predict")
 @click.argument("workspace", type=EXISTING_DIR)
@@ -252,7 +261,12 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
 @click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
 @click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
+              help="Clips per namer call (per model actor batch on Ray).")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
+              show_default=True, help="Seconds one clip may take before its worker is killed (the clip: failed).")
 def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyframes: bool, no_selection: bool,
                     sparse_tracking: bool,
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],

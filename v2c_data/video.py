@@ -16,13 +16,10 @@ upright and :class:`VideoInfo` reports the upright width and height.
 from __future__ import annotations
 
 import hashlib
-import multiprocessing
 import os
 import sys
-import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from multiprocessing.connection import wait
 from pathlib import Path
 
 import numpy as np
@@ -249,6 +246,8 @@ def probe(path: str | Path, timeout_s: float | None = None) -> VideoInfo:
     """
     if timeout_s is None:
         return _probe_here(path)
+    from v2c_data.run import map_guarded
+
     [(_, result)] = list(map_guarded(_probe_here, [(str(path),)], jobs=1, timeout_s=timeout_s))
     if isinstance(result, BaseException):
         raise result
@@ -367,123 +366,3 @@ def read_frames(path: str | Path, max_frames: int | None = None) -> np.ndarray:
     if not frames:
         raise OSError(f"{path}: no frames could be decoded")
     return np.stack(frames)
-
-
-# ---- per-file work under a timeout ------------------------------------------------------------------
-MAX_FAILED_STARTS = 3  # workers that die before taking a task: the environment is broken, stop
-
-
-class WorkerCrashed(V2CError, RuntimeError):
-    """The worker process died (e.g. a decoder segfault) while working on a task."""
-
-
-def _serve(conn) -> None:
-    """Worker loop: receive ``(fn, args)``, send ``("ok", result)`` or ``("error", exception)``.
-
-    One OpenCV thread per worker: the parallelism is the workers', and OpenCV's own thread pool on small
-    frames mostly competes with the decoder's threads (measured in ``benchmarks/bench_ingest.py``).
-    """
-    cv2.setNumThreads(1)
-    conn.send("ready")
-    while (task := conn.recv()) is not None:
-        fn, args = task
-        try:
-            conn.send(("ok", fn(*args)))
-        except Exception as err:  # noqa: BLE001 - every failure is returned to the caller, none is lost
-            try:
-                conn.send(("error", err))
-            except Exception:  # noqa: BLE001 - unpicklable exception: keep its text
-                conn.send(("error", RuntimeError(f"{type(err).__name__}: {err}")))
-
-
-class _Worker:
-    def __init__(self, context):
-        self.conn, child = context.Pipe()
-        self.process = context.Process(target=_serve, args=(child,), daemon=True)
-        self.process.start()
-        child.close()
-        self.ready = False
-        self.task: int | None = None
-        self.deadline = float("inf")
-
-    def kill(self) -> None:
-        self.process.kill()
-        self.process.join()
-        self.conn.close()
-
-    def stop(self) -> None:
-        try:
-            self.conn.send(None)
-        except OSError:
-            pass
-        self.process.join(timeout=5)
-        if self.process.is_alive():
-            self.kill()
-
-
-def _wait_timeout(wait_s: float) -> float | None:
-    return None if wait_s == float("inf") else max(0.0, wait_s)
-
-
-def map_guarded(
-    fn: Callable, tasks: Sequence[tuple], *, jobs: int = 1, timeout_s: float | None = None
-) -> Iterator[tuple[int, object]]:
-    """Run ``fn(*task)`` for every task, yielding ``(task_index, result_or_exception)`` as they finish.
-
-    With ``jobs == 1`` and no timeout the work runs in this process. Otherwise each task runs in one of
-    ``jobs`` worker processes; a task that runs past ``timeout_s`` seconds has its worker killed (and
-    replaced) and yields :class:`VideoTimeout`; a worker that dies yields :class:`WorkerCrashed`.
-    Exceptions raised by ``fn`` are yielded, never raised, so one bad file never stops the run.
-    ``fn`` must be importable by name (a module-level function).
-    """
-    if jobs <= 1 and timeout_s is None:
-        for index, args in enumerate(tasks):
-            try:
-                yield index, fn(*args)
-            except Exception as err:  # noqa: BLE001 - returned to the caller, which records it
-                yield index, err
-        return
-    context = multiprocessing.get_context("forkserver")
-    pending = list(range(len(tasks)))[::-1]
-    workers: list[_Worker] = []
-    failed_starts = 0
-    try:
-        while pending or any(w.task is not None for w in workers):
-            while pending and len(workers) < max(1, jobs):
-                workers.append(_Worker(context))
-            for worker in workers:
-                if worker.ready and worker.task is None and pending:
-                    worker.task = pending.pop()
-                    worker.conn.send((fn, tasks[worker.task]))
-                    worker.deadline = time.monotonic() + timeout_s if timeout_s is not None else float("inf")
-            wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()
-            ready = wait([w.conn for w in workers], timeout=_wait_timeout(wait_s))
-            for worker in list(workers):
-                if worker.conn in ready:
-                    try:
-                        message = worker.conn.recv()
-                    except (EOFError, OSError):
-                        message = None
-                    if message == "ready":
-                        worker.ready = True
-                        continue
-                    index, worker.task, worker.deadline = worker.task, None, float("inf")
-                    if message is None:
-                        worker.kill()
-                        workers.remove(worker)
-                        failed_starts += not worker.ready
-                        if failed_starts >= MAX_FAILED_STARTS:
-                            raise WorkerCrashed(f"{failed_starts} worker processes died while starting")
-                        if index is not None:
-                            yield index, WorkerCrashed(f"task {tasks[index]!r}: worker process died")
-                        continue
-                    yield index, message[1]
-                elif worker.task is not None and time.monotonic() >= worker.deadline:
-                    index = worker.task
-                    worker.kill()
-                    workers.remove(worker)
-                    what = tasks[index][0] if tasks[index] else f"task {index}"
-                    yield index, VideoTimeout(f"{what}: no result after {timeout_s:g} s (worker killed)")
-    finally:
-        for worker in workers:
-            worker.stop()

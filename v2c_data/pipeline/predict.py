@@ -25,10 +25,9 @@ templates with a target).
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
+import time
 from collections.abc import Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -71,15 +70,22 @@ class PredictSettings:
     min_iou: float = DEFAULT_MIN_IOU
     max_gap: int = DEFAULT_MAX_GAP
     stitch_gap: int = DEFAULT_STITCH_GAP
-    jobs: int = 1
+    jobs: int | None = None  # None: 1 local, the cluster's CPUs on Ray
     flush_every: int = 32
+    executor: str = "local"  # local | ray (v2c_data.run)
+    ray_address: str | None = None
+    batch_size: int = 8  # clips per namer call (per actor batch on Ray)
+    timeout_s: float | None = 300.0  # per clip, as ingest's; the clip is recorded as failed past it
 
     def identity(self) -> dict:
         """The settings that define the run's results (everything but speed knobs)."""
         data = asdict(self)
-        data.pop("jobs")
-        data.pop("flush_every")
+        for knob in SPEED_KNOBS:
+            data.pop(knob)
         return data
+
+
+SPEED_KNOBS = ("jobs", "flush_every", "executor", "ray_address", "batch_size", "timeout_s")
 
 
 @dataclass
@@ -273,8 +279,22 @@ def _detector(spec: str):
     return _DETECTORS[spec]
 
 
-def _analyse_star(args: tuple[ClipTask, PredictSettings]) -> ClipAnalysis:
-    return analyse_clip(*args)
+class NameStage:
+    """The namer as a model stage of the executor: loaded once (per actor on Ray), names batches of analyses."""
+
+    def __init__(self, spec: str):
+        from v2c_data.pipeline.vlm import load_namer
+
+        self.namer = load_namer(spec)
+
+    def __call__(self, analyses: list[ClipAnalysis]) -> list[ClipAnalysis]:
+        name_analyses(analyses, self.namer)
+        return analyses
+
+
+def _failed_analysis(task: ClipTask, err: BaseException) -> ClipAnalysis:
+    """The analysis of a clip whose worker timed out, crashed or hit bad input (``run.is_bad_input``)."""
+    return ClipAnalysis(clip_id=task.clip_id, reason=getattr(err, "reason", "unreadable_video"), detail=[str(err)])
 
 
 # ---- stage 2: names, action, command, in the main process ------------------------------------------
@@ -463,16 +483,17 @@ def _tasks(ws: Workspace, clips: pa.Table, done: set[str], run: str) -> Iterator
         yield task, ClipContext(row["primitive"], row["preposition"])
 
 
-def _analyses(tasks: list[ClipTask], settings: PredictSettings) -> Iterable[ClipAnalysis]:
-    if settings.jobs <= 1:
-        return (analyse_clip(task, settings) for task in tasks)
-    pool = ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
-    return _pooled(pool, tasks, settings)
+def _analyses(tasks: list[ClipTask], settings: PredictSettings, stats) -> Iterable[ClipAnalysis]:
+    """Stage 1 of every task on the run's executor, then the namer (a model stage) on the analyses."""
+    from v2c_data.run import Executor, ModelStage, map_items
 
-
-def _pooled(pool: ProcessPoolExecutor, tasks: list[ClipTask], settings: PredictSettings) -> Iterator[ClipAnalysis]:
-    with pool:
-        yield from pool.map(_analyse_star, [(task, settings) for task in tasks], chunksize=4)
+    executor = Executor(settings.executor, settings.jobs, settings.ray_address)
+    named = settings.namer is not None and settings.namer != "none"
+    models = [ModelStage("name", NameStage, (settings.namer,), settings.batch_size)] if named else []
+    items = [(task, settings) for task in tasks]
+    for index, result in map_items(analyse_clip, items, executor, timeout_s=settings.timeout_s, models=models,
+                                   stage="analyse", stats=stats):  # fmt: skip
+        yield _failed_analysis(tasks[index], result) if isinstance(result, BaseException) else result
 
 
 def predict(
@@ -531,9 +552,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
             )
     write_json_atomic(paths.settings, run_settings)
     actions = _load_actions(settings.action, ws, settings.run) if settings.action else None
-    from v2c_data.pipeline.vlm import load_namer
-
-    namer = load_namer(settings.namer)
+    named = settings.namer is not None and settings.namer != "none"
     clips = ws.load_clips()
     if clip_ids is not None:
         unknown = sorted(set(clip_ids) - set(clips["clip_id"].to_pylist()))
@@ -545,27 +564,31 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
     contexts = {task.clip_id: context for task, context in pending}
     part_number = len(list(paths.parts.glob("part-*.parquet")))
     batch: list[ClipAnalysis] = []
+    from v2c_data.run import RunStats, progress_bar, stage_counts
+
+    stats = RunStats()
 
     def flush() -> None:
         nonlocal part_number
         if not batch:
             return
-        name_analyses(batch, namer)
-        rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, namer is not None) for a in batch]
+        started = time.perf_counter()
+        rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, named) for a in batch]
         _write_part(paths, rows, part_number)
+        stats.add("write", items=len(rows), failed=sum(r["status"] == "failed" for r in rows),
+                  seconds=time.perf_counter() - started)  # fmt: skip
         part_number += 1
         batch.clear()
 
-    from rich.progress import Progress
-
-    with Progress(disable=not progress, transient=True) as bar:
-        job = bar.add_task(f"predict {settings.run}", total=len(pending))
-        for analysis in _analyses([task for task, _ in pending], settings):
+    with progress_bar(progress) as bar:
+        job = bar.add_task(f"predict {settings.run}", total=len(pending), counts="")
+        for analysis in _analyses([task for task, _ in pending], settings, stats):
             batch.append(analysis)
             if len(batch) >= settings.flush_every:
                 flush()
-            bar.advance(job)
+            bar.update(job, advance=1, counts=stage_counts(stats))
         flush()
+    write_json_atomic(paths.settings, {**run_settings, **stats.run_keys()})
     table = _merge(ws, paths, run_settings)
     statuses = table["status"].to_pylist()
     reasons = [r for r in table["reason"].to_pylist() if r]

@@ -1,0 +1,500 @@
+"""Executors: run one per-item function over many items, on this machine (``local``) or on Ray Data (``ray``).
+
+Both back ends take the same picklable module-level function and argument tuples, and yield
+``(index, result)`` pairs as items finish (in any order, each index exactly once):
+
+- ``local`` (the default): ``jobs`` worker processes on this machine. An item that runs past its timeout
+  has its worker killed (and replaced) and yields :class:`~v2c_data.video.VideoTimeout`; an item whose
+  worker dies (a decoder segfault, ``kill -9``) is retried once in a fresh worker, then yields
+  :class:`WorkerCrashed`. With one job and no timeout the work runs in this process.
+- ``ray``: the items are a Ray Data dataset; the function runs in Ray tasks (``jobs`` at a time, fractional
+  CPUs so that model actors and Ray's own tasks still fit a 2-core machine), each item in a guarded child
+  process of the Ray worker when there is a timeout. Model stages (:class:`ModelStage`) are actor classes in
+  ``map_batches``, loaded once per actor, with ``num_gpus=1`` when the cluster has GPUs. Ray retries a task
+  whose worker died; results are de-duplicated by index, and an item Ray never returned yields
+  :class:`WorkerCrashed`. Connects to ``ray_address`` or Ray's ``RAY_ADDRESS``, else starts Ray here.
+
+Errors are classified the same way on both: only bad input (``OSError`` and its subclasses such as
+:class:`~v2c_data.video.VideoError`, OpenCV's ``cv2.error``, a crashed worker) is yielded as the item's
+result, for the caller to record as a failure row with its reason. Any other exception is a bug: the run
+stops with :class:`TaskBug`, whose cause carries the worker's traceback (``v2c --debug`` prints it).
+
+Ray is an optional extra (``pip install 'v2c-data[ray]'``); it is imported only by the ``ray`` back end.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import pickle
+import signal
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+
+import cv2
+
+from v2c_data.errors import V2CError
+from v2c_data.video import VideoTimeout
+
+EXECUTORS = ("local", "ray")
+MAX_FAILED_STARTS = 3  # workers that die before taking a task: the environment is broken, stop
+CRASH_RETRIES = 1  # a task whose worker died is run once more before it is recorded as crashed
+MODEL_ACTOR_CPUS = 0.25  # a model actor on a CPU-only cluster takes this share of a core from the tasks
+
+
+class RunError(V2CError, RuntimeError):
+    """The executor cannot run (unknown back end, Ray not installed, cluster unreachable)."""
+
+
+class WorkerCrashed(V2CError, RuntimeError):
+    """The worker process died (e.g. a decoder segfault) while working on a task."""
+
+    reason = "worker_crashed"
+
+
+class TaskBug(V2CError, RuntimeError):
+    """A task raised an exception that is not about its input (a bug): the run stops."""
+
+
+class RemoteTraceback(Exception):
+    """The traceback text of an exception raised in a worker process (the cause of a :class:`TaskBug`)."""
+
+    def __str__(self) -> str:
+        return "\n" + self.args[0]
+
+
+def is_bad_input(err: BaseException) -> bool:
+    """Whether ``err`` is about the item's input (a failure row), not a bug (which stops the run)."""
+    return isinstance(err, OSError | cv2.error | WorkerCrashed)
+
+
+def _what(task: Sequence) -> str:
+    """The item a task is about (its first argument that is not the function)."""
+    named = [arg for arg in task if not callable(arg)]
+    return str(named[0]) if named else "task"
+
+
+def _checked(task: Sequence, err: BaseException, trace: str | None) -> BaseException:
+    """``err`` when it is bad input; else raise :class:`TaskBug` with the worker's traceback as its cause."""
+    if is_bad_input(err):
+        return err
+    bug = TaskBug(f"{_what(task)}: {type(err).__name__}: {err} (a bug, not a bad file; v2c --debug shows the "
+                  f"traceback)")  # fmt: skip
+    raise bug from (RemoteTraceback(trace) if trace else err)
+
+
+@dataclass(frozen=True)
+class Executor:
+    """Where per-item work runs: ``kind`` local or ray, ``jobs`` workers (None: 1 local, the cluster's CPUs on
+    Ray), ``ray_address`` of a running cluster (else ``RAY_ADDRESS``, else a Ray started here)."""
+
+    kind: str = "local"
+    jobs: int | None = None
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise RunError(f"executor {self.kind!r}: expected one of {', '.join(EXECUTORS)}")
+        if self.ray_address and self.kind != "ray":
+            raise RunError("--ray-address needs --executor ray")
+
+
+@dataclass(frozen=True)
+class ModelStage:
+    """A model applied to the successful results in batches: ``cls(*args)`` once per process or actor, then
+    ``instance(results) -> results`` (same length) per batch of ``batch_size``."""
+
+    name: str
+    cls: type
+    args: tuple = ()
+    batch_size: int = 8
+
+
+@dataclass
+class RunStats:
+    """What a mapping did, for the run's JSON: per stage items, failures and busy seconds (summed over
+    workers), the wall time, the executor and the cluster's resources."""
+
+    executor: str = "local"
+    workers: int = 1
+    cluster_resources: dict[str, float] = field(default_factory=dict)
+    stages: dict[str, dict[str, float]] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def add(self, stage: str, items: int = 0, failed: int = 0, seconds: float = 0.0) -> None:
+        entry = self.stages.setdefault(stage, {"items": 0, "failed": 0, "seconds": 0.0})
+        entry["items"] += items
+        entry["failed"] += failed
+        entry["seconds"] = round(entry["seconds"] + seconds, 4)
+
+    def run_keys(self) -> dict:
+        """The keys a run's JSON records: the executor, the cluster's resources, busy seconds per stage (summed
+        over workers) and the run's wall time (``wall``)."""
+        seconds = {stage: entry["seconds"] for stage, entry in self.stages.items()}
+        return {"executor": self.executor, "cluster_resources": self.cluster_resources,
+                "stage_seconds": {**seconds, "wall": round(self.wall_s, 3)}}  # fmt: skip
+
+    def to_dict(self) -> dict:
+        return {"executor": self.executor, "workers": self.workers, "cluster_resources": self.cluster_resources,
+                "stage_seconds": {k: v["seconds"] for k, v in self.stages.items()}, "stages": self.stages,
+                "wall_s": round(self.wall_s, 3)}  # fmt: skip
+
+
+def stage_counts(stats: RunStats) -> str:
+    """Done / failed per stage, for a progress bar: ``analyse 40 (2 failed) · write 32``."""
+    parts = []
+    for stage, entry in stats.stages.items():
+        failed = int(entry["failed"])
+        parts.append(f"{stage} {int(entry['items']) - failed}" + (f" ({failed} failed)" if failed else ""))
+    return " · ".join(parts)
+
+
+def progress_bar(enabled: bool = True):
+    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[counts]}"),
+               TimeElapsedColumn()]  # fmt: skip
+    return Progress(*columns, disable=not enabled, transient=True)
+
+
+def map_items(
+    fn: Callable,
+    tasks: Sequence[tuple],
+    executor: Executor = Executor(),
+    *,
+    timeout_s: float | None = None,
+    models: Sequence[ModelStage] = (),
+    stage: str = "work",
+    stats: RunStats | None = None,
+) -> Iterator[tuple[int, object]]:
+    """Run ``fn(*task)`` for every task (then the ``models`` over the successful results) on ``executor``;
+    yield ``(task_index, result_or_bad_input_exception)`` as items finish. A bug raises :class:`TaskBug`.
+
+    ``fn`` and the models must be importable by name (module-level). ``stats`` (optional) is filled with
+    per-stage items, failures and seconds.
+    """
+    stats = stats if stats is not None else RunStats()
+    started = time.monotonic()
+    try:
+        if executor.kind == "ray":
+            yield from _ray_map(fn, tasks, executor, timeout_s, models, stage, stats)
+        else:
+            yield from _local_map(fn, tasks, executor, timeout_s, models, stage, stats)
+    finally:
+        stats.wall_s = time.monotonic() - started
+
+
+# ---- local: worker processes on this machine --------------------------------------------------------
+def _timed(fn: Callable, *args):
+    started = time.perf_counter()
+    return fn(*args), time.perf_counter() - started
+
+
+def _local_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
+    jobs = executor.jobs or 1
+    stats.executor, stats.workers = "local", jobs
+    stats.cluster_resources = {"CPU": float(os.cpu_count() or 1)}
+    loaded = [(m, m.cls(*m.args)) for m in models]
+    batch_size = min((m.batch_size for m in models), default=1)
+    done: list[tuple[int, object]] = []
+
+    def through_models() -> Iterator[tuple[int, object]]:
+        results = [r for _, r in done]
+        for model, instance in loaded:
+            results, seconds = _timed(instance, results)
+            stats.add(model.name, items=len(results), seconds=seconds)
+        yield from zip([i for i, _ in done], results, strict=True)
+        done.clear()
+
+    for index, outcome in map_guarded(_timed, [(fn, *task) for task in tasks], jobs=jobs, timeout_s=timeout_s):
+        if isinstance(outcome, BaseException):
+            stats.add(stage, items=1, failed=1)
+            yield index, outcome
+            continue
+        result, seconds = outcome
+        stats.add(stage, items=1, seconds=seconds)
+        if not loaded:
+            yield index, result
+            continue
+        done.append((index, result))
+        if len(done) >= batch_size:
+            yield from through_models()
+    if done:
+        yield from through_models()
+
+
+def _serve(conn) -> None:
+    """Worker loop: receive ``(fn, args)``, send ``("ok", result)`` or ``("error", exception, traceback)``.
+
+    One OpenCV thread per worker: the parallelism is the workers', and OpenCV's own thread pool on small
+    frames mostly competes with the decoder's threads (measured in ``benchmarks/bench_ingest.py``).
+    """
+    cv2.setNumThreads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the caller's: it stops the workers
+    conn.send("ready")
+    while (task := conn.recv()) is not None:
+        fn, args = task
+        try:
+            conn.send(("ok", fn(*args)))
+        except Exception as err:  # noqa: BLE001 - every failure goes back to the caller, which classifies it
+            trace = traceback.format_exc()
+            try:
+                conn.send(("error", err, trace))
+            except Exception:  # noqa: BLE001 - unpicklable exception: keep its text
+                conn.send(("error", RuntimeError(f"{type(err).__name__}: {err}"), trace))
+
+
+class _Worker:
+    def __init__(self, context):
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=_serve, args=(child,), daemon=True)
+        self.process.start()
+        child.close()
+        self.ready = False
+        self.task: int | None = None
+        self.deadline = float("inf")
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.join()
+        self.conn.close()
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except OSError:
+            pass
+        self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.kill()
+
+
+def _wait_timeout(wait_s: float) -> float | None:
+    return None if wait_s == float("inf") else max(0.0, wait_s)
+
+
+def map_guarded(
+    fn: Callable, tasks: Sequence[tuple], *, jobs: int = 1, timeout_s: float | None = None
+) -> Iterator[tuple[int, object]]:
+    """Run ``fn(*task)`` for every task, yielding ``(task_index, result_or_bad_input_exception)`` as they finish.
+
+    With ``jobs == 1`` and no timeout the work runs in this process. Otherwise each task runs in one of
+    ``jobs`` worker processes; a task that runs past ``timeout_s`` seconds has its worker killed (and
+    replaced) and yields :class:`VideoTimeout`; a task whose worker dies is retried once, then yields
+    :class:`WorkerCrashed`. Bad input (:func:`is_bad_input`) is yielded, so one bad file never stops the
+    run; any other exception raises :class:`TaskBug`. ``fn`` must be importable by name.
+    """
+    if jobs <= 1 and timeout_s is None:
+        for index, args in enumerate(tasks):
+            try:
+                result = fn(*args)
+            except Exception as err:  # noqa: BLE001 - classified: bad input is returned, a bug raises
+                result = _checked(args, err, None)
+            yield index, result
+        return
+    context = multiprocessing.get_context("forkserver")
+    pending = list(range(len(tasks)))[::-1]
+    crashes = [0] * len(tasks)
+    workers: list[_Worker] = []
+    failed_starts = 0
+    try:
+        while pending or any(w.task is not None for w in workers):
+            while pending and len(workers) < max(1, jobs):
+                workers.append(_Worker(context))
+            for worker in workers:
+                if worker.ready and worker.task is None and pending:
+                    worker.task = pending.pop()
+                    worker.conn.send((fn, tasks[worker.task]))
+                    worker.deadline = time.monotonic() + timeout_s if timeout_s is not None else float("inf")
+            wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()
+            ready = wait([w.conn for w in workers], timeout=_wait_timeout(wait_s))
+            for worker in list(workers):
+                if worker.conn in ready:
+                    try:
+                        message = worker.conn.recv()
+                    except (EOFError, OSError):
+                        message = None
+                    if message == "ready":
+                        worker.ready = True
+                        continue
+                    index, worker.task, worker.deadline = worker.task, None, float("inf")
+                    if message is None:
+                        worker.kill()
+                        workers.remove(worker)
+                        failed_starts += not worker.ready
+                        if failed_starts >= MAX_FAILED_STARTS:
+                            raise WorkerCrashed(f"{failed_starts} worker processes died while starting")
+                        if index is not None:
+                            crashes[index] += 1
+                            if crashes[index] <= CRASH_RETRIES:
+                                pending.append(index)
+                            else:
+                                yield index, WorkerCrashed(f"{_what(tasks[index])}: worker process died")
+                        continue
+                    if message[0] == "ok":
+                        yield index, message[1]
+                    else:
+                        yield index, _checked(tasks[index], message[1], message[2])
+                elif worker.task is not None and time.monotonic() >= worker.deadline:
+                    index = worker.task
+                    worker.kill()
+                    workers.remove(worker)
+                    yield index, VideoTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
+    finally:
+        for worker in workers:
+            worker.stop()
+
+
+class _Guard:
+    """One child process that runs calls one at a time under a timeout, kept across calls (Ray workers)."""
+
+    def __init__(self) -> None:
+        self.worker: _Worker | None = None
+
+    def call(self, fn: Callable, args: tuple, timeout_s: float) -> tuple[str, object, str | None]:
+        if self.worker is None:
+            self.worker = _Worker(multiprocessing.get_context("forkserver"))
+            if not self.worker.conn.poll(60) or self.worker.conn.recv() != "ready":
+                self._drop()
+                return "error", WorkerCrashed("guarded worker process did not start"), None
+        self.worker.conn.send((fn, args))
+        if not self.worker.conn.poll(timeout_s):
+            self._drop()
+            return "error", VideoTimeout(f"{_what(args)}: no result after {timeout_s:g} s (worker killed)"), None
+        try:
+            message = self.worker.conn.recv()
+        except (EOFError, OSError):
+            self._drop()
+            return "error", WorkerCrashed(f"{_what(args)}: worker process died"), None
+        return message if message[0] == "error" else (message[0], message[1], None)
+
+    def _drop(self) -> None:
+        if self.worker is not None:
+            self.worker.kill()
+        self.worker = None
+
+
+_GUARD = _Guard()
+
+
+# ---- ray: Ray Data tasks and actors -------------------------------------------------------------------
+def _import_ray():
+    try:
+        import ray
+    except ImportError as err:
+        raise RunError("--executor ray needs Ray: pip install 'v2c-data[ray]' (ray[data]>=2.60)") from err
+    return ray
+
+
+def connect_ray(address: str | None = None) -> dict[str, float]:
+    """Connect to the Ray cluster at ``address`` (else ``RAY_ADDRESS``, else start one here, or keep the one
+    this process already joined); return its resources (``ray.cluster_resources()``)."""
+    ray = _import_ray()
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address or None, include_dashboard=False, logging_level="ERROR", log_to_driver=False,
+                     configure_logging=False)  # fmt: skip
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            where = address or os.environ.get("RAY_ADDRESS") or "a local Ray"
+            raise RunError(f"Ray at {where}: {err}") from err
+    from ray.data import DataContext
+
+    logging.getLogger("ray.data").setLevel(logging.ERROR)  # no "execution finished" or "progress bars disabled"
+    context = DataContext.get_current()
+    context.enable_progress_bars = False  # ours shows done/failed per stage
+    context.print_on_execution_start = False
+    return {k: float(v) for k, v in sorted(ray.cluster_resources().items()) if k in ("CPU", "GPU", "memory")}
+
+
+def _ray_batch(batch: dict, fn: Callable, timeout_s: float | None) -> dict:
+    """The per-item function as a Ray Data batch function (a Ray task): each row's ``payload`` becomes the
+    pickled ``(status, result_or_error, traceback, seconds)``; with a timeout each item runs in a guarded child
+    process of the Ray worker, which is killed at the timeout instead of the Ray worker."""
+    cv2.setNumThreads(1)
+    out = []
+    for payload in batch["payload"]:
+        args = pickle.loads(payload)
+        started = time.perf_counter()
+        if timeout_s is not None:
+            status, value, trace = _GUARD.call(fn, args, timeout_s)
+        else:
+            try:
+                status, value, trace = "ok", fn(*args), None
+            except Exception as err:  # noqa: BLE001 - classified by the driver like the local pool's
+                status, value, trace = "error", err, traceback.format_exc()
+        out.append(pickle.dumps((status, value, trace, time.perf_counter() - started)))
+    return {"index": batch["index"], "payload": out}
+
+
+class _ModelActor:
+    """A :class:`ModelStage` as a Ray Data actor: the model is loaded once, then applied per batch to the
+    successful results (failures pass through)."""
+
+    def __init__(self, model: ModelStage):
+        self.instance = model.cls(*model.args)
+
+    def __call__(self, batch: dict) -> dict:
+        records = [pickle.loads(p) for p in batch["payload"]]
+        ok = [i for i, record in enumerate(records) if record[0] == "ok"]
+        started = time.perf_counter()
+        results = self.instance([records[i][1] for i in ok]) if ok else []
+        seconds = (time.perf_counter() - started) / max(len(ok), 1)
+        for i, result in zip(ok, results, strict=True):
+            status, _, trace, spent = records[i]
+            records[i] = (status, result, trace, spent, seconds)
+        return {"index": batch["index"], "payload": [pickle.dumps(r) for r in records]}
+
+
+def ray_resources(resources: dict[str, float], workers: int, models: Sequence[ModelStage]) -> tuple[dict, list]:
+    """Ray remote args of the per-item tasks and of each model's actors on a cluster with ``resources``.
+
+    Models get one GPU per actor (one actor per GPU) when there are GPUs, else one actor with
+    :data:`MODEL_ACTOR_CPUS`; the tasks share the CPUs left, at most one each, so that ``workers`` tasks and
+    the actors run at once (2 x 1 CPU tasks plus a 1-CPU actor on 2 cores would starve).
+
+    >>> ray_resources({"CPU": 2.0}, 2, [ModelStage("name", object)])
+    ({'num_cpus': 0.875}, [{'num_cpus': 0.25, 'actors': 1}])
+    """
+    cpus, gpus = resources.get("CPU", 1.0), int(resources.get("GPU", 0))
+    actors = [{"num_gpus": 1, "num_cpus": MODEL_ACTOR_CPUS, "actors": gpus} if gpus else
+              {"num_cpus": MODEL_ACTOR_CPUS, "actors": 1} for _ in models]  # fmt: skip
+    left = cpus - sum(a["num_cpus"] * a["actors"] for a in actors)
+    return {"num_cpus": round(min(1.0, max(left, 0.1) / max(workers, 1)), 3)}, actors
+
+
+def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
+    ray = _import_ray()
+    resources = connect_ray(executor.ray_address)
+    workers = executor.jobs or max(1, int(resources.get("CPU", 1)))
+    stats.executor, stats.workers, stats.cluster_resources = "ray", workers, resources
+    if not tasks:
+        return
+    task_args, actor_args = ray_resources(resources, workers, models)
+    per_block = max(1, min(32, len(tasks) // (16 * workers)))  # small blocks: no idle tail on short runs
+    rows = [{"index": i, "payload": pickle.dumps(tuple(task))} for i, task in enumerate(tasks)]
+    dataset = ray.data.from_items(rows, override_num_blocks=-(-len(rows) // per_block))
+    dataset = dataset.map_batches(_ray_batch, fn_kwargs={"fn": fn, "timeout_s": timeout_s}, batch_size=None,
+                                  compute=ray.data.TaskPoolStrategy(size=workers), **task_args)  # fmt: skip
+    for model, args in zip(models, actor_args, strict=True):
+        pool = ray.data.ActorPoolStrategy(size=args.pop("actors"))
+        dataset = dataset.map_batches(_ModelActor, fn_constructor_args=(model,), batch_size=model.batch_size,
+                                      compute=pool, **args)  # fmt: skip
+    seen: set[int] = set()
+    for row in dataset.iter_rows():
+        index = int(row["index"])
+        if index in seen:  # a retried task's output delivered twice
+            continue
+        seen.add(index)
+        status, value, trace, seconds, *model_seconds = pickle.loads(row["payload"])
+        stats.add(stage, items=1, failed=status != "ok", seconds=seconds)
+        for model, spent in zip(models, model_seconds, strict=False):
+            stats.add(model.name, items=1, seconds=spent)
+        yield index, value if status == "ok" else _checked(tasks[index], value, trace)
+    for index in sorted(set(range(len(tasks))) - seen):
+        stats.add(stage, items=1, failed=1)
+        yield index, WorkerCrashed(f"{_what(tasks[index])}: Ray returned no result")
