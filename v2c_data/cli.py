@@ -304,7 +304,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
 @click.option("--codec", type=click.Choice(["vp8", "vp9"]), default="vp8", show_default=True,
               help="WebM codec of the playable copy: vp8 encodes ~9x faster, vp9 files are ~1.7x smaller.")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
@@ -320,7 +321,8 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
 @click.option("--force", is_flag=True, help="Recompute clips that already have keyframes.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one video may take to decode before it is killed.")

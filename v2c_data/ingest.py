@@ -41,6 +41,7 @@ from v2c_data.commands import PREPOSITIONS, CommandError, parse_command, render_
 from v2c_data.errors import V2CError
 from v2c_data.objects import clip_object_set, normalize
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, scan_video
+from v2c_data.run import Executor, map_items
 from v2c_data.workspace import Workspace
 
 SOURCE = "self"
@@ -265,10 +266,12 @@ def ingest_recorded(
     height: int = 240,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    jobs: int = 1,
+    jobs: int | None = 1,
     timeout_s: float | None = 300.0,
     progress: bool = True,
     codec: str = "vp8",
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
     """Ingest every video under ``directory`` into ``workspace`` (created if missing); return the report.
 
@@ -276,7 +279,8 @@ def ingest_recorded(
     :data:`~v2c_data.video.MEDIA_CODECS`).
 
     Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
-    decode in parallel; a file still decoding after ``timeout_s`` seconds is killed and rejected.
+    decode in parallel (on ``executor``, :mod:`v2c_data.run`: ``local`` processes or ``ray``); a file still
+    decoding after ``timeout_s`` seconds is killed and rejected.
     """
     if fps <= 0 or height < 2:
         raise V2CError(f"--fps must be > 0 and --height >= 2, got fps={fps}, height={height}")
@@ -290,8 +294,9 @@ def ingest_recorded(
     ws = Workspace.create(workspace)
     with ws.lock("ingest"):
         state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
+        state.executor = Executor(executor, jobs, ray_address)
         return state.run(
-            fps, height, tau, top_m, jobs, timeout_s, progress, video.MEDIA_CODECS[codec]
+            fps, height, tau, top_m, jobs or 1, timeout_s, progress, video.MEDIA_CODECS[codec]
         )
 
 
@@ -307,6 +312,7 @@ class _Ingest:
         self.rejected: list[dict] = []
         self.duplicates: list[dict] = []
         self.counts = Counter()
+        self.executor = Executor()
 
     def reject(self, path: Path, name: str, reason: str, detail: str) -> None:
         self.rejected.append({"file": name, "reason": reason, "detail": detail, "source_file": str(path)})
@@ -359,7 +365,7 @@ class _Ingest:
         last_flush = time.monotonic()
         with Progress(*columns, disable=not progress, transient=True) as bar:
             task_id = bar.add_task("ingest", total=len(tasks), counts=self._counts_text())
-            for index, result in video.map_guarded(_analyse, tasks, jobs=jobs, timeout_s=timeout_s):
+            for index, result in map_items(_analyse, tasks, self.executor, timeout_s=timeout_s):
                 path, name, sha = task_files[index]
                 clip_id = clip_id_of(sha)
                 if isinstance(result, BaseException):

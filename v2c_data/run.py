@@ -421,7 +421,10 @@ def _ray_batch(batch: dict, fn: Callable, timeout_s: float | None) -> dict:
         args = pickle.loads(payload)
         started = time.perf_counter()
         if timeout_s is not None:
-            status, value, trace = _GUARD.call(fn, args, timeout_s)
+            for _ in range(1 + CRASH_RETRIES):  # a crashed child is retried, as in the local pool
+                status, value, trace = _GUARD.call(fn, args, timeout_s)
+                if not isinstance(value, WorkerCrashed):
+                    break
         else:
             try:
                 status, value, trace = "ok", fn(*args), None

@@ -34,3 +34,39 @@ def make_tracks(num_frames: int = 6, lift: float = 40.0, slide: float = 0.0, wit
         track_id=[r[2] for r in rows],
         kind=[r[3] for r in rows],
     )
+
+
+def crash_once(marker: str, value: object) -> object:
+    """Return ``value``; but the first time (``marker`` does not exist yet) create ``marker`` and kill this
+    process with SIGKILL, as ``kill -9`` of a worker mid-run would (the executors' fault tests)."""
+    import os
+    import signal
+    from pathlib import Path
+
+    path = Path(marker)
+    if not path.exists():
+        path.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return value
+
+
+def crash_always(value: object) -> object:
+    """Kill this process with SIGKILL, every time: a file that crashes its decoder (the executors' tests)."""
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+    return value
+
+
+class CountingModel:
+    """A model stage for the executors' tests: multiplies results by ``factor`` and tags each with the id of
+    this instance (one per process or actor), so a test can count how often the model was loaded."""
+
+    def __init__(self, factor: int):
+        import uuid
+
+        self.factor, self.instance = factor, uuid.uuid4().hex
+
+    def __call__(self, results: list) -> list:
+        return [(value * self.factor, self.instance) for value in results]

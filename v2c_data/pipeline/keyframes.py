@@ -37,6 +37,7 @@ import pyarrow.compute as pc
 from rich.progress import Progress
 
 from v2c_data import schema, video
+from v2c_data.run import Executor, map_items
 from v2c_data.workspace import Workspace
 
 DEFAULT_TAU = 0.75
@@ -286,18 +287,21 @@ def fill_keyframes(
     workspace: str | Path,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    jobs: int = 1,
+    jobs: int | None = 1,
     force: bool = False,
     sample_fps: float = 12.0,
     height: int = 240,
     timeout_s: float | None = 300.0,
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
     """Compute keyframes (indices + JPEGs under ``WS/media/<source>/<id>/keyframes/``) for every clip whose
     ``video_path`` exists, SSv2 and self alike; probe columns and ``sha256`` are filled where null.
 
-    Resumable: clips that already have keyframes are skipped unless ``force``. Returns the report, also
-    written to ``WS/reports/keyframes.json``.
+    Resumable: clips that already have keyframes are skipped unless ``force``. The videos are scanned on
+    ``executor`` (:mod:`v2c_data.run`: ``local`` processes or ``ray``). Returns the report, also written to
+    ``WS/reports/keyframes.json``.
     """
     _check_params(tau, top_m)
     ws = Workspace.open(workspace)
@@ -320,7 +324,8 @@ def fill_keyframes(
         done: list[dict] = []
         with Progress(disable=not progress, transient=True) as bar:
             task_id = bar.add_task("keyframes", total=len(tasks))
-            for index, result in video.map_guarded(scan_video, tasks, jobs=jobs, timeout_s=timeout_s):
+            run_on = Executor(executor, jobs, ray_address)
+            for index, result in map_items(scan_video, tasks, run_on, timeout_s=timeout_s):
                 row = todo[index]
                 bar.advance(task_id)
                 if isinstance(result, BaseException):

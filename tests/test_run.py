@@ -1,0 +1,212 @@
+"""The executors (v2c_data.run): the local pool and Ray Data give the same results, classify errors the same way,
+survive a killed worker and a hanging item, and a predict run moves between them (resume, Ctrl+C)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from v2c_data.pipeline.predict import PredictSettings, RunPaths, load_predictions, predict
+from v2c_data.run import (
+    Executor,
+    ModelStage,
+    RemoteTraceback,
+    RunError,
+    RunStats,
+    TaskBug,
+    WorkerCrashed,
+    map_items,
+    ray_resources,
+)
+from v2c_data.testing import CountingModel, crash_always, crash_once
+from v2c_data.video import VideoTimeout
+from v2c_data.workspace import Workspace
+
+NUM_CLIPS = 10  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray (2 CPUs, no dashboard, a short temp dir) for the whole module; its address."""
+    ray = pytest.importorskip("ray")
+    temp_dir = tempfile.mkdtemp(prefix="r", dir="/tmp")
+    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp_dir, logging_level="ERROR", log_to_driver=False,
+             configure_logging=False)  # fmt: skip
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+    shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def executor(kind: str, jobs: int = 2) -> Executor:
+    return Executor(kind, jobs)
+
+
+KINDS = ["local", pytest.param("ray", marks=pytest.mark.usefixtures("ray_cluster"))]
+
+
+# ---- the executors, item by item -----------------------------------------------------------------------
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
+    started = time.monotonic()
+    stats = RunStats()
+    results = dict(map_items(time.sleep, [(0.05,), (60,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
+    assert results[0] is None and results[2] is None
+    assert isinstance(results[1], VideoTimeout) and results[1].reason == "timeout" and "60" in str(results[1])
+    assert time.monotonic() - started < 50  # the 60 s task was killed, not awaited
+    assert stats.stages["work"]["items"] == 3 and stats.stages["work"]["failed"] == 1
+    assert stats.executor == kind and stats.cluster_resources["CPU"] >= 1
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_bad_input_is_a_result_and_a_bug_stops_the_run_with_its_traceback(kind, tmp_path):
+    missing = str(tmp_path / "missing.webm")
+    [(_, result)] = map_items(open, [(missing,)], executor(kind))
+    assert isinstance(result, FileNotFoundError) and missing in str(result)
+    with pytest.raises(TaskBug, match="x: ValueError: invalid literal") as caught:
+        list(map_items(int, [("7",), ("x",)], executor(kind)))
+    assert isinstance(caught.value.__cause__, RemoteTraceback)
+    assert "Traceback (most recent call last)" in str(caught.value.__cause__)
+
+
+def test_a_bug_in_this_process_keeps_its_own_traceback():
+    with pytest.raises(TaskBug) as caught:
+        list(map_items(int, [("x",)], Executor("local", 1)))
+    assert isinstance(caught.value.__cause__, ValueError)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("timeout_s", [None, 60], ids=["in-worker", "guarded"])
+def test_a_killed_worker_loses_and_duplicates_no_item(kind, timeout_s, tmp_path):
+    """kill -9 of the worker running item 5 (once): Ray retries its task, the local pool the item."""
+    tasks = [(str(tmp_path / f"marker-{i}"), i) for i in range(12)]
+    for marker, i in tasks:
+        if i != 5:
+            Path(marker).touch()  # only item 5 kills its worker
+    got = list(map_items(crash_once, tasks, executor(kind), timeout_s=timeout_s))
+    assert sorted(index for index, _ in got) == list(range(12))
+    assert dict(got) == {i: i for i in range(12)}
+    assert (tmp_path / "marker-5").exists()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_item_that_kills_its_worker_every_time_is_a_crashed_item(kind):
+    """Retried once, then recorded (a file that segfaults its decoder); the other items are unaffected."""
+    results = dict(map_items(crash_always, [(1,)], executor(kind), timeout_s=30))
+    assert isinstance(results[0], WorkerCrashed) and results[0].reason == "worker_crashed"
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_model_stage_is_loaded_once_and_sees_only_successes(kind):
+    model = ModelStage("scale", CountingModel, (10,), batch_size=3)
+    stats = RunStats()
+    got = dict(map_items(abs, [(-i,) for i in range(7)], executor(kind), models=[model], stats=stats))
+    assert sorted(value for value, _ in got.values()) == [10 * i for i in range(7)]
+    assert len({instance for _, instance in got.values()}) == 1  # one process / one actor loaded it
+    assert stats.stages["scale"]["items"] == 7
+
+
+def test_resources_fit_two_cores_with_a_model_actor():
+    tasks, [actor] = ray_resources({"CPU": 2.0}, 2, [ModelStage("name", CountingModel, (1,))])
+    assert 2 * tasks["num_cpus"] + actor["num_cpus"] * actor["actors"] <= 2.0
+    _, [gpu_actor] = ray_resources({"CPU": 8.0, "GPU": 2.0}, 8, [ModelStage("name", CountingModel, (1,))])
+    assert gpu_actor["num_gpus"] == 1 and gpu_actor["actors"] == 2
+
+
+def test_executor_options_are_checked():
+    with pytest.raises(RunError, match="expected one of local, ray"):
+        Executor("dask")
+    with pytest.raises(RunError, match="--ray-address needs --executor ray"):
+        Executor("local", ray_address="127.0.0.1:6379")
+
+
+# ---- predict on both executors -------------------------------------------------------------------------
+def _copy(ws: Workspace, root: Path) -> Path:
+    shutil.copytree(ws.root, root)
+    return root
+
+
+def _clip_ids(ws: Workspace) -> list[str]:
+    return sorted(ws.load_clips()["clip_id"].to_pylist())[:NUM_CLIPS]
+
+
+def _settings(kind: str, **options) -> PredictSettings:
+    return PredictSettings(run="r", executor=kind, jobs=2, flush_every=3, **options)
+
+
+@pytest.fixture(scope="module")
+def local_run(sample_workspace_readonly, tmp_path_factory):
+    """The reference: a local run over NUM_CLIPS clips of a copy of the sample workspace; its rows."""
+    root = _copy(sample_workspace_readonly, tmp_path_factory.mktemp("local") / "ws")
+    predict(root, _settings("local"), clip_ids=_clip_ids(sample_workspace_readonly), progress=False)
+    return pq.read_table(root / "predictions" / "r.parquet")
+
+
+def test_ray_and_local_predictions_are_equal_row_by_row(ray_cluster, local_run, sample_workspace_readonly, tmp_path):
+    root = _copy(sample_workspace_readonly, tmp_path / "ws")
+    report = predict(root, _settings("ray"), clip_ids=_clip_ids(sample_workspace_readonly), progress=False)
+    table = pq.read_table(root / "predictions" / "r.parquet")
+    assert report["new"] == NUM_CLIPS and table.num_rows == NUM_CLIPS
+    assert table.to_pylist() == local_run.to_pylist()
+    assert table.schema.metadata == local_run.schema.metadata  # same run settings: either may resume the other
+    stored = json.loads((root / "predictions" / "r.json").read_text())
+    assert stored["executor"] == "ray" and stored["cluster_resources"]["CPU"] == 2.0
+    assert {"analyse", "write", "wall"} <= set(stored["stage_seconds"])
+
+
+@pytest.mark.parametrize(("first", "then"), [("ray", "local"), ("local", "ray")])
+def test_a_run_resumes_on_the_other_executor(ray_cluster, local_run, sample_workspace_readonly, tmp_path, first,
+                                             then):  # fmt: skip
+    root = _copy(sample_workspace_readonly, tmp_path / "ws")
+    ids = _clip_ids(sample_workspace_readonly)
+    predict(root, _settings(first), clip_ids=ids[:4], progress=False)
+    report = predict(root, _settings(then), clip_ids=ids, progress=False)
+    assert (report["new"], report["skipped"]) == (NUM_CLIPS - 4, 4)
+    assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
+
+
+def test_ctrl_c_of_a_ray_run_keeps_its_parts_and_a_local_run_finishes_it(ray_cluster, local_run,
+                                                                          sample_workspace_readonly, tmp_path):
+    """SIGINT to a `--executor ray --ray-address` run after its first part: the parts stay, the lock is free,
+    and a local run resumes from them to the same rows as the reference."""
+    root = _copy(sample_workspace_readonly, tmp_path / "ws")
+    ids = _clip_ids(sample_workspace_readonly)
+    code = ("import sys; from v2c_data.pipeline.predict import PredictSettings, predict; "
+            "predict(sys.argv[1], PredictSettings(run='r', executor='ray', ray_address=sys.argv[2], jobs=1, "
+            "flush_every=3), clip_ids=sys.argv[3:], progress=False)")  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    child = subprocess.Popen([sys.executable, "-c", code, str(root), ray_cluster, *ids], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    parts = RunPaths.of(Workspace.open(root), "r").parts
+    deadline = time.monotonic() + 120
+    while not list(parts.glob("part-*.parquet")) and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    child.send_signal(signal.SIGINT)
+    output = child.communicate(timeout=60)[0].decode(errors="replace")
+    assert child.returncode != 0, output  # interrupted, not finished
+    assert "KeyboardInterrupt" in output
+    assert not (root / "predictions" / "r.parquet").exists()
+    kept = load_predictions(root, "r")
+    assert 3 <= kept.num_rows < NUM_CLIPS and len(set(kept["clip_id"].to_pylist())) == kept.num_rows
+    report = predict(root, _settings("local"), clip_ids=ids, progress=False)  # the lock was released
+    assert report["skipped"] == kept.num_rows
+    assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_clip_past_its_timeout_is_a_failed_row(kind, sample_workspace):
+    """A per-clip timeout shorter than any decode: each clip is recorded failed (reason timeout), none stalls."""
+    ids = _clip_ids(sample_workspace)[:2]
+    report = predict(sample_workspace.root, _settings(kind, timeout_s=0.01), clip_ids=ids, progress=False)
+    assert report["statuses"] == {"failed": 2} and report["reasons"] == {"timeout": 2}
+    rows = load_predictions(sample_workspace, "r").to_pylist()
+    assert all("no result after 0.01 s" in row["detail"] for row in rows)
