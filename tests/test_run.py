@@ -32,7 +32,7 @@ from v2c_data.testing import CountingModel, crash_always, crash_once
 from v2c_data.video import VideoTimeout
 from v2c_data.workspace import Workspace
 
-NUM_CLIPS = 10  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
+NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
 
 
 @pytest.fixture(scope="module")
@@ -51,11 +51,15 @@ def executor(kind: str, jobs: int = 2) -> Executor:
     return Executor(kind, jobs)
 
 
-KINDS = ["local", pytest.param("ray", marks=pytest.mark.usefixtures("ray_cluster"))]
+@pytest.fixture(params=["local", "ray"])
+def kind(request) -> str:
+    """Each executor in turn (Ray: on the module's cluster)."""
+    if request.param == "ray":
+        request.getfixturevalue("ray_cluster")
+    return request.param
 
 
 # ---- the executors, item by item -----------------------------------------------------------------------
-@pytest.mark.parametrize("kind", KINDS)
 def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
     started = time.monotonic()
     stats = RunStats()
@@ -67,7 +71,6 @@ def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
     assert stats.executor == kind and stats.cluster_resources["CPU"] >= 1
 
 
-@pytest.mark.parametrize("kind", KINDS)
 def test_bad_input_is_a_result_and_a_bug_stops_the_run_with_its_traceback(kind, tmp_path):
     missing = str(tmp_path / "missing.webm")
     [(_, result)] = map_items(open, [(missing,)], executor(kind))
@@ -84,7 +87,6 @@ def test_a_bug_in_this_process_keeps_its_own_traceback():
     assert isinstance(caught.value.__cause__, ValueError)
 
 
-@pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("timeout_s", [None, 60], ids=["in-worker", "guarded"])
 def test_a_killed_worker_loses_and_duplicates_no_item(kind, timeout_s, tmp_path):
     """kill -9 of the worker running item 5 (once): Ray retries its task, the local pool the item."""
@@ -98,14 +100,12 @@ def test_a_killed_worker_loses_and_duplicates_no_item(kind, timeout_s, tmp_path)
     assert (tmp_path / "marker-5").exists()
 
 
-@pytest.mark.parametrize("kind", KINDS)
 def test_an_item_that_kills_its_worker_every_time_is_a_crashed_item(kind):
     """Retried once, then recorded (a file that segfaults its decoder); the other items are unaffected."""
     results = dict(map_items(crash_always, [(1,)], executor(kind), timeout_s=30))
     assert isinstance(results[0], WorkerCrashed) and results[0].reason == "worker_crashed"
 
 
-@pytest.mark.parametrize("kind", KINDS)
 def test_model_stage_is_loaded_once_and_sees_only_successes(kind):
     model = ModelStage("scale", CountingModel, (10,), batch_size=3)
     stats = RunStats()
@@ -168,9 +168,9 @@ def test_a_run_resumes_on_the_other_executor(ray_cluster, local_run, sample_work
                                              then):  # fmt: skip
     root = _copy(sample_workspace_readonly, tmp_path / "ws")
     ids = _clip_ids(sample_workspace_readonly)
-    predict(root, _settings(first), clip_ids=ids[:4], progress=False)
+    predict(root, _settings(first), clip_ids=ids[:2], progress=False)
     report = predict(root, _settings(then), clip_ids=ids, progress=False)
-    assert (report["new"], report["skipped"]) == (NUM_CLIPS - 4, 4)
+    assert (report["new"], report["skipped"]) == (NUM_CLIPS - 2, 2)
     assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
 
 
@@ -202,7 +202,6 @@ def test_ctrl_c_of_a_ray_run_keeps_its_parts_and_a_local_run_finishes_it(ray_clu
     assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
 
 
-@pytest.mark.parametrize("kind", KINDS)
 def test_a_clip_past_its_timeout_is_a_failed_row(kind, sample_workspace):
     """A per-clip timeout shorter than any decode: each clip is recorded failed (reason timeout), none stalls."""
     ids = _clip_ids(sample_workspace)[:2]
@@ -210,3 +209,25 @@ def test_a_clip_past_its_timeout_is_a_failed_row(kind, sample_workspace):
     assert report["statuses"] == {"failed": 2} and report["reasons"] == {"timeout": 2}
     rows = load_predictions(sample_workspace, "r").to_pylist()
     assert all("no result after 0.01 s" in row["detail"] for row in rows)
+
+
+def test_action_testing_on_ray_equals_local(ray_cluster, sample_workspace, tmp_path):
+    """`v2c test-action --executor ray`: decode tasks and a TSM actor give the local DataLoader's predictions."""
+    torch = pytest.importorskip("torch")
+    from v2c_data import schema
+    from v2c_data.export import export_workspace
+    from v2c_data.pipeline.action import TSM
+    from v2c_data.train import run_action_test
+    from v2c_data.workspace import read_parquet
+
+    export_dir = export_workspace(sample_workspace, "v1").path
+    torch.manual_seed(0)
+    weights = tmp_path / "tsm.pth"
+    torch.save(TSM(num_segments=2).state_dict(), weights)
+    common = {"splits": ("test",), "num_crops": 1, "num_segments": 2, "crop_size": 32, "batch_size": 4}
+    local = run_action_test(weights, export_dir, out=tmp_path / "local.parquet", workers=0, **common)
+    on_ray = run_action_test(weights, export_dir, out=tmp_path / "ray.parquet", workers=2, executor="ray", **common)
+    assert on_ray.metrics == local.metrics and local.metrics["test"]["n"] > 0
+    mine, theirs = (read_parquet(r.predictions_path, schema.ACTION_PREDICTIONS).to_pylist() for r in (on_ray, local))
+    assert [(r["clip_id"], r["action_id"]) for r in mine] == [(r["clip_id"], r["action_id"]) for r in theirs]
+    assert [r["action_score"] for r in mine] == pytest.approx([r["action_score"] for r in theirs], abs=1e-5)

@@ -21,6 +21,15 @@ EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
 
 
+def executor_options(fn):
+    """``--executor`` and ``--ray-address`` (v2c_data.run) of the commands that run per-clip work."""
+    fn = click.option("--ray-address", help="Ray cluster to run on with --executor ray (default: $RAY_ADDRESS, "
+                      "else a Ray started on this machine). The workspace must be on storage every node sees.")(fn)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="local: worker processes on this machine; ray: Ray Data tasks and model actors "
+                        "(pip install 'v2c-data[ray]').")(fn)  # fmt: skip
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
 @click.version_option(package_name="v2c-data")
@@ -165,11 +174,13 @@ def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, vide
 @click.option("--clips", "num_clips", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="Segment centres, or centres and starts.")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--workers", type=click.IntRange(0), default=4, show_default=True)
+@click.option("--workers", type=click.IntRange(0), default=4, show_default=True,
+              help="Decoding workers (DataLoader processes; Ray tasks with --executor ray, 0: the cluster's CPUs).")
 @click.option("--segments", "num_segments", type=click.IntRange(1), help="Override the checkpoint's (reference: 8).")
 @click.option("--crop-size", type=click.IntRange(32), help="Override the checkpoint's input side.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
+@executor_options
 def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, ...], num_crops: str,
                         num_clips: str, **options) -> None:
     """Test a TSM checkpoint on EXPORT_DIR: top-1 / top-5 per split and a top-5 predictions Parquet.
@@ -231,15 +242,6 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
     from v2c_data.review.app import launch
 
     launch(workspace, host=host, port=port, auth_file=auth_file, run=run)
-
-
-def executor_options(fn):
-    """``--executor`` and ``--ray-address`` (v2c_data.run) of the commands that run per-clip work."""
-    fn = click.option("--ray-address", help="Ray cluster to run on with --executor ray (default: $RAY_ADDRESS, "
-                      "else a Ray started on this machine). The workspace must be on storage every node sees.")(fn)
-    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                        help="local: worker processes on this machine; ray: Ray Data tasks and model actors "
-                        "(pip install 'v2c-data[ray]').")(fn)  # fmt: skip
 
 
 # ---- v2c predict -----------------------------------------------------------------------------------

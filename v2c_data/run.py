@@ -31,6 +31,7 @@ import pickle
 import signal
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
@@ -404,6 +405,7 @@ def connect_ray(address: str | None = None) -> dict[str, float]:
             raise RunError(f"Ray at {where}: {err}") from err
     from ray.data import DataContext
 
+    warnings.filterwarnings("ignore", "The maximum number of concurrent tasks", UserWarning)  # short runs
     logging.getLogger("ray.data").setLevel(logging.ERROR)  # no "execution finished" or "progress bars disabled"
     context = DataContext.get_current()
     context.enable_progress_bars = False  # ours shows done/failed per stage

@@ -50,6 +50,7 @@ from v2c_data.pipeline.action import (
     to_tensor,
     train_crop,
 )
+from v2c_data.run import Executor
 from v2c_data.video import read_frames
 from v2c_data.workspace import Workspace, atomic_path, read_parquet, write_json_atomic, write_parquet_atomic
 
@@ -532,6 +533,8 @@ def run_action_test(
     video_root: str | Path | None = None,
     chunk_size: int = 512,
     console: Console | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> ActionTestReport:
     """Predict every clip of ``splits`` of an export folder or a workspace, and score the labelled ones.
 
@@ -541,11 +544,14 @@ def run_action_test(
     Writes ``out`` (default ``CHECKPOINT_DIR/action_predictions.parquet``, ``schema.ACTION_PREDICTIONS``)
     and its metrics beside it (``.json``): per split n, top1, top5 (over labelled clips) and skipped.
     Every ``chunk_size`` clips are kept in ``.OUT.parts/``, so an interrupted run resumes and a rerun with the
-    same checkpoint and settings reads them instead of predicting again.
+    same checkpoint and settings reads them instead of predicting again. With ``executor="ray"`` the clips are
+    decoded in Ray Data tasks (``workers`` at a time, default the cluster's CPUs) and the model runs in an actor
+    (one per GPU when the cluster has GPUs) in batches of ``batch_size``; the parts are the same.
     """
     console = console or Console(stderr=True)
     checkpoint, export_dir = Path(checkpoint), Path(export_dir)
     out = Path(out) if out is not None else checkpoint.parent / "action_predictions.parquet"
+    Executor(executor, ray_address=ray_address)  # a wrong --executor / --ray-address is refused first
     model, config = load_model(checkpoint, num_segments)
     torch_device = resolve_device(device)
     model.to(torch_device).eval()
@@ -573,6 +579,7 @@ def run_action_test(
             device=torch_device,
             video_root=video_root,
             console=console,
+            on_ray=(Executor("ray", workers or None, ray_address), checkpoint, device) if executor == "ray" else None,
         )
         rows.extend(split_rows)
         metrics[split] = topk_accuracy(
@@ -636,6 +643,7 @@ def _predict_split(
     device: torch.device,
     video_root: str | Path | None,
     console: Console,
+    on_ray: tuple | None = None,
 ) -> tuple[list[dict], int]:
     """Rows of ``split``'s readable clips and the number skipped; chunks already in ``parts_dir`` are reused."""
     clip_ids = table.column("clip_id").to_pylist()
@@ -658,6 +666,11 @@ def _predict_split(
             part = parts_dir / f"{split}-{key}-{number:06d}.parquet"
             if part.exists():
                 chunk = read_parquet(part, schema.ACTION_PREDICTIONS).to_pylist()
+            elif on_ray is not None:
+                chunk = _predict_chunk_on_ray(dataset, indices, clip_ids, split, batch_size, on_ray, console)
+                progress.advance(task, len(indices))
+                write_parquet_atomic(part, schema.from_rows(chunk, schema.ACTION_PREDICTIONS, str(part)),
+                                     schema.ACTION_PREDICTIONS)  # fmt: skip
             else:
                 loader = _loader(Subset(dataset, indices), batch_size, workers, None, device)
                 chunk = []
@@ -673,6 +686,53 @@ def _predict_split(
             rows += chunk
             skipped += len(indices) - len(chunk)
     return rows, skipped
+
+
+def _test_views(path: str | None, label: int, index: int, options: dict) -> tuple:
+    """One clip's test views, as :class:`ExportClips` gives them (a Ray task of ``v2c test-action``)."""
+    frames, label, _, bad = ExportClips([path], [label], train=False, **options)[0]
+    return frames, label, index, bad
+
+
+class TSMStage:
+    """The TSM as a model stage (a Ray actor, loaded once): the top-5 row of each item of a batch of views, or the
+    reason an unreadable item could not be read."""
+
+    def __init__(self, checkpoint: str, num_segments: int, device: str, split: str, clip_ids: list[str]):
+        torch.set_num_threads(1)
+        self.model, _ = load_model(checkpoint, num_segments)
+        self.device = resolve_device(device)
+        self.model.to(self.device).eval()
+        self.split, self.clip_ids = split, clip_ids
+
+    def __call__(self, items: list[tuple]) -> list[dict | str]:
+        batch = collate_clips(items)
+        if batch.frames is None:
+            return [item[3] for item in items]
+        ids = batch.indices.tolist()
+        rows = dict(zip(ids, _predict_batch(self.model, batch, [self.clip_ids[i] for i in ids], self.split,
+                                            self.device), strict=True))  # fmt: skip
+        return [rows.get(item[2], item[3]) for item in items]  # a row, or why the clip could not be read
+
+
+def _predict_chunk_on_ray(dataset: ExportClips, indices: range, clip_ids: list[str], split: str, batch_size: int,
+                          on_ray: tuple, console: Console) -> list[dict]:  # fmt: skip
+    """One chunk on Ray: decode tasks, then the TSM actor; rows in clip order, unreadable clips warned and skipped."""
+    from v2c_data.run import ModelStage, map_items
+
+    executor, checkpoint, device = on_ray
+    options = {"num_segments": dataset.num_segments, "crop_size": dataset.crop_size, "num_crops": dataset.num_crops,
+               "num_clips": dataset.num_clips}  # fmt: skip
+    tasks = [(dataset.video_paths[i], dataset.labels[i], i, options) for i in indices]
+    stage = ModelStage("tsm", TSMStage, (str(checkpoint), dataset.num_segments, device, split, clip_ids), batch_size)
+    found: dict[int, dict] = {}
+    for position, row in map_items(_test_views, tasks, executor, models=[stage], stage="decode"):
+        index = tasks[position][2]
+        if isinstance(row, dict):
+            found[index] = row
+        else:  # the reason, or the bad-input error of a task that timed out or crashed
+            _warn_bad([(index, str(row))], clip_ids, console)
+    return [found[i] for i in indices if i in found]
 
 
 @torch.no_grad()

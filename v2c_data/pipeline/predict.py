@@ -483,11 +483,17 @@ def _tasks(ws: Workspace, clips: pa.Table, done: set[str], run: str) -> Iterator
         yield task, ClipContext(row["primitive"], row["preposition"])
 
 
+def _executor(settings: PredictSettings):
+    from v2c_data.run import Executor
+
+    return Executor(settings.executor, settings.jobs, settings.ray_address)
+
+
 def _analyses(tasks: list[ClipTask], settings: PredictSettings, stats) -> Iterable[ClipAnalysis]:
     """Stage 1 of every task on the run's executor, then the namer (a model stage) on the analyses."""
-    from v2c_data.run import Executor, ModelStage, map_items
+    from v2c_data.run import ModelStage, map_items
 
-    executor = Executor(settings.executor, settings.jobs, settings.ray_address)
+    executor = _executor(settings)
     named = settings.namer is not None and settings.namer != "none"
     models = [ModelStage("name", NameStage, (settings.namer,), settings.batch_size)] if named else []
     items = [(task, settings) for task in tasks]
@@ -509,6 +515,7 @@ def predict(
     """
     ws = Workspace.open(workspace)
     paths = RunPaths.of(ws, settings.run)
+    _executor(settings)  # a wrong --executor / --ray-address is refused before anything is written
     paths.parts.parent.mkdir(parents=True, exist_ok=True)
     lock = filelock.FileLock(str(paths.lock), timeout=0)
     try:
