@@ -174,17 +174,20 @@ def test_a_run_resumes_on_the_other_executor(ray_cluster, local_run, sample_work
     assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
 
 
-def test_ctrl_c_of_a_ray_run_keeps_its_parts_and_a_local_run_finishes_it(ray_cluster, local_run,
-                                                                          sample_workspace_readonly, tmp_path):
-    """SIGINT to a `--executor ray --ray-address` run after its first part: the parts stay, the lock is free,
-    and a local run resumes from them to the same rows as the reference."""
+@pytest.mark.parametrize(("first", "then"), [("ray", "local"), ("local", "ray")])
+def test_ctrl_c_keeps_the_parts_and_the_other_executor_finishes_the_run(ray_cluster, local_run,
+                                                                        sample_workspace_readonly, tmp_path, first,
+                                                                        then):  # fmt: skip
+    """SIGINT to a run (on Ray: `--ray-address` of the module's cluster) after its first part: the parts stay,
+    the lock is free, and the other executor resumes from them to the same rows as the reference."""
     root = _copy(sample_workspace_readonly, tmp_path / "ws")
     ids = _clip_ids(sample_workspace_readonly)
+    address = ray_cluster if first == "ray" else None
     code = ("import sys; from v2c_data.pipeline.predict import PredictSettings, predict; "
-            "predict(sys.argv[1], PredictSettings(run='r', executor='ray', ray_address=sys.argv[2], jobs=1, "
-            "flush_every=3), clip_ids=sys.argv[3:], progress=False)")  # fmt: skip
+            "predict(sys.argv[1], PredictSettings(run='r', executor=sys.argv[2], ray_address=sys.argv[3] or None, "
+            "jobs=1, flush_every=3), clip_ids=sys.argv[4:], progress=False)")  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    child = subprocess.Popen([sys.executable, "-c", code, str(root), ray_cluster, *ids], env=env,
+    child = subprocess.Popen([sys.executable, "-c", code, str(root), first, address or "", *ids], env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
     parts = RunPaths.of(Workspace.open(root), "r").parts
     deadline = time.monotonic() + 120
@@ -197,7 +200,7 @@ def test_ctrl_c_of_a_ray_run_keeps_its_parts_and_a_local_run_finishes_it(ray_clu
     assert not (root / "predictions" / "r.parquet").exists()
     kept = load_predictions(root, "r")
     assert 3 <= kept.num_rows < NUM_CLIPS and len(set(kept["clip_id"].to_pylist())) == kept.num_rows
-    report = predict(root, _settings("local"), clip_ids=ids, progress=False)  # the lock was released
+    report = predict(root, _settings(then), clip_ids=ids, progress=False)  # the lock was released
     assert report["skipped"] == kept.num_rows
     assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
 
@@ -231,3 +234,11 @@ def test_action_testing_on_ray_equals_local(ray_cluster, sample_workspace, tmp_p
     mine, theirs = (read_parquet(r.predictions_path, schema.ACTION_PREDICTIONS).to_pylist() for r in (on_ray, local))
     assert [(r["clip_id"], r["action_id"]) for r in mine] == [(r["clip_id"], r["action_id"]) for r in theirs]
     assert [r["action_score"] for r in mine] == pytest.approx([r["action_score"] for r in theirs], abs=1e-5)
+
+
+def test_a_model_that_cannot_load_is_a_one_line_error_on_both(kind):
+    from v2c_data.pipeline.predict import NameStage
+    from v2c_data.pipeline.vlm import NamerError
+
+    with pytest.raises(NamerError, match="needs a model"):
+        list(map_items(abs, [(1,)], executor(kind, 1), models=[ModelStage("name", NameStage, ("vlm:",))]))

@@ -346,7 +346,11 @@ def map_guarded(
                     worker.kill()
                     workers.remove(worker)
                     yield index, VideoTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
-    finally:
+    except BaseException:  # Ctrl+C, a bug, or the caller stopped early: busy workers are not waited for
+        for worker in workers:
+            worker.kill()
+        raise
+    else:
         for worker in workers:
             worker.stop()
 
@@ -472,6 +476,18 @@ def ray_resources(resources: dict[str, float], workers: int, models: Sequence[Mo
     return {"num_cpus": round(min(1.0, max(left, 0.1) / max(workers, 1)), 3)}, actors
 
 
+def _rows(dataset) -> Iterator[dict]:
+    """The dataset's rows as they finish; an input error raised in a Ray worker (a model that cannot load) is
+    raised here as itself, so the CLI prints it as one line."""
+    try:
+        yield from dataset.iter_rows()
+    except Exception as err:
+        cause = getattr(err, "cause", None)
+        if isinstance(cause, V2CError):
+            raise cause from err
+        raise
+
+
 def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
     ray = _import_ray()
     resources = connect_ray(executor.ray_address)
@@ -490,7 +506,7 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
         dataset = dataset.map_batches(_ModelActor, fn_constructor_args=(model,), batch_size=model.batch_size,
                                       compute=pool, **args)  # fmt: skip
     seen: set[int] = set()
-    for row in dataset.iter_rows():
+    for row in _rows(dataset):
         index = int(row["index"])
         if index in seen:  # a retried task's output delivered twice
             continue

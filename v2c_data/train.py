@@ -688,6 +688,9 @@ def _predict_split(
     return rows, skipped
 
 
+TEST_TIMEOUT_S = 300.0  # seconds one clip may take to decode on Ray (as predict's and ingest's default)
+
+
 def _test_views(path: str | None, label: int, index: int, options: dict) -> tuple:
     """One clip's test views, as :class:`ExportClips` gives them (a Ray task of ``v2c test-action``)."""
     frames, label, _, bad = ExportClips([path], [label], train=False, **options)[0]
@@ -726,7 +729,8 @@ def _predict_chunk_on_ray(dataset: ExportClips, indices: range, clip_ids: list[s
     tasks = [(dataset.video_paths[i], dataset.labels[i], i, options) for i in indices]
     stage = ModelStage("tsm", TSMStage, (str(checkpoint), dataset.num_segments, device, split, clip_ids), batch_size)
     found: dict[int, dict] = {}
-    for position, row in map_items(_test_views, tasks, executor, models=[stage], stage="decode"):
+    for position, row in map_items(_test_views, tasks, executor, timeout_s=TEST_TIMEOUT_S, models=[stage],
+                                   stage="decode"):  # fmt: skip
         index = tasks[position][2]
         if isinstance(row, dict):
             found[index] = row
