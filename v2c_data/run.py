@@ -442,12 +442,20 @@ def _ray_batch(batch: dict, fn: Callable, timeout_s: float | None) -> dict:
 
 class _ModelActor:
     """A :class:`ModelStage` as a Ray Data actor: the model is loaded once, then applied per batch to the
-    successful results (failures pass through)."""
+    successful results (failures pass through). A model that cannot load (a :class:`V2CError`) is sent back
+    for the driver to raise."""
 
     def __init__(self, model: ModelStage):
-        self.instance = model.cls(*model.args)
+        self.instance, self.error = None, None
+        try:
+            self.instance = model.cls(*model.args)
+        except V2CError as err:  # a model that cannot load: the driver raises it as itself (a one-line error)
+            self.error = err
 
     def __call__(self, batch: dict) -> dict:
+        if self.error is not None:
+            fatal = pickle.dumps(("fatal", self.error, None, 0.0))
+            return {"index": batch["index"], "payload": [fatal] * len(batch["index"])}
         records = [pickle.loads(p) for p in batch["payload"]]
         ok = [i for i, record in enumerate(records) if record[0] == "ok"]
         started = time.perf_counter()
@@ -476,18 +484,6 @@ def ray_resources(resources: dict[str, float], workers: int, models: Sequence[Mo
     return {"num_cpus": round(min(1.0, max(left, 0.1) / max(workers, 1)), 3)}, actors
 
 
-def _rows(dataset) -> Iterator[dict]:
-    """The dataset's rows as they finish; an input error raised in a Ray worker (a model that cannot load) is
-    raised here as itself, so the CLI prints it as one line."""
-    try:
-        yield from dataset.iter_rows()
-    except Exception as err:
-        cause = getattr(err, "cause", None)
-        if isinstance(cause, V2CError):
-            raise cause from err
-        raise
-
-
 def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
     ray = _import_ray()
     resources = connect_ray(executor.ray_address)
@@ -506,12 +502,14 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
         dataset = dataset.map_batches(_ModelActor, fn_constructor_args=(model,), batch_size=model.batch_size,
                                       compute=pool, **args)  # fmt: skip
     seen: set[int] = set()
-    for row in _rows(dataset):
+    for row in dataset.iter_rows():
         index = int(row["index"])
         if index in seen:  # a retried task's output delivered twice
             continue
         seen.add(index)
         status, value, trace, seconds, *model_seconds = pickle.loads(row["payload"])
+        if status == "fatal":
+            raise value
         stats.add(stage, items=1, failed=status != "ok", seconds=seconds)
         for model, spent in zip(models, model_seconds, strict=False):
             stats.add(model.name, items=1, seconds=spent)
