@@ -122,6 +122,15 @@ def test_resources_fit_two_cores_with_a_model_actor():
     assert gpu_actor["num_gpus"] == 1 and gpu_actor["actors"] == 2
 
 
+def test_an_unreachable_ray_address_is_refused_at_once():
+    from v2c_data.run import _check_reachable
+
+    with pytest.raises(RunError, match="Ray at 127.0.0.1:1: cannot connect"):
+        _check_reachable("127.0.0.1:1")
+    with pytest.raises(RunError, match="expected HOST:PORT"):
+        _check_reachable("headnode")
+
+
 def test_executor_options_are_checked():
     with pytest.raises(RunError, match="expected one of local, ray"):
         Executor("dask")

@@ -29,6 +29,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import socket
 import time
 import traceback
 import warnings
@@ -396,11 +397,26 @@ def _import_ray():
     return ray
 
 
+def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """Refuse a ``host:port`` cluster address that takes no connection (Ray itself retries for minutes)."""
+    if not address or address in ("auto", "local") or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise RunError(f"Ray address {address!r}: expected HOST:PORT (e.g. 10.0.0.1:6379), auto or local")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise RunError(f"Ray at {address}: cannot connect ({err}); is `ray start --head` running there, and is "
+                       f"this the address it printed?") from err
+
+
 def connect_ray(address: str | None = None) -> dict[str, float]:
     """Connect to the Ray cluster at ``address`` (else ``RAY_ADDRESS``, else start one here, or keep the one
     this process already joined); return its resources (``ray.cluster_resources()``)."""
     ray = _import_ray()
     if not ray.is_initialized():
+        _check_reachable(address or os.environ.get("RAY_ADDRESS"))
         try:
             ray.init(address=address or None, include_dashboard=False, logging_level="ERROR", log_to_driver=False,
                      configure_logging=False)  # fmt: skip

@@ -515,7 +515,10 @@ def predict(
     """
     ws = Workspace.open(workspace)
     paths = RunPaths.of(ws, settings.run)
-    _executor(settings)  # a wrong --executor / --ray-address is refused before anything is written
+    if _executor(settings).kind == "ray":  # a wrong --executor / --ray-address is refused before anything is written
+        from v2c_data.run import connect_ray
+
+        connect_ray(settings.ray_address)
     paths.parts.parent.mkdir(parents=True, exist_ok=True)
     lock = filelock.FileLock(str(paths.lock), timeout=0)
     try:
