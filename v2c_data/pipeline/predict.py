@@ -13,7 +13,9 @@ and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) 
 
 Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
 clips and merged atomically into ``RUN.parquet`` at the end; a rerun skips clips already in either. Clip
-analysis runs in ``jobs`` processes; naming runs in the main process, batched over many clips' crops.
+analysis runs on the run's executor (:mod:`v2c_data.run`: ``jobs`` local processes, or Ray Data tasks), each clip
+under ``timeout_s``; naming is the executor's model stage (in the main process locally, an actor on Ray),
+batched over ``batch_size`` clips' crops.
 The run's settings are kept in ``RUN.json`` and in the Parquet metadata (``b"v2c.run"``); resuming a run
 with other settings is an error.
 
@@ -55,7 +57,7 @@ class PredictError(V2CError, RuntimeError):
 
 @dataclass(frozen=True)
 class PredictSettings:
-    """What a run does; stored with its predictions. ``jobs`` and ``flush_every`` only change speed."""
+    """What a run does; stored with its predictions. The :data:`SPEED_KNOBS` only change speed."""
 
     run: str = "default"
     detector: str = "motion"
