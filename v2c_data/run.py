@@ -122,7 +122,6 @@ class RunStats:
     workers), the wall time, the executor and the cluster's resources."""
 
     executor: str = "local"
-    workers: int = 1
     cluster_resources: dict[str, float] = field(default_factory=dict)
     stages: dict[str, dict[str, float]] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -139,11 +138,6 @@ class RunStats:
         seconds = {stage: entry["seconds"] for stage, entry in self.stages.items()}
         return {"executor": self.executor, "cluster_resources": self.cluster_resources,
                 "stage_seconds": {**seconds, "wall": round(self.wall_s, 3)}}  # fmt: skip
-
-    def to_dict(self) -> dict:
-        return {"executor": self.executor, "workers": self.workers, "cluster_resources": self.cluster_resources,
-                "stage_seconds": {k: v["seconds"] for k, v in self.stages.items()}, "stages": self.stages,
-                "wall_s": round(self.wall_s, 3)}  # fmt: skip
 
 
 def stage_counts(stats: RunStats) -> str:
@@ -199,7 +193,7 @@ def _timed(fn: Callable, *args):
 
 def _local_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
     jobs = executor.jobs or 1
-    stats.executor, stats.workers = "local", jobs
+    stats.executor = "local"
     stats.cluster_resources = {"CPU": float(os.cpu_count() or 1)}
     loaded = [(m, m.cls(*m.args)) for m in models]
     batch_size = min((m.batch_size for m in models), default=1)
@@ -504,7 +498,7 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
     ray = _import_ray()
     resources = connect_ray(executor.ray_address)
     workers = executor.jobs or max(1, int(resources.get("CPU", 1)))
-    stats.executor, stats.workers, stats.cluster_resources = "ray", workers, resources
+    stats.executor, stats.cluster_resources = "ray", resources
     if not tasks:
         return
     task_args, actor_args = ray_resources(resources, workers, models)
