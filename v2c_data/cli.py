@@ -21,6 +21,15 @@ EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
 
 
+def executor_options(fn):
+    """``--executor`` and ``--ray-address`` (v2c_data.run) of the commands that run per-clip work."""
+    fn = click.option("--ray-address", help="Ray cluster to run on with --executor ray (default: $RAY_ADDRESS, "
+                      "else a Ray started on this machine). The workspace must be on storage every node sees.")(fn)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="local: worker processes on this machine; ray: Ray Data tasks and model actors "
+                        "(pip install 'v2c-data[ray]').")(fn)  # fmt: skip
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
 @click.version_option(package_name="v2c-data")
@@ -222,11 +231,13 @@ def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, vide
 @click.option("--clips", "num_clips", type=click.Choice(["1", "2"]), default="1", show_default=True,
               help="Segment centres, or centres and starts.")
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--workers", type=click.IntRange(0), default=4, show_default=True)
+@click.option("--workers", type=click.IntRange(0), default=4, show_default=True,
+              help="Decoding workers (DataLoader processes; Ray tasks with --executor ray, 0: the cluster's CPUs).")
 @click.option("--segments", "num_segments", type=click.IntRange(1), help="Override the checkpoint's (reference: 8).")
 @click.option("--crop-size", type=click.IntRange(32), help="Override the checkpoint's input side.")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
+@executor_options
 def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, ...], num_crops: str,
                         num_clips: str, **options) -> None:
     """Test a TSM checkpoint on EXPORT_DIR: top-1 / top-5 per split and a top-5 predictions Parquet.
@@ -314,7 +325,12 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
 @click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
 @click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
+@click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
+              help="Clips per namer call (per model actor batch on Ray).")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
+              show_default=True, help="Seconds one clip may take before its worker is killed (the clip: failed).")
 def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyframes: bool, no_selection: bool,
                     sparse_tracking: bool,
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
@@ -360,7 +376,8 @@ def _media_height(value: str) -> int | None:
                    "or remuxed at their own size, never re-encoded.")  # fmt: skip
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
@@ -376,7 +393,8 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True, help="Worker processes.")
+@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@executor_options
 @click.option("--force", is_flag=True, help="Recompute clips that already have keyframes.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one video may take to decode before it is killed.")
