@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 WS     ?= demo-workspace
 
-.PHONY: demo demo-check demo-build demo-predict test lint bench clean
+.PHONY: demo demo-check demo-build demo-predict test lint clean
 
 $(VENV)/.core:
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }

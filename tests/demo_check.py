@@ -82,7 +82,8 @@ def check_review(url: str, server: subprocess.Popen, timeout_s: float = 180) -> 
             raise DemoCheckError(f"`v2c review` exited with {server.returncode}: {detail}")
         try:
             status, page = http_get(url + "/", timeout=5)
-            if status == 200:
+            # the page's JSON API is mounted right after Gradio starts serving: wait for it too
+            if status == 200 and http_get(url + "/v2c/api/config", timeout=5)[0] == 200:
                 break
         except OSError:
             pass
