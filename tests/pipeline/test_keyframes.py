@@ -17,7 +17,7 @@ from v2c_data.pipeline.keyframes import (
     scan_video,
     select_keyframes,
 )
-from v2c_data.video import VideoError, probe, write_video
+from v2c_data.video import VideoError, write_video
 
 
 def test_motion_scores_is_the_mean_absolute_grey_change():
@@ -93,7 +93,7 @@ def clip_with_motion(num_frames: int = 36, moving: range = range(20, 26)) -> np.
 
 def test_keyframes_of_a_clip_with_a_known_moment_of_motion(tmp_path):
     path = write_video(tmp_path / "slide.webm", clip_with_motion(), fps=12)
-    scan = scan_video(str(path), str(tmp_path / "out"), sample_fps=12, height=120, tau=2.0, top_m=4)
+    scan = scan_video(str(path), str(tmp_path / "out"), sample_fps=12, tau=2.0, top_m=4)
     assert not scan.fallback
     assert len(scan.keyframes) == 4
     assert all(20 <= i <= 26 for i in scan.keyframes), scan.keyframes  # motion happens on 21..26
@@ -113,14 +113,11 @@ def test_static_clip_falls_back_to_one_keyframe(tmp_path):
     assert scan.fallback and len(scan.keyframes) == 1
 
 
-def test_scan_video_transcodes_at_lower_fps_and_height(tmp_path):
+def test_scan_video_scores_the_sampled_frames_and_hashes(tmp_path):
     path = write_video(tmp_path / "fast.webm", clip_with_motion(num_frames=48), fps=24)
-    scan = scan_video(str(path), str(tmp_path / "out"), sample_fps=12, height=60, transcode=True, hash_file=True)
-    copy = probe(tmp_path / "out" / scan.media_file)
-    assert (copy.num_frames, copy.fps, copy.width, copy.height) == (24, 12.0, 80, 60)
-    assert scan.media_fps == 12.0 and scan.info.num_frames == 48 and len(scan.sha256) == 64
+    scan = scan_video(str(path), str(tmp_path / "out"), sample_fps=12, hash_file=True)
+    assert scan.info.num_frames == 48 and len(scan.sha256) == 64 and scan.media_file is None
     assert all(i % 2 == 0 for i in scan.keyframes)  # scored on the 12 fps frames, indexed in the original
-    assert (tmp_path / "out" / scan.thumbnail_file).stat().st_size > 0
 
 
 def test_scan_video_names_a_broken_file(tmp_path):

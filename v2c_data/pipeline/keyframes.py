@@ -180,9 +180,8 @@ class StreamingSelector:
         return [item[2] for item in chosen], [item[3] for item in chosen], fallback
 
 
-# ---- one pass over a video file: probe, (hash), keyframes, (playable copy, thumbnail) ----------------
+# ---- one pass over a video file: probe, (hash), keyframes --------------------------------------------
 KEYFRAME_DIR = "keyframes"
-MEDIA_NAME = "video.webm"
 THUMBNAIL_NAME = "thumbnail.jpg"
 
 
@@ -191,7 +190,8 @@ class VideoScan:
     """What one pass over a video produced; file names are relative to the ``out_dir`` it was given.
 
     ``keyframes`` are indices into the *original* video's decoded frames (scored on the frames sampled
-    at ``sample_fps``); ``media_fps`` is the frame rate of the playable copy (None if none was written).
+    at ``sample_fps``); ``media_fps`` is the frame rate of the playable copy (None if none was written:
+    :func:`scan_video` writes none, ingest's scan does).
     """
 
     info: video.VideoInfo
@@ -208,38 +208,21 @@ def scan_video(
     path: str,
     out_dir: str,
     sample_fps: float = 12.0,
-    height: int = 240,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    transcode: bool = False,
     hash_file: bool = False,
-    fourcc: str = video.WEBM_FOURCC,
 ) -> VideoScan:
     """Decode ``path`` once: count frames, score motion on the frames sampled at ``sample_fps`` (grayscale, full
-    resolution), keep the top-M as JPEGs under ``out_dir/keyframes/``; with ``transcode`` also write the WebM
-    copy (``fourcc`` VP80 or VP90, at ``sample_fps`` or the source's lower rate, ``height`` px) and a thumbnail.
+    resolution), keep the top-M as JPEGs under ``out_dir/keyframes/`` (and the sha256 with ``hash_file``).
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used.
     """
     out = Path(out_dir)
     selector = StreamingSelector(tau=tau, top_m=top_m)
-    writer = None
     with video.VideoReader(path) as reader:
-        try:
-            for index, frame in reader.frames(sample_fps=sample_fps):
-                if transcode:
-                    small = video.resize_to_height(frame, height)
-                    if writer is None:
-                        media_fps = min(float(sample_fps), reader.fps)
-                        size_wh = (small.shape[1], small.shape[0])
-                        writer = video.WebmWriter(out / MEDIA_NAME, media_fps, size_wh, fourcc=fourcc)
-                    writer.write(small)
-                selector.add(index, to_gray(frame), payload=frame)
-            info = reader.info()
-        except BaseException:
-            if writer is not None:
-                writer.abort()
-            raise
+        for index, frame in reader.frames(sample_fps=sample_fps):
+            selector.add(index, to_gray(frame), payload=frame)
+        info = reader.info()
     indices, frames, fallback = selector.result()
     keyframe_dir = out / KEYFRAME_DIR
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
@@ -247,20 +230,12 @@ def scan_video(
     names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
     for name, frame in zip(names, frames, strict=True):
         video.write_jpeg(out / name, frame)
-    thumbnail = None
-    if transcode:
-        writer.close()
-        thumbnail = THUMBNAIL_NAME
-        video.write_jpeg(out / thumbnail, video.resize_to_height(frames[len(frames) // 2], height))
     return VideoScan(
         info=info,
         keyframes=indices,
         keyframe_files=names,
         fallback=fallback,
         sha256=video.sha256_file(path) if hash_file else None,
-        media_file=MEDIA_NAME if transcode else None,
-        media_fps=min(float(sample_fps), info.fps) if transcode else None,
-        thumbnail_file=thumbnail,
     )
 
 
@@ -278,7 +253,6 @@ def fill_keyframes(
     jobs: int | None = 1,
     force: bool = False,
     sample_fps: float = 12.0,
-    height: int = 240,
     timeout_s: float | None = 300.0,
     progress: bool = True,
     executor: str = "local",
@@ -307,7 +281,7 @@ def fill_keyframes(
                 counts["missing"] += 1
                 continue
             out_dir = ws.clip_media_dir(row["clip_id"])
-            tasks.append((str(path), str(out_dir), sample_fps, height, tau, top_m, False, row["sha256"] is None))
+            tasks.append((str(path), str(out_dir), sample_fps, tau, top_m, row["sha256"] is None))
             todo.append(row)
         done: list[dict] = []
         with Progress(disable=not progress, transient=True) as bar:
