@@ -26,7 +26,7 @@ import torch
 from _common import Report, make_parser
 
 from v2c_data.pipeline.action import TSM, TemporalShift, temporal_shift
-from v2c_data.train import ExportClips
+from v2c_data.pipeline.action_test import ExportClips
 from v2c_data.video import write_video
 
 

@@ -229,7 +229,7 @@ def test_action_testing_on_ray_equals_local(ray_cluster, sample_workspace, tmp_p
     from v2c_data import schema
     from v2c_data.export import export_workspace
     from v2c_data.pipeline.action import TSM
-    from v2c_data.train import run_action_test
+    from v2c_data.pipeline.action_test import run_action_test
     from v2c_data.workspace import read_parquet
 
     export_dir = export_workspace(sample_workspace, "v1").path
