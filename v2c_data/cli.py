@@ -292,17 +292,29 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to listen on (0.0.0.0: every network).")
 @click.option("--port", default=7860, show_default=True, type=click.IntRange(1, 65535), help="Port to listen on.")
 @click.option("--auth", "auth_file", type=EXISTING_FILE,
-              help='users.json: {"name": "password" | "sha256:<hex>"}; every page and API call then needs a login.')
+              help='users.json: {"name": "password" | "sha256:<hex>"} or {"name": {"password": ..., "roles": '
+                   '["adjudicator"]}}; every page and API call then needs a login.')
 @click.option("--run", type=EXISTING_FILE, help="Predictions file to review (default: the newest in predictions/).")
 @click.option("--reviewer", help="Your name on every decision (without --auth; else the page asks and keeps it).")
+@click.option("--double-review", "double_review", type=click.FloatRange(0, 1), default=None,
+              help="Share of clips (0.1 = one in ten, by clip id, per split and primitive) queued blind to a second "
+                   "reviewer: the 'second_review' status filter. Default: workspace.json's review.double_review, "
+                   "else 0.")
+@click.option("--adjudicator", is_flag=True,
+              help="Without --auth: this page's reviewer may record adjudicated (final) decisions (key A). With --auth "
+                   'give users the role instead: {"ana": {"password": "...", "roles": ["adjudicator"]}}.')
 def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None,
-                   reviewer: str | None) -> None:  # fmt: skip
+                   reviewer: str | None, double_review: float | None, adjudicator: bool) -> None:  # fmt: skip
     """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT (keys: see the page's / drawer)."""
     from v2c_data.review.app import launch
 
     if reviewer is not None and auth_file is not None:
         raise click.UsageError("give --reviewer or --auth, not both (with --auth the login is the reviewer)")
-    launch(workspace, host=host, port=port, auth_file=auth_file, run=run, reviewer=reviewer)
+    if adjudicator and auth_file is not None:
+        raise click.UsageError('with --auth, give adjudicators the role in the users file ("roles": ["adjudicator"]), '
+                               "not --adjudicator")  # fmt: skip
+    launch(workspace, host=host, port=port, auth_file=auth_file, run=run, reviewer=reviewer, adjudicator=adjudicator,
+           double_review=double_review)  # fmt: skip
 
 
 # ---- v2c predict -----------------------------------------------------------------------------------

@@ -9,8 +9,10 @@
 
 Where a clip's ground truth comes from (:func:`ground_truth`, vectorised over the clips table):
 
-- its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted`` or ``corrected``
-  (``provenance = reviewed``, with reviewer, reviewed_at and revision);
+- its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted``, ``corrected`` or
+  ``adjudicated`` (``provenance = reviewed``, with reviewer, reviewed_at and revision); a clip's latest
+  ``adjudicated`` row that was not undone wins over later rows
+  (:func:`v2c_data.review.agreement.effective_decisions`), its adjudicator as the reviewer;
 - else, for a labelled clip (split train / test / test_novel / self), the command derived from its SSv2
   label in clips.parquet (``provenance = label``); a ``flagged`` clip keeps its label row, with the
   reviewer's note in ``flag_note``, and is listed in the card;
@@ -51,6 +53,8 @@ from v2c_data.errors import V2CError
 from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
 from v2c_data.workspace import Workspace, read_parquet, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+
+ADJUDICATED = "adjudicated"  # an adjudicator's final decision (v2c_data.review.agreement.ADJUDICATED)
 
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 CHART_NAME = "counts.png"
@@ -330,7 +334,12 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     decisions = schema.empty(DECISIONS)
     if ws.review_db_path.exists():
         with ReviewStore(ws.review_db_path) as store:
-            decisions = store.latest()
+            if store.has_status(ADJUDICATED):  # an adjudication wins over later rows (agreement's rule)
+                from v2c_data.review.agreement import effective_decisions
+
+                decisions = effective_decisions(store.to_table())
+            else:
+                decisions = store.latest()
     gt = ground_truth(clips, decisions)
     created_at = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 

@@ -60,7 +60,8 @@ def test_progress_is_kept_up_to_date_and_matches_the_store(ws: Workspace):
         assert progress == {
             "total": N,
             "reviewed": 3,
-            "by_status": {"unreviewed": N - 3, "accepted": 2, "corrected": 0, "rejected": 0, "flagged": 1},
+            "by_status": {"unreviewed": N - 3, "accepted": 2, "corrected": 0, "rejected": 0, "flagged": 1,
+                          "adjudicated": 0},
             "by_reviewer": {"ana": 3},
         }
         decided = {status: n for status, n in progress["by_status"].items() if n and status != "unreviewed"}

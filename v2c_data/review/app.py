@@ -19,6 +19,8 @@ FastAPI app under ``/v2c/api/``; every route re-checks its input on the server, 
 ``POST /v2c/api/queue``  ``{filters, page}``: one page of the queue list
 ``POST /v2c/api/compose`` ``{clip_id, action, object, preposition, target}``: the command the grammar gives
 ``POST /v2c/api/export`` ``{name, replace}``: export; an existing name is refused unless ``replace``
+``GET  /v2c/api/agreement`` the team-review summary (double-reviewed clips, kappa, exact match, clips
+                        waiting for adjudication), computed once per journal revision
 ======================= ==========================================================================
 
 Every answer carries ``notices`` (conflicts that overrode the caller's decisions since ``seen_notice``)
@@ -31,9 +33,19 @@ folders are blocked. SSv2 videos outside ``media/`` are hard-linked (or copied) 
 ``ws.clip_media_dir(clip_id)`` the first time their clip is shown; the source path comes from
 ``clips.parquet``, never from a request.
 
-With ``auth`` (``users.json``: ``{"ana": "password", "ben": "sha256:<hex of the password>"}``) every page
-and API call needs a login and the reviewer name is the login; ``reviewer`` fixes the name without a
-login; otherwise the page asks for a name and keeps it in the browser.
+With ``auth`` (``users.json``: ``{"ana": "password", "ben": "sha256:<hex of the password>"}``, or per user
+``{"password": "...", "roles": ["adjudicator"]}``) every page and API call needs a login and the reviewer name
+is the login; ``reviewer`` fixes the name without a login; otherwise the page asks for a name and keeps it
+in the browser.
+
+Team review (rules in :mod:`v2c_data.review.agreement`): with ``double_review`` (a share, 0.1 = one clip in
+ten) the sampled clips judged once wait in each other reviewer's ``second_review`` queue, and whoever is not
+their first reviewer sees them **blind**: the view holds no decision (no history, revision, status, reviewer,
+note; the fields start from the prediction or label), and the server saves the second judgement with the
+revision it hid as ``base_revision``, so it is no stale-view conflict. An adjudicator (role ``adjudicator`` in
+the users file, or every user of an app started with ``adjudicator=True`` without a login) sees every
+judgement of a clip of the ``adjudicate`` queue side by side and records the final one (kind ``adjudicate``,
+status ``adjudicated``); anyone else is refused with a 403.
 
 >>> import tempfile
 >>> from v2c_data.workspace import Workspace
@@ -60,7 +72,8 @@ from v2c_data import schema
 from v2c_data.commands import PREPOSITIONS
 from v2c_data.errors import V2CError
 from v2c_data.objects import vocabulary
-from v2c_data.review.queue import FILTER_STATUSES, ORDERS, Claims, QueueFilter, ReviewQueue
+from v2c_data.review.agreement import blind_view
+from v2c_data.review.queue import FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
 from v2c_data.review.store import NewNameError, ReviewStore, normalize_fields
 from v2c_data.workspace import Workspace, WorkspaceError, atomic_path
 
@@ -69,7 +82,7 @@ STATIC_FILES = {"review.js": "text/javascript", "review.css": "text/css"}
 API = "/v2c/api"
 PAGE_SIZE = 25
 DECISION_KINDS = {"accept": "accepted", "correct": "accepted", "reject": "rejected", "flag": "flagged",
-                  "skip": "skipped"}  # fmt: skip
+                  "skip": "skipped", "adjudicate": "adjudicated"}  # fmt: skip
 """Decision buttons (API ``kind``) and the status they store (accept/correct: ``corrected`` when edited)."""
 KEYS: tuple[tuple[str, str], ...] = (
     ("Enter", "accept the fields shown (stored as a correction when you changed them)"),
@@ -82,6 +95,7 @@ KEYS: tuple[tuple[str, str], ...] = (
     ("1 … 0", "action: " + ", ".join(f"{(i + 1) % 10} {a}" for i, a in enumerate(schema.PRIMITIVES))),
     ("O / T / N", "edit the object / target / note"),
     ("Esc", "leave a text field (the keys above work again)"),
+    ("A", "adjudicate: record the fields shown as the final decision (adjudicators only)"),
     ("Ctrl+Z", "undo your last decision"),
     ("Space", "play / pause"),
     (", / .", "one frame back / forward"),
@@ -102,8 +116,22 @@ class ApiError(V2CError):
 
 
 # ---- login -------------------------------------------------------------------------------------------
+ROLES: tuple[str, ...] = ("adjudicator",)
+"""Roles a user of the ``--auth`` file may have (``adjudicator``: may record ``adjudicated`` decisions)."""
+
+
 def load_users(path: str | os.PathLike) -> dict[str, str]:
-    """Read ``users.json`` (``{"name": "password" | "sha256:<hex>"}``); raise WorkspaceError naming the file."""
+    """The passwords of ``users.json`` (``{"name": "password" | "sha256:<hex>"}``, or per user
+    ``{"password": ..., "roles": [...]}``); raise WorkspaceError naming the file."""
+    return {name: secret for name, (secret, _) in _read_users(path).items()}
+
+
+def load_roles(path: str | os.PathLike) -> dict[str, frozenset[str]]:
+    """The roles of each user of ``users.json`` (empty for the plain ``"name": "password"`` form)."""
+    return {name: roles for name, (_, roles) in _read_users(path).items()}
+
+
+def _read_users(path: str | os.PathLike) -> dict[str, tuple[str, frozenset[str]]]:
     path = Path(path)
     try:
         users = json.loads(path.read_text(encoding="utf-8"))
@@ -111,10 +139,24 @@ def load_users(path: str | os.PathLike) -> dict[str, str]:
         raise WorkspaceError(f"{path}: unreadable users file ({err})") from err
     if not isinstance(users, dict) or not users:
         raise WorkspaceError(f'{path}: expected a JSON object {{"name": "password", ...}} with at least one user')
-    for name, secret in users.items():
+    out = {}
+    for name, entry in users.items():
+        roles: object = []
+        if isinstance(entry, dict):
+            unknown = sorted(set(entry) - {"password", "roles"})
+            if unknown:
+                raise WorkspaceError(f'{path}: user {name!r}: unknown key {unknown[0]!r} '
+                                     '(expected "password", "roles")')
+            secret, roles = entry.get("password"), entry.get("roles", [])
+        else:
+            secret = entry
         if not name.strip() or not name.isprintable() or not isinstance(secret, str) or not secret:
             raise WorkspaceError(f"{path}: user {name!r}: name must be printable text and password a non-empty string")
-    return users
+        if not isinstance(roles, list) or any(r not in ROLES for r in roles):
+            raise WorkspaceError(f"{path}: user {name!r}: roles must be a list of {', '.join(ROLES)}, got "
+                                 f"{str(roles)[:60]}")  # fmt: skip
+        out[name] = (secret, frozenset(roles))
+    return out
 
 
 def check_login(users: dict[str, str]) -> Callable[[str, str], bool]:
@@ -217,14 +259,25 @@ class ReviewApp:
     """
 
     def __init__(self, ws: Workspace, *, run: str | os.PathLike | None = None, auth: dict[str, str] | None = None,
-                 reviewer: str | None = None):  # fmt: skip
+                 reviewer: str | None = None, roles: dict[str, frozenset[str]] | None = None,
+                 adjudicator: bool = False, double_review: float = 0.0):  # fmt: skip
         self.ws = ws
         ws.media_dir.mkdir(parents=True, exist_ok=True)
         self.store = ReviewStore.open(ws)
-        self.queue = ReviewQueue(ws, self.store, run=run)
+        self.queue = ReviewQueue(ws, self.store, run=run, double_review=double_review)
         self.claims = Claims()
         self.auth = auth
+        self.roles = roles or {}
+        self.everyone_adjudicates = adjudicator and auth is None
         self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
+        self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> revision hidden from them
+        self._agreement: tuple[int, dict] | None = None
+
+    def is_adjudicator(self, reviewer: str | None) -> bool:
+        """Whether ``reviewer`` may record ``adjudicated`` decisions (and sees every judgement side by side)."""
+        if self.auth is not None:
+            return reviewer is not None and "adjudicator" in self.roles.get(reviewer, ())
+        return self.everyone_adjudicates
 
     def close(self) -> None:
         self.store.close()
@@ -244,8 +297,10 @@ class ReviewApp:
         return name
 
     @staticmethod
-    def filter_of(raw: object) -> QueueFilter:
-        """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value."""
+    def filter_of(raw: object, reviewer: str | None = None) -> QueueFilter:
+        """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value.
+
+        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own)."""
         raw = raw if isinstance(raw, dict) else {}
 
         def pick(name, allowed):
@@ -256,13 +311,15 @@ class ReviewApp:
                 raise ApiError(f"{name} filter {str(value)[:40]!r} is not one of {', '.join(allowed)}")
             return value
 
+        status = pick("status", FILTER_STATUSES)
         return QueueFilter(
             split=pick("split", schema.SPLITS),
             primitive=pick("primitive", schema.PRIMITIVES),
             object_set=pick("object_set", schema.OBJECT_SETS),
-            status=pick("status", FILTER_STATUSES),
+            status=status,
             disagree=raw.get("disagree") is True,
             order=pick("order", ORDERS) or "uncertainty",
+            reviewer=reviewer if status == SECOND_REVIEW else None,
         )
 
     def _check_clip(self, clip_id: object) -> str:
@@ -292,6 +349,12 @@ class ReviewApp:
         history = self.store.history(clip_id)
         effective = next((d for d in reversed(history) if d.status != "skipped"), None)
         fields = suggestion(clip, prediction)
+        adjudicate = self.queue.team().adjudicate.get(clip_id) if self.is_adjudicator(reviewer) else None
+        first = None if adjudicate else self.queue.blind_for(clip_id, reviewer)
+        if first is not None:  # a blind second review: nothing of the first decision goes to the page
+            if reviewer:
+                self._blind_base[(reviewer, clip_id)] = revision
+            history, effective, status, revision = [], None, SECOND_REVIEW, None
         if effective is not None and effective.action:
             fields = {k: getattr(effective, k) for k in ("action", "object", "preposition", "target", "command")}
             fields["source"] = f"decision {effective.revision}"
@@ -305,7 +368,7 @@ class ReviewApp:
         selections = _selections(prediction)
         for sel in selections:
             sel["crop"] = media_url(self.ws, sel["crop"])
-        return {
+        shown = {
             "clip": clip_id,
             "revision": revision,
             "status": status,
@@ -333,7 +396,22 @@ class ReviewApp:
             "history": [d.to_dict() for d in reversed(history)],
             "order_note": note,
             "message": message,
+            "adjudicate": adjudicate,
         }
+        if first is not None:
+            return self._blind(shown, clip_id, clip, prediction)
+        return shown
+
+    def _blind(self, shown: dict, clip_id: str, clip: dict, prediction: dict | None) -> dict:
+        """``shown`` with nothing of the clip's decisions (:func:`blind_view`), checked against every judgement."""
+        allowed = {clip.get("command"), (prediction or {}).get("command")} - {None}
+        blind = blind_view(shown)
+        for decision in self.store.history(clip_id):
+            blind = blind_view(blind, decision.to_dict(), allowed)  # raises if anything of it is still shown
+        predicted = blind.get("predicted")
+        if predicted is not None and prediction is not None:
+            predicted["status"] = prediction.get("status")  # the prediction's own status, not a decision's
+        return {**blind, "status": SECOND_REVIEW, "revision": None, "history": [], "blind": True}
 
     def _held_for(self, reviewer: str | None) -> Callable[[str], bool] | None:
         return (lambda clip_id: self.claims.held_by_other(clip_id, reviewer)) if reviewer else None
@@ -379,6 +457,13 @@ class ReviewApp:
         f = self.filter_of(body.get("filters"))
         base = self._revision(body.get("base_revision"), "base_revision")
         status = DECISION_KINDS[kind]
+        if status == "adjudicated" and not self.is_adjudicator(reviewer):
+            how = ("give your user the role in the --auth file ({\"name\": {\"password\": ..., \"roles\": "
+                   "[\"adjudicator\"]}})" if self.auth is not None else "start v2c review with --adjudicator")
+            raise ApiError(f"{reviewer} is not an adjudicator: only the adjudicator role records the final decision "
+                           f"of a clip ({how}); accept, correct, reject or flag it instead", 403)  # fmt: skip
+        if base is None and (reviewer, clip_id) in self._blind_base:
+            base = self._blind_base[(reviewer, clip_id)]  # the revision the blind view hid: no stale-view conflict
         texts = {}
         for name in ("action", "object", "preposition", "target", "note", "decision_id"):
             value = body.get(name)
@@ -399,6 +484,9 @@ class ReviewApp:
             if composed["error"]:
                 raise ApiError(composed["error"])
             status = "accepted" if composed["command"] == suggested["command"] else "corrected"
+        if status == "adjudicated" and not (fields["action"] and fields["object"]):
+            raise ApiError(f"clip {clip_id}: an adjudicated decision needs an action and an object: pick the "
+                           "judgement to keep (or type the right one), then A")  # fmt: skip
         if status == "skipped" or (status == "rejected" and not fields["action"]):
             fields = dict.fromkeys(fields)
         own_names = {clip.get("object"), clip.get("target"), suggested["object"], suggested["target"]} - {None}
@@ -410,6 +498,7 @@ class ReviewApp:
             raise ApiError(str(err), 409, new_names=err.names) from err
         except V2CError as err:
             raise ApiError(str(err)) from err
+        self._blind_base.pop((reviewer, clip_id), None)
         self.queue.refresh()
         what = f"{decision.status} {decision.command}" if decision.command else decision.status
         saved = {"clip": clip_id, "revision": decision.revision, "status": decision.status, "command": decision.command,
@@ -455,13 +544,27 @@ class ReviewApp:
         return {"saved": saved, "view": self.view(decision.clip_id, f, reviewer)}
 
     # ---- lists and export ------------------------------------------------------------------------
-    def queue_page(self, f: QueueFilter, page: object) -> dict:
+    def queue_page(self, f: QueueFilter, page: object, viewer: str | None = None) -> dict:
         if isinstance(page, bool) or not isinstance(page, int) or not 1 <= page <= MAX_INT:
             raise ApiError(f"page must be a number from 1, got {str(page)[:40]}")
-        rows, total = self.queue.page(f, (page - 1) * PAGE_SIZE, PAGE_SIZE)
+        rows, total = self.queue.page(f, (page - 1) * PAGE_SIZE, PAGE_SIZE, viewer=viewer)
         pages = max(1, -(-total // PAGE_SIZE))
         return {"rows": rows, "total": total, "page": min(page, pages), "pages": pages,
                 "order_note": self.queue.order_note(f)}  # fmt: skip
+
+    def agreement(self) -> dict:
+        """The progress panel's team-review summary; computed once per journal revision (never on a save)."""
+        from v2c_data.review.agreement import team_review
+
+        head = self.store.head_revision()
+        if self._agreement is None or self._agreement[0] != head:
+            result = team_review(self.ws)
+            o = result.overall
+            summary = {"double_reviewed": result.double_reviewed, "kappa": o.kappa, "kappa_low": o.kappa_low,
+                       "kappa_high": o.kappa_high, "exact_match": o.exact_match, "adjudicate": result.adjudicate,
+                       "double_review_share": self.queue.double_review, "revision": head}  # fmt: skip
+            self._agreement = (head, summary)
+        return self._agreement[1]
 
     def progress(self, reviewer: str | None) -> dict:
         progress = self.queue.progress()
@@ -499,6 +602,8 @@ class ReviewApp:
             "orders": list(ORDERS),
             "vocabulary": vocabulary().names,
             "keys": [list(k) for k in KEYS],
+            "adjudicator": self.is_adjudicator(login if self.auth is not None else self.fixed_reviewer),
+            "double_review": self.queue.double_review,
             "speeds": list(SPEEDS),
         }
 
@@ -546,14 +651,17 @@ class ReviewApp:
             return {**answer, "reviewer": reviewer, "progress": self.progress(reviewer),
                     "notices": self.notices(reviewer, body.get("seen_notice")) if reviewer else []}  # fmt: skip
 
-        def view(body, login):  # looking needs no name (a decision does)
+        def viewer(body, login) -> str | None:  # looking needs no name (a decision does)
             typed = body.get("reviewer")
             named = self.auth is not None or self.fixed_reviewer or (isinstance(typed, str) and typed.strip())
-            reviewer = self.reviewer_of(typed, login) if named else None
+            return self.reviewer_of(typed, login) if named else None
+
+        def view(body, login):
+            reviewer = viewer(body, login)
             step = body.get("step", 0)
             if step not in (-1, 0, 1):
                 raise ApiError(f"step must be -1, 0 or 1, got {str(step)[:20]}")
-            shown = self.step(body.get("clip_id"), step, self.filter_of(body.get("filters")), reviewer)
+            shown = self.step(body.get("clip_id"), step, self.filter_of(body.get("filters"), reviewer), reviewer)
             return with_extras(reviewer, body, {"view": shown})
 
         def decide(body, login):
@@ -565,7 +673,8 @@ class ReviewApp:
             return with_extras(reviewer, body, self.undo(body, reviewer))
 
         def queue(body, login):
-            return self.queue_page(self.filter_of(body.get("filters")), body.get("page", 1))
+            reviewer = viewer(body, login)
+            return self.queue_page(self.filter_of(body.get("filters"), reviewer), body.get("page", 1), reviewer)
 
         def compose(body, login):
             return self.compose(*(body.get(k) for k in ("clip_id", "action", "object", "preposition", "target")))
@@ -582,6 +691,7 @@ class ReviewApp:
         route("/export", export)
         route("/config", lambda body, login: self.config(login), "GET")
         route("/ping", lambda body, login: {"ok": True}, "GET")
+        route("/agreement", lambda body, login: self.agreement(), "GET")
 
         async def static(name: str):
             if name not in STATIC_FILES:
@@ -597,6 +707,15 @@ class ReviewApp:
         return demo
 
 
+def double_review_setting(ws: Workspace) -> float:
+    """``workspace.json``'s ``review.double_review`` share (0 when unset); WorkspaceError when not 0-1."""
+    setting = (ws.load_meta().get("review") or {}).get("double_review", 0)
+    if isinstance(setting, bool) or not isinstance(setting, int | float) or not 0 <= setting <= 1:
+        raise WorkspaceError(f"{ws.meta_path}: review.double_review {setting!r}: expected a share from 0 to 1 "
+                             "(0.1 = one clip in ten)")  # fmt: skip
+    return float(setting)
+
+
 HEAD = '<link rel="stylesheet" href="/v2c/static/review.css"><script src="/v2c/static/review.js" defer></script>'
 
 
@@ -608,14 +727,22 @@ def launch(
     auth_file: str | os.PathLike | None = None,
     run: str | os.PathLike | None = None,
     reviewer: str | None = None,
+    adjudicator: bool = False,
+    double_review: float | None = None,
     block: bool = True,
 ) -> tuple[gr.Blocks, ReviewApp]:
     """Start the review UI of ``workspace`` on ``host:port`` (127.0.0.1 by default: this machine only).
 
-    With ``block`` False it returns at once (tests, benchmarks); close with ``demo.close()``.
+    With ``block`` False it returns at once (tests, benchmarks); close with ``demo.close()``. ``double_review``
+    None takes the workspace setting (``workspace.json``: ``{"review": {"double_review": 0.1}}``), else 0.
     """
     users = load_users(auth_file) if auth_file else None
-    app = ReviewApp(Workspace.open(workspace), run=run, auth=users, reviewer=reviewer)
+    roles = load_roles(auth_file) if auth_file else None
+    ws = Workspace.open(workspace)
+    if double_review is None:
+        double_review = double_review_setting(ws)
+    app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
+                    double_review=double_review)  # fmt: skip
     demo = app.build()
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")

@@ -15,10 +15,14 @@ says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command 
 label-derived one (both present).
 
 The default queue (no split and no status filter) holds reviewable clips only: ``excluded`` clips and
-``rejected`` ones are shown only when the split or status filter names them. Status ``conflict`` is the
-adjudication queue: clips whose effective decision was saved from a stale view. :class:`Claims` keeps two
-reviewers from starting on the same clip: a clip shown to one reviewer is skipped for the others for a
-few minutes.
+``rejected`` ones are shown only when the split or status filter names them. Status ``conflict`` lists
+clips whose effective decision was saved from a stale view. Two status filters are modes of team review
+(:mod:`v2c_data.review.agreement` holds their rules): ``second_review`` is the reviewer's own blind double-review
+queue (the deterministic share of clips sampled for a second review, judged once, by someone else), and
+``adjudicate`` lists clips with a conflict or a double-review disagreement that no adjudicator has settled.
+Both are computed from the journal once per journal revision (:meth:`ReviewQueue.team`), never per save.
+:class:`Claims` keeps two reviewers from starting on the same clip: a clip shown to one reviewer is skipped
+for the others for a few minutes.
 
 >>> import tempfile
 >>> from v2c_data import schema
@@ -50,15 +54,20 @@ import pyarrow.compute as pc
 
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.runs import latest_run, load_run_file
+from v2c_data.review.agreement import adjudicate_set, double_review_sample, journal_frame, judgements
 from v2c_data.review.store import ReviewStore
 from v2c_data.workspace import Workspace
 
-QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged")
+QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
 """A clip's queue status; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
 
 ADJUDICATION = "conflict"
-FILTER_STATUSES: tuple[str, ...] = (*QUEUE_STATUSES, ADJUDICATION)
-"""What the status filter offers: a queue status, or ``conflict`` (saved from a stale view: adjudicate)."""
+SECOND_REVIEW = "second_review"
+ADJUDICATE = "adjudicate"
+TEAM_MODES: tuple[str, ...] = (SECOND_REVIEW, ADJUDICATE)
+FILTER_STATUSES: tuple[str, ...] = (*QUEUE_STATUSES, ADJUDICATION, *TEAM_MODES)
+"""What the status filter offers: a queue status, ``conflict`` (saved from a stale view), ``second_review``
+(your blind double-review queue) or ``adjudicate`` (conflicts and double-review disagreements to settle)."""
 CLAIM_SECONDS = 300.0  # how long a clip shown to one reviewer is skipped for the others
 
 ORDERS: tuple[str, ...] = ("uncertainty", "id")
@@ -83,6 +92,7 @@ class QueueFilter:
     status: str | None = None
     disagree: bool = False
     order: str = "uncertainty"
+    reviewer: str | None = None  # whose ``second_review`` queue (each reviewer's is their own)
 
 
 def _strings(column: pa.ChunkedArray) -> np.ndarray:
@@ -103,7 +113,8 @@ class ReviewQueue:
     row it shows from ``clips`` / ``predictions`` (Arrow tables kept here).
     """
 
-    def __init__(self, ws: Workspace, store: ReviewStore, run: str | Path | None = None):
+    def __init__(self, ws: Workspace, store: ReviewStore, run: str | Path | None = None, *,
+                 double_review: float = 0.0, seed: int = 0):  # fmt: skip
         self.ws = ws
         self.store = store
         self._lock = threading.Lock()
@@ -157,6 +168,13 @@ class ReviewQueue:
         self._reviewed_by: Counter[str] = Counter()  # reviewer -> clips whose effective decision is theirs
         self._seen_revision = 0
         self._cache: dict[QueueFilter, tuple[np.ndarray, np.ndarray]] = {}
+        self.double_review = double_review
+        self._sampled = np.zeros(n, dtype=bool)  # clips queued for a second review
+        if double_review:
+            sample = double_review_sample(self.clips, double_review, seed)
+            self._sampled[[self._row_of[c] for c in sample]] = True
+        self._team: TeamState | None = None
+        self._team_lock = threading.Lock()
         self._load_statuses()
 
     # ---- loading -------------------------------------------------------------------------------
@@ -216,8 +234,25 @@ class ReviewQueue:
                 self._seen_revision = rows[-1][3]
                 self._cache.clear()
 
+    # ---- team review ---------------------------------------------------------------------------
+    def team(self) -> TeamState:
+        """Second-review and adjudicate state of the journal's head revision (recomputed only when it moved)."""
+        head = self.store.head_revision()
+        with self._team_lock:
+            if self._team is None or self._team.head != head:
+                self._team = TeamState.of(self.store, head, self._sampled, self.clip_ids, self._row_of)
+            return self._team
+
+    def blind_for(self, clip_id: str, reviewer: str | None) -> str | None:
+        """The first reviewer of ``clip_id`` when ``reviewer`` may only see it blind (a pending second review
+        of someone else's judgement; no name counts as someone else), else None."""
+        if not self.double_review or not self.has_clip(clip_id) or not self._sampled[self._row_of[clip_id]]:
+            return None
+        first = self.team().first[self._row_of[clip_id]]
+        return first if first is not None and first != reviewer else None
+
     # ---- queries -------------------------------------------------------------------------------
-    def _mask(self, f: QueueFilter) -> np.ndarray:
+    def _mask(self, f: QueueFilter, team: TeamState | None = None) -> np.ndarray:
         """Which rows match ``f`` now (the caller holds the lock, after :meth:`refresh`)."""
         mask = np.ones(len(self.clip_ids), dtype=bool)
         for name, (code_of, codes) in self._filter_codes.items():
@@ -229,6 +264,10 @@ class ReviewQueue:
             mask &= codes != split_codes.get("excluded", -1)
         if f.status == ADJUDICATION:
             mask &= self._conflict
+        elif f.status == SECOND_REVIEW:  # sampled, judged once, by someone else than f.reviewer
+            mask &= (team.first != None) & (team.first != f.reviewer)  # noqa: E711 - elementwise on objects
+        elif f.status == ADJUDICATE:
+            mask &= team.to_adjudicate
         elif f.status:
             if f.status not in QUEUE_STATUSES:
                 raise QueueError(f"status filter {f.status!r} is not one of {', '.join(FILTER_STATUSES)}")
@@ -247,11 +286,12 @@ class ReviewQueue:
         if f.order not in self._orders:
             raise QueueError(f"order {f.order!r} is not one of {', '.join(ORDERS)}")
         self.refresh()
+        team = self.team() if f.status in TEAM_MODES else None
         with self._lock:
             cached = self._cache.get(f)
             if cached is None:
                 order = self._orders[f.order]
-                positions = order[self._mask(f)[order]]
+                positions = order[self._mask(f, team)[order]]
                 cached = (positions, self._ranks[f.order][positions])
                 if len(self._cache) >= _CACHED_QUEUES:
                     self._cache.pop(next(iter(self._cache)))
@@ -271,12 +311,21 @@ class ReviewQueue:
         end = None if limit is None else offset + limit
         return [str(x) for x in self.clip_ids[positions[offset:end]]]
 
-    def page(self, f: QueueFilter, offset: int, limit: int) -> tuple[list[dict], int]:
-        """One page of queue rows (clip id, split, label command, prediction, score, status) and the total."""
+    def page(self, f: QueueFilter, offset: int, limit: int, viewer: str | None = None) -> tuple[list[dict], int]:
+        """One page of queue rows (clip id, split, label command, prediction, score, status) and the total.
+
+        A clip ``viewer`` may only see blind (:meth:`blind_for`) shows status ``second_review`` and no reviewer.
+        """
         positions = self._positions(f)
         rows = []
         for row in positions[offset : offset + limit]:
             score = self._score[row]
+            if self.blind_for(str(self.clip_ids[row]), viewer):
+                rows.append({"clip_id": str(self.clip_ids[row]), "split": self._split[row],
+                             "primitive": self._primitive[row], "score": None if np.isnan(score) else
+                             round(float(score), 3), "score_source": self._score_source[row],
+                             "status": SECOND_REVIEW, "reviewer": None, "conflict": False})  # fmt: skip
+                continue
             rows.append({
                 "clip_id": str(self.clip_ids[row]),
                 "split": self._split[row],
@@ -374,6 +423,40 @@ class ReviewQueue:
             "by_status": dict(zip(QUEUE_STATUSES, counts, strict=True)),
             "by_reviewer": dict(sorted(people.items())),
         }
+
+
+@dataclass(frozen=True)
+class TeamState:
+    """What double review and adjudication need from the journal at revision ``head``, per clip row.
+
+    ``first``: the one reviewer who judged a sampled clip (None when the clip is not sampled, or judged by
+    nobody or by two or more); ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries
+    (every judgement side by side) by clip id.
+    """
+
+    head: int
+    first: np.ndarray
+    to_adjudicate: np.ndarray
+    adjudicate: dict[str, dict]
+
+    @classmethod
+    def of(cls, store: ReviewStore, head: int, sampled: np.ndarray, clip_ids: np.ndarray,
+           row_of: dict[str, int]) -> TeamState:  # fmt: skip
+        n = len(clip_ids)
+        first = np.full(n, None, dtype=object)
+        to_adjudicate = np.zeros(n, dtype=bool)
+        if head == 0:
+            return cls(head, first, to_adjudicate, {})
+        frame = journal_frame(store.to_table())
+        marks = judgements(frame)
+        judged = marks.groupby("clip_id")["reviewer"].agg(list)
+        for clip_id, names in judged.items():
+            row = row_of.get(clip_id)
+            if row is not None and sampled[row] and len(names) == 1:
+                first[row] = names[0]
+        entries = {e["clip_id"]: e for e in adjudicate_set(frame, marks) if e["clip_id"] in row_of}
+        to_adjudicate[[row_of[c] for c in entries]] = True
+        return cls(head, first, to_adjudicate, entries)
 
 
 class Claims:

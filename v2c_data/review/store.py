@@ -8,7 +8,7 @@ updated or deleted. The **effective decision** of a clip is its latest row whose
 revision   monotonic integer id of the row (SQLite rowid, AUTOINCREMENT: never reused)
 clip_id    a clip of the workspace (checked on write)
 reviewer   who decided (from the UI login); stripped, 1-100 printable characters
-status     accepted | corrected | rejected | flagged | skipped | undone (see :data:`STATUSES`)
+status     accepted | corrected | rejected | flagged | skipped | undone | adjudicated (:data:`STATUSES`)
 action     one of the ten primitives; required for accepted / corrected, optional otherwise
 object     canonical object name (free text goes through :func:`v2c_data.objects.normalize`)
 preposition, target   kept only for transfer primitives with a target (grammar of :mod:`v2c_data.commands`)
@@ -32,8 +32,10 @@ Statuses: ``accepted`` (the shown command is right), ``corrected`` (the fields w
 ``rejected`` (the clip is unusable: left out of exports), ``flagged`` (needs a second look, listed in the
 export's card), ``skipped`` (recorded for the audit trail, but never changes the effective decision),
 ``undone`` (written only by :meth:`ReviewStore.undo_last` when the undone decision had no predecessor:
-the clip is unreviewed again). Undo is append-only too: :meth:`ReviewStore.undo_last` appends a copy of
-the state before the reviewer's last decision.
+the clip is unreviewed again), ``adjudicated`` (an adjudicator's final decision after a conflict or a
+double-review disagreement: fields like ``corrected``; the export takes it over later rows, see
+:func:`v2c_data.review.agreement.effective_decisions`). Undo is append-only too:
+:meth:`ReviewStore.undo_last` appends a copy of the state before the reviewer's last decision.
 
 Names: object and target text must be letters, spaces, hyphens and apostrophes only, at most
 :data:`MAX_NAME_WORDS` words and :data:`MAX_NAME_CHARS` characters (checked before normalising, so
@@ -94,13 +96,14 @@ from v2c_data.schema import PRIMITIVES
 if TYPE_CHECKING:
     from v2c_data.workspace import Workspace
 
-STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped", "undone")
+STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped", "undone", "adjudicated")
 """Every status a journal row may have."""
 
-RECORD_STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped")
-"""Statuses :meth:`ReviewStore.record` accepts (``undone`` is written only by ``undo_last``)."""
+RECORD_STATUSES: tuple[str, ...] = ("accepted", "corrected", "rejected", "flagged", "skipped", "adjudicated")
+"""Statuses :meth:`ReviewStore.record` accepts (``undone`` is written only by ``undo_last``; the review UI lets
+only the adjudicator role record ``adjudicated``)."""
 
-GROUND_TRUTH_STATUSES: frozenset[str] = frozenset({"accepted", "corrected"})
+GROUND_TRUTH_STATUSES: frozenset[str] = frozenset({"accepted", "corrected", "adjudicated"})
 """Statuses whose fields are the clip's ground truth (they need an action and an object)."""
 
 MAX_REVIEWER_CHARS = 100
@@ -702,6 +705,12 @@ class ReviewStore:
             by_reviewer.setdefault(reviewer, {})[status] = n
         return {"reviewed": sum(by_status.values()), "decisions": total_rows, "by_status": by_status,
                 "by_reviewer": by_reviewer}  # fmt: skip
+
+    def has_status(self, status: str) -> bool:
+        """Whether any journal row has ``status`` (the export checks for ``adjudicated`` rows this way)."""
+        with self._read_lock:
+            return self._reader.execute("SELECT 1 FROM decisions WHERE status = ? LIMIT 1", (status,)).fetchone() \
+                is not None  # fmt: skip
 
     def to_table(self) -> pa.Table:
         """Every journal row, oldest first, as a :data:`DECISIONS` table."""
