@@ -270,7 +270,7 @@ class ReviewApp:
         self.roles = roles or {}
         self.everyone_adjudicates = adjudicator and auth is None
         self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
-        self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> revision hidden from them
+        self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
         self._agreement: tuple[int, dict] | None = None
 
     def is_adjudicator(self, reviewer: str | None) -> bool:
@@ -463,7 +463,9 @@ class ReviewApp:
             raise ApiError(f"{reviewer} is not an adjudicator: only the adjudicator role records the final decision "
                            f"of a clip ({how}); accept, correct, reject or flag it instead", 403)  # fmt: skip
         if base is None and (reviewer, clip_id) in self._blind_base:
-            base = self._blind_base[(reviewer, clip_id)]  # the revision the blind view hid: no stale-view conflict
+            # a blind second review saw no decision on purpose: it is saved on the revision its view hid, so
+            # only a save by someone else since then makes it a stale-view conflict
+            base = self._blind_base[(reviewer, clip_id)]
         texts = {}
         for name in ("action", "object", "preposition", "target", "note", "decision_id"):
             value = body.get(name)

@@ -11,6 +11,7 @@
     <button id="v2c-drawer-button" tabindex="-1" title="filters, export and keys (/)">☰ Filters &amp; export (/)</button>
     <label>Reviewer <input id="v2c-reviewer" maxlength="100" autocomplete="off"></label>
     <span id="v2c-progress"></span>
+    <span id="v2c-agreement" title="team review (click to refresh): double-reviewed clips, Cohen's kappa on actions, exact match on commands, clips waiting for adjudication"></span>
   </div>
   <div class="v2c-main">
     <div class="v2c-col">
@@ -42,6 +43,7 @@
       <div id="v2c-excluded" class="v2c-hidden"></div>
       <div class="v2c-cmd">Predicted: <b id="v2c-predicted"></b> <span class="v2c-small" id="v2c-score"></span></div>
       <div class="v2c-cmd">Label: <b id="v2c-label"></b> <span class="v2c-small" id="v2c-label-text"></span></div>
+      <div id="v2c-team" class="v2c-hidden"></div>
       <div id="v2c-actions"></div>
       <div class="v2c-fields">
         <label>Object (O)<input id="v2c-object" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
@@ -57,6 +59,8 @@
         <button id="v2c-reject" class="stop" data-kind="reject">Reject (R)</button>
         <button id="v2c-flag" data-kind="flag">Flag (F)</button>
         <button id="v2c-skip" data-kind="skip">Skip (S)</button>
+        <button id="v2c-adjudicate" class="v2c-hidden" data-kind="adjudicate"
+          title="record the fields shown as the clip's final decision">Adjudicate (A)</button>
       </div>
       <div class="v2c-buttons">
         <button id="v2c-undo" data-do="undo">Undo (Ctrl+Z)</button>
@@ -71,7 +75,7 @@
       <label>Split<select data-filter="split"></select></label>
       <label>Action<select data-filter="primitive"></select></label>
       <label>Object set<select data-filter="object_set"></select></label>
-      <label>Status (conflict: adjudicate)<select data-filter="status"></select></label>
+      <label>Status or mode (second_review: your blind double reviews · adjudicate: to settle)<select data-filter="status"></select></label>
       <label>Order<select data-filter="order"></select></label>
       <label class="inline"><input type="checkbox" data-filter="disagree"> prediction disagrees with label</label>
       <b>Export ground truth</b>
@@ -141,7 +145,8 @@
     }
     text($('v2c-clip'), view.clip);
     text($('v2c-where'), view.where);
-    text($('v2c-clip-status'), view.status + (view.revision ? ` (revision ${view.revision})` : ''));
+    text($('v2c-clip-status'), view.blind ? 'second review (blind)'
+      : view.status + (view.revision ? ` (revision ${view.revision})` : ''));
     const ex = $('v2c-excluded');
     ex.classList.toggle('v2c-hidden', !view.excluded_reason);
     text(ex, view.excluded_reason ? `Excluded (${view.excluded_reason}): not in the default queue; accepting or ` +
@@ -167,7 +172,8 @@
     $('v2c-note').value = '';
     showCommand(f.command, null, {});
     showVideo(view, previous);
-    showHistory(view.history);
+    showHistory(view.history, view.blind);
+    showTeam(view);
     showStrip(view);
     history.replaceState(null, '', `?clip=${encodeURIComponent(view.clip)}`);
     $('v2c-stage').dataset.clip = view.clip;
@@ -228,9 +234,10 @@
     }
   }
 
-  function showHistory(rows) {
+  function showHistory(rows, blind) {
     const box = $('v2c-history');
     box.replaceChildren();
+    if (blind) { text(box, 'Blind second review: earlier decisions of this clip are hidden. Decide on your own.'); return; }
     if (!rows.length) { text(box, 'No decision yet.'); return; }
     const table = document.createElement('table');
     const head = table.insertRow();
@@ -246,6 +253,27 @@
         text(tr.insertCell(), v);
       }
       if (d.conflict) tr.cells[6].className = 'v2c-conflict';
+    }
+    box.appendChild(table);
+  }
+
+  // The clip panel's team-review box: the blind notice, or (adjudicators) every judgement side by side.
+  function showTeam(view) {
+    const box = $('v2c-team');
+    box.replaceChildren();
+    const entry = view.adjudicate;
+    box.classList.toggle('v2c-hidden', !view.blind && !entry);
+    if (view.blind) { text(box, 'Second review (blind): the first decision is hidden; judge the clip yourself.'); return; }
+    if (!entry) return;
+    const title = document.createElement('div');
+    text(title, `To adjudicate (${entry.reasons.join(', ')}): edit the fields to the right one, then A records it.`);
+    box.appendChild(title);
+    const table = document.createElement('table');
+    for (const j of entry.judgements) {
+      const tr = table.insertRow();
+      for (const v of [j.reviewer, j.status, j.command || '—', `rev ${j.revision}`, (j.created_at || '').slice(0, 16).replace('T', ' ')]) {
+        text(tr.insertCell(), v);
+      }
     }
     box.appendChild(table);
   }
@@ -335,6 +363,19 @@
     }
   }
 
+  // The team-review summary: fetched on load, when the drawer opens, on a click, and every 25 saves (the
+  // server computes it once per journal revision), never as part of a save.
+  async function loadAgreement() {
+    let answer;
+    try { answer = await api('/agreement'); } catch (err) { return; }
+    if (!answer.ok) return;
+    const a = answer.data;
+    const num = (v) => (v == null ? '—' : v.toFixed(2));
+    const kappa = num(a.kappa) + (a.kappa_low != null ? ` [${num(a.kappa_low)}, ${num(a.kappa_high)}]` : '');
+    text($('v2c-agreement'), `Team: ${a.double_reviewed} double-reviewed · κ ${kappa} · exact ${num(a.exact_match)}` +
+      ` · ${a.adjudicate} to adjudicate`);
+  }
+
   function afterAnswer(data) {
     showNotices(data.notices);
     showProgress(data.progress);
@@ -378,6 +419,8 @@
     setStatus(`Saving ${kind} of ${view.clip}…`);
     const result = await request('/decide', {...common(), ...payload, decision_id: decisionId}, (data, at) => {
       const saved = data.saved;
+      state.saves = (state.saves || 0) + 1;
+      if (state.saves % 25 === 0) loadAgreement();
       setStatus(saved.text + (saved.conflict ? ` · ${saved.conflict}` : ''), saved.conflict ? 'error' : 'ok');
       const savedAt = performance.now();
       if (data.view.message) $('v2c-status').textContent += ` · ${data.view.message}`;
@@ -427,7 +470,8 @@
       tr.dataset.clip = r.clip_id;
       if (state.view && r.clip_id === state.view.clip) tr.className = 'here';
       const score = r.score != null ? r.score.toFixed(2) : (r.score_source === 'label' ? 'label' : '—');
-      const short = {unreviewed: '—', accepted: 'ok', corrected: 'fix', rejected: 'rej', flagged: 'flag'};
+      const short = {unreviewed: '—', accepted: 'ok', corrected: 'fix', rejected: 'rej', flagged: 'flag',
+        adjudicated: 'adj', second_review: '2nd'};
       const status = (short[r.status] || r.status) + (r.conflict ? '!' : '');
       const cells = [r.clip_id, (r.split || '').replace('test_novel', 'novel').replace('unlabelled', 'unlab.'),
         r.primitive, score, status, r.reviewer || ''];
@@ -481,7 +525,7 @@
     const drawer = $('v2c-drawer');
     const willOpen = open ?? !drawer.classList.contains('open');
     drawer.classList.toggle('open', willOpen);
-    if (willOpen) drawer.querySelector('select').focus(); else focusStage();
+    if (willOpen) { drawer.querySelector('select').focus(); loadAgreement(); } else focusStage();
   }
 
   // ---- keys ----------------------------------------------------------------------------------------
@@ -563,6 +607,7 @@
     else if (lower === 'r') decide('reject', at);
     else if (lower === 'f') decide('flag', at);
     else if (lower === 's') decide('skip', at);
+    else if (lower === 'a') decide('adjudicate', at);
     else if (lower === 'j' || k === 'ArrowRight') step(1, at);
     else if (lower === 'k' || k === 'ArrowLeft') step(-1, at);
     else if (lower === 'o') $('v2c-object').focus();
@@ -585,7 +630,9 @@
     if (!reviewer()) { setStatus('Type your name in the Reviewer field (top left) first.', 'error'); return; }
     setStatus(`Reviewing as ${reviewer()}.`);
     state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
-    if (!state.view) show('/view', {clip_id: null, step: 0}, null);  // the first clip no one else has open
+    // the first clip no one else has open; or the clip in view again, now as this reviewer (their claim, and
+    // what they may see of it: a blind second review hides its first decision)
+    show('/view', {clip_id: state.view && state.view.clip ? state.view.clip : null, step: 0}, null);
   }
 
   // ---- overlay -----------------------------------------------------------------------------------
@@ -648,6 +695,9 @@
       setStatus(`The review server did not answer (${err.message}): reload the page.`, 'error'); return;
     }
     state.cfg = cfg;
+    $('v2c-adjudicate').classList.toggle('v2c-hidden', !cfg.adjudicator);
+    $('v2c-agreement').addEventListener('click', loadAgreement);
+    loadAgreement();
     const actions = $('v2c-actions');
     cfg.primitives.forEach((a, i) => {
       const b = document.createElement('button');
