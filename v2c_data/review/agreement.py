@@ -30,15 +30,14 @@ consecutive rows, where a gap over :data:`IDLE_GAP_S` counts as idle and is cut)
 (the gap before each judgement, idle gaps left out), and per field the share of their accepted / corrected
 judgements whose value differs from what the clip proposed (the newest prediction run's, else the label).
 
-**What the journal and the export still need for adjudication** (not done here: they are other modules).
-``store.py``: add ``adjudicated`` to ``STATUSES`` and ``RECORD_STATUSES`` (the UI lets only the adjudicator
-role record it) and to ``GROUND_TRUTH_STATUSES`` (it needs an action and an object, like ``corrected``), and
-make ``latest()`` / ``latest_decision()`` follow :func:`effective_decisions` (an adjudication wins over later
-rows), or have ``export.py`` call ``effective_decisions(store.to_table())`` instead of ``store.latest()``.
-``export.py`` then needs nothing else: an adjudicated row becomes ``provenance = reviewed`` with the
-adjudicator as ``reviewer`` and its time as ``reviewed_at``. A blind second review must be saved with the
-first decision's revision as ``base_revision`` (the server keeps it; the page never sees it), or every
-double review is recorded as a stale-view conflict.
+**Where the other modules apply these rules.** ``store.py`` accepts ``adjudicated`` (in ``STATUSES``,
+``RECORD_STATUSES`` and ``GROUND_TRUTH_STATUSES``; the review UI lets only the adjudicator role record it);
+``store.latest()`` stays the latest non-skipped row (the queue's status), while ``export.py`` takes
+``effective_decisions(store.to_table())`` when the journal has an adjudicated row: it becomes
+``provenance = reviewed`` with the adjudicator as ``reviewer`` and its time as ``reviewed_at``. The review
+app saves a blind second review with the revision its view hid as ``base_revision`` (the page never sees
+it), so a double review is not recorded as a stale-view conflict; ``queue.py`` builds the ``second_review``
+and ``adjudicate`` queues from these functions once per journal revision.
 
 A constructed case: ana and ben judge three clips; they agree on two commands.
 
