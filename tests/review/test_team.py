@@ -23,6 +23,7 @@ from v2c_data.cli import cli
 from v2c_data.export import export_workspace, load_export
 from v2c_data.review.agreement import leaked_fields
 from v2c_data.review.app import launch, load_roles, load_users
+from v2c_data.review.queue import QueueFilter, ReviewQueue, TeamState
 from v2c_data.review.store import ReviewStore
 from v2c_data.workspace import Workspace, WorkspaceError
 
@@ -314,3 +315,31 @@ def test_the_blind_page_shows_nothing_of_the_first_decision(open_app, team_ws, c
             browser.close()
     second = rows_of(team_ws, clip)[-1]
     assert (second["reviewer"], second["status"], second["conflict"]) == ("ben", "accepted", False)
+
+
+def test_team_state_kept_up_to_date_per_save_equals_reading_the_whole_journal(sample_workspace):
+    clips = [c["clip_id"] for c in sample_workspace.load_clips().to_pylist() if c["command"]][:4]
+    a, b, c, d = clips
+    steps = [
+        lambda s: s.record(a, "ana", "accepted", action="pick", object="bottle"),
+        lambda s: s.record(a, "ben", "rejected", base_revision=1),  # a disagreement
+        lambda s: s.record(b, "ana", "accepted", action="pick", object="ball"),
+        lambda s: s.record(b, "ben", "accepted", action="pick", object="apple"),  # stale view: a conflict
+        lambda s: s.record(c, "ana", "flagged", note="lid?"),
+        lambda s: s.undo_last("ana", clip_id=c),  # c unjudged again: out of the second-review queues
+        lambda s: s.record(a, "cara", "adjudicated", action="pick", object="bottle", base_revision=2),
+        lambda s: s.record(d, "ben", "accepted", action="pick", object="ball"),
+        lambda s: s.undo_last("cara", clip_id=a),  # a waits for adjudication again
+    ]
+    with ReviewStore.open(sample_workspace) as store:
+        queue = ReviewQueue(sample_workspace, store, double_review=1.0)
+        for i, step in enumerate(steps):
+            step(store)
+            kept = queue.team()
+            full = TeamState.of(store, store.head_revision(), queue._sampled, queue.clip_ids, queue._row_of)
+            assert kept.head == full.head, i
+            assert list(kept.first) == list(full.first) and list(kept.to_adjudicate) == list(full.to_adjudicate), i
+            assert kept.adjudicate == full.adjudicate, i
+        assert queue.ids(QueueFilter(status="adjudicate", order="id")) == sorted([a, b])
+        assert queue.ids(QueueFilter(status="second_review", reviewer="ana", order="id")) == [d]
+        assert queue.ids(QueueFilter(status="second_review", reviewer="ben", order="id")) == []

@@ -55,7 +55,7 @@ import pyarrow.compute as pc
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.agreement import adjudicate_set, double_review_sample, journal_frame, judgements
-from v2c_data.review.store import ReviewStore
+from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.workspace import Workspace
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
@@ -75,6 +75,7 @@ ORDERS: tuple[str, ...] = ("uncertainty", "id")
 _CLIP_COLUMNS = ["clip_id", "split", "primitive", "object_set", "command"]
 _PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
 MODEL_SCORE_SOURCE = "model"  # PREDICTIONS.action_source of a score that is a model's confidence
+_TEAM_REBUILD_CLIPS = 500  # more changed clips than this since the last look: read the whole journal again
 _CACHED_QUEUES = 16  # filters whose clip positions are kept (the cache is emptied when the journal changes)
 
 
@@ -236,11 +237,17 @@ class ReviewQueue:
 
     # ---- team review ---------------------------------------------------------------------------
     def team(self) -> TeamState:
-        """Second-review and adjudicate state of the journal's head revision (recomputed only when it moved)."""
-        head = self.store.head_revision()
+        """Second-review and adjudicate state at the journal's head revision: read in full once, then only the
+        clips of rows appended since are recomputed (one save costs one clip's history, not the journal)."""
         with self._team_lock:
-            if self._team is None or self._team.head != head:
-                self._team = TeamState.of(self.store, head, self._sampled, self.clip_ids, self._row_of)
+            team = self._team
+            rows = self.store.changes_since(team.head) if team is not None else []
+            changed = {row[0] for row in rows}
+            if team is None or len(changed) > _TEAM_REBUILD_CLIPS:
+                self._team = TeamState.of(self.store, self.store.head_revision(), self._sampled, self.clip_ids,
+                                          self._row_of)  # fmt: skip
+            elif rows:
+                team.update(self.store, changed, rows[-1][3], self._sampled, self._row_of)
             return self._team
 
     def blind_for(self, clip_id: str, reviewer: str | None) -> str | None:
@@ -425,13 +432,14 @@ class ReviewQueue:
         }
 
 
-@dataclass(frozen=True)
+@dataclass
 class TeamState:
     """What double review and adjudication need from the journal at revision ``head``, per clip row.
 
     ``first``: the one reviewer who judged a sampled clip (None when the clip is not sampled, or judged by
     nobody or by two or more); ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries
-    (every judgement side by side) by clip id.
+    (every judgement side by side) by clip id. Every rule is per clip (undo rows undo rows of their own clip),
+    so :meth:`update` recomputes only the clips that changed.
     """
 
     head: int
@@ -457,6 +465,25 @@ class TeamState:
         entries = {e["clip_id"]: e for e in adjudicate_set(frame, marks) if e["clip_id"] in row_of}
         to_adjudicate[[row_of[c] for c in entries]] = True
         return cls(head, first, to_adjudicate, entries)
+
+    def update(self, store: ReviewStore, clip_ids: set[str], head: int, sampled: np.ndarray,
+               row_of: dict[str, int]) -> None:  # fmt: skip
+        """Recompute the state of ``clip_ids`` from their histories; the state is then that of ``head``."""
+        for clip_id in clip_ids:
+            row = row_of.get(clip_id)
+            if row is None:
+                continue
+            history = pa.Table.from_pylist([d.to_dict() for d in store.history(clip_id)], schema=DECISIONS)
+            frame = journal_frame(history)
+            marks = judgements(frame)
+            self.first[row] = marks["reviewer"].iloc[0] if sampled[row] and len(marks) == 1 else None
+            entry = adjudicate_set(frame, marks)
+            self.to_adjudicate[row] = bool(entry)
+            if entry:
+                self.adjudicate[clip_id] = entry[0]
+            else:
+                self.adjudicate.pop(clip_id, None)
+        self.head = head
 
 
 class Claims:
