@@ -61,6 +61,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote
@@ -272,6 +273,7 @@ class ReviewApp:
         self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
         self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
         self._agreement: tuple[int, dict] | None = None
+        self._agreement_lock = threading.Lock()
 
     def is_adjudicator(self, reviewer: str | None) -> bool:
         """Whether ``reviewer`` may record ``adjudicated`` decisions (and sees every judgement side by side)."""
@@ -558,15 +560,16 @@ class ReviewApp:
         """The progress panel's team-review summary; computed once per journal revision (never on a save)."""
         from v2c_data.review.agreement import team_review
 
-        head = self.store.head_revision()
-        if self._agreement is None or self._agreement[0] != head:
-            result = team_review(self.ws)
-            o = result.overall
-            summary = {"double_reviewed": result.double_reviewed, "kappa": o.kappa, "kappa_low": o.kappa_low,
-                       "kappa_high": o.kappa_high, "exact_match": o.exact_match, "adjudicate": result.adjudicate,
-                       "double_review_share": self.queue.double_review, "revision": head}  # fmt: skip
-            self._agreement = (head, summary)
-        return self._agreement[1]
+        with self._agreement_lock:  # one computation at a time; requests meanwhile wait and reuse it
+            head = self.store.head_revision()
+            if self._agreement is None or self._agreement[0] != head:
+                result = team_review(self.ws)
+                o = result.overall
+                summary = {"double_reviewed": result.double_reviewed, "kappa": o.kappa, "kappa_low": o.kappa_low,
+                           "kappa_high": o.kappa_high, "exact_match": o.exact_match, "adjudicate": result.adjudicate,
+                           "double_review_share": self.queue.double_review, "revision": head}  # fmt: skip
+                self._agreement = (head, summary)
+            return self._agreement[1]
 
     def progress(self, reviewer: str | None) -> dict:
         progress = self.queue.progress()
