@@ -401,15 +401,17 @@ class ReviewApp:
             "adjudicate": adjudicate,
         }
         if first is not None:
-            return self._blind(shown, clip_id, clip, prediction)
+            return self._blind(shown, prediction)
         return shown
 
-    def _blind(self, shown: dict, clip_id: str, clip: dict, prediction: dict | None) -> dict:
-        """``shown`` with nothing of the clip's decisions (:func:`blind_view`), checked against every judgement."""
-        allowed = {clip.get("command"), (prediction or {}).get("command")} - {None}
+    @staticmethod
+    def _blind(shown: dict, prediction: dict | None) -> dict:
+        """``shown`` with no decision key at any depth (:func:`blind_view`; built without the decisions already).
+
+        Not checked with :func:`leaked_fields` here: a first decision's note or reviewer may equal a word of the
+        clip's own label by chance, which must not stop the page; the tests check the API's answers with it.
+        """
         blind = blind_view(shown)
-        for decision in self.store.history(clip_id):
-            blind = blind_view(blind, decision.to_dict(), allowed)  # raises if anything of it is still shown
         predicted = blind.get("predicted")
         if predicted is not None and prediction is not None:
             predicted["status"] = prediction.get("status")  # the prediction's own status, not a decision's
