@@ -214,6 +214,8 @@ def test_only_an_adjudicator_records_the_final_decision_and_the_export_takes_it(
     assert (adjudicated["status"], adjudicated["reviewer"], adjudicated["object"]) == ("adjudicated", "cara", "bottle")
     # a later row does not undo an adjudication: the export keeps the adjudicator's decision
     assert decide(open_app, "reject", view(open_app, clip, "ben"), "ben").status_code == 200
+    after = view(open_app, clip, "dan")  # the fields start from what the export takes
+    assert (after["fields"]["object"], after["fields"]["source"]) == ("bottle", f"decision {adjudicated['revision']}")
     result = export_workspace(team_ws, "adjudicated", force=True)
     rows = exported(result, clip)
     assert len(rows) == 1

@@ -349,7 +349,10 @@ class ReviewApp:
         prediction = self.queue.prediction(clip_id)
         status, revision = self.queue.status_of(clip_id)
         history = self.store.history(clip_id)
-        effective = next((d for d in reversed(history) if d.status != "skipped"), None)
+        undone = {d.undoes for d in history if d.undoes is not None}
+        final = [d for d in history if d.status == "adjudicated" and d.revision not in undone]
+        # the fields start from what the export takes: an adjudication wins over later rows
+        effective = final[-1] if final else next((d for d in reversed(history) if d.status != "skipped"), None)
         fields = suggestion(clip, prediction)
         adjudicate = self.queue.team().adjudicate.get(clip_id) if self.is_adjudicator(reviewer) else None
         first = None if adjudicate else self.queue.blind_for(clip_id, reviewer)
