@@ -13,7 +13,6 @@ so a noisy machine hits all alike.
 
 from __future__ import annotations
 
-import socket
 import sys
 import tempfile
 import time
@@ -30,15 +29,11 @@ from _common import Report, make_parser  # noqa: E402
 from v2c_data import schema  # noqa: E402
 from v2c_data.review.app import launch  # noqa: E402
 from v2c_data.review.store import ReviewStore  # noqa: E402
+from v2c_data.testing import free_port
 from v2c_data.workspace import Workspace, write_parquet_atomic  # noqa: E402
 
 OBJECTS = ["apple", "cup", "bottle", "spoon", "box", "banana", "carrot", "plate"]
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def make_video(path: Path, frames: int = 24) -> None:

@@ -12,12 +12,13 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 import urllib.request
 from pathlib import Path
+
+from v2c_data.testing import free_port
 
 WEBM_MAGIC = b"\x1a\x45\xdf\xa3"
 
@@ -25,11 +26,6 @@ WEBM_MAGIC = b"\x1a\x45\xdf\xa3"
 class DemoCheckError(Exception):
     """What a newcomer would see go wrong."""
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def http_get(url: str, timeout: float = 30) -> tuple[int, bytes]:

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import socket
+
 import numpy as np
 import pyarrow as pa
 
@@ -103,3 +105,10 @@ class CountingModel:
 
     def __call__(self, results: list) -> list:
         return [(value * self.factor, self.instance) for value in results]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (for test and benchmark servers)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import socket
 from types import SimpleNamespace
 
 import cv2
@@ -11,16 +10,12 @@ import pytest
 
 from v2c_data import schema
 from v2c_data.review.app import launch
+from v2c_data.testing import free_port
 from v2c_data.video import read_frames
 from v2c_data.workspace import Workspace, write_parquet_atomic
 
 NUM_PREDICTED = 6
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def add_predictions(ws: Workspace) -> list[str]:

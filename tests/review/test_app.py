@@ -9,7 +9,6 @@ import http.client
 import itertools
 import json
 import os
-import socket
 import uuid
 from pathlib import Path
 from urllib.parse import urlparse
@@ -22,14 +21,10 @@ from v2c_data.cli import cli
 from v2c_data.export import load_export
 from v2c_data.review.app import launch
 from v2c_data.review.store import ReviewStore
+from v2c_data.testing import free_port
 
 _taken = itertools.count()
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

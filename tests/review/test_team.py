@@ -9,7 +9,6 @@ import hashlib
 import itertools
 import json
 import shutil
-import socket
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,6 +24,7 @@ from v2c_data.review.agreement import leaked_fields
 from v2c_data.review.app import launch, load_roles, load_users
 from v2c_data.review.queue import QueueFilter, ReviewQueue, TeamState
 from v2c_data.review.store import ReviewStore
+from v2c_data.testing import free_port
 from v2c_data.workspace import Workspace, WorkspaceError
 
 FIRST = "Ana Primera"  # a name that appears nowhere else in a view
@@ -32,11 +32,6 @@ SECRET_OBJECT = "kazoo"  # a confirmed new name: only the first decision has it
 CHROMIUM = Path("/usr/bin/chromium")
 _taken = itertools.count()
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
