@@ -54,7 +54,7 @@ FUZZY_MIN_SCORE = 88  # rapidfuzz ratio 0-100; lower catches more typos but also
 FUZZY_MIN_LENGTH = 4  # shorter words (pen/pan, cap/cup) are too close to fuzz safely
 FUZZY_EDIT_MIN_LENGTH = 6  # from 6 letters one edit or transposition is a typo (not at 5: spool/spoon)
 
-_NOT_WORD = re.compile(r"[^a-z0-9'\- ]+")
+_NOT_WORD = re.compile(r"[^\w'\- ]+|_")  # letters of any script
 
 
 @dataclass(frozen=True)

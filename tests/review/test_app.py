@@ -9,6 +9,7 @@ import http.client
 import itertools
 import json
 import os
+import shutil
 import uuid
 from pathlib import Path
 from urllib.parse import urlparse
@@ -77,7 +78,24 @@ def get(url: str, path: str, method: str = "GET", body: bytes | None = None) -> 
     return response.status, response.read()
 
 
-def test_queue_orders_by_uncertainty_and_prefills_the_prediction(api, review_workspace):
+@pytest.fixture
+def own_api(review_workspace, tmp_path):
+    """An app on a private copy of the workspace with an empty journal: its queue is the default one, whatever
+    the other tests (sharing ``running_app``) decided before, in any order."""
+    root = tmp_path / "ws"
+    shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
+    port = free_port()
+    demo, app = launch(root, port=port, block=False)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}/v2c/api", timeout=30) as client:
+            yield client
+    finally:
+        demo.close()
+        app.close()
+
+
+def test_queue_orders_by_uncertainty_and_prefills_the_prediction(own_api, review_workspace):
+    api = own_api
     first = post(api, "/view", clip_id=None, step=0).json()["view"]
     assert first["clip"] == review_workspace.predicted[-1]  # lowest top-1 model score
     assert first["fields"]["action"] == "touch" and first["fields"]["command"].startswith("touch ")
@@ -121,18 +139,24 @@ def test_accept_saves_then_shows_saved_history_and_progress(api, review_workspac
     assert again["history"][0]["reviewer"] == "ben" and again["history"][0]["status"] == "accepted"
     accepted = post(api, "/queue", filters={"status": "accepted", "order": "id"}, page=1).json()["rows"]
     assert clip in [row["clip_id"] for row in accepted]
-    assert answer.json()["progress"]["you"] >= 1 and answer.json()["progress"]["by_reviewer"]["ben"] >= 1
+    assert answer.json()["progress"]["you"] >= 1 and "by_reviewer" not in answer.json()["progress"]  # never who
 
 
 def test_correction_normalises_free_text_and_composes_by_the_grammar(api, unpredicted):
     clip = fresh(unpredicted)
     composed = post(api, "/compose", clip_id=clip, action="pour", object="Water Bottle", preposition="into",
                     target="a glass").json()  # fmt: skip
-    assert composed == {"command": "pour bottle into glass", "error": None, "new_names": {}}
+    assert composed == {"command": "pour bottle into glass", "error": None, "new_names": {},
+                        "reduced": {"object": {"typed": "Water Bottle", "stored": "bottle", "dropped": ["water"]}}}
     assert post(api, "/compose", clip_id=clip, action="pick", object="", preposition=None,
                 target="").json()["error"].endswith("needs an object name, got ''")  # fmt: skip
-    answer = decide(api, "correct", view(api, clip), action="pour", object="Water Bottle", preposition="into",
-                    target="the cups")  # fmt: skip
+    shown = view(api, clip)
+    asked = decide(api, "correct", shown, action="pour", object="Water Bottle", preposition="into", target="the cups")
+    assert asked.status_code == 409 and asked.json()["reduced"] == {  # words left out: the reviewer sees it first
+        "object": {"typed": "Water Bottle", "stored": "bottle", "dropped": ["water"]}}
+    assert "object 'Water Bottle' would be stored as 'bottle'" in asked.json()["error"]
+    answer = decide(api, "correct", shown, action="pour", object="Water Bottle", preposition="into",
+                    target="the cups", confirm_new=True)  # fmt: skip
     assert answer.json()["saved"]["text"] == f"Saved {clip}: corrected pour bottle into cup " \
         f"(revision {answer.json()['saved']['revision']})"  # fmt: skip
 
@@ -356,3 +380,58 @@ def test_review_command_help_lists_the_options():
     result = CliRunner().invoke(cli, ["review", "--help"])
     assert result.exit_code == 0 and "--host" in result.output and "127.0.0.1" in result.output
     assert "--reviewer" in result.output
+
+
+def test_a_login_survives_a_server_restart_and_a_pending_decision_is_found_by_its_id(review_workspace, tmp_path,
+                                                                                     unpredicted):  # fmt: skip
+    users = tmp_path / "users.json"
+    users.write_text(json.dumps({"eve": "pw-eve", "fay": "pw-fay"}))
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    clip = fresh(unpredicted)
+    demo, app = launch(review_workspace.root, port=port, auth_file=users, block=False)
+    with httpx.Client(base_url=url, timeout=30) as client:
+        try:
+            assert client.post("/login", data={"username": "eve", "password": "pw-eve"}).status_code == 200
+            shown = client.post("/v2c/api/view", json={"clip_id": clip, "step": 0}).json()["view"]
+            body = {"kind": "reject", "clip_id": clip, "base_revision": shown["revision"], "decision_id": "eve-1"}
+            first = client.post("/v2c/api/decide", json=body).json()["saved"]
+        finally:
+            demo.close()
+            app.close()
+        assert (review_workspace.root / ".review-secret").stat().st_mode & 0o077 == 0  # the key: owner only
+        demo, app = launch(review_workspace.root, port=port, auth_file=users, block=False)  # a new process's state
+        try:  # the same cookie still logs eve in; the page asks whether its decision id was stored
+            asked = client.post("/v2c/api/decision", json={"decision_id": "eve-1"})
+            assert asked.status_code == 200 and asked.json()["saved"]["revision"] == first["revision"]
+            again = client.post("/v2c/api/decide", json=body).json()["saved"]  # a resend: the first answer
+            assert again["revision"] == first["revision"]
+            assert client.post("/v2c/api/decision", json={"decision_id": "eve-404"}).json() == {"saved": None}
+            with httpx.Client(base_url=url, timeout=30) as other:  # fay may not learn of eve's ids
+                assert other.post("/login", data={"username": "fay", "password": "pw-fay"}).status_code == 200
+                assert other.post("/v2c/api/decision", json={"decision_id": "eve-1"}).json() == {"saved": None}
+            forged = httpx.post(f"{url}/v2c/api/config", cookies={k: v[:-3] + "abc" for k, v in client.cookies.items()})
+            assert forged.status_code in (401, 405)
+            assert httpx.get(f"{url}/v2c/api/config", cookies={k: v[:-3] + "abc" for k, v in
+                                                                client.cookies.items()}).status_code == 401  # fmt: skip
+        finally:
+            demo.close()
+            app.close()
+    assert [r["decision_id"] for r in journal(review_workspace)].count("eve-1") == 1
+
+
+def test_a_busy_port_says_to_pick_another_with_port(review_workspace, capsys):
+    import socket
+
+    from v2c_data.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(SystemExit) as exited:
+            main(["review", str(review_workspace.root), "--port", str(port)])
+    said = capsys.readouterr()
+    output = said.out + said.err
+    assert exited.value.code == 1 and f"pick a free port with --port, e.g. --port {port + 1}" in output, output
+    assert "GRADIO_SERVER_PORT" not in output and "Traceback" not in output and "share=True" not in output

@@ -469,3 +469,48 @@ def test_the_export_credits_the_restored_decisions_author_after_an_undo(tmp_path
         store.undo_last("carl")
         rows = ground_truth(ws.load_clips(), store.latest()).splits["train"].to_pylist()
     assert [(r["command"], r["reviewer"]) for r in rows] == [("pick spoon", "dan")]
+
+
+def test_the_store_owns_the_effective_decision_an_adjudication_outlives_later_rows(store: ReviewStore):
+    from v2c_data.review.team import effective_decisions
+
+    store.record("ssv2:1", "ana", "accepted", action="pick", object="cup")
+    final = store.record("ssv2:1", "cleo", "adjudicated", action="push", object="cup", base_revision=1)
+    later = store.record("ssv2:1", "ben", "rejected", base_revision=final.revision)
+    assert not later.conflict  # saved on the effective (adjudicated) revision
+    assert store.latest_decision("ssv2:1") == final and store.latest()["revision"].to_pylist() == [final.revision]
+    assert store.progress()["by_status"] == {"adjudicated": 1}
+    assert store.latest().to_pylist() == effective_decisions(store.to_table()).to_pylist()  # one rule, two readers
+    store.record("ssv2:2", "ana", "accepted", action="pick", object="cup")
+    store.record("ssv2:2", "cleo", "adjudicated", action="push", object="cup", base_revision=4)
+    undo = store.undo_last("cleo")  # an undone adjudication is gone: the latest row counts again
+    assert store.latest_decision("ssv2:2") == undo and undo.status == "accepted"
+    assert store.latest().to_pylist() == effective_decisions(store.to_table()).to_pylist()
+
+
+def test_record_holds_the_decision_rules(store: ReviewStore):
+    proposed = "pick cup"
+    same = store.record("ssv2:1", "ana", "accepted", action="pick", object="a cup", proposed=proposed)
+    edited = store.record("ssv2:2", "ana", "accepted", action="pick", object="bowl", proposed=proposed)
+    assert (same.status, edited.status) == ("accepted", "corrected")
+    skipped = store.record("ssv2:3", "ana", "skipped", action="pick", object="zorblat")
+    assert skipped.object is None and skipped.command is None  # a skip keeps no fields
+    flag = store.record("ssv2:4", "ana", "flagged", action="pick", object="zorblat", note="two objects?")
+    assert flag.object == "zorblat" and flag.new_names is None  # a flag is never asked about, nor lists, names
+    with pytest.raises(store_module.NewNameError) as asked:
+        store.record("ssv2:5", "ana", "corrected", action="pick", object="apple banana", check_dropped=True)
+    assert asked.value.reduced == {"object": {"typed": "apple banana", "stored": "banana", "dropped": ["apple"]}}
+    assert store.record("ssv2:5", "ana", "corrected", action="pick", object="apple banana", check_dropped=True,
+                        confirm_new=True).object == "banana"  # fmt: skip
+    new = store.record("ssv2:6", "ana", "corrected", action="pick", object="zorblat", confirm_new=True)
+    again = store.record("ssv2:6", "ben", "accepted", action="pick", object="zorblat", base_revision=new.revision)
+    assert again.new_names == "zorblat"  # confirmed on this clip before: not asked again, still listed
+    arabic = store.record("ssv2:7", "ana", "corrected", action="pick", object="كوب", confirm_new=True)
+    assert arabic.command == "pick كوب"
+
+
+def test_seen_notices_are_remembered_per_reviewer(store: ReviewStore):
+    assert store.seen_notice("ana") == 0
+    store.mark_seen("ana", 7)
+    store.mark_seen("ana", 3)  # never goes back
+    assert store.seen_notice("ana") == 7 and store.seen_notice("ben") == 0

@@ -2,719 +2,56 @@
 
 Thin by design: the queue (:mod:`v2c_data.review.queue`) picks clips, the store
 (:mod:`v2c_data.review.store`) validates and durably records decisions, :mod:`v2c_data.export` writes
-the ground truth. This module turns them into a small JSON API and hosts the page.
+the ground truth, :mod:`v2c_data.review.api` answers the page's JSON requests and
+:mod:`v2c_data.review.auth` holds the logins. This module only hosts them.
 
 The page: Gradio serves it (one ``gr.HTML`` holding ``<div id="v2c-root">``); the clip panel is our own
 HTML, CSS and JS (``review/static/``), because stock components fight the keyboard flow (dropdowns on the
-Tab path that re-run queries, focus left in text fields). The JS calls the JSON API mounted on Gradio's
-FastAPI app under ``/v2c/api/``; every route re-checks its input on the server, whoever calls it:
+Tab path that re-run queries, focus left in text fields). The JSON API and the login route are added to
+Gradio's FastAPI app *before* it starts serving (``launch(_app=...)``), so a page loaded right after a
+restart never meets a 404.
 
-======================= ==========================================================================
-``GET  /v2c/api/config`` reviewer (when fixed by ``--auth`` or ``--reviewer``), vocabulary, choices
-``GET  /v2c/api/ping``   a no-op: the page's (and the benchmark's) baseline round trip
-``POST /v2c/api/view``   ``{clip_id?, step: -1|0|1, filters}``: a clip (the first of the queue without id)
-``POST /v2c/api/decide`` ``{kind, clip_id, base_revision, decision_id, action, object, preposition,
-                        target, note, confirm_new, filters}``: record, then the next clip of the queue
-``POST /v2c/api/undo``   ``{decision_id, filters}``: undo the reviewer's last decision
-``POST /v2c/api/queue``  ``{filters, page}``: one page of the queue list
-``POST /v2c/api/compose`` ``{clip_id, action, object, preposition, target}``: the command the grammar gives
-``POST /v2c/api/export`` ``{name, replace}``: export; an existing name is refused unless ``replace``
-``GET  /v2c/api/agreement`` the team-review summary (double-reviewed clips, kappa, exact match, clips
-                        waiting for adjudication), computed once per journal revision
-======================= ==========================================================================
+With ``auth_file`` every page and API call needs a login (a signed cookie that outlives a server restart,
+:mod:`v2c_data.review.auth`) and the reviewer name is the login; ``reviewer`` fixes the name without a login
+(``make demo`` starts so: a newcomer sees a clip at once); otherwise the page asks for a name and keeps it in
+the browser.
 
-Every answer carries ``notices`` (conflicts that overrode the caller's decisions since ``seen_notice``)
-and ``progress``. A refusal is a 4xx with ``{"error": "..."}`` in words that say what to do (409 with
-``new_names`` for names outside the vocabulary, 409 with ``exists`` for an export name in use).
-
-What is served: the workspace's ``media/`` folder only, through Gradio's ``/gradio_api/file=`` route
-(``allowed_paths``); Gradio's upload route is removed (the app takes no uploads) and its upload and cache
-folders are blocked. SSv2 videos outside ``media/`` are hard-linked (or copied) into
-``ws.clip_media_dir(clip_id)`` the first time their clip is shown; the source path comes from
-``clips.parquet``, never from a request.
-
-With ``auth`` (``users.json``: ``{"ana": "password", "ben": "sha256:<hex of the password>"}``, or per user
-``{"password": "...", "roles": ["adjudicator"]}``) every page and API call needs a login and the reviewer name
-is the login; ``reviewer`` fixes the name without a login; otherwise the page asks for a name and keeps it
-in the browser.
-
-Team review (rules in :mod:`v2c_data.review.agreement`): with ``double_review`` (a share, 0.1 = one clip in
-ten) the sampled clips judged once wait in each other reviewer's ``second_review`` queue, and whoever is not
-their first reviewer sees them **blind**: the view holds no decision (no history, revision, status, reviewer,
-note; the fields start from the prediction or label), and the server saves the second judgement with the
-revision it hid as ``base_revision``, so it is no stale-view conflict. An adjudicator (role ``adjudicator`` in
-the users file, or every user of an app started with ``adjudicator=True`` without a login) sees every
-judgement of a clip of the ``adjudicate`` queue side by side and records the final one (kind ``adjudicate``,
-status ``adjudicated``); anyone else is refused with a 403.
-
->>> import tempfile
->>> from v2c_data.workspace import Workspace
->>> ReviewApp(Workspace.create(tempfile.mkdtemp())).queue.progress()["total"]
-0
+>>> double_review_setting.__name__
+'double_review_setting'
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
-import json
 import os
-import shutil
 import tempfile
-import threading
-from collections.abc import Callable
 from pathlib import Path
-from urllib.parse import quote
 
 import gradio as gr
-from fastapi import Request
 
-from v2c_data import schema
-from v2c_data.commands import PREPOSITIONS
 from v2c_data.errors import V2CError
-from v2c_data.objects import vocabulary
-from v2c_data.review.agreement import blind_view
-from v2c_data.review.queue import FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
-from v2c_data.review.store import NewNameError, ReviewStore, normalize_fields
-from v2c_data.workspace import Workspace, WorkspaceError, atomic_path
-
-STATIC = Path(__file__).parent / "static"
-STATIC_FILES = {"review.js": "text/javascript", "review.css": "text/css"}
-API = "/v2c/api"
-PAGE_SIZE = 25
-DECISION_KINDS = {"accept": "accepted", "correct": "accepted", "reject": "rejected", "flag": "flagged",
-                  "skip": "skipped", "adjudicate": "adjudicated"}  # fmt: skip
-"""Decision buttons (API ``kind``) and the status they store (accept/correct: ``corrected`` when edited)."""
-KEYS: tuple[tuple[str, str], ...] = (
-    ("Enter", "accept the fields shown (stored as a correction when you changed them)"),
-    ("Ctrl+S", "save the correction (works inside text fields too)"),
-    ("R", "reject the clip (unusable; left out of exports)"),
-    ("F", "flag: type a note, then Enter"),
-    ("S", "skip (recorded, status unchanged)"),
-    ("J / →", "next clip"),
-    ("K / ←", "previous clip"),
-    ("1 … 0", "action: " + ", ".join(f"{(i + 1) % 10} {a}" for i, a in enumerate(schema.PRIMITIVES))),
-    ("O / T / N", "edit the object / target / note"),
-    ("Esc", "leave a text field (the keys above work again)"),
-    ("A", "adjudicate: record the fields shown as the final decision (adjudicators only)"),
-    ("Ctrl+Z", "undo your last decision"),
-    ("Space", "play / pause"),
-    (", / .", "one frame back / forward"),
-    ("[ / ]", "slower / faster (kept across clips)"),
-    ("/", "filters and export (Esc closes)"),
+from v2c_data.review.api import (  # noqa: F401 - re-exported: the names the app's callers know
+    API,
+    DECISION_KINDS,
+    KEYS,
+    ApiError,
+    ReviewApp,
+    media_url,
+    playable_video,
 )
-SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
-MAX_INT = 2**63 - 1
+from v2c_data.review.auth import ROLES, Sessions, check_login, load_roles, load_users, mount_login  # noqa: F401
+from v2c_data.review.queue import suggestion  # noqa: F401
+from v2c_data.workspace import Workspace, WorkspaceError
 
 
-class ApiError(V2CError):
-    """A request the API refuses: ``status`` (HTTP) and a message saying what to do; ``extra`` for the page."""
+class PortError(V2CError, OSError):
+    """The port the review UI should listen on is taken (or not allowed)."""
 
-    def __init__(self, message: str, status: int = 400, **extra: object):
-        super().__init__(message)
-        self.status = status
-        self.extra = extra
 
-
-# ---- login -------------------------------------------------------------------------------------------
-ROLES: tuple[str, ...] = ("adjudicator",)
-"""Roles a user of the ``--auth`` file may have (``adjudicator``: may record ``adjudicated`` decisions)."""
-
-
-def load_users(path: str | os.PathLike) -> dict[str, str]:
-    """The passwords of ``users.json`` (``{"name": "password" | "sha256:<hex>"}``, or per user
-    ``{"password": ..., "roles": [...]}``); raise WorkspaceError naming the file."""
-    return {name: secret for name, (secret, _) in _read_users(path).items()}
-
-
-def load_roles(path: str | os.PathLike) -> dict[str, frozenset[str]]:
-    """The roles of each user of ``users.json`` (empty for the plain ``"name": "password"`` form)."""
-    return {name: roles for name, (_, roles) in _read_users(path).items()}
-
-
-def _read_users(path: str | os.PathLike) -> dict[str, tuple[str, frozenset[str]]]:
-    path = Path(path)
-    try:
-        users = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise WorkspaceError(f"{path}: unreadable users file ({err})") from err
-    if not isinstance(users, dict) or not users:
-        raise WorkspaceError(f'{path}: expected a JSON object {{"name": "password", ...}} with at least one user')
-    out = {}
-    for name, entry in users.items():
-        roles: object = []
-        if isinstance(entry, dict):
-            unknown = sorted(set(entry) - {"password", "roles"})
-            if unknown:
-                raise WorkspaceError(f'{path}: user {name!r}: unknown key {unknown[0]!r} '
-                                     '(expected "password", "roles")')
-            secret, roles = entry.get("password"), entry.get("roles", [])
-        else:
-            secret = entry
-        if not name.strip() or not name.isprintable() or not isinstance(secret, str) or not secret:
-            raise WorkspaceError(f"{path}: user {name!r}: name must be printable text and password a non-empty string")
-        if not isinstance(roles, list) or any(r not in ROLES for r in roles):
-            raise WorkspaceError(f"{path}: user {name!r}: roles must be a list of {', '.join(ROLES)}, got "
-                                 f"{str(roles)[:60]}")  # fmt: skip
-        out[name] = (secret, frozenset(roles))
-    return out
-
-
-def check_login(users: dict[str, str]) -> Callable[[str, str], bool]:
-    """A Gradio ``auth`` callable comparing in constant time (plain or ``sha256:`` passwords)."""
-
-    def check(username: str, password: str) -> bool:
-        secret = users.get(username)
-        if secret is None:
-            return False
-        if secret.startswith("sha256:"):
-            return hmac.compare_digest(hashlib.sha256(password.encode()).hexdigest(), secret[7:].lower())
-        return hmac.compare_digest(password.encode(), secret.encode())
-
-    return check
-
-
-# ---- media -------------------------------------------------------------------------------------------
-def playable_video(ws: Workspace, clip: dict) -> Path | None:
-    """The clip's browser-playable video under ``WS/media`` (linked there on first use), or None.
-
-    ``media_path`` (relative to media) wins; otherwise the original video (``Workspace.resolve_video``, the
-    one rule for a clip's video) is hard-linked (copied across file systems) to
-    ``clip_media_dir/video<suffix>``.
-    """
-    media = ws.media_dir.resolve()
-    if clip.get("media_path"):
-        path = (media / clip["media_path"]).resolve()
-        return path if path.is_relative_to(media) and path.is_file() else None
-    if not clip.get("video_path"):
-        return None
-    source = ws.resolve_video(clip)
-    if not source.is_file():
-        return None
-    if source.resolve().is_relative_to(media):
-        return source.resolve()
-    target = ws.clip_media_dir(clip["clip_id"]) / f"video{source.suffix.lower()}"
-    if not target.is_file():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(target) as tmp:
-            tmp.unlink()
-            try:
-                os.link(source, tmp)
-            except OSError:
-                shutil.copyfile(source, tmp)
-    return target
-
-
-def media_url(ws: Workspace, relative_or_absolute: str | Path | None) -> str | None:
-    """URL of a file under ``WS/media`` (a path relative to it, or absolute inside it), else None."""
-    if not relative_or_absolute:
-        return None
-    media = ws.media_dir.resolve()
-    path = (media / relative_or_absolute).resolve()
-    if not path.is_relative_to(media) or not path.is_file():
-        return None
-    return f"/gradio_api/file={quote(str(path))}"
-
-
-# ---- what a clip shows -------------------------------------------------------------------------------
-def suggestion(clip: dict, prediction: dict | None) -> dict:
-    """What the fields start from without a decision: the prediction when it has a command, else the label.
-
-    The one place the app builds a command from a clip's row (the label) or a prediction.
-    """
-    if prediction and prediction.get("command"):
-        return {k: prediction.get(k) for k in ("action", "object", "preposition", "target", "command")} | {
-            "source": "prediction"
-        }
-    if clip.get("command"):
-        fields = {
-            "action": clip.get("primitive"),
-            "object": clip.get("object"),
-            "preposition": clip.get("preposition"),
-            "target": clip.get("target"),
-        }
-        return fields | {"command": clip["command"], "source": "label"}
-    action = (prediction or {}).get("action") or clip.get("primitive")
-    return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
-
-
-def _selections(prediction: dict | None) -> list[dict]:
-    """Selected object/target boxes (frame, xyxy in decoded-frame pixels) and their names, for the overlay."""
-    out = []
-    for role in ("object", "target"):
-        sel = (prediction or {}).get(f"{role}_selection")
-        if sel and sel.get("xyxy"):
-            out.append({"role": role, "frame": sel.get("frame_index"), "xyxy": list(sel["xyxy"]),
-                        "name": sel.get("name"), "answer": sel.get("answer"),
-                        "crop": sel.get("crop_path")})  # fmt: skip
-    return out
-
-
-# ---- the app -----------------------------------------------------------------------------------------
-class ReviewApp:
-    """The review UI of one workspace: its JSON API handlers (plain dicts in, dicts out) and the page.
-
-    Not a store and not a queue: every decision goes through :meth:`ReviewStore.record`, and what is
-    shown comes from :class:`ReviewQueue`. ``auth`` (``{"name": "password"}``) makes the login the reviewer;
-    ``reviewer`` fixes the name without a login.
-    """
-
-    def __init__(self, ws: Workspace, *, run: str | os.PathLike | None = None, auth: dict[str, str] | None = None,
-                 reviewer: str | None = None, roles: dict[str, frozenset[str]] | None = None,
-                 adjudicator: bool = False, double_review: float = 0.0):  # fmt: skip
-        self.ws = ws
-        ws.media_dir.mkdir(parents=True, exist_ok=True)
-        self.store = ReviewStore.open(ws)
-        self.queue = ReviewQueue(ws, self.store, run=run, double_review=double_review)
-        self.claims = Claims()
-        self.auth = auth
-        self.roles = roles or {}
-        self.everyone_adjudicates = adjudicator and auth is None
-        self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
-        self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
-        self._agreement: tuple[int, dict] | None = None
-        self._agreement_lock = threading.Lock()
-
-    def is_adjudicator(self, reviewer: str | None) -> bool:
-        """Whether ``reviewer`` may record ``adjudicated`` decisions (and sees every judgement side by side)."""
-        if self.auth is not None:
-            return reviewer is not None and "adjudicator" in self.roles.get(reviewer, ())
-        return self.everyone_adjudicates
-
-    def close(self) -> None:
-        self.store.close()
-
-    # ---- inputs ----------------------------------------------------------------------------------
-    def reviewer_of(self, typed: object, login: str | None) -> str:
-        """Who acts: the login, else ``--reviewer``, else the name the page sent."""
-        if self.auth is not None:
-            if not login:
-                raise ApiError("not logged in: reload the page and log in", 401)
-            return login
-        if self.fixed_reviewer:
-            return self.fixed_reviewer
-        name = typed.strip() if isinstance(typed, str) else ""
-        if not name:
-            raise ApiError("type your name in the Reviewer field (top left) first")
-        return name
-
-    @staticmethod
-    def filter_of(raw: object, reviewer: str | None = None) -> QueueFilter:
-        """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value.
-
-        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own)."""
-        raw = raw if isinstance(raw, dict) else {}
-
-        def pick(name, allowed):
-            value = raw.get(name)
-            if value in (None, "", "any"):
-                return None
-            if value not in allowed:
-                raise ApiError(f"{name} filter {str(value)[:40]!r} is not one of {', '.join(allowed)}")
-            return value
-
-        status = pick("status", FILTER_STATUSES)
-        return QueueFilter(
-            split=pick("split", schema.SPLITS),
-            primitive=pick("primitive", schema.PRIMITIVES),
-            object_set=pick("object_set", schema.OBJECT_SETS),
-            status=status,
-            disagree=raw.get("disagree") is True,
-            order=pick("order", ORDERS) or "uncertainty",
-            reviewer=reviewer if status == SECOND_REVIEW else None,
-        )
-
-    def _check_clip(self, clip_id: object) -> str:
-        if not isinstance(clip_id, str) or not self.queue.has_clip(clip_id.strip()):
-            raise ApiError(f"clip {str(clip_id)[:80]!r} is not in this workspace: pick one from the queue", 404)
-        return clip_id.strip()
-
-    @staticmethod
-    def _revision(value: object, what: str) -> int | None:
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_INT:
-            raise ApiError(f"{what} must be a revision number (1-{MAX_INT}) or null, got {str(value)[:40]}")
-        return value
-
-    # ---- views -----------------------------------------------------------------------------------
-    def view(self, clip_id: str | None, f: QueueFilter, reviewer: str | None = None, message: str = "") -> dict:
-        """Everything the page shows for one clip (``clip`` None: the queue is empty)."""
-        note = self.queue.order_note(f)
-        if clip_id is None:
-            return {"clip": None, "message": message or "no clip matches this queue", "order_note": note}
-        if reviewer:
-            self.claims.claim(clip_id, reviewer)
-        clip = self.queue.clip_row(clip_id)
-        prediction = self.queue.prediction(clip_id)
-        status, revision = self.queue.status_of(clip_id)
-        history = self.store.history(clip_id)
-        undone = {d.undoes for d in history if d.undoes is not None}
-        final = [d for d in history if d.status == "adjudicated" and d.revision not in undone]
-        # the fields start from what the export takes: an adjudication wins over later rows
-        effective = final[-1] if final else next((d for d in reversed(history) if d.status != "skipped"), None)
-        fields = suggestion(clip, prediction)
-        adjudicate = self.queue.team().adjudicate.get(clip_id) if self.is_adjudicator(reviewer) else None
-        first = None if adjudicate else self.queue.blind_for(clip_id, reviewer)
-        if first is not None:  # a blind second review: nothing of the first decision goes to the page
-            if reviewer:
-                self._blind_base[(reviewer, clip_id)] = revision
-            history, effective, status, revision = [], None, SECOND_REVIEW, None
-        if effective is not None and effective.action:
-            fields = {k: getattr(effective, k) for k in ("action", "object", "preposition", "target", "command")}
-            fields["source"] = f"decision {effective.revision}"
-        place, total = self.queue.position(f, clip_id)
-        score, score_source = self.queue.score_of(clip_id)
-        video = playable_video(self.ws, clip)
-        following = self.queue.neighbour(f, clip_id, +1, skip=self._held_for(reviewer))
-        next_video = playable_video(self.ws, self.queue.clip_row(following)) if following else None
-        keyframes = [{"frame": int(i), "url": media_url(self.ws, p)}
-                     for i, p in zip(clip.get("keyframes") or [], clip.get("keyframe_paths") or [], strict=False)]
-        selections = _selections(prediction)
-        for sel in selections:
-            sel["crop"] = media_url(self.ws, sel["crop"])
-        shown = {
-            "clip": clip_id,
-            "revision": revision,
-            "status": status,
-            "split": clip.get("split"),
-            "object_set": clip.get("object_set"),
-            "excluded_reason": clip.get("excluded_reason"),
-            "where": f"{place:,} of {total:,} in this queue" if place else f"not in this queue ({total:,} clips)",
-            "video": media_url(self.ws, video) if video else None,
-            "video_path": clip.get("video_path"),
-            "next_video": media_url(self.ws, next_video) if next_video else None,
-            "fps": float(clip.get("fps") or 12),
-            "num_frames": (prediction or {}).get("num_frames") or clip.get("num_frames"),
-            "width": (prediction or {}).get("width") or clip.get("width"),
-            "height": (prediction or {}).get("height") or clip.get("height"),
-            "keyframes": keyframes,
-            "selections": selections,
-            "predicted": None if prediction is None else {
-                "command": prediction.get("command"), "status": prediction.get("status"),
-                "detail": prediction.get("detail"), "score": score, "score_source": score_source,
-                "topk": [{"action": t.get("action"), "score": t.get("score")}
-                         for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
-            },  # fmt: skip
-            "label": {"command": clip.get("command"), "text": clip.get("label")},
-            "fields": fields,
-            "history": [d.to_dict() for d in reversed(history)],
-            "order_note": note,
-            "message": message,
-            "adjudicate": adjudicate,
-        }
-        if first is not None:
-            return self._blind(shown, prediction)
-        return shown
-
-    @staticmethod
-    def _blind(shown: dict, prediction: dict | None) -> dict:
-        """``shown`` with no decision key at any depth (:func:`blind_view`; built without the decisions already).
-
-        Not checked with :func:`leaked_fields` here: a first decision's note or reviewer may equal a word of the
-        clip's own label by chance, which must not stop the page; the tests check the API's answers with it.
-        """
-        blind = blind_view(shown)
-        predicted = blind.get("predicted")
-        if predicted is not None and prediction is not None:
-            predicted["status"] = prediction.get("status")  # the prediction's own status, not a decision's
-        return {**blind, "status": SECOND_REVIEW, "revision": None, "history": [], "blind": True}
-
-    def _held_for(self, reviewer: str | None) -> Callable[[str], bool] | None:
-        return (lambda clip_id: self.claims.held_by_other(clip_id, reviewer)) if reviewer else None
-
-    def first(self, f: QueueFilter, reviewer: str | None = None) -> dict:
-        """The first unreviewed clip of the queue no other reviewer has on screen, else its first clip."""
-        pending = QueueFilter(**{**f.__dict__, "status": f.status or "unreviewed"})
-        skip = self._held_for(reviewer)
-        clip_id = (self.queue.neighbour(pending, None, +1, skip=skip) or self.queue.neighbour(f, None, +1, skip=skip)
-                   or self.queue.neighbour(f, None, +1))  # fmt: skip
-        return self.view(clip_id, f, reviewer)
-
-    def step(self, clip_id: str | None, step: int, f: QueueFilter, reviewer: str | None = None,
-             message: str = "") -> dict:  # fmt: skip
-        """The clip ``step`` places from ``clip_id`` (0: that clip; None: the queue's first)."""
-        if clip_id is None:
-            return self.first(f, reviewer)
-        clip_id = self._check_clip(clip_id)
-        if step == 0:
-            return self.view(clip_id, f, reviewer, message)
-        found = self.queue.neighbour(f, clip_id, step, skip=self._held_for(reviewer))
-        if found is None:
-            end = "end of the queue: change the filters (/) for more" if step > 0 else "start of the queue"
-            return self.view(clip_id, f, reviewer, " · ".join(m for m in (message, end) if m))
-        return self.view(found, f, reviewer, message)
-
-    def compose(self, clip_id, action, object_text, preposition, target_text) -> dict:
-        """The command the fields give, normalised by the grammar, or the reason they give none."""
-        try:
-            parts = normalize_fields(str(clip_id or "?"), "corrected", action or None, object_text, preposition or None,
-                                     target_text)  # fmt: skip
-        except V2CError as err:
-            return {"command": None, "error": str(err), "new_names": {}}
-        return {"command": parts["command"], "error": None, "new_names": parts["new_names"]}
-
-    # ---- decisions -------------------------------------------------------------------------------
-    def decide(self, body: dict, reviewer: str) -> dict:
-        """Record one decision (``body`` as ``POST /v2c/api/decide``), then show the next clip of the queue."""
-        kind = body.get("kind")
-        if kind not in DECISION_KINDS:
-            raise ApiError(f"kind {str(kind)[:40]!r} is not one of {', '.join(DECISION_KINDS)}")
-        clip_id = self._check_clip(body.get("clip_id"))
-        f = self.filter_of(body.get("filters"))
-        base = self._revision(body.get("base_revision"), "base_revision")
-        status = DECISION_KINDS[kind]
-        if status == "adjudicated" and not self.is_adjudicator(reviewer):
-            how = ("give your user the role in the --auth file ({\"name\": {\"password\": ..., \"roles\": "
-                   "[\"adjudicator\"]}})" if self.auth is not None else "start v2c review with --adjudicator")
-            raise ApiError(f"{reviewer} is not an adjudicator: only the adjudicator role records the final decision "
-                           f"of a clip ({how}); accept, correct, reject or flag it instead", 403)  # fmt: skip
-        if base is None and (reviewer, clip_id) in self._blind_base:
-            # a blind second review saw no decision on purpose: it is saved on the revision its view hid, so
-            # only a save by someone else since then makes it a stale-view conflict
-            base = self._blind_base[(reviewer, clip_id)]
-        texts = {}
-        for name in ("action", "object", "preposition", "target", "note", "decision_id"):
-            value = body.get(name)
-            if value is not None and not isinstance(value, str):
-                raise ApiError(f"{name} must be text or null, got {type(value).__name__}")
-            texts[name] = value or None
-        if texts["action"] is not None and texts["action"] not in schema.PRIMITIVES:
-            raise ApiError(f"clip {clip_id}: action {texts['action'][:40]!r} is not one of the ten primitives "
-                           f"({', '.join(schema.PRIMITIVES)})")  # fmt: skip
-        if not texts["decision_id"]:
-            raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
-        fields = {k: texts[k] for k in ("action", "object", "preposition", "target")}
-        clip = self.queue.clip_row(clip_id)
-        prediction = self.queue.prediction(clip_id)
-        suggested = suggestion(clip, prediction)
-        if status == "accepted":
-            composed = self.compose(clip_id, *fields.values())
-            if composed["error"]:
-                raise ApiError(composed["error"])
-            status = "accepted" if composed["command"] == suggested["command"] else "corrected"
-        if status == "adjudicated" and not (fields["action"] and fields["object"]):
-            raise ApiError(f"clip {clip_id}: an adjudicated decision needs an action and an object: pick the "
-                           "judgement to keep (or type the right one), then A")  # fmt: skip
-        if status == "skipped" or (status == "rejected" and not fields["action"]):
-            fields = dict.fromkeys(fields)
-        own_names = {clip.get("object"), clip.get("target"), suggested["object"], suggested["target"]} - {None}
-        try:
-            decision = self.store.record(clip_id, reviewer, status, note=texts["note"], base_revision=base,
-                                         decision_id=texts["decision_id"], confirm_new=body.get("confirm_new") is True,
-                                         shown_names=own_names, **fields)  # fmt: skip
-        except NewNameError as err:
-            raise ApiError(str(err), 409, new_names=err.names) from err
-        except V2CError as err:
-            raise ApiError(str(err)) from err
-        self._blind_base.pop((reviewer, clip_id), None)
-        self.queue.refresh()
-        what = f"{decision.status} {decision.command}" if decision.command else decision.status
-        saved = {"clip": clip_id, "revision": decision.revision, "status": decision.status, "command": decision.command,
-                 "text": f"Saved {clip_id}: {what} (revision {decision.revision})", "conflict": None,
-                 "new_names": decision.new_names}  # fmt: skip
-        if decision.conflict:
-            saved["conflict"] = self._conflict_text(decision)
-        shown = self.step(clip_id, +1, f, reviewer)
-        return {"saved": saved, "view": shown}
-
-    def _conflict_text(self, decision) -> str:
-        overridden = next((d for d in self.store.history(decision.clip_id) if d.revision == decision.overrides), None)
-        other = f"{overridden.reviewer} saved it ({overridden.status}, revision {overridden.revision})" \
-            if overridden else "it was decided"  # fmt: skip
-        return (f"conflict on {decision.clip_id}: {other} after you opened it; both are kept, yours is the latest. "
-                "It waits in the 'conflict' queue for adjudication.")  # fmt: skip
-
-    def notices(self, reviewer: str, after: object) -> list[dict]:
-        """Conflicts that overrode ``reviewer``'s decisions after revision ``after``: told on their next action."""
-        after = self._revision(after, "seen_notice") if after not in (None, 0) else 0
-        return [{"revision": theirs.revision, "clip": theirs.clip_id,
-                 "text": f"{theirs.reviewer} saved {theirs.clip_id} ({theirs.status}"
-                         f"{' ' + theirs.command if theirs.command else ''}, revision {theirs.revision}) over your "
-                         f"{yours.status} (revision {yours.revision}) from a stale view: both are kept; check it in "
-                         "the 'conflict' queue"}
-                for theirs, yours in self.store.overridden(reviewer, after)]  # fmt: skip
-
-    def undo(self, body: dict, reviewer: str) -> dict:
-        """Undo ``reviewer``'s last decision; show that clip."""
-        decision_id = body.get("decision_id")
-        if not isinstance(decision_id, str) or not decision_id:
-            raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
-        f = self.filter_of(body.get("filters"))
-        try:
-            decision = self.store.undo_last(reviewer, decision_id=decision_id)
-        except V2CError as err:
-            raise ApiError(f"{err}") from err
-        self.queue.refresh()
-        text = f"Undone revision {decision.undoes} on {decision.clip_id}: now {decision.status} " \
-               f"(revision {decision.revision})"  # fmt: skip
-        saved = {"clip": decision.clip_id, "revision": decision.revision, "status": decision.status,
-                 "command": decision.command, "text": text, "conflict": None, "new_names": None}  # fmt: skip
-        return {"saved": saved, "view": self.view(decision.clip_id, f, reviewer)}
-
-    # ---- lists and export ------------------------------------------------------------------------
-    def queue_page(self, f: QueueFilter, page: object, viewer: str | None = None) -> dict:
-        if isinstance(page, bool) or not isinstance(page, int) or not 1 <= page <= MAX_INT:
-            raise ApiError(f"page must be a number from 1, got {str(page)[:40]}")
-        rows, total = self.queue.page(f, (page - 1) * PAGE_SIZE, PAGE_SIZE, viewer=viewer)
-        pages = max(1, -(-total // PAGE_SIZE))
-        return {"rows": rows, "total": total, "page": min(page, pages), "pages": pages,
-                "order_note": self.queue.order_note(f)}  # fmt: skip
-
-    def agreement(self) -> dict:
-        """The progress panel's team-review summary; computed once per journal revision (never on a save)."""
-        from v2c_data.review.agreement import team_review
-
-        with self._agreement_lock:  # one computation at a time; requests meanwhile wait and reuse it
-            head = self.store.head_revision()
-            if self._agreement is None or self._agreement[0] != head:
-                result = team_review(self.ws)
-                o = result.overall
-                summary = {"double_reviewed": result.double_reviewed, "kappa": o.kappa, "kappa_low": o.kappa_low,
-                           "kappa_high": o.kappa_high, "exact_match": o.exact_match, "adjudicate": result.adjudicate,
-                           "double_review_share": self.queue.double_review, "revision": head}  # fmt: skip
-                self._agreement = (head, summary)
-            return self._agreement[1]
-
-    def progress(self, reviewer: str | None) -> dict:
-        progress = self.queue.progress()
-        return {**progress, "you": progress["by_reviewer"].get(reviewer or "", 0)}
-
-    def export(self, name: object, replace: bool = False) -> dict:
-        """Export the ground truth as ``name``; an existing export is replaced only with ``replace``."""
-        from v2c_data.export import ExportError, export_workspace
-
-        name = name.strip() if isinstance(name, str) else ""
-        if not name:
-            raise ApiError("type an export name first")
-        if (self.ws.exports_dir / name).exists() and not replace:
-            raise ApiError(f"export {name!r} exists: type another name, or confirm to replace it", 409, exists=True)
-        try:
-            result = export_workspace(self.ws, name, force=replace)
-        except ExportError as err:
-            raise ApiError(str(err), 409, exists=True) from err
-        except V2CError as err:
-            raise ApiError(str(err)) from err
-        rows = ", ".join(f"{split} {n:,}" for split, n in result.rows.items())
-        return {"path": str(result.path), "rows": result.rows,
-                "text": f"Exported {result.path}: {rows}{' (replaced the old one)' if replace else ''}"}  # fmt: skip
-
-    def config(self, login: str | None) -> dict:
-        return {
-            "reviewer": login if self.auth is not None else self.fixed_reviewer,
-            "reviewer_fixed": self.auth is not None or self.fixed_reviewer is not None,
-            "workspace": self.ws.root.name,
-            "primitives": list(schema.PRIMITIVES),
-            "prepositions": list(PREPOSITIONS),
-            "splits": list(schema.SPLITS),
-            "object_sets": list(schema.OBJECT_SETS),
-            "statuses": list(FILTER_STATUSES),
-            "orders": list(ORDERS),
-            "vocabulary": vocabulary().names,
-            "keys": [list(k) for k in KEYS],
-            "adjudicator": self.is_adjudicator(login if self.auth is not None else self.fixed_reviewer),
-            "double_review": self.queue.double_review,
-            "speeds": list(SPEEDS),
-        }
-
-    # ---- HTTP ------------------------------------------------------------------------------------
-    def mount(self, app) -> None:
-        """Add the JSON API and the page's static files to Gradio's FastAPI ``app``; remove its upload route."""
-        from fastapi.concurrency import run_in_threadpool
-        from fastapi.responses import FileResponse, JSONResponse, Response
-        from starlette.routing import Route
-
-        def no_uploads(request):
-            return JSONResponse({"error": "this app takes no uploads"}, 404)
-
-        # Matched before Gradio's own routes (the router tries them in order): its upload route is closed.
-        for path in ("/gradio_api/upload", "/gradio_api/upload/", "/gradio_api/upload_progress"):
-            app.router.routes.insert(0, Route(path, no_uploads, methods=["GET", "POST", "PUT"]))
-
-        async def user_of(request) -> str | None:
-            return await app.get_current_user(request) if self.auth is not None else None
-
-        def route(path: str, handler: Callable[[dict, str | None], dict], method: str = "POST") -> None:
-            async def endpoint(request: Request):
-                login = await user_of(request)
-                if self.auth is not None and login is None:
-                    return JSONResponse({"error": "not logged in: reload the page and log in"}, 401)
-                body: object = {}
-                if method == "POST":
-                    try:
-                        body = json.loads(await request.body() or b"{}")
-                    except (ValueError, UnicodeDecodeError) as err:
-                        return JSONResponse({"error": f"request body is not JSON ({err})"}, 400)
-                    if not isinstance(body, dict):
-                        return JSONResponse({"error": "request body must be a JSON object"}, 400)
-                try:
-                    answer = await run_in_threadpool(handler, body, login)
-                except ApiError as err:
-                    return JSONResponse({"error": str(err), **err.extra}, err.status)
-                except V2CError as err:
-                    return JSONResponse({"error": str(err)}, 400)
-                return JSONResponse(answer)
-
-            app.add_api_route(API + path, endpoint, methods=[method], include_in_schema=False)
-
-        def with_extras(reviewer: str | None, body: dict, answer: dict) -> dict:
-            return {**answer, "reviewer": reviewer, "progress": self.progress(reviewer),
-                    "notices": self.notices(reviewer, body.get("seen_notice")) if reviewer else []}  # fmt: skip
-
-        def viewer(body, login) -> str | None:  # looking needs no name (a decision does)
-            typed = body.get("reviewer")
-            named = self.auth is not None or self.fixed_reviewer or (isinstance(typed, str) and typed.strip())
-            return self.reviewer_of(typed, login) if named else None
-
-        def view(body, login):
-            reviewer = viewer(body, login)
-            step = body.get("step", 0)
-            if step not in (-1, 0, 1):
-                raise ApiError(f"step must be -1, 0 or 1, got {str(step)[:20]}")
-            shown = self.step(body.get("clip_id"), step, self.filter_of(body.get("filters"), reviewer), reviewer)
-            return with_extras(reviewer, body, {"view": shown})
-
-        def decide(body, login):
-            reviewer = self.reviewer_of(body.get("reviewer"), login)
-            return with_extras(reviewer, body, self.decide(body, reviewer))
-
-        def undo(body, login):
-            reviewer = self.reviewer_of(body.get("reviewer"), login)
-            return with_extras(reviewer, body, self.undo(body, reviewer))
-
-        def queue(body, login):
-            reviewer = viewer(body, login)
-            return self.queue_page(self.filter_of(body.get("filters"), reviewer), body.get("page", 1), reviewer)
-
-        def compose(body, login):
-            return self.compose(*(body.get(k) for k in ("clip_id", "action", "object", "preposition", "target")))
-
-        def export(body, login):
-            self.reviewer_of(body.get("reviewer"), login)
-            return self.export(body.get("name"), replace=body.get("replace") is True)
-
-        route("/view", view)
-        route("/decide", decide)
-        route("/undo", undo)
-        route("/queue", queue)
-        route("/compose", compose)
-        route("/export", export)
-        route("/config", lambda body, login: self.config(login), "GET")
-        route("/ping", lambda body, login: {"ok": True}, "GET")
-        route("/agreement", lambda body, login: self.agreement(), "GET")
-
-        async def static(name: str):
-            if name not in STATIC_FILES:
-                return Response(status_code=404)
-            return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
-
-        app.add_api_route("/v2c/static/{name}", static, methods=["GET"], include_in_schema=False)
-
-    def build(self) -> gr.Blocks:
-        """The Blocks: one HTML element the page's JS fills (``review/static/review.js``)."""
-        with gr.Blocks(title=f"v2c review · {self.ws.root.name}", analytics_enabled=False) as demo:
-            gr.HTML('<div id="v2c-root"><p>Loading the review page…</p></div>', elem_id="v2c-host")
-        return demo
+def build(app: ReviewApp) -> gr.Blocks:
+    """The Blocks: one HTML element the page's JS fills (``review/static/review.js``)."""
+    with gr.Blocks(title=f"v2c review · {app.ws.root.name}", analytics_enabled=False) as demo:
+        gr.HTML('<div id="v2c-root"><p>Loading the review page…</p></div>', elem_id="v2c-host")
+    return demo
 
 
 def double_review_setting(ws: Workspace) -> float:
@@ -753,22 +90,52 @@ def launch(
         double_review = double_review_setting(ws)
     app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
                     double_review=double_review)  # fmt: skip
-    demo = app.build()
+    demo = build(app)
+    server = _server_app(Sessions(ws.root, users) if users else None)
+    if users:
+        mount_login(server, server.sessions, check_login(users))
+    app.mount(server)  # before Gradio serves a page: no 404 from the API right after a (re)start
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")
     cache_dir = os.environ.get("GRADIO_EXAMPLES_CACHE") or ".gradio"
-    demo.launch(
-        server_name=host,
-        server_port=port,
-        auth=check_login(users) if users else None,
-        allowed_paths=[str(app.ws.media_dir.resolve())],
-        blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
-        prevent_thread_lock=True,
-        quiet=not block,
-        head=HEAD,
-        footer_links=[],
-    )
-    app.mount(demo.app)
+    try:
+        demo.launch(
+            server_name=host,
+            server_port=port,
+            auth=check_login(users) if users else None,
+            allowed_paths=[str(app.ws.media_dir.resolve())],
+            blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
+            prevent_thread_lock=True,
+            quiet=True,  # Gradio's banner advises share=True, which this app never uses
+            head=HEAD,
+            footer_links=[],
+            _app=server,
+        )
+    except OSError as err:
+        app.close()
+        if "port" not in str(err).lower():
+            raise
+        raise PortError(f"cannot listen on {host}:{port} (in use by another program, or another v2c review): "
+                        f"pick a free port with --port, e.g. --port {port + 1}") from err  # fmt: skip
     if block:
+        print(f"v2c review of {ws.root}: http://{host}:{demo.server_port}/ (Ctrl+C stops it)", flush=True)
         demo.block_thread()
     return demo, app
+
+
+def _server_app(sessions: Sessions | None):
+    """Gradio's FastAPI app, made before ``launch`` so the API can be mounted first; with ``sessions`` its
+    logins are signed cookies (:class:`~v2c_data.review.auth.Sessions`) under a cookie name that survives a
+    restart."""
+    from gradio.routes import App
+
+    class ReviewServer(App):
+        def configure_app(self, blocks) -> None:
+            super().configure_app(blocks)  # resets self.tokens
+            if sessions is not None:
+                self.tokens = sessions
+                self.cookie_id = sessions.cookie_id
+
+    server = ReviewServer()
+    server.sessions = sessions
+    return server

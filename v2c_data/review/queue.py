@@ -54,8 +54,8 @@ import pyarrow.compute as pc
 
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.runs import latest_run, load_run_file
-from v2c_data.review.agreement import adjudicate_set, double_review_sample, journal_frame, judgements
 from v2c_data.review.store import DECISIONS, ReviewStore
+from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements
 from v2c_data.workspace import Workspace
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
@@ -94,6 +94,32 @@ class QueueFilter:
     disagree: bool = False
     order: str = "uncertainty"
     reviewer: str | None = None  # whose ``second_review`` queue (each reviewer's is their own)
+
+
+def suggestion(clip: dict, prediction: dict | None) -> dict:
+    """What a clip proposes to its reviewer: the prediction when it has a command, else the label's fields.
+
+    The one rule for a clip's proposal (the review page's fields start from it, an ``accepted`` decision is
+    compared with its command, and the agreement statistics count corrections against it). ``source`` says
+    where it came from: ``prediction``, ``label`` or ``none`` (then only the action, when there is one).
+
+    >>> suggestion({"primitive": "pick", "object": "cup", "command": "pick cup"}, None)["source"]
+    'label'
+    """
+    if prediction and prediction.get("command"):
+        return {k: prediction.get(k) for k in ("action", "object", "preposition", "target", "command")} | {
+            "source": "prediction"
+        }
+    if clip.get("command"):
+        fields = {
+            "action": clip.get("primitive"),
+            "object": clip.get("object"),
+            "preposition": clip.get("preposition"),
+            "target": clip.get("target"),
+        }
+        return fields | {"command": clip["command"], "source": "label"}
+    action = (prediction or {}).get("action") or clip.get("primitive")
+    return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
 def _strings(column: pa.ChunkedArray) -> np.ndarray:
@@ -194,21 +220,16 @@ class ReviewQueue:
     def _load_statuses(self) -> None:
         # Head first: a row appended while latest() runs is then taken in again by refresh().
         head = self.store.head_revision()
-        latest = self.store.latest()
-        self._apply(
-            _strings(latest["clip_id"]),
-            _strings(latest["status"]),
-            _strings(latest["reviewer"]),
-            latest["revision"].to_numpy(),
-            latest["conflict"].to_numpy(zero_copy_only=False),
-        )
+        self._apply(self.store.latest())
         self._seen_revision = head
 
-    def _apply(self, clip_ids, statuses, reviewers, revisions, conflicts) -> None:
-        rows = zip(clip_ids, statuses, reviewers, revisions, conflicts, strict=True)
+    def _apply(self, latest: pa.Table) -> None:
+        """Take in effective decisions (rows of :meth:`ReviewStore.latest`, which owns the rule)."""
+        rows = zip(_strings(latest["clip_id"]), _strings(latest["status"]), _strings(latest["reviewer"]),
+                   latest["revision"].to_numpy(), latest["conflict"].to_numpy(zero_copy_only=False), strict=True)
         for clip_id, status, reviewer, revision, conflict in rows:
             row = self._row_of.get(clip_id)
-            if row is None or status == "skipped" or revision < self._revision[row]:
+            if row is None:
                 continue
             new = QUEUE_STATUSES.index(status) if status in QUEUE_STATUSES else 0
             old, old_reviewer = self._status[row], self._reviewer[row]
@@ -231,7 +252,9 @@ class ReviewQueue:
         with self._lock:
             rows = self.store.changes_since(self._seen_revision)
             if rows:
-                self._apply(*zip(*rows, strict=True))
+                changed = {row[0] for row in rows}
+                # the changed clips' effective decisions (an adjudication outlives later rows), read again
+                self._apply(self.store.latest(changed) if len(changed) <= _TEAM_REBUILD_CLIPS else self.store.latest())
                 self._seen_revision = rows[-1][3]
                 self._cache.clear()
 
@@ -404,6 +427,17 @@ class ReviewQueue:
         """The prediction row of ``clip_id`` in the current run, or None."""
         row = self.prediction_row[self._row_of[clip_id]] if self.has_clip(clip_id) else -1
         return self.predictions.slice(int(row), 1).to_pylist()[0] if row >= 0 else None
+
+    def proposal(self, clip_id: str) -> dict:
+        """The clip's proposal (:func:`suggestion`) with its score: the one place both are built for a clip.
+
+        Keys: action, object, preposition, target, command, source (prediction | label | none), score (the
+        top-1 model score or None), score_source, run (the prediction run's name, None without one).
+        """
+        score, score_source = self.score_of(clip_id)
+        run = self.run_path.stem if self.run_path is not None else None
+        return suggestion(self.clip_row(clip_id), self.prediction(clip_id)) | {
+            "score": score, "score_source": score_source, "run": run}  # fmt: skip
 
     def score_of(self, clip_id: str) -> tuple[float | None, str | None]:
         """The clip's top-1 model score (None when not a model's) and where its score came from."""

@@ -1,8 +1,10 @@
 """The review journal: every decision a reviewer makes, one append-only SQLite row, durable on return.
 
 ``WS/review.sqlite`` (WAL mode, ``synchronous=FULL``) holds one table, ``decisions``; a row is never
-updated or deleted. The **effective decision** of a clip is its latest row whose status is not
-``skipped``; history is kept and shown. What a row holds:
+updated or deleted. The **effective decision** of a clip (what the queue, the progress counts and the export
+take) is its latest ``adjudicated`` row that was not undone, else its latest row whose status is not
+``skipped``: an adjudication is final until an adjudicator records another or undoes it. History is kept
+and shown. What a row holds:
 
 ========== =====================================================================================
 revision   monotonic integer id of the row (SQLite rowid, AUTOINCREMENT: never reused)
@@ -33,8 +35,8 @@ Statuses: ``accepted`` (the shown command is right), ``corrected`` (the fields w
 export's card), ``skipped`` (recorded for the audit trail, but never changes the effective decision),
 ``undone`` (written only by :meth:`ReviewStore.undo_last` when the undone decision had no predecessor:
 the clip is unreviewed again), ``adjudicated`` (an adjudicator's final decision after a conflict or a
-double-review disagreement: fields like ``corrected``; the export takes it over later rows, see
-:func:`v2c_data.review.agreement.effective_decisions`). Undo is append-only too:
+double-review disagreement: fields like ``corrected``; it wins over later rows, see above). Undo is
+append-only too:
 :meth:`ReviewStore.undo_last` appends a copy of the state before the reviewer's last decision.
 
 Names: object and target text must be letters, spaces, hyphens and apostrophes only, at most
@@ -166,11 +168,25 @@ _ADDED_COLUMNS = {"decision_id": "TEXT", "author": "TEXT", "new_names": "TEXT", 
 _ADDED_DDL = """
 CREATE UNIQUE INDEX IF NOT EXISTS decisions_by_id ON decisions (decision_id) WHERE decision_id IS NOT NULL;
 CREATE INDEX IF NOT EXISTS decisions_conflicts ON decisions (overrides) WHERE overrides IS NOT NULL;
+CREATE INDEX IF NOT EXISTS decisions_adjudicated ON decisions (clip_id, revision) WHERE status = 'adjudicated';
+CREATE INDEX IF NOT EXISTS decisions_undoes ON decisions (undoes) WHERE undoes IS NOT NULL;
+CREATE TABLE IF NOT EXISTS seen_notices (reviewer TEXT PRIMARY KEY, revision INTEGER NOT NULL);
 """
-# The effective decision per clip: its latest non-skipped row (the (clip_id, revision, status) index covers it).
-_EFFECTIVE = (
-    "SELECT {cols} FROM decisions WHERE revision IN "
-    "(SELECT MAX(revision) FROM decisions WHERE status != 'skipped' {where} GROUP BY clip_id)"
+# The effective decision per clip (see the module docstring): its latest ``adjudicated`` row that no undo row
+# undid, else its latest row that is not ``skipped``. The (clip_id, revision, status) index and the partial
+# indexes on adjudicated rows and undo rows cover it.
+_WINNERS = (
+    "SELECT COALESCE(f.r, l.r) FROM "
+    "(SELECT clip_id, MAX(revision) AS r FROM decisions WHERE status != 'skipped' {where} GROUP BY clip_id) l "
+    "LEFT JOIN (SELECT clip_id, MAX(revision) AS r FROM decisions WHERE status = 'adjudicated' {where} "
+    "AND revision NOT IN (SELECT undoes FROM decisions WHERE undoes IS NOT NULL) GROUP BY clip_id) f "
+    "ON f.clip_id = l.clip_id"
+)
+_EFFECTIVE = "SELECT {cols} FROM decisions WHERE revision IN (" + _WINNERS + ")"
+_EFFECTIVE_ONE = (  # one clip's effective revision
+    "SELECT COALESCE((SELECT MAX(revision) FROM decisions WHERE clip_id = ?1 AND status = 'adjudicated' AND "
+    "revision NOT IN (SELECT undoes FROM decisions WHERE clip_id = ?1 AND undoes IS NOT NULL)), "
+    "(SELECT MAX(revision) FROM decisions WHERE clip_id = ?1 AND status != 'skipped'))"
 )
 
 
@@ -179,11 +195,37 @@ class ReviewError(V2CError, ValueError):
 
 
 class NewNameError(ReviewError):
-    """Names outside the vocabulary, not confirmed as new (``names``: role -> canonical name)."""
+    """Names the reviewer must confirm: outside the vocabulary (``names``: role -> canonical name), or typed
+    text that normalising shortens (``reduced``: role -> ``{"typed", "stored", "dropped"}``)."""
 
-    def __init__(self, message: str, names: dict[str, str]):
+    def __init__(self, message: str, names: dict[str, str], reduced: dict[str, dict] | None = None):
         super().__init__(message)
         self.names = names
+        self.reduced = reduced or {}
+
+
+NOT_GIVEN = object()
+"""Default of :meth:`ReviewStore.record`'s ``proposed``: no proposal to compare an ``accepted`` decision with."""
+
+
+def dropped_words(text: str | None, name: str | None) -> list[str]:
+    """Words of the typed ``text`` that its canonical ``name`` leaves out, beyond articles, numbers, plurals,
+    case and the vocabulary's own aliases: what the reviewer must see before it is stored.
+
+    >>> dropped_words("The cups", "cup"), dropped_words("apple banana", "banana"), dropped_words("mug", "mug")
+    ([], ['apple'], [])
+    """
+    from v2c_data.objects import DETERMINERS, _clean, _lemma
+
+    if not text or not name:
+        return []
+    tokens = [t for t in _clean(text).split() if t not in DETERMINERS and not t.isdigit()]
+    phrase = " ".join(tokens)
+    aliases = vocabulary().aliases
+    if not tokens or name in (aliases.get(phrase), aliases.get(phrase.replace("-", " "))):
+        return []
+    kept = set(name.replace("-", " ").split()) | set(name.split())
+    return [t for t in tokens if t not in kept and _lemma(t) not in kept and t.replace("-", " ") not in kept]
 
 
 @dataclass(frozen=True)
@@ -399,8 +441,18 @@ class ReviewStore:
         decision_id: str | None = None,
         confirm_new: bool = False,
         shown_names: Collection[str] = (),
+        proposed: str | None | object = NOT_GIVEN,
+        check_dropped: bool = False,
     ) -> Decision:
         """Validate and append one decision in its own durable transaction; return the stored row.
+
+        The decision rules live here, whoever calls: with ``proposed`` (the command the clip proposed, None
+        when it proposed none) an ``accepted`` decision whose fields give another command is stored as
+        ``corrected``; a ``skipped`` one, and a ``rejected`` one without an action, keep no fields; only
+        ground-truth statuses (accepted, corrected, adjudicated) name new objects (a flag or a rejection is
+        never asked about its names, nor lists them). With ``check_dropped``, typed text that normalising
+        shortens beyond articles, plurals and case (``apple banana`` -> ``banana``) needs ``confirm_new``
+        too, so the reviewer sees the name that will be stored.
 
         ``command`` is optional: the command is always rendered here from the fields; a given one must
         equal the rendering (a mismatch means the client's view is stale or forged). ``base_revision``
@@ -415,7 +467,7 @@ class ReviewStore:
         if decision_id is not None and (stored := self.by_decision_id(decision_id)) is not None:
             return stored
         row = self._validate(clip_id, reviewer, status, action, object, preposition, target, command, note,
-                             confirm_new, shown_names)  # fmt: skip
+                             confirm_new, shown_names, proposed, check_dropped)  # fmt: skip
         row["decision_id"] = decision_id
         with self._lock, self._transaction():
             if decision_id is not None:  # a twin request may have committed while this one validated
@@ -447,7 +499,8 @@ class ReviewStore:
         rows = [
             (self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
                             d.get("preposition"), d.get("target"), d.get("command"), d.get("note"),
-                            d.get("confirm_new", False), d.get("shown_names", ())),
+                            d.get("confirm_new", False), d.get("shown_names", ()), d.get("proposed", NOT_GIVEN),
+                            d.get("check_dropped", False)),
              d.get("base_revision"))
             for d in decisions
         ]  # fmt: skip
@@ -512,18 +565,36 @@ class ReviewStore:
         return name
 
     def _validate(self, clip_id, reviewer, status, action, object_text, preposition, target, command, note,
-                  confirm_new=False, shown_names: Collection[str] = ()) -> dict:  # fmt: skip
+                  confirm_new=False, shown_names: Collection[str] = (), proposed: object = NOT_GIVEN,
+                  check_dropped: bool = False) -> dict:  # fmt: skip
         if not isinstance(clip_id, str) or (self._is_clip is not None and not self._is_clip(clip_id)):
             raise ReviewError(f"clip {clip_id!r} is not in this workspace")
         where = f"clip {clip_id}"
         reviewer = self._check_reviewer(reviewer, where)
+        if status == "skipped" or (status == "rejected" and not action):  # no fields to keep
+            action = object_text = preposition = target = command = None
+        if status == "adjudicated" and not (action and object_text):
+            raise ReviewError(f"{where}: an adjudicated decision needs an action and an object: pick the judgement "
+                              "to keep (or type the right one)")  # fmt: skip
         parts = normalize_fields(clip_id, status, action, object_text, preposition, target)
-        new_names = parts.pop("new_names")
+        if status == "accepted" and proposed is not NOT_GIVEN and parts["command"] != proposed:
+            status = "corrected"  # the fields shown were edited
+        new_names = parts.pop("new_names") if status in GROUND_TRUTH_STATUSES else {}
         unconfirmed = {role: name for role, name in new_names.items() if name not in shown_names}
-        if unconfirmed and not confirm_new:
-            listed = ", ".join(f"{role} {name!r}" for role, name in unconfirmed.items())
-            raise NewNameError(f"{where}: {listed} not in annotations/objects.yaml: confirm it as a new name, or "
-                               "type a known one", unconfirmed)  # fmt: skip
+        if unconfirmed:
+            unconfirmed = {r: n for r, n in unconfirmed.items() if n not in self._names_of(clip_id)}
+        reduced = {}
+        if check_dropped and status in GROUND_TRUTH_STATUSES:
+            for role, typed in (("object", object_text), ("target", target)):
+                dropped = dropped_words(typed, parts[role])
+                if dropped and typed.strip() not in shown_names:
+                    reduced[role] = {"typed": " ".join(typed.split()), "stored": parts[role], "dropped": dropped}
+        if (unconfirmed or reduced) and not confirm_new:
+            said = [f"{role} {name!r} not in annotations/objects.yaml" for role, name in unconfirmed.items()]
+            said += [f"{role} {r['typed']!r} would be stored as {r['stored']!r} (leaves out "
+                     f"{' '.join(r['dropped'])!r})" for role, r in reduced.items()]  # fmt: skip
+            what = "confirm it as a new name, or type a known one" if unconfirmed else "confirm it, or edit the name"
+            raise NewNameError(f"{where}: {'; '.join(said)}: {what}", unconfirmed, reduced)
         sent = _clean_text(command, "command", where, 400)
         if sent is not None and " ".join(sent.split()) != parts["command"]:
             raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")
@@ -541,10 +612,14 @@ class ReviewStore:
             "new_names": ", ".join(new_names.values()) or None,
         }
 
+    def _names_of(self, clip_id: str) -> set[str]:
+        """Object and target names of ``clip_id``'s ground-truth rows: names a reviewer confirmed on it before."""
+        rows = self._read("SELECT object, target FROM decisions WHERE clip_id = ? AND status IN "
+                          "('accepted', 'corrected', 'adjudicated')", (clip_id,))  # fmt: skip
+        return {name for row in rows for name in row if name}
+
     def _effective_revision(self, clip_id: str) -> int | None:
-        (revision,) = self._conn.execute(
-            "SELECT MAX(revision) FROM decisions WHERE clip_id = ? AND status != 'skipped'", (clip_id,)
-        ).fetchone()
+        (revision,) = self._conn.execute(_EFFECTIVE_ONE, (clip_id,)).fetchone()
         return revision
 
     def _insert(self, row: dict, base_revision: int | None) -> Decision:
@@ -618,7 +693,7 @@ class ReviewStore:
         if clip_ids is not None and len(clip_ids) <= 500:
             ids = list(clip_ids)
             where = f"AND clip_id IN ({', '.join('?' * len(ids))})" if ids else "AND 0"
-            table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=where), ids)
+            table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=where), ids + ids)
         else:
             table = self._table(_EFFECTIVE.format(cols=_COLUMNS, where=""))
             if clip_ids is not None:
@@ -628,11 +703,8 @@ class ReviewStore:
     def latest_decision(self, clip_id: str) -> Decision | None:
         """The effective decision of one clip, or None when it has none."""
         with self._read_lock:
-            row = self._reader.execute(
-                f"SELECT {_COLUMNS} FROM decisions WHERE clip_id = ? AND status != 'skipped' "
-                "ORDER BY revision DESC LIMIT 1",
-                (clip_id,),
-            ).fetchone()
+            row = self._reader.execute(f"SELECT {_COLUMNS} FROM decisions WHERE revision = ({_EFFECTIVE_ONE})",
+                                       (clip_id,)).fetchone()  # fmt: skip
         return Decision.from_row(row) if row else None
 
     def head_revision(self) -> int:
@@ -705,6 +777,18 @@ class ReviewStore:
             by_reviewer.setdefault(reviewer, {})[status] = n
         return {"reviewed": sum(by_status.values()), "decisions": total_rows, "by_status": by_status,
                 "by_reviewer": by_reviewer}  # fmt: skip
+
+    def seen_notice(self, reviewer: str) -> int:
+        """The newest conflict-notice revision ``reviewer`` was shown (0: none), kept across browsers."""
+        rows = self._read("SELECT revision FROM seen_notices WHERE reviewer = ?", (reviewer,))
+        return int(rows[0][0]) if rows else 0
+
+    def mark_seen(self, reviewer: str, revision: int) -> None:
+        """Remember that ``reviewer`` was shown the conflict notices up to ``revision`` (never goes back)."""
+        with self._lock:
+            self._conn.execute("INSERT INTO seen_notices (reviewer, revision) VALUES (?, ?) ON CONFLICT (reviewer) "
+                               "DO UPDATE SET revision = MAX(revision, excluded.revision)",
+                               (reviewer, int(revision)))  # fmt: skip
 
     def has_status(self, status: str) -> bool:
         """Whether any journal row has ``status`` (the export checks for ``adjudicated`` rows this way)."""

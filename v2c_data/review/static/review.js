@@ -319,7 +319,7 @@
 
   function showProgress(p) {
     if (!p) return;
-    const by = Object.entries(p.by_status).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
+    const by = Object.entries(p.by_status || {}).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
     text($('v2c-progress'), `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
       ` (${by.join(' · ') || 'none yet'}) · you (${reviewer() || '?'}): ${p.you}`);
   }
