@@ -27,7 +27,7 @@ HEADER = re.compile(r"^measure\s+value\s+baseline\s+ratio\s+target$")
 # code it measures changes under it, as a refactor would.
 BREAKAGES = [
     ("bench_select", "v2c_data/pipeline/select.py", "def select_batch(", "def select_batch_renamed(", "select_batch"),
-    ("bench_review", "v2c_data/review/app.py", "    def decide(self, body: dict, reviewer: str)",
+    ("bench_review", "v2c_data/review/api.py", "    def decide(self, body: dict, reviewer: str)",
      "    def decide_renamed(self, body: dict, reviewer: str)", "/decide: HTTP 500"),
 ]
 

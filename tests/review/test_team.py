@@ -287,6 +287,8 @@ def test_the_blind_page_shows_nothing_of_the_first_decision(open_app, team_ws, c
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=args)
         try:
             page = browser.new_context(viewport={"width": 1280, "height": 720}).new_page()
+            answers = []  # every JSON answer the page gets (issue 18 item 9: none may identify the first judgement)
+            page.on("response", lambda r: answers.append(r) if "/v2c/api/" in r.url else None)
             page.goto(f"{open_app.app_url}?clip={clip}")
             page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
             assert page.evaluate("document.activeElement.id") == "v2c-reviewer"
@@ -308,6 +310,12 @@ def test_the_blind_page_shows_nothing_of_the_first_decision(open_app, team_ws, c
             page.keyboard.press("Enter")  # the blind second judgement, from the keyboard
             page.wait_for_function("c => !window.v2c.state.busy && window.v2c.state.view.clip !== c", arg=clip,
                                    timeout=15_000)
+            page.wait_for_timeout(300)
+            bodies = [r.text() for r in answers]
+            progress = [json.loads(b)["progress"] for b in bodies if '"progress"' in b]
+            assert progress and all(set(p) <= {"total", "reviewed", "you"} for p in progress), progress
+            assert not [b for b in bodies if "Olga" in b or "check the lid" in b or "by_reviewer" in b]
+            assert len({(p["total"], p["reviewed"]) for p in progress}) == 1  # the second save moves no count
         finally:
             browser.close()
     second = rows_of(team_ws, clip)[-1]

@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from v2c_data import schema
 from v2c_data.review.store import GROUND_TRUTH_STATUSES
@@ -241,9 +242,9 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     if not ws.clips_path.exists():
         return None
     wanted = pc.unique(pa.array(np.asarray(clip_ids, dtype=object), pa.string()))  # is_in: joins are slower
-    clips = ws.load_clips()
-    clips = clips.filter(pc.is_in(clips["clip_id"], value_set=wanted)).select(
-        ["clip_id", "primitive", "object", "preposition", "target", "command"])
+    clips = pq.read_table(ws.clips_path, columns=["clip_id", "primitive", "object", "preposition", "target",
+                                                 "command"])  # fmt: skip
+    clips = clips.filter(pc.is_in(clips["clip_id"], value_set=wanted))
     predicted: dict[str, dict] = {}
     newest = latest_run(ws)
     if newest is not None:
@@ -312,14 +313,18 @@ def reviewer_stats(journal: pa.Table | pd.DataFrame, proposals: pd.DataFrame | N
     return out
 
 
-def team_review(ws: Workspace | str | os.PathLike, *, seed: int = 0) -> AgreementResult:
-    """Agreement, adjudicate count and per-reviewer statistics of ``ws``'s journal (read once)."""
+def team_review(ws: Workspace | str | os.PathLike, *, seed: int = 0, per_reviewer: bool = True) -> AgreementResult:
+    """Agreement, adjudicate count and (``per_reviewer``) per-reviewer statistics of ``ws``'s journal (read once).
+
+    Without ``per_reviewer`` it reads the journal only (the review page's summary: no clips, no predictions).
+    """
     ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
     frame = journal_frame(read_journal(ws))
     marks = judgements(frame)
     result = agreement(frame, seed=seed, marks=marks)
     result.adjudicate = len(_to_adjudicate(frame, marks)[0]) if len(frame) else 0
-    result.reviewer_stats = reviewer_stats(frame, _proposals(ws, marks["clip_id"]), marks)
+    if per_reviewer:
+        result.reviewer_stats = reviewer_stats(frame, _proposals(ws, marks["clip_id"]), marks)
     return result
 
 

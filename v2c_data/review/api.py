@@ -497,7 +497,7 @@ class ReviewApp:
         with self._agreement_lock:  # one computation at a time; requests meanwhile wait and reuse it
             head = self.store.head_revision()
             if self._agreement is None or self._agreement[0] != head:
-                result = team_review(self.ws)
+                result = team_review(self.ws, per_reviewer=False)  # the summary: the journal only
                 o = result.overall
                 summary = {"double_reviewed": result.double_reviewed, "kappa": o.kappa, "kappa_low": o.kappa_low,
                            "kappa_high": o.kappa_high, "exact_match": o.exact_match, "adjudicate": result.adjudicate,

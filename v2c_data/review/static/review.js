@@ -1,8 +1,13 @@
 // The review page (v2c_data/review/app.py serves it; the JSON API under /v2c/api holds every rule).
 // One focus model: review keys act on the clip in view wherever focus is, except inside a text field
-// (Esc leaves it); after every decision focus returns to the clip (#v2c-stage). One request at a time:
-// keys pressed while a save or a clip is in flight are ignored (said on the status line), never applied
-// to another clip. Every decision carries its own id (a retry reuses it) and the clip's own revision.
+// (Esc leaves it). A focused button is never pressed by Enter or Space (Enter accepts, Space plays): a
+// button is pressed by a click or by its own key. After every decision and every click focus returns to
+// the clip (#v2c-stage). The preposition is keyboard-owned: ↑/↓ (or P) change it, letters stay hotkeys
+// (no type-ahead). One request at a time: keys pressed while a save or a clip is in flight are ignored
+// (said on the status line), never applied to another clip. Every decision carries its own id and the
+// clip's own revision, and is kept (in this page and in localStorage) until the server confirms it: after a
+// lost answer, a restart or a new login the page asks the server whether that id was stored, says which,
+// and resends it with the same id when it was not (the server never stores an id twice).
 (() => {
   'use strict';
   const API = '/v2c/api';
@@ -68,6 +73,10 @@
         <button id="v2c-next" data-do="next">Next (J) ▶</button>
       </div>
       <div id="v2c-status" role="status" aria-live="polite"></div>
+      <div id="v2c-question" class="v2c-buttons v2c-hidden">
+        <button id="v2c-confirm" class="primary" data-do="confirm">Save it (Enter)</button>
+        <button id="v2c-edit" data-do="edit">Edit the name (Esc)</button>
+      </div>
       <div id="v2c-notices"></div>
     </div>
     <div id="v2c-drawer" role="dialog" aria-label="filters and export">
@@ -90,7 +99,7 @@
   const $ = (id) => document.getElementById(id);
   const state = {
     cfg: null, view: null, busy: false, filters: {}, page: 1, rate: 1, action: null,
-    retry: null, askNew: null, askReplace: null, seenNotice: 0, composeSeq: 0, notices: [],
+    askNew: null, askReplace: null, seenNotice: 0, composeSeq: 0, notices: [], pending: null,
   };
   const timings = [];
   const statusLog = [];
@@ -100,12 +109,26 @@
   };
 
   const text = (el, value) => { el.textContent = value == null ? '' : String(value); };
-  const isTyping = (el) => !!el && (el.tagName === 'TEXTAREA' || el.tagName === 'SELECT' || el.isContentEditable ||
+  // The preposition select is keyboard-owned (see the top): it is no text field.
+  const isTyping = (el) => !!el && (el.tagName === 'TEXTAREA' || el.isContentEditable ||
+    (el.tagName === 'SELECT' && el.id !== 'v2c-preposition') ||
     (el.tagName === 'INPUT' && !['radio', 'checkbox', 'button', 'submit'].includes(el.type)));
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+  const SAVE_TIMEOUT_MS = 6000;  // a save unanswered this long: the page asks the server whether it was stored
+  // Long ids show their distinguishing end ("…1019473"); the full text stays on hover.
+  function fitTail(el, full) {
+    text(el, full); el.title = full || '';
+    if (!full || el.scrollWidth < el.clientWidth) return;  // strict: a fraction of a pixel too wide shows an ellipsis
+    for (let n = full.length - 1; n > 2; n--) {
+      el.textContent = '…' + full.slice(-n);
+      if (el.scrollWidth < el.clientWidth) return;
+    }
+  }
   const newId = () => (crypto.randomUUID ? crypto.randomUUID()
     : `${Date.now()}-${Math.random().toString(16).slice(2)}`);
   const reviewer = () => $('v2c-reviewer').value.trim();
   const noticeKey = () => `v2c-seen-notice:${reviewer()}`;
+  const pendingKey = () => `v2c-pending:${reviewer()}`;
 
   function setStatus(message, kind = '') {
     const el = $('v2c-status');
@@ -114,11 +137,16 @@
     statusLog.push(message);
   }
 
-  async function api(path, body) {
+  async function api(path, body, timeoutMs = 0) {
     const init = body === undefined ? {} : {
       method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(body),
     };
-    const response = await fetch(API + path, init);  // a network error throws: the caller says so
+    let timer = null;
+    if (timeoutMs) { const abort = new AbortController(); init.signal = abort.signal;
+      timer = setTimeout(() => abort.abort(), timeoutMs); }
+    let response;
+    try { response = await fetch(API + path, init); }  // a network error (or the timeout) throws: the caller says so
+    finally { clearTimeout(timer); }
     let data = {};
     try { data = await response.json(); } catch (err) { data = {error: `the server answered ${response.status}`}; }
     return {ok: response.ok, status: response.status, data};
@@ -137,7 +165,11 @@
   function showView(view) {
     const previous = state.view;
     state.view = view;
-    state.askNew = null;
+    if (state.askNew && state.askNew.clip !== view.clip) {  // a question belongs to its clip: moving away cancels it
+      const asked = state.askNew.clip;
+      closeQuestion();
+      setStatus(`Not saved: the name question on ${asked} was cancelled when you moved to ${view.clip || 'no clip'}.`);
+    }
     if (!view.clip) {
       text($('v2c-clip'), '—'); text($('v2c-where'), view.message || 'no clip');
       $('v2c-video').removeAttribute('src');
@@ -247,7 +279,7 @@
     for (const d of rows) {
       const tr = table.insertRow();
       const who = d.author && d.author !== d.reviewer ? `${d.reviewer} (restores ${d.author})` : d.reviewer;
-      const extra = [d.conflict ? 'conflict: saved from a stale view' : '', d.new_names ? `new name: ${d.new_names}` : '',
+      const extra = [d.conflict ? 'conflict: saved from a stale view' : '', d.new_names && ['accepted', 'corrected', 'adjudicated'].includes(d.status) ? `new name: ${d.new_names}` : '',
         d.undoes ? `undoes ${d.undoes}` : ''].filter(Boolean).join(' · ');
       for (const v of [d.revision, d.created_at.slice(0, 19).replace('T', ' '), who, d.status, d.command, d.note, extra]) {
         text(tr.insertCell(), v);
@@ -283,10 +315,12 @@
     for (const b of $('v2c-actions').children) b.classList.toggle('on', b.dataset.action === state.action);
   }
 
-  function showCommand(command, error, newNames) {
+  function showCommand(command, error, newNames, reduced) {
     const el = $('v2c-command');
     const names = Object.entries(newNames || {}).map(([role, n]) => `${role} “${n}”`).join(', ');
-    text(el, error ? error : (command || '—') + (names ? `   (new name: ${names})` : ''));
+    const cut = Object.entries(reduced || {}).map(([role, r]) => `${role} stored as “${r.stored}”, without “${r.dropped.join(' ')}”`)
+      .join(', ');
+    text(el, error ? error : (command || '—') + (names ? `   (new name: ${names})` : '') + (cut ? `   (${cut})` : ''));
     el.classList.toggle('bad', !!error);
   }
 
@@ -297,7 +331,7 @@
     const fields = currentFields();
     try {
       const {data} = await api('/compose', {clip_id: view.clip, ...fields});
-      if (seq === state.composeSeq && state.view === view) showCommand(data.command, data.error, data.new_names);
+      if (seq === state.composeSeq && state.view === view) showCommand(data.command, data.error, data.new_names, data.reduced);
     } catch (err) { /* the next save says it */ }
   }
 
@@ -320,51 +354,42 @@
   function showProgress(p) {
     if (!p) return;
     const by = Object.entries(p.by_status || {}).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
-    text($('v2c-progress'), `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
-      ` (${by.join(' · ') || 'none yet'}) · you (${reviewer() || '?'}): ${p.you}`);
+    const el = $('v2c-progress');
+    text(el, `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
+      (p.by_status ? ` (${by.join(' · ') || 'none yet'})` : '') + ` · you (${reviewer() || '?'}): ${p.you}`);
+    el.title = el.textContent;
   }
 
   // ---- requests ------------------------------------------------------------------------------------
   function ignored(what) {
     const el = $('v2c-status');
-    const note = ` · ${what} ignored: still waiting for the server`;
+    const note = state.pending ? ` · ${what} ignored: ${state.pending.clip} is not confirmed yet`
+      : ` · ${what} ignored: still waiting for the server`;
     if (!el.textContent.endsWith(note)) el.textContent += note;
     statusLog.push(note);
   }
 
-  async function request(path, body, onOk, keyAt) {
+  // One request; {ok, status, data} or {lost: message} (no answer: network error or timeout).
+  async function request(path, body, timeoutMs = 0) {
     state.busy = true;
     state.sentAt = performance.now();
     try {
-      let answer;
-      try {
-        answer = await api(path, body);
-      } catch (err) {
-        setStatus(`Not saved: the server did not answer (${err.message}). Press the key again to retry; ` +
-          'the retry keeps its decision id, so it is never stored twice.', 'error');
-        return false;
-      }
-      const {ok, status, data} = answer;
-      if (!ok) {
-        if (status === 409 && data.new_names) return 'new_names:' + JSON.stringify(data.new_names);
-        if (status === 409 && data.exists) return 'exists';
-        setStatus(`Refused: ${data.error || status}`, 'error');
-        state.retry = null;
-        // a refused name or note: focus goes where the fix is typed
-        const field = /: (object|target|note) /.exec(data.error || '');
-        if (field) $(`v2c-${field[1]}`).focus();
-        return false;
-      }
-      state.retry = null;
-      onOk(data, keyAt);
-      return true;
+      return await api(path, body, timeoutMs);
+    } catch (err) {
+      return {lost: err.name === 'AbortError' ? `no answer in ${timeoutMs / 1000} s` : err.message};
     } finally {
       state.busy = false;
     }
   }
 
-  // The team-review summary: fetched on load, when the drawer opens, on a click, and every 25 saves (the
-  // server computes it once per journal revision), never as part of a save.
+  function refused(data, status) {
+    setStatus(`Refused: ${data.error || status}`, 'error');
+    const field = /: (object|target|note) /.exec(data.error || '');  // a refused name or note: focus goes to the fix
+    if (field) $(`v2c-${field[1]}`).focus();
+  }
+
+  // The team-review summary: fetched on load, when the drawer opens, on a click, and once the keys pause after
+  // saves (the server computes it once per journal revision), never as part of a save or during a burst.
   async function loadAgreement() {
     let answer;
     try { answer = await api('/agreement'); } catch (err) { return; }
@@ -372,25 +397,36 @@
     const a = answer.data;
     const num = (v) => (v == null ? '—' : v.toFixed(2));
     const kappa = num(a.kappa) + (a.kappa_low != null ? ` [${num(a.kappa_low)}, ${num(a.kappa_high)}]` : '');
-    text($('v2c-agreement'), `Team: ${a.double_reviewed} double-reviewed · κ ${kappa} · exact ${num(a.exact_match)}` +
+    const el = $('v2c-agreement');
+    text(el, `Team: ${a.double_reviewed} double-reviewed · κ ${kappa} · exact ${num(a.exact_match)}` +
       ` · ${a.adjudicate} to adjudicate`);
+    el.title = `${el.textContent} (team review, click to refresh: double-reviewed clips, Cohen's kappa on actions, ` +
+      'exact match on commands, clips waiting for adjudication)';
   }
 
-  function afterAnswer(data) {
+  function afterAnswer(data, saved) {
     showNotices(data.notices);
     showProgress(data.progress);
-    clearTimeout(state.queueTimer);  // the list follows once the keys pause, not on every clip
-    state.queueTimer = setTimeout(loadQueue, 250);
+    clearTimeout(state.queueTimer);  // the list (and the team summary) follow once the keys pause
+    state.queueTimer = setTimeout(() => { loadQueue(); if (saved && state.unsummed) { state.unsummed = false;
+      loadAgreement(); } }, 700);
   }
 
-  function show(path, body, keyAt) {
+  async function show(path, body, keyAt) {
+    if (state.pending) { ignored('key'); return; }
     if (state.busy) { ignored('key'); return; }
-    return request(path, {...common(), ...body}, (data) => {
-      if (data.view.message) setStatus(data.view.message);
-      showView(data.view);
-      record(keyAt, null);
-      afterAnswer(data);
-    }, keyAt);
+    const answer = await request(path, {...common(), ...body});
+    if (answer.lost) { setStatus(`The server did not answer (${answer.lost}): press the key again.`, 'error'); return false; }
+    if (!answer.ok) { refused(answer.data, answer.status); return false; }
+    const data = answer.data;
+    const said = $('v2c-status');
+    if (data.view.message) setStatus(data.view.message);
+    else if (state.viewMessage && said.textContent === state.viewMessage) setStatus('');  // no stale "no clip matches"
+    state.viewMessage = data.view.message || null;
+    showView(data.view);
+    record(keyAt, null);
+    afterAnswer(data, false);
+    return true;
   }
 
   function record(keyAt, savedAt) {
@@ -399,8 +435,17 @@
       clip: state.view && state.view.clip});
   }
 
+  // ---- decisions: kept until confirmed -------------------------------------------------------------
+  function keepPending(p) {
+    state.pending = p;
+    try {
+      if (p) localStorage.setItem(pendingKey(), JSON.stringify(p)); else localStorage.removeItem(pendingKey());
+    } catch (err) { /* private mode: the page's own copy still holds it */ }
+  }
+
   async function decide(kind, keyAt, confirmNew = false) {
     const view = state.view;
+    if (state.pending) { ignored('key'); return; }
     if (state.busy) { ignored('key'); return; }
     if (!view || !view.clip) { setStatus('No clip in view: change the filters (/).', 'error'); return; }
     const fields = currentFields();
@@ -410,48 +455,153 @@
       setStatus('Type what needs a second look, then Enter flags the clip (Esc: cancel).', 'ask');
       return;
     }
+    closeQuestion();
     const payload = {kind, clip_id: view.clip, base_revision: view.revision ?? null, note: note || null, ...fields,
       confirm_new: confirmNew};
-    const key = JSON.stringify(payload);
-    const decisionId = state.retry && state.retry.key === key ? state.retry.id : newId();
-    state.retry = {key, id: decisionId};
+    const id = newId();
+    keepPending({id, clip: view.clip, kind, body: {...common(), ...payload, decision_id: id}});
     focusStage();
     setStatus(`Saving ${kind} of ${view.clip}…`);
-    const result = await request('/decide', {...common(), ...payload, decision_id: decisionId}, (data, at) => {
-      const saved = data.saved;
-      state.saves = (state.saves || 0) + 1;
-      if (state.saves % 25 === 0) loadAgreement();
-      setStatus(saved.text + (saved.conflict ? ` · ${saved.conflict}` : ''), saved.conflict ? 'error' : 'ok');
-      const savedAt = performance.now();
+    await send(keyAt);
+  }
+
+  // Send the pending decision (again: the same id); the answer is shown, or the page reconnects and asks.
+  async function send(keyAt) {
+    const p = state.pending;
+    const answer = await request('/decide', {...p.body, seen_notice: state.seenNotice}, SAVE_TIMEOUT_MS);
+    if (state.pending !== p) return;
+    if (answer.lost || answer.status === 401 || answer.status >= 500) {
+      const why = answer.lost ? `the server did not answer (${answer.lost})`
+        : answer.status === 401 ? 'you are logged out' : `the server failed (${answer.status})`;
+      waitForServer(why);
+      return;
+    }
+    keepPending(null);
+    const {ok, status, data} = answer;
+    if (!ok) {
+      if (status === 409 && (data.new_names || data.reduced)) { ask(p, data); return; }
+      refused(data, status);
+      return;
+    }
+    saved(data, keyAt);
+  }
+
+  function saved(data, keyAt, how = '') {
+    const s = data.saved;
+    state.unsummed = true;
+    setStatus(how + s.text + (s.conflict ? ` · ${s.conflict}` : ''), s.conflict ? 'error' : 'ok');
+    const savedAt = performance.now();
+    if (data.view) {
       if (data.view.message) $('v2c-status').textContent += ` · ${data.view.message}`;
+      state.viewMessage = null;
       showView(data.view);
-      record(at, savedAt);
-      afterAnswer(data);
-      focusStage();
-    }, keyAt);
-    if (typeof result === 'string' && result.startsWith('new_names:')) {
-      const names = Object.entries(JSON.parse(result.slice(10))).map(([r, n]) => `${r} “${n}”`).join(', ');
-      state.askNew = {kind};
-      state.retry = null;
-      setStatus(`New name: ${names} is not in annotations/objects.yaml. Enter: save it as a new name · ` +
-        'Esc: go back and edit it.', 'ask');
+      record(keyAt, savedAt);
+      afterAnswer(data, true);
+    }
+    focusStage();
+  }
+
+  // The server is gone (killed, stopped, restarting) or the login is: keep the decision, poll until the server
+  // answers, ask it whether the decision's id was stored, say which, and resend it (same id) when it was not.
+  async function waitForServer(why) {
+    const p = state.pending;
+    const tell = (extra) => setStatus(`Not confirmed yet: ${why}. Your ${p.kind} of ${p.clip} is kept (decision id ` +
+      `${p.id.slice(0, 8)}) and sent again when the server is back; it is never stored twice.${extra}`, 'error');
+    tell('');
+    if (state.reconnecting) return;
+    state.reconnecting = true;
+    try {
+      for (let attempt = 0; state.pending === p; attempt++) {
+        await sleep(Math.min(4000, 500 + 250 * attempt));
+        let asked;
+        try { asked = await api('/decision', {reviewer: p.body.reviewer, decision_id: p.id}, SAVE_TIMEOUT_MS); }
+        catch (err) { continue; }  // still gone
+        if (asked.status === 401) {
+          why = 'you are logged out'; tell(' Reload the page and log in: the page sends it after the login.'); continue;
+        }
+        if (!asked.ok) continue;  // starting up
+        if (asked.data.saved) {  // it was stored before the answer was lost
+          keepPending(null);
+          const s = asked.data.saved;
+          setStatus(`Saved before the connection was lost (the server confirmed decision ${p.id.slice(0, 8)} after ` +
+            `reconnecting): ${s.text}`, 'ok');
+          state.unsummed = true;
+          const view = await request('/view', {...common(), clip_id: p.clip, step: 1});
+          if (view.ok) { showView(view.data.view); afterAnswer(view.data, true); }
+          focusStage();
+          return;
+        }
+        setStatus(`Reconnected: ${p.clip} was not stored (the server never got it); sending it again with the same ` +
+          'decision id…');
+        state.reconnecting = false;
+        await send(null);
+        const after = $('v2c-status').textContent;
+        if (!state.pending && after.startsWith('Saved ')) setStatus(`Sent again after reconnecting: ${after}`, 'ok');
+        return;
+      }
+    } finally {
+      state.reconnecting = false;
     }
   }
 
+  // A decision kept by an earlier page (a reload, a new login): ask the server about it before anything else.
+  async function resumePending() {
+    let p = null;
+    try { p = JSON.parse(localStorage.getItem(pendingKey()) || 'null'); } catch (err) { p = null; }
+    if (!p || !p.id || !p.body) return;
+    state.pending = p;
+    await waitForServer('this page was reloaded before the server confirmed it');
+  }
+
+  // ---- the name question ---------------------------------------------------------------------------
+  function ask(p, data) {
+    const names = Object.entries(data.new_names || {}).map(([r, n]) => `${r} “${n}” is not in annotations/objects.yaml`);
+    const cut = Object.entries(data.reduced || {}).map(([r, x]) =>
+      `${r} “${x.typed}” will be stored as “${x.stored}” (without “${x.dropped.join(' ')}”)`);
+    state.askNew = {kind: p.kind, clip: p.clip};
+    const what = names.length ? 'save it as a new name' : 'save it so';
+    setStatus(`${names.length ? 'New name: ' : 'Check the name: '}${[...names, ...cut].join('; ')}. Enter: ${what} · ` +
+      'Esc: go back and edit it.', 'ask');
+    text($('v2c-confirm'), names.length ? 'Save as a new name (Enter)' : 'Save as shown (Enter)');
+    $('v2c-question').classList.remove('v2c-hidden');
+  }
+
+  function closeQuestion() {
+    state.askNew = null;
+    $('v2c-question').classList.add('v2c-hidden');
+  }
+
+  function confirmQuestion(at) {
+    const {kind, clip} = state.askNew;
+    closeQuestion();
+    if (!state.view || state.view.clip !== clip) { setStatus('Not saved: that question was about another clip.'); return; }
+    decide(kind, at, true);
+  }
+
+  function editQuestion() {
+    closeQuestion();
+    setStatus('Not saved: edit the name.');
+    const o = $('v2c-object'); o.focus(); o.select();
+  }
+
   function undo(keyAt) {
+    if (state.pending) { ignored('undo'); return; }
     if (state.busy) { ignored('undo'); return; }
+    closeQuestion();
     setStatus('Undoing your last decision…');
-    request('/undo', {...common(), decision_id: newId()}, (data) => {
-      setStatus(data.saved.text, 'ok');
-      showView(data.view);
-      afterAnswer(data);
+    request('/undo', {...common(), decision_id: newId()}).then((answer) => {
+      if (answer.lost) { setStatus(`Undo: the server did not answer (${answer.lost}); press Ctrl+Z again.`, 'error'); return; }
+      if (!answer.ok) { refused(answer.data, answer.status); return; }
+      setStatus(answer.data.saved.text, 'ok');
+      showView(answer.data.view);
+      afterAnswer(answer.data, true);
       focusStage();
-    }, keyAt);
+    });
   }
 
   function step(n, keyAt) {
     const view = state.view;
-    show('/view', {clip_id: view && view.clip ? view.clip : null, step: n}, keyAt);
+    return show('/view', {clip_id: view && view.clip ? view.clip : null, step: n}, keyAt);
   }
 
   async function loadQueue() {
@@ -477,6 +627,7 @@
         r.primitive, score, status, r.reviewer || ''];
       const titles = [r.clip_id, r.split, r.primitive, score, r.status + (r.conflict ? ' (conflict)' : ''), r.reviewer];
       cells.forEach((v, i) => { const td = tr.insertCell(); text(td, v); td.title = titles[i] || ''; });
+      fitTail(tr.cells[0], r.clip_id);  // neighbouring ids differ at their end: show it
       tr.cells[4].dataset.status = r.status;
     }
   }
@@ -512,10 +663,16 @@
     return f;
   }
 
+  // Applied once the filter stops moving (arrow keys through a select fire a change per value): one queue load.
   function filtersChanged() {
+    clearTimeout(state.filterTimer);
+    state.filterTimer = setTimeout(applyFilters, 350);
+  }
+
+  function applyFilters() {
     const next = readFilters();
     if (JSON.stringify(next) === JSON.stringify(state.filters)) return;  // unchanged: the clip stays
-    if (state.busy) { setTimeout(filtersChanged, 30); return; }  // applied once the answer in flight is in
+    if (state.busy || state.pending) { state.filterTimer = setTimeout(applyFilters, 50); return; }  // after the answer in flight
     state.filters = next;
     state.page = 1;
     show('/view', {clip_id: null, step: 0}, null);
@@ -546,6 +703,8 @@
   }
 
   function buttonAction(button, at) {
+    if (button.dataset.do === 'confirm') return state.askNew ? confirmQuestion(at) : null;
+    if (button.dataset.do === 'edit') return editQuestion();
     if (button.dataset.kind) return decide(button.dataset.kind, at);
     if (button.dataset.do === 'undo') return undo(at);
     if (button.dataset.do === 'previous') return step(-1, at);
@@ -555,6 +714,14 @@
     if (button.dataset.action) { setAction(button.dataset.action); compose(); }
     if (button.id === 'v2c-page-prev') { state.page = Math.max(1, state.page - 1); loadQueue(); }
     if (button.id === 'v2c-page-next') { state.page += 1; loadQueue(); }
+  }
+
+  function cyclePreposition(dir) {
+    const prep = $('v2c-preposition');
+    const n = prep.options.length;
+    prep.selectedIndex = (prep.selectedIndex + dir + n) % n;
+    compose();
+    setStatus(`Preposition: ${prep.value || '—'} (↑/↓ or P change it)`);
   }
 
   function onKey(e) {
@@ -578,31 +745,28 @@
       if (k === 'Escape') { e.preventDefault(); state.askReplace = null; setStatus('Export kept: type another name.');
         return; }
     }
-    if (state.askNew && !mod && !isTyping(t)) {
-      if (k === 'Enter') { e.preventDefault(); const {kind} = state.askNew; state.askNew = null; decide(kind, at, true);
-        return; }
-      if (k === 'Escape') { e.preventDefault(); state.askNew = null; setStatus('Not saved: edit the name.');
-        $('v2c-object').focus(); return; }
+    if (state.askNew && !mod) {
+      if (k === 'Escape') { e.preventDefault(); editQuestion(); return; }  // from anywhere: the question is closed
+      if (k === 'Enter' && !isTyping(t)) { e.preventDefault(); confirmQuestion(at); return; }
     }
     if (isTyping(t)) {
       if (t.id === 'v2c-reviewer' && (k === 'Escape' || k === 'Enter')) { e.preventDefault(); nameEntered(); }
       else if (k === 'Escape') { e.preventDefault(); focusStage(); }
       else if (k === 'Enter' && t.id === 'v2c-note') { e.preventDefault(); decide('flag', at); }
-      else if (k === 'Enter' && ['v2c-object', 'v2c-target', 'v2c-preposition'].includes(t.id)) {
-        e.preventDefault(); decide('correct', at);
-      }
+      else if (k === 'Enter' && ['v2c-object', 'v2c-target'].includes(t.id)) { e.preventDefault(); decide('correct', at); }
       return;
     }
     if (mod && lower === 'z') { e.preventDefault(); undo(at); return; }
     if (mod && lower === 'a') { e.preventDefault(); return; }  // never select the whole page
     if (mod || e.altKey) return;
-    if (e.repeat) { e.preventDefault(); return; }  // a held key is one press
-    if ((k === 'Enter' || k === ' ') && t && t.tagName === 'BUTTON' && t.closest('#v2c-root')) {
-      e.preventDefault(); buttonAction(t, at); return;  // the focused button, once
+    if (t && t.id === 'v2c-preposition' && (k === 'ArrowUp' || k === 'ArrowDown')) {
+      e.preventDefault(); cyclePreposition(k === 'ArrowDown' ? 1 : -1); return;
     }
+    if (e.repeat) { e.preventDefault(); return; }  // a held key is one press
     const video = $('v2c-video');
     const digit = '1234567890'.indexOf(k);
     let handled = true;
+    // Decision keys act on the clip wherever focus is: a focused button is not pressed by Enter or Space.
     if (k === 'Enter') decide('accept', at);
     else if (lower === 'r') decide('reject', at);
     else if (lower === 'f') decide('flag', at);
@@ -610,9 +774,9 @@
     else if (lower === 'a') decide('adjudicate', at);
     else if (lower === 'j' || k === 'ArrowRight') step(1, at);
     else if (lower === 'k' || k === 'ArrowLeft') step(-1, at);
-    else if (lower === 'o') $('v2c-object').focus();
-    else if (lower === 't') $('v2c-target').focus();
+    else if (lower === 'o' || lower === 't') { const f = $(lower === 'o' ? 'v2c-object' : 'v2c-target'); f.focus(); f.select(); }
     else if (lower === 'n') $('v2c-note').focus();
+    else if (lower === 'p') cyclePreposition(e.shiftKey ? -1 : 1);
     else if (k === '/') toggleDrawer(true);
     else if (digit >= 0) { setAction(state.cfg.primitives[digit]); compose(); }
     else if (k === ' ') { if (video.paused) video.play(); else video.pause(); }
@@ -621,8 +785,9 @@
     else if (k === '[') changeSpeed(-1);
     else if (k === ']') changeSpeed(1);
     else if (k === 'Escape') focusStage();
-    else handled = false;
-    if (handled) e.preventDefault();
+    else if (k === 'Tab' || k.length > 1) handled = false;  // Tab moves focus; Shift, F5... are the browser's
+    else { setStatus(`Key “${k}” does nothing here (the keys: / opens the list).`); }
+    if (handled || k.length === 1) e.preventDefault();  // no type-ahead in a select, no page find
   }
 
   function nameEntered() {
@@ -732,11 +897,15 @@
     text($('v2c-rate'), state.rate.toFixed(2));
     root.addEventListener('click', (e) => {
       const b = e.target.closest('button');
-      if (b) { e.preventDefault(); buttonAction(b, e.timeStamp); return; }
+      const inDrawer = e.target.closest('#v2c-drawer');
+      // after a click, focus goes back to the clip so the keys keep working (fields and the drawer keep theirs)
+      if (b) { e.preventDefault(); if (!inDrawer) focusStage(); buttonAction(b, e.timeStamp); return; }
       const row = e.target.closest('#v2c-queue tbody tr');
-      if (row) show('/view', {clip_id: row.dataset.clip, step: 0}, null);
+      if (row) { focusStage(); show('/view', {clip_id: row.dataset.clip, step: 0}, null); return; }
+      if (!inDrawer && !isTyping(e.target) && e.target.id !== 'v2c-preposition' && !e.target.closest('.v2c-top')) focusStage();
     });
     for (const id of ['v2c-object', 'v2c-target']) $(id).addEventListener('input', compose);
+    // the preposition is keyboard-owned (↑/↓, P): a click opens it, typing in it never changes it
     prep.addEventListener('change', compose);
     const video = $('v2c-video');
     video.addEventListener('loadedmetadata', () => { video.playbackRate = state.rate; drawMarks(); });
@@ -747,7 +916,12 @@
     document.addEventListener('keydown', onKey, true);
     requestAnimationFrame(drawOverlay);
     const wanted = new URLSearchParams(location.search).get('clip');
-    if (reviewer() || wanted) {
+    let kept = null;
+    try { kept = reviewer() ? JSON.parse(localStorage.getItem(pendingKey()) || 'null') : null; } catch (err) { kept = null; }
+    if (kept && kept.clip) {  // a decision an earlier page did not get confirmed: its clip, then ask the server
+      await show('/view', {clip_id: kept.clip, step: 0}, null);
+      resumePending();
+    } else if (reviewer() || wanted) {
       const found = await show('/view', {clip_id: wanted || null, step: 0}, null);
       if (wanted && found !== true) {  // a stale link: say so, then start at the queue's first clip
         const said = $('v2c-status').textContent;
