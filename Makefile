@@ -25,7 +25,7 @@ $(VENV)/.test: $(VENV)/.core pyproject.toml
 # demo = demo-build + demo-predict + the review UI; demo-check runs the same steps, then starts the UI,
 # fetches the page and the first clip's video (HTTP 200) and stops it (what CI runs).
 demo: demo-build demo-predict
-	$(VENV)/bin/v2c review $(WS)
+	$(VENV)/bin/v2c review $(WS) --reviewer demo
 
 demo-check: demo-build demo-predict
 	$(PY) tests/demo_check.py $(WS)

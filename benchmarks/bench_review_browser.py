@@ -1,7 +1,7 @@
 """Review page in a real browser: 200 keyboard decisions (Enter) on a 150,000-clip workspace.
 
-Targets (issue 10): key press to the next clip shown p50 <= 50 ms, p99 <= 100 ms; key press to "Saved"
-p99 <= 100 ms. Then half as many more with the video paused (Space): browser and server share this
+Targets (issue 18, on an otherwise idle machine, load < 2): key press to the next clip shown p50 <= 30 ms,
+p99 <= 60 ms; key press to "Saved" p99 <= 100 ms. Then half as many more with the video paused (Space): browser and server share this
 machine's cores, and the playing video's decoding and compositing takes from the server's share.
 Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
 page to show the next clip; the page itself records each key's event time, when "Saved" was written and
@@ -86,9 +86,9 @@ def main() -> None:
     p = {name: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for name, v in
          (("ping", ping), ("shown", shown), ("saved", saved), ("trip", trip), ("paused", paused_shown))}  # fmt: skip
     report.add("key press -> next clip shown p50", p["shown"][0], "ms", baseline=p["ping"][0],
-               baseline_name="page no-op round trip p50", target="<= 50 ms")  # fmt: skip
+               baseline_name="page no-op round trip p50", target="<= 30 ms")  # fmt: skip
     report.add("key press -> next clip shown p99", p["shown"][1], "ms", baseline=p["ping"][1],
-               baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
+               baseline_name="page no-op round trip p99", target="<= 60 ms")  # fmt: skip
     report.add("key press -> \"Saved\" p50", p["saved"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50")  # fmt: skip
     report.add("key press -> \"Saved\" p99", p["saved"][1], "ms", baseline=p["ping"][1],

@@ -366,12 +366,17 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
         wait_idle(page)
         confirmed = page.evaluate("window.confirmed")
         assert confirmed, "no decision was confirmed before the kill"
-        assert "Not saved: the server did not answer" in status(page)
+        assert "Not confirmed yet: the server did not answer" in status(page)  # the decision is kept
         server = start_server(root, port)
+        page.wait_for_function("() => !window.v2c.state.pending && !window.v2c.state.busy", timeout=60_000)
+        assert "Saved" in status(page)  # the kept decision: confirmed, or resent with its id
         with ReviewStore(root / "review.sqlite") as store:
             stored = {(r["clip_id"], r["revision"]) for r in store.to_table().to_pylist()}
             assert store.integrity_check() == "ok"
         assert {tuple(c) for c in confirmed} <= stored
+        with ReviewStore(root / "review.sqlite") as store:
+            ids = [r["decision_id"] for r in store.to_table().to_pylist()]
+            assert len(ids) == len(set(ids))  # never a decision twice
         clip = shown(page)  # the page goes on against the restarted server
         page.keyboard.press("Enter")
         wait_status(page, f"Saved {clip}")

@@ -191,6 +191,7 @@ class ReviewApp:
         self.fixed_reviewer = reviewer.strip() if reviewer and reviewer.strip() else None
         self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
         self._agreement: tuple[int, dict] | None = None
+        self._videos: dict[str, str] = {}  # clip id -> URL of its playable video
         self._agreement_lock = threading.Lock()
 
     def is_adjudicator(self, reviewer: str | None) -> bool:
@@ -282,9 +283,7 @@ class ReviewApp:
             fields["source"] = f"decision {effective.revision}"
         place, total = self.queue.position(f, clip_id)
         score, score_source = proposal["score"], proposal["score_source"]
-        video = playable_video(self.ws, clip)
         following = self.queue.neighbour(f, clip_id, +1, skip=self._held_for(reviewer))
-        next_video = playable_video(self.ws, self.queue.clip_row(following)) if following else None
         keyframes = [{"frame": int(i), "url": media_url(self.ws, p)}
                      for i, p in zip(clip.get("keyframes") or [], clip.get("keyframe_paths") or [], strict=False)]
         selections = _selections(prediction)
@@ -298,9 +297,9 @@ class ReviewApp:
             "object_set": clip.get("object_set"),
             "excluded_reason": clip.get("excluded_reason"),
             "where": f"{place:,} of {total:,} in this queue" if place else f"not in this queue ({total:,} clips)",
-            "video": media_url(self.ws, video) if video else None,
+            "video": self._video_url(clip),
             "video_path": clip.get("video_path"),
-            "next_video": media_url(self.ws, next_video) if next_video else None,
+            "next_video": self._video_url(self.queue.clip_row(following)) if following else None,
             "fps": float(clip.get("fps") or 12),
             "num_frames": (prediction or {}).get("num_frames") or clip.get("num_frames"),
             "width": (prediction or {}).get("width") or clip.get("width"),
@@ -323,6 +322,18 @@ class ReviewApp:
         if first is not None:
             return self._blind(shown, prediction)
         return shown
+
+    def _video_url(self, clip: dict) -> str | None:
+        """The URL of the clip's playable video (:func:`playable_video`); found ones are kept (they stay put)."""
+        url = self._videos.get(clip["clip_id"])
+        if url is None:
+            video = playable_video(self.ws, clip)
+            url = media_url(self.ws, video) if video else None
+            if url is not None:
+                if len(self._videos) > 10_000:
+                    self._videos.clear()
+                self._videos[clip["clip_id"]] = url
+        return url
 
     @staticmethod
     def _blind(shown: dict, prediction: dict | None) -> dict:

@@ -77,6 +77,7 @@ _PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
 MODEL_SCORE_SOURCE = "model"  # PREDICTIONS.action_source of a score that is a model's confidence
 _TEAM_REBUILD_CLIPS = 500  # more changed clips than this since the last look: read the whole journal again
 _CACHED_QUEUES = 16  # filters whose clip positions are kept (the cache is emptied when the journal changes)
+_CACHED_ROWS = 256  # clip and prediction rows kept as dicts (the tables never change while the queue lives)
 
 
 class QueueError(V2CError, ValueError):
@@ -195,6 +196,7 @@ class ReviewQueue:
         self._reviewed_by: Counter[str] = Counter()  # reviewer -> clips whose effective decision is theirs
         self._seen_revision = 0
         self._cache: dict[QueueFilter, tuple[np.ndarray, np.ndarray]] = {}
+        self._rows: dict[tuple[int, int], dict] = {}
         self.double_review = double_review
         self._sampled = np.zeros(n, dtype=bool)  # clips queued for a second review
         if double_review:
@@ -418,15 +420,27 @@ class ReviewQueue:
         return isinstance(clip_id, str) and clip_id in self._row_of
 
     def clip_row(self, clip_id: str) -> dict:
-        """The clips.parquet row of ``clip_id`` as a dict; :class:`QueueError` for an unknown id."""
+        """The clips.parquet row of ``clip_id`` as a dict (a copy); :class:`QueueError` for an unknown id."""
         if not self.has_clip(clip_id):
             raise QueueError(f"clip {clip_id!r} is not in this workspace")
-        return self.clips.slice(self._row_of[clip_id], 1).to_pylist()[0]
+        return dict(self._row(self.clips, self._row_of[clip_id]))
 
     def prediction(self, clip_id: str) -> dict | None:
-        """The prediction row of ``clip_id`` in the current run, or None."""
+        """The prediction row of ``clip_id`` in the current run (a copy), or None."""
         row = self.prediction_row[self._row_of[clip_id]] if self.has_clip(clip_id) else -1
-        return self.predictions.slice(int(row), 1).to_pylist()[0] if row >= 0 else None
+        return dict(self._row(self.predictions, int(row))) if row >= 0 else None
+
+    def _row(self, table: pa.Table, row: int) -> dict:
+        """One row of the clips or predictions table (both fixed for the queue's life), kept for a while: a save
+        and the views around it read the same few rows several times, ~2 ms each on a wide 150,000-row table."""
+        key = (id(table), row)
+        found = self._rows.get(key)
+        if found is None:
+            found = table.slice(row, 1).to_pylist()[0]
+            if len(self._rows) >= _CACHED_ROWS:
+                self._rows.pop(next(iter(self._rows)))
+            self._rows[key] = found
+        return found
 
     def proposal(self, clip_id: str) -> dict:
         """The clip's proposal (:func:`suggestion`) with its score: the one place both are built for a clip.
