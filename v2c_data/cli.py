@@ -19,6 +19,7 @@ console = Console(stderr=True)
 EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
+JOBS_HELP = "Workers [local: this machine's cores, --jobs 1 for one; ray: the cluster's CPUs]."
 
 
 def executor_options(fn):
@@ -337,7 +338,7 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
 @click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
 @click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")
-@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@click.option("--jobs", type=click.IntRange(1), help=JOBS_HELP)
 @executor_options
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True,
               help="Clips per namer call (per model actor batch on Ray).")
@@ -388,7 +389,7 @@ def _media_height(value: str) -> int | None:
                    "or remuxed at their own size, never re-encoded.")  # fmt: skip
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@click.option("--jobs", type=click.IntRange(1), help=JOBS_HELP)
 @executor_options
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
@@ -405,7 +406,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="At most this many keyframes per clip (default 8).")
-@click.option("--jobs", type=click.IntRange(1), help="Workers [1 local; the cluster's CPUs on Ray].")
+@click.option("--jobs", type=click.IntRange(1), help=JOBS_HELP)
 @executor_options
 @click.option("--force", is_flag=True, help="Recompute clips that already have keyframes.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(min=0, min_open=True), default=300.0,

@@ -56,7 +56,7 @@ from v2c_data.pipeline.keyframes import (
     StreamingSelector,
     VideoScan,
 )
-from v2c_data.run import Executor, map_items
+from v2c_data.run import Executor, default_jobs, map_items
 from v2c_data.workspace import Workspace
 
 SOURCE = "self"
@@ -352,7 +352,7 @@ def ingest_recorded(
     height: int | None = video.DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    jobs: int | None = 1,
+    jobs: int | None = None,
     timeout_s: float | None = 300.0,
     progress: bool = True,
     executor: str = "local",
@@ -363,7 +363,8 @@ def ingest_recorded(
     ``height`` is the height of transcoded copies (None: the source's); kept and remuxed copies are the
     source's own frames (see the module docstring).
 
-    Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
+    Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes (None:
+    the machine's cores)
     decode in parallel (on ``executor``, :mod:`v2c_data.run`: ``local`` processes or ``ray``); a file still
     decoding after ``timeout_s`` seconds is killed and rejected.
     """
@@ -378,7 +379,7 @@ def ingest_recorded(
     with ws.lock("ingest"):
         state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
         state.executor = Executor(executor, jobs, ray_address)
-        return state.run(fps, height, tau, top_m, jobs or 1, timeout_s, progress)
+        return state.run(fps, height, tau, top_m, jobs or default_jobs(), timeout_s, progress)
 
 
 class _Ingest:

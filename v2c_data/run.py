@@ -43,6 +43,14 @@ from v2c_data.errors import V2CError
 from v2c_data.video import VideoTimeout
 
 EXECUTORS = ("local", "ray")
+
+
+def default_jobs() -> int:
+    """Local workers when ``--jobs`` is not given: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 MAX_FAILED_STARTS = 3  # workers that die before taking a task: the environment is broken, stop
 CRASH_RETRIES = 1  # a task whose worker died is run once more before it is recorded as crashed
 MODEL_ACTOR_CPUS = 0.25  # a model actor on a CPU-only cluster takes this share of a core from the tasks
@@ -91,8 +99,9 @@ def _checked(task: Sequence, err: BaseException, trace: str | None) -> BaseExcep
 
 @dataclass(frozen=True)
 class Executor:
-    """Where per-item work runs: ``kind`` local or ray, ``jobs`` workers (None: 1 local, the cluster's CPUs on
-    Ray), ``ray_address`` of a running cluster (else ``RAY_ADDRESS``, else a Ray started here)."""
+    """Where per-item work runs: ``kind`` local or ray, ``jobs`` workers (None: this machine's cores locally,
+    :func:`default_jobs`; the cluster's CPUs on Ray), ``ray_address`` of a running cluster (else
+    ``RAY_ADDRESS``, else a Ray started here)."""
 
     kind: str = "local"
     jobs: int | None = None
@@ -192,7 +201,7 @@ def _timed(fn: Callable, *args):
 
 
 def _local_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
-    jobs = executor.jobs or 1
+    jobs = executor.jobs or default_jobs()
     stats.executor = "local"
     stats.cluster_resources = {"CPU": float(os.cpu_count() or 1)}
     loaded = [(m, m.cls(*m.args)) for m in models]

@@ -129,3 +129,20 @@ def test_hand_object_without_weights_or_code_is_a_clear_error(tmp_path, monkeypa
 def test_bad_detector_names(spec):
     with pytest.raises(DetectorError, match="needs|unknown detector"):
         load_detector(spec)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 8, 29, 30, 48])
+def test_motion_background_is_numpys_median(count):
+    from v2c_data.pipeline.detect_motion import median_frame
+
+    frames = np.random.default_rng(count).integers(0, 256, (count, 7, 9, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(median_frame(frames), np.median(frames, axis=0).astype(np.uint8))
+
+
+def test_default_jobs_is_the_cores_this_process_may_use():
+    import os
+
+    from v2c_data.run import Executor, default_jobs
+
+    assert default_jobs() == len(os.sched_getaffinity(0))
+    assert Executor().jobs is None  # resolved when the work starts; --jobs 1 keeps one worker

@@ -21,6 +21,7 @@ hand-object detector in cluttered scenes.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ class MotionDetector:
         """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
         if frames is None or len(frames) == 0:
             return Tracks.empty()
-        background = np.median(frames, axis=0).astype(np.uint8)
+        background = median_frame(np.asarray(frames))
         height, width = frames.shape[1:3]
         min_area = self.min_area_frac * height * width
         ends = (frames[0], frames[-1])
@@ -73,49 +74,137 @@ class MotionDetector:
         return Tracks.merge(parts)
 
     def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
-        diff = cv2.absdiff(frame, background).max(axis=2)
-        same_as_ends = np.minimum.reduce([cv2.absdiff(frame, end).max(axis=2) for end in ends]) < self.diff_threshold
-        same_as_ends &= np.maximum.reduce([cv2.absdiff(frame, end).max(axis=2) for end in ends]) < self.diff_threshold
-        mask = cv2.morphologyEx((diff > self.diff_threshold).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5)))
-        skin = cv2.inRange(cv2.cvtColor(frame, cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        threshold = self.diff_threshold
+        diff = _channel_max(cv2.absdiff(frame, background))
+        # same as both ends: the larger of the two end differences is under the threshold
+        same_as_ends = cv2.max(_channel_max(cv2.absdiff(frame, ends[0])), _channel_max(cv2.absdiff(frame, ends[1])))
+        same_as_ends = same_as_ends < threshold
+        mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
+        count, labels, stats, _ = _components(mask)
         height, width = mask.shape
         rows = []
+        skin = None
         for label in range(1, count):
-            x, y, w, h, area = stats[label]
+            x, y, w, h, area = (int(v) for v in stats[label])
             if area < min_area:
                 continue
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
-            region = labels == label
-            if _is_ghost(region, same_as_ends):
+            window = (slice(y, y + h), slice(x, x + w))  # the region's box: every test below looks only there
+            region = labels[window] == label
+            if _is_ghost(region, same_as_ends[window]):
                 continue
             if not at_edge:
                 rows.append(((x, y, x + w, y + h), "object"))
                 continue
-            hand = region & skin
-            rows.append((_box(hand if hand.any() else region), "hand"))
-            rest = (region & ~skin).astype(np.uint8)
-            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, np.ones((5, 5)))
-            sub_count, sub_labels, sub_stats, _ = cv2.connectedComponentsWithStats(rest, connectivity=8)
+            if skin is None:
+                skin = cv2.inRange(cv2.cvtColor(frame, cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
+            region_skin = skin[window]
+            hand = region & region_skin
+            hx1, hy1, hx2, hy2 = _box(hand if hand.any() else region)
+            rows.append(((hx1 + x, hy1 + y, hx2 + x, hy2 + y), "hand"))
+            # the rest of the region, opened: on its box padded by the kernel's reach, as on the whole frame
+            px1, py1, px2, py2 = max(x - 2, 0), max(y - 2, 0), min(x + w + 2, width), min(y + h + 2, height)
+            rest = np.zeros((py2 - py1, px2 - px1), np.uint8)
+            rest[y - py1 : y - py1 + h, x - px1 : x - px1 + w] = region & ~region_skin
+            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _KERNEL5)
+            sub_count, sub_labels, sub_stats, _ = _components(rest)
             for sub in range(1, sub_count):
-                sx, sy, sw, sh, sub_area = sub_stats[sub]
+                sx, sy, sw, sh, sub_area = (int(v) for v in sub_stats[sub])
+                sub_labels_box = sub_labels[sy : sy + sh, sx : sx + sw] == sub
+                sx, sy = sx + px1, sy + py1
                 touches_edge = sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height
-                if sub_area >= min_area and not touches_edge and not _is_ghost(sub_labels == sub, same_as_ends):
+                if sub_area < min_area or touches_edge:
+                    continue
+                if not _is_ghost(sub_labels_box, same_as_ends[sy : sy + sh, sx : sx + sw]):
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
     def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
         smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
-        mask = (cv2.absdiff(background, smooth).max(axis=2) > self.diff_threshold).astype(np.uint8)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((5, 5)))
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        in_ends = np.minimum.reduce([cv2.absdiff(end, background).max(axis=2) < self.diff_threshold for end in ends])
+        mask = (_channel_max(cv2.absdiff(background, smooth)) > self.diff_threshold).view(np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL5)
+        count, labels, stats, _ = _components(mask)
+        in_ends = cv2.max(*(_channel_max(cv2.absdiff(end, background)) for end in ends)) < self.diff_threshold
         return [
             (x, y, x + w, y + h)
-            for label, (x, y, w, h, area) in enumerate(stats[1:count], start=1)
-            if area >= min_area and in_ends[labels == label].mean() > 0.5
+            for label, (x, y, w, h, area) in enumerate(stats[1:count].tolist(), start=1)
+            if area >= min_area and in_ends[y : y + h, x : x + w][labels[y : y + h, x : x + w] == label].mean() > 0.5
         ]
+
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
+_KERNEL5 = np.ones((5, 5), np.uint8)
+
+
+def _channel_max(image: np.ndarray) -> np.ndarray:
+    """Per-pixel max over B, G, R of an (H, W, 3) uint8 image, as (H, W) (OpenCV: ~50x numpy's ``max(axis=2)``)."""
+    if image.ndim == 2:
+        return image
+    b, g, r = cv2.split(image)
+    return cv2.max(cv2.max(b, g), r)
+
+
+def median_frame(frames: np.ndarray) -> np.ndarray:
+    """The per-pixel temporal median of ``frames`` (T, H, W[, C]) uint8, truncated to uint8: exactly
+    ``np.median(frames, axis=0).astype(np.uint8)``, 3-5x faster.
+
+    Batcher's odd-even merge sorting network over the frames (padded to a power of two with as many 0 as
+    255 frames, which leaves the middle values in place), each comparator one OpenCV min and max over a
+    whole frame, pruned to the comparators the middle outputs depend on.
+    """
+    count = len(frames)
+    if count == 1:
+        return frames[0].copy()
+    shape = frames.shape[1:]
+    size = 1 << (count - 1).bit_length()
+    low_pad = (size - count) // 2
+    zeros, full = np.zeros(shape, np.uint8), np.full(shape, 255, np.uint8)
+    wires = [zeros] * low_pad + list(frames) + [full] * (size - count - low_pad)
+    wires = [w.reshape(shape[0], -1) for w in wires]
+    lower, upper = low_pad + (count - 1) // 2, low_pad + count // 2
+    for i, j in _median_network(size, (lower, upper)):
+        wires[i], wires[j] = cv2.min(wires[i], wires[j]), cv2.max(wires[i], wires[j])
+    if lower == upper:
+        return wires[lower].reshape(shape)
+    return ((wires[lower].astype(np.uint16) + wires[upper]) >> 1).astype(np.uint8).reshape(shape)
+
+
+@lru_cache(maxsize=64)
+def _median_network(size: int, outputs: tuple[int, ...]) -> tuple[tuple[int, int], ...]:
+    """Batcher's odd-even merge sort comparators for ``size`` (a power of two) wires, keeping only those
+    the ``outputs`` wires depend on (walking back from the end)."""
+    pairs: list[tuple[int, int]] = []
+
+    def merge(low: int, length: int, step: int) -> None:
+        double = step * 2
+        if double < length:
+            merge(low, length, double)
+            merge(low + step, length, double)
+            pairs.extend((i, i + step) for i in range(low + step, low + length - step, double))
+        else:
+            pairs.append((low, low + step))
+
+    def sort(low: int, length: int) -> None:
+        if length > 1:
+            half = length // 2
+            sort(low, half)
+            sort(low + half, half)
+            merge(low, length, 1)
+
+    sort(0, size)
+    needed, kept = set(outputs), []
+    for i, j in reversed(pairs):
+        if i in needed or j in needed:
+            kept.append((i, j))
+            needed |= {i, j}
+    return tuple(reversed(kept))
+
+
+def _components(mask: np.ndarray):
+    """``connectedComponentsWithStats`` (8-connected) with 16-bit labels where they fit (~5x faster here)."""
+    fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
+    return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
 
 
 def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:

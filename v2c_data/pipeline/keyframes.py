@@ -250,7 +250,7 @@ def fill_keyframes(
     workspace: str | Path,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    jobs: int | None = 1,
+    jobs: int | None = None,
     force: bool = False,
     sample_fps: float = 12.0,
     timeout_s: float | None = 300.0,

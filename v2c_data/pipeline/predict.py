@@ -70,7 +70,7 @@ class PredictSettings:
     min_iou: float = DEFAULT_MIN_IOU
     max_gap: int = DEFAULT_MAX_GAP
     stitch_gap: int = DEFAULT_STITCH_GAP
-    jobs: int | None = None  # None: 1 local, the cluster's CPUs on Ray
+    jobs: int | None = None  # None: the machine's cores locally, the cluster's CPUs on Ray
     flush_every: int = 32
     executor: str = "local"  # local | ray (v2c_data.run)
     ray_address: str | None = None
