@@ -317,10 +317,10 @@ def test_phone_files_are_kept_remuxed_or_transcoded(phone_ingested, phone_record
     assert phone.num_streams == 1 and phone.moov_first and phone.num_frames == rows["IMG_0001.MP4"]["num_frames"]
     assert (talk.codec, talk.num_streams, talk.num_frames) == ("vp9", 1, 24)
     assert Path(rows["talk.webm"]["media_path"]).name == "video.webm"
-    iphone = copies["IMG_0002.MOV"]  # HEVC: transcoded to H.264, upright, 240 px, 12 fps
-    assert (iphone.codec, iphone.pixel_format, iphone.rotation, iphone.height, iphone.fps) == ("h264", "yuv420p", 0,
-                                                                                               240, 12.0)  # fmt: skip
-    assert iphone.width < iphone.height and iphone.num_frames == 10  # 24 frames at 30 fps: 0.8 s at 12 fps
+    iphone = copies["IMG_0002.MOV"]  # HEVC: transcoded to H.264, upright, 240 px on the short side, 12 fps
+    assert (iphone.codec, iphone.pixel_format, iphone.rotation, iphone.fps) == ("h264", "yuv420p", 0, 12.0)
+    assert (iphone.width, iphone.height) == (240, 320)  # 72x96 upright: portrait stays portrait, 240 px wide
+    assert iphone.num_frames == 10  # 24 frames at 30 fps: 0.8 s at 12 fps
     row = rows["IMG_0002.MOV"]
     assert (row["codec"], row["rotation"], row["width"], row["height"]) == ("hevc", 90, 72, 96)
 
@@ -344,9 +344,10 @@ def test_keyframes_and_thumbnail_of_a_portrait_phone_video_are_upright(phone_ing
     row = rows["IMG_0001.MP4"]
     first = cv2.imread(str(ws.media_dir / row["keyframe_paths"][0]))
     thumbnail = cv2.imread(str(ws.media_dir / row["thumbnail_path"]))
-    # 1080x1920 portrait as shown; the strip's JPEGs are 240 px high, like the thumbnail
-    assert first.shape == (240, 136, 3) and thumbnail.shape == (240, 136, 3)
-    assert first[:20, 68, 0].min() > 200 and first[-20:, 68, 0].max() < 100  # the stored left edge is on top
+    # 1080x1920 portrait as shown; the strip's JPEGs are the analysis frames (240 px on the short side, as
+    # v2c predict sees them), like the thumbnail
+    assert first.shape == (426, 240, 3) and thumbnail.shape == (426, 240, 3)
+    assert first[:20, 120, 0].min() > 200 and first[-20:, 120, 0].max() < 100  # the stored left edge is on top
 
 
 def test_height_source_keeps_the_source_height(tmp_path, phone_recordings):

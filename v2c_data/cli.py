@@ -335,6 +335,9 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
               help="Detect and track on the keyframes only (the paper's wording; cheaper, loses fast objects).")
 @click.option("--tau", type=float, help="Keyframe threshold on the mean grey change per frame (default 0.75).")
 @click.option("--top-m", type=click.IntRange(1), help="Keyframes (or uniform frames) per clip (default 8).")
+@click.option("--working-size", type=click.IntRange(16), default=240, show_default=True,
+              help="Short side in px of the frames keyframes, detection and tracking see (never enlarged; 240-360 "
+                   "is sensible). Crops are cut from the source frames; boxes are stored in source pixels.")
 @click.option("--alpha", type=float, default=1.0, show_default=True, help="Weight of crop sharpness B(o).")
 @click.option("--beta", type=float, default=1.0, show_default=True, help="Weight of hand overlap IoU(o, h).")
 @click.option("--clip", "clip_ids", multiple=True, help="Only this clip id (repeatable).")

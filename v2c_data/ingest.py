@@ -52,9 +52,12 @@ from v2c_data.pipeline.keyframes import (
     DEFAULT_TAU,
     DEFAULT_TOP_M,
     KEYFRAME_DIR,
+    KEYFRAME_FPS,
     THUMBNAIL_NAME,
+    WORKING_SHORT_SIDE,
     StreamingSelector,
     VideoScan,
+    to_gray,
 )
 from v2c_data.run import Executor, default_jobs, map_items
 from v2c_data.workspace import Workspace
@@ -278,10 +281,11 @@ def scan_recording(
     path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = video.DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
 ) -> VideoScan:  # fmt: skip
-    """Read ``path`` once: count its frames, score keyframes on the frames sampled at ``sample_fps`` (gray,
-    full resolution), keep the top-M as JPEGs ``height`` px high (None: the source's; for the review strip)
-    under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding, or transcoded to
-    ``height`` px; see the module docstring) and a 240 px thumbnail.
+    """Read ``path`` once: count its frames, score keyframes by the one rule of ingest, ``v2c keyframes`` and
+    ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep the top-M as JPEGs
+    of those frames under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding,
+    or transcoded at ``sample_fps`` with ``height`` px on the upright short side; see the module docstring)
+    and a thumbnail.
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
     half-written is left behind then.
@@ -292,23 +296,30 @@ def scan_recording(
         policy = video.playable_policy(reader)
         media_file = f"video.{video.media_format(reader, policy)}"
         media_fps = min(float(sample_fps), reader.fps) if policy == "transcode" else reader.fps
-        slots = video.SlotSampler(min(float(sample_fps), reader.fps))
+        media_slots = video.SlotSampler(media_fps) if policy == "transcode" else None
+        key_slots = video.SlotSampler(min(KEYFRAME_FPS, reader.fps))
         remuxer = video.Remuxer(out / media_file, reader.stream, video.media_format(reader, policy)) if (
             policy == "remux") else None  # fmt: skip
-        writer = None
+        writer = media_wh = work_wh = None
         try:
             for index, time_s, frame in reader.decoded(on_packet=remuxer.add if remuxer else None):
-                slot = slots.take(time_s)
-                if slot is None:
-                    continue
-                selector.add(index, video.frame_gray(frame), payload=frame)
-                if policy == "transcode":
-                    upright_wh = (frame.width, frame.height) if reader.rotation in (0, 180) else (
-                        frame.height, frame.width)  # fmt: skip
-                    small = video.frame_bgr(frame, reader.rotation, video.even_size(*upright_wh, height)[1])
+                slot = media_slots.take(time_s) if media_slots else None
+                if key_slots.take(time_s) is None and slot is None:
+                    continue  # decoded, never converted
+                if work_wh is None:
+                    upright_wh = reader.upright_size()
+                    work_wh = video.short_side_size(*upright_wh, WORKING_SHORT_SIDE)
+                    media_wh = video.media_size(*upright_wh, height)
+                small = None
+                if key_slots.last_taken:
+                    small = video.frame_bgr_sized(frame, reader.rotation, work_wh)
+                    selector.add(index, to_gray(small), payload=small)
+                if slot is not None:
+                    same = small is not None and media_wh == work_wh
+                    picture = small if same else video.frame_bgr_sized(frame, reader.rotation, media_wh)
                     if writer is None:
-                        writer = video.H264Writer(out / media_file, media_fps, (small.shape[1], small.shape[0]))
-                    writer.write(small, slot)
+                        writer = video.H264Writer(out / media_file, media_fps, media_wh)
+                    writer.write(picture, slot)
             info = reader.info()
             for output in (remuxer, writer):
                 if output is not None:
@@ -328,11 +339,9 @@ def scan_recording(
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
         stale.unlink()
     names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    keyframe_height = min(height or info.height, info.height)
     for name, frame in zip(names, frames, strict=True):
-        video.write_jpeg(out / name, video.frame_bgr(frame, info.rotation, keyframe_height))
-    thumbnail = video.frame_bgr(frames[len(frames) // 2], info.rotation, min(video.DEFAULT_MEDIA_HEIGHT, info.height))
-    video.write_jpeg(out / THUMBNAIL_NAME, thumbnail)
+        video.write_jpeg(out / name, frame)
+    video.write_jpeg(out / THUMBNAIL_NAME, frames[len(frames) // 2])
     return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
                      media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
 

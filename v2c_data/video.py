@@ -202,6 +202,54 @@ def frame_bgr(frame: av.VideoFrame, rotation: int, height: int | None = None) ->
     return upright(small.to_ndarray(), rotation)
 
 
+def short_side_size(width: int, height: int, short_side: int | None) -> tuple[int, int]:
+    """``(width, height)`` scaled so the shorter side is ``short_side`` px (aspect kept, the other side
+    rounded to even); never enlarged, and unchanged for ``None``.
+
+    >>> short_side_size(1080, 1920, 240), short_side_size(1920, 1080, 240), short_side_size(426, 240, 360)
+    ((240, 426), (426, 240), (426, 240))
+    """
+    if short_side is None or min(width, height) <= short_side:
+        return int(width), int(height)
+    scale = short_side / min(width, height)
+    if width <= height:
+        return int(short_side), max(2, int(round(height * scale / 2)) * 2)
+    return max(2, int(round(width * scale / 2)) * 2), int(short_side)
+
+
+def media_size(width: int, height: int, short_side: int | None) -> tuple[int, int]:
+    """``(width, height)`` of a transcoded copy of an upright ``width`` x ``height`` video: the short side
+    ``short_side`` px (None: the source's), the other scaled with it, both even (H.264 in 4:2:0).
+
+    >>> media_size(1080, 1920, 240), media_size(1920, 1080, 240), media_size(1081, 1919, None)
+    ((240, 426), (426, 240), (1080, 1918))
+    """
+    if short_side is None:
+        return max(2, width // 2 * 2), max(2, height // 2 * 2)
+    short = max(2, short_side // 2 * 2)
+    long_side = max(2, int(round(max(width, height) * short / min(width, height) / 2)) * 2)
+    return (short, long_side) if width <= height else (long_side, short)
+
+
+def frame_bgr_sized(frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int]) -> np.ndarray:
+    """The frame as upright BGR of ``size_wh`` (upright width, height), scaled in the decoder's converter
+    (swscale, area filter) when that is not its own size."""
+    upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
+    if tuple(size_wh) == upright_wh:
+        return upright(frame.to_ndarray(format="bgr24"), rotation)
+    stored = size_wh if rotation in (0, 180) else size_wh[::-1]
+    small = frame.reformat(width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
+    return upright(small.to_ndarray(), rotation)
+
+
+def frame_bgr_short(frame: av.VideoFrame, rotation: int, short_side: int | None) -> np.ndarray:
+    """The frame as upright BGR with its short side at most ``short_side`` px (:func:`short_side_size`; None:
+    as stored). The one conversion of the analysis frames (keyframe scoring; detection and tracking in
+    ``v2c predict``) of ingest, ``v2c keyframes`` and ``v2c predict``."""
+    upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
+    return frame_bgr_sized(frame, rotation, short_side_size(*upright_wh, short_side))
+
+
 class VideoReader:
     """Streams the frames of one video with PyAV (threaded decode), counting every frame it decodes.
 
@@ -302,13 +350,31 @@ class VideoReader:
                     self._start = time_s
                 yield index, time_s - self._start, frame
 
-    def frames(self, sample_fps: float | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    def frames(
+        self, sample_fps: float | None = None, short_side: int | None = None, only: set[int] | None = None
+    ) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(frame_index, frame)`` upright BGR; with ``sample_fps`` below the video's, only the first
-        frame of each ``1 / sample_fps`` time slot (the others are decoded but not converted)."""
+        frame of each ``1 / sample_fps`` time slot (the others are decoded but not converted); with
+        ``short_side``, scaled so the short side is at most that (:func:`frame_bgr_short`); with ``only``,
+        just those frame indices, and decoding stops after the last of them."""
         slots = SlotSampler(min(sample_fps, self.fps) if sample_fps else None)
+        last = max(only) if only else None
         for index, time_s, frame in self.decoded():
+            if only is not None and index not in only:
+                if last is None or index > last:
+                    break
+                continue
             if slots.take(time_s) is not None:
-                yield index, upright(frame.to_ndarray(format="bgr24"), self.rotation)
+                yield index, frame_bgr_short(frame, self.rotation, short_side)
+            if last is not None and index >= last:
+                break
+
+    def upright_size(self) -> tuple[int, int] | None:
+        """``(width, height)`` of the upright frames decoded so far (None before the first)."""
+        if self._shape is None:
+            return None
+        height, width = self._shape if self.rotation in (0, 180) else self._shape[::-1]
+        return int(width), int(height)
 
     def count_rest(self) -> int:
         """Decode the frames not read yet; return the total decoded."""
@@ -365,12 +431,14 @@ class SlotSampler:
         self.fps = fps
         self._last = -1
         self._count = 0
+        self.last_taken = False  # whether the latest :meth:`take` started a slot
 
     def take(self, time_s: float) -> int | None:
         """The slot number if the frame at ``time_s`` starts a new slot, else None."""
         slot = int(np.floor((time_s + TIME_TOLERANCE_S) * self.fps)) if self.fps else self._count
         self._count += 1
-        if slot <= self._last:
+        self.last_taken = slot > self._last
+        if not self.last_taken:
             return None
         self._last = slot
         return slot

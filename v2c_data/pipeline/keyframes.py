@@ -47,6 +47,17 @@ clips peak at 1-2.3, static ones stay under 0.7 (compression flicker). Raising i
 strong change (fewer keyframes, more often the single-frame fallback on calm clips); lowering it lets
 near-static frames compete for the top M."""
 
+KEYFRAME_FPS = 12.0
+"""The one sampling of keyframe scoring: ingest, ``v2c keyframes`` and ``v2c predict`` all score the first
+frame of each 1/12 s slot (every frame of a 12 fps SSv2 video; 12 of a phone's 30 per second), so the review
+page's marks (ingest's or ``v2c keyframes``') are the frames ``v2c predict`` cropped from."""
+
+WORKING_SHORT_SIDE = 240
+"""Short side in px of the analysis frames (keyframe scoring, and in ``v2c predict`` detection and tracking):
+frames are scaled down in the decoder's converter, never up. SSv2's videos are 240 px high already. Raising
+it (``v2c predict --working-size``, 240-360 is sensible) gives detectors more pixels for more decode time and
+memory; keyframe scores change a little with it, so marks and predictions agree at the default."""
+
 DEFAULT_TOP_M = 8
 """How many keyframes at most. Raising it gives the detector more views (slower, more redundant views of
 one moment); lowering it keeps only the peaks of motion (faster, but one bad frame weighs more)."""
@@ -207,20 +218,22 @@ class VideoScan:
 def scan_video(
     path: str,
     out_dir: str,
-    sample_fps: float = 12.0,
+    sample_fps: float = KEYFRAME_FPS,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
     hash_file: bool = False,
+    short_side: int | None = WORKING_SHORT_SIDE,
 ) -> VideoScan:
-    """Decode ``path`` once: count frames, score motion on the frames sampled at ``sample_fps`` (grayscale, full
-    resolution), keep the top-M as JPEGs under ``out_dir/keyframes/`` (and the sha256 with ``hash_file``).
+    """Decode ``path`` once: count frames, score motion on the frames sampled at ``sample_fps`` (grayscale, at
+    ``short_side`` px, as ``v2c predict``), keep the top-M as JPEGs under ``out_dir/keyframes/`` (and the sha256
+    with ``hash_file``).
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used.
     """
     out = Path(out_dir)
     selector = StreamingSelector(tau=tau, top_m=top_m)
     with video.VideoReader(path) as reader:
-        for index, frame in reader.frames(sample_fps=sample_fps):
+        for index, frame in reader.frames(sample_fps=sample_fps, short_side=short_side):
             selector.add(index, to_gray(frame), payload=frame)
         info = reader.info()
     indices, frames, fallback = selector.result()
@@ -252,7 +265,7 @@ def fill_keyframes(
     top_m: int = DEFAULT_TOP_M,
     jobs: int | None = None,
     force: bool = False,
-    sample_fps: float = 12.0,
+    sample_fps: float = KEYFRAME_FPS,
     timeout_s: float | None = 300.0,
     progress: bool = True,
     executor: str = "local",

@@ -30,7 +30,7 @@ import json
 import os
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import filelock
@@ -41,7 +41,15 @@ from v2c_data import commands, schema
 from v2c_data.errors import V2CError
 from v2c_data.objects import normalize
 from v2c_data.pipeline.detect import load_detector
-from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
+from v2c_data.pipeline.keyframes import (
+    DEFAULT_TAU,
+    DEFAULT_TOP_M,
+    KEYFRAME_FPS,
+    WORKING_SHORT_SIDE,
+    StreamingSelector,
+    keyframes_of,
+    to_gray,
+)
 from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
@@ -67,6 +75,7 @@ class PredictSettings:
     selection: bool = True
     selection_params: SelectionParams = field(default_factory=SelectionParams)
     dense_tracking: bool = True
+    working_size: int = WORKING_SHORT_SIDE  # short side (px) of the analysis frames; crops come from the source
     min_iou: float = DEFAULT_MIN_IOU
     max_gap: int = DEFAULT_MAX_GAP
     stitch_gap: int = DEFAULT_STITCH_GAP
@@ -116,30 +125,83 @@ class ClipAnalysis:
 
 
 # ---- stage 1: one clip, in a worker ---------------------------------------------------------------
-def _decode(path: str) -> np.ndarray:
+@dataclass
+class Decoded:
+    """A clip as the pipeline sees it: the analysis frames (sampled at :data:`KEYFRAME_FPS`, upright BGR
+    with the short side at most ``working_size`` px) and how they map to the source video.
+
+    ``source_index[p]`` is the source frame number of analysis frame ``p``; ``scale`` turns working pixels
+    into source pixels (1.0 when the source is no larger); ``keyframes`` are source frame numbers, chosen
+    while decoding by the one keyframe rule (:class:`StreamingSelector`, as ingest and ``v2c keyframes``).
+    """
+
+    frames: np.ndarray
+    source_index: np.ndarray
+    num_frames: int
+    width: int
+    height: int
+    scale: tuple[float, float]
+    keyframes: np.ndarray
+
+    def positions(self, source_frames) -> np.ndarray:
+        """Analysis positions of source frame numbers (each must be an analysis frame)."""
+        return np.searchsorted(self.source_index, np.asarray(source_frames, dtype=np.int64))
+
+    @property
+    def scaled(self) -> bool:
+        return self.scale != (1.0, 1.0)
+
+
+def _decode(path: str, settings: PredictSettings) -> Decoded:
+    """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
+    scored for keyframes on the way; the full-size frames are never kept."""
     from v2c_data.video import VideoReader
 
+    selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
+    frames, indices = [], []
     with VideoReader(path) as reader:
-        frames = [frame for _, frame in reader.frames()]
+        for index, frame in reader.frames(sample_fps=KEYFRAME_FPS, short_side=settings.working_size):
+            if settings.keyframes:
+                selector.add(index, to_gray(frame))
+            frames.append(frame)
+            indices.append(index)
+        size = reader.upright_size()
+        num_frames = reader.num_decoded
     if not frames:
         raise OSError(f"{path}: no frames could be decoded")
-    return np.stack(frames)
+    stacked = np.stack(frames)
+    del frames
+    width, height = size
+    scale = (width / stacked.shape[2], height / stacked.shape[1])
+    source_index = np.asarray(indices, np.int64)
+    if settings.keyframes:
+        keyframes = np.asarray(selector.result()[0], np.int64)
+    else:
+        keyframes = source_index[_uniform(len(source_index), settings.top_m)]
+    return Decoded(stacked, source_index, int(num_frames), int(width), int(height), scale, keyframes)
+
+
+def _uniform(count: int, top_m: int) -> np.ndarray:
+    return np.unique(np.linspace(0, count - 1, min(top_m, count)).round().astype(np.int64))
 
 
 def _frame_indices(frames: np.ndarray, settings: PredictSettings) -> np.ndarray:
+    """Keyframes (or uniform frames) of already decoded analysis ``frames``: positions into them."""
     if settings.keyframes:
         return keyframes_of(frames, settings.tau, settings.top_m).indices
-    return np.unique(np.linspace(0, len(frames) - 1, min(settings.top_m, len(frames))).round().astype(np.int64))
+    return _uniform(len(frames), settings.top_m)
 
 
-def _track_rows(tracks: Tracks, stats) -> list[dict]:
+def _track_rows(tracks: Tracks, stats, decoded: Decoded | None) -> list[dict]:
     roles = dict(zip(stats.track_id.tolist(), stats.role.tolist(), strict=True)) if stats is not None else {}
     disp = dict(zip(stats.track_id.tolist(), stats.displacement.tolist(), strict=True)) if stats is not None else {}
     vert = dict(zip(stats.track_id.tolist(), stats.vertical_variance.tolist(), strict=True)) if stats else {}
     rows = []
     ordered = tracks.sorted()
+    frame_index, xyxy = _to_source(ordered.frame_index, ordered.xyxy, decoded)
     for tid in np.unique(ordered.track_id):
-        part = ordered[ordered.track_id == tid]
+        mine = ordered.track_id == tid
+        part = ordered[mine]
         kind = str(part.kind[0])
         labels = [v for v in (part.label.tolist() if part.label is not None else []) if v]
         rows.append(
@@ -150,8 +212,8 @@ def _track_rows(tracks: Tracks, stats) -> list[dict]:
                 "role": roles.get(int(tid)) if kind == "object" else None,
                 "displacement": disp.get(int(tid)) if kind == "object" else None,
                 "vertical_variance": vert.get(int(tid)) if kind == "object" else None,
-                "frame_index": part.frame_index.tolist(),
-                "xyxy": part.xyxy.tolist(),
+                "frame_index": frame_index[mine].tolist(),
+                "xyxy": xyxy[mine].tolist(),
                 "score": part.score.tolist(),
                 "contact": part.contact.tolist() if part.contact is not None else None,
                 "side": part.side.tolist() if part.side is not None else None,
@@ -160,33 +222,65 @@ def _track_rows(tracks: Tracks, stats) -> list[dict]:
     return rows
 
 
-def _crop(frames: np.ndarray | None, frame_index: int, xyxy) -> np.ndarray | None:
-    if frames is None or not 0 <= frame_index < len(frames):
+def _to_source(positions: np.ndarray, xyxy: np.ndarray, decoded: Decoded | None) -> tuple[np.ndarray, np.ndarray]:
+    """Analysis positions and working-pixel boxes as source frame numbers and source pixels."""
+    if decoded is None:
+        return np.asarray(positions), np.asarray(xyxy)
+    frames = decoded.source_index[np.asarray(positions, np.int64)]
+    if not decoded.scaled:
+        return frames, np.asarray(xyxy)
+    sx, sy = decoded.scale
+    return frames, np.asarray(xyxy, np.float64) * np.array([sx, sy, sx, sy])
+
+
+def _crop(frame: np.ndarray | None, xyxy) -> np.ndarray | None:
+    """The box ``xyxy`` (pixels of ``frame``) cut from ``frame``, clamped; None if under 2 px a side."""
+    if frame is None:
         return None
-    height, width = frames.shape[1:3]
+    height, width = frame.shape[:2]
     x1, y1 = max(int(np.floor(xyxy[0])), 0), max(int(np.floor(xyxy[1])), 0)
     x2, y2 = min(int(np.ceil(xyxy[2])), width), min(int(np.ceil(xyxy[3])), height)
     if x2 - x1 < 2 or y2 - y1 < 2:
         return None
-    return np.ascontiguousarray(frames[frame_index, y1:y2, x1:x2])
+    return np.ascontiguousarray(frame[y1:y2, x1:x2])
 
 
-def _selection_row(choice, role: str, task: ClipTask, frames, result: ClipAnalysis, key: str) -> dict:
+def _source_frames(task: ClipTask, decoded: Decoded | None, positions: set[int]) -> dict[int, np.ndarray]:
+    """The frames the crops are cut from, by analysis position: the analysis frames themselves when they are
+    the source's size, else the source frames at full resolution, decoded once more up to the last of them."""
+    if decoded is None or not positions:
+        return {}
+    if not decoded.scaled:
+        return {p: decoded.frames[p] for p in positions}
+    from v2c_data.video import VideoReader
+
+    wanted = {int(decoded.source_index[p]): p for p in positions}
+    found = {}
+    with VideoReader(task.video_path) as reader:
+        for index, frame in reader.frames(only=set(wanted)):
+            found[wanted[index]] = frame
+    return found
+
+
+def _selection_row(choice, role: str, task: ClipTask, sources: dict, decoded, result: ClipAnalysis,
+                   key: str) -> dict:  # fmt: skip
     from v2c_data.video import write_jpeg
 
+    frame_index, xyxy = _to_source(np.array([choice.frame_index]), np.array([choice.xyxy], np.float64), decoded)
+    frame_index, xyxy = int(frame_index[0]), [float(v) for v in xyxy[0]]
     row = {
         "role": role,
         "track_id": choice.track_id,
-        "frame_index": choice.frame_index,
-        "xyxy": list(choice.xyxy),
+        "frame_index": frame_index,
+        "xyxy": xyxy if decoded is not None and decoded.scaled else list(choice.xyxy),
         "blur": choice.blur,
         "hand_iou": choice.hand_iou,
         "quality": choice.quality,
         "crop_path": None,
     }
-    crop = _crop(frames, choice.frame_index, choice.xyxy)
+    crop = _crop(sources.get(choice.frame_index), row["xyxy"])
     if crop is not None:
-        name = f"{task.crop_prefix}-{key}-t{choice.frame_index}.jpg"
+        name = f"{task.crop_prefix}-{key}-t{frame_index}.jpg"
         write_jpeg(Path(task.media_dir) / name, crop)
         row["crop_path"] = name
         result.crops[key] = crop
@@ -212,11 +306,29 @@ def _unselected(tracks: Tracks, instances: np.ndarray) -> list:
     return choices
 
 
+def _to_analysis(boxes: Tracks, decoded: Decoded) -> Tracks:
+    """Boxes of a detector that reads no frames (source frame numbers, source pixels) on the analysis frames
+    (positions, working pixels); boxes on frames that are not analysis frames are dropped."""
+    if len(boxes) == 0:
+        return boxes
+    at = np.searchsorted(decoded.source_index, boxes.frame_index)
+    keep = (at < len(decoded.source_index)) & (decoded.source_index[np.minimum(at, len(decoded.source_index) - 1)]
+                                                == boxes.frame_index)  # fmt: skip
+    boxes = boxes[keep]
+    sx, sy = decoded.scale
+    xyxy = boxes.xyxy / np.array([sx, sy, sx, sy]) if decoded.scaled else boxes.xyxy
+    return replace(boxes, frame_index=at[keep].astype(np.int64), xyxy=np.asarray(xyxy, np.float64))
+
+
 def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
-    """Stage 1 of one clip (decode, keyframes, detect, track, select, crops); never raises for bad input."""
+    """Stage 1 of one clip (decode, keyframes, detect, track, select, crops); never raises for bad input.
+
+    Detection, tracking and selection run on the analysis frames (:class:`Decoded`); what is stored (frame
+    numbers, boxes, width and height) is in the source video's frames and pixels, and crops are cut from
+    the source frames."""
     result = ClipAnalysis(clip_id=task.clip_id)
     detector = _detector(settings.detector)
-    frames = None
+    decoded = frames = None
     if task.video_path is None or not Path(task.video_path).is_file():
         result.reason = "no_video"
         result.detail.append(f"no video file ({task.video_path or 'video_path is null'})")
@@ -224,21 +336,26 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
             return result
     else:
         try:
-            frames = _decode(task.video_path)
+            decoded = _decode(task.video_path, settings)
         except OSError as err:
             result.reason = "unreadable_video"
             result.detail.append(str(err))
             return result
-        result.num_frames, result.height, result.width = int(len(frames)), *map(int, frames.shape[1:3])
-    if frames is not None:
-        indices = _frame_indices(frames, settings)
+        frames = decoded.frames
+        result.num_frames, result.height, result.width = decoded.num_frames, decoded.height, decoded.width
+    if decoded is not None:
+        indices = decoded.positions(decoded.keyframes)
+        result.keyframes = [int(i) for i in decoded.keyframes]
     else:
         indices = detector.frame_indices(task.clip_id)
         result.num_frames = int(indices.max()) + 1 if indices.size else None
-    result.keyframes = [int(i) for i in indices]
+        result.keyframes = [int(i) for i in indices]
     detect_at = np.arange(len(frames)) if frames is not None and settings.dense_tracking else indices
     try:
-        boxes = detector.detect(frames, detect_at, task.clip_id)
+        if decoded is not None and not detector.needs_frames:
+            boxes = _to_analysis(detector.detect(frames, decoded.source_index[detect_at], task.clip_id), decoded)
+        else:
+            boxes = detector.detect(frames, detect_at, task.clip_id)
     except V2CError as err:
         result.reason = result.reason or "detector_error"
         result.detail.append(f"detector {settings.detector}: {err}")
@@ -249,20 +366,27 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
     instances = np.isin(tracks.frame_index, indices)
     if settings.selection:
         selection = select(tracks, settings.selection_params, instances)
-        result.tracks = _track_rows(tracks, selection.stats)
+        result.tracks = _track_rows(tracks, selection.stats, decoded)
         if selection.status != "ok":
             result.reason = result.reason or selection.status
             result.detail.append(f"selection: {selection.status.replace('_', ' ')}")
-        for key, choice in (("object", selection.object), ("target", selection.target)):
-            result.selections[key] = _selection_row(choice, key, task, frames, result, key) if choice else None
+        chosen = {"object": selection.object, "target": selection.target}
+        sources = _source_frames(task, decoded, {c.frame_index for c in chosen.values() if c is not None})
+        for key, choice in chosen.items():
+            result.selections[key] = (
+                _selection_row(choice, key, task, sources, decoded, result, key) if choice else None
+            )
     else:
-        result.tracks = _track_rows(tracks, None)
+        result.tracks = _track_rows(tracks, None, decoded)
         choices = _unselected(tracks, instances)
         if not choices:
             result.reason = result.reason or "no_detections"
             result.detail.append("selection: no detections")
+        sources = _source_frames(task, decoded, {c.frame_index for c in choices})
         for position, choice in enumerate(choices):
-            result.candidates.append(_selection_row(choice, "candidate", task, frames, result, f"c{position}"))
+            result.candidates.append(
+                _selection_row(choice, "candidate", task, sources, decoded, result, f"c{position}")
+            )
         for key, position in (("object", 0), ("target", 1)):
             if position < len(result.candidates):
                 result.selections[key] = {**result.candidates[position], "role": key}
