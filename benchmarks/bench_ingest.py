@@ -7,9 +7,12 @@ matrix, an AAC track, index at the end, as phones write them) and ``hevc`` (the 
 in this run, interleaved, best of ``--repeats``:
 
 - plain decode: PyAV decodes every frame (threaded, as the ingest does), nothing else - the baseline;
-- whole ingest: :func:`v2c_data.ingest.ingest_recorded` into a fresh workspace, in this process
+- whole ingest, warm: :func:`v2c_data.ingest.ingest_recorded` into a fresh workspace, in this process
   (``timeout_s=None``: no worker process, whose start is a fixed cost per run, not per file), after one
   untimed warm-up run (imports are a cost per process, not per file);
+- whole ingest, fresh: ``v2c ingest FOLDER --workspace WS`` as a user runs it (a new process, default
+  ``--jobs``, worker processes under the timeout), against the same in-process decode and against a plain
+  decode in a new process (``python -c``: interpreter start and ``import av`` included);
 - old OpenCV path: what ingest did before (OpenCV decode, keyframes, a 12 fps / 240 px VP8 WebM with
   OpenCV, thumbnail, sha256), for comparison;
 - plain OpenCV decode, for information.
@@ -19,7 +22,9 @@ in this run, interleaved, best of ``--repeats``:
 
 from __future__ import annotations
 
+import json
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -110,6 +115,30 @@ def old_opencv_path(paths: list[Path], out: Path, sample_fps: float = 12.0, heig
     return done
 
 
+def fresh_ingest(folder: Path, workspace: Path) -> int:
+    """``v2c ingest`` in a new process, as a user runs it."""
+    shutil.rmtree(workspace, ignore_errors=True)
+    v2c = str(Path(sys.executable).with_name("v2c"))
+    subprocess.run([v2c, "ingest", str(folder), "--workspace", str(workspace)], check=True, capture_output=True)
+    return json.loads((workspace / "reports" / "ingest.json").read_text(encoding="utf-8"))["ingested"]
+
+
+FRESH_DECODE = """
+import sys, av
+for path in sys.argv[1:]:
+    with av.open(path) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for _ in container.decode(stream):
+            pass
+"""
+
+
+def fresh_decode(paths: list[Path]) -> None:
+    """The plain PyAV decode in a new process (interpreter start and ``import av`` included)."""
+    subprocess.run([sys.executable, "-c", FRESH_DECODE, *map(str, paths)], check=True)
+
+
 def timed(fn, *args) -> tuple[float, object]:
     started = time.perf_counter()
     result = fn(*args)
@@ -143,18 +172,26 @@ def main() -> None:
             assert plain_pyav_decode(paths) == args.clips * args.frames  # also warms the page cache
             whole_ingest(folder, root / "ws" / name)  # one-time costs of the process (imports), not per file
             old_opencv_path(paths, root / "old" / name)
-            best = {key: float("inf") for key in ("pyav", "ingest", "old", "opencv")}
+            best = {key: float("inf") for key in ("pyav", "ingest", "old", "opencv", "fresh", "fresh decode")}
             for _ in range(args.repeats):  # interleaved, so load changes hit all alike
                 best["pyav"] = min(best["pyav"], timed(plain_pyav_decode, paths)[0])
                 seconds, ingested = timed(whole_ingest, folder, root / "ws" / name)
                 assert ingested == args.clips, ingested
                 best["ingest"] = min(best["ingest"], seconds)
+                seconds, ingested = timed(fresh_ingest, folder, root / "ws-fresh" / name)
+                assert ingested == args.clips, ingested
+                best["fresh"] = min(best["fresh"], seconds)
+                best["fresh decode"] = min(best["fresh decode"], timed(fresh_decode, paths)[0])
                 best["old"] = min(best["old"], timed(old_opencv_path, paths, root / "old" / name)[0])
                 best["opencv"] = min(best["opencv"], timed(plain_opencv_decode, paths)[0])
             copy = "remux" if name == "h264" else "transcode to 240 px"
             size = f"{args.clips} x {args.frames} frames {args.width}x{args.height}"
-            report.add(f"{name}: whole ingest ({copy})", best["ingest"], baseline=best["pyav"],
+            report.add(f"{name}: whole ingest, warm ({copy})", best["ingest"], baseline=best["pyav"],
                        baseline_name="plain PyAV decode", target=TARGETS[name], note=size)  # fmt: skip
+            report.add(f"{name}: fresh `v2c ingest` ({copy})", best["fresh"], baseline=best["pyav"],
+                       baseline_name="plain PyAV decode", target=TARGETS[name], note=size)  # fmt: skip
+            report.add(f"{name}: fresh `v2c ingest` vs a fresh decode", best["fresh"], baseline=best["fresh decode"],
+                       baseline_name="decode in a new process", target=TARGETS[name], note=size)  # fmt: skip
             report.add(f"{name}: old OpenCV path (VP8 copy)", best["old"], baseline=best["pyav"],
                        baseline_name="plain PyAV decode", note=size)  # fmt: skip
             report.add(f"{name}: plain OpenCV decode", best["opencv"], baseline=best["pyav"],

@@ -105,7 +105,7 @@ def test_clip_rows(ingested, recordings):
             assert (copy.codec, copy.height, copy.fps) == ("vp9", row["height"], row["fps"])
         else:  # MPEG-4 Part 2 and MJPEG are transcoded to H.264 at 12 fps (or the source's lower rate)
             assert row["media_path"] == f"self/{row['sha256'][:16]}/video.mp4"
-            assert (copy.codec, copy.pixel_format, copy.height) == ("h264", "yuv420p", HEIGHT)
+            assert (copy.codec, copy.pixel_format, min(copy.width, copy.height)) == ("h264", "yuv420p", HEIGHT)
             assert copy.width % 2 == 0 and copy.moov_first
             assert copy.fps == min(12.0, row["fps"])
         assert (ws.media_dir / row["thumbnail_path"]).is_file()
@@ -359,3 +359,48 @@ def test_height_source_keeps_the_source_height(tmp_path, phone_recordings):
     [row] = Workspace.open(tmp_path / "ws").load_clips().to_pylist()
     copy = probe(tmp_path / "ws" / "media" / row["media_path"])
     assert (copy.codec, copy.width, copy.height) == ("h264", 72, 96)
+
+
+def test_the_report_says_per_file_what_happened_and_accounts_for_every_label_row(tmp_path, capsys):
+    """Issue 21 item 15: per-file outcomes, the original of two copies kept, label rows of duplicates and
+    rejected files accounted for, and "1 file"."""
+    from v2c_data.ingest import print_report
+
+    src = tmp_path / "phone"
+    write_video(src / "IMG_0412 copy.MOV", scene(seed=11), 12, fourcc="mp4v")
+    shutil.copy(src / "IMG_0412 copy.MOV", src / "IMG_0412.MOV")
+    write_video(src / "clip.webm", scene(seed=12), 12)
+    (src / "broken.mp4").write_text("not a video")
+    (src / "labels.csv").write_text(
+        "file,command\n"
+        "IMG_0412 copy.MOV,pick cup\n"  # line 2: a copy; line 5 labels the original
+        "broken.mp4,pick spoon\n"  # line 3: a file that is rejected
+        "clip.webm,push box\n"
+        "IMG_0412.MOV,pick cup\n"
+    )
+    report = ingest_recorded(src, tmp_path / "ws", labels=src / "labels.csv", height=HEIGHT, progress=False)
+    files = {f["file"]: f for f in report["files"]}
+    assert {name: f["outcome"] for name, f in files.items()} == {
+        "IMG_0412 copy.MOV": "duplicate", "IMG_0412.MOV": "transcoded", "broken.mp4": "rejected", "clip.webm": "kept",
+    }  # fmt: skip
+    assert files["IMG_0412 copy.MOV"]["detail"] == "same bytes as IMG_0412.MOV"  # the original name is kept
+    assert files["IMG_0412.MOV"]["command"] == "pick cup" and files["clip.webm"]["command"] == "push box"
+    assert files["broken.mp4"]["detail"].startswith("not_a_video: ")
+    bad = {row["line"]: row for row in report["labels"]["bad_rows"]}
+    assert bad[2]["reason"] == "duplicate_file" and "which line 5 labels" in bad[2]["detail"]
+    assert "label that file instead" not in bad[2]["detail"]
+    assert bad[3]["reason"] == "rejected_file" and "broken.mp4" in bad[3]["detail"]
+    labels = report["labels"]
+    assert labels["rows"] == labels["applied"] + len(labels["bad_rows"]) == 4  # every row is accounted for
+    print_report(report)
+    out = capsys.readouterr().out
+    assert out.startswith("4 files: 2 ingested, 1 duplicate, 0 skipped (already ingested), 1 rejected\n")
+    assert "  duplicate IMG_0412 copy.MOV: same bytes as IMG_0412.MOV" in out
+    assert "  transcoded IMG_0412.MOV as self:" in out and "labelled 'pick cup'" in out
+    assert "  kept clip.webm as self:" in out and "  rejected broken.mp4: not_a_video" in out
+    assert "4 label rows, 2 applied, 2 not used" in out
+
+    single = tmp_path / "one"
+    write_video(single / "a.webm", scene(seed=13), 12)
+    print_report(ingest_recorded(single, tmp_path / "ws1", height=HEIGHT, progress=False))
+    assert capsys.readouterr().out.startswith("1 file: 1 ingested, 0 duplicates,")

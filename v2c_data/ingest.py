@@ -402,12 +402,24 @@ class _Ingest:
         self.pending_rows: list[dict] = []
         self.rejected: list[dict] = []
         self.duplicates: list[dict] = []
+        self.outcomes: dict[str, dict] = {}  # file name -> what happened to it (the report's ``files``)
         self.counts = Counter()
         self.executor = Executor()
 
     def reject(self, path: Path, name: str, reason: str, detail: str) -> None:
         self.rejected.append({"file": name, "reason": reason, "detail": detail, "source_file": str(path)})
         self.counts["rejected"] += 1
+        self.outcome(name, "rejected", None, f"{reason}: {detail}", reason=reason)
+        if name in self.label_rows_of:  # its label row is not used: say so, with the row
+            row = self.label_rows_of[name]
+            self.bad_labels.append(BadLabel(row.line, row.entry, name, "file", "rejected_file",
+                                            f"{name!r} was rejected ({reason}), so its label is not used"))  # fmt: skip
+
+    def outcome(self, name: str, outcome: str, clip_id: str | None, detail: str | None = None, **extra) -> None:
+        """Record what happened to one file: kept, remuxed, transcoded, skipped, duplicate or rejected."""
+        label = self.label_of.get(name) if outcome not in ("rejected", "duplicate") else None
+        self.outcomes[name] = {"file": name, "outcome": outcome, "clip_id": clip_id, "detail": detail,
+                               "command": label["command"] if label else None, **extra}  # fmt: skip
 
     def flush(self) -> None:
         if self.pending_rows:
@@ -421,13 +433,17 @@ class _Ingest:
         clips = self.ws.load_clips()
         existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
         tasks, task_files, seen = [], [], {}
-        # labelled files first, so that of two copies of one video the labelled one is kept
-        order = sorted(range(len(self.files)), key=lambda i: (self.names[i] not in self.label_of, self.names[i]))
+        name_of = dict(zip(self.files, self.names, strict=True))
+        # of two copies of one video keep the labelled one, then the shorter (original) name: `IMG_0412.MOV`,
+        # not `IMG_0412 copy.MOV`
+        names = self.names
+        order = sorted(range(len(self.files)), key=lambda i: (names[i] not in self.label_of, len(names[i]), names[i]))
         for path, name, (sha, reason, detail) in ((self.files[i], self.names[i], hashes[i]) for i in order):
             if sha is None:
                 self.reject(path, name, reason, detail)
             elif sha in existing and self.ws.resolve_video(existing[sha]) == path:
                 self.counts["skipped"] += 1
+                self.outcome(name, "skipped", clip_id_of(sha), "already ingested from this path")
                 if name in self.label_of:  # a rerun with a (new) sidecar relabels without decoding
                     self.counts["labels_applied"] += 1
                     relabelled = {**existing[sha], **self.label_of[name], "split": "self"}
@@ -435,11 +451,18 @@ class _Ingest:
                         self.pending_rows.append(relabelled)
             elif sha in existing or sha in seen:
                 first = existing[sha]["video_path"] if sha in existing else str(seen[sha])
+                kept = name_of.get(self.ws.resolve_video(existing[sha])) if sha in existing else name_of[seen[sha]]
                 self.duplicates.append({"file": name, "duplicate_of": first, "clip_id": clip_id_of(sha)})
                 self.counts["duplicates"] += 1
+                self.outcome(name, "duplicate", clip_id_of(sha), f"same bytes as {kept or first}",
+                             duplicate_of=first)  # fmt: skip
                 if name in self.label_of:
-                    row = self.label_rows_of[name]
-                    detail = f"{name!r} duplicates {first}; label that file instead"
+                    row, kept_row = self.label_rows_of[name], self.label_rows_of.get(kept)
+                    if kept_row is not None:
+                        where = f"line {kept_row.line}" if kept_row.line else f"entry {kept_row.entry}"
+                        detail = f"{name!r} has the same bytes as {kept!r}, which {where} labels; this row is not used"
+                    else:
+                        detail = f"{name!r} duplicates {first}; label that file instead"
                     self.bad_labels.append(BadLabel(row.line, row.entry, name, "file", "duplicate_file", detail))
             else:
                 seen[sha] = path
@@ -467,7 +490,9 @@ class _Ingest:
                     self.pending_rows.append(scan_to_row(clip_id, self.ws.stored_path(path), result, prefix,
                                                          self.label_of.get(name)))  # fmt: skip
                     self.counts["ingested"] += 1
-                    self.counts[f"copy_{video.playable_policy(result.info)}"] += 1
+                    policy = video.playable_policy(result.info)
+                    self.counts[f"copy_{policy}"] += 1
+                    self.outcome(name, _OUTCOMES[policy], clip_id, _copy_detail(result, policy), policy=policy)
                     self.counts["labels_applied"] += name in self.label_of
                 if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
                     self.flush()
@@ -511,6 +536,7 @@ class _Ingest:
             "rejected_by_reason": dict(Counter(r["reason"] for r in self.rejected)),
             "rejected_files": [{k: r[k] for k in ("file", "reason", "detail")} for r in self.rejected],
             "duplicate_files": self.duplicates,
+            "files": [self.outcomes[name] for name in self.names if name in self.outcomes],
             "splits": dict(Counter(mine["split"].to_pylist())),
             "playable_copies": {policy: self.counts[f"copy_{policy}"] for policy in ("keep", "remux", "transcode")},
             "labels": {
@@ -528,16 +554,42 @@ class _Ingest:
         return report
 
 
+_OUTCOMES = {"keep": "kept", "remux": "remuxed", "transcode": "transcoded"}
+
+
+def _copy_detail(scan: VideoScan, policy: str) -> str:
+    info = scan.info
+    if policy == "keep":
+        return f"{info.codec} {info.width}x{info.height}, plays as it is (linked)"
+    if policy == "remux":
+        return f"{info.codec} {info.width}x{info.height}, packets copied into a new {scan.media_file} (no re-encode)"
+    return f"{info.codec} {info.width}x{info.height} -> H.264 at {scan.media_fps:g} fps ({scan.media_file})"
+
+
+def _plural(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
 def print_report(report: dict) -> None:
-    """Print the counts of an ingest report, then each rejected file and bad label row."""
+    """Print the counts of an ingest report, then what happened to each file and each label row not used."""
     print(
-        f"{report['files_found']} files: {report['ingested']} ingested, {report['duplicates']} duplicates, "
-        f"{report['skipped']} skipped (already ingested), {report['rejected']} rejected"
+        f"{_plural(report['files_found'], 'file')}: {report['ingested']} ingested, "
+        f"{_plural(report['duplicates'], 'duplicate')}, {report['skipped']} skipped (already ingested), "
+        f"{report['rejected']} rejected"
     )
-    for row in report["rejected_files"]:
-        print(f"  rejected {row['file']}: {row['reason']} ({row['detail']})")
-    for row in report["duplicate_files"]:
-        print(f"  duplicate {row['file']} of {row['duplicate_of']}")
-    for row in report["labels"]["bad_rows"]:
+    for row in report["files"]:
+        label = f"; labelled {row['command']!r}" if row["command"] else ""
+        if row["outcome"] == "rejected":
+            print(f"  rejected {row['file']}: {row['detail']}")
+        elif row["outcome"] == "duplicate":
+            print(f"  duplicate {row['file']}: {row['detail']} (kept that one)")
+        else:
+            print(f"  {row['outcome']} {row['file']} as {row['clip_id']}: {row['detail']}{label}")
+    labels = report["labels"]
+    if labels["file"]:
+        unused = len(labels["bad_rows"])
+        rows = _plural(labels["rows"], "label row")
+        print(f"{labels['file']}: {rows}, {labels['applied']} applied, {unused} not used")
+    for row in labels["bad_rows"]:
         where = f"line {row['line']}" if row["line"] else f"entry {row['entry']}"
         print(f"  bad label {where} ({row['file']}): {row['reason']}: {row['detail']}")

@@ -1,0 +1,194 @@
+"""``v2c predict`` as a user runs it: fresh CLI processes, peak memory read from the process tree, each against a
+plain PyAV decode of the same videos measured in the same run (issue 22).
+
+Figures (targets from issue 22):
+
+- ``sample``: ``v2c predict WS`` on the 77-clip generated sample (a new process, default ``--jobs``: the
+  machine's cores) and with ``--jobs 1``, against a plain decode of the same 77 videos (PyAV, threaded, every
+  frame, in this process): <= 3x.
+- ``phone``: one 4 s 1080x1920 portrait H.264 clip (stored 1920x1080 with a 90-degree display matrix, 30 fps,
+  AAC, as phones write it), ingested with ``v2c ingest``, then ``v2c predict``: wall time against its own
+  plain decode (<= 5x) and the peak resident memory of any process of the command's tree, polled every 10 ms
+  with psutil (<= 600 MB; the tree's sum is shown too). Also ``analyse_clip`` of that clip in this process
+  (the per-clip work without process starts) against the same decode.
+- ``motion detector``: ms per frame at 240 px on the sample's frames (<= 5 ms).
+
+Best of ``--repeats`` for each figure, baselines interleaved with the runs they are compared with.
+
+    .venv/bin/python benchmarks/bench_predict_cli.py [--repeats 3] [--clips 77] [--smoke] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import av
+import numpy as np
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Report, make_parser  # noqa: E402
+from bench_ingest import make_clip  # noqa: E402
+
+from v2c_data import video  # noqa: E402
+from v2c_data.pipeline.detect_motion import MotionDetector  # noqa: E402
+from v2c_data.pipeline.predict import ClipTask, PredictSettings, analyse_clip  # noqa: E402
+from v2c_data.sample import write_sample  # noqa: E402
+from v2c_data.ssv2 import build_ssv2  # noqa: E402
+from v2c_data.workspace import Workspace  # noqa: E402
+
+V2C = str(Path(sys.executable).with_name("v2c"))
+
+
+def plain_decode(paths: list[Path]) -> float:
+    """Seconds to decode every frame of ``paths`` with PyAV (threaded), nothing else: the baseline."""
+    started = time.perf_counter()
+    for path in paths:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for _ in container.decode(stream):
+                pass
+    return time.perf_counter() - started
+
+
+class TreePeak:
+    """Polls the resident memory of a process and all its descendants; keeps the peak of any one and of the sum."""
+
+    def __init__(self, pid: int, every_s: float = 0.01):
+        self.root, self.every_s = psutil.Process(pid), every_s
+        self.peak_one = self.peak_sum = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+
+    def _poll(self) -> None:
+        while not self._stop.is_set():
+            try:
+                procs = [self.root, *self.root.children(recursive=True)]
+            except psutil.Error:
+                break
+            sizes = []
+            for proc in procs:
+                try:
+                    sizes.append(proc.memory_info().rss)
+                except psutil.Error:
+                    pass
+            if sizes:
+                self.peak_one, self.peak_sum = max(self.peak_one, max(sizes)), max(self.peak_sum, sum(sizes))
+            time.sleep(self.every_s)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_cli(args: list[str]) -> tuple[float, int, int]:
+    """Wall seconds, peak RSS of one process and of the tree of ``v2c ARGS`` (a fresh process)."""
+    started = time.perf_counter()
+    proc = subprocess.Popen([V2C, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = TreePeak(proc.pid)
+    out, err = proc.communicate(timeout=1800)
+    wall = time.perf_counter() - started
+    peak.stop()
+    if proc.returncode != 0:
+        raise RuntimeError(f"v2c {' '.join(args)} failed ({proc.returncode}):\n{out}\n{err}")
+    return wall, peak.peak_one, peak.peak_sum
+
+
+def sample_workspace(root: Path, clips: int) -> tuple[Path, list[Path]]:
+    if clips >= 77:
+        paths = write_sample(root)
+    else:
+        paths = write_sample(root, num_train=clips, num_validation=0, num_test=0)
+    build_ssv2(labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,
+               videos=paths.videos, workspace=root)  # fmt: skip
+    ws = Workspace.open(root)
+    videos = [ws.resolve_video(row) for row in ws.load_clips().to_pylist() if row["video_path"]]
+    return root, sorted(p for p in videos if p is not None and p.is_file())
+
+
+def phone_clip(path: Path, seconds: float) -> Path:
+    """A portrait phone clip: 1920x1080 stored, 90-degree display matrix (1080x1920 upright), 30 fps H.264 + AAC."""
+    frames = make_clip(int(round(30 * seconds)), 1080, 1920, seed=3)
+    return video.encode_video(path, frames, fps=30, rotation=90, audio=True)
+
+
+def motion_ms_per_frame(videos: list[Path]) -> float:
+    clips = [video.read_frames(p) for p in videos]
+    detector = MotionDetector()
+    started = time.perf_counter()
+    for frames in clips:
+        detector.detect(frames, np.arange(len(frames)), "bench")
+    return (time.perf_counter() - started) * 1000 / sum(len(f) for f in clips)
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--clips", type=int, default=77, help="sample clips (77: the whole generated sample)")
+    parser.add_argument("--seconds", type=float, default=4.0, help="length of the phone clip")
+    args = parser.parse_args()
+    if args.smoke:
+        args.repeats, args.clips, args.seconds = 1, 2, 0.5
+    report = Report("predict_cli", args)
+    cores = len(os.sched_getaffinity(0))
+    with tempfile.TemporaryDirectory(prefix="bench-predict-cli-", dir="/tmp") as tmp:
+        root = Path(tmp)
+        ws, videos = sample_workspace(root / "sample", args.clips)
+        pristine = root / "sample-pristine"
+        shutil.copytree(ws, pristine)
+        best = {"decode": float("inf"), "jobs default": float("inf"), "jobs 1": float("inf")}
+        peaks = {}
+        for _ in range(args.repeats):
+            best["decode"] = min(best["decode"], plain_decode(videos))
+            for name, extra in (("jobs default", []), ("jobs 1", ["--jobs", "1"])):
+                shutil.rmtree(ws)
+                shutil.copytree(pristine, ws)
+                wall, one, total = run_cli(["predict", str(ws), *extra])
+                best[name] = min(best[name], wall)
+                peaks[name] = max(peaks.get(name, (0, 0)), (one, total))
+        note = f"{len(videos)} clips, fresh `v2c predict`"
+        report.add(f"sample: v2c predict (--jobs default = {cores})", best["jobs default"], "s",
+                   baseline=best["decode"], baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
+        report.add("sample: v2c predict --jobs 1", best["jobs 1"], "s", baseline=best["decode"],
+                   baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
+        report.add("sample: peak RSS, any process", peaks["jobs default"][0] / 2**20, "MB")
+        report.add("motion detector at 240 px", motion_ms_per_frame(videos[: min(len(videos), 20)]), "ms/frame",
+                   target="<= 5")  # fmt: skip
+
+        recordings = root / "phone"
+        clip = phone_clip(recordings / "IMG_0412.MOV", args.seconds)
+        phone_ws = root / "phone-ws"
+        run_cli(["ingest", str(recordings), "--workspace", str(phone_ws)])
+        media = root / "phone-media"
+        best = {"decode": float("inf"), "predict": float("inf"), "analyse": float("inf")}
+        peak_one = peak_sum = 0
+        for repeat in range(args.repeats):
+            best["decode"] = min(best["decode"], plain_decode([clip]))
+            shutil.rmtree(phone_ws / "predictions", ignore_errors=True)
+            wall, one, total = run_cli(["predict", str(phone_ws)])
+            best["predict"] = min(best["predict"], wall)
+            peak_one, peak_sum = max(peak_one, one), max(peak_sum, total)
+            started = time.perf_counter()
+            analyse_clip(ClipTask("self:bench", str(clip), str(media), f"bench-{repeat}"), PredictSettings())
+            best["analyse"] = min(best["analyse"], time.perf_counter() - started)
+        what = f"{args.seconds:g} s 1080x1920 H.264"
+        report.add(f"phone: v2c predict ({what})", best["predict"], "s", baseline=best["decode"],
+                   baseline_name="its plain decode", target="<= 5x", note="fresh process, default --jobs")  # fmt: skip
+        report.add("phone: analyse_clip in process", best["analyse"], "s", baseline=best["decode"],
+                   baseline_name="its plain decode")  # fmt: skip
+        report.add("phone: peak RSS, any process", peak_one / 2**20, "MB", target="<= 600 MB")
+        report.add("phone: peak RSS, process tree sum", peak_sum / 2**20, "MB")
+    report.finish()
+
+
+if __name__ == "__main__":
+    main()
