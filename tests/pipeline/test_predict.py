@@ -223,3 +223,42 @@ def test_action_checkpoint_is_scored_over_the_workspace_first(sample_workspace):
         assert row["action_source"] == "model" and row["action"] in schema.PRIMITIVES
         assert len(row["action_topk"]) == 5 and row["action_topk"][0]["action"] == row["action"]
     assert (sample_workspace.predictions_dir / "tsm.actions.parquet").is_file()
+
+
+def test_a_large_clip_is_analysed_small_and_stored_in_source_frames_and_pixels(tmp_path):
+    """Issue 22: a 480 px, 24 fps clip is analysed at 240 px on the 12 fps keyframe sampling; frame numbers,
+    boxes and size are the source's, crops come from the source frames, keyframes are ingest's."""
+    import cv2
+
+    from v2c_data.pipeline.keyframes import scan_video
+    from v2c_data.pipeline.predict import ClipTask, analyse_clip
+    from v2c_data.sample import render_clip
+    from v2c_data.video import encode_video, read_frames
+
+    small = render_clip("pick", np.random.default_rng(4))
+    doubled = np.repeat(small, 2, axis=0)  # 24 fps: each sample frame twice
+    large = np.stack([cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for f in doubled])
+    path = encode_video(tmp_path / "large.mp4", large, fps=24, options={"crf": "10"})
+    source = read_frames(path)
+    analysis = analyse_clip(ClipTask("self:large", str(path), str(tmp_path / "media"), "large"), PredictSettings())
+    assert analysis.reason is None, analysis.detail
+    assert (analysis.num_frames, analysis.width, analysis.height) == (len(large), large.shape[2], large.shape[1])
+    assert all(i % 2 == 0 for i in analysis.keyframes)  # 12 fps slots of a 24 fps clip: every other frame
+    assert analysis.keyframes == scan_video(str(path), str(tmp_path / "scan")).keyframes  # ingest's marks
+    chosen = analysis.selections["object"]
+    assert chosen["frame_index"] in analysis.keyframes
+    x1, y1, x2, y2 = chosen["xyxy"]
+    assert 0 <= x1 < x2 <= large.shape[2] and 0 <= y1 < y2 <= large.shape[1]
+    assert (x2 - x1) >= 2 * OBJECT_SIZE[0] * 0.8  # source pixels: twice the 240 px object
+    crop = analysis.crops["object"]
+    expected = source[chosen["frame_index"], int(y1) : int(np.ceil(y2)), int(x1) : int(np.ceil(x2))]
+    assert crop.shape == expected.shape and np.array_equal(crop, expected)  # cut from the full-size frame
+    assert all(i % 2 == 0 for t in analysis.tracks for i in t["frame_index"])
+    at_source = analyse_clip(ClipTask("self:large", str(path), str(tmp_path / "media"), "large-480"),
+                             PredictSettings(working_size=480))  # fmt: skip
+    # at the source's size the same object is chosen (its best instance may be another frame, and the motion
+    # detector's pixel-sized kernels give other box edges) and the 240 px box, in source pixels, lies in its box
+    [same] = [t for t in at_source.tracks if t["track_id"] == at_source.selections["object"]["track_id"]]
+    big = same["xyxy"][same["frame_index"].index(chosen["frame_index"])]
+    inside = (min(big[2], x2) - max(big[0], x1)) * (min(big[3], y2) - max(big[1], y1)) / ((x2 - x1) * (y2 - y1))
+    assert inside > 0.8, (big, chosen["xyxy"])
