@@ -340,9 +340,11 @@ def test_a_flag_never_shows_a_new_name_and_a_confirmed_name_is_not_asked_again(r
     wait_status(page, f"Saved {clip}: corrected pick zorbex")
     page.keyboard.press("k")
     page.wait_for_function("c => window.v2c.state.view.clip === c && !window.v2c.state.busy", arg=clip)
+    asked = page.evaluate("window.v2c.statusLog.length")
     page.keyboard.press("Enter")  # accepted again: the name was confirmed on this clip, no second question
-    wait_status(page, f"Saved {clip}: accepted pick zorbex")
-    assert [r["status"] for r in journal(review_workspace, start)] == ["flagged", "corrected", "accepted"]
+    wait_status(page, f"Saved {clip}: corrected pick zorbex")  # (corrected: it differs from the clip's proposal)
+    assert not [t for t in page.evaluate("window.v2c.statusLog")[asked:] if "New name" in t]
+    assert [r["status"] for r in journal(review_workspace, start)] == ["flagged", "corrected", "corrected"]
 
 
 def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_message(running_app, context):

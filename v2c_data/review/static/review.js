@@ -363,8 +363,8 @@
   // ---- requests ------------------------------------------------------------------------------------
   function ignored(what) {
     const el = $('v2c-status');
-    const note = state.pending ? ` · ${what} ignored: ${state.pending.clip} is not confirmed yet`
-      : ` · ${what} ignored: still waiting for the server`;
+    const note = ` · ${what} ignored: still waiting for the server` +
+      (state.pending ? ` to confirm ${state.pending.clip}` : '');
     if (!el.textContent.endsWith(note)) el.textContent += note;
     statusLog.push(note);
   }
@@ -664,15 +664,20 @@
   }
 
   // Applied once the filter stops moving (arrow keys through a select fire a change per value): one queue load.
+  // Meanwhile the page counts as busy: the clip is about to change, so keys wait (and say so) instead of acting on it.
   function filtersChanged() {
     clearTimeout(state.filterTimer);
-    state.filterTimer = setTimeout(applyFilters, 350);
+    state.filtering = true;
+    state.busy = true;
+    state.filterTimer = setTimeout(applyFilters, 300);
   }
 
   function applyFilters() {
+    if (state.filtering) { state.filtering = false; state.busy = false; }
     const next = readFilters();
     if (JSON.stringify(next) === JSON.stringify(state.filters)) return;  // unchanged: the clip stays
     if (state.busy || state.pending) { state.filterTimer = setTimeout(applyFilters, 50); return; }  // after the answer in flight
+    state.filtering = false;
     state.filters = next;
     state.page = 1;
     show('/view', {clip_id: null, step: 0}, null);
