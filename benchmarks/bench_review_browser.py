@@ -1,8 +1,9 @@
 """Review page in a real browser: 200 keyboard decisions (Enter) on a 150,000-clip workspace.
 
 Targets (issue 18, on an otherwise idle machine, load < 2): key press to the next clip shown p50 <= 30 ms,
-p99 <= 60 ms; key press to "Saved" p99 <= 100 ms. Then half as many more with the video paused (Space): browser and server share this
-machine's cores, and the playing video's decoding and compositing takes from the server's share.
+p99 <= 60 ms; key press to "Saved" p99 <= 100 ms. Then half as many more with the video paused (Space):
+browser and server share this machine's cores, and the playing video's decoding and compositing takes
+from the server's share.
 Debian's chromium (headless, 1280x720) through Playwright presses Enter, then waits for the
 page to show the next clip; the page itself records each key's event time, when "Saved" was written and
 when the next clip was on screen (``window.v2c.timings``, ``performance.now()`` clock). Baseline, in the same

@@ -8,9 +8,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from test_browser import browser, context  # noqa: F401 - fixtures shared with the first browser tests
-from test_browser import (
+from test_browser import (  # noqa: F401 - fixtures shared with the first browser tests
     CHROMIUM,
+    browser,
+    context,
     head,
     journal,
     open_page,
@@ -363,3 +364,26 @@ def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_
     wait_idle(page)
     assert len(views) <= 1, views
     assert "no clip matches" not in status(page)
+
+
+def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(running_app, browser, review_workspace):
+    import uuid
+
+    import httpx
+
+    api = running_app[0].rstrip("/") + "/v2c/api"
+    clip = [c for c in review_workspace.predicted][2]
+    for who in ("ann3", "bob3"):  # both from a view without a decision: bob3's save overrides ann3's
+        body = {"kind": "reject", "clip_id": clip, "base_revision": None, "reviewer": who,
+                "decision_id": str(uuid.uuid4())}  # fmt: skip
+        assert httpx.post(f"{api}/decide", json=body, timeout=30).status_code == 200
+    seen = []
+    for _ in range(2):  # two fresh profiles (own localStorage) of the same reviewer
+        ctx = browser.new_context(viewport={"width": 1280, "height": 720})
+        try:
+            page = open_page(ctx, running_app[0], reviewer="ann3")
+            wait_idle(page)
+            seen.append(page.locator("#v2c-notices").inner_text())
+        finally:
+            ctx.close()
+    assert f"bob3 saved {clip}" in seen[0] and seen[1] == "", seen

@@ -16,8 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_browser import browser, context  # noqa: F401 - fixtures shared with the first browser tests
-from test_browser import CHROMIUM, REPO, shown, status, wait_status
+from test_browser import CHROMIUM, REPO, browser, context, shown, status, wait_status  # noqa: F401 - fixtures shared with the first browser tests
 
 from v2c_data.review.store import ReviewStore
 from v2c_data.testing import free_port
