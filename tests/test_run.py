@@ -24,12 +24,12 @@ from v2c_data.run import (
     RunError,
     RunStats,
     TaskBug,
+    TaskTimeout,
     WorkerCrashed,
     map_items,
     ray_resources,
 )
 from v2c_data.testing import CountingModel, crash_always, crash_once
-from v2c_data.video import VideoTimeout
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
@@ -65,7 +65,7 @@ def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
     stats = RunStats()
     results = dict(map_items(time.sleep, [(0.05,), (60,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
     assert results[0] is None and results[2] is None
-    assert isinstance(results[1], VideoTimeout) and results[1].reason == "timeout" and "60" in str(results[1])
+    assert isinstance(results[1], TaskTimeout) and results[1].reason == "timeout" and "60" in str(results[1])
     assert time.monotonic() - started < 50  # the 60 s task was killed, not awaited
     assert stats.stages["work"]["items"] == 3 and stats.stages["work"]["failed"] == 1
     assert stats.executor == kind and stats.cluster_resources["CPU"] >= 1

@@ -4,7 +4,7 @@ Both back ends take the same picklable module-level function and argument tuples
 ``(index, result)`` pairs as items finish (in any order, each index exactly once):
 
 - ``local`` (the default): ``jobs`` worker processes on this machine. An item that runs past its timeout
-  has its worker killed (and replaced) and yields :class:`~v2c_data.video.VideoTimeout`; an item whose
+  has its worker killed (and replaced) and yields :class:`TaskTimeout`; an item whose
   worker dies (a decoder segfault, ``kill -9``) is retried once in a fresh worker, then yields
   :class:`WorkerCrashed`. With one job and no timeout the work runs in this process.
 - ``ray``: the items are a Ray Data dataset; the function runs in Ray tasks (``jobs`` at a time, fractional
@@ -37,10 +37,8 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 
-import cv2
-
+from v2c_data._opencv import cv2
 from v2c_data.errors import V2CError
-from v2c_data.video import VideoTimeout
 
 EXECUTORS = ("local", "ray")
 MAX_FAILED_STARTS = 3  # workers that die before taking a task: the environment is broken, stop
@@ -56,6 +54,18 @@ class WorkerCrashed(V2CError, RuntimeError):
     """The worker process died (e.g. a decoder segfault) while working on a task."""
 
     reason = "worker_crashed"
+
+
+class TaskTimeout(V2CError, TimeoutError):
+    """A task ran past its timeout; the worker doing it was killed (and replaced). Bad input, like an
+    ``OSError``: the item's result, with ``reason`` ``timeout``."""
+
+    def __init__(self, message: str, reason: str = "timeout"):
+        super().__init__(message)
+        self.reason = reason
+
+    def __reduce__(self):
+        return type(self), (str(self), self.reason)
 
 
 class TaskBug(V2CError, RuntimeError):
@@ -281,7 +291,7 @@ def map_guarded(
 
     With ``jobs == 1`` and no timeout the work runs in this process. Otherwise each task runs in one of
     ``jobs`` worker processes; a task that runs past ``timeout_s`` seconds has its worker killed (and
-    replaced) and yields :class:`VideoTimeout`; a task whose worker dies is retried once, then yields
+    replaced) and yields :class:`TaskTimeout`; a task whose worker dies is retried once, then yields
     :class:`WorkerCrashed`. Bad input (:func:`is_bad_input`) is yielded, so one bad file never stops the
     run; any other exception raises :class:`TaskBug`. ``fn`` must be importable by name.
     """
@@ -340,7 +350,7 @@ def map_guarded(
                     index = worker.task
                     worker.kill()
                     workers.remove(worker)
-                    yield index, VideoTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
+                    yield index, TaskTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
     except BaseException:  # Ctrl+C, a bug, or the caller stopped early: busy workers are not waited for
         for worker in workers:
             worker.kill()
@@ -365,7 +375,7 @@ class _Guard:
         self.worker.conn.send((fn, args))
         if not self.worker.conn.poll(timeout_s):
             self._drop()
-            return "error", VideoTimeout(f"{_what(args)}: no result after {timeout_s:g} s (worker killed)"), None
+            return "error", TaskTimeout(f"{_what(args)}: no result after {timeout_s:g} s (worker killed)"), None
         try:
             message = self.worker.conn.recv()
         except (EOFError, OSError):

@@ -32,16 +32,12 @@ from dataclasses import asdict, dataclass
 from fractions import Fraction
 from pathlib import Path
 
+import av
 import numpy as np
 
+from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
-
-# Bad files are recorded with their reason; FFmpeg's own chatter about them ("moov atom not found") only
-# clutters the progress bar. Set these variables yourself to see it.
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-import av  # noqa: E402
-import cv2  # noqa: E402 - after the log settings above
+from v2c_data.run import TaskTimeout
 
 WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
@@ -87,8 +83,9 @@ class VideoError(V2CError, OSError):
         return type(self), (str(self), self.reason)
 
 
-class VideoTimeout(VideoError):
-    """Decoding a file took longer than the per-file timeout; the worker doing it was killed."""
+class VideoTimeout(VideoError, TaskTimeout):
+    """Decoding a file took longer than the per-file timeout; the worker doing it was killed (a
+    :class:`~v2c_data.run.TaskTimeout` about a video: ``except TaskTimeout`` catches both)."""
 
     def __init__(self, message: str, reason: str = "timeout"):
         super().__init__(message, reason)
@@ -393,6 +390,8 @@ def probe(path: str | Path, timeout_s: float | None = None) -> VideoInfo:
     from v2c_data.run import map_guarded
 
     [(_, result)] = list(map_guarded(_probe_here, [(str(path),)], jobs=1, timeout_s=timeout_s))
+    if isinstance(result, TaskTimeout) and not isinstance(result, VideoTimeout):
+        raise VideoTimeout(str(result)) from result
     if isinstance(result, BaseException):
         raise result
     return result

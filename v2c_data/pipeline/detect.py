@@ -11,10 +11,8 @@ A detector is chosen by name, ``NAME[:ARG]``:
   OWL-ViT; a hub id or a local folder) prompted for ``hand`` and the object names
   (:mod:`.detect_zero_shot`); contact is estimated from hand-object overlap over time.
 
-Every detector is called as ``detector.detect(frames, frame_indices, clip_id) -> Tracks``: ``frames`` is the
-whole decoded clip (T, H, W, 3) BGR, or None when the clip has no video (only detectors with
-``needs_frames = False`` can work then), and ``frame_indices`` the frames to report boxes for (the
-keyframes). Boxes come back unlinked (track id -1) unless the source knows identities.
+Every detector follows :class:`.detect_base.Detector` (the interface and :class:`.detect_base.DetectorError`
+live there, so detector modules never import this one).
 
 >>> detector = load_detector("motion")
 >>> detector.name, detector.needs_frames
@@ -22,38 +20,16 @@ keyframes). Boxes come back unlinked (track id -1) unless the source knows ident
 >>> load_detector("yolo")
 Traceback (most recent call last):
 ...
-v2c_data.pipeline.detect.DetectorError: unknown detector 'yolo'; expected one of motion, something-else:PATH, ...
+v2c_data.pipeline.detect_base.DetectorError: unknown detector 'yolo'; expected one of motion, something-else:PATH, ...
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from v2c_data.pipeline.detect_base import Detector, DetectorError
 
-import numpy as np
-
-from v2c_data.errors import V2CError
-from v2c_data.pipeline.tracks import Tracks
+__all__ = ["DETECTOR_NAMES", "Detector", "DetectorError", "load_detector"]
 
 DETECTOR_NAMES = ("motion", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL")
-
-
-class DetectorError(V2CError, ValueError):
-    """A detector cannot be loaded or cannot read its input."""
-
-
-class Detector(Protocol):
-    """What the pipeline calls; see the module docstring."""
-
-    name: str
-    needs_frames: bool
-
-    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
-        """Boxes of ``clip_id`` at ``frame_indices``."""
-        ...
-
-    def settings(self) -> dict:
-        """What identifies this detector and its parameters, stored with the run."""
-        ...
 
 
 def load_detector(spec: str) -> Detector:

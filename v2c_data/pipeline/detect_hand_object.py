@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from v2c_data.pipeline.detect import DetectorError
+from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.tracks import CONTACT_STATES, SIDES, Tracks
 
 CLASSES = ("__background__", "targetobject", "hand")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from v2c_data.pipeline.detect import DetectorError
+from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.tracks import Tracks
 
 _FRAME_NAME = re.compile(r"(\d+)\.\w+$")

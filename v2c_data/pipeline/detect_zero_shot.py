@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from v2c_data.pipeline.detect import DetectorError
+from v2c_data.pipeline.boxes import intersection_over_smaller, iou
+from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.tracks import Tracks
 
 HAND_PROMPT = "hand"
@@ -187,7 +188,7 @@ class ZeroShotDetector:
         hands = _nms(np.flatnonzero(keep & is_hand), xyxy, score)[:MAX_HANDS]
         objects = _nms(np.flatnonzero(keep & ~is_hand), xyxy, score)
         if hands.size and objects.size:
-            objects = objects[_iou(xyxy[objects], xyxy[hands]).max(1) <= HAND_DUPLICATE_IOU]
+            objects = objects[iou(xyxy[objects], xyxy[hands]).max(1) <= HAND_DUPLICATE_IOU]
         rows = np.concatenate([hands, objects[:MAX_OBJECTS]])
         prompts = self.prompts
         return Tracks.from_boxes(
@@ -196,28 +197,12 @@ class ZeroShotDetector:
         )  # fmt: skip
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a), len(b)) IoU of two sets of xyxy boxes."""
-    lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod((hi - lo).clip(0), axis=2)
-    area = lambda boxes: np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
-
-
-def _overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a), len(b)) intersection over the smaller box's area (1 when one box holds the other)."""
-    lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod((hi - lo).clip(0), axis=2)
-    area_a, area_b = np.prod(a[:, 2:] - a[:, :2], axis=1), np.prod(b[:, 2:] - b[:, :2], axis=1)
-    return inter / np.maximum(np.minimum(area_a[:, None], area_b[None, :]), 1e-9)
-
-
 def _nms(rows: np.ndarray, xyxy: np.ndarray, score: np.ndarray) -> np.ndarray:
     """``rows`` kept by greedy non-maximum suppression, best score first."""
     order = rows[np.argsort(-score[rows], kind="stable")]
     kept: list[int] = []
     for row in order:
-        if not kept or _iou(xyxy[[row]], xyxy[kept]).max() <= NMS_IOU:
+        if not kept or iou(xyxy[[row]], xyxy[kept]).max() <= NMS_IOU:
             kept.append(int(row))
     return np.asarray(kept, dtype=np.int64)
 
@@ -237,7 +222,7 @@ def with_contact(tracks: Tracks, min_overlap: float = DEFAULT_CONTACT_OVERLAP, m
     for row in hands:
         same = objects[tracks.frame_index[objects] == tracks.frame_index[row]]
         if same.size:
-            overlap = _overlap(tracks.xyxy[[row]], tracks.xyxy[same])[0]
+            overlap = intersection_over_smaller(tracks.xyxy[[row]], tracks.xyxy[same])[0]
             if overlap.max() >= min_overlap:
                 touching[int(row)] = int(same[overlap.argmax()])
     contact = np.full(len(tracks), None, dtype=object)
@@ -249,8 +234,8 @@ def with_contact(tracks: Tracks, min_overlap: float = DEFAULT_CONTACT_OVERLAP, m
             other = [r for r, o in touching.items() if tracks.frame_index[r] == frame]
             if not other:
                 continue
-            near = max(other, key=lambda r: _iou(tracks.xyxy[[row]], tracks.xyxy[[r]])[0, 0])
-            if _iou(tracks.xyxy[[row]], tracks.xyxy[[near]])[0, 0] <= 0:
+            near = max(other, key=lambda r: iou(tracks.xyxy[[row]], tracks.xyxy[[r]])[0, 0])
+            if iou(tracks.xyxy[[row]], tracks.xyxy[[near]])[0, 0] <= 0:
                 continue  # another hand
             shift = np.hypot(*(tracks.centers[touching[near]] - tracks.centers[held]))
             contact[row] = "portable" if shift > moving_px else "stationary"

@@ -40,6 +40,7 @@ import pyarrow as pa
 from v2c_data import commands, schema
 from v2c_data.errors import V2CError
 from v2c_data.objects import normalize
+from v2c_data.pipeline.boxes import crop as crop_box
 from v2c_data.pipeline.detect import load_detector
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
 from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
@@ -163,12 +164,8 @@ def _track_rows(tracks: Tracks, stats) -> list[dict]:
 def _crop(frames: np.ndarray | None, frame_index: int, xyxy) -> np.ndarray | None:
     if frames is None or not 0 <= frame_index < len(frames):
         return None
-    height, width = frames.shape[1:3]
-    x1, y1 = max(int(np.floor(xyxy[0])), 0), max(int(np.floor(xyxy[1])), 0)
-    x2, y2 = min(int(np.ceil(xyxy[2])), width), min(int(np.ceil(xyxy[3])), height)
-    if x2 - x1 < 2 or y2 - y1 < 2:
-        return None
-    return np.ascontiguousarray(frames[frame_index, y1:y2, x1:x2])
+    pixels = crop_box(frames[frame_index], xyxy)
+    return None if pixels is None else np.ascontiguousarray(pixels)
 
 
 def _selection_row(choice, role: str, task: ClipTask, frames, result: ClipAnalysis, key: str) -> dict:

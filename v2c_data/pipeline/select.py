@@ -39,6 +39,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from v2c_data.pipeline.boxes import crop as crop_box
+from v2c_data.pipeline.boxes import iou_rowwise
 from v2c_data.pipeline.tracks import Tracks
 
 
@@ -128,13 +130,10 @@ class BatchSelection:
 def blur_scores(frames: np.ndarray, tracks: Tracks) -> np.ndarray:
     """``B``: variance of the Laplacian of each box's gray crop in ``frames`` (T, H, W[, 3]); nan if empty."""
     scores = np.full(len(tracks), np.nan)
-    height, width = frames.shape[1:3]
     for row, (frame, box) in enumerate(zip(tracks.frame_index, tracks.xyxy, strict=True)):
-        x1, y1 = max(int(np.floor(box[0])), 0), max(int(np.floor(box[1])), 0)
-        x2, y2 = min(int(np.ceil(box[2])), width), min(int(np.ceil(box[3])), height)
-        if x2 - x1 < 3 or y2 - y1 < 3 or not 0 <= frame < len(frames):
+        crop = crop_box(frames[frame], box) if 0 <= frame < len(frames) else None
+        if crop is None:
             continue
-        crop = frames[frame, y1:y2, x1:x2]
         gray = crop if crop.ndim == 2 else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
         scores[row] = float(cv2.Laplacian(gray, cv2.CV_64F).var())
     return scores
@@ -162,17 +161,9 @@ def hand_overlap(clip: np.ndarray, tracks: Tracks) -> np.ndarray:
         has = lo + k < hi
         pair_obj, pair_hand = objects[has], hands[lo[has] + k]
         a, b = tracks.xyxy[pair_obj], tracks.xyxy[pair_hand]
-        iou = _rowwise_iou(a, b)
+        iou = iou_rowwise(a, b)
         out[pair_obj] = np.maximum(out[pair_obj], iou)
     return out
-
-
-def _rowwise_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    width = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
-    height = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
-    inter = width * height
-    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
 def _group_max(values: np.ndarray, group: np.ndarray, num_groups: int) -> np.ndarray:

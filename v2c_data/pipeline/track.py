@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from v2c_data.pipeline.boxes import crop, iou
 from v2c_data.pipeline.tracks import Tracks, TracksError
 
 DEFAULT_MIN_IOU = 0.1
@@ -57,20 +58,12 @@ DEFAULT_MAX_COLOUR_DISTANCE = 40.0
 
 
 def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """Pairwise IoU (len(a), len(b)) of two box arrays (n, 4) in xyxy.
+    """Pairwise IoU (len(a), len(b)) of two box arrays (n, 4) in xyxy (:func:`.boxes.iou`).
 
     >>> iou_matrix(np.array([[0, 0, 2, 2]]), np.array([[1, 0, 3, 2], [5, 5, 6, 6]])).round(3).tolist()
     [[0.333, 0.0]]
     """
-    a = np.asarray(a_xyxy, dtype=np.float64)[:, None, :]
-    b = np.asarray(b_xyxy, dtype=np.float64)[None, :, :]
-    width = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    height = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = width * height
-    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
-    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
-    union = area_a + area_b - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    return iou(a_xyxy, b_xyxy)
 
 
 def track(
@@ -175,12 +168,10 @@ def _centre(box: np.ndarray) -> np.ndarray:
 
 
 def _mean_colour(frames: np.ndarray, frame: int, box: np.ndarray) -> np.ndarray | None:
-    height, width = frames.shape[1:3]
-    x1, y1 = max(int(box[0]), 0), max(int(box[1]), 0)
-    x2, y2 = min(int(np.ceil(box[2])), width), min(int(np.ceil(box[3])), height)
-    if not 0 <= frame < len(frames) or x2 <= x1 or y2 <= y1:
+    if not 0 <= frame < len(frames):
         return None
-    return frames[frame, y1:y2, x1:x2].reshape(-1, frames.shape[3] if frames.ndim == 4 else 1).mean(axis=0)
+    pixels = crop(frames[frame], box)
+    return None if pixels is None else pixels.reshape(-1, frames.shape[3] if frames.ndim == 4 else 1).mean(axis=0)
 
 
 def _colour_distance(frames: np.ndarray, frame_a: int, box_a: np.ndarray, frame_b: int, box_b: np.ndarray) -> float:
