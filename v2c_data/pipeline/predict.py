@@ -26,14 +26,12 @@ clip's own primitive, else :data:`v2c_data.commands.DEFAULT_PREPOSITIONS` (the o
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import filelock
 import numpy as np
 import pyarrow as pa
 
@@ -43,11 +41,19 @@ from v2c_data.objects import normalize
 from v2c_data.pipeline.boxes import crop as crop_box
 from v2c_data.pipeline.detect import load_detector
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of
-from v2c_data.pipeline.runs import RunPaths, load_predictions, merge_run, write_part
+from v2c_data.pipeline.runs import (
+    RunPaths,
+    RunSettingsError,
+    finish_run,
+    load_predictions,
+    run_lock,
+    start_run,
+    write_part,
+)
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
-from v2c_data.workspace import Workspace, WorkspaceError, WorkspaceLocked, read_parquet, write_json_atomic
+from v2c_data.workspace import Workspace, WorkspaceError, read_parquet
 
 
 class PredictError(V2CError, RuntimeError):
@@ -395,7 +401,7 @@ def _load_actions(spec: str, ws: Workspace, run: str) -> dict[str, dict]:
         from v2c_data.pipeline.action_test import run_action_test  # torch: only when a checkpoint is given
 
         present = set(ws.load_clips()["split"].to_pylist()) - {"excluded"}
-        path = ws.predictions_dir / f"{run}.actions.parquet"
+        path = RunPaths.of(ws, run).actions
         splits = tuple(s for s in (*schema.EXPORT_SPLITS, "unlabelled") if s in present)
         run_action_test(spec, ws.root, out=path, splits=splits, workers=min(4, os.cpu_count() or 1))
     if path.suffix == ".parquet":
@@ -456,16 +462,8 @@ def predict(
         from v2c_data.run import connect_ray
 
         connect_ray(settings.ray_address)
-    paths.parts.parent.mkdir(parents=True, exist_ok=True)
-    lock = filelock.FileLock(str(paths.lock), timeout=0)
-    try:
-        lock.acquire()
-    except filelock.Timeout as err:
-        raise WorkspaceLocked(f"{paths.table}: another `v2c predict --run {settings.run}` is writing it") from err
-    try:
+    with run_lock(paths, "v2c predict"):
         return _predict_locked(ws, paths, settings, clip_ids, progress)
-    finally:
-        lock.release()
 
 
 def _run_settings(settings: PredictSettings) -> dict:
@@ -489,15 +487,10 @@ def _prompt() -> str:
 
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
     run_settings = _run_settings(settings)
-    if paths.settings.is_file():
-        stored = json.loads(paths.settings.read_text(encoding="utf-8"))
-        mismatched = sorted(k for k in settings.identity() if stored.get(k) != run_settings.get(k))
-        if mismatched:
-            raise PredictError(
-                f"run {settings.run!r} ({paths.settings}) was made with other settings ({', '.join(mismatched)}); "
-                f"resume it with the same options or start another --run"
-            )
-    write_json_atomic(paths.settings, run_settings)
+    try:
+        start_run(paths, run_settings, settings.identity())
+    except RunSettingsError as err:
+        raise PredictError(str(err)) from err
     actions = _load_actions(settings.action, ws, settings.run) if settings.action else None
     named = settings.namer is not None and settings.namer != "none"
     clips = ws.load_clips()
@@ -535,8 +528,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
                 flush()
             bar.update(job, advance=1, counts=stage_counts(stats))
         flush()
-    write_json_atomic(paths.settings, {**run_settings, **stats.run_keys()})
-    table = merge_run(paths, run_settings)
+    table = finish_run(paths, run_settings, stats.run_keys())
     statuses = table["status"].to_pylist()
     reasons = [r for r in table["reason"].to_pylist() if r]
     return {

@@ -1,5 +1,11 @@
 """The one reader and writer of pipeline runs: ``WS/predictions/RUN.parquet`` (:data:`schema.PREDICTIONS`).
 
+It owns every file of a run: the object predictions ``RUN.parquet`` and their parts, the settings
+``RUN.json`` (:func:`start_run` checks a resumed run's settings and writes them, :func:`finish_run` adds the
+run's statistics and merges), the writer's lock ``.RUN.lock`` (:func:`run_lock`) and the action top-k file
+``RUN.actions.parquet`` (:attr:`RunPaths.actions`, :data:`schema.ACTION_PREDICTIONS`; never a run itself).
+Readers that want "the predictions" take :func:`latest_predictions`.
+
 A run in progress (or interrupted) keeps its rows in part files, ``predictions/.RUN.parts/part-*.parquet``,
 written every few clips; :func:`merge_run` folds them into ``RUN.parquet`` atomically at the end. Readers
 see a run whole either way: :func:`load_predictions` returns the merged file plus any parts (the latest row
@@ -21,22 +27,40 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import filelock
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
-from v2c_data.workspace import Workspace, atomic_path, read_parquet, write_parquet_atomic
+from v2c_data.workspace import (
+    Workspace,
+    WorkspaceLocked,
+    atomic_path,
+    read_parquet,
+    write_json_atomic,
+    write_parquet_atomic,
+)
 
 SETTINGS_KEY = b"v2c.run"
 """Parquet metadata key of the run's settings (also in ``RUN.json``)."""
 
 
+ACTIONS_SUFFIX = ".actions.parquet"
+"""``RUN.actions.parquet``: a run's action top-k (:data:`schema.ACTION_PREDICTIONS`), not object predictions."""
+
+
 class RunError(V2CError, RuntimeError):
     """A run name, file or its parts cannot be used."""
+
+
+class RunSettingsError(RunError):
+    """A run exists with other settings than those it is resumed with."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +78,11 @@ class RunPaths:
             raise RunError(f"run name {run!r}: use letters, digits, '-' or '_' (no '/', not starting with '.')")
         base = ws.predictions_dir
         return cls(base / f"{run}.parquet", base / f"{run}.json", base / f".{run}.parts", base / f".{run}.lock")
+
+    @property
+    def actions(self) -> Path:
+        """``RUN.actions.parquet``: the run's action top-k (written by ``v2c predict --action CHECKPOINT``)."""
+        return self.table.with_name(self.table.stem + ACTIONS_SUFFIX)
 
     def part_files(self) -> list[Path]:
         return sorted(self.parts.glob("part-*.parquet")) if self.parts.is_dir() else []
@@ -94,7 +123,7 @@ def list_runs(workspace: str | os.PathLike | Workspace) -> list[RunInfo]:
     ws = _workspace(workspace)
     if not ws.predictions_dir.is_dir():
         return []
-    names = {p.stem for p in ws.predictions_dir.glob("*.parquet") if not p.name.endswith(".actions.parquet")}
+    names = {p.stem for p in ws.predictions_dir.glob("*.parquet") if not p.name.endswith(ACTIONS_SUFFIX)}
     names |= {p.name[1 : -len(".parts")] for p in ws.predictions_dir.glob(".*.parts") if p.is_dir()}
     infos = [info for name in sorted(names) if (info := run_info(ws, name)) is not None]
     return sorted(infos, key=lambda info: (info.modified, info.name))
@@ -104,6 +133,18 @@ def latest_run(workspace: str | os.PathLike | Workspace) -> RunInfo | None:
     """The run changed last (a run in progress included), or None before any prediction."""
     runs = list_runs(workspace)
     return runs[-1] if runs else None
+
+
+def latest_predictions(workspace: str | os.PathLike | Workspace) -> tuple[RunInfo, pa.Table] | None:
+    """The newest object-predictions run and its rows: :func:`latest_run` (finished or in progress, a run
+    in progress read with its part files, the latest row of a clip winning) through :func:`load_predictions`,
+    checked against :data:`schema.PREDICTIONS`. Never an actions file (``RUN.actions.parquet``) nor any other
+    Parquet of ``predictions/``. None before any prediction. This is how other stages (the review queue's
+    proposals, agreement, learn) read "the predictions" of a workspace.
+    """
+    ws = _workspace(workspace)
+    info = latest_run(ws)
+    return None if info is None else (info, load_predictions(ws, info.name))
 
 
 def load_predictions(workspace: str | os.PathLike | Workspace, run: str) -> pa.Table:
@@ -122,7 +163,7 @@ def load_predictions(workspace: str | os.PathLike | Workspace, run: str) -> pa.T
 def run_of_file(path: str | os.PathLike) -> tuple[Workspace, str] | None:
     """``(workspace, run)`` when ``path`` is ``WS/predictions/RUN.parquet`` of a workspace, else None."""
     path = Path(path).resolve()
-    if path.suffix != ".parquet" or path.parent.name != "predictions" or path.name.endswith(".actions.parquet"):
+    if path.suffix != ".parquet" or path.parent.name != "predictions" or path.name.endswith(ACTIONS_SUFFIX):
         return None
     if not (path.parent.parent / "workspace.json").is_file():
         return None
@@ -153,6 +194,43 @@ def load_run_settings(workspace: str | os.PathLike | Workspace, run: str) -> dic
         return json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise RunError(f"{path}: not a readable run settings file ({err})") from err
+
+
+@contextmanager
+def run_lock(paths: RunPaths, command: str = "v2c predict") -> Iterator[None]:
+    """Hold the writer's lock of one run (``.RUN.lock``); raise :class:`WorkspaceLocked` at once when another
+    process holds it. Other runs of the workspace stay writable."""
+    paths.parts.parent.mkdir(parents=True, exist_ok=True)
+    lock = filelock.FileLock(str(paths.lock), timeout=0)
+    try:
+        lock.acquire()
+    except filelock.Timeout as err:
+        run = paths.table.stem
+        raise WorkspaceLocked(f"{paths.table}: another `{command} --run {run}` is writing it") from err
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def start_run(paths: RunPaths, run_settings: dict, identity: Iterable[str]) -> None:
+    """Write ``RUN.json`` for a run that starts or resumes (under :func:`run_lock`). A run that exists keeps
+    its identity: :class:`RunSettingsError` names the ``identity`` keys whose value differs."""
+    if paths.settings.is_file():
+        stored = load_run_settings(paths.table.parent.parent, paths.table.stem) or {}
+        mismatched = sorted(k for k in identity if stored.get(k) != run_settings.get(k))
+        if mismatched:
+            raise RunSettingsError(
+                f"run {paths.table.stem!r} ({paths.settings}) was made with other settings ({', '.join(mismatched)}); "
+                f"resume it with the same options or start another --run"
+            )
+    write_json_atomic(paths.settings, run_settings)
+
+
+def finish_run(paths: RunPaths, run_settings: dict, stats: dict | None = None) -> pa.Table:
+    """End a run: ``RUN.json`` gets ``stats`` (the run's counts and times) added, then :func:`merge_run`."""
+    write_json_atomic(paths.settings, {**run_settings, **(stats or {})})
+    return merge_run(paths, run_settings)
 
 
 def write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
