@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from _common import Report, make_parser
 
-from v2c_data.pipeline.action import TSM, TemporalShift, temporal_shift
-from v2c_data.pipeline.action_test import ExportClips
+from v2c_data.action.data import ExportClips
+from v2c_data.action.model import TSM, TemporalShift, temporal_shift
 from v2c_data.video import write_video
 
 

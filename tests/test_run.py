@@ -227,9 +227,9 @@ def test_action_testing_on_ray_equals_local(ray_cluster, sample_workspace, tmp_p
     """`v2c test-action --executor ray`: decode tasks and a TSM actor give the local DataLoader's predictions."""
     torch = pytest.importorskip("torch")
     from v2c_data import schema
+    from v2c_data.action.model import TSM
+    from v2c_data.action.test import run_action_test
     from v2c_data.export import export_workspace
-    from v2c_data.pipeline.action import TSM
-    from v2c_data.pipeline.action_test import run_action_test
     from v2c_data.workspace import read_parquet
 
     export_dir = export_workspace(sample_workspace, "v1").path

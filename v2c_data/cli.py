@@ -123,8 +123,12 @@ class _ExportGroup(click.Group):
     """``v2c export WS --name NAME`` runs the hidden ``write`` command; ``v2c export diff A B`` compares."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        from v2c_data.workspace import Workspace
+
         help_only = args[:1] in (["-h"], ["--help"])
-        workspace_named_like_a_command = bool(args) and "--name" in args and Path(args[0], "workspace.json").is_file()
+        workspace_named_like_a_command = (
+            bool(args) and "--name" in args and Workspace.at(args[0], holding=False) is not None
+        )
         if not help_only and (not args or args[0] not in self.commands or workspace_named_like_a_command):
             args = ["write", *args]
         return super().parse_args(ctx, args)
@@ -210,7 +214,7 @@ def agreement_command(workspace: Path, out: Path | None, seed: int) -> None:
 @click.option("--video-root", type=EXISTING_DIR, help="Folder that relative video_path values start from.")
 def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, video_root: Path | None, **options) -> None:
     """Train the TSM ResNet-50 action model on EXPORT_DIR/train.parquet (the paper's recipe by default)."""
-    from v2c_data.train import TrainConfig, train_action
+    from v2c_data.action.train import TrainConfig, train_action
 
     config = TrainConfig(**{key: value for key, value in options.items() if value is not None})
     report = train_action(export_dir, run_dir, config, pretrained=pretrained, video_root=video_root, console=console)
@@ -244,7 +248,7 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
 
     EXPORT_DIR may also be a workspace: its clips (unlabelled ones too) are predicted for `v2c predict --action`.
     """
-    from v2c_data.pipeline.action_test import run_action_test
+    from v2c_data.action.test import run_action_test
 
     report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),
                              num_clips=int(num_clips), console=console, **options)

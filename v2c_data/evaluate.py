@@ -41,8 +41,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from v2c_data.action.topk import topk_accuracy
 from v2c_data.errors import V2CError
-from v2c_data.export import load_export
+from v2c_data.export_format import load_export
 from v2c_data.pipeline.runs import load_run_file, run_of_file
 from v2c_data.schema import EXPORT_SPLITS, OBJECT_SETS, PRIMITIVES
 
@@ -496,21 +497,6 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
 # ---- action metrics -----------------------------------------------------------------------------------
 NO_ACTION = "none"
 """Confusion-matrix column of clips with no predicted action."""
-
-
-def topk_accuracy(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict[str, float | None]:
-    """Top-1 and top-5 accuracy (fractions; None without clips): the one top-k rule of ``v2c evaluate`` and
-    ``v2c test-action``. ``topk`` holds each clip's predicted primitives, best first (empty: counted wrong).
-
-    >>> topk_accuracy(["put", "pick"], [["put", "pick"], ["move", "put", "pick"]])
-    {'top1': 0.5, 'top5': 1.0}
-    """
-    n = len(true_actions)
-    if not n:
-        return {"top1": None, "top5": None}
-    pairs = list(zip(true_actions, topk, strict=True))
-    return {"top1": sum(bool(len(k)) and k[0] == t for t, k in pairs) / n,
-            "top5": sum(t in list(k)[:5] for t, k in pairs) / n}  # fmt: skip
 
 
 def action_metrics(true_actions: Sequence[str], topk: Sequence[Sequence[str]]) -> dict:

@@ -7,6 +7,9 @@
     counts.png     the counts as a bar chart
     manifest.json  sha256, size (and rows) of every file above
 
+The format itself (file names, the manifest, :func:`load_export`, :func:`data_files`) is
+:mod:`v2c_data.export_format`; its names are importable from here too.
+
 Where a clip's ground truth comes from (:func:`ground_truth`, vectorised over the clips table):
 
 - its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted``, ``corrected`` or
@@ -33,7 +36,6 @@ between those two renames leaves the old export there, whole.
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import html
 import json
 import os
@@ -49,23 +51,32 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from v2c_data import schema
-from v2c_data.errors import V2CError
+from v2c_data.export_diff import card_section as changes_since
+from v2c_data.export_format import (  # the format (and its readers) live there; these names stay importable here
+    CARD_NAME,
+    CHART_NAME,
+    MANIFEST_NAME,
+    ExportError,
+    data_files,
+    load_export,
+    read_manifest,
+    workspace_of_export,
+    write_manifest,
+)
 from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
-from v2c_data.workspace import Workspace, read_parquet, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, write_bytes_atomic, write_parquet_atomic
+
+__all__ = [
+    "CARD_NAME", "CHART_NAME", "MANIFEST_NAME", "ExportError", "ExportResult", "GroundTruth", "data_files",
+    "export_workspace", "ground_truth", "load_export", "read_manifest", "workspace_of_export", "write_manifest",
+]  # fmt: skip
 
 ADJUDICATED = "adjudicated"  # an adjudicator's final decision (v2c_data.review.agreement.ADJUDICATED)
 
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
-CHART_NAME = "counts.png"
-CARD_NAME = "README.md"
-MANIFEST_NAME = "manifest.json"
 _CLIP_COLUMNS = ["clip_id", "source", "source_split", "video_path", "split", "primitive", "object",
                  "preposition", "target", "command", "object_set"]  # fmt: skip
-
-
-class ExportError(V2CError, RuntimeError):
-    """An export cannot be written or read (bad name, existing folder, checksum mismatch...)."""
 
 
 @dataclass(frozen=True)
@@ -209,14 +220,6 @@ def ground_truth(clips: pa.Table, decisions: pa.Table) -> GroundTruth:
     )
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _counts(gt: GroundTruth) -> dict[str, list[int]]:
     """``{split: rows per primitive}``, primitives in :data:`schema.PRIMITIVES` order."""
     per_split = {split: _counts_of(table["action"]) for split, table in gt.splits.items()}
@@ -350,8 +353,6 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
             write_parquet_atomic(tmp / f"{split}.parquet", table, schema.EXPORT)
         counts = _counts(gt)
         _write_chart(counts, tmp / CHART_NAME)
-        from v2c_data.export_diff import card_section as changes_since  # the previous export, what changed
-
         card = _card(ws, name, gt, counts, created_at) + "\n".join(changes_since(ws, name, gt.splits))
         write_bytes_atomic(tmp / CARD_NAME, card.encode("utf-8"))
         manifest = write_manifest(tmp, name, {s: t.num_rows for s, t in gt.splits.items()}, created_at)
@@ -359,21 +360,6 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return ExportResult(path=final, rows=manifest["rows"], manifest=manifest)
-
-
-def write_manifest(folder: Path, name: str, rows: dict[str, int], created_at: str | None = None) -> dict:
-    """Write ``folder/manifest.json``: sha256 and size of every split file, chart and card there, rows per split."""
-    created_at = created_at or dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    files: dict[str, dict] = {}
-    for file_name in [*(f"{split}.parquet" for split in rows), CHART_NAME, CARD_NAME]:
-        path = Path(folder) / file_name
-        if path.is_file():
-            split_rows = {"rows": rows[path.stem]} if path.suffix == ".parquet" else {}
-            files[file_name] = {**split_rows, "sha256": _sha256(path), "size": path.stat().st_size}
-    manifest = {"name": name, "created_at": created_at, "schema_version": schema.SCHEMA_VERSION, "rows": rows,
-                "files": files}  # fmt: skip
-    write_json_atomic(Path(folder) / MANIFEST_NAME, manifest)
-    return manifest
 
 
 def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
@@ -396,53 +382,3 @@ def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
         os.close(dir_fd)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-def _manifest(path: Path) -> dict:
-    file = path / MANIFEST_NAME
-    if not file.is_file():
-        raise ExportError(f"{path}: not an export folder (no {MANIFEST_NAME}); write one with `v2c export`")
-    try:
-        manifest = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ExportError(f"{file}: not a readable export manifest ({err})") from err
-    if not isinstance(manifest, dict) or not all(isinstance(manifest.get(k), dict) for k in ("rows", "files")):
-        raise ExportError(f"{file}: not an export manifest (expected an object with 'rows' and 'files')")
-    return manifest
-
-
-def data_files(path: str | os.PathLike) -> dict[str, str]:
-    """``{split: file}`` of an export's splits that have rows, for ``datasets.load_dataset("parquet", ...)``."""
-    path = Path(path)
-    rows = _manifest(path)["rows"]
-    return {split: str(path / f"{split}.parquet") for split in schema.EXPORT_SPLITS if rows.get(split)}
-
-
-def load_export(path: str | os.PathLike, split: str, *, verify: bool = True) -> pa.Table:
-    """Read one split of an export folder (schema.EXPORT): the one reader of exports.
-
-    The file's sha256 is checked against the manifest (``verify``), so a changed, truncated or missing file
-    is an :class:`ExportError` naming it; the schema is checked either way.
-    """
-    path = Path(path)
-    if split not in schema.EXPORT_SPLITS:
-        raise ExportError(f"{path}: split {split!r} is not one of {', '.join(schema.EXPORT_SPLITS)}")
-    file = path / f"{split}.parquet"
-    manifest = _manifest(path)
-    if not file.is_file():
-        raise ExportError(f"{file}: missing from the export (the manifest lists {sorted(manifest['files'])})")
-    if verify:
-        expected = manifest["files"].get(file.name, {}).get("sha256")
-        if expected is None:
-            raise ExportError(f"{path / MANIFEST_NAME}: no checksum for {file.name}")
-        found = _sha256(file)
-        if found != expected:
-            raise ExportError(f"{file}: changed since it was exported (sha256 {found[:12]}..., the manifest "
-                              f"says {expected[:12]}...); export again with `v2c export --force`")  # fmt: skip
-    return read_parquet(file, schema.EXPORT)
-
-
-def workspace_of_export(path: str | os.PathLike) -> Workspace | None:
-    """The workspace of an export folder (``WS/exports/NAME`` -> ``WS``), or None when it was moved out."""
-    root = Path(path).resolve().parent.parent
-    return Workspace.open(root) if (root / "workspace.json").is_file() else None

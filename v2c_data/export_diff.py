@@ -1,7 +1,7 @@
 """Export diff: what changed between two exports, clip by clip, and who changed it.
 
 ``diff_exports(a, b)`` compares two export folders (``WS/exports/NAME`` or any folder that
-:func:`v2c_data.export.load_export` reads; checksums verified) by clip id over all splits:
+:func:`v2c_data.export_format.load_export` reads; checksums verified) by clip id over all splits:
 
 - ``added``: in B, not in A (counted under B's split); ``removed``: in A, not in B (under A's split);
 - ``changed``: in both with a different value in one of :data:`DIFF_FIELDS` (under B's split; a clip that
@@ -27,7 +27,6 @@ groups it per clip for JSON.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +37,11 @@ import pyarrow.compute as pc
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
+from v2c_data.export_format import MANIFEST_NAME, is_export, previous_export, read_export, workspace_of_export
 from v2c_data.workspace import Workspace, write_bytes_atomic, write_parquet_atomic
+
+__all__ = ["DIFF", "DIFF_FIELDS", "ExportDiff", "ExportDiffError", "card_section", "change_counts", "diff_exports",
+           "diff_tables", "previous_export", "print_diff", "read_export", "resolve_export", "summarise"]  # fmt: skip
 
 DIFF_FIELDS: tuple[str, ...] = ("split", "action", "object", "preposition", "target", "command", "object_set",
                                 "video_path")  # fmt: skip
@@ -113,31 +116,16 @@ class ExportDiff:
 # ---- reading ----------------------------------------------------------------------------------------
 def resolve_export(ref: str | os.PathLike, workspace: Workspace | str | os.PathLike | None = None) -> Path:
     """The folder of export ``ref``: a name under ``workspace``'s exports/ (when given), else a folder path."""
-    from v2c_data.export import MANIFEST_NAME
-
     candidates = []
     if workspace is not None:
         ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
         candidates.append(ws.exports_dir / str(ref))
     candidates.append(Path(ref))
     for path in candidates:
-        if (path / MANIFEST_NAME).is_file():
+        if is_export(path):
             return path
     where = f" (looked in {candidates[0].parent} and for a folder {Path(ref)})" if workspace is not None else ""
     raise ExportDiffError(f"export {str(ref)!r}: no export folder with a {MANIFEST_NAME} found{where}")
-
-
-def read_export(path: str | os.PathLike) -> pa.Table:
-    """Every row of an export folder (all its splits, checksums verified), :data:`schema.EXPORT`."""
-    from v2c_data.export import MANIFEST_NAME, load_export
-
-    path = Path(path)
-    try:
-        files = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))["files"]
-    except (OSError, KeyError, json.JSONDecodeError) as err:
-        raise ExportDiffError(f"{path / MANIFEST_NAME}: not a readable export manifest ({err})") from err
-    tables = [load_export(path, split) for split in schema.EXPORT_SPLITS if f"{split}.parquet" in files]
-    return pa.concat_tables(tables) if tables else schema.empty(schema.EXPORT)
 
 
 # ---- comparing --------------------------------------------------------------------------------------
@@ -226,31 +214,13 @@ def diff_exports(a: str | os.PathLike, b: str | os.PathLike,
     ws = Workspace.open(workspace) if workspace is not None and not isinstance(workspace, Workspace) else workspace
     path_a, path_b = resolve_export(a, ws), resolve_export(b, ws)
     if ws is None:  # two folders of one workspace (WS/exports/NAME): its journal names who decided
-        parent = path_b.resolve().parent
-        if parent.name == "exports" and (parent.parent / "workspace.json").is_file():
-            ws = Workspace.open(parent.parent)
+        ws = workspace_of_export(path_b)
     decisions = effective_decisions(read_journal(ws)) if ws is not None else None
     rows = diff_tables(read_export(path_a), read_export(path_b), decisions)
     return ExportDiff(a=str(a), b=str(b), summary=summarise(rows), rows=rows)
 
 
 # ---- the dataset card -------------------------------------------------------------------------------
-def previous_export(ws: Workspace, name: str) -> Path | None:
-    """The newest export of ``ws`` other than ``name`` (by its manifest's created_at, then folder time)."""
-    from v2c_data.export import MANIFEST_NAME
-
-    found = []
-    for folder in ws.exports_dir.glob("*") if ws.exports_dir.is_dir() else []:
-        if folder.name == name or folder.name.startswith(".") or not (folder / MANIFEST_NAME).is_file():
-            continue
-        try:
-            created = json.loads((folder / MANIFEST_NAME).read_text(encoding="utf-8")).get("created_at", "")
-        except (OSError, json.JSONDecodeError):
-            continue
-        found.append((str(created), folder.stat().st_mtime_ns, folder))
-    return max(found)[2] if found else None
-
-
 def change_counts(a: pa.Table, b: pa.Table) -> dict[str, dict[str, int]]:
     """:func:`summarise` of :func:`diff_tables`, counted without building the rows (for the card)."""
     at_b, at_a = pc.index_in(a["clip_id"], value_set=b["clip_id"]), pc.index_in(b["clip_id"], value_set=a["clip_id"])

@@ -215,6 +215,31 @@ class Workspace:
             )
         return ws
 
+    @classmethod
+    def at(cls, path: str | os.PathLike, *, holding: bool = True) -> Workspace | None:
+        """Which workspace is this folder: the one rule. ``path`` itself when it is a workspace (has
+        ``workspace.json``); with ``holding`` also the workspace that holds ``path`` at one of its own places,
+        ``WS/exports/NAME`` (an export) or ``WS/predictions/FILE`` (a run's file); None otherwise (an export
+        moved out of its workspace, any other folder). A workspace found is opened, so a wrong schema
+        version is a :class:`WorkspaceError`.
+
+        >>> import tempfile
+        >>> ws = Workspace.create(tempfile.mkdtemp())
+        >>> Workspace.at(ws.root).root == ws.root, Workspace.at(ws.exports_dir / "v1").root == ws.root
+        (True, True)
+        >>> Workspace.at(ws.exports_dir / "v1", holding=False), Workspace.at(ws.root / "media")
+        (None, None)
+        """
+        path = Path(path)
+        if (path / "workspace.json").is_file():
+            return cls.open(path)
+        path = path.resolve()
+        if holding and path.parent.name in ("exports", "predictions"):
+            root = path.parent.parent
+            if (root / "workspace.json").is_file():
+                return cls.open(root)
+        return None
+
     def load_meta(self) -> dict:
         try:
             return json.loads(self.meta_path.read_text(encoding="utf-8"))

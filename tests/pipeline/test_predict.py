@@ -207,7 +207,7 @@ def test_cli_predict_and_usage_errors(sample_workspace):
 def test_action_checkpoint_is_scored_over_the_workspace_first(sample_workspace):
     import torch
 
-    from v2c_data.pipeline.action import TSM
+    from v2c_data.action.model import TSM
 
     clips = sample_workspace.load_clips()
     keep = [c for c in clips.to_pylist() if c["primitive"] == "pick" and c["video_status"] == "ok"][:1]

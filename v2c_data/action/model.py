@@ -14,8 +14,8 @@ Module names follow the reference implementation (mit-han-lab/temporal-shift-mod
 checkpoints load: ``module.base_model.layer1.0.conv1.net.weight`` is this model's
 ``base_model.layer1.0.conv1.net.weight`` and ``module.new_fc.weight`` its head.
 
-This module also holds the clip-level frame sampling (TSN segments) and the image transforms, as plain
-functions over NumPy arrays, so that training (:mod:`v2c_data.train`) and prediction share them.
+The clip-level frame sampling (TSN segments) and the image transforms are in :mod:`.data`; checkpoints
+of ``v2c train`` and reference ones load with :func:`load_model`.
 
 >>> import torch
 >>> x = torch.arange(4.0 * 8).reshape(4, 8, 1, 1)   # one clip: 4 frames x 8 channels
@@ -32,18 +32,13 @@ import pickle
 from collections.abc import Mapping
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 import torchvision
 from torch import nn
 
+from v2c_data.action import ActionError
 from v2c_data.errors import V2CError
 from v2c_data.schema import PRIMITIVES
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-TRAIN_SCALES = (1.0, 0.875, 0.75, 0.66)  # multi-scale crop sides, as fractions of the short side
 
 
 class WeightsError(V2CError):
@@ -215,85 +210,27 @@ def load_imagenet_backbone(model: TSM, path: str | Path) -> int:
     return len(mapped)
 
 
-def segment_indices(
-    num_frames: int, num_segments: int, mode: str, rng: np.random.Generator | None = None
-) -> np.ndarray:
-    """TSN sampling: one frame index per equal-length segment of a ``num_frames`` video.
+def load_model(checkpoint: str | Path, num_segments: int | None = None) -> tuple[TSM, dict]:
+    """A TSM from our ``last.pt`` or a reference checkpoint, and the training config it carries (or {}).
 
-    ``mode`` is ``random`` (training: a random frame inside each segment), ``centre`` (test: the
-    segment's middle frame) or ``start`` (its first frame). Videos shorter than ``num_segments``
-    repeat frames.
-
-    >>> segment_indices(16, 4, "centre").tolist()
-    [2, 6, 10, 14]
-    >>> segment_indices(16, 4, "start").tolist()
-    [0, 4, 8, 12]
-    >>> segment_indices(3, 4, "centre").tolist()
-    [0, 1, 1, 2]
+    ``num_segments`` overrides the checkpoint's (reference checkpoints do not record it: default 8).
     """
-    if num_frames < 1:
-        raise ValueError("segment_indices: a video needs at least one frame")
-    tick = num_frames / num_segments
-    starts = np.arange(num_segments) * tick
-    if mode == "random":
-        rng = rng if rng is not None else np.random.default_rng()
-        offsets = starts + rng.random(num_segments) * tick
-    elif mode == "centre":
-        offsets = starts + tick / 2
-    elif mode == "start":
-        offsets = starts
+    checkpoint = Path(checkpoint)
+    loaded = read_torch_file(checkpoint)
+    if isinstance(loaded, dict) and loaded.get("format") == "v2c-tsm":
+        config, state = loaded["config"], loaded["model"]
     else:
-        raise ValueError(f"segment_indices: mode {mode!r}, expected random, centre or start")
-    return np.minimum(offsets.astype(np.int64), num_frames - 1)
+        config, state = {}, load_weights_file(checkpoint)
+    model = TSM(num_segments=num_segments or config.get("num_segments", 8), dropout=config.get("dropout", 0.5))
+    load_tsm_state(model, state, str(checkpoint))
+    return model, config
 
 
-def resize_short_side(frames: np.ndarray, size: int) -> np.ndarray:
-    """Resize ``(T, H, W, 3)`` frames so that the shorter side is ``size`` pixels (aspect kept)."""
-    height, width = frames.shape[1:3]
-    scale = size / min(height, width)
-    new_wh = (max(size, round(width * scale)), max(size, round(height * scale)))
-    if new_wh == (width, height):
-        return frames
-    return np.stack(
-        [cv2.resize(f, new_wh, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR) for f in frames]
-    )
-
-
-def train_crop(frames: np.ndarray, crop_size: int, rng: np.random.Generator) -> np.ndarray:
-    """Training view: scale the short side to ``crop_size * 8/7``, cut one random multi-scale square
-    (the same for every frame), resize it to ``crop_size``. No horizontal flip: SSv2 labels say left/right."""
-    frames = resize_short_side(frames, crop_size * 8 // 7)
-    height, width = frames.shape[1:3]
-    side = int(min(height, width) * TRAIN_SCALES[rng.integers(len(TRAIN_SCALES))])
-    top = int(rng.integers(height - side + 1))
-    left = int(rng.integers(width - side + 1))
-    crops = frames[:, top : top + side, left : left + side]
-    return np.stack([cv2.resize(c, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR) for c in crops])
-
-
-def eval_crops(frames: np.ndarray, crop_size: int, num_crops: int = 3) -> np.ndarray:
-    """Test views ``(num_crops, T, crop, crop, 3)``: the short side scaled to ``crop_size``, then the centre
-    square (1 crop) or the left, centre and right squares at full height (3 crops; top/middle/bottom
-    for portrait video)."""
-    if num_crops not in (1, 3):
-        raise ValueError(f"eval_crops: num_crops {num_crops}, expected 1 or 3")
-    frames = resize_short_side(frames, crop_size)
-    height, width = frames.shape[1:3]
-    long_extra = max(height, width) - crop_size
-    starts = [long_extra // 2] if num_crops == 1 else [0, long_extra // 2, long_extra]
-    if width >= height:
-        return np.stack([frames[:, :crop_size, s : s + crop_size] for s in starts])
-    return np.stack([frames[:, s : s + crop_size, :crop_size] for s in starts])
-
-
-def to_tensor(frames_bgr: np.ndarray) -> torch.Tensor:
-    """``(..., H, W, 3)`` BGR uint8 -> ``(..., 3, H, W)`` RGB uint8 (4x less to pass between processes
-    than float; :func:`normalize` runs on the model's device)."""
-    return torch.from_numpy(np.ascontiguousarray(frames_bgr[..., ::-1])).movedim(-1, -3)
-
-
-def normalize(frames: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, H, W)`` RGB uint8 -> float32 scaled to [0, 1] and ImageNet-normalised, on the same device."""
-    mean = torch.tensor(IMAGENET_MEAN, device=frames.device).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=frames.device).view(3, 1, 1)
-    return frames.float().div_(255).sub_(mean).div_(std)
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when present, else CPU; anything else as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ActionError(f"device {name!r}: CUDA is not available here (use --device cpu or auto)")
+    return device

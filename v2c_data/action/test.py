@@ -1,9 +1,9 @@
-"""Action testing beside the model: a TSM checkpoint over an export's (or a workspace's) clips.
+"""Action testing: a TSM checkpoint over an export's (or a workspace's) clips (``v2c test-action``).
 
 Testing takes 3 crops (left, centre, right at full height) x 1 or 2 clips (segment centres, and also
 segment starts), averages the views' scores, and writes ``schema.ACTION_PREDICTIONS`` with the top-5;
-top-1 / top-5 come from :func:`v2c_data.evaluate.topk_accuracy`, the one top-k rule of ``v2c test-action``
-and ``v2c evaluate``. The clips dataset and loader here also feed training (:mod:`v2c_data.train`).
+top-1 / top-5 come from :func:`.topk.topk_accuracy`, the one top-k rule of ``v2c test-action`` and
+``v2c evaluate`` (fractions, as ``v2c evaluate`` prints them). The clips come from :mod:`.data`.
 
 Videos are found by :meth:`Workspace.resolve_video` (an export's workspace is ``EXPORT_DIR/../..``), with
 ``video_root`` as the override. A clip whose video is missing or undecodable is skipped and counted.
@@ -16,44 +16,34 @@ import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
-import cv2
-import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import torch
 from rich.console import Console
-from rich.markup import escape
 from rich.progress import Progress
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import Subset
 
 from v2c_data import schema
-from v2c_data.errors import V2CError
-from v2c_data.evaluate import topk_accuracy
-from v2c_data.export import load_export, workspace_of_export
-from v2c_data.pipeline.action import (
-    TSM,
-    eval_crops,
-    load_tsm_state,
-    load_weights_file,
+from v2c_data.action import ActionError
+from v2c_data.action.data import (
+    Batch,
+    ExportClips,
+    collate_clips,
+    is_workspace,
+    load_test_split,
+    make_loader,
     normalize,
-    read_torch_file,
-    segment_indices,
-    to_tensor,
-    train_crop,
+    resolve_videos,
+    warn_bad,
 )
+from v2c_data.action.model import TSM, load_model, resolve_device
+from v2c_data.action.topk import TOP_K, topk_accuracy
+from v2c_data.export_format import export_splits
 from v2c_data.run import Executor
-from v2c_data.video import read_frames
-from v2c_data.workspace import Workspace, read_parquet, resolve_under, write_json_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, read_parquet, write_json_atomic, write_parquet_atomic
 
-TOP_K = 5
 EXPORT_TEST_SPLITS = ("test", "test_novel", "self")
 WORKSPACE_TEST_SPLITS = ("test", "test_novel", "self", "unlabelled")
-
-
-class ActionError(V2CError):
-    """An export, a workspace or a checkpoint cannot be used for the action model."""
 
 
 @dataclass
@@ -65,184 +55,7 @@ class ActionTestReport:
     metrics: dict[str, dict[str, float | int]]
 
 
-class Batch(NamedTuple):
-    """A collated batch: ``frames`` ``(B, [views,] T, 3, H, W)`` or None, and the clips that failed."""
-
-    frames: torch.Tensor | None
-    labels: torch.Tensor
-    indices: torch.Tensor
-    bad: list[tuple[int, str]]
-
-
-# ---- reading clips ---------------------------------------------------------------------------------
-def is_workspace(path: Path) -> bool:
-    """Whether ``path`` is a workspace (has ``clips.parquet``) rather than an export folder."""
-    return (Path(path) / "clips.parquet").is_file()
-
-
-def load_test_split(source: Path, split: str) -> pa.Table:
-    """``clip_id, video_path, action_id`` of one split of an export folder, or of a workspace's clips
-    (its ``primitive`` as the label, null for unlabelled clips): what :func:`run_action_test` predicts."""
-    if not is_workspace(source):
-        return load_export(source, split).select(["clip_id", "video_path", "action_id"])
-    clips = Workspace.open(source).load_clips()
-    clips = clips.filter(pc.equal(clips["split"], split))
-    ids = [None if p is None else schema.PRIMITIVES.index(p) for p in clips["primitive"].to_pylist()]
-    return pa.table({"clip_id": clips["clip_id"], "video_path": clips["video_path"],
-                     "action_id": pa.array(ids, pa.int32())})  # fmt: skip
-
-
-def resolve_videos(source: Path, paths: list[str | None], video_root: str | Path | None = None) -> list[str | None]:
-    """Video files of stored ``video_path`` values of a workspace or of an export inside one
-    (:meth:`Workspace.resolve_video`; ``video_root`` overrides the root of relative paths)."""
-    source = Path(source)
-    ws = Workspace.open(source) if is_workspace(source) else workspace_of_export(source)
-    if ws is None:
-        if video_root is None and any(p and not Path(p).is_absolute() for p in paths):
-            raise ActionError(f"{source}: this export is not inside its workspace (no ../../workspace.json), so its "
-                              f"relative video paths have no root; give --video-root WORKSPACE")  # fmt: skip
-        return [None if p is None else str(resolve_under(p, Path(video_root or "."))) for p in paths]
-    return [None if p is None else str(ws.resolve_video(p, video_root)) for p in paths]
-
-
-class ExportClips(Dataset):
-    """The clips of one export split as TSM input; decoding (OpenCV) happens in the DataLoader workers.
-
-    Train items are one view ``(T, 3, crop, crop)`` (a random frame per segment, one random multi-scale
-    crop, no flip); test items are ``(clips * crops, T, 3, crop, crop)``. Not a frame cache: every item
-    decodes its video again. Each item's randomness comes from ``(seed, epoch, index)``, so a resumed
-    run sees the same views. An item whose video cannot be read comes back with ``None`` frames and the
-    reason (see :func:`collate_clips`).
-    """
-
-    def __init__(
-        self,
-        video_paths: list[str | None],
-        labels: list[int | None],
-        *,
-        num_segments: int,
-        crop_size: int,
-        train: bool,
-        num_crops: int = 3,
-        num_clips: int = 1,
-        seed: int = 0,
-    ) -> None:
-        if num_clips not in (1, 2):
-            raise ValueError(f"ExportClips: num_clips {num_clips}, expected 1 (centres) or 2 (+ starts)")
-        self.video_paths = video_paths
-        self.labels = [-1 if label is None else int(label) for label in labels]
-        self.num_segments = num_segments
-        self.crop_size = crop_size
-        self.train = train
-        self.num_crops = num_crops
-        self.num_clips = num_clips
-        self.seed = seed
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        """Choose the epoch whose random views the next iteration draws."""
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.video_paths)
-
-    def __getitem__(self, index: int) -> tuple[torch.Tensor | None, int, int, str | None]:
-        path = self.video_paths[index]
-        if path is None:
-            return None, self.labels[index], index, "no video_path"
-        if not Path(path).is_file():
-            return None, self.labels[index], index, f"{path}: video file not found"
-        try:
-            return self._views(read_frames(path), index), self.labels[index], index, None
-        except (OSError, cv2.error) as err:  # undecodable, or frames OpenCV cannot resize
-            return None, self.labels[index], index, str(err).strip()
-
-    def _views(self, video: np.ndarray, index: int) -> torch.Tensor:
-        if self.train:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
-            picked = video[segment_indices(len(video), self.num_segments, "random", rng)]
-            return to_tensor(train_crop(picked, self.crop_size, rng))
-        modes = ("centre", "start")[: self.num_clips]
-        views = [
-            eval_crops(video[segment_indices(len(video), self.num_segments, mode)], self.crop_size, self.num_crops)
-            for mode in modes
-        ]
-        return to_tensor(np.concatenate(views))
-
-
-def collate_clips(items: list[tuple[torch.Tensor | None, int, int, str | None]]) -> Batch:
-    """Stack the readable items; list the unreadable ones as ``(index, reason)``."""
-    good = [item for item in items if item[0] is not None]
-    return Batch(
-        frames=torch.stack([item[0] for item in good]) if good else None,
-        labels=torch.tensor([item[1] for item in good], dtype=torch.long),
-        indices=torch.tensor([item[2] for item in good], dtype=torch.long),
-        bad=[(item[2], item[3]) for item in items if item[0] is None],
-    )
-
-
-def _init_worker(_: int) -> None:
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
-def make_loader(
-    dataset: ExportClips, batch_size: int, workers: int, shuffle_seed: int | None, device: torch.device
-) -> DataLoader:
-    generator = torch.Generator().manual_seed(shuffle_seed) if shuffle_seed is not None else None
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle_seed is not None,
-        generator=generator,
-        num_workers=workers,
-        collate_fn=collate_clips,
-        worker_init_fn=_init_worker,
-        pin_memory=device.type == "cuda",
-        # Forked workers deadlock when the parent already runs OpenMP/OpenCV threads (as a server or a
-        # test session does); spawned ones start clean.
-        multiprocessing_context="spawn" if workers > 0 else None,
-    )
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> CUDA when present, else CPU; anything else as given."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ActionError(f"device {name!r}: CUDA is not available here (use --device cpu or auto)")
-    return device
-
-
-
-def warn_bad(bad: list[tuple[int, str]], clip_ids: list[str], console: Console) -> int:
-    for index, reason in bad:
-        console.print(
-            f"[yellow]warning:[/yellow] skipping clip {escape(clip_ids[index])}: {escape(reason)}",
-            highlight=False,
-            soft_wrap=True,
-        )
-    return len(bad)
-
-
 # ---- testing ---------------------------------------------------------------------------------------
-def load_model(checkpoint: str | Path, num_segments: int | None = None) -> tuple[TSM, dict]:
-    """A TSM from our ``last.pt`` or a reference checkpoint, and the training config it carries (or {}).
-
-    ``num_segments`` overrides the checkpoint's (reference checkpoints do not record it: default 8).
-    """
-    checkpoint = Path(checkpoint)
-    loaded = read_torch_file(checkpoint)
-    if isinstance(loaded, dict) and loaded.get("format") == "v2c-tsm":
-        config, state = loaded["config"], loaded["model"]
-    else:
-        config, state = {}, load_weights_file(checkpoint)
-    model = TSM(num_segments=num_segments or config.get("num_segments", 8), dropout=config.get("dropout", 0.5))
-    load_tsm_state(model, state, str(checkpoint))
-    return model, config
-
-
 def run_action_test(
     checkpoint: str | Path,
     export_dir: str | Path,
@@ -344,7 +157,7 @@ def _default_test_splits(source: Path) -> tuple[str, ...]:
         present = set(Workspace.open(source).load_clips().column("split").to_pylist())
         splits = tuple(s for s in WORKSPACE_TEST_SPLITS if s in present)
     else:
-        splits = tuple(s for s in EXPORT_TEST_SPLITS if (source / f"{s}.parquet").exists())
+        splits = tuple(s for s in export_splits(source) if s in EXPORT_TEST_SPLITS)
     if not splits:
         raise ActionError(f"{source}: no {', '.join(WORKSPACE_TEST_SPLITS)} clips (workspace) or "
                          f"{', '.join(s + '.parquet' for s in EXPORT_TEST_SPLITS)} (export) to test on")  # fmt: skip

@@ -6,7 +6,7 @@ with mixed precision on CUDA. Each epoch ends with ``RUN_DIR/last.pt`` (model, o
 states, loss history) and ``RUN_DIR/train.json``; rerunning the same command resumes after the last
 finished epoch (and a larger ``epochs`` trains on).
 
-Testing lives beside the model, in :mod:`v2c_data.pipeline.action_test`.
+Testing is :mod:`.test`; the clips and their views come from :mod:`.data`, the network from :mod:`.model`.
 
 An export row reads like ``{"clip_id": "ssv2:78687", "video_path": "sources/ssv2/videos/78687.webm",
 "split": "train", "action": "put", "action_id": 3, ...}``. Relative video paths are resolved against
@@ -25,24 +25,17 @@ from rich.console import Console
 from rich.progress import Progress
 from torch.utils.data import DataLoader
 
-from v2c_data.export import load_export
-from v2c_data.pipeline.action import (
+from v2c_data.action import ActionError
+from v2c_data.action.data import Batch, ExportClips, make_loader, normalize, resolve_videos, warn_bad
+from v2c_data.action.model import (
     TSM,
     WeightsError,
     load_imagenet_backbone,
     load_tsm_state,
-    normalize,
     read_torch_file,
-)
-from v2c_data.pipeline.action_test import (
-    ActionError,
-    Batch,
-    ExportClips,
-    make_loader,
     resolve_device,
-    resolve_videos,
-    warn_bad,
 )
+from v2c_data.export_format import load_export
 from v2c_data.workspace import atomic_path, write_json_atomic
 
 CHECKPOINT_NAME = "last.pt"

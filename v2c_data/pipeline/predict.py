@@ -398,7 +398,7 @@ def _load_actions(spec: str, ws: Workspace, run: str) -> dict[str, dict]:
     (resumable, like ``v2c test-action WS``)."""
     path = Path(spec)
     if path.suffix in CHECKPOINT_SUFFIXES:
-        from v2c_data.pipeline.action_test import run_action_test  # torch: only when a checkpoint is given
+        from v2c_data.action.test import run_action_test  # torch: only when a checkpoint is given
 
         present = set(ws.load_clips()["split"].to_pylist()) - {"excluded"}
         path = RunPaths.of(ws, run).actions

@@ -165,9 +165,8 @@ def run_of_file(path: str | os.PathLike) -> tuple[Workspace, str] | None:
     path = Path(path).resolve()
     if path.suffix != ".parquet" or path.parent.name != "predictions" or path.name.endswith(ACTIONS_SUFFIX):
         return None
-    if not (path.parent.parent / "workspace.json").is_file():
-        return None
-    return Workspace.open(path.parent.parent), path.stem
+    ws = Workspace.at(path)  # WS/predictions/FILE -> WS
+    return None if ws is None else (ws, path.stem)
 
 
 def load_run_file(path: str | os.PathLike) -> tuple[pa.Table, RunInfo | None]:

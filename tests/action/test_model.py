@@ -7,21 +7,17 @@ import pytest
 import torch
 import torchvision
 
-from v2c_data.pipeline.action import (
+from v2c_data.action.data import eval_crops, normalize, segment_indices, to_tensor, train_crop
+from v2c_data.action.model import (
     TSM,
     TemporalShift,
     WeightsError,
-    eval_crops,
     load_imagenet_backbone,
+    load_model,
     load_tsm_state,
     load_weights_file,
-    normalize,
-    segment_indices,
     temporal_shift,
-    to_tensor,
-    train_crop,
 )
-from v2c_data.pipeline.action_test import load_model
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,12 @@ import torch
 from click.testing import CliRunner
 
 from v2c_data import schema
+from v2c_data.action import ActionError
+from v2c_data.action.data import ExportClips, collate_clips, resolve_videos
+from v2c_data.action.test import run_action_test
+from v2c_data.action.train import TrainConfig, TrainError, train_action
 from v2c_data.cli import cli
 from v2c_data.export import ExportError, load_export, write_manifest
-from v2c_data.pipeline.action_test import ActionError, ExportClips, collate_clips, resolve_videos, run_action_test
-from v2c_data.train import TrainConfig, TrainError, train_action
 from v2c_data.video import write_video
 from v2c_data.workspace import Workspace, read_parquet
 
@@ -266,8 +268,8 @@ def test_copy_of_export_keeps_relative_paths(tiny_export, tmp_path):
 
 def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_path):
     # The real chain: SSv2-format sample -> build -> export -> decode -> predict -> predictions Parquet.
+    from v2c_data.action.model import TSM
     from v2c_data.export import export_workspace
-    from v2c_data.pipeline.action import TSM
 
     export_dir = export_workspace(sample_workspace, "v1").path
     train = load_export(export_dir, "train")
