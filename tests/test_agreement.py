@@ -296,3 +296,27 @@ def test_adjudicated_decision_wins_and_settles_the_clip():
                       "object": "box", "command": "pull box", "undoes": 3}])  # fmt: skip
     assert ag.effective_decisions(undone).to_pylist()[0]["revision"] == 4  # an undone adjudication is gone
     assert [e["clip_id"] for e in ag.adjudicate_set(undone)] == ["ssv2:1"]
+
+
+def test_proposals_read_the_newest_object_run_through_runs_never_an_actions_file(ws: Workspace):
+    import os
+    import time
+
+    from v2c_data.pipeline.runs import RunPaths
+    from v2c_data.workspace import write_parquet_atomic
+
+    def run_rows(action, obj):
+        return schema.from_rows([{"clip_id": "ssv2:1", "run": "r", "status": "ok", "action": action, "object": obj,
+                                  "command": f"{action} {obj}"}], schema.PREDICTIONS, "run")  # fmt: skip
+
+    write_parquet_atomic(ws.predictions_dir / "r.parquet", run_rows("push", "box"), schema.PREDICTIONS)
+    parts = RunPaths.of(ws, "live").parts  # a newer run in progress: only its part files so far
+    parts.mkdir(parents=True)
+    write_parquet_atomic(parts / "part-00000.parquet", run_rows("pull", "spoon"), schema.PREDICTIONS)
+    actions = ws.predictions_dir / "live.actions.parquet"  # an actions file, newest of all: no object columns
+    actions.write_bytes(b"not the predictions")
+    later = time.time() + 5
+    os.utime(actions, (later, later))
+    proposed = ag._proposals(ws, ["ssv2:1", "ssv2:2"]).set_index("clip_id")
+    assert proposed.loc["ssv2:1", "action"] == "pull" and proposed.loc["ssv2:1", "object"] == "spoon"
+    assert proposed.loc["ssv2:2", "action"] == "pick"  # no prediction: the label's fields (the review page's rule)

@@ -14,8 +14,8 @@ Where a clip's ground truth comes from (:func:`ground_truth`, vectorised over th
 
 - its effective review decision (:mod:`v2c_data.review.store`) when that is ``accepted``, ``corrected`` or
   ``adjudicated`` (``provenance = reviewed``, with reviewer, reviewed_at and revision); a clip's latest
-  ``adjudicated`` row that was not undone wins over later rows
-  (:func:`v2c_data.review.agreement.effective_decisions`), its adjudicator as the reviewer;
+  ``adjudicated`` row that was not undone wins over later rows (:meth:`ReviewStore.latest` owns the rule),
+  its adjudicator as the reviewer;
 - else, for a labelled clip (split train / test / test_novel / self), the command derived from its SSv2
   label in clips.parquet (``provenance = label``); a ``flagged`` clip keeps its label row, with the
   reviewer's note in ``flag_note``, and is listed in the card;
@@ -337,12 +337,7 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     decisions = schema.empty(DECISIONS)
     if ws.review_db_path.exists():
         with ReviewStore(ws.review_db_path) as store:
-            if store.has_status(ADJUDICATED):  # an adjudication wins over later rows (agreement's rule)
-                from v2c_data.review.agreement import effective_decisions
-
-                decisions = effective_decisions(store.to_table())
-            else:
-                decisions = store.latest()
+            decisions = store.latest()  # the store's effective decisions: an adjudication wins over later rows
     gt = ground_truth(clips, decisions)
     created_at = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 

@@ -236,7 +236,7 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     :func:`~v2c_data.review.queue.suggestion` (the review page's rule) from the newest prediction run (read
     through :mod:`v2c_data.pipeline.runs`: a run in progress with its parts, never an actions file) and the
     label. Clips with nothing proposed are left out; None without a clips table."""
-    from v2c_data.pipeline.runs import latest_run, load_predictions
+    from v2c_data.pipeline.runs import latest_predictions
     from v2c_data.review.queue import suggestion
 
     if not ws.clips_path.exists():
@@ -246,9 +246,9 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
                                                  "command"])  # fmt: skip
     clips = clips.filter(pc.is_in(clips["clip_id"], value_set=wanted))
     predicted: dict[str, dict] = {}
-    newest = latest_run(ws)
+    newest = latest_predictions(ws)  # a run in progress with its parts, the latest row of a clip winning
     if newest is not None:
-        run = load_predictions(ws, newest.name)  # the latest row of a clip wins
+        run = newest[1]
         run = run.filter(pc.is_in(run["clip_id"], value_set=wanted)).select(["clip_id", *CORRECTION_FIELDS,
                                                                             "command"])  # fmt: skip
         predicted = {row["clip_id"]: row for row in run.to_pylist()}
