@@ -10,6 +10,9 @@ stages (namer, TSM) are not measured here (no GPU, no real weights): their per-G
 
     .venv/bin/python benchmarks/bench_run.py [--clips 1000] [--smoke] [--json PATH]
 
+Issue 22 made the per-clip work ~5x cheaper (the motion detector), so fixed per-task costs (process and Ray
+scheduling, pickling results) weigh more in the efficiency than before.
+
 Every run uses a per-clip timeout (predict's default), so local 1 is one worker process, like local 2.
 """
 
@@ -63,7 +66,7 @@ def throughput(tasks: list[tuple], executor: Executor) -> tuple[float, RunStats]
 
 def main() -> None:
     parser = make_parser(__doc__)
-    parser.add_argument("--clips", type=int, default=300, help="clips per measured run (the target is for > 1,000)")
+    parser.add_argument("--clips", type=int, default=1000, help="clips per measured run (the targets are for 1,000)")
     parser.add_argument("--namer-s", type=float, default=0.25, help="assumed VLM naming seconds per clip per GPU")
     parser.add_argument("--tsm-s", type=float, default=0.02, help="assumed TSM seconds per clip per GPU")
     args = parser.parse_args()

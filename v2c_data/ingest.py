@@ -48,16 +48,11 @@ from v2c_data import schema, video
 from v2c_data.commands import CommandError, from_fields, parse_command
 from v2c_data.errors import V2CError
 from v2c_data.objects import clip_object_set
-from v2c_data.pipeline.keyframes import (
+from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its worker imports only keyframes
     DEFAULT_TAU,
     DEFAULT_TOP_M,
-    KEYFRAME_DIR,
-    KEYFRAME_FPS,
-    THUMBNAIL_NAME,
-    WORKING_SHORT_SIDE,
-    StreamingSelector,
     VideoScan,
-    to_gray,
+    scan_new_recording,
 )
 from v2c_data.run import Executor, default_jobs, map_items
 from v2c_data.workspace import Workspace
@@ -277,81 +272,6 @@ def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: d
     }
 
 
-def scan_recording(
-    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = video.DEFAULT_MEDIA_HEIGHT,
-    tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
-) -> VideoScan:  # fmt: skip
-    """Read ``path`` once: count its frames, score keyframes by the one rule of ingest, ``v2c keyframes`` and
-    ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep the top-M as JPEGs
-    of those frames under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding,
-    or transcoded at ``sample_fps`` with ``height`` px on the upright short side; see the module docstring)
-    and a thumbnail.
-
-    Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
-    half-written is left behind then.
-    """
-    out = Path(out_dir)
-    selector = StreamingSelector(tau=tau, top_m=top_m)
-    with video.VideoReader(path) as reader:
-        policy = video.playable_policy(reader)
-        media_file = f"video.{video.media_format(reader, policy)}"
-        media_fps = min(float(sample_fps), reader.fps) if policy == "transcode" else reader.fps
-        media_slots = video.SlotSampler(media_fps) if policy == "transcode" else None
-        key_slots = video.SlotSampler(min(KEYFRAME_FPS, reader.fps))
-        remuxer = video.Remuxer(out / media_file, reader.stream, video.media_format(reader, policy)) if (
-            policy == "remux") else None  # fmt: skip
-        writer = media_wh = work_wh = None
-        try:
-            for index, time_s, frame in reader.decoded(on_packet=remuxer.add if remuxer else None):
-                slot = media_slots.take(time_s) if media_slots else None
-                if key_slots.take(time_s) is None and slot is None:
-                    continue  # decoded, never converted
-                if work_wh is None:
-                    upright_wh = reader.upright_size()
-                    work_wh = video.short_side_size(*upright_wh, WORKING_SHORT_SIDE)
-                    media_wh = video.media_size(*upright_wh, height)
-                small = None
-                if key_slots.last_taken:
-                    small = video.frame_bgr_sized(frame, reader.rotation, work_wh)
-                    selector.add(index, to_gray(small), payload=small)
-                if slot is not None:
-                    same = small is not None and media_wh == work_wh
-                    picture = small if same else video.frame_bgr_sized(frame, reader.rotation, media_wh)
-                    if writer is None:
-                        writer = video.H264Writer(out / media_file, media_fps, media_wh)
-                    writer.write(picture, slot)
-            info = reader.info()
-            for output in (remuxer, writer):
-                if output is not None:
-                    output.close()
-        except BaseException:
-            for output in (remuxer, writer):
-                if output is not None:
-                    output.abort()
-            raise
-    if policy == "keep":
-        video.link_or_copy(path, out / media_file)
-    for stale in out.glob("video.*"):
-        if stale.name != media_file:
-            stale.unlink()
-    indices, frames, fallback = selector.result()
-    keyframe_dir = out / KEYFRAME_DIR
-    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
-        stale.unlink()
-    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    for name, frame in zip(names, frames, strict=True):
-        video.write_jpeg(out / name, frame)
-    video.write_jpeg(out / THUMBNAIL_NAME, frames[len(frames) // 2])
-    return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
-                     media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
-
-
-def _analyse(path: str, out_dir: str, sha256: str, fps: float, height: int | None, tau: float, top_m: int):
-    """Worker task: one pass over a new file (the hash is known already)."""
-    scan = scan_recording(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m)
-    return type(scan)(**{**scan.__dict__, "sha256": sha256})
-
-
 # ---- the entry function ----------------------------------------------------------------------------
 def ingest_recorded(
     directory: str | Path,
@@ -479,7 +399,7 @@ class _Ingest:
         last_flush = time.monotonic()
         with Progress(*columns, disable=not progress, transient=True) as bar:
             task_id = bar.add_task("ingest", total=len(tasks), counts=self._counts_text())
-            for index, result in map_items(_analyse, tasks, self.executor, timeout_s=timeout_s):
+            for index, result in map_items(scan_new_recording, tasks, self.executor, timeout_s=timeout_s):
                 path, name, sha = task_files[index]
                 clip_id = clip_id_of(sha)
                 if isinstance(result, BaseException):

@@ -30,7 +30,6 @@ left where a carried one was released is not a second object.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from v2c_data.pipeline.tracks import Tracks, TracksError
 
@@ -99,6 +98,8 @@ def track(
 
 
 def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
+    from scipy.optimize import linear_sum_assignment  # here: scipy.optimize costs ~0.5 s to import
+
     ids = tracks.track_id.copy()
     next_id = int(ids.max()) + 1 if len(ids) and ids.max() >= 0 else 0
     frames = np.unique(tracks.frame_index[ids < 0])
@@ -157,6 +158,8 @@ def _stitch(tracks: Tracks, relinked: np.ndarray, stitch_gap: int, frames: np.nd
     finite = np.isfinite(cost)
     if not finite.any():
         return tracks
+    from scipy.optimize import linear_sum_assignment
+
     rows, cols = linear_sum_assignment(np.where(finite, cost, 1e6))
     successor = {int(i): int(j) for i, j in zip(rows, cols, strict=True) if finite[i, j]}
     has_predecessor = set(successor.values())
