@@ -257,12 +257,17 @@ class ReviewApp:
         return value
 
     # ---- views -----------------------------------------------------------------------------------
-    def view(self, clip_id: str | None, f: QueueFilter, reviewer: str | None = None, message: str = "") -> dict:
-        """Everything the page shows for one clip (``clip`` None: the queue is empty)."""
+    def view(self, clip_id: str | None, f: QueueFilter, reviewer: str | None = None, message: str = "", *,
+             ahead: bool = True, peek: bool = False) -> dict:  # fmt: skip
+        """Everything the page shows for one clip (``clip`` None: the queue is empty).
+
+        With ``ahead``, ``ahead`` holds the view of the clip after it (a peek: it claims nothing), which the page
+        shows at once when this clip is decided, while the save is confirmed; the save's answer replaces it.
+        """
         note = self.queue.order_note(f)
         if clip_id is None:
             return {"clip": None, "message": message or "no clip matches this queue", "order_note": note}
-        if reviewer:
+        if reviewer and not peek:
             self.claims.claim(clip_id, reviewer)
         clip = self.queue.clip_row(clip_id)
         prediction = self.queue.prediction(clip_id)
@@ -320,7 +325,9 @@ class ReviewApp:
             "adjudicate": adjudicate,
         }
         if first is not None:
-            return self._blind(shown, prediction)
+            shown = self._blind(shown, prediction)
+        if ahead:
+            shown["ahead"] = self.view(following, f, reviewer, ahead=False, peek=True) if following else None
         return shown
 
     def _video_url(self, clip: dict) -> str | None:

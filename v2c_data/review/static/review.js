@@ -162,7 +162,8 @@
   }
 
   // ---- showing a clip ----------------------------------------------------------------------------
-  function showView(view) {
+  // keepFields: the same clip again (a save's answer after it was shown ahead): what the reviewer typed stays.
+  function showView(view, keepFields = false) {
     const previous = state.view;
     state.view = view;
     if (state.askNew && state.askNew.clip !== view.clip) {  // a question belongs to its clip: moving away cancels it
@@ -197,12 +198,15 @@
     text($('v2c-label-text'), view.label.text ? `“${view.label.text}”` : '');
     text($('v2c-order-note'), view.order_note || '');
     const f = view.fields;
-    setAction(f.action);
-    $('v2c-object').value = f.object || '';
-    $('v2c-preposition').value = f.preposition || '';
-    $('v2c-target').value = f.target || '';
-    $('v2c-note').value = '';
-    showCommand(f.command, null, {});
+    if (!keepFields) {
+      setAction(f.action);
+      $('v2c-object').value = f.object || '';
+      $('v2c-preposition').value = f.preposition || '';
+      $('v2c-target').value = f.target || '';
+      $('v2c-note').value = '';
+      showCommand(f.command, null, {});
+      state.edited = false;
+    }
     showVideo(view, previous);
     showHistory(view.history, view.blind);
     showTeam(view);
@@ -312,6 +316,7 @@
 
   function setAction(action) {
     state.action = action || null;
+    state.edited = true;
     for (const b of $('v2c-actions').children) b.classList.toggle('on', b.dataset.action === state.action);
   }
 
@@ -429,17 +434,18 @@
     return true;
   }
 
-  function record(keyAt, savedAt) {
+  function record(keyAt, savedAt, shownAt = null) {
     if (keyAt == null) return;
-    timings.push({key: keyAt, handled: state.keyHandled, sent: state.sentAt, saved: savedAt, shown: performance.now(),
-      clip: state.view && state.view.clip});
+    timings.push({key: keyAt, handled: state.keyHandled, sent: state.sentAt, saved: savedAt,
+      shown: shownAt ?? performance.now(), clip: state.view && state.view.clip});
   }
 
   // ---- decisions: kept until confirmed -------------------------------------------------------------
   function keepPending(p) {
     state.pending = p;
     try {
-      if (p) localStorage.setItem(pendingKey(), JSON.stringify(p)); else localStorage.removeItem(pendingKey());
+      if (p) localStorage.setItem(pendingKey(), JSON.stringify({id: p.id, clip: p.clip, kind: p.kind, body: p.body}));
+      else localStorage.removeItem(pendingKey());
     } catch (err) { /* private mode: the page's own copy still holds it */ }
   }
 
@@ -459,10 +465,20 @@
     const payload = {kind, clip_id: view.clip, base_revision: view.revision ?? null, note: note || null, ...fields,
       confirm_new: confirmNew};
     const id = newId();
-    keepPending({id, clip: view.clip, kind, body: {...common(), ...payload, decision_id: id}});
+    keepPending({id, clip: view.clip, kind, view, body: {...common(), ...payload, decision_id: id}});
     focusStage();
-    setStatus(`Saving ${kind} of ${view.clip}…`);
+    // The clip after this one is shown at once (the server sent it ahead); the save is confirmed meanwhile, and
+    // keys that decide or move wait for it. A save that fails brings this clip back and says why.
+    const ahead = view.ahead && view.ahead.clip ? view.ahead : null;
+    state.ahead = ahead ? {from: view.clip, to: ahead.clip, shownAt: null} : null;
+    if (ahead) { showView(ahead); state.ahead.shownAt = performance.now(); }
+    setStatus(`Saving ${kind} of ${view.clip}…` + (ahead ? ` (next: ${ahead.clip})` : ''), 'pending');
     await send(keyAt);
+  }
+
+  function bringBack(p) {  // the clip a save was about, on screen again (its save failed or waits)
+    if (state.ahead && p.view && state.view && state.view.clip !== p.clip) showView(p.view);
+    state.ahead = null;
   }
 
   // Send the pending decision (again: the same id); the answer is shown, or the page reconnects and asks.
@@ -473,12 +489,14 @@
     if (answer.lost || answer.status === 401 || answer.status >= 500) {
       const why = answer.lost ? `the server did not answer (${answer.lost})`
         : answer.status === 401 ? 'you are logged out' : `the server failed (${answer.status})`;
+      bringBack(p);
       waitForServer(why);
       return;
     }
     keepPending(null);
     const {ok, status, data} = answer;
     if (!ok) {
+      bringBack(p);
       if (status === 409 && (data.new_names || data.reduced)) { ask(p, data); return; }
       refused(data, status);
       return;
@@ -489,16 +507,20 @@
   function saved(data, keyAt, how = '') {
     const s = data.saved;
     state.unsummed = true;
+    const ahead = state.ahead;
+    state.ahead = null;
     setStatus(how + s.text + (s.conflict ? ` · ${s.conflict}` : ''), s.conflict ? 'error' : 'ok');
     const savedAt = performance.now();
     if (data.view) {
       if (data.view.message) $('v2c-status').textContent += ` · ${data.view.message}`;
       state.viewMessage = null;
-      showView(data.view);
-      record(keyAt, savedAt);
+      const same = ahead && state.view && data.view.clip === state.view.clip;
+      if (ahead && !same) $('v2c-status').textContent += ` · the next clip is ${data.view.clip} (${ahead.to} was taken)`;
+      showView(data.view, same && state.edited);  // the fresh view; what was typed on it meanwhile stays
+      record(keyAt, savedAt, same ? ahead.shownAt : null);
       afterAnswer(data, true);
     }
-    focusStage();
+    if (!ahead || !isTyping(document.activeElement)) focusStage();
   }
 
   // The server is gone (killed, stopped, restarting) or the login is: keep the decision, poll until the server
@@ -725,6 +747,7 @@
     const prep = $('v2c-preposition');
     const n = prep.options.length;
     prep.selectedIndex = (prep.selectedIndex + dir + n) % n;
+    state.edited = true;
     compose();
     setStatus(`Preposition: ${prep.value || '—'} (↑/↓ or P change it)`);
   }
@@ -909,7 +932,9 @@
       if (row) { focusStage(); show('/view', {clip_id: row.dataset.clip, step: 0}, null); return; }
       if (!inDrawer && !isTyping(e.target) && e.target.id !== 'v2c-preposition' && !e.target.closest('.v2c-top')) focusStage();
     });
-    for (const id of ['v2c-object', 'v2c-target']) $(id).addEventListener('input', compose);
+    for (const id of ['v2c-object', 'v2c-target', 'v2c-note']) {
+      $(id).addEventListener('input', () => { state.edited = true; if (id !== 'v2c-note') compose(); });
+    }
     // the preposition is keyboard-owned (↑/↓, P): a click opens it, typing in it never changes it
     prep.addEventListener('change', compose);
     const video = $('v2c-video');
