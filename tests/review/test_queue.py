@@ -150,3 +150,27 @@ def test_the_disagreement_filter_says_when_it_cannot_match(ws: Workspace):
         note = queue.order_note(QueueFilter(order="id", disagree=True))
         assert note.startswith("no clip has both a predicted and a label command") and "--vlm" in note
         assert queue.order_note(QueueFilter()) is None  # model scores: uncertainty order is what it says
+
+
+def test_suggestions_for_many_clips_follow_the_one_clip_rule():
+    import pyarrow as pa
+
+    from v2c_data.review.queue import suggestion, suggestions
+
+    clips = [  # labelled; unlabelled; labelled but predicted; unlabelled and predicted without a command
+        {"clip_id": "a", "primitive": "pick", "object": "cup", "preposition": None, "target": None,
+         "command": "pick cup"},
+        {"clip_id": "b", "primitive": "push", "object": None, "preposition": None, "target": None, "command": None},
+        {"clip_id": "c", "primitive": "put", "object": "cup", "preposition": "into", "target": "bowl",
+         "command": "put cup into bowl"},
+        {"clip_id": "d", "primitive": None, "object": None, "preposition": None, "target": None, "command": None},
+    ]  # fmt: skip
+    predictions = [
+        {"clip_id": "c", "action": "pour", "object": "kettle", "preposition": "into", "target": "cup",
+         "command": "pour kettle into cup"},
+        {"clip_id": "d", "action": "open", "object": None, "preposition": None, "target": None, "command": None},
+    ]  # fmt: skip
+    table = suggestions(pa.Table.from_pylist(clips), pa.Table.from_pylist(predictions)).to_pylist()
+    by_id = {p["clip_id"]: p for p in predictions}
+    assert table == [{"clip_id": c["clip_id"], **suggestion(c, by_id.get(c["clip_id"]))} for c in clips]
+    assert [row["source"] for row in table] == ["label", "none", "prediction", "none"]

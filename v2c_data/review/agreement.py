@@ -235,9 +235,10 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     """Fields the review proposed for ``clip_ids`` (columns clip_id + :data:`CORRECTION_FIELDS`): each clip's
     :func:`~v2c_data.review.queue.suggestion` (the review page's rule) from the newest prediction run (read
     through :mod:`v2c_data.pipeline.runs`: a run in progress with its parts, never an actions file) and the
-    label. Clips with nothing proposed are left out; None without a clips table."""
-    from v2c_data.pipeline.runs import latest_predictions
-    from v2c_data.review.queue import suggestion
+    label (:func:`~v2c_data.review.queue.suggestions`, the same rule for many clips). Clips with nothing
+    proposed are left out; None without a clips table."""
+    from v2c_data.pipeline.runs import RunPaths, latest_run
+    from v2c_data.review.queue import suggestions
 
     if not ws.clips_path.exists():
         return None
@@ -245,19 +246,21 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     clips = pq.read_table(ws.clips_path, columns=["clip_id", "primitive", "object", "preposition", "target",
                                                  "command"])  # fmt: skip
     clips = clips.filter(pc.is_in(clips["clip_id"], value_set=wanted))
-    predicted: dict[str, dict] = {}
-    newest = latest_predictions(ws)  # a run in progress with its parts, the latest row of a clip winning
+    run = None
+    newest = latest_run(ws)  # runs.py's rule: the newest run, one in progress included, never an actions file
     if newest is not None:
-        run = newest[1]
-        run = run.filter(pc.is_in(run["clip_id"], value_set=wanted)).select(["clip_id", *CORRECTION_FIELDS,
-                                                                            "command"])  # fmt: skip
-        predicted = {row["clip_id"]: row for row in run.to_pylist()}
-    rows = []
-    for clip in clips.to_pylist():
-        proposed = suggestion(clip, predicted.get(clip["clip_id"]))
-        if proposed["action"] is not None:
-            rows.append({"clip_id": clip["clip_id"], **{f: proposed[f] for f in CORRECTION_FIELDS}})
-    return pd.DataFrame(rows, columns=["clip_id", *CORRECTION_FIELDS], dtype=object)
+        # its file and parts (as runs.load_predictions reads them), six columns only: the full rows of a
+        # 150,000-clip run cost seconds; the latest row of a clip wins
+        columns = ["clip_id", *CORRECTION_FIELDS, "command"]
+        files = [newest.path] if newest.merged else []
+        files += RunPaths.of(ws, newest.name).part_files()
+        run = pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+        if len(pc.unique(run["clip_id"])) < run.num_rows:
+            run = pa.Table.from_pandas(_pandas(run).drop_duplicates("clip_id", keep="last"), preserve_index=False)
+        run = run.filter(pc.is_in(run["clip_id"], value_set=wanted))
+    proposed = suggestions(clips, run)
+    proposed = proposed.filter(pc.is_valid(proposed["action"])).select(["clip_id", *CORRECTION_FIELDS])
+    return _pandas(proposed)
 
 
 def _differs(a: pd.Series, b: pd.Series) -> np.ndarray:

@@ -123,6 +123,31 @@ def suggestion(clip: dict, prediction: dict | None) -> dict:
     return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
+def suggestions(clips: pa.Table, predictions: pa.Table | None) -> pa.Table:
+    """:func:`suggestion` for many clips at once (the same rule, in Arrow; a test checks both agree).
+
+    ``clips``: clip_id, primitive, object, preposition, target, command; ``predictions`` (or None): clip_id,
+    action, object, preposition, target, command, one row per clip. Returns clip_id, action, object,
+    preposition, target, command, source, one row per clip of ``clips``.
+    """
+    fields = ["action", "object", "preposition", "target", "command"]
+    label = {"action": clips["primitive"], **{f: clips[f] for f in fields[1:]}}
+    if predictions is not None and predictions.num_rows:
+        at = pc.index_in(clips["clip_id"], value_set=predictions["clip_id"])
+        predicted = {f: predictions[f].take(at) for f in fields}
+    else:
+        predicted = {f: pa.nulls(clips.num_rows, pa.string()) for f in fields}
+    from_prediction = pc.fill_null(pc.greater(pc.utf8_length(predicted["command"]), 0), False)
+    from_label = pc.fill_null(pc.greater(pc.utf8_length(label["command"]), 0), False)
+    nothing = pa.nulls(clips.num_rows, pa.string())
+    out = {"clip_id": clips["clip_id"]}
+    for f in fields:
+        otherwise = pc.coalesce(predicted["action"], label["action"]) if f == "action" else nothing
+        out[f] = pc.if_else(from_prediction, predicted[f], pc.if_else(from_label, label[f], otherwise))
+    out["source"] = pc.if_else(from_prediction, "prediction", pc.if_else(from_label, "label", "none"))
+    return pa.table(out)
+
+
 def _strings(column: pa.ChunkedArray) -> np.ndarray:
     return np.asarray(column.to_pylist(), dtype=object)
 
