@@ -476,8 +476,18 @@
     await send(keyAt);
   }
 
-  function bringBack(p) {  // the clip a save was about, on screen again (its save failed or waits)
-    if (state.ahead && p.view && state.view && state.view.clip !== p.clip) showView(p.view);
+  function bringBack(p) {  // the clip a save was about, on screen again (its save failed or waits), as it was typed
+    if (state.ahead && p.view && state.view && state.view.clip !== p.clip) {
+      showView(p.view, true);
+      const b = p.body;
+      setAction(b.action);
+      $('v2c-object').value = b.object || '';
+      $('v2c-preposition').value = b.preposition || '';
+      $('v2c-target').value = b.target || '';
+      $('v2c-note').value = b.note || '';
+      state.edited = false;
+      compose();
+    }
     state.ahead = null;
   }
 
