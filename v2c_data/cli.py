@@ -19,6 +19,9 @@ console = Console(stderr=True)
 EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
+EXTRAS = {"torch": "models", "torchvision": "models", "transformers": "models", "tokenizers": "models",
+          "PIL": "models", "ray": "ray"}  # fmt: skip
+"""Optional packages -> the extra of pyproject.toml that installs them (named when a command needs one)."""
 JOBS_HELP = "Workers [local: this machine's cores, --jobs 1 for one; ray: the cluster's CPUs]."
 
 
@@ -254,8 +257,8 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
     report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),
                              num_clips=int(num_clips), console=console, **options)
     for split, m in report.metrics.items():
-        top1 = "-" if m["top1"] is None else f"{m['top1']:.2f}"
-        top5 = "-" if m["top5"] is None else f"{m['top5']:.2f}"
+        top1 = "-" if m["top1"] is None else f"{m['top1']:.3f}"  # fractions, as `v2c evaluate` prints them
+        top5 = "-" if m["top5"] is None else f"{m['top5']:.3f}"
         click.echo(f"{split}: top-1 {top1}  top-5 {top5}  (n={m['n']}, skipped {m['skipped']})")
     click.echo(f"predictions written to {report.predictions_path}")
 
@@ -466,6 +469,15 @@ def main(argv: list[str] | None = None) -> None:
     except click.ClickException as err:
         err.show()
         sys.exit(err.exit_code)
+    except ModuleNotFoundError as err:
+        if debug or err.name is None or err.name.split(".")[0] not in EXTRAS:
+            raise
+        package = err.name.split(".")[0]
+        command = next((a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("-")), "")
+        click.echo(f"error: `v2c {command}` needs {package}, which the core install leaves out; install the "
+                   f"extra: pip install 'v2c-data[{EXTRAS[package]}]' (or `make test`, which installs it)",
+                   err=True)  # fmt: skip
+        sys.exit(1)
     except (V2CError, OSError) as err:
         if debug:
             raise

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import re
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -177,7 +180,7 @@ def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path)
         assert row["action"] == row["action_topk"][0]["action"] and row["action_score"] == scores[0]
         assert schema.PRIMITIVES[row["action_id"]] == row["action"]
     metrics = report.metrics["test"]
-    assert metrics["n"] == 4 and metrics["skipped"] == 2 and 0 <= metrics["top1"] <= metrics["top5"] <= 100
+    assert metrics["n"] == 4 and metrics["skipped"] == 2 and 0 <= metrics["top1"] <= metrics["top5"] <= 1
     assert report.metrics_path.exists()
     # `v2c evaluate` reads the same file and agrees on top-1 / top-5 over the predicted clips.
     from v2c_data.evaluate import action_metrics, load_predictions
@@ -186,8 +189,7 @@ def test_action_test_writes_topk_predictions(trained_run, tiny_export, tmp_path)
     export = load_export(tiny_export, "test")
     truth = dict(zip(export.column("clip_id").to_pylist(), export.column("action").to_pylist(), strict=True))
     theirs = action_metrics([truth[c] for c in predictions["clip_id"]], list(predictions["topk"]))
-    assert theirs["top1"] * 100 == pytest.approx(metrics["top1"]) and theirs["top5"] * 100 == pytest.approx(
-        metrics["top5"])
+    assert theirs["top1"] == pytest.approx(metrics["top1"]) and theirs["top5"] == pytest.approx(metrics["top5"])
 
 
 def test_action_test_reuses_its_parts(trained_run, tiny_export, tmp_path):
@@ -221,7 +223,7 @@ def test_cli_train_and_test_action(tiny_export, tmp_path):
     result = runner.invoke(cli, ["test-action", str(run_dir / "last.pt"), str(tiny_export), "--out", str(out),
                                  "--crops", "1", "--workers", "0"])
     assert result.exit_code == 0, result.output
-    assert "test: top-1 " in result.output and "(n=4, skipped 2)" in result.output
+    assert re.search(r"test: top-1 [01]\.\d{3}  top-5 [01]\.\d{3}  \(n=4, skipped 2\)", result.output)  # fractions
     assert pq.read_table(out).num_rows == 4
 
 
@@ -294,3 +296,25 @@ def test_sample_workspace_export_feeds_the_action_model(sample_workspace, tmp_pa
     unlabelled = set(clips.loc[clips["split"] == "unlabelled", "clip_id"])
     assert unlabelled and unlabelled <= set(predicted.column("clip_id").to_pylist())
     assert "unlabelled: top-1 -  top-5 -  (n=0" in result.output
+
+
+def test_sizes_batchnorm_cannot_train_are_one_line(tiny_export, tmp_path):
+    result = CliRunner().invoke(cli, ["train", str(tiny_export), "--out", str(tmp_path / "r"), "--epochs", "1",
+                                      "--batch-size", "1", "--segments", "1", "--crop-size", "32", "--workers", "0"])
+    assert result.exit_code == 1 and isinstance(result.exception, TrainError)
+    assert "use --batch-size 2 or more, --segments 2 or more, or --crop-size 64 or more" in str(result.exception)
+    # batch 2 of 1 segment at 32 px trains; a batch left with one readable clip is skipped, not a crash
+    report = train_action(tiny_export, tmp_path / "r2", TrainConfig(epochs=1, batch_size=2, num_segments=1,
+                                                                    crop_size=32, workers=0))  # fmt: skip
+    assert report.epochs_done == 1 and report.epoch_losses[0]
+
+
+def test_train_without_torch_names_the_extra_in_one_line(tiny_export, tmp_path):
+    code = ("import sys; sys.modules['torch'] = None  # as in the core install (`make demo`): no torch\n"
+            "from v2c_data.cli import main; main(sys.argv[1:])")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code, "train", str(tiny_export), "--out", str(tmp_path / "r")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "error: `v2c train` needs torch, which the core install leaves out; install the extra: "
+        "pip install 'v2c-data[models]' (or `make test`, which installs it)"]

@@ -294,9 +294,10 @@ def _predict_batch(model: TSM, batch: Batch, clip_ids: list[str], split: str, de
 
 
 def _split_accuracy(rows: list[dict], table: pa.Table) -> dict[str, float | int | None]:
-    """n, top1, top5 (percent; None without labelled clips) of ``rows`` over the labelled clips of ``table``."""
+    """n, top1, top5 (fractions, as ``v2c evaluate``; None without labelled clips) of ``rows`` over the labelled
+    clips of ``table``."""
     truth = dict(zip(table.column("clip_id").to_pylist(), table.column("action_id").to_pylist(), strict=True))
     labelled = [(schema.PRIMITIVES[truth[r["clip_id"]]], [t["action"] for t in r["action_topk"]])
                 for r in rows if truth.get(r["clip_id"]) is not None]  # fmt: skip
     accuracy = topk_accuracy([t for t, _ in labelled], [k for _, k in labelled])
-    return {"n": len(labelled), **{k: None if v is None else 100.0 * v for k, v in accuracy.items()}}
+    return {"n": len(labelled), **accuracy}

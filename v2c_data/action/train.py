@@ -89,6 +89,16 @@ def find_local_imagenet_weights() -> Path | None:
     return found[-1] if found else None
 
 
+def batchnorm_values(clips: int, num_segments: int, crop_size: int) -> int:
+    """Values per channel the network's last BatchNorm sees for a batch of ``clips`` (its 1/32 feature map).
+    Training needs at least 2: one clip of one frame at 32 px cannot train.
+
+    >>> batchnorm_values(1, 1, 32), batchnorm_values(2, 1, 32), batchnorm_values(1, 1, 64)
+    (1, 2, 4)
+    """
+    return clips * num_segments * math.ceil(crop_size / 32) ** 2
+
+
 def cosine_lr(base_lr: float, epoch: int, epochs: int) -> float:
     """Cosine-annealed learning rate of ``epoch`` (0-based) out of ``epochs``, per epoch as the reference.
 
@@ -142,6 +152,10 @@ def train_action(
             f"{export_dir / 'train.parquet'}: clip {table['clip_id'][labels.index(None)]} has no "
             f"action_id; every training row needs one"
         )
+    if batchnorm_values(config.batch_size, config.num_segments, config.crop_size) < 2:
+        raise TrainError(f"batch size {config.batch_size}, {config.num_segments} segment(s) at {config.crop_size} px "
+                         f"give BatchNorm one value per channel, which cannot train: use --batch-size 2 or more, "
+                         f"--segments 2 or more, or --crop-size 64 or more")  # fmt: skip
     paths = resolve_videos(export_dir, table.column("video_path").to_pylist(), video_root)
     clip_ids = table.column("clip_id").to_pylist()
     dataset = ExportClips(
@@ -191,6 +205,10 @@ def train_action(
         label = f"epoch {epoch + 1}/{config.epochs}"
         losses, bad = _run_epoch(model, optimizer, scaler, loader, device, config, clip_ids, label, console)
         report.num_bad_clips += len(bad)
+        if not losses and not bad:
+            raise TrainError(f"{export_dir / 'train.parquet'}: {len(dataset)} clip(s) gave no batch BatchNorm can "
+                             f"train on (one clip of one frame at {config.crop_size} px); use --segments 2 or more "
+                             f"or --crop-size 64 or more")  # fmt: skip
         if not losses:
             index, reason = bad[0]
             raise TrainError(f"{export_dir / 'train.parquet'}: none of its {len(dataset)} videos could be read "
@@ -230,7 +248,11 @@ def _run_epoch(model: TSM, optimizer: torch.optim.Optimizer, scaler: torch.amp.G
         for batch in loader:
             warn_bad(batch.bad, clip_ids, console)
             bad += batch.bad
-            if batch.frames is not None:
+            if batch.frames is not None and batchnorm_values(len(batch.frames), config.num_segments,
+                                                             config.crop_size) < 2:  # fmt: skip
+                console.print(f"{label}: a batch with one readable clip is skipped (BatchNorm needs 2 values per "
+                              f"channel: --segments 2 or more, or --crop-size 64 or more, avoid it)")  # fmt: skip
+            elif batch.frames is not None:
                 losses.append(_train_step(model, optimizer, scaler, batch, device, config.clip_grad, use_amp))
                 progress.update(task, description=f"{label} loss {losses[-1]:.4f}")
             progress.advance(task)
