@@ -118,7 +118,29 @@ def test_json_parquet_and_cli_from_another_folder(ws: Workspace, tmp_path: Path,
     assert table.column("field").to_pylist() == [None, "object", "command", None]
     # two folders, no --workspace: found to be exports of one workspace, so the journal is still read
     folders = CliRunner().invoke(cli, ["export", "diff", "ws/exports/v1", "ws/exports/v2", "--limit", "0"])
-    assert folders.exit_code == 0 and "│ all        │     1 │       1 │       1 │" in folders.output
+    assert folders.exit_code == 0 and "all\t1\t1\t1" in folders.output.splitlines()
+
+
+def test_piped_output_is_plain_columns_and_ids_never_wrap(ws: Workspace, tmp_path: Path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    piped = CliRunner().invoke(cli, ["export", "diff", "v1", "v2", "--workspace", "ws"])  # stdout not a terminal
+    lines = piped.output.splitlines()
+    assert piped.exit_code == 0 and lines[:2] == ["# export diff v1 -> v2", "split\tadded\tremoved\tchanged"]
+    assert "clip\tchange\tfield\tbefore\tafter\tdecided by\tat" in lines and not any("│" in line for line in lines)
+    changed = [line.split("\t") for line in lines if line.startswith("ssv2:1\t")]
+    assert [row[:5] for row in changed] == [["ssv2:1", "changed", "object", "cup", "spoon"],
+                                            ["ssv2:1", "changed", "command", "pick cup", "pick spoon"]]
+    # on a narrow terminal the table folds other columns, never an id
+    import io
+
+    from rich.console import Console
+
+    from v2c_data.export_diff import print_diff
+
+    out = io.StringIO()
+    narrow = Console(file=out, width=40, force_terminal=True, color_system=None)
+    print_diff(diff_exports("v1", "v2", ws), console=narrow)
+    assert all(clip in out.getvalue() for clip in ("ssv2:1", "ssv2:2", "self:bb"))
 
 
 def test_folders_outside_a_workspace_use_the_rows_own_reviewer(ws: Workspace, tmp_path: Path):

@@ -255,30 +255,53 @@ def card_section(ws: Workspace, name: str, splits: dict[str, pa.Table]) -> list[
 
 
 # ---- the terminal -----------------------------------------------------------------------------------
+def _plain(value: object) -> str:
+    return " ".join(str(value).split()) if value not in (None, "") else "-"
+
+
 def print_diff(diff: ExportDiff, *, limit: int = 30, console=None) -> None:
-    """Print the per-split counts and the first ``limit`` changed clips as tables (rich)."""
+    """Print the per-split counts and the first ``limit`` changed clips: as tables (rich) on a terminal,
+    as plain tab-separated columns otherwise (piped into grep, less, a file), where nothing wraps. Clip ids
+    never wrap either way."""
     from rich.console import Console
     from rich.table import Table
 
     console = console or Console()
+    clips = diff.clips()
+    shown = {c["clip_id"] for c in clips[:limit]} if limit else set()
+    changes = [] if not shown else diff.rows.filter(pc.is_in(diff.rows["clip_id"], pa.array(sorted(shown)))).to_pylist()
+    detail_rows = []
+    for row in changes:
+        revision = f" (r{row['revision']})" if row["revision"] is not None else ""
+        detail_rows.append([row["clip_id"], row["change"], row["field"] or "command", row["before"] or "-",
+                            row["after"] or "-", (row["reviewer"] or "-") + revision,
+                            (row["decided_at"] or "")[:19].replace("T", " ")])  # fmt: skip
+    count_rows = [[split, *(str(c[k]) for k in CHANGES)] for split, c in diff.summary.items()]
+    count_rows.append(["all", *(str(v) for v in diff.totals.values())])
+    detail_title = f"changes (first {len(shown)} of {len(clips)} clips; --out writes them all)"
+    detail_header = ["clip", "change", "field", "before", "after", "decided by", "at"]
+    if not console.is_terminal:
+        lines = [f"# export diff {diff.a} -> {diff.b}", "\t".join(["split", *CHANGES])]
+        lines += ["\t".join(row) for row in count_rows]
+        if detail_rows:
+            lines += ["", f"# {detail_title}", "\t".join(detail_header)]
+            lines += ["\t".join(_plain(v) for v in row) for row in detail_rows]
+        console.file.write("\n".join(lines) + "\n")
+        console.file.flush()
+        return
     counts = Table(title=f"export diff {diff.a} -> {diff.b}")
     for column in ("split", *CHANGES):
         counts.add_column(column, justify="left" if column == "split" else "right")
-    for split, c in diff.summary.items():
-        counts.add_row(split, *(str(c[k]) for k in CHANGES))
-    counts.add_row("all", *(str(v) for v in diff.totals.values()), style="bold")
+    for row in count_rows:
+        counts.add_row(*row, style="bold" if row[0] == "all" else None)
     console.print(counts)
-    clips = diff.clips()
-    if not clips or not limit:
+    if not detail_rows:
         return
-    shown = {c["clip_id"] for c in clips[:limit]}
-    detail = Table(title=f"changes (first {len(shown)} of {len(clips)} clips; --out writes them all)")
-    for column in ("clip", "change", "field", "before", "after", "decided by", "at"):
-        detail.add_column(column, overflow="fold")
-    for row in diff.rows.filter(pc.is_in(diff.rows["clip_id"], pa.array(sorted(shown)))).to_pylist():
-        field = row["field"] or "command"
-        at = (row["decided_at"] or "")[:19].replace("T", " ")
-        revision = f" (r{row['revision']})" if row["revision"] is not None else ""
-        detail.add_row(row["clip_id"], row["change"], field, row["before"] or "-", row["after"] or "-",
-                       (row["reviewer"] or "-") + revision, at)  # fmt: skip
+    detail = Table(title=detail_title)
+    id_width = max(len(row[0]) for row in detail_rows)
+    for column in detail_header:  # the clip column is as wide as its longest id: an id is never cut across lines
+        detail.add_column(column, overflow="fold", no_wrap=column == "clip",
+                          min_width=id_width if column == "clip" else None)  # fmt: skip
+    for row in detail_rows:
+        detail.add_row(*row)
     console.print(detail)
