@@ -131,6 +131,19 @@ def test_an_unreachable_ray_address_is_refused_at_once():
         _check_reachable("headnode")
 
 
+def test_a_ray_that_does_not_start_is_one_line_with_what_to_try(tmp_path):
+    pytest.importorskip("ray")
+    ws = Workspace.create(tmp_path / "ws")
+    env = {**os.environ, "RAY_TMPDIR": "/proc/v2c-no-such-dir"}  # a real start failure: no session folder
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run([sys.executable, "-m", "v2c_data.cli", "predict", str(ws.root), "--executor", "ray"],
+                          capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    [line] = done.stderr.strip().splitlines()
+    assert line.startswith("error: Ray did not start on this machine (") and "v2c-no-such-dir" in line
+    assert "try again" in line and "--ray-address" in line and "--executor local" in line
+
+
 def test_executor_options_are_checked():
     with pytest.raises(RunError, match="expected one of local, ray"):
         Executor("dask")

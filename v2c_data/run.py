@@ -24,6 +24,7 @@ Ray is an optional extra (``pip install 'v2c-data[ray]'``); it is imported only 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -424,6 +425,21 @@ def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
                        f"this the address it printed?") from err
 
 
+def _ray_start_failure(address: str | None, err: BaseException) -> str:
+    """One line for a Ray that did not start or could not be joined: what happened and what to try."""
+    first = next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)
+    with contextlib.suppress(Exception):  # a half-started local node is stopped, so a retry starts clean
+        import ray
+
+        ray.shutdown()
+    if address:
+        return (f"Ray at {address}: could not join the cluster ({first}); check that it runs (`ray status` "
+                f"there) and the address, or run on this machine with --executor local")
+    return (f"Ray did not start on this machine ({first}); on a busy machine its processes can take longer than "
+            f"Ray waits: try again, start Ray first with `ray start --head --num-cpus N` and pass "
+            f"--ray-address 127.0.0.1:6379, or use --executor local")
+
+
 def connect_ray(address: str | None = None) -> dict[str, float]:
     """Connect to the Ray cluster at ``address`` (else ``RAY_ADDRESS``, else start one here, or keep the one
     this process already joined); return its resources (``ray.cluster_resources()``)."""
@@ -433,9 +449,8 @@ def connect_ray(address: str | None = None) -> dict[str, float]:
         try:
             ray.init(address=address or None, include_dashboard=False, logging_level="ERROR", log_to_driver=False,
                      configure_logging=False)  # fmt: skip
-        except (ConnectionError, RuntimeError, ValueError) as err:
-            where = address or os.environ.get("RAY_ADDRESS") or "a local Ray"
-            raise RunError(f"Ray at {where}: {err}") from err
+        except Exception as err:  # noqa: BLE001 - Ray raises bare Exception / TimeoutError when a node fails to start
+            raise RunError(_ray_start_failure(address or os.environ.get("RAY_ADDRESS"), err)) from err
     from ray.data import DataContext
 
     warnings.filterwarnings("ignore", "The maximum number of concurrent tasks", UserWarning)  # short runs
