@@ -139,6 +139,21 @@ def test_manifest_checksums_every_file(ws: Workspace):
     assert sorted(p.name for p in result.path.iterdir()) == sorted([*manifest["files"], "manifest.json"])
 
 
+@pytest.mark.parametrize(("umask", "file_mode", "dir_mode"), [(0o022, 0o644, 0o755), (0o027, 0o640, 0o750)])
+def test_files_and_folders_follow_the_umask(tmp_path: Path, umask: int, file_mode: int, dir_mode: int):
+    old = os.umask(umask)
+    try:
+        ws = Workspace.create(tmp_path / "ws")
+        ws.write_clips(schema.from_rows(CLIPS, schema.CLIPS, "clips"))
+        result = export_workspace(ws, "v1")
+    finally:
+        os.umask(old)
+    mode = lambda path: path.stat().st_mode & 0o777  # noqa: E731
+    assert mode(ws.clips_path) == file_mode and mode(ws.meta_path) == file_mode
+    assert mode(result.path) == dir_mode
+    assert {p.name: mode(p) for p in result.path.iterdir()} == {p.name: file_mode for p in result.path.iterdir()}
+
+
 def test_export_loads_with_datasets_and_pandas(ws: Workspace):
     datasets = pytest.importorskip("datasets")
     _review(ws)

@@ -65,7 +65,7 @@ from v2c_data.export_format import (  # the format (and its readers) live there;
 )
 from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
-from v2c_data.workspace import Workspace, write_bytes_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, default_mode, write_bytes_atomic, write_parquet_atomic
 
 __all__ = [
     "CARD_NAME", "CHART_NAME", "MANIFEST_NAME", "ExportError", "ExportResult", "GroundTruth", "data_files",
@@ -348,6 +348,7 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
 
     ws.exports_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=ws.exports_dir))
+    os.chmod(tmp, default_mode(directory=True))  # the folder it becomes is 0755 under umask 022, not 0700
     try:
         for split, table in gt.splits.items():
             write_parquet_atomic(tmp / f"{split}.parquet", table, schema.EXPORT)
