@@ -91,6 +91,9 @@ def test_label_only_export(ws: Workspace):
     everything = {cid for split in schema.EXPORT_SPLITS for cid in _rows(result.path, split)}
     assert not everything & {"ssv2:6", "ssv2:7", "ssv2:8", "self:bb"}  # excluded and unlabelled stay out
     assert not ws.review_db_path.exists()  # exporting does not create a journal
+    card = (result.path / "README.md").read_text(encoding="utf-8")  # self:aa's label is its own, not SSv2's
+    assert "the rest come from the clip's own label (`provenance = label`): 6 from the SSv2 label, 1 from the " \
+           "self-recorded clips' labels (given at ingest)" in card
 
 
 def test_review_decisions_become_ground_truth(ws: Workspace):

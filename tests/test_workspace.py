@@ -106,7 +106,8 @@ def test_an_old_workspace_says_how_to_fix_it_and_doctor_fixes_it(tmp_path, monke
         ws.resolve_video(ws.load_clips().to_pylist()[0])
     main(["doctor", "demo-workspace"])
     out = capsys.readouterr().out
-    assert "2 clips; video paths old (relative to the build's folder): 0 found, 2 missing" in out
+    assert ("2 clips; video paths old (relative to the build's folder) (2 relative, 0 absolute): 0 found, "
+            "2 missing") in out
     assert "--fix-paths" in out
     monkeypatch.chdir(tmp_path / "demo-workspace" / "sources")  # not where the build ran: found by folder name
     main(["doctor", str(ws.root), "--fix-paths"])
@@ -115,6 +116,23 @@ def test_an_old_workspace_says_how_to_fix_it_and_doctor_fixes_it(tmp_path, monke
     assert not ws.legacy_paths
     assert ws.load_clips()["video_path"].to_pylist() == ["sources/1.webm", "gone/2.webm"]
     assert ws.resolve_video("gone/2.webm") == ws.root / "gone" / "2.webm"  # now simply a missing file
+
+
+def test_doctor_counts_absolute_paths_of_videos_outside_the_workspace(tmp_path, capsys):
+    from v2c_data.cli import main
+
+    ws = Workspace.create(tmp_path / "ws")
+    outside = tmp_path / "phone" / "IMG_1.mov"
+    outside.parent.mkdir()
+    outside.write_bytes(b"x")
+    (ws.root / "media").mkdir()
+    (ws.root / "media" / "a.webm").write_bytes(b"x")
+    rows = [{"clip_id": "self:aa", "source": "self", "video_path": str(outside)},
+            {"clip_id": "ssv2:1", "source": "ssv2", "video_path": "media/a.webm"}]  # fmt: skip
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    main(["doctor", str(ws.root)])
+    out = capsys.readouterr().out
+    assert "video paths relative inside the workspace, else absolute (1 relative, 1 absolute): 2 found" in out
 
 
 def test_a_rebuild_marks_an_old_workspace_current(tmp_path):

@@ -449,8 +449,9 @@ def doctor_command(workspace: Path, fix_paths: bool) -> None:
         click.echo(f"{ws.clips_path}: {fixed['rewritten']} video paths rewritten, {fixed['unchanged']} already "
                    f"right, {fixed['missing']} not found anywhere, {fixed['no_video']} clips without a video")
     check = ws.check_paths()
-    click.echo(f"{ws.root}: {check['clips']} clips; video paths {check['rule']}: {check['found']} found, "
-               f"{check['missing']} missing, {check['no_video']} without a video")  # fmt: skip
+    click.echo(f"{ws.root}: {check['clips']} clips; video paths {check['rule']} ({check['relative']} relative, "
+               f"{check['absolute']} absolute): {check['found']} found, {check['missing']} missing, "
+               f"{check['no_video']} without a video")  # fmt: skip
     if check["missing"]:
         click.echo("missing, e.g.: " + ", ".join(check["examples"]))
         if ws.legacy_paths:

@@ -264,6 +264,16 @@ def _mapping_profile(ws: Workspace) -> str:
     return f"`{json.dumps(mapping, sort_keys=True)}`"
 
 
+def _label_sources(gt: GroundTruth) -> str:
+    """Where the label rows come from: SSv2 clips from their SSv2 label, self-recorded ones from the labels
+    given at ingest (``v2c ingest --labels``)."""
+    ids = pa.concat_arrays([t.filter(pc.equal(t["provenance"], "label"))["clip_id"].combine_chunks()
+                            for t in gt.splits.values()]) if gt.splits else pa.array([], pa.string())  # fmt: skip
+    ssv2 = int(pc.sum(pc.starts_with(ids, "ssv2:")).as_py() or 0) if len(ids) else 0
+    own = len(ids) - ssv2
+    return f"{ssv2} from the SSv2 label, {own} from the self-recorded clips' labels (given at ingest)"
+
+
 def _card(ws: Workspace, name: str, gt: GroundTruth, counts: dict[str, list[int]], created_at: str) -> str:
     total = gt.num_rows
     reviewed_rows = sum(int(pc.sum(pc.equal(t["provenance"], "reviewed")).as_py() or 0)
@@ -291,7 +301,7 @@ def _card(ws: Workspace, name: str, gt: GroundTruth, counts: dict[str, list[int]
         "## Counts per split and primitive", "", *table, "", f"![clips per primitive and split]({CHART_NAME})", "",
         "## Review coverage", "",
         f"- rows from a review decision (`provenance = reviewed`): {reviewed_rows} of {total} ({share}); "
-        f"the rest come from the SSv2 label (`provenance = label`)",
+        f"the rest come from the clip's own label (`provenance = label`): {_label_sources(gt)}",
         f"- clips with a review decision: {decided}",
         f"- rejected clips left out: {len(gt.rejected)}",
         f"- reviewed rows per reviewer: {reviewers}",

@@ -326,10 +326,13 @@ class Workspace:
     def check_paths(self) -> dict:
         """How the clips' ``video_path`` values resolve: counts, and the first few that find no file."""
         legacy = self.legacy_paths
-        counts = {"rule": "old (relative to the build's folder)" if legacy else "relative to the workspace",
-                  "clips": 0, "no_video": 0, "found": 0, "missing": 0, "examples": []}  # fmt: skip
+        rule = "old (relative to the build's folder)" if legacy else "relative inside the workspace, else absolute"
+        counts = {"rule": rule, "clips": 0, "no_video": 0, "found": 0, "missing": 0, "relative": 0, "absolute": 0,
+                  "examples": []}  # fmt: skip
         for stored in self.load_clips()["video_path"].to_pylist():
             counts["clips"] += 1
+            if stored:
+                counts["absolute" if Path(stored).is_absolute() else "relative"] += 1
             if not stored:
                 counts["no_video"] += 1
             elif resolve_under(stored, self.root).exists():
