@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -359,24 +358,40 @@ def test_ground_truth_invariants(case):
     assert set(seen) == expected
 
 
+PAUSED_EXPORT = """
+import sys, time
+import v2c_data.export as export
+
+def paused(*args, **kwargs):  # the real export up to its manifest, then the process waits to be killed
+    manifest = write_manifest(*args, **kwargs)
+    print("written", flush=True)
+    time.sleep(600)
+    return manifest
+
+write_manifest, export.write_manifest = export.write_manifest, paused
+export.export_workspace(sys.argv[1], "v1", force=True)
+"""
+
+
 def test_kill_9_during_an_export_never_leaves_a_partial_folder(tmp_path: Path):
     ws = Workspace.create(tmp_path / "ws")
-    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(5_000)]
+    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(500)]
     ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
     export_workspace(ws, "v1")
-    before = (ws.exports_dir / "v1" / "manifest.json").read_bytes()
-    proc = subprocess.Popen([sys.executable, "-m", "v2c_data.cli", "export", str(ws.root), "--name", "v1", "--force"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.monotonic() + 60
-    while not any(p.name.startswith(".v1.") for p in ws.exports_dir.iterdir()) and proc.poll() is None:
-        assert time.monotonic() < deadline, "the export never started writing"
-        time.sleep(0.005)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    manifest = json.loads((ws.exports_dir / "v1" / "manifest.json").read_text())  # old or new, never half
+    before = {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()}
+    ws.write_clips(schema.from_rows(rows[:100], schema.CLIPS, "clips"))  # the new export would differ
+    # Killed once the new export is written in full in its hidden folder, just before it would replace v1:
+    # the kill always lands inside the export (the check below never depends on timing).
+    proc = subprocess.Popen([sys.executable, "-c", PAUSED_EXPORT, str(ws.root)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "written", "the export never reached its manifest"
+        assert [p for p in ws.exports_dir.iterdir() if p.name.startswith(".v1.")], "no hidden folder"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()} == before  # the old one, whole
     for split in schema.EXPORT_SPLITS:
         load_export(ws.exports_dir / "v1", split)  # every checksum matches
-    assert manifest["rows"]["train"] == 5_000
-    if proc.returncode == -signal.SIGKILL:  # killed while writing the hidden folder: the old export is intact
-        assert (ws.exports_dir / "v1" / "manifest.json").read_bytes() == before
     assert [p.name for p in ws.exports_dir.iterdir() if not p.name.startswith(".")] == ["v1"]
+    assert export_workspace(ws, "v1", force=True).rows["train"] == 100  # the next export replaces it
