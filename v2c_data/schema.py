@@ -227,6 +227,20 @@ def empty(schema: pa.Schema) -> pa.Table:
 
 
 def from_rows(rows: list[dict], schema: pa.Schema, where: str) -> pa.Table:
-    """Build a table of ``schema`` from dict rows; keys not given are null."""
+    """Build a table of ``schema`` from dict rows; keys not given are null. A value of the wrong type is a
+    :class:`SchemaError` naming ``where`` and the column."""
     columns = {name: [row.get(name) for row in rows] for name in schema.names}
-    return validate(pa.table(columns, schema=schema), schema, where)
+    try:
+        table = pa.table(columns, schema=schema)
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
+        bad = next((n for n in schema.names if not _converts(columns[n], schema.field(n).type)), None)
+        raise SchemaError(f"{where}: column {bad!r}: {err}" if bad else f"{where}: {err}") from err
+    return validate(table, schema, where)
+
+
+def _converts(values: list, type_: pa.DataType) -> bool:
+    try:
+        pa.array(values, type=type_)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return False
+    return True

@@ -1,0 +1,85 @@
+"""The motion detector on drawn clips whose boxes are known: a skin-coloured arm entering from the left edge
+carries an object towards a box that stays on the table (pipeline/detect_motion.py)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from v2c_data.pipeline.detect import load_detector
+from v2c_data.pipeline.detect_motion import MotionDetector, median_frame
+
+T, H, W = 30, 120, 160
+SKIN = (120, 150, 200)  # BGR; YCrCb (162, 155, 104) is inside the detector's skin range
+BACKGROUND = 90
+STATIC = (98, 40, 128, 70)  # the box that never moves (drawn inclusive: 98..128, 40..70)
+
+
+def arm_x(t: int) -> int:
+    return 20 + 6 * (t - 10)
+
+
+def scene(*, static: bool = True, carried: bool = True, colour=(255, 40, 40)) -> np.ndarray:
+    """(T, H, W, 3) BGR: the arm is in view in frames 10..19 only (so the median is the empty table)."""
+    frames = np.full((T, H, W, 3), BACKGROUND, np.uint8)
+    for t, frame in enumerate(frames):
+        if static:
+            cv2.rectangle(frame, STATIC[:2], STATIC[2:], (30, 160, 30), -1)
+        if 10 <= t < 20:
+            x = arm_x(t)
+            cv2.rectangle(frame, (0, 45), (x, 60), SKIN, -1)
+            if carried:
+                cv2.rectangle(frame, (x + 1, 42), (x + 15, 63), colour, -1)
+    return frames
+
+
+def boxes(tracks, frame: int, hand: bool) -> list[list[int]]:
+    keep = (tracks.frame_index == frame) & (tracks.is_hand == hand)
+    return tracks.xyxy[keep].round().astype(int).tolist()
+
+
+def test_hand_from_the_edge_the_object_it_carries_and_the_box_it_reaches():
+    tracks = MotionDetector().detect(scene(), np.array([5, 12, 16]), "ssv2:1")
+    assert (tracks.track_id == -1).all()  # unlinked: tracking links them
+    for t in (12, 16):
+        x = arm_x(t)
+        assert boxes(tracks, t, hand=True) == [[0, 45, x + 1, 61]]  # the skin part, touching the left edge
+        carried = [b for b in boxes(tracks, t, hand=False) if b[0] < STATIC[0]]
+        assert carried == [[x + 1, 42, x + 16, 64]]  # the rest of the moving region: the object in the hand
+    # the static box is an object in every requested frame (the carried object comes within reach_px of it),
+    # in frame 5 too, before the arm is in view
+    for t in (5, 12, 16):
+        assert [STATIC[0], STATIC[1], STATIC[2] + 1, STATIC[3] + 1] in boxes(tracks, t, hand=False)
+    assert boxes(tracks, 5, hand=True) == []
+
+
+def test_a_static_box_nothing_comes_near_is_background():
+    tracks = MotionDetector().detect(scene(carried=False), np.array([12, 16]), "ssv2:1")  # the arm stops 24 px short
+    assert boxes(tracks, 16, hand=False) == [] and len(boxes(tracks, 16, hand=True)) == 1
+    wider = MotionDetector(reach_px=30).detect(scene(carried=False), np.array([16]), "ssv2:1")
+    assert boxes(wider, 16, hand=False) == [[STATIC[0], STATIC[1], STATIC[2] + 1, STATIC[3] + 1]]
+
+
+def test_diff_threshold_decides_whether_a_faint_object_is_foreground():
+    faint = scene(static=False, colour=(BACKGROUND + 20,) * 3)  # 20 grey levels above the table
+    assert boxes(MotionDetector().detect(faint, np.array([12]), "c"), 12, hand=False) == []
+    found = MotionDetector(diff_threshold=10).detect(faint, np.array([12]), "c")
+    assert boxes(found, 12, hand=False) == [[arm_x(12) + 1, 42, arm_x(12) + 16, 64]]
+
+
+def test_a_still_or_missing_clip_has_no_boxes_and_settings_name_the_parameters():
+    still = np.full((8, H, W, 3), BACKGROUND, np.uint8)
+    assert len(MotionDetector().detect(still, np.arange(8), "c")) == 0
+    assert len(MotionDetector().detect(None, np.arange(8), "c")) == 0
+    assert len(MotionDetector().detect(still[:0], np.arange(0), "c")) == 0
+    detector = load_detector("motion")
+    assert detector == MotionDetector() and detector.needs_frames
+    assert detector.settings() == {"diff_threshold": 40, "min_area_frac": 0.004, "reach_px": 12, "name": "motion",
+                                   "needs_frames": True}  # fmt: skip
+
+
+@pytest.mark.parametrize("num_frames", [1, 2, 5, 30])
+def test_median_background_matches_numpy_on_the_drawn_clip(num_frames):
+    frames = scene(static=False)[10 - num_frames // 3 : 10 - num_frames // 3 + num_frames]
+    assert np.array_equal(median_frame(frames), np.median(frames, axis=0).astype(np.uint8))
