@@ -289,7 +289,8 @@ def test_export_folder_and_action_only_predictions(tmp_path) -> None:
     rows = [{"clip_id": f"c{i}", "split": "test", "action": "pick", "action_id": 1, "action_score": 0.6,
              "action_topk": topk} for i in range(12)]  # fmt: skip
     pq.write_table(schema.from_rows(rows, schema.ACTION_PREDICTIONS, "p"), tmp_path / "action_predictions.parquet")
-    report = ev.evaluate([tmp_path / "action_predictions.parquet"], export, by="split", tokenizer="python")
+    report = ev.evaluate([tmp_path / "action_predictions.parquet"], export, by="split", tokenizer="python",
+                         meteor=False)  # action predictions only: no command is scored, no JVM needed
     run = report.runs[0]
     assert run.sets == {} and any("no 'command' column" in note for note in run.notes)
     assert run.action["n"] == 9 and set(run.action["sets"]) == {"test", "test_novel", "self", "overall"}
