@@ -7,6 +7,11 @@ A detector is chosen by name, ``NAME[:ARG]``:
 - ``something-else:PATH``: the Something-Else box annotations of SSv2 clips (:mod:`.detect_something_else`);
 - ``hand-object:WEIGHTS``: Shan et al. (CVPR 2020) hand-object detector, when its code and weights are
   installed (:mod:`.detect_hand_object`); keeps its contact state and hand side.
+- ``hands[:key=value,...]`` (offline, real weights): MediaPipe hands (boxes, side, contact) and the object
+  held beside them, segmented with GrabCut seeded by the fingers (:mod:`.detect_hands`; keys ``stride``,
+  ``model`` = lite | full, ``min_conf``, ``max_hands``, ``objects`` = grabcut | none, ``window``,
+  ``mirrored``); needs ``mediapipe`` 0.10.14-0.10.21 (see there how to install it);
+- ``hands+zero-shot:MODEL[,key=value...]``: MediaPipe hands with a zero-shot detector's objects;
 - ``zero-shot:MODEL[,key=value...]``: an open-vocabulary detector of transformers (Grounding DINO, OWLv2,
   OWL-ViT; a hub id or a local folder) prompted for ``hand`` and the object names
   (:mod:`.detect_zero_shot`); contact is estimated from hand-object overlap over time.
@@ -14,7 +19,8 @@ A detector is chosen by name, ``NAME[:ARG]``:
 Every detector is called as ``detector.detect(frames, frame_indices, clip_id) -> Tracks``: ``frames`` is the
 whole decoded clip (T, H, W, 3) BGR, or None when the clip has no video (only detectors with
 ``needs_frames = False`` can work then), and ``frame_indices`` the frames to report boxes for (the
-keyframes). Boxes come back unlinked (track id -1) unless the source knows identities.
+keyframes). Boxes come back unlinked (track id -1) unless the source knows identities. A detector with
+``uses_keyframes = True`` also takes ``keyframes=`` (the clip's keyframes), to run its model there.
 
 >>> detector = load_detector("motion")
 >>> detector.name, detector.needs_frames
@@ -22,7 +28,7 @@ keyframes). Boxes come back unlinked (track id -1) unless the source knows ident
 >>> load_detector("yolo")
 Traceback (most recent call last):
 ...
-v2c_data.pipeline.detect.DetectorError: unknown detector 'yolo'; expected one of motion, something-else:PATH, ...
+v2c_data.pipeline.detect.DetectorError: unknown detector 'yolo'; expected one of motion, hands, something-else:PATH, ...
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ import numpy as np
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.tracks import Tracks
 
-DETECTOR_NAMES = ("motion", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL")
+DETECTOR_NAMES = ("motion", "hands", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
+                  "hands+zero-shot:MODEL")  # fmt: skip
 
 
 class DetectorError(V2CError, ValueError):
@@ -57,8 +64,9 @@ class Detector(Protocol):
 
 
 def load_detector(spec: str) -> Detector:
-    """Build the detector named by ``spec`` (``motion``, ``something-else:PATH``, ``hand-object:WEIGHTS``,
-    ``zero-shot:MODEL``). Models are loaded on first use, not here."""
+    """Build the detector named by ``spec`` (``motion``, ``hands[:...]``, ``something-else:PATH``,
+    ``hand-object:WEIGHTS``, ``zero-shot:MODEL``, ``hands+zero-shot:MODEL``). Models are loaded on first use,
+    not here."""
     name, _, arg = spec.partition(":")
     if name == "motion":
         from v2c_data.pipeline.detect_motion import MotionDetector
@@ -80,4 +88,14 @@ def load_detector(spec: str) -> Detector:
         from v2c_data.pipeline.detect_zero_shot import parse_spec
 
         return parse_spec(arg)
+    if name == "hands":
+        from v2c_data.pipeline.detect_hands import parse_spec as parse_hands
+
+        return parse_hands(arg)
+    if name == "hands+zero-shot":
+        from v2c_data.pipeline.detect_hands import parse_combined
+
+        if not arg:
+            raise DetectorError("detector hands+zero-shot needs a model: hands+zero-shot:MODEL")
+        return parse_combined(arg)
     raise DetectorError(f"unknown detector {spec!r}; expected one of {', '.join(DETECTOR_NAMES)}")

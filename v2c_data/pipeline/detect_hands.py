@@ -38,7 +38,7 @@ opencv-python-headless, numpy 2 and protobuf 5, and ``--no-deps`` keeps those in
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -48,31 +48,27 @@ from v2c_data.pipeline.tracks import Tracks
 
 WRIST, THUMB_TIP, INDEX_MCP, MIDDLE_MCP, PINKY_MCP = 0, 4, 5, 9, 17
 FINGERTIPS = (4, 8, 12, 16, 20)
-FINGER_JOINTS = tuple(range(1, 21))
 MODELS = {"lite": 0, "full": 1}
 SEGMENT_SIDE = 128  # GrabCut runs on the window scaled to this longer side (pixels)
+GRABCUT_ITERATIONS = 3
 MIN_OBJECT_FRAC = 0.08  # of the hand box's area: smaller foreground is a speck
 MAX_OBJECT_FRAC = 0.7  # of the window's area: larger is the background leaking in
-GROW = 1.4  # the window's growth past the object found at its edge
-GRABCUT_ITERATIONS = 3
-MOVING_GREY, STILL_GREY = 40, 15  # grey-level change from the background: moving / surely still
+MOVING_GREY, STILL_GREY = 40, 15  # colour change from the background: moving / surely still
 BACKGROUND_SIDE = 160  # the background model's longer side (pixels)
 BACKGROUND_FRAMES = 40  # sampled frames with hands it takes the median of
 BACKGROUND_REACH = 2.0  # hand sizes around a hand box that may hold the hand's object
-CONTEXT = 0.25  # the ring around the window that shows GrabCut the background, in window sides
-FORWARD = 0.3  # the window's centre lies this many hand sizes past the fingers (away from the wrist)
-MAX_WINDOW = 4.5  # the most the window grows to, in hand sizes
-TOUCH_GAP = 0.15
+CONTEXT = 0.25  # the ring around a ``window`` seeding's window that shows GrabCut the background, in sides
+FORWARD = 0.3  # the wide windows' centre lies this many hand sizes past the fingers (away from the wrist)
 WIDE_WINDOWS = (3.0, 4.0, 5.0)  # the ``window`` seeding's windows, in hand sizes
+TOUCH_GAP = 0.15  # of the hand's size: foreground this close to the fingers is held by them
+BRIDGE = 0.08  # of the hand's size: foreground pieces this close are one object
 BAND = 0.2  # the band around a box that its colours are compared with, in box sides
 CONTRAST_SIDE = 96  # pixels: the contrast is measured at this size
-MIN_CONTRAST = 0.3
-CLEAR_CONTRAST = 0.75  # a box beside the fingers this distinct is taken without trying wider windows  # a box whose colours differ less from its surroundings is not an object
-BRIDGE = 0.08  # of the hand's size: foreground pieces this close are one object  # of the hand's size: foreground this close to the hand is held by it
+MIN_CONTRAST = 0.3  # a box whose colours differ less from its surroundings is not an object
+CLEAR_CONTRAST = 0.75  # a box beside the fingers this distinct is taken without trying wider windows
 MAX_GAP = 30  # frames between two sampled boxes of one hand (or object) that are bridged by interpolation
-FOLLOW_SEPARATION = 0.2  # how well the object's colours must tell it from its surroundings to follow them
-FOLLOW_SIZE_RATIO = 1.6  # the most a followed box may grow or shrink in one sampled step
-FOLLOW_MIN_PROBABILITY = 0.4  # mean object probability a followed box must hold
+FOLLOW_REACH = 0.2  # a followed object is searched this far (in box sides) around its last box
+FOLLOW_SIZE_RATIO = 1.6  # the most a followed box may grow or shrink from the last box found beside the hand
 MOVING_FRACTION = 0.01  # of the frame diagonal between sampled frames: a held object that moved
 
 
@@ -86,6 +82,7 @@ class HandSample:
     score: float
     box: np.ndarray  # (4,) xyxy
     object_box: np.ndarray | None = None
+    object_contrast: float = 0.0  # how clearly the object stands out (:func:`contrast`)
 
 
 @dataclass
@@ -182,7 +179,9 @@ class HandsDetector:
         if self.objects == "grabcut" and hands:
             background = background_model(frames, hands)
             for hand in hands:
-                hand.object_box = held_object_box(frames[hand.frame_index], hand, background, self.window)
+                hand.object_box, hand.object_contrast = held_object_box(
+                    frames[hand.frame_index], hand, background, self.window
+                )
         with_objects = self.objects != "none"
         return interpolate(link_hands(hands), requested, frames.shape[1:3], with_objects,
                            frames=frames if with_objects else None, sample=sample)  # fmt: skip
@@ -242,7 +241,8 @@ def background_model(frames: np.ndarray, hands: list[HandSample], max_frames: in
     height, width = frames.shape[1:3]
     scale = BACKGROUND_SIDE / max(height, width)
     small_shape = (max(int(round(width * scale)), 1), max(int(round(height * scale)), 1))
-    stack = np.stack([cv2.resize(frames[i], small_shape, interpolation=cv2.INTER_AREA) for i in picks]).astype(np.float32)
+    stack = np.stack([cv2.resize(frames[i], small_shape, interpolation=cv2.INTER_AREA) for i in picks])
+    stack = stack.astype(np.float32)
     free = np.ones(stack.shape[:3], bool)
     for n, frame in enumerate(picks):
         for hand in (h for h in hands if h.frame_index == frame):
@@ -291,8 +291,8 @@ def hand_mask(shape: tuple[int, int], points: np.ndarray, size: float) -> np.nda
 
 
 def held_object_box(frame: np.ndarray, hand: HandSample, background: Background | None,
-                    window: float) -> np.ndarray | None:  # fmt: skip
-    """The box of the object held by ``hand`` in ``frame``, or None.
+                    window: float) -> tuple[np.ndarray | None, float]:  # fmt: skip
+    """The box of the object held by ``hand`` in ``frame`` (or None) and its :func:`contrast`.
 
     Two GrabCut seedings are tried (see :func:`segment`): ``fingers`` (the object is what lies beside the
     fingertips, in a window of ``window`` hand sizes) and ``window`` (the object is what in a larger window
@@ -307,15 +307,19 @@ def held_object_box(frame: np.ndarray, hand: HandSample, background: Background 
     forward = forward / max(float(np.linalg.norm(forward)), 1e-6)
     grip = points[list(FINGERTIPS) + [MIDDLE_MCP]].mean(axis=0)
     candidates = [segment(frame, hand, background, _window(grip, window * size / 2, width, height), size, "fingers")]
-    if candidates[0] is not None and contrast(frame, candidates[0], hand) >= CLEAR_CONTRAST:
-        return candidates[0]  # a clear object beside the fingers (a dark cup on a wall): no need to look wider
+    first = contrast(frame, candidates[0], hand) if candidates[0] is not None else 0.0
+    if first >= CLEAR_CONTRAST:
+        return candidates[0], first  # a clear object beside the fingers (a dark cup on a wall): no need to look wider
     centre = grip + FORWARD * size * forward
     for sides in WIDE_WINDOWS:
         candidates.append(segment(frame, hand, background, _window(centre, sides * size / 2, width, height), size,
                                   "window"))  # fmt: skip
     scored = [(contrast(frame, box, hand), k, box) for k, box in enumerate(candidates) if box is not None]
     scored = [item for item in scored if item[0] > MIN_CONTRAST]
-    return max(scored, key=lambda item: (item[0], -item[1]))[2] if scored else None
+    if not scored:
+        return None, 0.0
+    best = max(scored, key=lambda item: (item[0], -item[1]))
+    return best[2], best[0]
 
 
 def _window(centre: np.ndarray, half, width: int, height: int) -> tuple[int, int, int, int]:
@@ -325,7 +329,7 @@ def _window(centre: np.ndarray, half, width: int, height: int) -> tuple[int, int
     return x1, y1, max(x2, x1), max(y2, y1)
 
 
-def contrast(frame: np.ndarray, box: np.ndarray, hand: HandSample) -> float:
+def contrast(frame: np.ndarray, box: np.ndarray, hand: HandSample | None) -> float:
     """How much the box's colours differ from the band around it (1 - Bhattacharyya similarity of their
     hue-saturation-value histograms, the hand left out of both); 0 when the band is mostly outside the frame."""
     height, width = frame.shape[:2]
@@ -341,7 +345,11 @@ def contrast(frame: np.ndarray, box: np.ndarray, hand: HandSample) -> float:
     inner = np.zeros(shape, np.uint8)
     bx1, by1, bx2, by2 = ((box - [ox1, oy1, ox1, oy1]) * scale).round().astype(int)
     inner[max(by1, 0) : by2, max(bx1, 0) : bx2] = 1
-    hand_px = hand_mask(shape, (hand.landmarks - [ox1, oy1]) * scale, hand_size(hand.landmarks) * scale)
+    hand_px = (
+        hand_mask(shape, (hand.landmarks - [ox1, oy1]) * scale, hand_size(hand.landmarks) * scale)
+        if hand is not None
+        else np.zeros(shape, np.uint8)
+    )
     ring = ((inner == 0) & (hand_px == 0)).astype(np.uint8)
     inside = ((inner == 1) & (hand_px == 0)).astype(np.uint8)
     if full_area <= 0 or ring.sum() < 0.4 * full_area * scale * scale or inside.sum() < 16:
@@ -527,77 +535,74 @@ def interpolate(chains: list[list[HandSample]], requested: np.ndarray, shape: tu
                              side=sides)  # fmt: skip
 
 
-def colour_model(frames: np.ndarray, boxes: dict[int, np.ndarray]) -> np.ndarray | None:
-    """The object's colours against its surroundings: a hue-saturation-value histogram ratio (object boxes
-    over the bands around them), for back projection; None when the colours do not tell them apart."""
-    bins, ranges = [16, 8, 8], [0, 180, 0, 256, 0, 256]
-    inside, around = np.zeros(bins, np.float32), np.zeros(bins, np.float32)
-    height, width = frames.shape[1:3]
-    picks = sorted(boxes)[:: max(len(boxes) // 12, 1)]
-    for frame in picks:
-        box = boxes[frame]
-        band = BAND * max(box[2] - box[0], box[3] - box[1])
-        ox1, oy1, ox2, oy2 = np.clip(box + [-band, -band, band, band], 0, [width, height, width, height]).astype(int)
-        crop = frames[frame, oy1:oy2, ox1:ox2]
-        scale = min(1.0, CONTRAST_SIDE / max(crop.shape[:2]))
-        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
-        inner = np.zeros(crop.shape[:2], np.uint8)
-        bx1, by1, bx2, by2 = ((box - [ox1, oy1, ox1, oy1]) * scale).round().astype(int)
-        inner[max(by1, 0) : by2, max(bx1, 0) : bx2] = 1
-        inside += cv2.calcHist([hsv], [0, 1, 2], inner, bins, ranges)
-        around += cv2.calcHist([hsv], [0, 1, 2], 1 - inner, bins, ranges)
-    if inside.sum() == 0 or around.sum() == 0:
-        return None
-    inside, around = inside / inside.sum(), around / around.sum()
-    ratio = inside / np.maximum(inside + around, 1e-9)  # P(object | colour) with equal priors
-    separable = float((inside * ratio).sum() - (around * ratio).sum())
-    return (ratio * 255).astype(np.float32) if separable > FOLLOW_SEPARATION else None
-
-
 def follow(frames: np.ndarray, boxes: dict[int, np.ndarray], sample: np.ndarray,
            others: list[list[HandSample]]) -> dict[int, np.ndarray]:  # fmt: skip
     """``boxes`` (sampled frame -> the held object's box) extended to the sampled frames without one, forward
-    and backward from the nearest box, by CamShift on the back projection of the object's colour model
-    (:func:`colour_model`); a step whose box changes size too much or holds too few object colours ends it.
-    Frames where another hand holds something are skipped."""
-    model = colour_model(frames, boxes)
-    if model is None:
-        return boxes
+    and backward from the nearest box: GrabCut in a window around the last box (the object has not gone
+    far in one sampled step), its largest foreground part, kept when it stands out from its surroundings
+    (:func:`contrast`) and its size stays near the last box found beside the hand; a step that fails ends
+    the run. Frames where another
+    hand holds something are skipped."""
     height, width = frames.shape[1:3]
     out = dict(boxes)
     busy = {h.frame_index for chain in others for h in chain if h.object_box is not None}
-    bins_ranges = [0, 180, 0, 256, 0, 256]
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 1)
     order = [int(i) for i in sample]
-    for direction in (1, -1):
-        path = order if direction == 1 else order[::-1]
-        last = None
+    for path in (order, order[::-1]):
+        last = anchor = None
         for frame in path:
             if frame in out:
                 last = out[frame]
+                anchor = boxes.get(frame, anchor)
                 continue
             if frame in busy:
                 last = None
-            if last is None:
+            if last is None or anchor is None:
                 continue
-            hsv = cv2.cvtColor(frames[frame], cv2.COLOR_BGR2HSV)
-            projection = cv2.calcBackProject([hsv], [0, 1, 2], model, bins_ranges, 1).astype(np.uint8)
-            x1, y1, x2, y2 = np.clip(last, 0, [width - 1, height - 1, width, height]).astype(int)
-            window = (x1, y1, max(x2 - x1, 2), max(y2 - y1, 2))
-            _, (wx, wy, ww, wh) = cv2.CamShift(projection, window, criteria)
-            box = np.array([wx, wy, wx + ww, wy + wh], np.float64)
-            box = np.clip(box, 0, [width, height, width, height])
-            area, last_area = _area(box), _area(last)
-            inside = projection[int(box[1]) : int(box[3]), int(box[0]) : int(box[2])]
-            if not (last_area / FOLLOW_SIZE_RATIO <= area <= last_area * FOLLOW_SIZE_RATIO) or not inside.size or (
-                inside.mean() < FOLLOW_MIN_PROBABILITY * 255
+            grow = FOLLOW_REACH * np.array([last[2] - last[0], last[3] - last[1]])
+            window = _window(_centre(last), (last[2:] - last[:2]) / 2 + grow, width, height)
+            box = segment_region(frames[frame], window)
+            if (
+                box is None
+                or contrast(frames[frame], box, None) < MIN_CONTRAST
+                or not (1 / FOLLOW_SIZE_RATIO <= _area(box) / max(_area(anchor), 1.0) <= FOLLOW_SIZE_RATIO)
             ):
                 last = None
                 continue
             out[frame] = box
             last = box
     return out
+
+
+def segment_region(frame: np.ndarray, window: tuple[int, int, int, int]) -> np.ndarray | None:
+    """GrabCut of ``window`` against a ring of context around it (no hand): the box of the largest
+    foreground part, or None."""
+    height, width = frame.shape[:2]
+    w1, h1, w2, h2 = window
+    if w2 - w1 < 8 or h2 - h1 < 8:
+        return None
+    ring = CONTEXT * max(w2 - w1, h2 - h1)
+    x1, y1 = int(max(w1 - ring, 0)), int(max(h1 - ring, 0))
+    x2, y2 = int(min(w2 + ring, width)), int(min(h2 + ring, height))
+    scale = SEGMENT_SIDE / max(x2 - x1, y2 - y1)
+    crop = cv2.resize(frame[y1:y2, x1:x2], None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    mask = np.full(crop.shape[:2], cv2.GC_BGD, np.uint8)
+    ix1, iy1, ix2, iy2 = (np.array([w1 - x1, h1 - y1, w2 - x1, h2 - y1]) * scale).round().astype(int)
+    mask[max(iy1, 0) : iy2, max(ix1, 0) : ix2] = cv2.GC_PR_FGD
+    if (mask == cv2.GC_BGD).sum() < 16:
+        return None
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(crop, mask, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None
+    fg = cv2.morphologyEx(((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8), cv2.MORPH_OPEN,
+                          np.ones((5, 5), np.uint8))  # fmt: skip
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if count < 2:
+        return None
+    x, y, w, h, _ = stats[1 + int(np.argmax(stats[1:, 4]))]
+    box = np.array([x, y, x + w, y + h], np.float64) / scale + [x1, y1, x1, y1]
+    return np.clip(box, 0, [width, height, width, height])
 
 
 def _area(box: np.ndarray) -> float:
@@ -608,8 +613,11 @@ def _bridge(boxes: list[np.ndarray | None], at: np.ndarray, max_gap: int) -> lis
     """Object boxes of a chain with single misses filled from both neighbours (within ``max_gap`` frames)."""
     out = list(boxes)
     for k in range(1, len(boxes) - 1):
-        if boxes[k] is None and boxes[k - 1] is not None and boxes[k + 1] is not None and at[k + 1] - at[k - 1] <= (
-            max_gap
+        if (
+            boxes[k] is None
+            and boxes[k - 1] is not None
+            and boxes[k + 1] is not None
+            and at[k + 1] - at[k - 1] <= (max_gap)
         ):
             w = (at[k] - at[k - 1]) / (at[k + 1] - at[k - 1])
             out[k] = (1 - w) * boxes[k - 1] + w * boxes[k + 1]
@@ -635,7 +643,8 @@ def _import_mediapipe():
         import mediapipe as mp
         from mediapipe.python.solutions import hands  # noqa: F401  (the legacy solution, with bundled models)
     except ImportError as err:
-        raise DetectorError(f"detector hands needs MediaPipe with its bundled hand models ({err}); {INSTALL_HINT}") from err
+        message = f"detector hands needs MediaPipe with its bundled hand models ({err}); {INSTALL_HINT}"
+        raise DetectorError(message) from err
     return mp
 
 
@@ -716,27 +725,37 @@ class HandsZeroShotDetector:
     def settings(self) -> dict:
         return {"name": self.name, "hands": self.hands.settings(), "objects": self.objects.settings()}
 
-    def detect(self, frames, frame_indices, clip_id, keyframes=None) -> Tracks:
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
+               keyframes: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """MediaPipe hands at ``frame_indices`` (linked, interpolated), the zero-shot detector's objects at the
+        sampled frames (unlinked: the tracker links them); a hand's contact comes from its overlap with them
+        (:func:`~v2c_data.pipeline.detect_zero_shot.with_contact`) at the sampled frames, and from the nearest
+        sampled frame of its track in between."""
         from v2c_data.pipeline.detect_zero_shot import with_contact
 
         if frames is None or len(frames) == 0:
             return Tracks.empty()
         requested = np.unique(np.asarray(frame_indices, dtype=np.int64))
+        requested = requested[(requested >= 0) & (requested < len(frames))]
+        if not requested.size:
+            return Tracks.empty()
         hands = self.hands.detect(frames, requested, clip_id, keyframes)
         sample = sample_frames(requested, self.hands.stride, keyframes)
         found = self.objects.detect(frames, sample, clip_id)
-        found = found[found.is_object]
-        hands = hands[hands.is_hand]
-        merged = Tracks.merge([hands, found])
-        contact = with_contact(merged[np.isin(merged.frame_index, sample)])
-        by_key = {(int(f), tuple(b)): c for f, b, c, k in zip(contact.frame_index, contact.xyxy.tolist(),
-                                                                contact.contact, contact.kind, strict=True) if k == "hand"}  # fmt: skip
-        states = [by_key.get((int(f), tuple(b)), c) if k == "hand" else None
-                  for f, b, c, k in zip(merged.frame_index, merged.xyxy.tolist(), merged.contact, merged.kind,
-                                        strict=True)]  # fmt: skip
-        return Tracks(**{**{f: getattr(merged, f) for f in ("frame_index", "xyxy", "track_id", "score", "kind")},
-                         "contact": np.asarray(states, dtype=object), "side": merged.side, "label": merged.label,
-                         "blur": merged.blur})  # fmt: skip
+        merged = Tracks.merge([hands[hands.is_hand], found[found.is_object]])
+        at_sample = np.isin(merged.frame_index, sample)
+        contact = np.full(len(merged), None, dtype=object)
+        contact[np.flatnonzero(at_sample)] = with_contact(merged[at_sample]).contact
+        for tid in np.unique(merged.track_id[merged.is_hand]):
+            rows = np.flatnonzero(merged.is_hand & (merged.track_id == tid))
+            known = rows[at_sample[rows]]
+            for row in rows[~at_sample[rows]]:
+                if known.size:
+                    nearest = known[np.argmin(np.abs(merged.frame_index[known] - merged.frame_index[row]))]
+                    contact[row] = contact[nearest]
+                else:
+                    contact[row] = "none"
+        return replace(merged, contact=contact)
 
 
 def parse_combined(arg: str) -> HandsZeroShotDetector:

@@ -238,7 +238,8 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
     result.keyframes = [int(i) for i in indices]
     detect_at = np.arange(len(frames)) if frames is not None and settings.dense_tracking else indices
     try:
-        boxes = detector.detect(frames, detect_at, task.clip_id)
+        hint = {"keyframes": indices} if getattr(detector, "uses_keyframes", False) else {}
+        boxes = detector.detect(frames, detect_at, task.clip_id, **hint)
     except V2CError as err:
         result.reason = result.reason or "detector_error"
         result.detail.append(f"detector {settings.detector}: {err}")
