@@ -9,7 +9,9 @@
 
 from __future__ import annotations
 
+import os
 import socket
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -112,3 +114,39 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+OPENCV_DOC_FILES = {  # name -> where Debian's opencv-doc package installs it
+    "cup.mp4": "usr/share/doc/opencv-doc/opencv4/html/cup.mp4.gz",
+    "box.mp4": "usr/share/doc/opencv-doc/opencv4/html/box.mp4.gz",
+    "vtest.avi": "usr/share/doc/opencv-doc/examples/data/vtest.avi",
+}
+OPENCV_DOC_CACHE = Path(__file__).resolve().parent.parent / ".cache" / "opencv-doc"
+"""Where ``make test`` unpacks the clips (``apt-get download opencv-doc``; see the Makefile)."""
+
+
+def opencv_doc_clip(name: str, out_dir: str | os.PathLike) -> Path | None:
+    """A real clip of Debian's ``opencv-doc`` package (``cup.mp4``, ``box.mp4``, ``vtest.avi``), unpacked into
+    ``out_dir``; None when it is not on this machine. Looked for in ``$V2C_OPENCV_DOC`` (a folder holding the
+    files, gzipped or not), the checkout's ``.cache/opencv-doc`` (filled by ``make test``) and ``/`` (the
+    package installed)."""
+    import gzip
+    import shutil
+
+    relative = OPENCV_DOC_FILES[name]
+    folders = [Path(os.environ["V2C_OPENCV_DOC"])] if os.environ.get("V2C_OPENCV_DOC") else []
+    candidates = [folder / file for folder in [*folders, OPENCV_DOC_CACHE]
+                  for file in (name, Path(relative).name)]  # fmt: skip
+    candidates.append(Path("/") / relative)
+    out = Path(out_dir) / name
+    for found in candidates:
+        if not found.is_file():
+            continue
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if found.suffix == ".gz":
+            with gzip.open(found, "rb") as src, open(out, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        else:
+            shutil.copyfile(found, out)
+        return out
+    return None

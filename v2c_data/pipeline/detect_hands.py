@@ -66,6 +66,8 @@ BAND = 0.2  # the band around a box that its colours are compared with, in box s
 CONTRAST_SIDE = 96  # pixels: the contrast is measured at this size
 MIN_CONTRAST = 0.3  # a box whose colours differ less from its surroundings is not an object
 CLEAR_CONTRAST = 0.75  # a box beside the fingers this distinct is taken without trying wider windows
+OUTLIER_REACH = 6  # sampled boxes on either side an object box's area is compared with
+OUTLIER_RATIO_LOW, OUTLIER_RATIO_HIGH = 0.6, 1.7  # an area outside these times the neighbours' median is dropped
 MAX_GAP = 30  # frames between two sampled boxes of one hand (or object) that are bridged by interpolation
 FOLLOW_REACH = 0.2  # a followed object is searched this far (in box sides) around its last box
 FOLLOW_SIZE_RATIO = 1.6  # the most a followed box may grow or shrink from the last box found beside the hand
@@ -610,17 +612,43 @@ def _area(box: np.ndarray) -> float:
 
 
 def _bridge(boxes: list[np.ndarray | None], at: np.ndarray, max_gap: int) -> list[np.ndarray | None]:
-    """Object boxes of a chain with single misses filled from both neighbours (within ``max_gap`` frames)."""
+    """A chain's object boxes with the outliers dropped (:func:`_consistent`) and the misses filled from the
+    nearest boxes on both sides when those are at most ``max_gap`` frames apart.
+
+    >>> box = np.array([0.0, 0, 10, 10])
+    >>> [None if b is None else float(b[0]) for b in _bridge([box, None, None, box + 6], np.arange(4), 5)]
+    [0.0, 2.0, 4.0, 6.0]
+    """
+    out = _consistent(boxes)
+    known = [k for k, box in enumerate(out) if box is not None]
+    for left, right in zip(known, known[1:], strict=False):
+        if right - left < 2 or at[right] - at[left] > max_gap:
+            continue
+        for k in range(left + 1, right):
+            w = (at[k] - at[left]) / (at[right] - at[left])
+            out[k] = (1 - w) * out[left] + w * out[right]
+    return out
+
+
+def _consistent(boxes: list[np.ndarray | None], reach: int = OUTLIER_REACH) -> list[np.ndarray | None]:
+    """``boxes`` with those whose area is far from the median area of their neighbours (``reach`` boxes on
+    either side) dropped: a part of the object (split by the fingers) or the background leaking in.
+
+    >>> box = np.array([0.0, 0, 10, 10])
+    >>> [b is None for b in _consistent([box, box, np.array([0.0, 0, 3, 3]), box, box])]
+    [False, False, True, False, False]
+    """
+    areas = np.array([_area(b) if b is not None else np.nan for b in boxes])
     out = list(boxes)
-    for k in range(1, len(boxes) - 1):
-        if (
-            boxes[k] is None
-            and boxes[k - 1] is not None
-            and boxes[k + 1] is not None
-            and at[k + 1] - at[k - 1] <= (max_gap)
+    for k, area in enumerate(areas):
+        if np.isnan(area):
+            continue
+        around = areas[max(k - reach, 0) : k + reach + 1]
+        around = around[~np.isnan(around)]
+        if len(around) >= 3 and not (
+            OUTLIER_RATIO_LOW <= area / max(float(np.median(around)), 1.0) <= OUTLIER_RATIO_HIGH
         ):
-            w = (at[k] - at[k - 1]) / (at[k + 1] - at[k - 1])
-            out[k] = (1 - w) * boxes[k - 1] + w * boxes[k + 1]
+            out[k] = None
     return out
 
 
