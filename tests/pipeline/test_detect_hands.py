@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from v2c_data.pipeline import detect_hands
+from v2c_data.pipeline.boxes import iou
 from v2c_data.pipeline.detect import DetectorError, load_detector
 from v2c_data.pipeline.detect_hands import HandSample, HandsDetector, interpolate, link_hands, sample_frames
-from v2c_data.pipeline.track import iou_matrix
 from v2c_data.testing import opencv_doc_clip
 
 LABELS = json.loads((Path(__file__).resolve().parents[1] / "data" / "opencv_doc_boxes.json").read_text())["clips"]
@@ -140,8 +140,8 @@ def test_real_clip_selected_object_and_hand_track_match_the_drawn_boxes(predicte
     object_iou, hand_iou = [], []
     for frame, drawn in LABELS[name]["frames"].items():
         box = _boxes_near(obj, int(frame))
-        object_iou.append(0.0 if box is None else float(iou_matrix(np.array([drawn["object"]]), box[None])[0, 0]))
-        best = [iou_matrix(np.array([drawn["hand"]]), b[None])[0, 0] for t in hands
+        object_iou.append(0.0 if box is None else float(iou(np.array([drawn["object"]]), box[None])[0, 0]))
+        best = [iou(np.array([drawn["hand"]]), b[None])[0, 0] for t in hands
                 if (b := _boxes_near(t, int(frame))) is not None]  # fmt: skip
         hand_iou.append(float(max(best, default=0.0)))
     good_objects = sum(v >= 0.5 for v in object_iou)

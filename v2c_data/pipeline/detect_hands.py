@@ -43,7 +43,8 @@ from dataclasses import asdict, dataclass, field, replace
 import cv2
 import numpy as np
 
-from v2c_data.pipeline.detect import DetectorError
+from v2c_data.pipeline import boxes as box_math
+from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.tracks import Tracks
 
 WRIST, THUMB_TIP, INDEX_MCP, MIDDLE_MCP, PINKY_MCP = 0, 4, 5, 9, 17
@@ -160,8 +161,9 @@ class HandsDetector:
                     if box is None:
                         continue
                     hand = HandSample(int(index), points, label, float(handed.classification[0].score), box)
-                    same = [h for h in found if h.frame_index == hand.frame_index and _box_iou(h.box, box) > 0.5]
-                    if not same:  # the landmark model sometimes reports one hand twice
+                    # the landmark model sometimes reports one hand twice
+                    twins = [h.box for h in found if h.frame_index == hand.frame_index]
+                    if not twins or box_math.iou(np.array(twins), box).max() <= 0.5:
                         found.append(hand)
         return found
 
@@ -566,7 +568,7 @@ def follow(frames: np.ndarray, boxes: dict[int, np.ndarray], sample: np.ndarray,
             if (
                 box is None
                 or contrast(frames[frame], box, None) < MIN_CONTRAST
-                or not (1 / FOLLOW_SIZE_RATIO <= _area(box) / max(_area(anchor), 1.0) <= FOLLOW_SIZE_RATIO)
+                or not 1 / FOLLOW_SIZE_RATIO <= _size_ratio(box, anchor) <= FOLLOW_SIZE_RATIO
             ):
                 last = None
                 continue
@@ -607,10 +609,6 @@ def segment_region(frame: np.ndarray, window: tuple[int, int, int, int]) -> np.n
     return np.clip(box, 0, [width, height, width, height])
 
 
-def _area(box: np.ndarray) -> float:
-    return float(max(box[2] - box[0], 0) * max(box[3] - box[1], 0))
-
-
 def _bridge(boxes: list[np.ndarray | None], at: np.ndarray, max_gap: int) -> list[np.ndarray | None]:
     """A chain's object boxes with the outliers dropped (:func:`_consistent`) and the misses filled from the
     nearest boxes on both sides when those are at most ``max_gap`` frames apart.
@@ -638,7 +636,7 @@ def _consistent(boxes: list[np.ndarray | None], reach: int = OUTLIER_REACH) -> l
     >>> [b is None for b in _consistent([box, box, np.array([0.0, 0, 3, 3]), box, box])]
     [False, False, True, False, False]
     """
-    areas = np.array([_area(b) if b is not None else np.nan for b in boxes])
+    areas = np.array([box_math.area(b)[0] if b is not None else np.nan for b in boxes])
     out = list(boxes)
     for k, area in enumerate(areas):
         if np.isnan(area):
@@ -652,10 +650,8 @@ def _consistent(boxes: list[np.ndarray | None], reach: int = OUTLIER_REACH) -> l
     return out
 
 
-def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    from v2c_data.pipeline.track import iou_matrix
-
-    return float(iou_matrix(a[None], b[None])[0, 0])
+def _size_ratio(box: np.ndarray, other: np.ndarray) -> float:
+    return float(box_math.area(box)[0] / max(box_math.area(other)[0], 1.0))
 
 
 def _centre(box: np.ndarray) -> np.ndarray:
