@@ -13,6 +13,9 @@ Naming runs the CLIP namer on the selected crops with a tiny random CLIP (same c
 compared with the decode of the same clips in this run (ratio = stage / decode). The end-to-end
 ``analyse_clip`` per clip (all of stage 1, crops written) is reported too.
 
+``--detector hands`` (real MediaPipe weights) is timed on real footage instead, Debian opencv-doc's
+``cup.mp4`` and ``box.mp4``, per analysis frame against their decode (:func:`hands_on_real_footage`).
+
     .venv/bin/python benchmarks/bench_predict.py [--clips 16]
 """
 
@@ -117,6 +120,49 @@ def end_to_end(paths: list[Path], spec: str, media: Path) -> float:
     return (time.perf_counter() - started) / len(paths)
 
 
+def hands_on_real_footage(report: Report, smoke: bool, root: Path) -> None:
+    """``--detector hands`` on Debian opencv-doc's real clips (``cup.mp4``, ``box.mp4``; 640x480), ms per
+    analysis frame against decoding them: the frames predict analyses (12 fps slots, short side 240), the
+    MediaPipe hand model alone on every frame (``stride=1,objects=none``), and the detector as predict runs
+    it (hands on every ``stride``-th frame and the keyframes, the held object segmented there, boxes
+    interpolated between). Skipped with a note when mediapipe or the clips are missing."""
+    from v2c_data.pipeline import detect_hands
+    from v2c_data.pipeline.keyframes import KEYFRAME_FPS, WORKING_SHORT_SIDE
+    from v2c_data.testing import opencv_doc_clip
+    from v2c_data.video import VideoReader
+
+    names = ["cup.mp4"] if smoke else ["cup.mp4", "box.mp4"]
+    clips = [opencv_doc_clip(name, root / "opencv-doc") for name in names]
+    if not detect_hands.available() or None in clips:
+        print("hands: skipped (needs mediapipe and Debian opencv-doc's clips: make test installs both)")
+        return
+    decode = decoded = frames_done = 0.0
+    costs = {"hand model, every frame": "hands:stride=1,objects=none", "hands detector (default)": "hands"}
+    if smoke:
+        costs = {name: spec + ("," if ":" in spec else ":") + "model=lite" for name, spec in costs.items()}
+    seconds = dict.fromkeys(costs, 0.0)
+    for path in clips:
+        started = time.perf_counter()
+        with VideoReader(str(path)) as reader:
+            frames = [f for _, f in reader.frames(sample_fps=KEYFRAME_FPS, short_side=WORKING_SHORT_SIDE)]
+        decode += time.perf_counter() - started
+        decoded += len(frames)
+        frames = np.stack(frames[:24] if smoke else frames)
+        frames_done += len(frames)
+        keyframes = keyframes_of(frames, DEFAULT_TAU, DEFAULT_TOP_M).indices
+        for name, spec in costs.items():
+            detector = load_detector(spec)
+            started = time.perf_counter()
+            detector.detect(frames, np.arange(len(frames)), path.stem, keyframes=keyframes)
+            seconds[name] += time.perf_counter() - started
+    per_frame = decode / decoded * 1000
+    report.add("hands (real clips): decode", per_frame, unit="ms/frame", baseline=per_frame, baseline_name="decode",
+               note=f"{int(decoded)} analysis frames of {', '.join(names)}")  # fmt: skip
+    for name, total in seconds.items():
+        report.add(f"hands (real clips): {name}", total / frames_done * 1000, unit="ms/frame", baseline=per_frame,
+                   baseline_name="decode", note=costs[name])  # fmt: skip
+
+
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--clips", type=int, default=16)
@@ -145,6 +191,7 @@ def main() -> None:
             report.add(f"{name}: analyse_clip (stage 1, all)", total * 1000, unit="ms/clip",
                        baseline=costs["decode"] * 1000, baseline_name="decode",
                        note="tiny random models" if name != "motion" else None)  # fmt: skip
+        hands_on_real_footage(report, args.smoke, root)
     report.finish()
 
 
