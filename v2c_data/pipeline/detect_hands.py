@@ -68,7 +68,7 @@ CONTRAST_SIDE = 96  # pixels: the contrast is measured at this size
 MIN_CONTRAST = 0.3  # a box whose colours differ less from its surroundings is not an object
 CLEAR_CONTRAST = 0.75  # a box beside the fingers this distinct is taken without trying wider windows
 OUTLIER_REACH = 6  # sampled boxes on either side an object box's area is compared with
-OUTLIER_RATIO_LOW, OUTLIER_RATIO_HIGH = 0.6, 1.7  # an area outside these times the neighbours' median is dropped
+OUTLIER_RATIO_LOW, OUTLIER_RATIO_HIGH = 0.55, 2.5  # an area outside these times the neighbours' median is dropped
 MAX_GAP = 30  # frames between two sampled boxes of one hand (or object) that are bridged by interpolation
 FOLLOW_REACH = 0.2  # a followed object is searched this far (in box sides) around its last box
 FOLLOW_SIZE_RATIO = 1.6  # the most a followed box may grow or shrink from the last box found beside the hand
@@ -188,7 +188,7 @@ class HandsDetector:
                 )
         with_objects = self.objects != "none"
         return interpolate(link_hands(hands), requested, frames.shape[1:3], with_objects,
-                           frames=frames if with_objects else None, sample=sample)  # fmt: skip
+                           frames=frames if with_objects else None, sample=sample, keyframes=keyframes)  # fmt: skip
 
 
 def sample_frames(requested: np.ndarray, stride: int, keyframes: np.ndarray | None = None) -> np.ndarray:
@@ -476,11 +476,13 @@ def link_hands(hands: list[HandSample], max_jump: float = 1.0) -> list[list[Hand
 
 def interpolate(chains: list[list[HandSample]], requested: np.ndarray, shape: tuple[int, int],
                 with_objects: bool = True, max_gap: int = MAX_GAP, frames: np.ndarray | None = None,
-                sample: np.ndarray | None = None) -> Tracks:  # fmt: skip
+                sample: np.ndarray | None = None, keyframes: np.ndarray | None = None) -> Tracks:  # fmt: skip
     """Hand and object boxes at every requested frame a chain spans (gaps up to ``max_gap`` frames bridged).
 
-    With ``frames`` and ``sample`` the held object of the chain that holds one most often is also followed,
-    by its colours (:func:`follow`), through the sampled frames where its hand was not found."""
+    With ``frames`` and ``sample`` the held object of the chain that holds one most often is also followed
+    (:func:`follow`) through the sampled frames where its hand was not found. Object boxes that were not
+    measured (interpolated, or bridging a dropped box) score 0.5 instead of 1 and are left out at the
+    ``keyframes``, where the selection picks its instances: a guessed box is never the crop."""
     height, width = shape
     diagonal = float(np.hypot(height, width))
     frames_out, boxes, kinds, scores, contacts, sides, ids = [], [], [], [], [], [], []
@@ -496,10 +498,13 @@ def interpolate(chains: list[list[HandSample]], requested: np.ndarray, shape: tu
         sides.append(side)
 
     held: list[dict[int, np.ndarray]] = []
+    measured: list[set[int]] = []
     for chain in chains:
         at = np.array([h.frame_index for h in chain])
         objects = _bridge([h.object_box for h in chain], at, max_gap) if with_objects else [None] * len(chain)
         held.append({int(f): box for f, box in zip(at, objects, strict=True) if box is not None})
+        kept = _consistent([h.object_box for h in chain]) if with_objects else []
+        measured.append({int(f) for f, box in zip(at, kept, strict=False) if box is not None})
         contact = []
         for k, obj in enumerate(objects):
             if obj is None:
@@ -519,19 +524,26 @@ def interpolate(chains: list[list[HandSample]], requested: np.ndarray, shape: tu
                 add(frame, (1 - w) * hand.box + w * chain[k + 1].box, "hand", min(hand.score, chain[k + 1].score),
                     contact[near], chain[near].side)  # fmt: skip
         next_id[0] += 1
-    held = [h for h in held if h]
+    keep = [k for k, track in enumerate(held) if track]
+    chains, held, measured = [chains[k] for k in keep], [held[k] for k in keep], [measured[k] for k in keep]
     if held and frames is not None and sample is not None:
         main = max(range(len(held)), key=lambda k: len(held[k]))
+        before = set(held[main])
         held[main] = follow(frames, held[main], sample, [c for k, c in enumerate(chains) if k != main])
-    for track in held:
+        measured[main] |= set(held[main]) - before
+    pick = set() if keyframes is None else {int(f) for f in np.asarray(keyframes).ravel()}
+    for track, sure in zip(held, measured, strict=True):
         at = np.array(sorted(track))
         for k, frame in enumerate(at):
-            add(frame, track[int(frame)], "object", 1.0, None, None)
+            if int(frame) in sure or int(frame) not in pick:
+                add(frame, track[int(frame)], "object", 1.0 if int(frame) in sure else 0.5, None, None)
             if k + 1 == len(at) or at[k + 1] - frame > max_gap:
                 continue
             for between in requested[(requested > frame) & (requested < at[k + 1])]:
+                if int(between) in pick:
+                    continue
                 w = (between - frame) / (at[k + 1] - frame)
-                add(between, (1 - w) * track[int(frame)] + w * track[int(at[k + 1])], "object", 1.0, None, None)
+                add(between, (1 - w) * track[int(frame)] + w * track[int(at[k + 1])], "object", 0.5, None, None)
         next_id[0] += 1
     if not frames_out:
         return Tracks.empty()
