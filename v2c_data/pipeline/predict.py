@@ -358,7 +358,8 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
         if decoded is not None and not detector.needs_frames:
             boxes = _to_analysis(detector.detect(frames, decoded.source_index[detect_at], task.clip_id), decoded)
         else:
-            boxes = detector.detect(frames, detect_at, task.clip_id)
+            hint = {"keyframes": indices} if getattr(detector, "uses_keyframes", False) else {}
+            boxes = detector.detect(frames, detect_at, task.clip_id, **hint)
     except V2CError as err:
         result.reason = result.reason or "detector_error"
         result.detail.append(f"detector {settings.detector}: {err}")
