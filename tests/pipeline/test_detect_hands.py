@@ -177,3 +177,23 @@ def test_footage_without_hands_gives_no_hand_track(tmp_path):
         frames = np.stack([frame for index, frame in reader.frames(sample_fps=12.0, short_side=240) if index < 300])
     tracks = HandsDetector().detect(frames, np.arange(len(frames)), "self:vtest")
     assert tracks.num_hands == 0 and tracks.num_objects == 0
+
+
+def test_hands_with_a_zero_shot_detector_on_real_frames(footage, tmp_path):
+    """``hands+zero-shot``: MediaPipe's hands (linked, with side and contact) and the zero-shot detector's
+    objects (unlinked) on the cup clip's frames; a tiny random OWLv2 stands in for real weights."""
+    from test_detect_zero_shot import tiny_owlv2
+
+    from v2c_data.video import VideoReader
+
+    model = tiny_owlv2(tmp_path / "owlv2")
+    with VideoReader(str(footage / "cup.mp4")) as reader:
+        frames = np.stack([f for i, f in reader.frames(sample_fps=12.0, short_side=240) if i < 60])
+    detector = load_detector(f"hands+zero-shot:{model},stride=2,object_threshold=0.0,hand_threshold=1.0")
+    tracks = detector.detect(frames, np.arange(len(frames)), "self:cup", keyframes=np.array([5]))
+    hands, objects = tracks[tracks.is_hand], tracks[tracks.is_object]
+    assert hands.num_hands >= len(frames) // 2 and set(hands.side) <= {"left", "right"}
+    assert (hands.track_id >= 0).all() and set(hands.contact) <= {"none", "portable", "stationary"}
+    assert objects.num_objects > 0 and (objects.track_id == -1).all()
+    assert set(objects.frame_index.tolist()) <= set(sample_frames(np.arange(len(frames)), 2, np.array([5])).tolist())
+    assert detector.settings()["hands"]["stride"] == 2
