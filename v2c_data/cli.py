@@ -327,8 +327,10 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--run", default="default", show_default=True, help="Run name: writes predictions/RUN.parquet.")
 @click.option("--detector", default="motion", show_default=True,
-              help="motion | something-else:PATH | hand-object:WEIGHTS | zero-shot:MODEL[,hand_threshold=0.3,"
-                   "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder)")
+              help="motion | hands[:stride=3,model=full|lite,min_conf=0.3,objects=grabcut|none] (MediaPipe, offline) | "
+                   "something-else:PATH | hand-object:WEIGHTS | zero-shot:MODEL[,hand_threshold=0.3,"
+                   "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
+                   "hands+zero-shot:MODEL[,...]")
 @click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
 @click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL or none.")
 @click.option("--action", type=EXISTING_FILE, help="TSM checkpoint (`v2c train`; scored over the workspace first) "
