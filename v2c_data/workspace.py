@@ -138,16 +138,23 @@ def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -
         pq.write_table(table, tmp, compression="zstd", row_group_size=64_000, write_page_checksum=True)
 
 
-def read_parquet(path: Path, table_schema: pa.Schema) -> pa.Table:
+def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None = None) -> pa.Table:
     """Read ``path`` and check it against ``table_schema``; a missing file is an empty table.
 
-    Pages written with checksums (every table written here) are verified, so a changed byte is an error.
+    ``columns`` reads only those columns of the schema (checked against their part of it): a wide table's
+    few columns cost a fraction of its rows. Pages written with checksums (every table written here) are
+    verified, so a changed byte is an error.
     """
     path = Path(path)
+    if columns is not None:
+        unknown = [c for c in columns if c not in table_schema.names]
+        if unknown:
+            raise WorkspaceError(f"{path}: no columns {unknown} in this table's schema")
+        table_schema = pa.schema([table_schema.field(c) for c in columns])
     if not path.exists():
         return schema.empty(table_schema)
     try:
-        table = pq.read_table(path, page_checksum_verification=True)
+        table = pq.read_table(path, columns=columns, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as err:
         raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
     return schema.validate(table, table_schema, str(path))

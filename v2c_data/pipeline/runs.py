@@ -147,12 +147,15 @@ def latest_predictions(workspace: str | os.PathLike | Workspace) -> tuple[RunInf
     return None if info is None else (info, load_predictions(ws, info.name))
 
 
-def load_predictions(workspace: str | os.PathLike | Workspace, run: str) -> pa.Table:
+def load_predictions(workspace: str | os.PathLike | Workspace, run: str, columns: list[str] | None = None) -> pa.Table:
     """The rows of ``run`` so far, sorted by clip id: ``RUN.parquet`` plus the parts of a run in progress
-    (the latest row of a clip wins). Empty when the run does not exist."""
+    (the latest row of a clip wins). Empty when the run does not exist. ``columns`` (``clip_id`` is always
+    read) reads only those: the full rows of a 150,000-clip run cost seconds, six columns a fraction."""
+    if columns is not None and "clip_id" not in columns:
+        columns = ["clip_id", *columns]
     paths = RunPaths.of(_workspace(workspace), run)
-    tables = [read_parquet(paths.table, schema.PREDICTIONS)]
-    tables += [read_parquet(part, schema.PREDICTIONS) for part in paths.part_files()]
+    tables = [read_parquet(paths.table, schema.PREDICTIONS, columns)]
+    tables += [read_parquet(part, schema.PREDICTIONS, columns) for part in paths.part_files()]
     table = pa.concat_tables(tables)
     if not table.num_rows:
         return table

@@ -237,7 +237,7 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     through :mod:`v2c_data.pipeline.runs`: a run in progress with its parts, never an actions file) and the
     label (:func:`~v2c_data.review.queue.suggestions`, the same rule for many clips). Clips with nothing
     proposed are left out; None without a clips table."""
-    from v2c_data.pipeline.runs import RunPaths, latest_run
+    from v2c_data.pipeline.runs import latest_run, load_predictions
     from v2c_data.review.queue import suggestions
 
     if not ws.clips_path.exists():
@@ -249,14 +249,8 @@ def _proposals(ws: Workspace, clip_ids: Collection[str]) -> pd.DataFrame | None:
     run = None
     newest = latest_run(ws)  # runs.py's rule: the newest run, one in progress included, never an actions file
     if newest is not None:
-        # its file and parts (as runs.load_predictions reads them), six columns only: the full rows of a
-        # 150,000-clip run cost seconds; the latest row of a clip wins
-        columns = ["clip_id", *CORRECTION_FIELDS, "command"]
-        files = [newest.path] if newest.merged else []
-        files += RunPaths.of(ws, newest.name).part_files()
-        run = pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
-        if len(pc.unique(run["clip_id"])) < run.num_rows:
-            run = pa.Table.from_pandas(_pandas(run).drop_duplicates("clip_id", keep="last"), preserve_index=False)
+        # six columns only (the full rows of a 150,000-clip run cost seconds); the latest row of a clip wins
+        run = load_predictions(ws, newest.name, columns=[*CORRECTION_FIELDS, "command"])
         run = run.filter(pc.is_in(run["clip_id"], value_set=wanted))
     proposed = suggestions(clips, run)
     proposed = proposed.filter(pc.is_valid(proposed["action"])).select(["clip_id", *CORRECTION_FIELDS])
