@@ -162,6 +162,7 @@ SELECTION = pa.struct(
         ("answer", pa.string()),  # the namer's raw answer, null when not named
         ("name", pa.string()),  # objects.normalize(answer).name
         ("name_set", pa.string()),  # standard | novel | other
+        ("score", pa.float64()),  # the namer's calibrated confidence in ``name`` (v2c learn), null when it gives none
     ]
 )
 """One selected object instance of a clip and what the namer called it."""

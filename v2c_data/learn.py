@@ -1,0 +1,868 @@
+"""``v2c learn``: the closed loop. Reviewed decisions train a namer and an action model, which predict every clip.
+
+What it reads: the journal's effective decisions (:func:`v2c_data.review.agreement.effective_decisions`, the
+rule the export uses) whose status is ground truth (accepted, corrected, adjudicated); the crops and tracks of a
+**base run** (``--base``, default the newest run that is not a learned one: ``v2c predict`` makes it); the
+clips' videos. What it writes: a prediction run like any other (``WS/predictions/RUN.parquet``, default run
+``learned``, through :mod:`v2c_data.pipeline.runs`), whose ``RUN.json`` is the **model card** (journal revision,
+decisions used, per-class counts, cross-validated accuracy on the reviewed set, training time), and the models
+in ``WS/learn/RUN/`` (``namer.npz``: ``v2c predict --namer learned`` uses it).
+
+**Namer** (object and target): every crop is embedded by an offline pretrained image model
+(:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default). Each canonical name of the reviewed clips'
+objects and targets is a class, its prototype the normalised mean of its crops' embeddings (a name the
+reviewers confirmed as new is a class from the next training on). The score of a class is a softmax over
+``cosine / T`` of every prototype plus an "unknown" logit ``b / T``; ``T`` and ``b`` are fit by leave-one-out
+on the reviewed crops (a crop whose name no other crop has must come out "unknown"), so the score is calibrated:
+a crop unlike every class scores low.
+
+**Action model** (state the choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM): per
+clip, :data:`NUM_FRAMES` frames embedded by the same frozen network give the appearance (the mean embedding)
+and the motion (where the feature map changes between consecutive frames, a coarse grid per step, in time
+order); the base run's selected object track adds its normalised path and box shape. A multinomial logistic
+regression, class-balanced (each class weighs the same in the loss, the convex equivalent of class-balanced
+sampling), standardised features, its L2 strength picked by cross-validation. Trains in seconds once the
+features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes
+the TSM instead (:mod:`v2c_data.train` on the reviewed clips, then ``v2c test-action``'s model stage over every
+clip, on the run executor: a GPU or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the
+label primitive (no action learning).
+
+Deterministic for a seed: the folds, the solver and the feature order depend on nothing else.
+
+The light readers (:func:`latest_learned_run`, :func:`model_card`, :func:`proposal_info`) import no torch;
+the review queue uses them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from v2c_data import commands, schema
+from v2c_data.errors import V2CError
+from v2c_data.pipeline.runs import RunInfo, RunPaths, list_runs, load_predictions, load_run_settings, run_info
+from v2c_data.workspace import Workspace, write_json_atomic
+
+LEARNED_KIND = "learned"
+"""``RUN.json`` ``kind`` of a run written by :func:`learn`."""
+DEFAULT_RUN = "learned"
+NUM_FRAMES = 8  # frames per clip for the action features
+FRAME_SIZE = 160  # px: the frozen network's input for action frames (a 5 x 5 feature map)
+MOTION_GRID = 3  # the feature-change map of a step is pooled to MOTION_GRID x MOTION_GRID
+ACTION_C_GRID = (0.01, 0.1, 1.0)  # L2 strengths tried (inverse), picked by cross-validation
+TEMPERATURES = (0.02, 0.03, 0.05, 0.08, 0.12)
+UNKNOWN_BIASES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # cosine similarity below which "unknown" wins
+MIN_DECISIONS = 2  # reviewed clips needed before anything is learned
+
+
+class LearnError(V2CError, RuntimeError):
+    """The loop cannot train (no base run, too few reviewed clips, a run name taken by another kind)."""
+
+
+@dataclass(frozen=True)
+class LearnSettings:
+    """What :func:`learn` does; stored in the model card."""
+
+    run: str = DEFAULT_RUN
+    base: str | None = None  # the run whose crops and tracks are used; None: the newest run that is not learned
+    embedder: str | None = None  # v2c_data.pipeline.embed spec; None: ImageNet MobileNetV2
+    action_model: str = "head"  # head | tsm | label
+    seed: int = 0
+    folds: int = 5
+    device: str | None = None
+    tsm_epochs: int = 10  # action_model="tsm" only
+    tsm_pretrained: str | None = None  # a torchvision resnet50 state dict for the TSM backbone
+    tsm_segments: int = 8
+    tsm_crop: int = 224
+    executor: str = "local"
+    ray_address: str | None = None
+
+
+# ---- light readers (no torch) ------------------------------------------------------------------------
+def is_learned(workspace: str | os.PathLike | Workspace, run: str) -> bool:
+    settings = load_run_settings(workspace, run)
+    return bool(settings) and settings.get("kind") == LEARNED_KIND
+
+
+def latest_learned_run(workspace: str | os.PathLike | Workspace) -> RunInfo | None:
+    """The newest run written by :func:`learn` (finished: its table exists), or None."""
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    learned = [info for info in list_runs(ws) if info.merged and is_learned(ws, info.name)]
+    return learned[-1] if learned else None
+
+
+def model_card(workspace: str | os.PathLike | Workspace, run: str) -> dict | None:
+    """The model card of a learned run (its ``RUN.json``), or None for any other run."""
+    settings = load_run_settings(workspace, run)
+    return settings if settings and settings.get("kind") == LEARNED_KIND else None
+
+
+def proposal_info(card: dict | None, prediction: dict | None, head_revision: int) -> dict | None:
+    """What the review page says about who proposed a clip: the model, its scores, whether it is stale.
+
+    >>> card = {"kind": "learned", "run": "learned", "journal_revision": 5, "decisions_used": 4}
+    >>> info = proposal_info(card, {"action_score": 0.9, "object_selection": {"score": 0.5}}, 7)
+    >>> info["stale"], info["label"]
+    (True, 'learned model (run learned, trained on 4 decisions at journal revision 5; 2 revisions older than now)')
+    """
+    if card is None or prediction is None:
+        return None
+    revision = int(card.get("journal_revision") or 0)
+    behind = max(0, head_revision - revision)
+    label = (f"learned model (run {card.get('run')}, trained on {card.get('decisions_used')} decisions at journal "
+             f"revision {revision}")  # fmt: skip
+    label += f"; {behind} revision{'s' if behind != 1 else ''} older than now)" if behind else "; up to date)"
+
+    def score(selection: dict | None) -> float | None:
+        value = (selection or {}).get("score")
+        return None if value is None or (isinstance(value, float) and math.isnan(value)) else round(float(value), 3)
+
+    action_score = prediction.get("action_score")
+    return {
+        "kind": LEARNED_KIND,
+        "run": card.get("run"),
+        "journal_revision": revision,
+        "head_revision": head_revision,
+        "stale": behind > 0,
+        "label": label,
+        "action_score": None if action_score is None else round(float(action_score), 3),
+        "object_score": score(prediction.get("object_selection")),
+        "target_score": score(prediction.get("target_selection")),
+        "action_model": (card.get("action_model") or {}).get("kind"),
+        "embedder": (card.get("namer") or {}).get("embedder"),
+    }
+
+
+def proposal_confidence(action_score, object_score, target_score) -> np.ndarray:
+    """The confidence of a whole proposed command: the product of the scores it has (NaN: none).
+
+    Vectorised over numpy arrays (NaN where a part has no score; a missing name score counts as 1).
+
+    >>> proposal_confidence(np.array([0.5, np.nan]), np.array([0.5, 0.9]), np.array([np.nan, np.nan])).tolist()
+    [0.25, nan]
+    """
+    action = np.asarray(action_score, float)
+    names = np.ones_like(action)
+    for part in (object_score, target_score):
+        part = np.asarray(part, float)
+        names = names * np.where(np.isnan(part), 1.0, part)
+    return action * names
+
+
+def summary_lines(card: dict) -> list[str]:
+    """What ``v2c learn`` prints about a model card."""
+    namer, action = card.get("namer") or {}, card.get("action_model") or {}
+
+    def pct(value) -> str:
+        return "n/a" if value is None else f"{100 * value:.0f}%"
+
+    return [
+        f"run {card['run']}: {card['clips']} clips predicted from {card['decisions_used']} reviewed clips "
+        f"(journal revision {card['journal_revision']}, base run {card['base_run']}) in "
+        f"{card['training_seconds']:.1f} s",
+        f"namer: {len(namer.get('classes') or {})} names from {namer.get('crops', 0)} crops ({namer.get('embedder')}); "
+        f"leave-one-out accuracy {pct(namer.get('loo_accuracy'))}",
+        f"action model: {action.get('kind')}, {len(action.get('classes') or {})} actions; cross-validated accuracy "
+        f"{pct(action.get('cv_accuracy'))}",
+        f"whole command, cross-validated: {pct(card.get('command_cv_accuracy'))}",
+    ]
+
+
+# ---- the reviewed set ----------------------------------------------------------------------------------
+@dataclass
+class Reviewed:
+    """The ground-truth decisions used for training, and the journal revision they were read at."""
+
+    revision: int
+    decisions: dict[str, dict]  # clip_id -> {action, object, preposition, target, command, status}
+    by_status: dict[str, int]
+
+
+def reviewed_decisions(ws: Workspace) -> Reviewed:
+    """Effective ground-truth decisions of the journal (one read: the revision and rows agree)."""
+    from v2c_data.review.agreement import effective_decisions, read_journal
+    from v2c_data.review.store import GROUND_TRUTH_STATUSES
+
+    journal = read_journal(ws)
+    revision = int(max(journal["revision"].to_pylist(), default=0) or 0)
+    decisions = {}
+    for row in effective_decisions(journal).to_pylist():
+        if row["status"] in GROUND_TRUTH_STATUSES and row["action"] and row["object"]:
+            decisions[row["clip_id"]] = {k: row[k] for k in ("action", "object", "preposition", "target", "command",
+                                                              "status", "revision")}  # fmt: skip
+    return Reviewed(revision, decisions, dict(Counter(d["status"] for d in decisions.values())))
+
+
+def base_run(ws: Workspace, name: str | None) -> str:
+    """The run whose crops and tracks :func:`learn` uses (``name``, or the newest run not written by learn)."""
+    if name is not None:
+        if run_info(ws, name) is None:
+            raise LearnError(f"--base {name}: no such run in {ws.predictions_dir}")
+        return name
+    candidates = [info.name for info in list_runs(ws) if not is_learned(ws, info.name)]
+    if not candidates:
+        raise LearnError(f"{ws.root}: no prediction run to take crops from: run `v2c predict {ws.root}` first")
+    return candidates[-1]
+
+
+# ---- features (cached) -----------------------------------------------------------------------------------
+class LazyEmbedder:
+    """The embedder of ``spec``, loaded (torch imported) only when a feature is not in the cache yet.
+
+    ``key`` identifies the model for the caches: the spec, and for a weights file its size and mtime.
+    """
+
+    def __init__(self, spec: str | None, device: str | None):
+        self.spec, self.device = spec, device
+        self._loaded = None
+        text = spec or "mobilenetv2"
+        weights = None
+        if text == "mobilenetv2":
+            from v2c_data.pipeline.embed import deep_sort_weights
+
+            weights = deep_sort_weights()
+        else:
+            tail = text.rpartition(":")[2]
+            weights = Path(tail) if tail and Path(tail).exists() else None
+        stamp = ""
+        if weights is not None and weights.is_file():
+            stat = weights.stat()
+            stamp = f":{stat.st_size}:{stat.st_mtime_ns}"
+        self.key = text + stamp
+
+    def get(self):
+        if self._loaded is None:
+            from v2c_data.pipeline.embed import load_embedder
+
+            self._loaded = load_embedder(self.spec, self.device)
+        return self._loaded
+
+    @property
+    def loaded(self) -> bool:
+        return self._loaded is not None
+
+
+class FeatureCache:
+    """Vectors by key in ``WS/learn/cache/KIND-<embedder hash>.npz``; keys include the file's size and mtime."""
+
+    def __init__(self, ws: Workspace, kind: str, embedder_key: str):
+        digest = hashlib.sha256(embedder_key.encode()).hexdigest()[:12]
+        self.path = ws.root / "learn" / "cache" / f"{kind}-{digest}.npz"
+        self.values: dict[str, np.ndarray] = {}
+        if self.path.is_file():
+            try:
+                with np.load(self.path, allow_pickle=False) as data:
+                    keys = [str(k) for k in data["keys"]]
+                    self.values = dict(zip(keys, data["values"], strict=True))
+            except (OSError, ValueError, KeyError):
+                self.values = {}  # a damaged cache is recomputed
+        self.dirty = False
+
+    @staticmethod
+    def key(path: Path, extra: str = "") -> str:
+        stat = path.stat()
+        return f"{path}:{stat.st_size}:{stat.st_mtime_ns}{extra}"
+
+    def get(self, key: str) -> np.ndarray | None:
+        return self.values.get(key)
+
+    def put(self, key: str, value: np.ndarray) -> None:
+        self.values[key] = np.asarray(value, np.float32)
+        self.dirty = True
+
+    def save(self) -> None:
+        if not self.dirty or not self.values:
+            return
+        from v2c_data.workspace import atomic_path
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        keys = sorted(self.values)
+        with atomic_path(self.path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, keys=np.asarray(keys), values=np.stack([self.values[k] for k in keys]))
+        self.dirty = False
+
+
+def _read_rgb(path: Path) -> np.ndarray | None:
+    import cv2
+
+    image = cv2.imread(str(path))
+    return None if image is None else np.ascontiguousarray(image[..., ::-1])
+
+
+HUE_BINS, SATURATION_BINS = 18, 4
+
+
+def colour_histogram(image_rgb: np.ndarray) -> np.ndarray:
+    """Hue x saturation histogram of an RGB crop, square-rooted and L2-normalised (:data:`HUE_BINS` x
+    :data:`SATURATION_BINS`): the colour an ImageNet embedding is built to ignore, and a namer needs."""
+    import cv2
+
+    hsv = cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], None, [HUE_BINS, SATURATION_BINS], [0, 180, 0, 256]).flatten()
+    hist = np.sqrt(hist / max(float(hist.sum()), 1.0))
+    return (hist / max(float(np.linalg.norm(hist)), 1e-12)).astype(np.float32)
+
+
+def namer_vectors(embeddings: np.ndarray, histograms: np.ndarray) -> np.ndarray:
+    """The namer's unit vectors: the embedding and the colour histogram, each unit length, with equal weight."""
+    x = np.concatenate([embeddings, histograms], axis=1) / np.sqrt(2.0)
+    return x.astype(np.float32)
+
+
+def crop_features(ws: Workspace, embedder: LazyEmbedder, crop_paths: list[str | None]) -> np.ndarray:
+    """:func:`namer_vectors` of crops (paths relative to WS/media), embeddings cached; NaN rows where a crop
+    is missing or unreadable."""
+    cache = FeatureCache(ws, "crops", embedder.key)
+    embeddings: list[np.ndarray | None] = [None] * len(crop_paths)
+    histograms = np.full((len(crop_paths), HUE_BINS * SATURATION_BINS), np.nan, np.float32)
+    todo: list[tuple[int, str, np.ndarray]] = []
+    for i, rel in enumerate(crop_paths):
+        path = ws.media_dir / rel if rel else None
+        if path is None or not path.is_file():
+            continue
+        image = _read_rgb(path)
+        if image is None or min(image.shape[:2]) < 2:
+            continue
+        histograms[i] = colour_histogram(image)
+        key = FeatureCache.key(path)
+        found = cache.get(key)
+        if found is not None:
+            embeddings[i] = found
+        else:
+            todo.append((i, key, image))
+    if todo:
+        vectors = embedder.get().embed([image for _, _, image in todo])
+        for (i, key, _), vector in zip(todo, vectors, strict=True):
+            embeddings[i] = vector
+            cache.put(key, vector)
+        cache.save()
+    dim = next((len(e) for e in embeddings if e is not None), None)
+    if dim is None:
+        return np.full((len(crop_paths), 1 + HUE_BINS * SATURATION_BINS), np.nan, np.float32)
+    stacked = np.stack([e if e is not None else np.full(dim, np.nan, np.float32) for e in embeddings])
+    return namer_vectors(stacked, histograms)
+
+
+def _frame_features(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
+    """Motion of a clip's sampled frames: where the frozen feature map changes between consecutive frames (a
+    grid per step, normalised to sum 1, so it says where, not how much)."""
+    import torch
+
+    size = FRAME_SIZE
+    mean = np.asarray((0.485, 0.456, 0.406), np.float32) * 255
+    std = np.asarray((0.229, 0.224, 0.225), np.float32) * 255
+    import cv2
+
+    batch = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames_rgb])
+    batch = ((batch.astype(np.float32) - mean) / std).transpose(0, 3, 1, 2)
+    with torch.no_grad():
+        tensor = torch.from_numpy(np.ascontiguousarray(batch)).to(device)
+        maps = embedder_module(tensor.contiguous(memory_format=torch.channels_last)).float()  # (T, C, h, w)
+        change = (maps[1:] - maps[:-1]).pow(2).mean(1, keepdim=True).sqrt()  # (T-1, 1, h, w)
+        grid = torch.nn.functional.adaptive_avg_pool2d(change, MOTION_GRID).flatten(1)  # (T-1, g*g)
+        grid = grid / grid.sum(1, keepdim=True).clamp_min(1e-6)  # where it changed, not how much
+    return grid.flatten().cpu().numpy().astype(np.float32)
+
+
+def _sample_frames(path: Path, num: int) -> np.ndarray | None:
+    from v2c_data.video import read_frames
+
+    try:
+        frames = read_frames(path)
+    except OSError:
+        return None
+    if not len(frames):
+        return None
+    index = np.linspace(0, len(frames) - 1, num).round().astype(int)
+    return np.ascontiguousarray(frames[index][..., ::-1])
+
+
+MOTION_DIM = (NUM_FRAMES - 1) * MOTION_GRID * MOTION_GRID
+
+
+def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | None]) -> np.ndarray:
+    """Frozen-network motion features of each clip's video (:data:`MOTION_DIM`; NaN rows where the video cannot
+    be read), cached per video file."""
+    key_extra = f":{NUM_FRAMES}:{FRAME_SIZE}:{MOTION_GRID}:motion"
+    cache = FeatureCache(ws, "clips", embedder.key + key_extra)
+    out = np.full((len(videos), MOTION_DIM), np.nan, np.float32)
+    for i, path in enumerate(videos):
+        if path is None or not path.is_file():
+            continue
+        key = FeatureCache.key(path)
+        found = cache.get(key)
+        if found is None:
+            frames = _sample_frames(path, NUM_FRAMES)
+            if frames is None:
+                continue
+            model = embedder.get()
+            features_module = getattr(getattr(model, "module", None), "features", None)
+            if features_module is None:
+                raise LearnError(f"embedder {model.name}: the action head needs a convolutional feature map "
+                                 "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
+            found = _frame_features(features_module, frames, model.device)
+            cache.put(key, found)
+        out[i] = found
+    cache.save()
+    return out
+
+
+TRACK_POINTS = NUM_FRAMES
+
+
+def track_features(prediction: dict | None) -> np.ndarray:
+    """The selected object's path (centre relative to its start, in frame heights) and box shape over time,
+    at :data:`TRACK_POINTS` times; zeros and a 0 flag when the base run selected no object."""
+    dim = 4 * TRACK_POINTS + 2
+    out = np.zeros(dim, np.float32)
+    selection = (prediction or {}).get("object_selection")
+    tracks = (prediction or {}).get("tracks") or []
+    if not selection:
+        return out
+    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
+    if track is None or not track.get("frame_index"):
+        return out
+    frames = np.asarray(track["frame_index"], float)
+    boxes = np.asarray(track["xyxy"], float)
+    height = float((prediction or {}).get("height") or 240)
+    total = float((prediction or {}).get("num_frames") or frames.max() + 1)
+    times = np.linspace(0, total - 1, TRACK_POINTS)
+    cx = np.interp(times, frames, (boxes[:, 0] + boxes[:, 2]) / 2)
+    cy = np.interp(times, frames, (boxes[:, 1] + boxes[:, 3]) / 2)
+    w = np.interp(times, frames, boxes[:, 2] - boxes[:, 0])
+    h = np.interp(times, frames, boxes[:, 3] - boxes[:, 1])
+    out[:TRACK_POINTS] = (cx - cx[0]) / height
+    out[TRACK_POINTS : 2 * TRACK_POINTS] = (cy - cy[0]) / height
+    out[2 * TRACK_POINTS : 3 * TRACK_POINTS] = np.log(np.maximum(w, 1) / max(w[0], 1))
+    out[3 * TRACK_POINTS : 4 * TRACK_POINTS] = np.log(np.maximum(h, 1) / max(h[0], 1))
+    out[-2] = 1.0
+    out[-1] = 1.0 if (prediction or {}).get("target_selection") else 0.0
+    return out
+
+
+# ---- the namer ---------------------------------------------------------------------------------------------
+@dataclass
+class PrototypeNamer:
+    """Cosine to per-name prototypes, softmax with an "unknown" logit (see the module docstring)."""
+
+    names: list[str]
+    prototypes: np.ndarray  # (C, D), unit rows
+    temperature: float
+    unknown_bias: float
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @staticmethod
+    def _prototypes(x: np.ndarray, labels: list[str], names: list[str]) -> np.ndarray:
+        protos = np.stack([x[[i for i, lab in enumerate(labels) if lab == n]].mean(0) for n in names])
+        return protos / np.maximum(np.linalg.norm(protos, axis=1, keepdims=True), 1e-12)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, labels: list[str]) -> tuple[PrototypeNamer, dict]:
+        """Fit on unit rows ``x`` with ``labels``; return the namer and its leave-one-out report."""
+        names = sorted(set(labels))
+        counts = Counter(labels)
+        y = np.array([names.index(label) for label in labels])
+        protos = cls._prototypes(x, labels, names)
+        sums = np.stack([x[y == c].sum(0) for c in range(len(names))])
+        sims = np.empty((len(x), len(names)), np.float64)  # leave-one-out cosine to every prototype
+        for i in range(len(x)):
+            own = sums.copy()
+            own[y[i]] -= x[i]
+            norms = np.linalg.norm(own, axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                unit = own / norms[:, None]
+            s = unit @ x[i]
+            s[norms < 1e-9] = -np.inf  # the class had only this crop: it is unknown when left out
+            sims[i] = s
+        alone = np.array([counts[label] == 1 for label in labels])
+        best = (np.inf, TEMPERATURES[0], UNKNOWN_BIASES[0])
+        for temperature in TEMPERATURES:
+            for bias in UNKNOWN_BIASES:
+                logits = np.concatenate([sims, np.full((len(x), 1), bias)], axis=1) / temperature
+                logits -= logits.max(1, keepdims=True)
+                logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+                target = np.where(alone, len(names), y)
+                nll = -float(logp[np.arange(len(x)), target].mean())
+                if nll < best[0] - 1e-12:
+                    best = (nll, temperature, bias)
+        _, temperature, bias = best
+        namer = cls(names, protos.astype(np.float32), float(temperature), float(bias), dict(sorted(counts.items())))
+        loo_pred = np.argmax(sims, axis=1)
+        correct = (loo_pred == y) & ~alone
+        report = {"loo_accuracy": round(float(correct.mean()), 4) if len(x) else None,
+                  "loo_accuracy_seen": round(float(correct[~alone].mean()), 4) if (~alone).any() else None,
+                  "loo_predictions": [names[p] if np.isfinite(sims[i, p]) else None for i, p in enumerate(loo_pred)],
+                  "temperature": float(temperature), "unknown_bias": float(bias),
+                  "loo_nll": round(best[0], 4)}  # fmt: skip
+        return namer, report
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        """``(N, C + 1)`` probabilities of every name and of "unknown" (last column)."""
+        sims = x @ self.prototypes.T
+        logits = np.concatenate([sims, np.full((len(x), 1), self.unknown_bias)], axis=1) / self.temperature
+        logits -= logits.max(1, keepdims=True)
+        p = np.exp(logits)
+        return p / p.sum(1, keepdims=True)
+
+    def predict(self, x: np.ndarray) -> tuple[list[str | None], np.ndarray]:
+        """The best name per row (None for NaN rows) and its calibrated probability (NaN for NaN rows)."""
+        names: list[str | None] = [None] * len(x)
+        score = np.full(len(x), np.nan)
+        ok = ~np.isnan(x).any(1)
+        if ok.any() and self.names:
+            p = self.scores(x[ok])
+            best = p[:, :-1].argmax(1)
+            for j, i in enumerate(np.flatnonzero(ok)):
+                names[i] = self.names[best[j]]
+                score[i] = float(p[j, best[j]])
+        return names, score
+
+    def save(self, path: Path, embedder_spec: str | None) -> None:
+        from v2c_data.workspace import atomic_path
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, names=np.asarray(self.names), prototypes=self.prototypes,
+                     temperature=self.temperature, unknown_bias=self.unknown_bias,
+                     embedder=np.asarray(embedder_spec or ""))  # fmt: skip
+
+    @classmethod
+    def load(cls, path: Path) -> tuple[PrototypeNamer, str | None]:
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                namer = cls([str(n) for n in data["names"]], data["prototypes"], float(data["temperature"]),
+                            float(data["unknown_bias"]))  # fmt: skip
+                spec = str(data["embedder"]) or None
+        except (OSError, ValueError, KeyError) as err:
+            raise LearnError(f"{path}: not a learned namer ({err})") from err
+        return namer, spec
+
+
+class LearnedNamer:
+    """A :class:`~v2c_data.pipeline.vlm.Namer` from a learned ``namer.npz`` (``v2c predict --namer learned``)."""
+
+    def __init__(self, path: str | os.PathLike, device: str | None = None):
+        self.path = Path(path)
+        self.namer, self.embedder_spec = PrototypeNamer.load(self.path)
+        self.device = device
+        self._embedder = None
+
+    def settings(self) -> dict:
+        return {"kind": "learned", "model": str(self.path), "embedder": self.embedder_spec,
+                "classes": len(self.namer.names)}  # fmt: skip
+
+    def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
+        from v2c_data.pipeline.embed import load_embedder
+
+        if not crops_bgr:
+            return []
+        if self._embedder is None:
+            self._embedder = load_embedder(self.embedder_spec, self.device)
+        images = [np.ascontiguousarray(c[..., ::-1]) for c in crops_bgr]
+        x = namer_vectors(self._embedder.embed(images), np.stack([colour_histogram(i) for i in images]))
+        names, _ = self.namer.predict(x)
+        return [n or "" for n in names]
+
+
+def learned_namer_path(workspace: str | os.PathLike | Workspace, run: str | None = None) -> Path:
+    """``WS/learn/RUN/namer.npz`` of ``run`` or of the newest learned run; :class:`LearnError` when none."""
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    if run is None:
+        newest = latest_learned_run(ws)
+        if newest is None:
+            raise LearnError(f"{ws.root}: no learned model yet: run `v2c learn {ws.root}` after reviewing some clips")
+        run = newest.name
+    path = ws.root / "learn" / run / "namer.npz"
+    if not path.is_file():
+        raise LearnError(f"{path}: the learned run {run!r} has no namer file")
+    return path
+
+
+# ---- the action head ------------------------------------------------------------------------------------
+def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
+    order = np.random.default_rng(seed).permutation(n)
+    return [order[i::k] for i in range(min(k, n))]
+
+
+def _fit_head(x: np.ndarray, y: np.ndarray, c: float, seed: int):
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    model = make_pipeline(StandardScaler(), LogisticRegression(C=c, class_weight="balanced", max_iter=2000,
+                                                               random_state=seed))  # fmt: skip
+    model.fit(x, y)
+    return model
+
+
+class ActionHead:
+    """Class-balanced logistic regression on the action features (see the module docstring)."""
+
+    def __init__(self, model, classes: list[str]):
+        self.model = model
+        self.classes = classes
+
+    @classmethod
+    def fit(cls, x: np.ndarray, actions: list[str], folds: int, seed: int) -> tuple[ActionHead | None, dict]:
+        classes = sorted(set(actions))
+        y = np.array([classes.index(a) for a in actions])
+        report: dict = {"classes": dict(sorted(Counter(actions).items()))}
+        if len(classes) == 1:
+            return cls(None, classes), {**report, "cv_accuracy": None, "cv_predictions": [classes[0]] * len(y)}
+        best = None
+        splits = _folds(len(y), folds, seed)
+        for c in ACTION_C_GRID:
+            pred = np.empty(len(y), dtype=object)
+            for test in splits:
+                train = np.setdiff1d(np.arange(len(y)), test)
+                if len(set(y[train])) < 2:
+                    pred[test] = classes[int(np.bincount(y[train]).argmax())] if len(train) else classes[0]
+                    continue
+                model = _fit_head(x[train], y[train], c, seed)
+                pred[test] = [classes[int(model.classes_[k])] for k in model.predict_proba(x[test]).argmax(1)]
+            accuracy = float(np.mean([p == a for p, a in zip(pred, actions, strict=True)]))
+            if best is None or accuracy > best[0] + 1e-9:
+                best = (accuracy, c, pred.tolist())
+        accuracy, c, predictions = best
+        report |= {"cv_accuracy": round(accuracy, 4), "C": c, "cv_predictions": predictions, "folds": len(splits)}
+        return cls(_fit_head(x, y, c, seed), classes), report
+
+    def predict(self, x: np.ndarray) -> list[list[tuple[str, float]]]:
+        """Per row, every known action with its probability, best first."""
+        if self.model is None:
+            return [[(self.classes[0], 1.0)] for _ in range(len(x))]
+        p = self.model.predict_proba(x)
+        names = [self.classes[int(k)] for k in self.model.classes_]
+        out = []
+        for row in p:
+            order = np.argsort(-row, kind="stable")
+            out.append([(names[k], float(row[k])) for k in order])
+        return out
+
+
+# ---- learn ------------------------------------------------------------------------------------------------
+def _clean(x: np.ndarray) -> np.ndarray:
+    return np.where(np.isnan(x), 0.0, x)
+
+
+def _compose(action: str | None, object_name: str | None, target_name: str | None, primitive: str | None,
+             template_preposition: str | None) -> commands.Command | None:  # fmt: skip
+    """The grammar's command, with predict's preposition policy (the template's when the action is the label's)."""
+    if not action or not object_name:
+        return None
+    preposition = template_preposition if action == primitive else None
+    try:
+        return commands.from_fields(action, object_name, preposition, target_name)
+    except commands.CommandError:
+        return commands.from_fields(action, object_name)
+
+
+def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = LearnSettings(),
+          progress: bool = False) -> dict:  # fmt: skip
+    """Train the namer and the action model on the reviewed clips, predict every clip, write the run.
+
+    Returns the model card (also ``RUN.json``). :class:`LearnError` when there is nothing to learn from.
+    """
+    started = time.perf_counter()
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    paths = RunPaths.of(ws, settings.run)
+    existing = load_run_settings(ws, settings.run)
+    if existing is not None and existing.get("kind") != LEARNED_KIND:
+        raise LearnError(f"run {settings.run!r} exists and was not written by v2c learn: pick another --run")
+    if settings.action_model not in ("head", "tsm", "label"):
+        raise LearnError(f"action model {settings.action_model!r}: expected head, tsm or label")
+    reviewed = reviewed_decisions(ws)
+    if len(reviewed.decisions) < MIN_DECISIONS:
+        raise LearnError(f"{ws.review_db_path}: {len(reviewed.decisions)} reviewed clips (accepted, corrected or "
+                         f"adjudicated); at least {MIN_DECISIONS} are needed to learn")  # fmt: skip
+    base = base_run(ws, settings.base)
+    clips = ws.load_clips().sort_by("clip_id").to_pylist()
+    base_rows = {row["clip_id"]: row for row in load_predictions(ws, base).to_pylist()}
+    ids = [c["clip_id"] for c in clips]
+    embedder = LazyEmbedder(settings.embedder, settings.device)
+
+    # namer: object and target crops of every clip, labelled where reviewed
+    def crop(clip_id: str, role: str) -> str | None:
+        selection = (base_rows.get(clip_id) or {}).get(f"{role}_selection")
+        return (selection or {}).get("crop_path")
+
+    object_x = crop_features(ws, embedder, [crop(c, "object") for c in ids])
+    target_x = crop_features(ws, embedder, [crop(c, "target") for c in ids])
+    rows_x, labels, where = [], [], []
+    for i, clip_id in enumerate(ids):
+        decision = reviewed.decisions.get(clip_id)
+        if decision is None:
+            continue
+        if not np.isnan(object_x[i]).any():
+            rows_x.append(object_x[i]), labels.append(decision["object"]), where.append((clip_id, "object"))
+        if decision.get("target") and not np.isnan(target_x[i]).any():
+            rows_x.append(target_x[i]), labels.append(decision["target"]), where.append((clip_id, "target"))
+    namer = namer_report = None
+    if labels:
+        namer, namer_report = PrototypeNamer.fit(np.stack(rows_x), labels)
+    loo_names = dict(zip(where, (namer_report or {}).get("loo_predictions", []), strict=False))
+
+    # action model
+    reviewed_rows = [i for i, c in enumerate(ids) if c in reviewed.decisions]
+    actions = [reviewed.decisions[ids[i]]["action"] for i in reviewed_rows]
+    action_report: dict = {"kind": settings.action_model}
+    topk_of: dict[str, list[tuple[str, float]]] = {}
+    cv_action: dict[str, str] = {}
+    if settings.action_model == "head":
+        video_paths = []
+        for c in clips:
+            resolved = ws.resolve_video(c) if c.get("video_path") else None
+            video_paths.append(resolved)
+        motion_x = clip_features(ws, embedder, video_paths)
+        track_x = np.stack([track_features(base_rows.get(c)) for c in ids])
+        x = np.concatenate([_clean(motion_x), track_x], axis=1)
+        head, report = ActionHead.fit(x[reviewed_rows], actions, settings.folds, settings.seed)
+        cv_action = dict(zip([ids[i] for i in reviewed_rows], report.pop("cv_predictions"), strict=True))
+        backbone = embedder.spec or "mobilenetv2"
+        action_report |= report | {"features": f"{backbone} frozen, {NUM_FRAMES} frames at {FRAME_SIZE}px: where "
+                                   f"the feature map changes, a {MOTION_GRID}x{MOTION_GRID} grid per step; the base "
+                                   "run's object track (path and box shape)", "balanced": "class_weight=balanced",
+                                   "dims": int(x.shape[1])}
+        for clip_id, ranked in zip(ids, head.predict(x), strict=True):
+            topk_of[clip_id] = ranked
+    elif settings.action_model == "tsm":
+        topk_of, report = _tsm_actions(ws, settings, reviewed, ids)
+        action_report |= report
+    else:
+        action_report["classes"] = dict(sorted(Counter(actions).items()))
+
+    # predictions
+    names_obj, score_obj = namer.predict(object_x) if namer else ([None] * len(ids), np.full(len(ids), np.nan))
+    names_tgt, score_tgt = namer.predict(target_x) if namer else ([None] * len(ids), np.full(len(ids), np.nan))
+    rows = []
+    for i, clip in enumerate(clips):
+        clip_id = clip["clip_id"]
+        base_row = dict(base_rows.get(clip_id) or {"clip_id": clip_id, "tracks": [], "candidates": [],
+                                                     "keyframes": []})  # fmt: skip
+        rows.append(_learned_row(base_row, clip, settings, topk_of.get(clip_id), names_obj[i], score_obj[i],
+                                 names_tgt[i], score_tgt[i]))  # fmt: skip
+
+    # cross-validated command accuracy on the reviewed set (held-out action and names)
+    command_hits = []
+    for clip_id, decision in reviewed.decisions.items():
+        clip = next((c for c in clips if c["clip_id"] == clip_id), None)
+        if clip is None:
+            continue
+        action = cv_action.get(clip_id) or (clip.get("primitive") if settings.action_model == "label" else None)
+        if settings.action_model == "tsm":
+            action = (topk_of.get(clip_id) or [(None, 0)])[0][0]
+        composed = _compose(action, loo_names.get((clip_id, "object")), loo_names.get((clip_id, "target")),
+                            clip.get("primitive"), clip.get("preposition"))  # fmt: skip
+        command_hits.append(composed is not None and composed.text == decision["command"])
+
+    elapsed = time.perf_counter() - started
+    from v2c_data import __version__
+
+    card = {
+        "kind": LEARNED_KIND,
+        "run": settings.run,
+        "base_run": base,
+        "journal_revision": reviewed.revision,
+        "decisions_used": len(reviewed.decisions),
+        "decisions_by_status": reviewed.by_status,
+        "namer": {
+            "embedder": embedder.spec or "mobilenetv2",
+            "embedder_key": embedder.key,
+            "method": "prototype per canonical name over the embedding and a hue-saturation histogram; softmax over "
+                      "cosine with an unknown logit, temperature and bias fit by leave-one-out",
+            "crops": len(labels),
+            "classes": namer.counts if namer else {},
+            **{k: v for k, v in (namer_report or {}).items() if k != "loo_predictions"},
+        },
+        "action_model": action_report,
+        "command_cv_accuracy": round(float(np.mean(command_hits)), 4) if command_hits else None,
+        "training_seconds": round(elapsed, 2),
+        "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "settings": asdict(settings),
+        "clips": len(rows),
+        "v2c_version": __version__,
+        "schema_version": schema.SCHEMA_VERSION,
+    }
+    if namer is not None:
+        namer.save(ws.root / "learn" / settings.run / "namer.npz", settings.embedder)
+    _write_run(ws, paths, rows, card)
+    return card
+
+
+def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, object_name, object_score,
+                 target_name, target_score) -> dict:  # fmt: skip
+    row = {**base_row, "run": settings.run}
+    if settings.action_model == "label" or ranked is None:
+        primitive = clip.get("primitive")
+        topk = [{"action": primitive, "score": 1.0}] if primitive else None
+        row |= {"action": primitive, "action_score": 1.0 if primitive else None, "action_topk": topk,
+                "action_source": "label" if primitive else "none"}  # fmt: skip
+    else:
+        row |= {"action": ranked[0][0], "action_score": ranked[0][1],
+                "action_topk": [{"action": a, "score": s} for a, s in ranked[:5]], "action_source": "model"}
+    for role, name, score in (("object", object_name, object_score), ("target", target_name, target_score)):
+        selection = row.get(f"{role}_selection")
+        if selection is not None:
+            known = name is not None
+            row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
+                                        "name_set": _name_set(name) if known else None,
+                                        "score": float(score) if known else None}  # fmt: skip
+    object_sel, target_sel = row.get("object_selection"), row.get("target_selection")
+    composed = _compose(row["action"], (object_sel or {}).get("name"), (target_sel or {}).get("name"),
+                        clip.get("primitive"), clip.get("preposition"))  # fmt: skip
+    row["command"] = composed.text if composed else None
+    row["object"] = composed.object if composed else (object_sel or {}).get("name")
+    row["preposition"] = composed.preposition if composed else None
+    row["target"] = composed.target if composed else None
+    if composed is not None:
+        row["status"], row["reason"] = "ok", None
+        row["detail"] = None
+    else:
+        row["status"] = "partial" if object_sel is not None else "failed"
+        if row.get("reason") in (None, "no_namer", "unnamed", "no_action"):
+            row["reason"] = "no_action" if not row["action"] else ("unnamed" if object_sel else row.get("reason"))
+    return row
+
+
+def _name_set(name: str) -> str:
+    from v2c_data.objects import object_set_of
+
+    return object_set_of(name)
+
+
+def _write_run(ws: Workspace, paths: RunPaths, rows: list[dict], card: dict) -> None:
+    """The learned run, whole: ``RUN.json`` (the card), then ``RUN.parquet`` replaced atomically (the previous
+    model's rows are replaced, not merged with). Under the run's lock, as ``v2c predict`` writes."""
+    import filelock
+    import pyarrow.parquet as pq
+
+    from v2c_data.pipeline.runs import SETTINGS_KEY
+    from v2c_data.workspace import atomic_path
+
+    paths.table.parent.mkdir(parents=True, exist_ok=True)
+    table = schema.from_rows(rows, schema.PREDICTIONS, str(paths.table)).sort_by("clip_id")
+    table = table.replace_schema_metadata({SETTINGS_KEY: json.dumps(card, sort_keys=True).encode()})
+    try:
+        with filelock.FileLock(str(paths.lock), timeout=60):
+            for part in paths.part_files():
+                part.unlink()
+            if paths.parts.exists():
+                paths.parts.rmdir()
+            write_json_atomic(paths.settings, card)
+            with atomic_path(paths.table) as tmp:
+                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+    except filelock.Timeout as err:
+        raise LearnError(f"{paths.table}: another process holds the run's lock") from err
+
+
+def _tsm_actions(ws: Workspace, settings: LearnSettings, reviewed: Reviewed, ids: list[str]):
+    """Fine-tune the TSM on the reviewed clips and run it over every clip (the GPU / Ray path)."""
+    raise LearnError("action model 'tsm' is not available yet")
