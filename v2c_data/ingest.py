@@ -52,11 +52,14 @@ from v2c_data.pipeline.keyframes import (
     DEFAULT_TAU,
     DEFAULT_TOP_M,
     KEYFRAME_DIR,
+    KEYFRAME_FPS,
     THUMBNAIL_NAME,
+    WORKING_SHORT_SIDE,
     StreamingSelector,
     VideoScan,
+    to_gray,
 )
-from v2c_data.run import Executor, map_items
+from v2c_data.run import Executor, default_jobs, map_items
 from v2c_data.workspace import Workspace
 
 SOURCE = "self"
@@ -278,10 +281,11 @@ def scan_recording(
     path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = video.DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
 ) -> VideoScan:  # fmt: skip
-    """Read ``path`` once: count its frames, score keyframes on the frames sampled at ``sample_fps`` (gray,
-    full resolution), keep the top-M as JPEGs ``height`` px high (None: the source's; for the review strip)
-    under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding, or transcoded to
-    ``height`` px; see the module docstring) and a 240 px thumbnail.
+    """Read ``path`` once: count its frames, score keyframes by the one rule of ingest, ``v2c keyframes`` and
+    ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep the top-M as JPEGs
+    of those frames under ``out_dir/keyframes/``, and write the playable copy (kept, remuxed while decoding,
+    or transcoded at ``sample_fps`` with ``height`` px on the upright short side; see the module docstring)
+    and a thumbnail.
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
     half-written is left behind then.
@@ -292,23 +296,30 @@ def scan_recording(
         policy = video.playable_policy(reader)
         media_file = f"video.{video.media_format(reader, policy)}"
         media_fps = min(float(sample_fps), reader.fps) if policy == "transcode" else reader.fps
-        slots = video.SlotSampler(min(float(sample_fps), reader.fps))
+        media_slots = video.SlotSampler(media_fps) if policy == "transcode" else None
+        key_slots = video.SlotSampler(min(KEYFRAME_FPS, reader.fps))
         remuxer = video.Remuxer(out / media_file, reader.stream, video.media_format(reader, policy)) if (
             policy == "remux") else None  # fmt: skip
-        writer = None
+        writer = media_wh = work_wh = None
         try:
             for index, time_s, frame in reader.decoded(on_packet=remuxer.add if remuxer else None):
-                slot = slots.take(time_s)
-                if slot is None:
-                    continue
-                selector.add(index, video.frame_gray(frame), payload=frame)
-                if policy == "transcode":
-                    upright_wh = (frame.width, frame.height) if reader.rotation in (0, 180) else (
-                        frame.height, frame.width)  # fmt: skip
-                    small = video.frame_bgr(frame, reader.rotation, video.even_size(*upright_wh, height)[1])
+                slot = media_slots.take(time_s) if media_slots else None
+                if key_slots.take(time_s) is None and slot is None:
+                    continue  # decoded, never converted
+                if work_wh is None:
+                    upright_wh = reader.upright_size()
+                    work_wh = video.short_side_size(*upright_wh, WORKING_SHORT_SIDE)
+                    media_wh = video.media_size(*upright_wh, height)
+                small = None
+                if key_slots.last_taken:
+                    small = video.frame_bgr_sized(frame, reader.rotation, work_wh)
+                    selector.add(index, to_gray(small), payload=small)
+                if slot is not None:
+                    same = small is not None and media_wh == work_wh
+                    picture = small if same else video.frame_bgr_sized(frame, reader.rotation, media_wh)
                     if writer is None:
-                        writer = video.H264Writer(out / media_file, media_fps, (small.shape[1], small.shape[0]))
-                    writer.write(small, slot)
+                        writer = video.H264Writer(out / media_file, media_fps, media_wh)
+                    writer.write(picture, slot)
             info = reader.info()
             for output in (remuxer, writer):
                 if output is not None:
@@ -328,11 +339,9 @@ def scan_recording(
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
         stale.unlink()
     names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    keyframe_height = min(height or info.height, info.height)
     for name, frame in zip(names, frames, strict=True):
-        video.write_jpeg(out / name, video.frame_bgr(frame, info.rotation, keyframe_height))
-    thumbnail = video.frame_bgr(frames[len(frames) // 2], info.rotation, min(video.DEFAULT_MEDIA_HEIGHT, info.height))
-    video.write_jpeg(out / THUMBNAIL_NAME, thumbnail)
+        video.write_jpeg(out / name, frame)
+    video.write_jpeg(out / THUMBNAIL_NAME, frames[len(frames) // 2])
     return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
                      media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
 
@@ -352,7 +361,7 @@ def ingest_recorded(
     height: int | None = video.DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
-    jobs: int | None = 1,
+    jobs: int | None = None,
     timeout_s: float | None = 300.0,
     progress: bool = True,
     executor: str = "local",
@@ -363,7 +372,8 @@ def ingest_recorded(
     ``height`` is the height of transcoded copies (None: the source's); kept and remuxed copies are the
     source's own frames (see the module docstring).
 
-    Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes
+    Resumable: files already ingested from the same path are skipped by hash. ``jobs`` worker processes (None:
+    the machine's cores)
     decode in parallel (on ``executor``, :mod:`v2c_data.run`: ``local`` processes or ``ray``); a file still
     decoding after ``timeout_s`` seconds is killed and rejected.
     """
@@ -378,7 +388,7 @@ def ingest_recorded(
     with ws.lock("ingest"):
         state = _Ingest(ws, root, files, names, (label_of, label_rows_of, bad_labels), labels, len(label_rows))
         state.executor = Executor(executor, jobs, ray_address)
-        return state.run(fps, height, tau, top_m, jobs or 1, timeout_s, progress)
+        return state.run(fps, height, tau, top_m, jobs or default_jobs(), timeout_s, progress)
 
 
 class _Ingest:
@@ -392,12 +402,24 @@ class _Ingest:
         self.pending_rows: list[dict] = []
         self.rejected: list[dict] = []
         self.duplicates: list[dict] = []
+        self.outcomes: dict[str, dict] = {}  # file name -> what happened to it (the report's ``files``)
         self.counts = Counter()
         self.executor = Executor()
 
     def reject(self, path: Path, name: str, reason: str, detail: str) -> None:
         self.rejected.append({"file": name, "reason": reason, "detail": detail, "source_file": str(path)})
         self.counts["rejected"] += 1
+        self.outcome(name, "rejected", None, f"{reason}: {detail}", reason=reason)
+        if name in self.label_rows_of:  # its label row is not used: say so, with the row
+            row = self.label_rows_of[name]
+            self.bad_labels.append(BadLabel(row.line, row.entry, name, "file", "rejected_file",
+                                            f"{name!r} was rejected ({reason}), so its label is not used"))  # fmt: skip
+
+    def outcome(self, name: str, outcome: str, clip_id: str | None, detail: str | None = None, **extra) -> None:
+        """Record what happened to one file: kept, remuxed, transcoded, skipped, duplicate or rejected."""
+        label = self.label_of.get(name) if outcome not in ("rejected", "duplicate") else None
+        self.outcomes[name] = {"file": name, "outcome": outcome, "clip_id": clip_id, "detail": detail,
+                               "command": label["command"] if label else None, **extra}  # fmt: skip
 
     def flush(self) -> None:
         if self.pending_rows:
@@ -411,13 +433,17 @@ class _Ingest:
         clips = self.ws.load_clips()
         existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
         tasks, task_files, seen = [], [], {}
-        # labelled files first, so that of two copies of one video the labelled one is kept
-        order = sorted(range(len(self.files)), key=lambda i: (self.names[i] not in self.label_of, self.names[i]))
+        name_of = dict(zip(self.files, self.names, strict=True))
+        # of two copies of one video keep the labelled one, then the shorter (original) name: `IMG_0412.MOV`,
+        # not `IMG_0412 copy.MOV`
+        names = self.names
+        order = sorted(range(len(self.files)), key=lambda i: (names[i] not in self.label_of, len(names[i]), names[i]))
         for path, name, (sha, reason, detail) in ((self.files[i], self.names[i], hashes[i]) for i in order):
             if sha is None:
                 self.reject(path, name, reason, detail)
             elif sha in existing and self.ws.resolve_video(existing[sha]) == path:
                 self.counts["skipped"] += 1
+                self.outcome(name, "skipped", clip_id_of(sha), "already ingested from this path")
                 if name in self.label_of:  # a rerun with a (new) sidecar relabels without decoding
                     self.counts["labels_applied"] += 1
                     relabelled = {**existing[sha], **self.label_of[name], "split": "self"}
@@ -425,11 +451,18 @@ class _Ingest:
                         self.pending_rows.append(relabelled)
             elif sha in existing or sha in seen:
                 first = existing[sha]["video_path"] if sha in existing else str(seen[sha])
+                kept = name_of.get(self.ws.resolve_video(existing[sha])) if sha in existing else name_of[seen[sha]]
                 self.duplicates.append({"file": name, "duplicate_of": first, "clip_id": clip_id_of(sha)})
                 self.counts["duplicates"] += 1
+                self.outcome(name, "duplicate", clip_id_of(sha), f"same bytes as {kept or first}",
+                             duplicate_of=first)  # fmt: skip
                 if name in self.label_of:
-                    row = self.label_rows_of[name]
-                    detail = f"{name!r} duplicates {first}; label that file instead"
+                    row, kept_row = self.label_rows_of[name], self.label_rows_of.get(kept)
+                    if kept_row is not None:
+                        where = f"line {kept_row.line}" if kept_row.line else f"entry {kept_row.entry}"
+                        detail = f"{name!r} has the same bytes as {kept!r}, which {where} labels; this row is not used"
+                    else:
+                        detail = f"{name!r} duplicates {first}; label that file instead"
                     self.bad_labels.append(BadLabel(row.line, row.entry, name, "file", "duplicate_file", detail))
             else:
                 seen[sha] = path
@@ -457,7 +490,9 @@ class _Ingest:
                     self.pending_rows.append(scan_to_row(clip_id, self.ws.stored_path(path), result, prefix,
                                                          self.label_of.get(name)))  # fmt: skip
                     self.counts["ingested"] += 1
-                    self.counts[f"copy_{video.playable_policy(result.info)}"] += 1
+                    policy = video.playable_policy(result.info)
+                    self.counts[f"copy_{policy}"] += 1
+                    self.outcome(name, _OUTCOMES[policy], clip_id, _copy_detail(result, policy), policy=policy)
                     self.counts["labels_applied"] += name in self.label_of
                 if len(self.pending_rows) >= FLUSH_EVERY or time.monotonic() - last_flush > 30:
                     self.flush()
@@ -501,6 +536,7 @@ class _Ingest:
             "rejected_by_reason": dict(Counter(r["reason"] for r in self.rejected)),
             "rejected_files": [{k: r[k] for k in ("file", "reason", "detail")} for r in self.rejected],
             "duplicate_files": self.duplicates,
+            "files": [self.outcomes[name] for name in self.names if name in self.outcomes],
             "splits": dict(Counter(mine["split"].to_pylist())),
             "playable_copies": {policy: self.counts[f"copy_{policy}"] for policy in ("keep", "remux", "transcode")},
             "labels": {
@@ -518,16 +554,42 @@ class _Ingest:
         return report
 
 
+_OUTCOMES = {"keep": "kept", "remux": "remuxed", "transcode": "transcoded"}
+
+
+def _copy_detail(scan: VideoScan, policy: str) -> str:
+    info = scan.info
+    if policy == "keep":
+        return f"{info.codec} {info.width}x{info.height}, plays as it is (linked)"
+    if policy == "remux":
+        return f"{info.codec} {info.width}x{info.height}, packets copied into a new {scan.media_file} (no re-encode)"
+    return f"{info.codec} {info.width}x{info.height} -> H.264 at {scan.media_fps:g} fps ({scan.media_file})"
+
+
+def _plural(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
 def print_report(report: dict) -> None:
-    """Print the counts of an ingest report, then each rejected file and bad label row."""
+    """Print the counts of an ingest report, then what happened to each file and each label row not used."""
     print(
-        f"{report['files_found']} files: {report['ingested']} ingested, {report['duplicates']} duplicates, "
-        f"{report['skipped']} skipped (already ingested), {report['rejected']} rejected"
+        f"{_plural(report['files_found'], 'file')}: {report['ingested']} ingested, "
+        f"{_plural(report['duplicates'], 'duplicate')}, {report['skipped']} skipped (already ingested), "
+        f"{report['rejected']} rejected"
     )
-    for row in report["rejected_files"]:
-        print(f"  rejected {row['file']}: {row['reason']} ({row['detail']})")
-    for row in report["duplicate_files"]:
-        print(f"  duplicate {row['file']} of {row['duplicate_of']}")
-    for row in report["labels"]["bad_rows"]:
+    for row in report["files"]:
+        label = f"; labelled {row['command']!r}" if row["command"] else ""
+        if row["outcome"] == "rejected":
+            print(f"  rejected {row['file']}: {row['detail']}")
+        elif row["outcome"] == "duplicate":
+            print(f"  duplicate {row['file']}: {row['detail']} (kept that one)")
+        else:
+            print(f"  {row['outcome']} {row['file']} as {row['clip_id']}: {row['detail']}{label}")
+    labels = report["labels"]
+    if labels["file"]:
+        unused = len(labels["bad_rows"])
+        rows = _plural(labels["rows"], "label row")
+        print(f"{labels['file']}: {rows}, {labels['applied']} applied, {unused} not used")
+    for row in labels["bad_rows"]:
         where = f"line {row['line']}" if row["line"] else f"entry {row['entry']}"
         print(f"  bad label {where} ({row['file']}): {row['reason']}: {row['detail']}")
