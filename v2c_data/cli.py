@@ -326,7 +326,8 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
               help="motion | something-else:PATH | hand-object:WEIGHTS | zero-shot:MODEL[,hand_threshold=0.3,"
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder)")
 @click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
-@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL or none.")
+@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the "
+              "newest `v2c learn` namer) or none.")
 @click.option("--action", type=EXISTING_FILE, help="TSM checkpoint (`v2c train`; scored over the workspace first) "
               "or action predictions Parquet (`v2c test-action`); default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")

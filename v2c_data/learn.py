@@ -866,3 +866,111 @@ def _write_run(ws: Workspace, paths: RunPaths, rows: list[dict], card: dict) -> 
 def _tsm_actions(ws: Workspace, settings: LearnSettings, reviewed: Reviewed, ids: list[str]):
     """Fine-tune the TSM on the reviewed clips and run it over every clip (the GPU / Ray path)."""
     raise LearnError("action model 'tsm' is not available yet")
+
+
+# ---- retraining in the background (v2c review --learn-every N) -------------------------------------------------
+class BackgroundLearner:
+    """Retrains after every ``every`` new journal rows, in a child process (``v2c learn``), one training at a time.
+
+    :meth:`notice` is called after a save has returned (never inside one) with the journal's head revision; it
+    only compares numbers and may start a thread that runs ``python -m v2c_data.cli learn WS`` and waits for it.
+    The child reads the journal on its own connection (WAL: it never blocks a save, and takes no write lock),
+    so saves go on while it trains. When it ends, ``on_done(card)`` is called (the app re-ranks its queue);
+    a failure is logged, kept in :meth:`status` for the page, and is not fatal: the next notice tries again.
+    """
+
+    def __init__(self, ws: Workspace, every: int, settings: LearnSettings = LearnSettings(), *, on_done=None,
+                 head_revision=None, timeout_s: float | None = 1800.0):  # fmt: skip
+        import logging
+        import threading
+
+        if every < 1:
+            raise LearnError(f"--learn-every must be at least 1, got {every}")
+        self.ws = ws
+        self.every = every
+        self.settings = settings
+        self.on_done = on_done
+        self.head_revision = head_revision  # callable: the journal's head now (to retrain again after a long one)
+        self.timeout_s = timeout_s
+        self.log = logging.getLogger("v2c.learn")
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        newest = model_card(ws, settings.run)
+        self.trained_revision = int((newest or {}).get("journal_revision") or 0)  # revision the last start saw
+        self.state = "idle"  # idle | training | failed
+        self.message: str | None = None
+        self.runs = 0
+        self.failures = 0
+
+    def _command(self) -> list[str]:
+        import sys
+
+        s = self.settings
+        command = [sys.executable, "-m", "v2c_data.cli", "learn", str(self.ws.root), "--run", s.run,
+                   "--action-model", s.action_model, "--seed", str(s.seed)]  # fmt: skip
+        for flag, value in (("--base", s.base), ("--embedder", s.embedder), ("--device", s.device)):
+            if value:
+                command += [flag, value]
+        return command
+
+    def notice(self, head_revision: int) -> bool:
+        """The journal is at ``head_revision``: start a training when ``every`` rows came since the last one
+        started and none is running. Returns whether one was started."""
+        import threading
+
+        with self._lock:
+            if self.state == "training" or head_revision - self.trained_revision < self.every:
+                return False
+            self.state, self.message = "training", f"training on the journal at revision {head_revision}"
+            self.trained_revision = head_revision
+            self._thread = threading.Thread(target=self._train, name="v2c-learn", daemon=True)
+            self._thread.start()
+            return True
+
+    def _train(self) -> None:
+        import subprocess
+
+        started = time.perf_counter()
+        try:
+            done = subprocess.run(self._command(), capture_output=True, text=True, timeout=self.timeout_s,
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+            failed = done.returncode != 0
+            why = (done.stderr or done.stdout or "").strip().splitlines()[-1:] if failed else []
+        except (OSError, subprocess.SubprocessError) as err:
+            failed, why = True, [f"{type(err).__name__}: {err}"]
+        seconds = time.perf_counter() - started
+        card = None if failed else model_card(self.ws, self.settings.run)
+        with self._lock:
+            self.runs += 1
+            if failed or card is None:
+                self.failures += 1
+                self.state = "failed"
+                self.message = f"retraining failed after {seconds:.0f} s: {(why or ['no model card written'])[0]}"
+                self.log.warning("v2c learn (background) failed: %s", self.message)
+            else:
+                self.state = "idle"
+                self.message = (f"model retrained on {card.get('decisions_used')} decisions (journal revision "
+                                f"{card.get('journal_revision')}) in {seconds:.0f} s; queue re-ranked")  # fmt: skip
+                self.log.info("v2c learn (background): %s", self.message)
+        if card is not None and self.on_done is not None:
+            try:
+                self.on_done(card)
+            except Exception as err:  # noqa: BLE001 - the loop must not take the app down
+                with self._lock:
+                    self.state, self.message = "failed", f"re-ranking after retraining failed: {err}"
+                self.log.warning("v2c learn (background): %s", self.message)
+        if self.head_revision is not None and card is not None:
+            self.notice(int(self.head_revision()))  # decisions that came while it trained
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for a training in progress (tests, shutdown); True when none is running afterwards."""
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+        return self.state != "training"
+
+    def status(self) -> dict:
+        """For the page: ``state`` (idle | training | failed), ``message``, ``every``, ``trained_revision``."""
+        with self._lock:
+            return {"state": self.state, "message": self.message, "every": self.every, "runs": self.runs,
+                    "trained_revision": self.trained_revision, "failures": self.failures}  # fmt: skip

@@ -579,6 +579,12 @@ def predict(
     """
     ws = Workspace.open(workspace)
     paths = RunPaths.of(ws, settings.run)
+    if settings.namer == "learned":  # the closed loop's newest namer (v2c learn), by its file
+        from dataclasses import replace
+
+        from v2c_data.learn import learned_namer_path
+
+        settings = replace(settings, namer=f"learned:{learned_namer_path(ws)}")
     if _executor(settings).kind == "ray":  # a wrong --executor / --ray-address is refused before anything is written
         from v2c_data.run import connect_ray
 
@@ -602,7 +608,7 @@ def _run_settings(settings: PredictSettings) -> dict:
     return {
         **settings.identity(),
         "detector_settings": detector.settings(),
-        "prompt": None if settings.namer is None or settings.namer.startswith("clip:") else _prompt(),
+        "prompt": None if settings.namer is None or settings.namer.startswith(("clip:", "learned:")) else _prompt(),
         "v2c_version": __version__,
         "schema_version": schema.SCHEMA_VERSION,
     }

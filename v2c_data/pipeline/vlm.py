@@ -6,6 +6,9 @@ folder (e.g. ``llava-hf/llava-1.5-7b-hf``), loaded with ``AutoModelForImageTextT
 chat template; crops go in batches with left padding, decoding is greedy with a few new tokens, and the
 answer text is kept raw (the pipeline normalises it with :func:`v2c_data.objects.normalize`).
 
+``learned:PATH``: the closed loop's namer (``WS/learn/RUN/namer.npz`` of ``v2c learn``; ``v2c predict --namer
+learned`` takes the newest): the offline image embedding of each crop against the names reviewers gave.
+
 ``clip:MODEL``: the ablation "w/o VLM": transformers' zero-shot image classification over the
 categories of ``annotations/objects.yaml``; the answer is the best category.
 
@@ -170,6 +173,10 @@ def load_namer(spec: str | None) -> Namer | None:
     if spec is None or spec == "none":
         return None
     kind, sep, model = spec.partition(":")
+    if sep and kind == "learned":  # v2c learn's namer file (``v2c predict --namer learned`` resolves the newest)
+        from v2c_data.learn import LearnedNamer
+
+        return LearnedNamer(model)
     if sep and kind in ("clip", "vlm"):
         if not model:
             raise NamerError(f"namer {spec!r} needs a model: {kind}:MODEL (a hub id or a local folder)")

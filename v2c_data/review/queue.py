@@ -14,6 +14,9 @@ label is no confidence, so a run without model scores falls back to id order, an
 says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the SSv2
 label-derived one (both present).
 
+The closed loop (:mod:`v2c_data.learn`): the newest run written by ``v2c learn`` is preferred to any other run,
+and its score is the whole proposal's confidence (the action score times the learned namer's name scores).
+
 The default queue (no split and no status filter) holds reviewable clips only: ``excluded`` clips and
 ``rejected`` ones are shown only when the split or status filter names them. Status ``conflict`` lists
 clips whose effective decision was saved from a stale view. Two status filters are modes of team review
@@ -53,6 +56,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from v2c_data.errors import V2CError
+from v2c_data.learn import latest_learned_run, proposal_confidence
 from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.agreement import adjudicate_set, double_review_sample, journal_frame, judgements
 from v2c_data.review.store import DECISIONS, ReviewStore
@@ -96,6 +100,19 @@ class QueueFilter:
     reviewer: str | None = None  # whose ``second_review`` queue (each reviewer's is their own)
 
 
+def _confidence(predictions: pa.Table, action_score: np.ndarray) -> np.ndarray:
+    """A model's confidence in each proposed command: the action score times the namer's scores where it gives
+    them (a learned run's ``object_selection.score``, ``target_selection.score``; see :mod:`v2c_data.learn`)."""
+    parts = []
+    for column in ("object_selection", "target_selection"):
+        values = predictions[column] if column in predictions.column_names else None
+        if values is None or "score" not in [f.name for f in values.type]:
+            parts.append(np.full(len(action_score), np.nan))
+            continue
+        parts.append(pc.struct_field(values, "score").to_numpy(zero_copy_only=False).astype(float))
+    return proposal_confidence(action_score, *parts)
+
+
 def _strings(column: pa.ChunkedArray) -> np.ndarray:
     return np.asarray(column.to_pylist(), dtype=object)
 
@@ -128,7 +145,7 @@ class ReviewQueue:
         self._object_set = _strings(self.clips["object_set"])
         self._filter_codes = {name: _codes(getattr(self, f"_{name}")) for name in ("split", "primitive", "object_set")}
         label_command = _strings(self.clips["command"])
-        newest = latest_run(ws)
+        newest = latest_learned_run(ws) or latest_run(ws)  # the closed loop's newest model wins (v2c learn)
         self.run_path = Path(run) if run is not None else (newest.path if newest else None)
         self.predictions, pred_rows = self._load_predictions(ids)
         n = len(ids)
@@ -146,7 +163,7 @@ class ReviewQueue:
             self._score_source[has_pred] = source[pred_rows[has_pred]]
             from_model = has_pred.copy()
             from_model[has_pred] = source[pred_rows[has_pred]] == MODEL_SCORE_SOURCE
-            self._score[from_model] = score[pred_rows[from_model]]
+            self._score[from_model] = _confidence(self.predictions, score)[pred_rows[from_model]]
             pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
         self._no_model_scores = None  # what order_note says when no clip has a model score
         if not np.isfinite(self._score).any():

@@ -1,0 +1,207 @@
+"""The closed loop on the sample: a simulated reviewer replays the labels in queue order, the loop retrains every K.
+
+It builds the bundled sample (``v2c sample`` with ``--seed``, ``v2c ssv2 build``, ``v2c predict``: the base run with
+the crops), then for each order (``uncertainty``, the loop's; ``id``, the baseline) starts a fresh journal and
+replays: take the first unreviewed clip of the review queue (:class:`ReviewQueue`, the order the page uses) that
+has a label, record the label's fields (accepted when the proposal shown was the label's command, else corrected),
+and every K decisions run ``v2c learn`` (:func:`v2c_data.learn.learn`), which re-ranks the queue. After each
+training it scores the proposals on the labelled clips **not yet reviewed**: action, object and whole-command
+accuracy, the mean confidence of right and wrong proposals, and how many of the wrong proposals the first 20% of
+the remaining queue holds in uncertainty order against id order.
+
+Figures (targets of issue 20 at half of the labelled clips reviewed, uncertainty order):
+  action_accuracy_at_half, object_accuracy_at_half (>= 0.6 each; chance 0.1), command_accuracy_at_half;
+  confidence_right_vs_wrong (ratio > 1: mistakes scored lower); errors_in_first_20pct (uncertainty vs id order,
+  >= 1.5x); corrections_per_100_clips (uncertainty order vs id order); learn_seconds (a retrain, CPU).
+``--png`` draws the accuracy curves against the number of clips reviewed (the README's figure).
+
+    python benchmarks/bench_loop.py --png benchmarks/figures/loop.png      # the sample, seed 0, K = 5
+    python benchmarks/bench_loop.py --seed 7                               # a held-out simulation
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import Report, make_parser  # noqa: E402
+
+from v2c_data.learn import LearnSettings, learn  # noqa: E402
+from v2c_data.pipeline.predict import PredictSettings, predict  # noqa: E402
+from v2c_data.pipeline.runs import RunPaths, load_predictions  # noqa: E402
+from v2c_data.review.queue import QueueFilter, ReviewQueue  # noqa: E402
+from v2c_data.review.store import ReviewStore  # noqa: E402
+from v2c_data.sample import write_sample  # noqa: E402
+from v2c_data.ssv2 import build_ssv2  # noqa: E402
+from v2c_data.workspace import Workspace  # noqa: E402
+
+FIRST_SHARE = 0.2  # "the first 20% of the queue"
+
+
+def build_workspace(root: Path, seed: int, smoke: bool) -> Workspace:
+    sizes = {"num_train": 8, "num_validation": 4, "num_test": 1} if smoke else {}
+    paths = write_sample(root, seed=seed, **sizes)
+    build_ssv2(workspace=root, labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,
+               videos=paths.videos)  # fmt: skip
+    predict(root, PredictSettings(run="default", jobs=2), progress=False)
+    return Workspace.open(root)
+
+
+def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, dict]) -> dict:
+    """Accuracy of the proposals on the ``pending`` labelled clips, their confidence, the errors the first 20%
+    of the remaining queue holds by confidence (uncertainty) and by clip id."""
+    if not pending:
+        return {}
+    right_action, right_object, right_command, confidence = [], [], [], []
+    for clip_id in pending:
+        clip, pred = clips[clip_id], predictions.get(clip_id) or {}
+        right_action.append(pred.get("action") == clip["primitive"])
+        right_object.append(pred.get("object") == clip["object"])
+        right_command.append(pred.get("command") == clip["command"])
+        score = pred.get("action_score")
+        for role in ("object", "target"):
+            name_score = (pred.get(f"{role}_selection") or {}).get("score")
+            if score is not None and name_score is not None and not math.isnan(name_score):
+                score *= name_score
+        confidence.append(-1.0 if score is None or pred.get("command") is None else float(score))
+    wrong = ~np.asarray(right_command)
+    confidence = np.asarray(confidence)
+    first = max(1, math.ceil(FIRST_SHARE * len(pending)))
+    by_uncertainty = np.argsort(confidence, kind="stable")[:first]
+    by_id = np.argsort(np.asarray(pending), kind="stable")[:first]
+    return {
+        "action": float(np.mean(right_action)),
+        "object": float(np.mean(right_object)),
+        "command": float(np.mean(right_command)),
+        "confidence_right": float(confidence[~wrong].mean()) if (~wrong).any() else None,
+        "confidence_wrong": float(confidence[wrong].mean()) if wrong.any() else None,
+        "errors_first_uncertainty": int(wrong[by_uncertainty].sum()),
+        "errors_first_id": int(wrong[by_id].sum()),
+    }
+
+
+def replay(ws: Workspace, order: str, every: int, seed: int) -> dict:
+    """One simulated review of every labelled clip in ``order``; retrain every ``every`` decisions."""
+    for path in (ws.review_db_path, *ws.root.glob("review.sqlite-*")):
+        path.unlink(missing_ok=True)
+    learned = RunPaths.of(ws, "learned")
+    for path in (learned.table, learned.settings):
+        path.unlink(missing_ok=True)
+    clips = {c["clip_id"]: c for c in ws.load_clips().to_pylist() if c.get("command") and c.get("split") != "excluded"}
+    half = len(clips) // 2
+    points, corrections, learn_seconds = [], 0, []
+    reviewed: list[str] = []
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        predictions = {r["clip_id"]: r for r in queue.predictions.to_pylist()} if queue.run_path else {}
+        pending_filter = QueueFilter(status="unreviewed", order=order)
+        while len(reviewed) < len(clips):
+            clip_id = next(c for c in queue.ids(pending_filter) if c in clips)
+            clip = clips[clip_id]
+            shown = (predictions.get(clip_id) or {}).get("command")
+            status = "accepted" if shown == clip["command"] else "corrected"
+            corrections += status == "corrected"
+            store.record(clip_id, "simulated", status, action=clip["primitive"], object=clip["object"],
+                         preposition=clip["preposition"], target=clip["target"], confirm_new=True)  # fmt: skip
+            reviewed.append(clip_id)
+            n = len(reviewed)
+            if n >= 2 and (n % every == 0 or n == half) and n < len(clips):
+                started = time.perf_counter()
+                learn(ws, LearnSettings(seed=seed))
+                learn_seconds.append(time.perf_counter() - started)
+                queue = ReviewQueue(ws, store)  # re-ranked by the new model
+                predictions = {r["clip_id"]: r for r in load_predictions(ws, "learned").to_pylist()}
+                pending = sorted(set(clips) - set(reviewed))
+                points.append({"reviewed": n, **_score(clips, pending, predictions)})
+    return {"order": order, "clips": len(clips), "half": half, "points": points, "corrections": corrections,
+            "learn_seconds": learn_seconds}  # fmt: skip
+
+
+def draw(results: dict[str, dict], path: Path, seed: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    colours = {"action": "tab:blue", "object": "tab:orange", "command": "tab:green"}
+    for order, style in (("uncertainty", "-"), ("id", "--")):
+        points = results[order]["points"]
+        x = [p["reviewed"] for p in points]
+        for part, colour in colours.items():
+            ax.plot(x, [p[part] for p in points], style, color=colour, marker="o" if style == "-" else None,
+                    markersize=3, label=f"{part} ({order} order)")  # fmt: skip
+    half = results["uncertainty"]["half"]
+    ax.axvline(half, color="grey", lw=0.8, ls=":")
+    ax.axhline(0.6, color="grey", lw=0.8, ls=":")
+    ax.text(half, 0.02, " half reviewed", color="grey", fontsize=8)
+    ax.set_xlabel("labelled clips reviewed (simulated reviewer, retrain every K)")
+    ax.set_ylabel("accuracy on clips not yet reviewed")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"v2c learn on the sample (seed {seed}): proposals get better as reviews come in", fontsize=10)
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def at_half(result: dict) -> dict:
+    return next((p for p in result["points"] if p["reviewed"] == result["half"]), result["points"][-1])
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--seed", type=int, default=0, help="sample and learning seed (another seed: a held-out run)")
+    parser.add_argument("--every", type=int, default=5, help="retrain every K decisions")
+    parser.add_argument("--workspace", type=Path, help="keep the workspace here (default: a temporary folder)")
+    parser.add_argument("--png", type=Path, help="write the accuracy curves here")
+    args = parser.parse_args()
+    if args.smoke:
+        args.every = 3
+    report = Report("loop", args)
+    root = args.workspace or Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    try:
+        ws = build_workspace(root, args.seed, args.smoke)
+        results = {order: replay(ws, order, args.every, args.seed) for order in ("uncertainty", "id")}
+    finally:
+        if args.workspace is None:
+            shutil.rmtree(root, ignore_errors=True)
+    loop, base = results["uncertainty"], results["id"]
+    half, half_id = at_half(loop), at_half(base)
+    report.add("action_accuracy_at_half", half["action"], unit="", baseline=half_id["action"],
+               baseline_name="id order", target=">= 0.6", note=f"{loop['half']} of {loop['clips']} reviewed")
+    report.add("object_accuracy_at_half", half["object"], unit="", baseline=half_id["object"],
+               baseline_name="id order", target=">= 0.6")
+    report.add("command_accuracy_at_half", half["command"], unit="", baseline=half_id["command"],
+               baseline_name="id order")  # fmt: skip
+    if half.get("confidence_right") is not None and half.get("confidence_wrong") is not None:
+        report.add("confidence_right_vs_wrong", half["confidence_right"], unit="", baseline=half["confidence_wrong"],
+                   baseline_name="wrong proposals", target="ratio > 1")  # fmt: skip
+    first_u = sum(p["errors_first_uncertainty"] for p in loop["points"] if "action" in p)
+    first_id = sum(p["errors_first_id"] for p in loop["points"] if "action" in p)
+    report.add("errors_in_first_20pct", first_u, unit="errors", baseline=first_id, baseline_name="id order",
+               target=">= 1.5x", note="summed over every retrain")  # fmt: skip
+    report.add("errors_in_first_20pct_at_half", half["errors_first_uncertainty"], unit="errors",
+               baseline=half["errors_first_id"], baseline_name="id order", target=">= 1.5x")  # fmt: skip
+    report.add("corrections_per_100_clips", 100 * loop["corrections"] / loop["clips"], unit="",
+               baseline=100 * base["corrections"] / base["clips"], baseline_name="id order")  # fmt: skip
+    seconds = loop["learn_seconds"] + base["learn_seconds"]
+    report.add("learn_seconds", float(np.median(seconds)), unit="s", baseline=float(np.max(seconds)),
+               baseline_name="slowest (the first: embeds every clip)", target="< 300 s on CPU")  # fmt: skip
+    if args.png:
+        draw(results, args.png, args.seed)
+        print(f"curve written to {args.png}")
+    report.finish()
+
+
+if __name__ == "__main__":
+    main()
