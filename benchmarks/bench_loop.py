@@ -46,6 +46,9 @@ FIRST_SHARE = 0.2  # "the first 20% of the queue"
 
 
 def build_workspace(root: Path, seed: int, smoke: bool) -> Workspace:
+    """The sample, built and pre-annotated in ``root``; a ``--workspace`` that has its base run is reused as it is."""
+    if (root / "workspace.json").is_file() and (root / "predictions" / "default.parquet").is_file():
+        return Workspace.open(root)
     sizes = {"num_train": 8, "num_validation": 4, "num_test": 1} if smoke else {}
     paths = write_sample(root, seed=seed, **sizes)
     build_ssv2(workspace=root, labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,

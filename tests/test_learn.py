@@ -213,3 +213,20 @@ def test_a_failed_retrain_is_shown_and_not_fatal(workspace):
     assert status["state"] == "failed" and "no such run" in status["message"] and status["failures"] == 1
     assert learner.notice(10**6 + 1)  # it tries again on the next decisions
     learner.wait(600)
+
+
+@pytest.mark.slow
+def test_the_tsm_path_fine_tunes_on_the_reviewed_clips_and_scores_every_clip(workspace):
+    """``--action-model tsm``: the real TSM (random backbone here, tiny input) through train and test-action."""
+    card = learn(workspace, LearnSettings(run="tsm", action_model="tsm", tsm_epochs=1, tsm_segments=2, tsm_crop=32,
+                                          device="cpu"))  # fmt: skip
+    assert card["action_model"]["kind"] == "tsm" and card["action_model"]["epochs"] == 1
+    assert card["command_cv_accuracy"] is None  # trained on every reviewed clip: nothing held out
+    rows = load_predictions(workspace, "tsm").to_pylist()
+    with_video = [r for r in rows if r["action_source"] == "model"]
+    assert with_video and all(r["action_topk"] and 0 <= r["action_score"] <= 1 for r in with_video)
+    exported = pq.read_table(workspace.root / "learn" / "tsm" / "export" / "train.parquet").to_pylist()
+    counts = {}
+    for row in exported:
+        counts[row["action"]] = counts.get(row["action"], 0) + 1
+    assert max(counts.values()) - min(counts.values()) <= max(card["action_model"]["classes"].values()) // 2 + 1

@@ -16,16 +16,14 @@ reviewers confirmed as new is a class from the next training on). The score of a
 on the reviewed crops (a crop whose name no other crop has must come out "unknown"), so the score is calibrated:
 a crop unlike every class scores low.
 
-**Action model** (state the choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM): per
-clip, :data:`NUM_FRAMES` frames embedded by the same frozen network give the appearance (the mean embedding)
-and the motion (where the feature map changes between consecutive frames, a coarse grid per step, in time
-order); the base run's selected object track adds its normalised path and box shape. A multinomial logistic
-regression, class-balanced (each class weighs the same in the loss, the convex equivalent of class-balanced
-sampling), standardised features, its L2 strength picked by cross-validation. Trains in seconds once the
-features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes
-the TSM instead (:mod:`v2c_data.train` on the reviewed clips, then ``v2c test-action``'s model stage over every
-clip, on the run executor: a GPU or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the
-label primitive (no action learning).
+**Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
+:mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
+of the clip, and the base run's object track, into a class-balanced logistic regression whose L2 strength is
+picked by cross-validation. Trains in seconds once the features are cached (``WS/learn/cache/``); the first run
+embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead (:func:`v2c_data.action.head.tsm_topk`:
+:mod:`v2c_data.action.train` on the reviewed clips, class-balanced by repeating the rarer classes, then
+``v2c test-action``'s model stage over every clip on the run executor: a GPU, or Ray's model actors at SSv2
+scale). ``action_model="label"`` copies the label primitive (no action learning).
 
 Deterministic for a seed: the folds, the solver and the feature order depend on nothing else.
 
@@ -35,7 +33,6 @@ the review queue uses them.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -47,17 +44,15 @@ from pathlib import Path
 import numpy as np
 
 from v2c_data import commands, schema
+from v2c_data.action.head import FRAME_SIZE, MOTION_GRID, NUM_FRAMES, ActionHead, clip_features, track_features
 from v2c_data.errors import V2CError
+from v2c_data.pipeline.embed import FeatureCache, LazyEmbedder
 from v2c_data.pipeline.runs import RunInfo, RunPaths, list_runs, load_predictions, load_run_settings, run_info
 from v2c_data.workspace import Workspace, write_json_atomic
 
 LEARNED_KIND = "learned"
 """``RUN.json`` ``kind`` of a run written by :func:`learn`."""
 DEFAULT_RUN = "learned"
-NUM_FRAMES = 8  # frames per clip for the action features
-FRAME_SIZE = 160  # px: the frozen network's input for action frames (a 5 x 5 feature map)
-MOTION_GRID = 3  # the feature-change map of a step is pooled to MOTION_GRID x MOTION_GRID
-ACTION_C_GRID = (0.01, 0.1, 1.0)  # L2 strengths tried (inverse), picked by cross-validation
 TEMPERATURES = (0.02, 0.03, 0.05, 0.08, 0.12)
 UNKNOWN_BIASES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # cosine similarity below which "unknown" wins
 MIN_DECISIONS = 2  # reviewed clips needed before anything is learned
@@ -214,82 +209,6 @@ def base_run(ws: Workspace, name: str | None) -> str:
 
 
 # ---- features (cached) -----------------------------------------------------------------------------------
-class LazyEmbedder:
-    """The embedder of ``spec``, loaded (torch imported) only when a feature is not in the cache yet.
-
-    ``key`` identifies the model for the caches: the spec, and for a weights file its size and mtime.
-    """
-
-    def __init__(self, spec: str | None, device: str | None):
-        self.spec, self.device = spec, device
-        self._loaded = None
-        text = spec or "mobilenetv2"
-        weights = None
-        if text == "mobilenetv2":
-            from v2c_data.pipeline.embed import deep_sort_weights
-
-            weights = deep_sort_weights()
-        else:
-            tail = text.rpartition(":")[2]
-            weights = Path(tail) if tail and Path(tail).exists() else None
-        stamp = ""
-        if weights is not None and weights.is_file():
-            stat = weights.stat()
-            stamp = f":{stat.st_size}:{stat.st_mtime_ns}"
-        self.key = text + stamp
-
-    def get(self):
-        if self._loaded is None:
-            from v2c_data.pipeline.embed import load_embedder
-
-            self._loaded = load_embedder(self.spec, self.device)
-        return self._loaded
-
-    @property
-    def loaded(self) -> bool:
-        return self._loaded is not None
-
-
-class FeatureCache:
-    """Vectors by key in ``WS/learn/cache/KIND-<embedder hash>.npz``; keys include the file's size and mtime."""
-
-    def __init__(self, ws: Workspace, kind: str, embedder_key: str):
-        digest = hashlib.sha256(embedder_key.encode()).hexdigest()[:12]
-        self.path = ws.root / "learn" / "cache" / f"{kind}-{digest}.npz"
-        self.values: dict[str, np.ndarray] = {}
-        if self.path.is_file():
-            try:
-                with np.load(self.path, allow_pickle=False) as data:
-                    keys = [str(k) for k in data["keys"]]
-                    self.values = dict(zip(keys, data["values"], strict=True))
-            except (OSError, ValueError, KeyError):
-                self.values = {}  # a damaged cache is recomputed
-        self.dirty = False
-
-    @staticmethod
-    def key(path: Path, extra: str = "") -> str:
-        stat = path.stat()
-        return f"{path}:{stat.st_size}:{stat.st_mtime_ns}{extra}"
-
-    def get(self, key: str) -> np.ndarray | None:
-        return self.values.get(key)
-
-    def put(self, key: str, value: np.ndarray) -> None:
-        self.values[key] = np.asarray(value, np.float32)
-        self.dirty = True
-
-    def save(self) -> None:
-        if not self.dirty or not self.values:
-            return
-        from v2c_data.workspace import atomic_path
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        keys = sorted(self.values)
-        with atomic_path(self.path) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, keys=np.asarray(keys), values=np.stack([self.values[k] for k in keys]))
-        self.dirty = False
-
-
 def _read_rgb(path: Path) -> np.ndarray | None:
     import cv2
 
@@ -320,7 +239,7 @@ def namer_vectors(embeddings: np.ndarray, histograms: np.ndarray) -> np.ndarray:
 def crop_features(ws: Workspace, embedder: LazyEmbedder, crop_paths: list[str | None]) -> np.ndarray:
     """:func:`namer_vectors` of crops (paths relative to WS/media), embeddings cached; NaN rows where a crop
     is missing or unreadable."""
-    cache = FeatureCache(ws, "crops", embedder.key)
+    cache = FeatureCache(ws.root / "learn" / "cache", "crops", embedder.key)
     embeddings: list[np.ndarray | None] = [None] * len(crop_paths)
     histograms = np.full((len(crop_paths), HUE_BINS * SATURATION_BINS), np.nan, np.float32)
     todo: list[tuple[int, str, np.ndarray]] = []
@@ -332,7 +251,7 @@ def crop_features(ws: Workspace, embedder: LazyEmbedder, crop_paths: list[str | 
         if image is None or min(image.shape[:2]) < 2:
             continue
         histograms[i] = colour_histogram(image)
-        key = FeatureCache.key(path)
+        key = FeatureCache.key(path, ws.root)
         found = cache.get(key)
         if found is not None:
             embeddings[i] = found
@@ -349,103 +268,6 @@ def crop_features(ws: Workspace, embedder: LazyEmbedder, crop_paths: list[str | 
         return np.full((len(crop_paths), 1 + HUE_BINS * SATURATION_BINS), np.nan, np.float32)
     stacked = np.stack([e if e is not None else np.full(dim, np.nan, np.float32) for e in embeddings])
     return namer_vectors(stacked, histograms)
-
-
-def _frame_features(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
-    """Motion of a clip's sampled frames: where the frozen feature map changes between consecutive frames (a
-    grid per step, normalised to sum 1, so it says where, not how much)."""
-    import torch
-
-    size = FRAME_SIZE
-    mean = np.asarray((0.485, 0.456, 0.406), np.float32) * 255
-    std = np.asarray((0.229, 0.224, 0.225), np.float32) * 255
-    import cv2
-
-    batch = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames_rgb])
-    batch = ((batch.astype(np.float32) - mean) / std).transpose(0, 3, 1, 2)
-    with torch.no_grad():
-        tensor = torch.from_numpy(np.ascontiguousarray(batch)).to(device)
-        maps = embedder_module(tensor.contiguous(memory_format=torch.channels_last)).float()  # (T, C, h, w)
-        change = (maps[1:] - maps[:-1]).pow(2).mean(1, keepdim=True).sqrt()  # (T-1, 1, h, w)
-        grid = torch.nn.functional.adaptive_avg_pool2d(change, MOTION_GRID).flatten(1)  # (T-1, g*g)
-        grid = grid / grid.sum(1, keepdim=True).clamp_min(1e-6)  # where it changed, not how much
-    return grid.flatten().cpu().numpy().astype(np.float32)
-
-
-def _sample_frames(path: Path, num: int) -> np.ndarray | None:
-    from v2c_data.video import read_frames
-
-    try:
-        frames = read_frames(path)
-    except OSError:
-        return None
-    if not len(frames):
-        return None
-    index = np.linspace(0, len(frames) - 1, num).round().astype(int)
-    return np.ascontiguousarray(frames[index][..., ::-1])
-
-
-MOTION_DIM = (NUM_FRAMES - 1) * MOTION_GRID * MOTION_GRID
-
-
-def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | None]) -> np.ndarray:
-    """Frozen-network motion features of each clip's video (:data:`MOTION_DIM`; NaN rows where the video cannot
-    be read), cached per video file."""
-    key_extra = f":{NUM_FRAMES}:{FRAME_SIZE}:{MOTION_GRID}:motion"
-    cache = FeatureCache(ws, "clips", embedder.key + key_extra)
-    out = np.full((len(videos), MOTION_DIM), np.nan, np.float32)
-    for i, path in enumerate(videos):
-        if path is None or not path.is_file():
-            continue
-        key = FeatureCache.key(path)
-        found = cache.get(key)
-        if found is None:
-            frames = _sample_frames(path, NUM_FRAMES)
-            if frames is None:
-                continue
-            model = embedder.get()
-            features_module = getattr(getattr(model, "module", None), "features", None)
-            if features_module is None:
-                raise LearnError(f"embedder {model.name}: the action head needs a convolutional feature map "
-                                 "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
-            found = _frame_features(features_module, frames, model.device)
-            cache.put(key, found)
-        out[i] = found
-    cache.save()
-    return out
-
-
-TRACK_POINTS = NUM_FRAMES
-
-
-def track_features(prediction: dict | None) -> np.ndarray:
-    """The selected object's path (centre relative to its start, in frame heights) and box shape over time,
-    at :data:`TRACK_POINTS` times; zeros and a 0 flag when the base run selected no object."""
-    dim = 4 * TRACK_POINTS + 2
-    out = np.zeros(dim, np.float32)
-    selection = (prediction or {}).get("object_selection")
-    tracks = (prediction or {}).get("tracks") or []
-    if not selection:
-        return out
-    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
-    if track is None or not track.get("frame_index"):
-        return out
-    frames = np.asarray(track["frame_index"], float)
-    boxes = np.asarray(track["xyxy"], float)
-    height = float((prediction or {}).get("height") or 240)
-    total = float((prediction or {}).get("num_frames") or frames.max() + 1)
-    times = np.linspace(0, total - 1, TRACK_POINTS)
-    cx = np.interp(times, frames, (boxes[:, 0] + boxes[:, 2]) / 2)
-    cy = np.interp(times, frames, (boxes[:, 1] + boxes[:, 3]) / 2)
-    w = np.interp(times, frames, boxes[:, 2] - boxes[:, 0])
-    h = np.interp(times, frames, boxes[:, 3] - boxes[:, 1])
-    out[:TRACK_POINTS] = (cx - cx[0]) / height
-    out[TRACK_POINTS : 2 * TRACK_POINTS] = (cy - cy[0]) / height
-    out[2 * TRACK_POINTS : 3 * TRACK_POINTS] = np.log(np.maximum(w, 1) / max(w[0], 1))
-    out[3 * TRACK_POINTS : 4 * TRACK_POINTS] = np.log(np.maximum(h, 1) / max(h[0], 1))
-    out[-2] = 1.0
-    out[-1] = 1.0 if (prediction or {}).get("target_selection") else 0.0
-    return out
 
 
 # ---- the namer ---------------------------------------------------------------------------------------------
@@ -586,68 +408,6 @@ def learned_namer_path(workspace: str | os.PathLike | Workspace, run: str | None
     return path
 
 
-# ---- the action head ------------------------------------------------------------------------------------
-def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
-    order = np.random.default_rng(seed).permutation(n)
-    return [order[i::k] for i in range(min(k, n))]
-
-
-def _fit_head(x: np.ndarray, y: np.ndarray, c: float, seed: int):
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-
-    model = make_pipeline(StandardScaler(), LogisticRegression(C=c, class_weight="balanced", max_iter=2000,
-                                                               random_state=seed))  # fmt: skip
-    model.fit(x, y)
-    return model
-
-
-class ActionHead:
-    """Class-balanced logistic regression on the action features (see the module docstring)."""
-
-    def __init__(self, model, classes: list[str]):
-        self.model = model
-        self.classes = classes
-
-    @classmethod
-    def fit(cls, x: np.ndarray, actions: list[str], folds: int, seed: int) -> tuple[ActionHead | None, dict]:
-        classes = sorted(set(actions))
-        y = np.array([classes.index(a) for a in actions])
-        report: dict = {"classes": dict(sorted(Counter(actions).items()))}
-        if len(classes) == 1:
-            return cls(None, classes), {**report, "cv_accuracy": None, "cv_predictions": [classes[0]] * len(y)}
-        best = None
-        splits = _folds(len(y), folds, seed)
-        for c in ACTION_C_GRID:
-            pred = np.empty(len(y), dtype=object)
-            for test in splits:
-                train = np.setdiff1d(np.arange(len(y)), test)
-                if len(set(y[train])) < 2:
-                    pred[test] = classes[int(np.bincount(y[train]).argmax())] if len(train) else classes[0]
-                    continue
-                model = _fit_head(x[train], y[train], c, seed)
-                pred[test] = [classes[int(model.classes_[k])] for k in model.predict_proba(x[test]).argmax(1)]
-            accuracy = float(np.mean([p == a for p, a in zip(pred, actions, strict=True)]))
-            if best is None or accuracy > best[0] + 1e-9:
-                best = (accuracy, c, pred.tolist())
-        accuracy, c, predictions = best
-        report |= {"cv_accuracy": round(accuracy, 4), "C": c, "cv_predictions": predictions, "folds": len(splits)}
-        return cls(_fit_head(x, y, c, seed), classes), report
-
-    def predict(self, x: np.ndarray) -> list[list[tuple[str, float]]]:
-        """Per row, every known action with its probability, best first."""
-        if self.model is None:
-            return [[(self.classes[0], 1.0)] for _ in range(len(x))]
-        p = self.model.predict_proba(x)
-        names = [self.classes[int(k)] for k in self.model.classes_]
-        out = []
-        for row in p:
-            order = np.argsort(-row, kind="stable")
-            out.append([(names[k], float(row[k])) for k in order])
-        return out
-
-
 # ---- learn ------------------------------------------------------------------------------------------------
 def _clean(x: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(x), 0.0, x)
@@ -757,8 +517,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         if clip is None:
             continue
         action = cv_action.get(clip_id) or (clip.get("primitive") if settings.action_model == "label" else None)
-        if settings.action_model == "tsm":
-            action = (topk_of.get(clip_id) or [(None, 0)])[0][0]
+        if settings.action_model == "tsm":  # trained on every reviewed clip: no held-out action to score
+            command_hits = []
+            break
         composed = _compose(action, loo_names.get((clip_id, "object")), loo_names.get((clip_id, "target")),
                             clip.get("primitive"), clip.get("preposition"))  # fmt: skip
         command_hits.append(composed is not None and composed.text == decision["command"])
@@ -865,7 +626,13 @@ def _write_run(ws: Workspace, paths: RunPaths, rows: list[dict], card: dict) -> 
 
 def _tsm_actions(ws: Workspace, settings: LearnSettings, reviewed: Reviewed, ids: list[str]):
     """Fine-tune the TSM on the reviewed clips and run it over every clip (the GPU / Ray path)."""
-    raise LearnError("action model 'tsm' is not available yet")
+    from v2c_data.action.head import tsm_topk
+
+    actions = {clip_id: d["action"] for clip_id, d in reviewed.decisions.items()}
+    return tsm_topk(ws, actions, ws.root / "learn" / settings.run, epochs=settings.tsm_epochs,
+                    num_segments=settings.tsm_segments, crop_size=settings.tsm_crop,
+                    pretrained=settings.tsm_pretrained, device=settings.device, seed=settings.seed,
+                    executor=settings.executor, ray_address=settings.ray_address)  # fmt: skip
 
 
 # ---- retraining in the background (v2c review --learn-every N) -------------------------------------------------

@@ -30,6 +30,7 @@ v2c_data.pipeline.embed.EmbedError: embedder 'nothing:here': expected mobilenetv
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import re
 from collections.abc import Sequence
@@ -335,3 +336,84 @@ def load_embedder(spec: str | None = None, device: str | None = None, batch_size
     raise EmbedError(
         f"embedder {text!r}: expected mobilenetv2[:PATH], torchvision:ARCH:PATH, hf:NAME_OR_FOLDER or a model folder"
     )
+
+
+# ---- cached use (v2c learn) ---------------------------------------------------------------------------
+class LazyEmbedder:
+    """The embedder of ``spec``, loaded (torch imported) only when a feature is not in the cache yet.
+
+    ``key`` identifies the model for the caches: the spec, and for a weights file its size and mtime.
+    """
+
+    def __init__(self, spec: str | None, device: str | None):
+        self.spec, self.device = spec, device
+        self._loaded = None
+        text = spec or "mobilenetv2"
+        weights = None
+        if text == "mobilenetv2":
+            weights = deep_sort_weights()
+        else:
+            tail = text.rpartition(":")[2]
+            weights = Path(tail) if tail and Path(tail).exists() else None
+        stamp = ""
+        if weights is not None and weights.is_file():
+            stat = weights.stat()
+            stamp = f":{stat.st_size}:{stat.st_mtime_ns}"
+        self.key = text + stamp
+
+    def get(self):
+        if self._loaded is None:
+            self._loaded = load_embedder(self.spec, self.device)
+        return self._loaded
+
+    @property
+    def loaded(self) -> bool:
+        return self._loaded is not None
+
+
+class FeatureCache:
+    """Vectors by key in ``FOLDER/KIND-<embedder key hash>.npz`` (``v2c learn``: ``WS/learn/cache/``); the keys
+    of files include their size and mtime (:meth:`key`), so a changed file is embedded again."""
+
+    def __init__(self, folder: Path, kind: str, embedder_key: str):
+        digest = hashlib.sha256(embedder_key.encode()).hexdigest()[:12]
+        self.path = Path(folder) / f"{kind}-{digest}.npz"
+        self.values: dict[str, np.ndarray] = {}
+        if self.path.is_file():
+            try:
+                with np.load(self.path, allow_pickle=False) as data:
+                    keys = [str(k) for k in data["keys"]]
+                    self.values = dict(zip(keys, data["values"], strict=True))
+            except (OSError, ValueError, KeyError):
+                self.values = {}  # a damaged cache is recomputed
+        self.dirty = False
+
+    @staticmethod
+    def key(path: Path, root: Path | None = None) -> str:
+        """``path`` (relative to ``root`` when inside it: a copied workspace keeps its cache), size, mtime."""
+        stat = Path(path).stat()
+        shown = Path(path)
+        if root is not None:
+            try:
+                shown = Path(path).resolve().relative_to(Path(root).resolve())
+            except ValueError:
+                pass
+        return f"{shown.as_posix()}:{stat.st_size}:{stat.st_mtime_ns}"
+
+    def get(self, key: str) -> np.ndarray | None:
+        return self.values.get(key)
+
+    def put(self, key: str, value: np.ndarray) -> None:
+        self.values[key] = np.asarray(value, np.float32)
+        self.dirty = True
+
+    def save(self) -> None:
+        if not self.dirty or not self.values:
+            return
+        from v2c_data.workspace import atomic_path
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        keys = sorted(self.values)
+        with atomic_path(self.path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, keys=np.asarray(keys), values=np.stack([self.values[k] for k in keys]))
+        self.dirty = False
