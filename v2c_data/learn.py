@@ -44,7 +44,16 @@ from pathlib import Path
 import numpy as np
 
 from v2c_data import commands, schema
-from v2c_data.action.head import FRAME_SIZE, MOTION_GRID, NUM_FRAMES, ActionHead, clip_features, track_features
+from v2c_data.action.head import (
+    FRAME_SIZE,
+    MOTION_DIM,
+    MOTION_GRID,
+    NUM_FRAMES,
+    ActionHead,
+    frame_motion,
+    sample_frames,
+    track_features,
+)
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.embed import FeatureCache, LazyEmbedder
 from v2c_data.pipeline.runs import RunInfo, RunPaths, list_runs, load_predictions, load_run_settings, run_info
@@ -268,6 +277,33 @@ def crop_features(ws: Workspace, embedder: LazyEmbedder, crop_paths: list[str | 
         return np.full((len(crop_paths), 1 + HUE_BINS * SATURATION_BINS), np.nan, np.float32)
     stacked = np.stack([e if e is not None else np.full(dim, np.nan, np.float32) for e in embeddings])
     return namer_vectors(stacked, histograms)
+
+
+def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | None]) -> np.ndarray:
+    """Frozen-network motion features of each clip's video (:data:`MOTION_DIM`; NaN rows where the video cannot
+    be read), cached per video file."""
+    key_extra = f":{NUM_FRAMES}:{FRAME_SIZE}:{MOTION_GRID}:motion"
+    cache = FeatureCache(ws.root / "learn" / "cache", "clips", embedder.key + key_extra)
+    out = np.full((len(videos), MOTION_DIM), np.nan, np.float32)
+    for i, path in enumerate(videos):
+        if path is None or not path.is_file():
+            continue
+        key = FeatureCache.key(path, ws.root)
+        found = cache.get(key)
+        if found is None:
+            frames = sample_frames(path, NUM_FRAMES)
+            if frames is None:
+                continue
+            model = embedder.get()
+            features_module = getattr(getattr(model, "module", None), "features", None)
+            if features_module is None:
+                raise LearnError(f"embedder {model.name}: the action head needs a convolutional feature map "
+                                 "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
+            found = frame_motion(features_module, frames, model.device)
+            cache.put(key, found)
+        out[i] = found
+    cache.save()
+    return out
 
 
 # ---- the namer ---------------------------------------------------------------------------------------------

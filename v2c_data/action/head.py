@@ -9,7 +9,8 @@ them, standardised, class-balanced (``class_weight="balanced"``: every class wei
 convex equivalent of class-balanced sampling), its L2 strength picked by k-fold cross-validation. The TSM path
 (fine-tuning :mod:`.train`, scoring with :mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
 
-Torch is imported only when features are computed (not when they come from the cache).
+Torch is imported only when features are computed (:func:`frame_motion`); :func:`v2c_data.learn.clip_features`
+caches them per video. Like the rest of the package it imports no stage above it (the pipeline, learn).
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from v2c_data.action import ActionError
-from v2c_data.pipeline.embed import FeatureCache, LazyEmbedder
 from v2c_data.workspace import Workspace
 
 NUM_FRAMES = 8  # frames per clip for the action features
@@ -29,7 +28,7 @@ MOTION_GRID = 3  # the feature-change map of a step is pooled to MOTION_GRID x M
 ACTION_C_GRID = (0.01, 0.1, 1.0)  # L2 strengths tried (inverse), picked by cross-validation
 
 
-def _frame_features(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
+def frame_motion(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
     """Motion of a clip's sampled frames: where the frozen feature map changes between consecutive frames (a
     grid per step, normalised to sum 1, so it says where, not how much)."""
     import torch
@@ -50,7 +49,7 @@ def _frame_features(embedder_module, frames_rgb: np.ndarray, device: str) -> np.
     return grid.flatten().cpu().numpy().astype(np.float32)
 
 
-def _sample_frames(path: Path, num: int) -> np.ndarray | None:
+def sample_frames(path: Path, num: int) -> np.ndarray | None:
     from v2c_data.video import read_frames
 
     try:
@@ -64,33 +63,6 @@ def _sample_frames(path: Path, num: int) -> np.ndarray | None:
 
 
 MOTION_DIM = (NUM_FRAMES - 1) * MOTION_GRID * MOTION_GRID
-
-
-def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | None]) -> np.ndarray:
-    """Frozen-network motion features of each clip's video (:data:`MOTION_DIM`; NaN rows where the video cannot
-    be read), cached per video file."""
-    key_extra = f":{NUM_FRAMES}:{FRAME_SIZE}:{MOTION_GRID}:motion"
-    cache = FeatureCache(ws.root / "learn" / "cache", "clips", embedder.key + key_extra)
-    out = np.full((len(videos), MOTION_DIM), np.nan, np.float32)
-    for i, path in enumerate(videos):
-        if path is None or not path.is_file():
-            continue
-        key = FeatureCache.key(path, ws.root)
-        found = cache.get(key)
-        if found is None:
-            frames = _sample_frames(path, NUM_FRAMES)
-            if frames is None:
-                continue
-            model = embedder.get()
-            features_module = getattr(getattr(model, "module", None), "features", None)
-            if features_module is None:
-                raise ActionError(f"embedder {model.name}: the action head needs a convolutional feature map "
-                                 "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
-            found = _frame_features(features_module, frames, model.device)
-            cache.put(key, found)
-        out[i] = found
-    cache.save()
-    return out
 
 
 TRACK_POINTS = NUM_FRAMES
