@@ -49,7 +49,7 @@ def build_workspace(root: Path, seed: int, smoke: bool) -> Workspace:
     """The sample, built and pre-annotated in ``root``; a ``--workspace`` that has its base run is reused as it is."""
     if (root / "workspace.json").is_file() and (root / "predictions" / "default.parquet").is_file():
         return Workspace.open(root)
-    sizes = {"num_train": 8, "num_validation": 4, "num_test": 1} if smoke else {}
+    sizes = {"num_train": 6, "num_validation": 3, "num_test": 0} if smoke else {}
     paths = write_sample(root, seed=seed, **sizes)
     build_ssv2(workspace=root, labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,
                videos=paths.videos)  # fmt: skip
@@ -73,7 +73,7 @@ def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, di
             name_score = (pred.get(f"{role}_selection") or {}).get("score")
             if score is not None and name_score is not None and not math.isnan(name_score):
                 score *= name_score
-        confidence.append(-1.0 if score is None or pred.get("command") is None else float(score))
+        confidence.append(0.0 if score is None or pred.get("command") is None else float(score))  # as the queue
     wrong = ~np.asarray(right_command)
     confidence = np.asarray(confidence)
     first = max(1, math.ceil(FIRST_SHARE * len(pending)))
@@ -84,7 +84,7 @@ def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, di
         "object": float(np.mean(right_object)),
         "command": float(np.mean(right_command)),
         "confidence_right": float(confidence[~wrong].mean()) if (~wrong).any() else None,
-        "confidence_wrong": float(confidence[wrong].mean()) if wrong.any() else None,
+        "confidence_wrong": float(confidence[wrong].mean()) if wrong.any() else None,  # no command: 0
         "errors_first_uncertainty": int(wrong[by_uncertainty].sum()),
         "errors_first_id": int(wrong[by_id].sum()),
     }
@@ -169,7 +169,7 @@ def main() -> None:
     parser.add_argument("--png", type=Path, help="write the accuracy curves here")
     args = parser.parse_args()
     if args.smoke:
-        args.every = 3
+        args.every = 2
     report = Report("loop", args)
     root = args.workspace or Path(tempfile.mkdtemp(prefix="bench-loop-"))
     try:

@@ -159,11 +159,15 @@ def test_the_queue_ranks_by_the_newest_learned_run(workspace):
         scores = [queue.score_of(c)[0] for c in order]
         known = [s for s in scores if s is not None]
         assert known == sorted(known) and len(known) >= 2
-        row = queue.prediction(order[0])
-        expected = row["action_score"] * (row["object_selection"] or {}).get("score", 1.0)
-        if row["target_selection"] and row["target_selection"]["score"] is not None:
-            expected *= row["target_selection"]["score"]
-        assert scores[0] == pytest.approx(expected)
+        for clip_id, score in zip(order, scores, strict=True):
+            row = queue.prediction(clip_id)
+            if score is None:
+                continue
+            expected = row["action_score"]
+            for role in ("object", "target"):
+                if row[f"{role}_selection"] and row[f"{role}_selection"]["score"] is not None:
+                    expected *= row[f"{role}_selection"]["score"]
+            assert score == pytest.approx(expected if row["command"] else 0.0)  # no command: a sure correction
 
 
 def test_a_model_of_an_older_journal_revision_is_labelled_stale(learned):
@@ -174,6 +178,24 @@ def test_a_model_of_an_older_journal_revision_is_labelled_stale(learned):
     later = proposal_info(card, prediction, card["journal_revision"] + 3)
     assert later["stale"] is True and "3 revisions older than now" in later["label"]
     assert later["action_score"] == round(prediction["action_score"], 3)
+
+
+def test_the_page_says_which_model_proposed_a_clip_and_when_it_is_stale(workspace):
+    from v2c_data.review.api import ReviewApp
+    from v2c_data.review.queue import QueueFilter
+
+    app = ReviewApp(workspace)
+    try:
+        clip_id = next(r["clip_id"] for r in load_predictions(workspace, "learned").to_pylist() if r["command"])
+        model = app.view(clip_id, QueueFilter())["predicted"]["model"]
+        assert model["run"] == "learned" and model["stale"] is False and model["action_score"] is not None
+        clip = _labelled(workspace)[0]
+        app.store.record(clip["clip_id"], "ben", "corrected", action=clip["primitive"], object=clip["object"],
+                         preposition=clip["preposition"], target=clip["target"], confirm_new=True)  # fmt: skip
+        model = app.view(clip_id, QueueFilter())["predicted"]["model"]
+        assert model["stale"] is True and "1 revision older than now" in model["label"]
+    finally:
+        app.close()
 
 
 def test_a_retrain_during_a_burst_of_saves_loses_no_save(workspace):

@@ -308,8 +308,12 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
 @click.option("--adjudicator", is_flag=True,
               help="Without --auth: this page's reviewer may record adjudicated (final) decisions (key A). With --auth "
                    'give users the role instead: {"ana": {"password": "...", "roles": ["adjudicator"]}}.')
+@click.option("--learn-every", "learn_every", type=click.IntRange(1), default=None,
+              help="The closed loop: retrain (`v2c learn`, in the background) after every N new decisions; the queue "
+                   "re-ranks on the new model when it finishes.")
 def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None,
-                   reviewer: str | None, double_review: float | None, adjudicator: bool) -> None:  # fmt: skip
+                   reviewer: str | None, double_review: float | None, adjudicator: bool,
+                   learn_every: int | None) -> None:  # fmt: skip
     """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT (keys: see the page's / drawer)."""
     from v2c_data.review.app import launch
 
@@ -319,7 +323,7 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
         raise click.UsageError('with --auth, give adjudicators the role in the users file ("roles": ["adjudicator"]), '
                                "not --adjudicator")  # fmt: skip
     launch(workspace, host=host, port=port, auth_file=auth_file, run=run, reviewer=reviewer, adjudicator=adjudicator,
-           double_review=double_review)  # fmt: skip
+           double_review=double_review, learn_every=learn_every)  # fmt: skip
 
 
 # ---- v2c predict -----------------------------------------------------------------------------------

@@ -145,20 +145,25 @@ def proposal_info(card: dict | None, prediction: dict | None, head_revision: int
     }
 
 
-def proposal_confidence(action_score, object_score, target_score) -> np.ndarray:
-    """The confidence of a whole proposed command: the product of the scores it has (NaN: none).
+def proposal_confidence(action_score, object_score, target_score, has_command=None) -> np.ndarray:
+    """The confidence of a whole proposed command: the product of the scores it has (NaN: none); 0 where the
+    proposal has no command at all (it needs a correction for sure, so the uncertainty order shows it first).
 
     Vectorised over numpy arrays (NaN where a part has no score; a missing name score counts as 1).
 
-    >>> proposal_confidence(np.array([0.5, np.nan]), np.array([0.5, 0.9]), np.array([np.nan, np.nan])).tolist()
-    [0.25, nan]
+    >>> proposal_confidence(np.array([0.5, np.nan, 0.9]), np.array([0.5, 0.9, np.nan]), np.full(3, np.nan),
+    ...                     np.array([True, True, False])).tolist()
+    [0.25, nan, 0.0]
     """
     action = np.asarray(action_score, float)
     names = np.ones_like(action)
     for part in (object_score, target_score):
         part = np.asarray(part, float)
         names = names * np.where(np.isnan(part), 1.0, part)
-    return action * names
+    confidence = action * names
+    if has_command is not None:
+        confidence = np.where(np.asarray(has_command, bool) | np.isnan(action), confidence, 0.0)
+    return confidence
 
 
 def summary_lines(card: dict) -> list[str]:

@@ -179,11 +179,12 @@ class ReviewApp:
 
     def __init__(self, ws: Workspace, *, run: str | os.PathLike | None = None, auth: dict[str, str] | None = None,
                  reviewer: str | None = None, roles: dict[str, frozenset[str]] | None = None,
-                 adjudicator: bool = False, double_review: float = 0.0):  # fmt: skip
+                 adjudicator: bool = False, double_review: float = 0.0, learn_every: int | None = None):  # fmt: skip
         self.ws = ws
         ws.media_dir.mkdir(parents=True, exist_ok=True)
         self.store = ReviewStore.open(ws)
         self.queue = ReviewQueue(ws, self.store, run=run, double_review=double_review)
+        self.learner = self._learner(learn_every, run, double_review)
         self.claims = Claims()
         self.auth = auth
         self.roles = roles or {}
@@ -193,6 +194,28 @@ class ReviewApp:
         self._agreement: tuple[int, dict] | None = None
         self._videos: dict[str, str] = {}  # clip id -> URL of its playable video
         self._agreement_lock = threading.Lock()
+
+    # ---- the closed loop (v2c_data.learn) -------------------------------------------------------------
+    def _learner(self, every: int | None, run, double_review: float):
+        """``--learn-every N``: retrain in the background after every N new journal rows; when a training ends,
+        the queue is rebuilt on the new learned run (re-ranked) and swapped in whole."""
+        if not every:
+            return None
+        from v2c_data.learn import BackgroundLearner
+
+        def reranked(card: dict) -> None:
+            self.queue = ReviewQueue(self.ws, self.store, run=run, double_review=double_review)
+
+        return BackgroundLearner(self.ws, every, on_done=reranked, head_revision=self.store.head_revision)
+
+    def model_info(self, prediction: dict | None) -> dict | None:
+        """Which learned model proposed the clip, its scores, and whether it predates the journal's head."""
+        from v2c_data.learn import model_card, proposal_info
+        from v2c_data.pipeline.runs import run_of_file
+
+        found = run_of_file(self.queue.run_path) if self.queue.run_path else None
+        card = model_card(self.ws, found[1]) if found else None
+        return proposal_info(card, prediction, self.store.head_revision()) if card else None
 
     def is_adjudicator(self, reviewer: str | None) -> bool:
         """Whether ``reviewer`` may record ``adjudicated`` decisions (and sees every judgement side by side)."""
@@ -311,6 +334,7 @@ class ReviewApp:
                 "detail": prediction.get("detail"), "score": score, "score_source": score_source,
                 "topk": [{"action": t.get("action"), "score": t.get("score")}
                          for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
+                "model": self.model_info(prediction),
             },  # fmt: skip
             "label": {"command": clip.get("command"), "text": clip.get("label")},
             "fields": fields,
@@ -430,6 +454,8 @@ class ReviewApp:
             raise ApiError(str(err)) from err
         self._blind_base.pop((reviewer, clip_id), None)
         self.queue.refresh()
+        if self.learner is not None:  # after the save returned: it only compares revisions, may start a thread
+            self.learner.notice(decision.revision)
         shown = self.step(clip_id, +1, f, reviewer)
         return {"saved": self.saved(decision), "view": shown}
 
@@ -525,6 +551,8 @@ class ReviewApp:
                "you": progress["by_reviewer"].get(reviewer or "", 0)}  # fmt: skip
         if not self.queue.double_review:
             out["by_status"] = progress["by_status"]
+        if self.learner is not None:
+            out["learn"] = self.learner.status()
         return out
 
     def export(self, name: object, replace: bool = False) -> dict:

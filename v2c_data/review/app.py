@@ -76,6 +76,7 @@ def launch(
     reviewer: str | None = None,
     adjudicator: bool = False,
     double_review: float | None = None,
+    learn_every: int | None = None,
     block: bool = True,
 ) -> tuple[gr.Blocks, ReviewApp]:
     """Start the review UI of ``workspace`` on ``host:port`` (127.0.0.1 by default: this machine only).
@@ -89,7 +90,7 @@ def launch(
     if double_review is None:
         double_review = double_review_setting(ws)
     app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
-                    double_review=double_review)  # fmt: skip
+                    double_review=double_review, learn_every=learn_every)  # fmt: skip
     demo = build(app)
     server = _server_app(Sessions(ws.root, users) if users else None)
     if users:

@@ -111,7 +111,8 @@ def _confidence(predictions: pa.Table, action_score: np.ndarray) -> np.ndarray:
             parts.append(np.full(len(action_score), np.nan))
             continue
         parts.append(pc.struct_field(values, "score").to_numpy(zero_copy_only=False).astype(float))
-    return proposal_confidence(action_score, *parts)
+    has_command = pc.is_valid(predictions["command"]).to_numpy(zero_copy_only=False)
+    return proposal_confidence(action_score, *parts, has_command)
 
 
 def suggestion(clip: dict, prediction: dict | None) -> dict:

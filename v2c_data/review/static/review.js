@@ -191,6 +191,12 @@
       else if (pred.score_source === 'label') score = 'score: label (copied from the label, not a confidence)';
       else score = `score: ${pred.score_source || 'none'}`;
       if (pred.status && pred.status !== 'ok') score += ` · ${pred.status}${pred.detail ? ': ' + pred.detail : ''}`;
+      const m = pred.model;  // the closed loop's model that proposed it (v2c learn), its scores, whether it is stale
+      if (m) {
+        const parts = [['action', m.action_score], ['object', m.object_score], ['target', m.target_score]]
+          .filter(([, v]) => v != null).map(([k, v]) => `${k} ${v.toFixed(2)}`);
+        score += ` · proposed by the ${m.stale ? 'STALE ' : ''}${m.label}${parts.length ? ' · ' + parts.join(', ') : ''}`;
+      }
     }
     text($('v2c-score'), score);
     text($('v2c-label'), view.label.command || '—');
@@ -356,7 +362,8 @@
     const by = Object.entries(p.by_status || {}).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
     const el = $('v2c-progress');
     text(el, `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
-      (p.by_status ? ` (${by.join(' · ') || 'none yet'})` : '') + ` · you (${reviewer() || '?'}): ${p.you}`);
+      (p.by_status ? ` (${by.join(' · ') || 'none yet'})` : '') + ` · you (${reviewer() || '?'}): ${p.you}` +
+      (p.learn && p.learn.message ? ` · ${p.learn.state === 'failed' ? '⚠ ' : ''}${p.learn.message}` : ''));
     el.title = el.textContent;
   }
 
