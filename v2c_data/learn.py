@@ -1,12 +1,12 @@
 """``v2c learn``: the closed loop. Reviewed decisions train a namer and an action model, which predict every clip.
 
-What it reads: the journal's effective decisions (:func:`v2c_data.review.agreement.effective_decisions`, the
-rule the export uses) whose status is ground truth (accepted, corrected, adjudicated); the crops and tracks of a
-**base run** (``--base``, default the newest run that is not a learned one: ``v2c predict`` makes it); the
-clips' videos. What it writes: a prediction run like any other (``WS/predictions/RUN.parquet``, default run
-``learned``, through :mod:`v2c_data.pipeline.runs`), whose ``RUN.json`` is the **model card** (journal revision,
-decisions used, per-class counts, cross-validated accuracy on the reviewed set, training time), and the models
-in ``WS/learn/RUN/`` (``namer.npz``: ``v2c predict --namer learned`` uses it).
+What it reads: the journal's effective decisions (:meth:`v2c_data.review.store.ReviewStore.latest`, the one rule,
+which the export uses too) whose status is ground truth (accepted, corrected, adjudicated); the crops and tracks of
+a **base run** (``--base``, default the newest run that is not a learned one: ``v2c predict`` makes it); the clips'
+videos. What it writes: a prediction run like any other (``WS/predictions/RUN.parquet``, default run ``learned``,
+through :mod:`v2c_data.pipeline.runs`), whose ``RUN.json`` is the **model card** (journal revision, decisions used,
+per-class counts, cross-validated accuracy on the reviewed set, training time), and the models in ``WS/learn/RUN/``
+(``namer.npz``: ``v2c predict --namer learned`` uses it).
 
 **Namer** (object and target): every crop is embedded by an offline pretrained image model
 (:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default). Each canonical name of the reviewed clips'
@@ -196,15 +196,18 @@ class Reviewed:
 
 
 def reviewed_decisions(ws: Workspace) -> Reviewed:
-    """Effective ground-truth decisions of the journal (one read: the revision and rows agree)."""
-    from v2c_data.review.agreement import effective_decisions, read_journal
-    from v2c_data.review.store import GROUND_TRUTH_STATUSES
+    """Effective ground-truth decisions of the journal (:meth:`ReviewStore.latest`, the one effective-decision
+    rule: an adjudication wins), as of the head revision read first (later rows are left for the next training)."""
+    from v2c_data.review.store import GROUND_TRUTH_STATUSES, ReviewStore
 
-    journal = read_journal(ws)
-    revision = int(max(journal["revision"].to_pylist(), default=0) or 0)
+    if not ws.review_db_path.exists():
+        return Reviewed(0, {}, {})
+    with ReviewStore(ws.review_db_path) as store:
+        revision = store.head_revision()
+        latest = store.latest().to_pylist()
     decisions = {}
-    for row in effective_decisions(journal).to_pylist():
-        if row["status"] in GROUND_TRUTH_STATUSES and row["action"] and row["object"]:
+    for row in latest:
+        if row["revision"] <= revision and row["status"] in GROUND_TRUTH_STATUSES and row["action"] and row["object"]:
             decisions[row["clip_id"]] = {k: row[k] for k in ("action", "object", "preposition", "target", "command",
                                                               "status", "revision")}  # fmt: skip
     return Reviewed(revision, decisions, dict(Counter(d["status"] for d in decisions.values())))
