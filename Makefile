@@ -35,8 +35,10 @@ opencv-doc:
 	  mkdir -p $(OPENCV_DOC)/unpack && cd $(OPENCV_DOC) && \
 	  { apt-get download opencv-doc 2>/dev/null || { apt-get update -qq && apt-get download opencv-doc; }; } && \
 	  dpkg-deb --fsys-tarfile opencv-doc_*_all.deb | tar -x -C unpack ./usr/share/doc/opencv-doc/opencv4/html/cup.mp4.gz \
-	    ./usr/share/doc/opencv-doc/opencv4/html/box.mp4.gz ./usr/share/doc/opencv-doc/examples/data/vtest.avi && \
-	  mv unpack/usr/share/doc/opencv-doc/opencv4/html/*.mp4.gz unpack/usr/share/doc/opencv-doc/examples/data/vtest.avi . && \
+	    ./usr/share/doc/opencv-doc/opencv4/html/box.mp4.gz ./usr/share/doc/opencv-doc/examples/data/vtest.avi \
+	    ./usr/share/doc/opencv-doc/examples/data/apple.jpg ./usr/share/doc/opencv-doc/examples/data/orange.jpg && \
+	  mv unpack/usr/share/doc/opencv-doc/opencv4/html/*.mp4.gz unpack/usr/share/doc/opencv-doc/examples/data/vtest.avi \
+	    unpack/usr/share/doc/opencv-doc/examples/data/apple.jpg unpack/usr/share/doc/opencv-doc/examples/data/orange.jpg . && \
 	  rm -rf unpack opencv-doc_*_all.deb; }
 
 # demo = demo-build + demo-predict + the review UI; demo-check runs the same steps, then starts the UI,

@@ -13,7 +13,8 @@ from v2c_data.pipeline.embed import EmbedError, deep_sort_weights, load_embedder
 torch = pytest.importorskip("torch")
 pytest.importorskip("torchvision")
 
-OPENCV_DOC_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
+OPENCV_DOC_DATA = (Path("/usr/share/doc/opencv-doc/examples/data"),  # Debian's opencv-doc, or the Makefile's copy
+                   Path(__file__).resolve().parents[2] / ".cache" / "opencv-doc")
 
 
 def _has_deep_sort() -> bool:
@@ -45,8 +46,8 @@ def _photos() -> dict[str, np.ndarray]:
     import cv2
 
     for name in ("apple", "orange"):
-        path = OPENCV_DOC_DATA / f"{name}.jpg"
-        if path.is_file():
+        path = next((d / f"{name}.jpg" for d in OPENCV_DOC_DATA if (d / f"{name}.jpg").is_file()), None)
+        if path is not None:
             photos[name] = np.ascontiguousarray(cv2.imread(str(path))[..., ::-1])
     return photos
 
