@@ -11,9 +11,9 @@
   acts on a textured object (lifts, carries to a target, pushes, pulls, touches, drops, tilts) and leaves.
 
 Objects of one category look alike, so a namer can learn them from a few reviewed clips (:func:`look_of`): the
-canonical name of the clip's object (and of its target, for a transfer clip) picks a shape, a palette and a
-texture, the same for every seed; each clip varies them a little (size, hue, saturation, brightness, texture phase).
-A placeholder that names no category (``something``, junk) gets a random look, as before.
+canonical name of the clip's object picks its colour and its 8 x 8 texture, the same for every seed; each clip
+varies the colour a little (a jitter per channel). A placeholder that names no category (``something``, junk)
+gets a random look, as before. Everything else (sizes, motions, the bowl) is as it was.
 
 Everything is drawn from one seeded generator, so the same seed gives the same files.
 
@@ -126,68 +126,38 @@ def write_sample(
         path = videos / f"{entry['id']}.webm"
         if not path.exists():
             row = templates[class_ids[entry["template"]]]
-            object_name, target_name = _names(row, entry["placeholders"])
             clip_rng = np.random.default_rng([seed, int(entry["id"])])
-            frames = render_clip(row["primitive"] or "none", clip_rng, object_name=object_name, target_name=target_name)
+            frames = render_clip(row["primitive"] or "none", clip_rng, object_name=_object_name(row, entry))
             write_video(path, frames, FPS, fourcc=SAMPLE_FOURCC)
     return SamplePaths(root=root, labels=root / "labels.json", train=root / "train.json",
                        validation=root / "validation.json", test=root / "test.json", videos=videos,
                        num_videos=len(entries))  # fmt: skip
 
 
-def _names(row: dict[str, str], placeholders: list[str]) -> tuple[str | None, str | None]:
-    """Canonical object and target names of an entry (its template's slots; the first slot when unmapped)."""
-
-    def name(slot: str) -> str | None:
-        index = int(slot) - 1 if slot.strip().isdigit() else None
-        if index is None or index >= len(placeholders):
-            return None
-        return normalize(placeholders[index]).name
-
-    object_name = name(row["object_slot"] or "1")
-    return object_name, name(row["target_slot"] or "")
+def _object_name(row: dict[str, str], entry: dict) -> str | None:
+    """The canonical name of an entry's object (its template's object slot; the first slot when unmapped)."""
+    slot = row["object_slot"].strip() or "1"
+    index = int(slot) - 1 if slot.isdigit() else 0
+    placeholders = entry["placeholders"]
+    return normalize(placeholders[index]).name if index < len(placeholders) else None
 
 
-SHAPES = ("box", "round", "tall", "wide", "triangle", "diamond")
-PATTERNS = ("plain", "stripes", "bars", "checks", "dots")
-_HUES = 12  # hue steps of the palette (OpenCV hue is 0-179)
+def look_of(name: str | None, rng: np.random.Generator) -> tuple[tuple[int, int, int], np.ndarray]:
+    """Colour (BGR) and 8 x 8 texture of an object of category ``name`` in one clip (None: a random look).
 
+    The category part comes from a hash of the name, the same for every seed; ``rng`` adds the clip's jitter.
 
-@dataclass(frozen=True)
-class Look:
-    """How objects of one category are drawn: a shape, two colours (BGR) and a texture pattern."""
-
-    shape: str
-    colour: tuple[int, int, int]
-    accent: tuple[int, int, int]
-    pattern: str
-
-
-def _hsv_bgr(hue: float, saturation: float, value: float) -> tuple[int, int, int]:
-    pixel = np.array([[[hue % 180, np.clip(saturation, 0, 255), np.clip(value, 0, 255)]]], np.uint8)
-    return tuple(int(c) for c in cv2.cvtColor(pixel, cv2.COLOR_HSV2BGR)[0, 0])
-
-
-def look_of(name: str | None, rng: np.random.Generator) -> Look:
-    """The look of category ``name`` with this clip's variation drawn from ``rng`` (None: a random look).
-
-    The category part comes from a hash of the name, so it is the same for every seed and every clip.
-
-    >>> a, b = look_of("cup", np.random.default_rng(1)), look_of("cup", np.random.default_rng(2))
-    >>> a.shape == b.shape and a.pattern == b.pattern and a.colour != b.colour
+    >>> (a, ta), (b, tb) = look_of("cup", np.random.default_rng(1)), look_of("cup", np.random.default_rng(2))
+    >>> bool((ta == tb).all()) and a != b
     True
     """
     if name is None:
-        key = rng.integers(0, 2**32, 4)
-    else:
-        key = np.frombuffer(hashlib.sha256(name.encode()).digest()[:16], dtype=np.uint32)
-    hue_step, shape, pattern, tone = (int(k) for k in key)
-    hue = (hue_step % _HUES) * 180 / _HUES + rng.normal(0, 2.5)
-    saturation = 150 + (tone % 3) * 40 + rng.normal(0, 10)
-    value = 150 + (tone // 3 % 3) * 35 + rng.normal(0, 10)
-    colour = _hsv_bgr(hue, saturation, value)
-    accent = _hsv_bgr(hue + 90 if tone % 2 else hue, saturation * 0.6, value * 0.45)
-    return Look(SHAPES[shape % len(SHAPES)], colour, accent, PATTERNS[pattern % len(PATTERNS)])
+        return tuple(int(c) for c in rng.integers(20, 230, 3)), rng.integers(0, 2, (8, 8)).astype(np.uint8) * 60
+    category = np.random.default_rng(np.frombuffer(hashlib.sha256(name.encode()).digest()[:16], dtype=np.uint32))
+    base = category.integers(20, 230, 3)
+    texture = category.integers(0, 2, (8, 8)).astype(np.uint8) * 60
+    colour = np.clip(base + rng.normal(0, 8, 3), 20, 230).round().astype(int)
+    return tuple(int(c) for c in colour), texture
 
 
 def _smooth(t: float) -> float:
@@ -214,20 +184,13 @@ def _object_path(primitive: str, t: float, start: np.ndarray, target: np.ndarray
 
 
 def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None, *,
-                object_name: str | None = None, target_name: str | None = None) -> np.ndarray:  # fmt: skip
-    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action).
-
-    The object is drawn with the look of ``object_name``'s category, the target (transfer primitives) with
-    ``target_name``'s (a dark bowl without one); see :func:`look_of`.
-    """
+                object_name: str | None = None) -> np.ndarray:  # fmt: skip
+    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action), the
+    object in the look of ``object_name``'s category (:func:`look_of`)."""
     width = width or int(rng.choice([320, 352, 426]))
     table = np.clip(rng.normal(150, 12, (HEIGHT, width, 1)) + np.array([10, 20, 30]), 0, 255).astype(np.uint8)
     table = cv2.GaussianBlur(table, (5, 5), 0)
-    look = look_of(object_name, rng)
-    scale = float(rng.uniform(0.9, 1.1))
-    sprite = _sprite(look, int(round(34 * scale)), int(round(26 * scale)), rng)
-    target_look = look_of(target_name, rng) if target_name else None
-    target_sprite = _sprite(target_look, 84, 44, rng) if target_look else None
+    colour, texture = look_of(object_name, rng)
     start = np.array([width * 0.55, HEIGHT * 0.62])
     target = np.array([width * 0.22, HEIGHT * 0.66])
     has_target = primitive in ("put", "move", "pour")
@@ -236,10 +199,7 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         t = i / (NUM_FRAMES - 1)
         phase = min(1.0, max(0.0, (t - 0.3) / 0.5))
         frame = table.copy()
-        if has_target and target_sprite is not None:
-            patch, mask = target_sprite
-            _paste(frame, patch, mask, int(target[0] - patch.shape[1] / 2), int(target[1] - patch.shape[0] / 2))
-        elif has_target:
+        if has_target:
             cv2.ellipse(frame, tuple(int(v) for v in target), (42, 22), 0, 0, 360, (40, 60, 140), -1)
             cv2.ellipse(frame, tuple(int(v) for v in target), (30, 13), 0, 0, 360, (25, 35, 90), -1)
         centre, tilt = _object_path(primitive, phase, start, target)
@@ -247,9 +207,9 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
             centre = start + np.array([0, -90.0])
         if primitive in ("open", "close"):
             opened = phase if primitive == "open" else 1 - phase
-            _draw_object(frame, start, sprite, 0.0, lid=opened, lid_colour=look.accent)
+            _draw_object(frame, start, colour, texture, 0.0, lid=opened)
         else:
-            _draw_object(frame, centre, sprite, tilt)
+            _draw_object(frame, centre, colour, texture, tilt)
         _draw_hand(frame, _hand_position(t, centre, width, primitive))
         frames.append(frame)
     return np.stack(frames)
@@ -265,48 +225,18 @@ def _hand_position(t: float, grip: np.ndarray, width: int, primitive: str) -> np
     return at_object + (outside - at_object) * _smooth((t - 0.8) / 0.2)
 
 
-def _sprite(look: Look, w: int, h: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """An object's picture (h, w, 3) and mask in its category's look, the texture phase drawn from ``rng``."""
-    patch = np.zeros((h, w, 3), np.uint8) + np.array(look.colour, np.uint8)
-    yy, xx = np.mgrid[0:h, 0:w]
-    phase = int(rng.integers(0, 6))
-    stripes = {
-        "plain": np.zeros((h, w), bool),
-        "stripes": (yy + phase) % 8 < 3,
-        "bars": (xx + phase) % 9 < 3,
-        "checks": ((xx + phase) // 6 + yy // 6) % 2 == 0,
-        "dots": ((xx + phase) % 8 - 4) ** 2 + (yy % 8 - 4) ** 2 < 5,
-    }[look.pattern]
-    patch[stripes] = look.accent
-    mask = np.zeros((h, w), np.uint8)
-    if look.shape == "box":
-        mask[:] = 255
-    elif look.shape == "round":
-        cv2.ellipse(mask, (w // 2, h // 2), (w // 2, h // 2), 0, 0, 360, 255, -1)
-    elif look.shape == "tall":
-        mask[:, w // 4 : w - w // 4] = 255
-        mask[: h // 4, : w // 3] = mask[: h // 4, w - w // 3 :] = 0
-    elif look.shape == "wide":
-        mask[h // 4 : h - h // 6] = 255
-    elif look.shape == "triangle":
-        cv2.fillPoly(mask, [np.array([[w // 2, 0], [w - 1, h - 1], [0, h - 1]])], 255)
-    else:  # diamond
-        cv2.fillPoly(mask, [np.array([[w // 2, 0], [w - 1, h // 2], [w // 2, h - 1], [0, h // 2]])], 255)
-    cv2.rectangle(patch, (0, 0), (w - 1, h - 1), tuple(max(0, c - 50) for c in look.colour), 1)
-    return patch, mask
-
-
-def _draw_object(frame: np.ndarray, centre: np.ndarray, sprite: tuple[np.ndarray, np.ndarray], tilt: float,
-                 lid: float | None = None, lid_colour: tuple | None = None) -> None:  # fmt: skip
-    patch, shape_mask = sprite
-    h, w = patch.shape[:2]
+def _draw_object(frame: np.ndarray, centre: np.ndarray, colour: tuple, texture: np.ndarray, tilt: float,
+                 lid: float | None = None) -> None:  # fmt: skip
+    w, h = 34, 26
+    patch = np.zeros((h, w, 3), np.uint8) + np.array(colour, np.uint8)
+    patch = cv2.add(patch, cv2.resize(texture, (w, h), interpolation=cv2.INTER_NEAREST)[..., None].repeat(3, 2))
     rotation = cv2.getRotationMatrix2D((w / 2, h / 2), tilt, 1.0)
     patch = cv2.warpAffine(patch, rotation, (w, h), borderValue=(0, 0, 0))
-    mask = cv2.warpAffine(shape_mask, rotation, (w, h), flags=cv2.INTER_NEAREST)
+    mask = cv2.warpAffine(np.full((h, w), 255, np.uint8), rotation, (w, h))
     x0, y0 = int(centre[0] - w / 2), int(centre[1] - h / 2)
     _paste(frame, patch, mask, x0, y0)
     if lid is not None:
-        lid_patch = np.full((8, w + 6, 3), lid_colour or (0, 0, 0), np.uint8)
+        lid_patch = np.full((8, w + 6, 3), tuple(max(0, c - 60) for c in colour), np.uint8)
         _paste(frame, lid_patch, np.full(lid_patch.shape[:2], 255, np.uint8), x0 - 3 + int(30 * lid), y0 - 8)
 
 
