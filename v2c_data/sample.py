@@ -10,11 +10,6 @@
 - ``videos/<id>.webm``: WebM (VP8), 12 fps, 240 px high, 2.5 s: a skin-coloured hand enters from the right edge,
   acts on a textured object (lifts, carries to a target, pushes, pulls, touches, drops, tilts) and leaves.
 
-Objects of one category look alike, so a namer can learn them from a few reviewed clips (:func:`look_of`): the
-canonical name of the clip's object picks its colour and its 8 x 8 texture, the same for every seed; each clip
-varies the colour a little (a jitter per channel). A placeholder that names no category (``something``, junk)
-gets a random look, as before. Everything else (sizes, motions, the bowl) is as it was.
-
 Everything is drawn from one seeded generator, so the same seed gives the same files.
 
 >>> import tempfile
@@ -26,7 +21,6 @@ Everything is drawn from one seeded generator, so the same seed gives the same f
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 from dataclasses import dataclass
 from importlib import resources
@@ -35,7 +29,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from v2c_data.objects import normalize
 from v2c_data.video import write_video
 from v2c_data.workspace import write_bytes_atomic
 
@@ -121,43 +114,17 @@ def write_sample(
     write_bytes_atomic(root / "train.json", _dump_entries(train))
     write_bytes_atomic(root / "validation.json", _dump_entries(validation))
     write_bytes_atomic(root / "test.json", _dump_entries(test))
+    primitives = {int(tid): row["primitive"] for tid, row in templates.items()}
     class_ids = {row["template"]: tid for tid, row in templates.items()}
     for entry in entries:
         path = videos / f"{entry['id']}.webm"
         if not path.exists():
-            row = templates[class_ids[entry["template"]]]
+            primitive = primitives[class_ids[entry["template"]]] or "none"
             clip_rng = np.random.default_rng([seed, int(entry["id"])])
-            frames = render_clip(row["primitive"] or "none", clip_rng, object_name=_object_name(row, entry))
-            write_video(path, frames, FPS, fourcc=SAMPLE_FOURCC)
+            write_video(path, render_clip(primitive, clip_rng), FPS, fourcc=SAMPLE_FOURCC)
     return SamplePaths(root=root, labels=root / "labels.json", train=root / "train.json",
                        validation=root / "validation.json", test=root / "test.json", videos=videos,
                        num_videos=len(entries))  # fmt: skip
-
-
-def _object_name(row: dict[str, str], entry: dict) -> str | None:
-    """The canonical name of an entry's object (its template's object slot; the first slot when unmapped)."""
-    slot = row["object_slot"].strip() or "1"
-    index = int(slot) - 1 if slot.isdigit() else 0
-    placeholders = entry["placeholders"]
-    return normalize(placeholders[index]).name if index < len(placeholders) else None
-
-
-def look_of(name: str | None, rng: np.random.Generator) -> tuple[tuple[int, int, int], np.ndarray]:
-    """Colour (BGR) and 8 x 8 texture of an object of category ``name`` in one clip (None: a random look).
-
-    The category part comes from a hash of the name, the same for every seed; ``rng`` adds the clip's jitter.
-
-    >>> (a, ta), (b, tb) = look_of("cup", np.random.default_rng(1)), look_of("cup", np.random.default_rng(2))
-    >>> bool((ta == tb).all()) and a != b
-    True
-    """
-    if name is None:
-        return tuple(int(c) for c in rng.integers(20, 230, 3)), rng.integers(0, 2, (8, 8)).astype(np.uint8) * 60
-    category = np.random.default_rng(np.frombuffer(hashlib.sha256(name.encode()).digest()[:16], dtype=np.uint32))
-    base = category.integers(20, 230, 3)
-    texture = category.integers(0, 2, (8, 8)).astype(np.uint8) * 60
-    colour = np.clip(base + rng.normal(0, 8, 3), 20, 230).round().astype(int)
-    return tuple(int(c) for c in colour), texture
 
 
 def _smooth(t: float) -> float:
@@ -183,14 +150,13 @@ def _object_path(primitive: str, t: float, start: np.ndarray, target: np.ndarray
     return start.astype(float), 0.0
 
 
-def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None, *,
-                object_name: str | None = None) -> np.ndarray:  # fmt: skip
-    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action), the
-    object in the look of ``object_name``'s category (:func:`look_of`)."""
+def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None) -> np.ndarray:
+    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action)."""
     width = width or int(rng.choice([320, 352, 426]))
     table = np.clip(rng.normal(150, 12, (HEIGHT, width, 1)) + np.array([10, 20, 30]), 0, 255).astype(np.uint8)
     table = cv2.GaussianBlur(table, (5, 5), 0)
-    colour, texture = look_of(object_name, rng)
+    colour = tuple(int(c) for c in rng.integers(20, 230, 3))
+    texture = rng.integers(0, 2, (8, 8)).astype(np.uint8) * 60
     start = np.array([width * 0.55, HEIGHT * 0.62])
     target = np.array([width * 0.22, HEIGHT * 0.66])
     has_target = primitive in ("put", "move", "pour")
