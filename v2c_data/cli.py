@@ -311,8 +311,12 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
 @click.option("--adjudicator", is_flag=True,
               help="Without --auth: this page's reviewer may record adjudicated (final) decisions (key A). With --auth "
                    'give users the role instead: {"ana": {"password": "...", "roles": ["adjudicator"]}}.')
+@click.option("--learn-every", "learn_every", type=click.IntRange(1), default=None,
+              help="The closed loop: retrain (`v2c learn`, in the background) after every N new decisions; the queue "
+                   "re-ranks on the new model when it finishes.")
 def review_command(workspace: Path, host: str, port: int, auth_file: Path | None, run: Path | None,
-                   reviewer: str | None, double_review: float | None, adjudicator: bool) -> None:  # fmt: skip
+                   reviewer: str | None, double_review: float | None, adjudicator: bool,
+                   learn_every: int | None) -> None:  # fmt: skip
     """Open WORKSPACE in the review UI (Gradio) at http://HOST:PORT (keys: see the page's / drawer)."""
     from v2c_data.review.app import launch
 
@@ -322,7 +326,7 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
         raise click.UsageError('with --auth, give adjudicators the role in the users file ("roles": ["adjudicator"]), '
                                "not --adjudicator")  # fmt: skip
     launch(workspace, host=host, port=port, auth_file=auth_file, run=run, reviewer=reviewer, adjudicator=adjudicator,
-           double_review=double_review)  # fmt: skip
+           double_review=double_review, learn_every=learn_every)  # fmt: skip
 
 
 # ---- v2c predict -----------------------------------------------------------------------------------
@@ -335,7 +339,8 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
                    "hands+zero-shot:MODEL[,...]")
 @click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
-@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL or none.")
+@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the "
+              "newest `v2c learn` namer) or none.")
 @click.option("--action", type=EXISTING_FILE, help="TSM checkpoint (`v2c train`; scored over the workspace first) "
               "or action predictions Parquet (`v2c test-action`); default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
@@ -378,6 +383,36 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     click.echo("status: " + ", ".join(f"{k} {v}" for k, v in report["statuses"].items()))
     if report["reasons"]:
         click.echo("reasons: " + ", ".join(f"{k} {v}" for k, v in report["reasons"].items()))
+
+
+# ---- v2c learn -------------------------------------------------------------------------------------
+@cli.command("learn")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.option("--run", default="learned", show_default=True, help="Run name: writes predictions/RUN.parquet and "
+              "RUN.json (the model card), models in learn/RUN/.")
+@click.option("--base", help="Run whose crops and tracks to learn from (default: the newest run not written by learn).")
+@click.option("--embedder", help="Image embedding: mobilenetv2[:PATH] (default, ImageNet), torchvision:ARCH:PATH, "
+              "hf:MODEL_OR_FOLDER (local only).")
+@click.option("--action-model", type=click.Choice(["head", "tsm", "label"]), default="head", show_default=True,
+              help="head: class-balanced logistic head on frozen features (CPU, seconds); tsm: fine-tune the TSM "
+              "(GPU / Ray); label: copy the label primitive.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the cross-validation folds and the solver.")
+@click.option("--device", help="torch device (default: cuda when present, else cpu).")
+@click.option("--tsm-epochs", type=click.IntRange(1), default=10, show_default=True, help="With --action-model tsm.")
+@click.option("--pretrained", type=EXISTING_FILE, help="With --action-model tsm: a torchvision resnet50 state dict.")
+@executor_options
+def learn_command(workspace: Path, run: str, base: str | None, embedder: str | None, action_model: str, seed: int,
+                  device: str | None, tsm_epochs: int, pretrained: Path | None, executor: str,
+                  ray_address: str | None) -> None:  # fmt: skip
+    """Train the namer and the action model on WORKSPACE's reviewed clips and predict every clip (a run)."""
+    from v2c_data.learn import LearnSettings, learn, summary_lines
+
+    card = learn(workspace, LearnSettings(run=run, base=base, embedder=embedder, action_model=action_model, seed=seed,
+                                          device=device, tsm_epochs=tsm_epochs,
+                                          tsm_pretrained=str(pretrained) if pretrained else None, executor=executor,
+                                          ray_address=ray_address))  # fmt: skip
+    for line in summary_lines(card):
+        click.echo(line)
 
 
 # ---- v2c ingest / v2c keyframes --------------------------------------------------------------------
