@@ -172,10 +172,7 @@ class HandsDetector:
         self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str, keyframes: np.ndarray | None = None
     ) -> Tracks:
         """Hand and held-object boxes at ``frame_indices`` of ``frames`` (T, H, W, 3) BGR."""
-        if frames is None or len(frames) == 0:
-            return Tracks.empty()
-        requested = np.unique(np.asarray(frame_indices, dtype=np.int64))
-        requested = requested[(requested >= 0) & (requested < len(frames))]
+        requested = requested_frames(frames, frame_indices)
         if not requested.size:
             return Tracks.empty()
         sample = sample_frames(requested, self.stride, keyframes)
@@ -189,6 +186,18 @@ class HandsDetector:
         with_objects = self.objects != "none"
         return interpolate(link_hands(hands), requested, frames.shape[1:3], with_objects,
                            frames=frames if with_objects else None, sample=sample, keyframes=keyframes)  # fmt: skip
+
+
+def requested_frames(frames: np.ndarray | None, frame_indices) -> np.ndarray:
+    """The distinct requested frame indices that lie inside ``frames`` (none when there are no frames).
+
+    >>> requested_frames(np.zeros((4, 2, 2, 3)), [3, 1, 1, 9, -1]).tolist()
+    [1, 3]
+    """
+    if frames is None or len(frames) == 0:
+        return np.zeros(0, dtype=np.int64)
+    requested = np.unique(np.asarray(frame_indices, dtype=np.int64))
+    return requested[(requested >= 0) & (requested < len(frames))]
 
 
 def sample_frames(requested: np.ndarray, stride: int, keyframes: np.ndarray | None = None) -> np.ndarray:
@@ -769,10 +778,7 @@ class HandsZeroShotDetector:
         sampled frame of its track in between."""
         from v2c_data.pipeline.detect_zero_shot import with_contact
 
-        if frames is None or len(frames) == 0:
-            return Tracks.empty()
-        requested = np.unique(np.asarray(frame_indices, dtype=np.int64))
-        requested = requested[(requested >= 0) & (requested < len(frames))]
+        requested = requested_frames(frames, frame_indices)
         if not requested.size:
             return Tracks.empty()
         hands = self.hands.detect(frames, requested, clip_id, keyframes)

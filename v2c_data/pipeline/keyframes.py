@@ -214,6 +214,19 @@ class VideoScan:
     thumbnail_file: str | None = None
 
 
+def _write_keyframes(selector: StreamingSelector, out: Path) -> tuple[np.ndarray, list, bool, list[str]]:
+    """The selector's keyframes written as ``out/keyframes/NNNNNN.jpg`` (stale ones removed): indices, frames,
+    fallback and the file names relative to ``out``."""
+    indices, frames, fallback = selector.result()
+    keyframe_dir = out / KEYFRAME_DIR
+    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
+        stale.unlink()
+    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
+    for name, frame in zip(names, frames, strict=True):
+        video.write_jpeg(out / name, frame)
+    return indices, frames, fallback, names
+
+
 def scan_video(
     path: str,
     out_dir: str,
@@ -235,13 +248,7 @@ def scan_video(
         for index, frame in reader.frames(sample_fps=sample_fps, short_side=short_side):
             selector.add(index, to_gray(frame), payload=frame)
         info = reader.info()
-    indices, frames, fallback = selector.result()
-    keyframe_dir = out / KEYFRAME_DIR
-    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
-        stale.unlink()
-    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    for name, frame in zip(names, frames, strict=True):
-        video.write_jpeg(out / name, frame)
+    indices, frames, fallback, names = _write_keyframes(selector, out)
     return VideoScan(
         info=info,
         keyframes=indices,
@@ -308,13 +315,7 @@ def scan_recording(
     for stale in out.glob("video.*"):
         if stale.name != media_file:
             stale.unlink()
-    indices, frames, fallback = selector.result()
-    keyframe_dir = out / KEYFRAME_DIR
-    for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
-        stale.unlink()
-    names = [f"{KEYFRAME_DIR}/{index:06d}.jpg" for index in indices]
-    for name, frame in zip(names, frames, strict=True):
-        video.write_jpeg(out / name, frame)
+    indices, frames, fallback, names = _write_keyframes(selector, out)
     video.write_jpeg(out / THUMBNAIL_NAME, frames[len(frames) // 2])
     return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
                      media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
