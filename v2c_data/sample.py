@@ -9,6 +9,9 @@
 - ``test.json``: ids only;
 - ``videos/<id>.webm``: WebM (VP8), 12 fps, 240 px high, 2.5 s: a skin-coloured hand enters from the right edge,
   acts on a textured object (lifts, carries to a target, pushes, pulls, touches, drops, tilts) and leaves.
+  Objects of one category look alike: the canonical name of the clip's first placeholder picks a colour from
+  :data:`PALETTE` and a 4x4 pattern, varied a little per clip (colour +-10 per channel, one pattern cell
+  flipped), so a namer can learn them. Size, path, motion and the target bowl are the same for every category.
 
 Everything is drawn from one seeded generator, so the same seed gives the same files.
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import json
+import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -29,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from v2c_data.objects import normalize
 from v2c_data.video import write_video
 from v2c_data.workspace import write_bytes_atomic
 
@@ -53,6 +58,19 @@ SAMPLE_TEMPLATES = (
     47, 27, 146, 147, 106, 112, 107, 104, 102, 109, 40, 42, 43, 45, 93, 94, 100, 86, 87, 89, 56, 160, 54,
     12, 10, 28, 59, 62, 61, 46, 5, 6, 144, 128, 68, 135, 0, 16,
 )  # fmt: skip
+# Object colours (BGR), saturated hues near the table's brightness (grey 95-175, the table ~172). Each one,
+# +-12 per channel and with the pattern's +50 cells, stays >= 75 grey levels from the table and >= 60 from the
+# bowl, the hand and the forearm (max over B, G, R; the motion detector's threshold is 40) and outside the
+# hand's YCrCb skin range (+-12), so the motion detector finds the object and separates it from the hand.
+# Its outline and its coarse pattern stay less sharp than the bowl (variance of the Laplacian), so where the
+# object's resting stretch becomes a track of its own, the selection still takes the bowl as the target.
+PALETTE = (
+    (0, 200, 160), (0, 200, 120), (0, 230, 92), (0, 170, 68), (0, 200, 40), (0, 230, 0), (41, 230, 41),
+    (78, 230, 41), (92, 230, 0), (116, 230, 41), (138, 230, 0), (154, 230, 41), (184, 230, 0), (230, 230, 0),
+    (200, 200, 0), (230, 184, 0), (230, 199, 77), (230, 138, 0), (230, 154, 41), (230, 116, 41), (230, 107, 77),
+    (230, 41, 154), (230, 41, 192), (230, 41, 230), (200, 35, 200), (192, 41, 230),
+)  # fmt: skip
+PATTERN_LEVEL = 50  # the pattern's light cells (the random look's are +60)
 
 
 @dataclass(frozen=True)
@@ -121,10 +139,33 @@ def write_sample(
         if not path.exists():
             primitive = primitives[class_ids[entry["template"]]] or "none"
             clip_rng = np.random.default_rng([seed, int(entry["id"])])
-            write_video(path, render_clip(primitive, clip_rng), FPS, fourcc=SAMPLE_FOURCC)
+            category = normalize(entry["placeholders"][0]).name if entry["placeholders"] else None
+            write_video(path, render_clip(primitive, clip_rng, category=category), FPS, fourcc=SAMPLE_FOURCC)
     return SamplePaths(root=root, labels=root / "labels.json", train=root / "train.json",
                        validation=root / "validation.json", test=root / "test.json", videos=videos,
                        num_videos=len(entries))  # fmt: skip
+
+
+def _sample_names() -> list[str]:
+    return sorted({n for n in (normalize(t).name for t in OBJECT_TEXTS + LIQUID_TEXTS) if n})
+
+
+def category_look(category: str) -> tuple[tuple[int, int, int], np.ndarray]:
+    """The colour (BGR, from :data:`PALETTE`) and pattern (4x4 cells, 0 or :data:`PATTERN_LEVEL`) of ``category``.
+
+    The sample's own names take the palette's colours in turn; any other name one chosen by its CRC-32.
+
+    >>> category_look("cup")[0] == category_look("cup")[0], category_look("cup")[1].shape
+    (True, (4, 4))
+    """
+    names = _sample_names()
+    key = zlib.crc32(category.encode("utf-8"))
+    colour = PALETTE[names.index(category) % len(PALETTE) if category in names else key % len(PALETTE)]
+    pattern_rng = np.random.default_rng(key)
+    pattern = pattern_rng.integers(0, 2, (4, 4))
+    while not 4 <= pattern.sum() <= 12:  # some light and some dark cells
+        pattern = pattern_rng.integers(0, 2, (4, 4))
+    return colour, pattern.astype(np.uint8) * PATTERN_LEVEL
 
 
 def _smooth(t: float) -> float:
@@ -150,13 +191,24 @@ def _object_path(primitive: str, t: float, start: np.ndarray, target: np.ndarray
     return start.astype(float), 0.0
 
 
-def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None) -> np.ndarray:
-    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action)."""
+def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None,
+                category: str | None = None) -> np.ndarray:  # fmt: skip
+    """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action).
+
+    ``category``: the object's look comes from :func:`category_look` (varied a little with ``rng``); None: a
+    random colour and pattern. Everything else (size, path, table, hand, bowl) is the same either way.
+    """
     width = width or int(rng.choice([320, 352, 426]))
     table = np.clip(rng.normal(150, 12, (HEIGHT, width, 1)) + np.array([10, 20, 30]), 0, 255).astype(np.uint8)
     table = cv2.GaussianBlur(table, (5, 5), 0)
     colour = tuple(int(c) for c in rng.integers(20, 230, 3))
     texture = rng.integers(0, 2, (8, 8)).astype(np.uint8) * 60
+    if category is not None:  # drawn after the random look, so the rest of the clip is unchanged
+        base, pattern = category_look(category)
+        colour = tuple(int(c) for c in np.clip(np.array(base) + rng.integers(-10, 11, 3), 0, 255))
+        texture = pattern.copy()
+        flip = int(rng.integers(16))
+        texture.flat[flip] = PATTERN_LEVEL - texture.flat[flip]
     start = np.array([width * 0.55, HEIGHT * 0.62])
     target = np.array([width * 0.22, HEIGHT * 0.66])
     has_target = primitive in ("put", "move", "pour")
