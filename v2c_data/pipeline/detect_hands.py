@@ -188,6 +188,18 @@ class HandsDetector:
                            frames=frames if with_objects else None, sample=sample, keyframes=keyframes)  # fmt: skip
 
 
+def _grabcut_foreground(crop: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """GrabCut of ``crop`` from the seed ``mask`` (updated in place): the (probable) foreground, opened by a 5x5
+    square, as uint8 0/1; None when OpenCV refuses the seeds."""
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(crop, mask, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None
+    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
+    return cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+
+
 def requested_frames(frames: np.ndarray | None, frame_indices) -> np.ndarray:
     """The distinct requested frame indices that lie inside ``frames`` (none when there are no frames).
 
@@ -427,13 +439,9 @@ def segment(frame: np.ndarray, hand: HandSample, background: Background | None, 
     mask[hand_px] = cv2.GC_BGD
     if not (mask == cv2.GC_PR_FGD).any() or not (mask != cv2.GC_PR_FGD).any():
         return None
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    try:
-        cv2.grabCut(crop, mask, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
-    except cv2.error:
+    fg = _grabcut_foreground(crop, mask)
+    if fg is None:
         return None
-    fg = ((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
     gap = 2 * max(int(round(TOUCH_GAP * size * scale)), 2) + 1  # the skin reaches past the widened bones
     fingers = np.zeros(shape, np.uint8)  # what holds: the fingers, not the wrist or the arm
     for chain in ((2, 3, 4), (5, 6, 7, 8), (9, 10, 11, 12), (13, 14, 15, 16), (17, 18, 19, 20)):
@@ -615,13 +623,9 @@ def segment_region(frame: np.ndarray, window: tuple[int, int, int, int]) -> np.n
     mask[max(iy1, 0) : iy2, max(ix1, 0) : ix2] = cv2.GC_PR_FGD
     if (mask == cv2.GC_BGD).sum() < 16:
         return None
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    try:
-        cv2.grabCut(crop, mask, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
-    except cv2.error:
+    fg = _grabcut_foreground(crop, mask)
+    if fg is None:
         return None
-    fg = cv2.morphologyEx(((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)).astype(np.uint8), cv2.MORPH_OPEN,
-                          np.ones((5, 5), np.uint8))  # fmt: skip
     count, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if count < 2:
         return None
