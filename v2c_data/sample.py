@@ -9,9 +9,12 @@
 - ``test.json``: ids only;
 - ``videos/<id>.webm``: WebM (VP8), 12 fps, 240 px high, 2.5 s: a skin-coloured hand enters from the right edge,
   acts on a textured object (lifts, carries to a target, pushes, pulls, touches, drops, tilts) and leaves.
-  Objects of one category look alike: the canonical name of the clip's first placeholder picks a colour from
-  :data:`PALETTE` and a 4x4 pattern, varied a little per clip (colour +-10 per channel, one pattern cell
-  flipped), so a namer can learn them. Size, path, motion and the target bowl are the same for every category.
+  Objects of one category look alike: the canonical name of the clip's object (the template's object slot) picks
+  a colour from :data:`PALETTE` (:data:`CATEGORY_COLOURS`: the sample's objects are a few categories, several
+  clips each, in hues well apart) and a 4x4 pattern, varied a little per clip (colour +-10 per channel, one
+  pattern cell flipped), so a namer can learn them. The target of put, move and pour is drawn where and as
+  large as the bowl, in the dark shade of its category's colour (a bowl, or no named target: the bowl itself).
+  Size, path and motion are the same for every category.
 
 Everything is drawn from one seeded generator, so the same seed gives the same files.
 
@@ -45,13 +48,12 @@ TEMPLATES_CSV = Path(str(resources.files("v2c_data") / "annotations" / "ssv2_tem
 
 # Placeholders as crowd workers type them (see ../shared/ssv2/README.md for the real distribution).
 OBJECT_TEXTS = (
-    "pen", "a pen", "pens", "bottle", "a bottle", "water bottle", "a glas bottle", "cup", "a cup", "orange cup",
-    "mug", "box", "a box", "a box of tissues", "spoon", "a spoon", "knife", "knives", "plate", "an apple",
-    "apple", "orange", "egg", "kettle", "a pan", "spatula", "bottle cap", "\"plastic chair", "remote control",
-    "phone", "book.", "a piece of paper", "carrot", "a banana", "lemon", "block", "grapes", "strawberry",
-    "chilli", "pot", "pressure cooker", "something", "shoe\x7f", "Marker", "spectical box",
+    "bottle", "shoe\x7f", "a bottle", "water bottle", "a glas bottle", "cup", "a cup", "orange cup", "mug", "box",
+    "a box", "a box of tissues", "spectical box", "spoon", "a spoon", "spoons", "an apple", "something", "apple",
+    "apples", "kettle", "a kettle", "kettle.", "pen", "a pen", "Pen", "a banana", "bananas", "banana", "lemon",
+    "a lemon", "lemons",
 )  # fmt: skip
-LIQUID_TEXTS = ("water", "milk", "rice", "juice", "a bottle", "water bottle")
+LIQUID_TEXTS = ("water", "milk", "juice", "a bottle", "water bottle", "Water")
 TARGET_TEXTS = ("bowl", "a bowl", "box", "the table", "plate", "cup", "a pot", "basket", "drawer", "mug")
 # Templates the sample draws from: mapped ones of every primitive, capitalised and unusual slots, excluded ones.
 SAMPLE_TEMPLATES = (
@@ -71,6 +73,16 @@ PALETTE = (
     (230, 41, 154), (230, 41, 192), (230, 41, 230), (200, 35, 200), (192, 41, 230),
 )  # fmt: skip
 PATTERN_LEVEL = 50  # the pattern's light cells (the random look's are +60)
+# The look of each of the sample's categories: a PALETTE colour, well apart in hue from the others of its role
+# (objects, targets), and whether the object is patterned (the liquids are plain). Other names: by CRC-32.
+CATEGORY_COLOURS = {
+    "apple": 0, "banana": 3, "bottle": 5, "spoon": 8, "lemon": 12, "cup": 15, "kettle": 19, "box": 21, "pen": 25,
+    "water": 16, "milk": 11, "juice": 20,  # liquids
+    "bowl": 2, "plate": 8, "table": 5, "pot": 25, "basket": 0, "drawer": 19,  # targets only (box, cup above)
+}  # fmt: skip
+PLAIN = frozenset({"water", "milk", "juice"})
+BOWL_COLOURS = ((40, 60, 140), (25, 35, 90))  # the bowl drawn where a transfer has no named target
+TARGET_GREY = 80  # a target is drawn dark in its category's hue: as dark as the bowl, so as sharp
 
 
 @dataclass(frozen=True)
@@ -139,33 +151,54 @@ def write_sample(
         if not path.exists():
             primitive = primitives[class_ids[entry["template"]]] or "none"
             clip_rng = np.random.default_rng([seed, int(entry["id"])])
-            category = normalize(entry["placeholders"][0]).name if entry["placeholders"] else None
-            write_video(path, render_clip(primitive, clip_rng, category=category), FPS, fourcc=SAMPLE_FOURCC)
+            row = templates[class_ids[entry["template"]]]
+            category, target = (_slot_name(entry["placeholders"], row[slot]) for slot in ("object_slot", "target_slot"))
+            write_video(path, render_clip(primitive, clip_rng, category=category, target_category=target), FPS,
+                        fourcc=SAMPLE_FOURCC)  # fmt: skip
     return SamplePaths(root=root, labels=root / "labels.json", train=root / "train.json",
                        validation=root / "validation.json", test=root / "test.json", videos=videos,
                        num_videos=len(entries))  # fmt: skip
 
 
-def _sample_names() -> list[str]:
-    return sorted({n for n in (normalize(t).name for t in OBJECT_TEXTS + LIQUID_TEXTS) if n})
+def _slot_name(placeholders: list[str], slot: str | None) -> str | None:
+    """The canonical name of the placeholder in template slot ``slot`` (1-based, as the templates file says)."""
+    if not slot or int(slot) > len(placeholders):
+        return None
+    return normalize(placeholders[int(slot) - 1]).name
 
 
 def category_look(category: str) -> tuple[tuple[int, int, int], np.ndarray]:
     """The colour (BGR, from :data:`PALETTE`) and pattern (4x4 cells, 0 or :data:`PATTERN_LEVEL`) of ``category``.
 
-    The sample's own names take the palette's colours in turn; any other name one chosen by its CRC-32.
+    The sample's own categories take the colours of :data:`CATEGORY_COLOURS`; any other name one chosen by its
+    CRC-32. The pattern comes from the name's CRC-32 (plain for the liquids of :data:`PLAIN`).
 
     >>> category_look("cup")[0] == category_look("cup")[0], category_look("cup")[1].shape
     (True, (4, 4))
     """
-    names = _sample_names()
     key = zlib.crc32(category.encode("utf-8"))
-    colour = PALETTE[names.index(category) % len(PALETTE) if category in names else key % len(PALETTE)]
+    colour = PALETTE[CATEGORY_COLOURS.get(category, key % len(PALETTE))]
+    if category in PLAIN:
+        return colour, np.zeros((4, 4), np.uint8)
     pattern_rng = np.random.default_rng(key)
     pattern = pattern_rng.integers(0, 2, (4, 4))
     while not 4 <= pattern.sum() <= 12:  # some light and some dark cells
         pattern = pattern_rng.integers(0, 2, (4, 4))
     return colour, pattern.astype(np.uint8) * PATTERN_LEVEL
+
+
+def target_look(category: str | None) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """Outer and inner colour (BGR) of the target drawn for ``category``: its colour darkened to the bowl's grey
+    level (:data:`TARGET_GREY`), the inner part darker; a bowl or None: the bowl (:data:`BOWL_COLOURS`).
+
+    >>> target_look(None) == BOWL_COLOURS, target_look("cup")[0] != target_look("box")[0]
+    (True, True)
+    """
+    if category is None or category == "bowl":
+        return BOWL_COLOURS
+    colour = np.asarray(category_look(category)[0], float)
+    outer = colour * TARGET_GREY / max(float(colour @ (0.114, 0.587, 0.299)), 1.0)
+    return tuple(int(v) for v in outer.round()), tuple(int(v) for v in (outer * 0.62).round())
 
 
 def _smooth(t: float) -> float:
@@ -192,11 +225,13 @@ def _object_path(primitive: str, t: float, start: np.ndarray, target: np.ndarray
 
 
 def render_clip(primitive: str, rng: np.random.Generator, width: int | None = None,
-                category: str | None = None) -> np.ndarray:  # fmt: skip
+                category: str | None = None, target_category: str | None = None) -> np.ndarray:  # fmt: skip
     """Frames (NUM_FRAMES, 240, W, 3) of a hand acting on an object with ``primitive`` (``none``: no action).
 
     ``category``: the object's look comes from :func:`category_look` (varied a little with ``rng``); None: a
-    random colour and pattern. Everything else (size, path, table, hand, bowl) is the same either way.
+    random colour and pattern. ``target_category``: the target of put, move and pour is drawn in the dark shade of
+    that category's colour (:func:`target_look`); None: the bowl. Everything else (size, path, table, hand, the
+    target's shape and place) is the same either way.
     """
     width = width or int(rng.choice([320, 352, 426]))
     table = np.clip(rng.normal(150, 12, (HEIGHT, width, 1)) + np.array([10, 20, 30]), 0, 255).astype(np.uint8)
@@ -208,7 +243,12 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         colour = tuple(int(c) for c in np.clip(np.array(base) + rng.integers(-10, 11, 3), 0, 255))
         texture = pattern.copy()
         flip = int(rng.integers(16))
-        texture.flat[flip] = PATTERN_LEVEL - texture.flat[flip]
+        if texture.any():
+            texture.flat[flip] = PATTERN_LEVEL - texture.flat[flip]
+    outer, inner = target_look(target_category)
+    if target_category is not None:  # drawn last, so the rest of the clip is unchanged
+        shade = rng.integers(-8, 9, 3)
+        outer, inner = (tuple(int(v) for v in np.clip(np.array(c) + shade, 0, 255)) for c in (outer, inner))
     start = np.array([width * 0.55, HEIGHT * 0.62])
     target = np.array([width * 0.22, HEIGHT * 0.66])
     has_target = primitive in ("put", "move", "pour")
@@ -218,8 +258,8 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         phase = min(1.0, max(0.0, (t - 0.3) / 0.5))
         frame = table.copy()
         if has_target:
-            cv2.ellipse(frame, tuple(int(v) for v in target), (42, 22), 0, 0, 360, (40, 60, 140), -1)
-            cv2.ellipse(frame, tuple(int(v) for v in target), (30, 13), 0, 0, 360, (25, 35, 90), -1)
+            cv2.ellipse(frame, tuple(int(v) for v in target), (42, 22), 0, 0, 360, outer, -1)
+            cv2.ellipse(frame, tuple(int(v) for v in target), (30, 13), 0, 0, 360, inner, -1)
         centre, tilt = _object_path(primitive, phase, start, target)
         if primitive == "drop" and t <= 0.3:
             centre = start + np.array([0, -90.0])
