@@ -11,8 +11,12 @@ the remaining queue holds in uncertainty order against id order.
 
 Figures (targets of issue 20 at half of the labelled clips reviewed, uncertainty order):
   action_accuracy_at_half, object_accuracy_at_half (>= 0.6 each; chance 0.1), command_accuracy_at_half;
-  confidence_right_vs_wrong (ratio > 1: mistakes scored lower); errors_in_first_20pct (uncertainty vs id order,
-  >= 1.5x); corrections_per_100_clips (uncertainty order vs id order); learn_seconds (a retrain, CPU).
+  confidence_right_vs_wrong (mean confidence of right vs wrong proposals, a clip without a command scoring 0 as in
+  the queue; ratio > 1: mistakes scored lower), confidence_right_vs_wrong_proposed (the same over the proposals
+  that have a command); errors_in_first_20pct (uncertainty vs id order,
+  >= 1.5x; both on the uncertainty replay's remaining clips, summed over the retrains; also as a share of the errors the
+  first 20% could hold, and against id order on its own replay); corrections_per_100_clips (uncertainty order vs
+  id order); learn_seconds (a retrain, CPU).
 ``--png`` draws the accuracy curves against the number of clips reviewed (the README's figure).
 
     python benchmarks/bench_loop.py --png benchmarks/figures/loop.png      # the sample, seed 0, K = 5
@@ -76,6 +80,7 @@ def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, di
         confidence.append(0.0 if score is None or pred.get("command") is None else float(score))  # as the queue
     wrong = ~np.asarray(right_command)
     confidence = np.asarray(confidence)
+    proposed = np.asarray([(predictions.get(c) or {}).get("command") is not None for c in pending])
     first = max(1, math.ceil(FIRST_SHARE * len(pending)))
     by_uncertainty = np.argsort(confidence, kind="stable")[:first]
     by_id = np.argsort(np.asarray(pending), kind="stable")[:first]
@@ -85,8 +90,13 @@ def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, di
         "command": float(np.mean(right_command)),
         "confidence_right": float(confidence[~wrong].mean()) if (~wrong).any() else None,
         "confidence_wrong": float(confidence[wrong].mean()) if wrong.any() else None,  # no command: 0
+        # the same over the proposals that have a command (the ones a reviewer could accept)
+        "confidence_right_proposed": float(confidence[~wrong & proposed].mean()) if (~wrong & proposed).any() else None,
+        "confidence_wrong_proposed": float(confidence[wrong & proposed].mean()) if (wrong & proposed).any() else None,
+        "without_command": int((~proposed).sum()),
         "errors_first_uncertainty": int(wrong[by_uncertainty].sum()),
         "errors_first_id": int(wrong[by_id].sum()),
+        "errors_first_possible": int(min(first, wrong.sum())),  # the most the first 20% can hold
     }
 
 
@@ -167,6 +177,7 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=5, help="retrain every K decisions")
     parser.add_argument("--workspace", type=Path, help="keep the workspace here (default: a temporary folder)")
     parser.add_argument("--png", type=Path, help="write the accuracy curves here")
+    parser.add_argument("--points", type=Path, help="write every retrain's scores (both orders) here as JSON")
     args = parser.parse_args()
     if args.smoke:
         args.every = 2
@@ -189,10 +200,21 @@ def main() -> None:
     if half.get("confidence_right") is not None and half.get("confidence_wrong") is not None:
         report.add("confidence_right_vs_wrong", half["confidence_right"], unit="", baseline=half["confidence_wrong"],
                    baseline_name="wrong proposals", target="ratio > 1")  # fmt: skip
+    if half.get("confidence_right_proposed") is not None and half.get("confidence_wrong_proposed") is not None:
+        report.add("confidence_right_vs_wrong_proposed", half["confidence_right_proposed"], unit="",
+                   baseline=half["confidence_wrong_proposed"], baseline_name="wrong proposals with a command",
+                   target="ratio > 1", note=f"{half['without_command']} clips without a command left out")  # fmt: skip
     first_u = sum(p["errors_first_uncertainty"] for p in loop["points"] if "action" in p)
     first_id = sum(p["errors_first_id"] for p in loop["points"] if "action" in p)
     report.add("errors_in_first_20pct", first_u, unit="errors", baseline=first_id, baseline_name="id order",
                target=">= 1.5x", note="summed over every retrain")  # fmt: skip
+    possible = sum(p["errors_first_possible"] for p in loop["points"] if "action" in p)
+    report.add("errors_in_first_20pct_share_of_possible", first_u / max(possible, 1), unit="",
+               baseline=first_id / max(possible, 1), baseline_name="id order",
+               note=f"of the {possible} errors the first 20% could hold (most proposals are wrong early on)")
+    own_id = sum(p["errors_first_id"] for p in base["points"] if "action" in p)
+    report.add("errors_in_first_20pct_own_replays", first_u, unit="errors", baseline=own_id,
+               baseline_name="id order on its own replay", note="each order's queue after its own reviews")
     report.add("errors_in_first_20pct_at_half", half["errors_first_uncertainty"], unit="errors",
                baseline=half["errors_first_id"], baseline_name="id order", target=">= 1.5x")  # fmt: skip
     report.add("corrections_per_100_clips", 100 * loop["corrections"] / loop["clips"], unit="",
@@ -200,6 +222,10 @@ def main() -> None:
     seconds = loop["learn_seconds"] + base["learn_seconds"]
     report.add("learn_seconds", float(np.median(seconds)), unit="s", baseline=float(np.max(seconds)),
                baseline_name="slowest (the first: embeds every clip)", target="< 300 s on CPU")  # fmt: skip
+    if args.points:
+        import json
+
+        args.points.write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
     if args.png:
         draw(results, args.png, args.seed)
         print(f"curve written to {args.png}")

@@ -252,3 +252,29 @@ def test_the_tsm_path_fine_tunes_on_the_reviewed_clips_and_scores_every_clip(wor
     for row in exported:
         counts[row["action"]] = counts.get(row["action"], 0) + 1
     assert max(counts.values()) - min(counts.values()) <= max(card["action_model"]["classes"].values()) // 2 + 1
+
+
+def test_the_namer_keeps_every_look_of_a_name_and_learns_no_target():
+    """A name seen in two looks matches both (examples, not one mean); unlike crops come out unknown."""
+    import numpy as np
+
+    from v2c_data.learn import NO_TARGET, PrototypeNamer
+
+    rng = np.random.default_rng(0)
+
+    def unit(v):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    looks = unit(rng.standard_normal((4, 16)))  # cup as object, cup as target, box, the plain bowl (no target)
+    labels = ["cup"] * 6 + ["box"] * 3 + [NO_TARGET] * 3
+    which = [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    x = unit(looks[which] + 0.05 * rng.standard_normal((12, 16))).astype(np.float32)
+    namer, report = PrototypeNamer.fit(x, labels)
+    assert report["loo_accuracy"] == 1.0
+    probe = unit(looks + 0.05 * rng.standard_normal((4, 16)))
+    names, scores = namer.predict(probe)
+    assert names == ["cup", "cup", "box", NO_TARGET] and (scores > 0.5).all()
+    names, _ = namer.predict(probe[3:], exclude=(NO_TARGET,))  # an object crop is never "no target"
+    assert names[0] != NO_TARGET
+    _, unknown = namer.predict(unit(rng.standard_normal((1, 16))).astype(np.float32))
+    assert unknown[0] < 0.5

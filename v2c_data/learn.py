@@ -63,8 +63,11 @@ LEARNED_KIND = "learned"
 """``RUN.json`` ``kind`` of a run written by :func:`learn`."""
 DEFAULT_RUN = "learned"
 TEMPERATURES = (0.02, 0.03, 0.05, 0.08, 0.12)
-UNKNOWN_BIASES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)  # cosine similarity below which "unknown" wins
+UNKNOWN_BIASES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)  # cosine similarity below which "unknown" wins
 MIN_DECISIONS = 2  # reviewed clips needed before anything is learned
+NO_TARGET = "(no target)"
+"""The namer's class for a target crop of a clip whose reviewed command has no target (a target is proposed only
+where this class does not win; its probability is the confidence that the command has no target)."""
 
 
 class LearnError(V2CError, RuntimeError):
@@ -315,20 +318,35 @@ def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | Non
 
 
 # ---- the namer ---------------------------------------------------------------------------------------------
+KERNEL = 0.05  # the namer's pooling temperature over a name's crops (small: near the best-matching crop)
+
+
+def _pooled(sims: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """Per row and class, ``KERNEL * log mean_i exp(cos_i / KERNEL)`` over the class's crops (``members``: a
+    (N, C) 0/1 matrix; -inf where a class has none). Cosines are at most 1, so ``exp`` is shifted by 1."""
+    weights = np.exp((sims - 1.0) / KERNEL) @ members
+    counts = members.sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pooled = 1.0 + KERNEL * np.log(weights / counts)
+    return np.where(counts > 0, pooled, -np.inf)
+
+
 @dataclass
 class PrototypeNamer:
-    """Cosine to per-name prototypes, softmax with an "unknown" logit (see the module docstring)."""
+    """Every reviewed crop is an example of its canonical name; a name's similarity to a crop pools the cosines of
+    its examples (:func:`_pooled`, near the best match, so a name with several looks keeps them all), then a
+    softmax with an "unknown" logit (see the module docstring)."""
 
     names: list[str]
-    prototypes: np.ndarray  # (C, D), unit rows
+    prototypes: np.ndarray  # (N, D) unit rows: the examples
     temperature: float
     unknown_bias: float
     counts: dict[str, int] = field(default_factory=dict)
+    example_class: np.ndarray | None = None  # (N,) index into names of each example
 
-    @staticmethod
-    def _prototypes(x: np.ndarray, labels: list[str], names: list[str]) -> np.ndarray:
-        protos = np.stack([x[[i for i, lab in enumerate(labels) if lab == n]].mean(0) for n in names])
-        return protos / np.maximum(np.linalg.norm(protos, axis=1, keepdims=True), 1e-12)
+    def _members(self) -> np.ndarray:
+        classes = np.arange(len(self.prototypes)) if self.example_class is None else self.example_class
+        return (np.asarray(classes)[:, None] == np.arange(len(self.names))[None, :]).astype(np.float64)
 
     @classmethod
     def fit(cls, x: np.ndarray, labels: list[str]) -> tuple[PrototypeNamer, dict]:
@@ -336,18 +354,13 @@ class PrototypeNamer:
         names = sorted(set(labels))
         counts = Counter(labels)
         y = np.array([names.index(label) for label in labels])
-        protos = cls._prototypes(x, labels, names)
-        sums = np.stack([x[y == c].sum(0) for c in range(len(names))])
-        sims = np.empty((len(x), len(names)), np.float64)  # leave-one-out cosine to every prototype
-        for i in range(len(x)):
-            own = sums.copy()
-            own[y[i]] -= x[i]
-            norms = np.linalg.norm(own, axis=1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                unit = own / norms[:, None]
-            s = unit @ x[i]
-            s[norms < 1e-9] = -np.inf  # the class had only this crop: it is unknown when left out
-            sims[i] = s
+        members = (y[:, None] == np.arange(len(names))[None, :]).astype(np.float64)
+        gram = (x @ x.T).astype(np.float64)
+        np.fill_diagonal(gram, -np.inf)  # leave-one-out: a crop is never its own example
+        weights = np.exp((gram - 1.0) / KERNEL) @ members
+        loo_counts = members.sum(0)[None, :] - members
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sims = np.where(loo_counts > 0, 1.0 + KERNEL * np.log(weights / loo_counts), -np.inf)
         alone = np.array([counts[label] == 1 for label in labels])
         best = (np.inf, TEMPERATURES[0], UNKNOWN_BIASES[0])
         for temperature in TEMPERATURES:
@@ -360,32 +373,35 @@ class PrototypeNamer:
                 if nll < best[0] - 1e-12:
                     best = (nll, temperature, bias)
         _, temperature, bias = best
-        namer = cls(names, protos.astype(np.float32), float(temperature), float(bias), dict(sorted(counts.items())))
+        namer = cls(names, x.astype(np.float32), float(temperature), float(bias), dict(sorted(counts.items())),
+                    y.astype(np.int32))  # fmt: skip
         loo_pred = np.argmax(sims, axis=1)
         correct = (loo_pred == y) & ~alone
         report = {"loo_accuracy": round(float(correct.mean()), 4) if len(x) else None,
                   "loo_accuracy_seen": round(float(correct[~alone].mean()), 4) if (~alone).any() else None,
                   "loo_predictions": [names[p] if np.isfinite(sims[i, p]) else None for i, p in enumerate(loo_pred)],
-                  "temperature": float(temperature), "unknown_bias": float(bias),
+                  "temperature": float(temperature), "unknown_bias": float(bias), "kernel": KERNEL,
                   "loo_nll": round(best[0], 4)}  # fmt: skip
         return namer, report
 
     def scores(self, x: np.ndarray) -> np.ndarray:
         """``(N, C + 1)`` probabilities of every name and of "unknown" (last column)."""
-        sims = x @ self.prototypes.T
+        sims = _pooled((x @ self.prototypes.T).astype(np.float64), self._members())
         logits = np.concatenate([sims, np.full((len(x), 1), self.unknown_bias)], axis=1) / self.temperature
         logits -= logits.max(1, keepdims=True)
         p = np.exp(logits)
         return p / p.sum(1, keepdims=True)
 
-    def predict(self, x: np.ndarray) -> tuple[list[str | None], np.ndarray]:
-        """The best name per row (None for NaN rows) and its calibrated probability (NaN for NaN rows)."""
+    def predict(self, x: np.ndarray, exclude: tuple[str, ...] = ()) -> tuple[list[str | None], np.ndarray]:
+        """The best name per row (None for NaN rows; never one of ``exclude``) and its calibrated probability
+        (NaN for NaN rows)."""
         names: list[str | None] = [None] * len(x)
         score = np.full(len(x), np.nan)
         ok = ~np.isnan(x).any(1)
-        if ok.any() and self.names:
+        allowed = np.array([n not in exclude for n in self.names], bool)
+        if ok.any() and allowed.any():
             p = self.scores(x[ok])
-            best = p[:, :-1].argmax(1)
+            best = np.where(allowed, p[:, :-1], -1.0).argmax(1)
             for j, i in enumerate(np.flatnonzero(ok)):
                 names[i] = self.names[best[j]]
                 score[i] = float(p[j, best[j]])
@@ -397,6 +413,7 @@ class PrototypeNamer:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, names=np.asarray(self.names), prototypes=self.prototypes,
+                     example_class=np.asarray(self._members().argmax(1), np.int32),
                      temperature=self.temperature, unknown_bias=self.unknown_bias,
                      embedder=np.asarray(embedder_spec or ""))  # fmt: skip
 
@@ -405,7 +422,7 @@ class PrototypeNamer:
         try:
             with np.load(path, allow_pickle=False) as data:
                 namer = cls([str(n) for n in data["names"]], data["prototypes"], float(data["temperature"]),
-                            float(data["unknown_bias"]))  # fmt: skip
+                            float(data["unknown_bias"]), example_class=data["example_class"])  # fmt: skip
                 spec = str(data["embedder"]) or None
         except (OSError, ValueError, KeyError) as err:
             raise LearnError(f"{path}: not a learned namer ({err})") from err
@@ -435,7 +452,7 @@ class LearnedNamer:
         images = [np.ascontiguousarray(c[..., ::-1]) for c in crops_bgr]
         x = namer_vectors(self._embedder.embed(images), np.stack([colour_histogram(i) for i in images]))
         names, _ = self.namer.predict(x)
-        return [n or "" for n in names]
+        return ["" if n in (None, NO_TARGET) else n for n in names]
 
 
 def learned_namer_path(workspace: str | os.PathLike | Workspace, run: str | None = None) -> Path:
@@ -507,8 +524,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
             continue
         if not np.isnan(object_x[i]).any():
             rows_x.append(object_x[i]), labels.append(decision["object"]), where.append((clip_id, "object"))
-        if decision.get("target") and not np.isnan(target_x[i]).any():
-            rows_x.append(target_x[i]), labels.append(decision["target"]), where.append((clip_id, "target"))
+        if not np.isnan(target_x[i]).any():  # a target crop of a command without a target teaches NO_TARGET
+            rows_x.append(target_x[i]), labels.append(decision.get("target") or NO_TARGET)
+            where.append((clip_id, "target"))
     namer = namer_report = None
     if labels:
         namer, namer_report = PrototypeNamer.fit(np.stack(rows_x), labels)
@@ -519,6 +537,7 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
     actions = [reviewed.decisions[ids[i]]["action"] for i in reviewed_rows]
     action_report: dict = {"kind": settings.action_model}
     topk_of: dict[str, list[tuple[str, float]]] = {}
+    confidence_of: dict[str, float] = {}  # the head's confidence that a clip's top action is right
     cv_action: dict[str, str] = {}
     if settings.action_model == "head":
         video_paths = []
@@ -535,8 +554,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
                                    f"the feature map changes, a {MOTION_GRID}x{MOTION_GRID} grid per step; the base "
                                    "run's object track (path and box shape)", "balanced": "class_weight=balanced",
                                    "dims": int(x.shape[1])}
-        for clip_id, ranked in zip(ids, head.predict(x), strict=True):
+        for clip_id, ranked, confidence in zip(ids, head.predict(x), head.confidence(x), strict=True):
             topk_of[clip_id] = ranked
+            confidence_of[clip_id] = float(confidence)
     elif settings.action_model == "tsm":
         topk_of, report = _tsm_actions(ws, settings, reviewed, ids)
         action_report |= report
@@ -544,7 +564,8 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         action_report["classes"] = dict(sorted(Counter(actions).items()))
 
     # predictions
-    names_obj, score_obj = namer.predict(object_x) if namer else ([None] * len(ids), np.full(len(ids), np.nan))
+    names_obj, score_obj = (namer.predict(object_x, exclude=(NO_TARGET,)) if namer
+                            else ([None] * len(ids), np.full(len(ids), np.nan)))  # fmt: skip
     names_tgt, score_tgt = namer.predict(target_x) if namer else ([None] * len(ids), np.full(len(ids), np.nan))
     rows = []
     for i, clip in enumerate(clips):
@@ -552,7 +573,7 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         base_row = dict(base_rows.get(clip_id) or {"clip_id": clip_id, "tracks": [], "candidates": [],
                                                      "keyframes": []})  # fmt: skip
         rows.append(_learned_row(base_row, clip, settings, topk_of.get(clip_id), names_obj[i], score_obj[i],
-                                 names_tgt[i], score_tgt[i]))  # fmt: skip
+                                 names_tgt[i], score_tgt[i], confidence_of.get(clip_id)))  # fmt: skip
 
     # cross-validated command accuracy on the reviewed set (held-out action and names)
     command_hits = []
@@ -564,7 +585,8 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         if settings.action_model == "tsm":  # trained on every reviewed clip: no held-out action to score
             command_hits = []
             break
-        composed = _compose(action, loo_names.get((clip_id, "object")), loo_names.get((clip_id, "target")),
+        loo_target = loo_names.get((clip_id, "target"))
+        composed = _compose(action, loo_names.get((clip_id, "object")), None if loo_target == NO_TARGET else loo_target,
                             clip.get("primitive"), clip.get("preposition"))  # fmt: skip
         command_hits.append(composed is not None and composed.text == decision["command"])
 
@@ -603,7 +625,10 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
 
 
 def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, object_name, object_score,
-                 target_name, target_score) -> dict:  # fmt: skip
+                 target_name, target_score, confidence: float | None = None) -> dict:  # fmt: skip
+    """The learned run's row of a clip. ``action_score`` is the confidence that the action is right
+    (:meth:`ActionHead.confidence`; the top action's probability where there is none); ``action_topk`` keeps the
+    probabilities."""
     row = {**base_row, "run": settings.run}
     if settings.action_model == "label" or ranked is None:
         primitive = clip.get("primitive")
@@ -611,15 +636,18 @@ def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, ob
         row |= {"action": primitive, "action_score": 1.0 if primitive else None, "action_topk": topk,
                 "action_source": "label" if primitive else "none"}  # fmt: skip
     else:
-        row |= {"action": ranked[0][0], "action_score": ranked[0][1],
+        row |= {"action": ranked[0][0], "action_score": ranked[0][1] if confidence is None else confidence,
                 "action_topk": [{"action": a, "score": s} for a, s in ranked[:5]], "action_source": "model"}
     for role, name, score in (("object", object_name, object_score), ("target", target_name, target_score)):
         selection = row.get(f"{role}_selection")
         if selection is not None:
+            scored = name is not None  # NO_TARGET: no name, scored (the confidence that there is no target)
+            if name == NO_TARGET:
+                name = None
             known = name is not None
             row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
                                         "name_set": _name_set(name) if known else None,
-                                        "score": float(score) if known else None}  # fmt: skip
+                                        "score": float(score) if scored else None}  # fmt: skip
     object_sel, target_sel = row.get("object_selection"), row.get("target_selection")
     composed = _compose(row["action"], (object_sel or {}).get("name"), (target_sel or {}).get("name"),
                         clip.get("primitive"), clip.get("preposition"))  # fmt: skip

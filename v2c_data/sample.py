@@ -73,14 +73,15 @@ PALETTE = (
     (230, 41, 154), (230, 41, 192), (230, 41, 230), (200, 35, 200), (192, 41, 230),
 )  # fmt: skip
 PATTERN_LEVEL = 50  # the pattern's light cells (the random look's are +60)
-# The look of each of the sample's categories: a PALETTE colour, well apart in hue from the others of its role
-# (objects, targets), and whether the object is patterned (the liquids are plain). Other names: by CRC-32.
+# The look of each of the sample's categories, the same in either role (carried object or target): a PALETTE
+# colour, well apart in hue from the others of its role, and a pattern (the liquids and the names that are only
+# targets are plain, so they differ from the objects of a similar hue). Other names: by CRC-32.
 CATEGORY_COLOURS = {
     "apple": 0, "banana": 3, "bottle": 5, "spoon": 8, "lemon": 12, "cup": 15, "kettle": 19, "box": 21, "pen": 25,
     "water": 16, "milk": 11, "juice": 20,  # liquids
     "bowl": 2, "plate": 8, "table": 5, "pot": 25, "basket": 0, "drawer": 19,  # targets only (box, cup above)
 }  # fmt: skip
-PLAIN = frozenset({"water", "milk", "juice"})
+PLAIN = frozenset({"water", "milk", "juice", "bowl", "plate", "table", "pot", "basket", "drawer"})
 BOWL_COLOURS = ((40, 60, 140), (25, 35, 90))  # the bowl drawn where a transfer has no named target
 TARGET_GREY = 80  # a target is drawn dark in its category's hue: as dark as the bowl, so as sharp
 
@@ -171,7 +172,7 @@ def category_look(category: str) -> tuple[tuple[int, int, int], np.ndarray]:
     """The colour (BGR, from :data:`PALETTE`) and pattern (4x4 cells, 0 or :data:`PATTERN_LEVEL`) of ``category``.
 
     The sample's own categories take the colours of :data:`CATEGORY_COLOURS`; any other name one chosen by its
-    CRC-32. The pattern comes from the name's CRC-32 (plain for the liquids of :data:`PLAIN`).
+    CRC-32. The pattern comes from the name's CRC-32 (none for the names of :data:`PLAIN`).
 
     >>> category_look("cup")[0] == category_look("cup")[0], category_look("cup")[1].shape
     (True, (4, 4))
@@ -187,18 +188,20 @@ def category_look(category: str) -> tuple[tuple[int, int, int], np.ndarray]:
     return colour, pattern.astype(np.uint8) * PATTERN_LEVEL
 
 
-def target_look(category: str | None) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
-    """Outer and inner colour (BGR) of the target drawn for ``category``: its colour darkened to the bowl's grey
-    level (:data:`TARGET_GREY`), the inner part darker; a bowl or None: the bowl (:data:`BOWL_COLOURS`).
+def target_look(category: str | None) -> tuple[tuple[int, int, int], tuple[int, int, int], np.ndarray]:
+    """Outer and inner colour (BGR) and pattern of the target drawn for ``category``: its colour darkened to the
+    bowl's grey level (:data:`TARGET_GREY`), the inner part darker, its pattern (:func:`category_look`); None (a
+    transfer without a named target): the plain bowl of :data:`BOWL_COLOURS`.
 
-    >>> target_look(None) == BOWL_COLOURS, target_look("cup")[0] != target_look("box")[0]
+    >>> target_look(None)[:2] == BOWL_COLOURS, target_look("cup")[0] != target_look("box")[0]
     (True, True)
     """
-    if category is None or category == "bowl":
-        return BOWL_COLOURS
-    colour = np.asarray(category_look(category)[0], float)
+    if category is None:
+        return (*BOWL_COLOURS, np.zeros((4, 4), np.uint8))
+    colour, pattern = category_look(category)
+    colour = np.asarray(colour, float)
     outer = colour * TARGET_GREY / max(float(colour @ (0.114, 0.587, 0.299)), 1.0)
-    return tuple(int(v) for v in outer.round()), tuple(int(v) for v in (outer * 0.62).round())
+    return tuple(int(v) for v in outer.round()), tuple(int(v) for v in (outer * 0.62).round()), pattern
 
 
 def _smooth(t: float) -> float:
@@ -245,7 +248,7 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         flip = int(rng.integers(16))
         if texture.any():
             texture.flat[flip] = PATTERN_LEVEL - texture.flat[flip]
-    outer, inner = target_look(target_category)
+    outer, inner, target_pattern = target_look(target_category)
     if target_category is not None:  # drawn last, so the rest of the clip is unchanged
         shade = rng.integers(-8, 9, 3)
         outer, inner = (tuple(int(v) for v in np.clip(np.array(c) + shade, 0, 255)) for c in (outer, inner))
@@ -258,8 +261,7 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         phase = min(1.0, max(0.0, (t - 0.3) / 0.5))
         frame = table.copy()
         if has_target:
-            cv2.ellipse(frame, tuple(int(v) for v in target), (42, 22), 0, 0, 360, outer, -1)
-            cv2.ellipse(frame, tuple(int(v) for v in target), (30, 13), 0, 0, 360, inner, -1)
+            _draw_target(frame, target, outer, inner, target_pattern)
         centre, tilt = _object_path(primitive, phase, start, target)
         if primitive == "drop" and t <= 0.3:
             centre = start + np.array([0, -90.0])
@@ -271,6 +273,19 @@ def render_clip(primitive: str, rng: np.random.Generator, width: int | None = No
         _draw_hand(frame, _hand_position(t, centre, width, primitive))
         frames.append(frame)
     return np.stack(frames)
+
+
+def _draw_target(frame: np.ndarray, centre: np.ndarray, outer: tuple, inner: tuple, pattern: np.ndarray) -> None:
+    """The target: an ellipse (the bowl's size and place), a darker inner one, the category's pattern on both."""
+    x, y = (int(v) for v in centre)
+    cv2.ellipse(frame, (x, y), (42, 22), 0, 0, 360, outer, -1)
+    cv2.ellipse(frame, (x, y), (30, 13), 0, 0, 360, inner, -1)
+    if pattern.any():
+        region = frame[y - 22 : y + 22, x - 42 : x + 42]
+        mask = np.zeros(region.shape[:2], np.uint8)
+        cv2.ellipse(mask, (42, 22), (42, 22), 0, 0, 360, 255, -1)
+        light = cv2.resize(pattern, (region.shape[1], region.shape[0]), interpolation=cv2.INTER_NEAREST)
+        region[mask > 0] = cv2.add(region, light[..., None].repeat(3, 2))[mask > 0]
 
 
 def _hand_position(t: float, grip: np.ndarray, width: int, primitive: str) -> np.ndarray:

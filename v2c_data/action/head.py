@@ -114,12 +114,48 @@ def _fit_head(x: np.ndarray, y: np.ndarray, c: float, seed: int):
     return model
 
 
-class ActionHead:
-    """Class-balanced logistic regression on the action features (see the module docstring)."""
+TEMPERATURES = tuple(float(t) for t in np.geomspace(0.05, 2.0, 25))  # probability temperatures tried on the CV
+Z_CLIP = 8.0  # standardised features are clipped here for the coverage distance (a near-constant feature)
 
-    def __init__(self, model, classes: list[str]):
+
+def _proba(model, x: np.ndarray, num_classes: int) -> np.ndarray:
+    """``predict_proba`` over all ``num_classes`` (zeros for a class the model was not trained on)."""
+    out = np.zeros((len(x), num_classes))
+    out[:, model.classes_.astype(int)] = model.predict_proba(x)
+    return out
+
+
+def _tempered(p: np.ndarray, temperature: float) -> np.ndarray:
+    logits = np.log(np.maximum(p, 1e-12)) / temperature
+    logits -= logits.max(1, keepdims=True)
+    e = np.exp(logits)
+    return e / e.sum(1, keepdims=True)
+
+
+class ActionHead:
+    """Class-balanced logistic regression on the action features (see the module docstring), with a calibrated
+    confidence.
+
+    The probabilities are temperature-scaled (the temperature that minimises the log-loss of the cross-validated
+    predictions), and :meth:`predict` also returns each clip's **coverage**: how near its features are to a
+    reviewed clip, ``exp(-max(0, d / d_ref - 1))`` with ``d`` the distance to the nearest reviewed clip (the
+    features standardised as the model sees them) and ``d_ref`` the median of that distance among the reviewed
+    clips themselves (each left out). A clip unlike every reviewed one (an action nobody has reviewed yet) gets a
+    low coverage, so the uncertainty order shows it early, as the namer's "unknown" does for names.
+    """
+
+    def __init__(self, model, classes: list[str], temperature: float = 1.0, reference: np.ndarray | None = None,
+                 reference_distance: float | None = None):  # fmt: skip
         self.model = model
         self.classes = classes
+        self.temperature = temperature
+        self.reference = reference  # standardised features of the reviewed clips
+        self.reference_distance = reference_distance
+
+    def _standardise(self, x: np.ndarray) -> np.ndarray | None:
+        if self.model is None:
+            return None
+        return np.clip(self.model[0].transform(x), -Z_CLIP, Z_CLIP)
 
     @classmethod
     def fit(cls, x: np.ndarray, actions: list[str], folds: int, seed: int) -> tuple[ActionHead | None, dict]:
@@ -131,31 +167,58 @@ class ActionHead:
         best = None
         splits = _folds(len(y), folds, seed)
         for c in ACTION_C_GRID:
-            pred = np.empty(len(y), dtype=object)
+            proba = np.full((len(y), len(classes)), 1.0 / len(classes))
             for test in splits:
                 train = np.setdiff1d(np.arange(len(y)), test)
                 if len(set(y[train])) < 2:
-                    pred[test] = classes[int(np.bincount(y[train]).argmax())] if len(train) else classes[0]
+                    if len(train):
+                        proba[test] = np.eye(len(classes))[int(np.bincount(y[train]).argmax())]
                     continue
-                model = _fit_head(x[train], y[train], c, seed)
-                pred[test] = [classes[int(model.classes_[k])] for k in model.predict_proba(x[test]).argmax(1)]
-            accuracy = float(np.mean([p == a for p, a in zip(pred, actions, strict=True)]))
-            if best is None or accuracy > best[0] + 1e-9:
-                best = (accuracy, c, pred.tolist())
-        accuracy, c, predictions = best
-        report |= {"cv_accuracy": round(accuracy, 4), "C": c, "cv_predictions": predictions, "folds": len(splits)}
-        return cls(_fit_head(x, y, c, seed), classes), report
+                proba[test] = _proba(_fit_head(x[train], y[train], c, seed), x[test], len(classes))
+            accuracy = float(np.mean(proba.argmax(1) == y))
+            loss = float(-np.log(np.maximum(proba[np.arange(len(y)), y], 1e-12)).mean())
+            if best is None or accuracy > best[0] + 1e-9 or (abs(accuracy - best[0]) <= 1e-9 and loss < best[1]):
+                best = (accuracy, loss, c, proba)
+        accuracy, _, c, proba = best
+        losses = [-np.log(np.maximum(_tempered(proba, t)[np.arange(len(y)), y], 1e-12)).mean() for t in TEMPERATURES]
+        temperature = TEMPERATURES[int(np.argmin(losses))]
+        model = _fit_head(x, y, c, seed)
+        head = cls(model, classes, temperature)
+        z = head._standardise(x)
+        d = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        nearest = d.min(1)
+        head.reference, head.reference_distance = z, float(np.median(nearest[np.isfinite(nearest)]))
+        report |= {"cv_accuracy": round(accuracy, 4), "C": c, "cv_predictions": [classes[k] for k in proba.argmax(1)],
+                   "folds": len(splits), "temperature": round(temperature, 4),
+                   "coverage_reference_distance": round(head.reference_distance, 4),
+                   "confidence": "top-1 probability (temperature fit on the CV predictions) times the coverage"}
+        return head, report
+
+    def confidence(self, x: np.ndarray) -> np.ndarray:
+        """Per row, the confidence that the top action is right: its temperature-scaled probability times
+        :meth:`coverage`."""
+        if self.model is None:
+            return np.ones(len(x))
+        return _tempered(_proba(self.model, x, len(self.classes)), self.temperature).max(1) * self.coverage(x)
+
+    def coverage(self, x: np.ndarray) -> np.ndarray:
+        """Per row, ``exp(-max(0, d / d_ref - 1))`` (see the class docstring); 1 without a reference."""
+        if self.reference is None or not self.reference_distance:
+            return np.ones(len(x))
+        z = self._standardise(x)
+        d = np.linalg.norm(z[:, None, :] - self.reference[None, :, :], axis=2).min(1)
+        return np.exp(-np.maximum(0.0, d / self.reference_distance - 1.0))
 
     def predict(self, x: np.ndarray) -> list[list[tuple[str, float]]]:
-        """Per row, every known action with its probability, best first."""
+        """Per row, every known action with its (temperature-scaled) probability, best first."""
         if self.model is None:
             return [[(self.classes[0], 1.0)] for _ in range(len(x))]
-        p = self.model.predict_proba(x)
-        names = [self.classes[int(k)] for k in self.model.classes_]
+        p = _tempered(_proba(self.model, x, len(self.classes)), self.temperature)
         out = []
         for row in p:
             order = np.argsort(-row, kind="stable")
-            out.append([(names[k], float(row[k])) for k in order])
+            out.append([(self.classes[k], float(row[k])) for k in order])
         return out
 
 
