@@ -9,21 +9,26 @@ per-class counts, cross-validated accuracy on the reviewed set, training time), 
 (``namer.npz``: ``v2c predict --namer learned`` uses it).
 
 **Namer** (object and target): every crop is embedded by an offline pretrained image model
-(:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default). Each canonical name of the reviewed clips'
-objects and targets is a class, its prototype the normalised mean of its crops' embeddings (a name the
-reviewers confirmed as new is a class from the next training on). The score of a class is a softmax over
-``cosine / T`` of every prototype plus an "unknown" logit ``b / T``; ``T`` and ``b`` are fit by leave-one-out
-on the reviewed crops (a crop whose name no other crop has must come out "unknown"), so the score is calibrated:
-a crop unlike every class scores low.
+(:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default) and joined with a hue-saturation histogram.
+Every reviewed crop is an example of its canonical name (a name the reviewers confirmed as new is a class from the
+next training on); a name's similarity to a crop pools the cosines of its examples near the best match
+(:func:`_pooled`), so a name seen in several looks (carried and as a target) keeps them all. A target crop of a
+clip whose reviewed command has no target is an example of :data:`NO_TARGET`, so a target is proposed only where
+it is more likely than none. The score of a class is a softmax over ``similarity / T`` plus an "unknown" logit
+``b / T``; ``T`` and ``b`` are fit by leave-one-out on the reviewed crops (a crop whose name no other crop has must
+come out "unknown"), so the score is calibrated: a crop unlike every class scores low.
 
 **Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
 :mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
 of the clip, and the base run's object track, into a class-balanced logistic regression whose L2 strength is
-picked by cross-validation. Trains in seconds once the features are cached (``WS/learn/cache/``); the first run
-embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead (:func:`v2c_data.action.head.tsm_topk`:
-:mod:`v2c_data.action.train` on the reviewed clips, class-balanced by repeating the rarer classes, then
-``v2c test-action``'s model stage over every clip on the run executor: a GPU, or Ray's model actors at SSv2
-scale). ``action_model="label"`` copies the label primitive (no action learning).
+picked by cross-validation; its probabilities are temperature-scaled on the cross-validated predictions, and
+``action_score`` (the confidence that the action is right) is the top probability times the head's
+**coverage** of the clip (low for a clip unlike every reviewed one, e.g. an action nobody has reviewed yet, so
+the uncertainty order shows it early). Trains in seconds once the features are cached (``WS/learn/cache/``);
+the first run embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead
+(:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips, class-balanced by
+repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run executor: a GPU,
+or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no action learning).
 
 Deterministic for a seed: the folds, the solver and the feature order depend on nothing else.
 
@@ -603,8 +608,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         "namer": {
             "embedder": embedder.spec or "mobilenetv2",
             "embedder_key": embedder.key,
-            "method": "prototype per canonical name over the embedding and a hue-saturation histogram; softmax over "
-                      "cosine with an unknown logit, temperature and bias fit by leave-one-out",
+            "method": "every reviewed crop an example of its name (target crops of commands without a target: "
+                      f"{NO_TARGET!r}), over the embedding and a hue-saturation histogram; pooled cosines, softmax "
+                      "with an unknown logit, temperature and bias fit by leave-one-out",
             "crops": len(labels),
             "classes": namer.counts if namer else {},
             **{k: v for k, v in (namer_report or {}).items() if k != "loo_predictions"},

@@ -13,8 +13,9 @@
   a colour from :data:`PALETTE` (:data:`CATEGORY_COLOURS`: the sample's objects are a few categories, several
   clips each, in hues well apart) and a 4x4 pattern, varied a little per clip (colour +-10 per channel, one
   pattern cell flipped), so a namer can learn them. The target of put, move and pour is drawn where and as
-  large as the bowl, in the dark shade of its category's colour (a bowl, or no named target: the bowl itself).
-  Size, path and motion are the same for every category.
+  large as the bowl, in the dark shade of its category's colour, with its pattern (no named target: a plain
+  brown bowl); the names that are only ever targets are plain. Size, path and motion are the same for every
+  category.
 
 Everything is drawn from one seeded generator, so the same seed gives the same files.
 
