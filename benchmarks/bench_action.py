@@ -20,18 +20,21 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from _common import Report, make_parser
 
-from v2c_data.action.data import ExportClips
-from v2c_data.action.model import TSM, TemporalShift, temporal_shift
-from v2c_data.video import write_video
+if TYPE_CHECKING:  # torch is imported where it runs, after the arguments, so --help is quick
+    import torch
+
+    from v2c_data.action.model import TSM
 
 
 def plain_resnet(model: TSM) -> TSM:
     """The same network with every shift removed (TSN): the baseline of the shift's cost."""
+    from v2c_data.action.model import TemporalShift
+
     for layer in (model.base_model.layer1, model.base_model.layer2, model.base_model.layer3,
                   model.base_model.layer4):
         for block in layer:
@@ -54,6 +57,10 @@ def clips_per_s(step, clips_per_step: int, iters: int, sync=lambda: None) -> flo
 def bench_cpu_forward(segments: int, size: int, iters: int) -> dict[str, float]:
     """Best-of-``iters`` forward clips/s, TSM and TSN timed alternately so that load from other jobs on a
     shared machine hits both alike."""
+    import torch
+
+    from v2c_data.action.model import TSM
+
     clips = torch.randn(1, segments, 3, size, size)
     models = {"tsm": TSM(segments).eval(), "tsn_baseline": plain_resnet(TSM(segments)).eval()}
     best = dict.fromkeys(models, float("inf"))
@@ -70,6 +77,8 @@ def bench_cpu_forward(segments: int, size: int, iters: int) -> dict[str, float]:
 
 def reference_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> torch.Tensor:
     """The TSM reference's shift (``zeros_like``, then three slice copies): the baseline of ours."""
+    import torch
+
     frames, channels, height, width = x.shape
     clips = x.view(frames // num_segments, num_segments, channels, height, width)
     fold = channels // fold_div
@@ -82,6 +91,10 @@ def reference_shift(x: torch.Tensor, num_segments: int, fold_div: int = 8) -> to
 
 def bench_shift(segments: int, size: int, iters: int) -> dict[str, float]:
     """Best-of-``20 * iters`` milliseconds of one shift of layer1's input, ours and the reference's alternately."""
+    import torch
+
+    from v2c_data.action.model import temporal_shift
+
     x = torch.randn(segments, 256, size // 4, size // 4)
     shifts = {"ours": temporal_shift, "reference": reference_shift}
     if not torch.equal(temporal_shift(x, segments), reference_shift(x, segments)):
@@ -109,6 +122,9 @@ def synthetic_ssv2_frames(rng: np.random.Generator, num_frames: int = 48) -> np.
 
 def bench_data(segments: int, size: int, iters: int, num_frames: int = 48) -> float:
     """Clips/s of one loader process reading a test item (decode, sample, 3 crops) of an SSv2-like webm."""
+    from v2c_data.action.data import ExportClips
+    from v2c_data.video import write_video
+
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         frames = synthetic_ssv2_frames(rng, num_frames)
@@ -124,6 +140,10 @@ def bench_data(segments: int, size: int, iters: int, num_frames: int = 48) -> fl
 
 
 def bench_cuda(segments: int, size: int, iters: int, batch: int) -> dict[str, float]:
+    import torch
+
+    from v2c_data.action.model import TSM
+
     device = torch.device("cuda")
     sync = torch.cuda.synchronize
     torch.backends.cudnn.benchmark = True
@@ -162,6 +182,8 @@ def main() -> None:
     parser.add_argument("--cuda-batch", type=int, default=32, help="clips per CUDA step")
     parser.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice).")
     args = parser.parse_args()
+    import torch  # after the arguments, so --help is quick
+
     video_frames = 48
     if args.smoke:
         args.segments, args.size, args.iters, args.cuda_iters, args.cuda_batch = 2, 32, 1, 1, 2

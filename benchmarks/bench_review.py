@@ -27,7 +27,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
 
 from v2c_data import schema  # noqa: E402
-from v2c_data.review.app import launch  # noqa: E402
 from v2c_data.review.store import ReviewStore  # noqa: E402
 from v2c_data.testing import free_port
 from v2c_data.workspace import Workspace, write_parquet_atomic  # noqa: E402
@@ -122,6 +121,7 @@ def main() -> None:
     if args.smoke:
         args.clips, args.decisions, args.calls, args.exports = 300, 50, 5, 1
     report = Report("review", args)
+    from v2c_data.review.app import launch  # Gradio: imported after the arguments, so --help is quick
     with tempfile.TemporaryDirectory(prefix="v2c-bench-review-") as tmp:
         ws = make_workspace(Path(tmp) / "ws", args.clips, args.decisions)
         started = time.perf_counter()

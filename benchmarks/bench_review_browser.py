@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
 from bench_review import free_port, make_workspace  # noqa: E402
 
-from v2c_data.review.app import launch  # noqa: E402
 from v2c_data.review.store import ReviewStore  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
@@ -41,6 +40,8 @@ def main() -> None:
     if not Path(CHROMIUM).exists():
         raise SystemExit(f"{CHROMIUM} not found: install Debian's chromium (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
+
+    from v2c_data.review.app import launch  # Gradio: imported after the arguments, so --help is quick
 
     report = Report("review_browser", args)
     with tempfile.TemporaryDirectory(prefix="v2c-bench-browser-") as tmp:

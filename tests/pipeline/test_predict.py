@@ -214,8 +214,9 @@ def test_action_checkpoint_is_scored_over_the_workspace_first(sample_workspace):
     keep += [c for c in clips.to_pylist() if c["split"] == "unlabelled" and c["video_status"] == "ok"][:1]
     sample_workspace.write_clips(pa.Table.from_pylist(keep, schema=clips.schema))
     torch.manual_seed(0)
-    checkpoint = sample_workspace.root / "tsm.pth"
-    torch.save(TSM().state_dict(), checkpoint)
+    checkpoint = sample_workspace.root / "tsm.pt"  # in `v2c train`'s format: its config sets the input size
+    config = {"num_segments": 2, "crop_size": 32}
+    torch.save({"format": "v2c-tsm", "config": config, "model": TSM(num_segments=2).state_dict()}, checkpoint)
     predict(sample_workspace.root, PredictSettings(run="tsm", action=str(checkpoint)), progress=False)
     rows = load_predictions(sample_workspace, "tsm").to_pylist()
     assert sorted(r["clip_id"] for r in rows) == sorted(c["clip_id"] for c in keep)
