@@ -61,12 +61,12 @@ def kind(request) -> str:
 
 # ---- the executors, item by item -----------------------------------------------------------------------
 def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
-    started = time.monotonic()
+    # The hanging item sleeps an hour, far past pytest's 900 s timeout: that the run returns at all shows the item
+    # was killed, not awaited (no wall-clock assertion, so a loaded machine cannot fail it).
     stats = RunStats()
-    results = dict(map_items(time.sleep, [(0.05,), (60,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
+    results = dict(map_items(time.sleep, [(0.05,), (3600,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
     assert results[0] is None and results[2] is None
-    assert isinstance(results[1], TaskTimeout) and results[1].reason == "timeout" and "60" in str(results[1])
-    assert time.monotonic() - started < 50  # the 60 s task was killed, not awaited
+    assert isinstance(results[1], TaskTimeout) and results[1].reason == "timeout" and "3600" in str(results[1])
     assert stats.stages["work"]["items"] == 3 and stats.stages["work"]["failed"] == 1
     assert stats.executor == kind and stats.cluster_resources["CPU"] >= 1
 
