@@ -43,6 +43,14 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj = {"debug": debug}
 
 
+def _start_workers(*modules: str) -> None:
+    """Start the local workers' forkserver now, with the worker-side ``modules`` (and this module, which every
+    worker of a ``v2c`` command imports as the script's main) imported in it once (:func:`run.start_forkserver`)."""
+    from v2c_data.run import start_forkserver
+
+    start_forkserver([__name__, *modules])
+
+
 # ---- v2c env ---------------------------------------------------------------------------------------
 @cli.command("env")
 def env_command() -> None:
@@ -366,6 +374,9 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
+    if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
+        motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
+        _start_workers("v2c_data.pipeline.analyse", *motion)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 

@@ -38,8 +38,10 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 
-from v2c_data._opencv import cv2
 from v2c_data.errors import V2CError
+
+# OpenCV is imported where it is used (``cv2.error``, one thread per worker), not here: the CLI imports this
+# module to start the workers' forkserver (:func:`start_forkserver`) before it imports anything heavy.
 
 EXECUTORS = ("local", "ray")
 
@@ -90,6 +92,8 @@ class RemoteTraceback(Exception):
 
 def is_bad_input(err: BaseException) -> bool:
     """Whether ``err`` is about the item's input (a failure row), not a bug (which stops the run)."""
+    from v2c_data._opencv import cv2
+
     return isinstance(err, OSError | cv2.error | WorkerCrashed)
 
 
@@ -250,6 +254,8 @@ def _serve(conn) -> None:
     One OpenCV thread per worker: the parallelism is the workers', and OpenCV's own thread pool on small
     frames mostly competes with the decoder's threads (measured in ``benchmarks/bench_ingest.py``).
     """
+    from v2c_data._opencv import cv2
+
     cv2.setNumThreads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the caller's: it stops the workers
     conn.send("ready")
@@ -290,6 +296,29 @@ class _Worker:
             self.kill()
 
 
+def start_forkserver(modules: Sequence[str] = ()) -> None:
+    """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
+
+    Each worker is then a fork of a process that has already imported what the work needs (a worker of
+    ``v2c predict`` imports nothing more to unpickle its first task), instead of a fresh interpreter importing
+    it all itself; started early (the CLI does it before its own heavy imports) the server's imports overlap
+    with the caller's. ``modules`` should be light and must not start threads at import (the workers are
+    forks of the server). A no-op for the modules when the server already runs (they are then what its
+    first start imported; workers import the rest themselves, as before).
+    """
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    if getattr(server, "_forkserver_pid", None) is None:
+        multiprocessing.set_forkserver_preload(["__main__", *modules])
+    forkserver.ensure_running()
+
+
+def _modules_of(task: Sequence) -> list[str]:
+    """The modules of the functions in ``task`` (what a worker imports to unpickle it)."""
+    return sorted({f.__module__ for f in task if callable(f) and getattr(f, "__module__", None)} - {"__main__"})
+
+
 def _wait_timeout(wait_s: float) -> float | None:
     return None if wait_s == float("inf") else max(0.0, wait_s)
 
@@ -314,14 +343,17 @@ def map_guarded(
             yield index, result
         return
     context = multiprocessing.get_context("forkserver")
+    start_forkserver(_modules_of((fn, *tasks[0])) if len(tasks) else ())
     pending = list(range(len(tasks)))[::-1]
     crashes = [0] * len(tasks)
     workers: list[_Worker] = []
     failed_starts = 0
     try:
         while pending or any(w.task is not None for w in workers):
-            while pending and len(workers) < max(1, jobs):
+            idle = sum(w.task is None for w in workers)  # starting or ready for a task
+            while pending and len(workers) < max(1, jobs) and idle < len(pending):  # no more workers than tasks
                 workers.append(_Worker(context))
+                idle += 1
             for worker in workers:
                 if worker.ready and worker.task is None and pending:
                     worker.task = pending.pop()
@@ -465,6 +497,8 @@ def _ray_batch(batch: dict, fn: Callable, timeout_s: float | None) -> dict:
     """The per-item function as a Ray Data batch function (a Ray task): each row's ``payload`` becomes the
     pickled ``(status, result_or_error, traceback, seconds)``; with a timeout each item runs in a guarded child
     process of the Ray worker, which is killed at the timeout instead of the Ray worker."""
+    from v2c_data._opencv import cv2
+
     cv2.setNumThreads(1)
     out = []
     for payload in batch["payload"]:

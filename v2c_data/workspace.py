@@ -153,8 +153,12 @@ def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None 
         table_schema = pa.schema([table_schema.field(c) for c in columns])
     if not path.exists():
         return schema.empty(table_schema)
-    try:
-        table = pq.read_table(path, columns=columns, page_checksum_verification=True)
+    try:  # ParquetFile, not pq.read_table: the dataset layer behind read_table imports pandas (~0.4 s a process)
+        file = pq.ParquetFile(path, page_checksum_verification=True)
+        absent = [c for c in columns or () if c not in file.schema_arrow.names]
+        if absent:
+            raise pa.ArrowInvalid(f"no columns {absent} in the file")
+        table = file.read(columns=columns)
     except (pa.ArrowInvalid, OSError) as err:
         raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
     return schema.validate(table, table_schema, str(path))

@@ -76,30 +76,25 @@ class MotionDetector:
     def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
         threshold = self.diff_threshold
         diff = _channel_max(cv2.absdiff(frame, background))
-        # same as both ends: the larger of the two end differences is under the threshold
-        same_as_ends = cv2.max(_channel_max(cv2.absdiff(frame, ends[0])), _channel_max(cv2.absdiff(frame, ends[1])))
-        same_as_ends = same_as_ends < threshold
         mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
         count, labels, stats, _ = _components(mask)
         height, width = mask.shape
         rows = []
-        skin = None
         for label in range(1, count):
             x, y, w, h, area = (int(v) for v in stats[label])
             if area < min_area:
                 continue
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
-            window = (slice(y, y + h), slice(x, x + w))  # the region's box: every test below looks only there
+            # the region's box: every test below is per pixel, so it is computed there only (same values)
+            window = (slice(y, y + h), slice(x, x + w))
             region = labels[window] == label
-            if _is_ghost(region, same_as_ends[window]):
+            if _is_ghost(region, _same_as_ends(frame, ends, window, threshold)):
                 continue
             if not at_edge:
                 rows.append(((x, y, x + w, y + h), "object"))
                 continue
-            if skin is None:
-                skin = cv2.inRange(cv2.cvtColor(frame, cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
-            region_skin = skin[window]
+            region_skin = cv2.inRange(cv2.cvtColor(frame[window], cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
             hand = region & region_skin
             hx1, hy1, hx2, hy2 = _box(hand if hand.any() else region)
             rows.append(((hx1 + x, hy1 + y, hx2 + x, hy2 + y), "hand"))
@@ -116,7 +111,8 @@ class MotionDetector:
                 touches_edge = sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height
                 if sub_area < min_area or touches_edge:
                     continue
-                if not _is_ghost(sub_labels_box, same_as_ends[sy : sy + sh, sx : sx + sw]):
+                sub_window = (slice(sy, sy + sh), slice(sx, sx + sw))
+                if not _is_ghost(sub_labels_box, _same_as_ends(frame, ends, sub_window, threshold)):
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
@@ -205,6 +201,14 @@ def _components(mask: np.ndarray):
     """``connectedComponentsWithStats`` (8-connected) with 16-bit labels where they fit (~5x faster here)."""
     fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
     return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
+
+
+def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int) -> np.ndarray:
+    """Pixels of ``frame[window]`` that look like both end frames there: the larger of the two end
+    differences (max over B, G, R) is under ``threshold``."""
+    part = frame[window]
+    first, last = (_channel_max(cv2.absdiff(part, end[window])) for end in ends)
+    return cv2.max(first, last) < threshold
 
 
 def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:
