@@ -453,6 +453,8 @@ def _media_height(value: str) -> int | None:
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
+    if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
+        _start_workers("v2c_data.pipeline.keyframes")
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 

@@ -45,16 +45,14 @@ import pyarrow.compute as pc
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from v2c_data import schema, video
-from v2c_data.commands import CommandError, from_fields, parse_command
 from v2c_data.errors import V2CError
-from v2c_data.objects import clip_object_set
 from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its worker imports only keyframes
     DEFAULT_TAU,
     DEFAULT_TOP_M,
     VideoScan,
     scan_new_recording,
 )
-from v2c_data.run import Executor, default_jobs, map_items
+from v2c_data.run import Executor, default_jobs, in_background, map_items
 from v2c_data.workspace import Workspace
 
 SOURCE = "self"
@@ -105,6 +103,9 @@ def label_to_columns(fields: dict) -> dict:
     ...
     v2c_data.ingest.LabelError: action 'fly' is not one of the ten primitives (touch, pick, ...)
     """
+    from v2c_data.commands import CommandError, from_fields, parse_command  # the label grammar: here, not at import
+    from v2c_data.objects import clip_object_set
+
     fields = {str(k).strip().lower(): ("" if v is None else str(v).strip()) for k, v in fields.items()}
     try:
         if fields.get("command"):
@@ -248,6 +249,8 @@ def clip_id_of(sha256: str) -> str:
 def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: dict | None) -> dict:
     """One ``clips.parquet`` row of an ingested file (``video_path`` as stored, ``Workspace.stored_path``;
     ``media_prefix``: the clip's folder under WS/media)."""
+    from v2c_data.objects import clip_object_set
+
     info = scan.info
     return {
         "clip_id": clip_id,
@@ -311,6 +314,14 @@ def ingest_recorded(
         return state.run(fps, height, tau, top_m, jobs or default_jobs(), timeout_s, progress)
 
 
+def _warm_imports() -> None:
+    """What writing the clip rows imports: the label grammar (each row's object set) and pandas, which pyarrow
+    imports at its first conversion of Python values."""
+    from v2c_data import objects  # noqa: F401
+
+    schema.empty(schema.CLIPS)
+
+
 class _Ingest:
     """The state of one ingest run: what was found, decided, written and rejected."""
 
@@ -350,8 +361,10 @@ class _Ingest:
     def run(self, fps, height, tau, top_m, jobs, timeout_s, progress) -> dict:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             hashes = list(pool.map(_hash_or_reason, self.files))
-        clips = self.ws.load_clips()
-        existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
+        existing = {}
+        if self.ws.clips_path.exists():  # a new workspace reads no table (pyarrow would import pandas for it)
+            clips = self.ws.load_clips()
+            existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
         tasks, task_files, seen = [], [], {}
         name_of = dict(zip(self.files, self.names, strict=True))
         # of two copies of one video keep the labelled one, then the shorter (original) name: `IMG_0412.MOV`,
@@ -389,6 +402,7 @@ class _Ingest:
                 out_dir = self.ws.clip_media_dir(clip_id_of(sha))
                 tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m))
                 task_files.append((path, name, sha))
+        in_background(_warm_imports)  # while the workers decode
         self._decode(tasks, task_files, jobs, timeout_s, progress)
         self.flush()
         return self._finish()

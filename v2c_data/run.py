@@ -31,6 +31,7 @@ import os
 import pickle
 import signal
 import socket
+import threading
 import time
 import traceback
 import warnings
@@ -312,6 +313,20 @@ def start_forkserver(modules: Sequence[str] = ()) -> None:
     if getattr(server, "_forkserver_pid", None) is None:
         multiprocessing.set_forkserver_preload(["__main__", *modules])
     forkserver.ensure_running()
+
+
+def in_background(fn: Callable[[], object]) -> None:
+    """Run ``fn`` in a daemon thread and forget it: imports the main process needs only later (to write the
+    results), made while it waits for the workers instead of after them. Its errors are dropped: the main
+    thread meets them again where it imports the same modules."""
+
+    def run() -> None:
+        try:
+            fn()
+        except Exception:  # noqa: BLE001, S110 - see the docstring
+            pass
+
+    threading.Thread(target=run, name="v2c-background", daemon=True).start()
 
 
 def _modules_of(task: Sequence) -> list[str]:

@@ -27,6 +27,7 @@ import hashlib
 import os
 import shutil
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from fractions import Fraction
@@ -228,14 +229,27 @@ def media_size(width: int, height: int, short_side: int | None) -> tuple[int, in
     return (short, long_side) if width <= height else (long_side, short)
 
 
+_CONVERTERS = threading.local()
+
+
+def _reformat(frame: av.VideoFrame, **options) -> av.VideoFrame:
+    """``frame.reformat(**options)`` with this thread's one converter, whose swscale context is kept from one
+    frame to the next of the same size and format (``VideoFrame.reformat`` builds a new one per frame: ~40% of
+    the conversion of a 426x240 frame). Same pixels."""
+    converter = getattr(_CONVERTERS, "converter", None)
+    if converter is None:
+        converter = _CONVERTERS.converter = av.video.reformatter.VideoReformatter()
+    return converter.reformat(frame, **options)
+
+
 def frame_bgr_sized(frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int]) -> np.ndarray:
     """The frame as upright BGR of ``size_wh`` (upright width, height), scaled in the decoder's converter
     (swscale, area filter) when that is not its own size."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
     if tuple(size_wh) == upright_wh:
-        return upright(frame.to_ndarray(format="bgr24"), rotation)
+        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation)
     stored = size_wh if rotation in (0, 180) else size_wh[::-1]
-    small = frame.reformat(width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
+    small = _reformat(frame, width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
     return upright(small.to_ndarray(), rotation)
 
 

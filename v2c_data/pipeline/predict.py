@@ -27,7 +27,6 @@ clip's own primitive, else :data:`v2c_data.commands.DEFAULT_PREPOSITIONS` (the o
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -276,16 +275,11 @@ def _prompt() -> str:
 
 
 def _warm_imports() -> None:
-    """What the main process imports for stage 2 (the label grammar of :func:`compose_row`; pandas, which
-    pyarrow imports at its first conversion of Python values, here the part files' rows), imported in a
-    thread while the workers analyse the first clips instead of after them. Failures are left to the main
-    thread, which imports the same modules where it uses them."""
-    try:
-        from v2c_data import commands  # noqa: F401
+    """What the main process imports for stage 2: the label grammar of :func:`compose_row`, and pandas, which
+    pyarrow imports at its first conversion of Python values (here the part files' rows)."""
+    from v2c_data import commands  # noqa: F401
 
-        schema.empty(schema.PREDICTIONS)
-    except Exception:  # noqa: BLE001, S110 - the main thread meets the same error where it imports
-        pass
+    schema.empty(schema.PREDICTIONS)
 
 
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
@@ -308,7 +302,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
     contexts = {task.clip_id: context for task, context in pending}
     part_number = len(paths.part_files())
     batch: list[ClipAnalysis] = []
-    from v2c_data.run import RunStats, progress_bar, stage_counts
+    from v2c_data.run import RunStats, in_background, progress_bar, stage_counts
 
     stats = RunStats()
 
@@ -324,7 +318,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         part_number += 1
         batch.clear()
 
-    threading.Thread(target=_warm_imports, name="v2c-imports", daemon=True).start()
+    in_background(_warm_imports)  # while the workers analyse the first clips
     with progress_bar(progress) as bar:
         job = bar.add_task(f"predict {settings.run}", total=len(pending), counts="")
         for analysis in _analyses([task for task, _ in pending], settings, stats):
