@@ -5,7 +5,8 @@ Figures (targets from issue 22):
 
 - ``sample``: ``v2c predict WS`` on the 77-clip generated sample (a new process, default ``--jobs``: the
   machine's cores) and with ``--jobs 1``, against a plain decode of the same 77 videos (PyAV, threaded, every
-  frame, in this process): <= 3x.
+  frame, in this process): <= 3x. Also ``analyse_clip`` of every clip in this process, one after another (the
+  per-clip work on one core without any process start), against the same decode.
 - ``phone``: one 4 s 1080x1920 portrait H.264 clip (stored 1920x1080 with a 90-degree display matrix, 30 fps,
   AAC, as phones write it), ingested with ``v2c ingest``, then ``v2c predict``: wall time against its own
   plain decode (<= 5x) and the peak resident memory of any process of the command's tree, polled every 10 ms
@@ -27,9 +28,11 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import psutil
 
@@ -39,7 +42,7 @@ from bench_ingest import make_clip  # noqa: E402
 
 from v2c_data import video  # noqa: E402
 from v2c_data.pipeline.detect_motion import MotionDetector  # noqa: E402
-from v2c_data.pipeline.predict import ClipTask, PredictSettings, analyse_clip  # noqa: E402
+from v2c_data.pipeline.predict import ClipTask, PredictSettings, _tasks, analyse_clip  # noqa: E402
 from v2c_data.sample import write_sample  # noqa: E402
 from v2c_data.ssv2 import build_ssv2  # noqa: E402
 from v2c_data.workspace import Workspace  # noqa: E402
@@ -145,10 +148,19 @@ def main() -> None:
         ws, videos = sample_workspace(root / "sample", args.clips)
         pristine = root / "sample-pristine"
         shutil.copytree(ws, pristine)
-        best = {"decode": float("inf"), "jobs default": float("inf"), "jobs 1": float("inf")}
+        best = {"decode": float("inf"), "jobs default": float("inf"), "jobs 1": float("inf"), "analyse": float("inf")}
         peaks = {}
-        for _ in range(args.repeats):
+        tasks = [task for task, _ in _tasks(Workspace.open(ws), Workspace.open(ws).load_clips(), set(), "bench")]
+        for repeat in range(args.repeats):
             best["decode"] = min(best["decode"], plain_decode(videos))
+            threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)  # as in the workers (v2c_data.run._serve)
+            started = time.perf_counter()  # the per-clip work alone: one process, no process starts
+            for task in tasks:
+                mine = replace(task, media_dir=str(root / "sample-media"), crop_prefix=f"{task.crop_prefix}-{repeat}")
+                analyse_clip(mine, PredictSettings())
+            best["analyse"] = min(best["analyse"], time.perf_counter() - started)
+            cv2.setNumThreads(threads)
             for name, extra in (("jobs default", []), ("jobs 1", ["--jobs", "1"])):
                 shutil.rmtree(ws)
                 shutil.copytree(pristine, ws)
@@ -160,6 +172,8 @@ def main() -> None:
                    baseline=best["decode"], baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
         report.add("sample: v2c predict --jobs 1", best["jobs 1"], "s", baseline=best["decode"],
                    baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
+        report.add("sample: analyse_clip of every clip in this process", best["analyse"], "s", baseline=best["decode"],
+                   baseline_name="plain decode", note="per-clip work, one process, OpenCV on 1 thread")  # fmt: skip
         report.add("sample: peak RSS, any process", peaks["jobs default"][0] / 2**20, "MB")
         report.add("motion detector at 240 px", motion_ms_per_frame(videos[: min(len(videos), 20)]), "ms/frame",
                    target="<= 5")  # fmt: skip
