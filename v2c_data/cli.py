@@ -43,6 +43,14 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj = {"debug": debug}
 
 
+def _start_workers(*modules: str) -> None:
+    """Start the local workers' forkserver now, with the worker-side ``modules`` (and this module, which every
+    worker of a ``v2c`` command imports as the script's main) imported in it once (:func:`run.start_forkserver`)."""
+    from v2c_data.run import start_forkserver
+
+    start_forkserver([__name__, *modules])
+
+
 # ---- v2c env ---------------------------------------------------------------------------------------
 @cli.command("env")
 def env_command() -> None:
@@ -366,6 +374,9 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
+    if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
+        motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
+        _start_workers("v2c_data.pipeline.analyse", *motion)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -442,6 +453,8 @@ def _media_height(value: str) -> int | None:
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
+    if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
+        _start_workers("v2c_data.pipeline.keyframes")
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
