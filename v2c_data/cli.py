@@ -473,6 +473,8 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
               show_default=True, help="Seconds one video may take to decode before it is killed.")
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
+    if kwargs["executor"] == "local":
+        _start_workers("v2c_data.pipeline.keyframes")
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,
