@@ -29,7 +29,7 @@ from v2c_data.run import (
     map_items,
     ray_resources,
 )
-from v2c_data.testing import CountingModel, crash_always, crash_once
+from v2c_data.testing import CountingModel, crash_always, crash_once, worker_siblings
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
@@ -104,6 +104,23 @@ def test_an_item_that_kills_its_worker_every_time_is_a_crashed_item(kind):
     """Retried once, then recorded (a file that segfaults its decoder); the other items are unaffected."""
     results = dict(map_items(crash_always, [(1,)], executor(kind), timeout_s=30))
     assert isinstance(results[0], WorkerCrashed) and results[0].reason == "worker_crashed"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts processes in /proc (Linux)")
+def test_a_local_pool_starts_no_more_workers_than_tasks_forked_with_the_preloaded_modules():
+    """Issue 22: one clip with four jobs is one worker (a phone clip's run paid for three idle imports); the
+    workers are forks of a forkserver that imported the modules given to start_forkserver."""
+    import multiprocessing.forkserver
+
+    from v2c_data.run import map_guarded, start_forkserver
+
+    fresh = multiprocessing.forkserver._forkserver._forkserver_pid is None
+    start_forkserver(["v2c_data.pipeline.analyse"])
+    [(_, (running, preloaded))] = list(map_guarded(worker_siblings, [()], jobs=4, timeout_s=60))
+    assert running == 1
+    assert preloaded or not fresh  # a forkserver an earlier test of this process started keeps its modules
+    got = dict(map_guarded(worker_siblings, [()] * 3, jobs=2, timeout_s=60))
+    assert sorted(got) == [0, 1, 2] and all(count <= 2 for count, _ in got.values())
 
 
 def test_model_stage_is_loaded_once_and_sees_only_successes(kind):

@@ -87,6 +87,18 @@ def crash_once(marker: str, value: object) -> object:
     return value
 
 
+def worker_siblings(_: object = None) -> tuple[int, bool]:
+    """In a local worker: how many processes its parent (the forkserver) has running now, this one included,
+    and whether this process had ``v2c_data.pipeline.analyse`` imported before its task came (forked with it).
+    Linux only (``/proc``)."""
+    import os
+    import sys
+
+    parent = os.getppid()
+    with open(f"/proc/{parent}/task/{parent}/children", encoding="ascii") as children:
+        return len(children.read().split()), "v2c_data.pipeline.analyse" in sys.modules
+
+
 def crash_always(value: object) -> object:
     """Kill this process with SIGKILL, every time: a file that crashes its decoder (the executors' tests)."""
     import os
