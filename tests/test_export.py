@@ -23,7 +23,7 @@ from v2c_data.export import ExportError, export_workspace, ground_truth, load_ex
 from v2c_data.objects import clip_object_set
 from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.schema import SchemaError
-from v2c_data.workspace import Workspace
+from v2c_data.workspace import Workspace, exchange_paths
 
 
 def _clip(clip_id, split, source_split, primitive=None, obj=None, prep=None, target=None, object_set="standard"):
@@ -395,3 +395,55 @@ def test_kill_9_during_an_export_never_leaves_a_partial_folder(tmp_path: Path):
         load_export(ws.exports_dir / "v1", split)  # every checksum matches
     assert [p.name for p in ws.exports_dir.iterdir() if not p.name.startswith(".")] == ["v1"]
     assert export_workspace(ws, "v1", force=True).rows["train"] == 100  # the next export replaces it
+
+
+TWO_STEP_EXPORT = """
+import os, sys, time
+import v2c_data.export as export
+
+rename = os.rename
+
+def rename_then_wait(src, dst):  # the two-step replace, killed between its two renames
+    rename(src, dst)
+    if ".old-" in os.fspath(dst):
+        print("set aside", flush=True)
+        time.sleep(600)
+
+export.exchange_paths = lambda a, b: False  # a system that cannot swap two folders atomically
+os.rename = rename_then_wait
+export.export_workspace(sys.argv[1], "v1", force=True)
+"""
+
+
+def test_a_crash_between_the_two_renames_gives_the_old_export_back(tmp_path: Path):
+    ws = Workspace.create(tmp_path / "ws")
+    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(50)]
+    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    export_workspace(ws, "v1")
+    before = {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()}
+    ws.write_clips(schema.from_rows(rows[:10], schema.CLIPS, "clips"))
+    proc = subprocess.Popen([sys.executable, "-c", TWO_STEP_EXPORT, str(ws.root)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "set aside", "the export never set the old folder aside"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not (ws.exports_dir / "v1").exists()  # the crash window: the old export only under its hidden name
+    with pytest.raises(ExportError, match="exists"):  # the next export gives it its name back, and asks
+        export_workspace(ws, "v1")
+    assert {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()} == before
+    assert not list(ws.exports_dir.glob(".v1.old-*"))
+    assert export_workspace(ws, "v1", force=True).rows["train"] == 10
+
+
+def test_a_forced_export_swaps_the_folders_in_one_step(tmp_path: Path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    (a / "x").write_text("a")
+    (b / "x").write_text("b")
+    if not exchange_paths(a, b):  # Linux renameat2: the old and the new export are never both missing
+        pytest.skip("this system or filesystem cannot swap two folders atomically")
+    assert (a / "x").read_text() == "b" and (b / "x").read_text() == "a"
+    with pytest.raises(FileNotFoundError):
+        exchange_paths(a, tmp_path / "missing")

@@ -28,9 +28,11 @@ which sends them to test_novel. So a correction can never put a novel object int
 the clips a review moved.
 
 The folder appears whole or not at all: everything is written into a hidden temp folder beside it, then
-renamed into place. An existing export is never overwritten unless ``force=True``; then the old folder is
-renamed aside (``.NAME.old-PID``) just before the new one takes its name, and deleted after, so a crash in
-between those two renames leaves the old export there, whole.
+renamed into place. An existing export is never overwritten unless ``force=True``; then the new folder and
+the old one swap names in one atomic step (Linux ``renameat2``), and the old one is deleted after, so a crash
+leaves the old or the new export under its name, whole. Where the system cannot swap, the old folder is
+renamed aside (``.NAME.old-PID``) just before the new one takes its name; if a crash lands between those two
+renames, the next export of that name first gives the set-aside folder its name back.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ from v2c_data.export_format import (  # the format (and its readers) live there;
     MANIFEST_NAME,
     ExportError,
     data_files,
+    is_export,
     load_export,
     read_manifest,
     workspace_of_export,
@@ -65,7 +68,7 @@ from v2c_data.export_format import (  # the format (and its readers) live there;
 )
 from v2c_data.objects import object_set_of
 from v2c_data.review.store import DECISIONS, GROUND_TRUTH_STATUSES, ReviewStore
-from v2c_data.workspace import Workspace, default_mode, write_bytes_atomic, write_parquet_atomic
+from v2c_data.workspace import Workspace, default_mode, exchange_paths, write_bytes_atomic, write_parquet_atomic
 
 __all__ = [
     "CARD_NAME", "CHART_NAME", "MANIFEST_NAME", "ExportError", "ExportResult", "GroundTruth", "data_files",
@@ -341,6 +344,7 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     """
     ws = ws if isinstance(ws, Workspace) else Workspace.open(ws)
     final = ws.exports_dir / _check_name(name)
+    restore_set_aside(final)
     if final.exists() and not force:
         raise ExportError(f"{final}: export {name!r} exists; choose another --name or pass --force to replace it")
     clips = ws.load_clips()
@@ -368,12 +372,25 @@ def export_workspace(ws: Workspace | str | os.PathLike, name: str, *, force: boo
     return ExportResult(path=final, rows=manifest["rows"], manifest=manifest)
 
 
+SET_ASIDE_PREFIX = "."  # the old export's hidden name while a two-step replace runs: .NAME.old-PID
+
+
 def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
+    """Give the finished ``tmp`` folder the export's name. Replacing (``force``) swaps the two folders in one
+    atomic step where the system can (Linux), so a crash leaves the old or the new export under its name, never
+    neither; elsewhere the old one is renamed aside first, and :func:`restore_set_aside` brings it back."""
     old = None
     if final.exists():
         if not force:
             raise ExportError(f"{final}: export appeared while writing; pass --force to replace it")
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        try:
+            swapped = exchange_paths(tmp, final)
+        except OSError as err:
+            raise ExportError(f"{final}: could not move the finished export into place ({err})") from err
+        if swapped:  # tmp now holds the old export; the finally of export_workspace deletes it
+            _fsync_dir(final.parent)
+            return
+        old = final.with_name(f"{SET_ASIDE_PREFIX}{final.name}.old-{os.getpid()}")
         os.rename(final, old)
     try:
         os.rename(tmp, final)
@@ -381,10 +398,27 @@ def _move_into_place(tmp: Path, final: Path, force: bool) -> None:
         if old is not None:
             os.rename(old, final)
         raise ExportError(f"{final}: could not move the finished export into place ({err})") from err
-    dir_fd = os.open(final.parent, os.O_RDONLY)
+    _fsync_dir(final.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _fsync_dir(folder: Path) -> None:
+    dir_fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+
+
+def restore_set_aside(final: Path) -> bool:
+    """Bring back an export a crash left renamed aside (``.NAME.old-PID``, the two-step replace) when ``NAME``
+    itself is missing: the newest such folder with a manifest gets its name again. True if one was restored."""
+    if final.exists() or not final.parent.is_dir():
+        return False
+    aside = sorted((p for p in final.parent.glob(f"{SET_ASIDE_PREFIX}{final.name}.old-*") if is_export(p)),
+                   key=lambda p: p.stat().st_mtime)  # fmt: skip
+    if not aside:
+        return False
+    os.rename(aside[-1], final)
+    return True

@@ -31,6 +31,8 @@ at once instead of waiting or interleaving.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import json
 import os
 import tempfile
@@ -136,6 +138,25 @@ def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -
     table = schema.validate(table, table_schema, str(path))
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=64_000, write_page_checksum=True)
+
+
+def exchange_paths(a: Path, b: Path) -> bool:
+    """Swap two existing paths (folders) in one atomic step: Linux ``renameat2(RENAME_EXCHANGE)``.
+
+    Returns False, touching nothing, where the system or the filesystem cannot (then the caller renames in two
+    steps); raises OSError for any other failure.
+    """
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # not glibc / not Linux
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
 
 
 def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None = None) -> pa.Table:
