@@ -274,7 +274,7 @@ def test_report_files_and_shape(tmp_path) -> None:
     assert pd.read_csv(tmp_path / "out" / "confusion_ablation.csv", index_col=0).shape == (10, 11)
 
 
-def test_export_folder_and_action_only_predictions(tmp_path) -> None:
+def test_export_folder_and_action_only_predictions(tmp_path, monkeypatch) -> None:
     export = tmp_path / "exports" / "v1"
     export.mkdir(parents=True)
     refs, _, sets = generated_pairs(12, seed=3)
@@ -289,8 +289,10 @@ def test_export_folder_and_action_only_predictions(tmp_path) -> None:
     rows = [{"clip_id": f"c{i}", "split": "test", "action": "pick", "action_id": 1, "action_score": 0.6,
              "action_topk": topk} for i in range(12)]  # fmt: skip
     pq.write_table(schema.from_rows(rows, schema.ACTION_PREDICTIONS, "p"), tmp_path / "action_predictions.parquet")
-    report = ev.evaluate([tmp_path / "action_predictions.parquet"], export, by="split", tokenizer="python",
-                         meteor=False)  # action predictions only: no command is scored, no JVM needed
+    starts = []
+    monkeypatch.setattr(Meteor, "__init__", lambda self: starts.append(self))  # METEOR left at its default (on)
+    report = ev.evaluate([tmp_path / "action_predictions.parquet"], export, by="split", tokenizer="python")
+    assert starts == [] and not any("METEOR" in note for note in report.notes)  # no command scored: no JVM
     run = report.runs[0]
     assert run.sets == {} and any("no 'command' column" in note for note in run.notes)
     assert run.action["n"] == 9 and set(run.action["sets"]) == {"test", "test_novel", "self", "overall"}

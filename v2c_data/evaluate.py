@@ -251,8 +251,8 @@ def _set_rows(truth: pd.DataFrame, by: str) -> tuple[dict[str, np.ndarray], list
     return {name: np.flatnonzero(values == name) for name in names} | overall, []
 
 
-def _score_run(scorer: CommandScorer, name: str, path: Path, truth: pd.DataFrame, by: str) -> RunResult:
-    predictions = load_predictions(path)
+def _score_run(scorer: CommandScorer, name: str, path: Path, predictions: pd.DataFrame, truth: pd.DataFrame,
+               by: str) -> RunResult:  # fmt: skip
     in_truth = predictions["clip_id"].isin(truth["clip_id"])
     joined = truth.merge(predictions, on="clip_id", how="inner", suffixes=("", "_predicted"))
     missing = {"predictions": sorted(set(truth["clip_id"]) - set(predictions["clip_id"])),
@@ -355,10 +355,16 @@ def evaluate(
         raise EvaluationError(f"two predictions files are named {duplicated[0]!r}; name them with NAME=PATH")
     if baseline is not None and baseline not in names:
         raise EvaluationError(f"baseline {baseline!r} is not one of the runs ({', '.join(names)})")
-    with CommandScorer(tokenizer=tokenizer, meteor=meteor) as scorer:  # METEOR's JVM loads meanwhile
+    loaded = [load_predictions(Path(path)) for _, path in runs_in]
+    # METEOR's JVM (seconds to load its paraphrase table) only when a run has commands, e.g. not for action-only
+    # `v2c test-action` output; it loads while the ground truth is read.
+    has_commands = any("command" in predictions.columns for predictions in loaded)
+    with CommandScorer(tokenizer=tokenizer, meteor=meteor and has_commands) as scorer:
         truth = load_ground_truth(ground_truth, splits)
-        runs = [_score_run(scorer, name, Path(path), truth, by) for name, path in runs_in]
-        tokenizer_used, notes = scorer.tokenizer, list(scorer.notes)
+        runs = [_score_run(scorer, name, Path(path), predictions, truth, by)
+                for (name, path), predictions in zip(runs_in, loaded, strict=True)]  # fmt: skip
+        tokenizer_used = scorer.tokenizer
+        notes = [note for note in scorer.notes if has_commands or not note.startswith("METEOR not requested")]
     if baseline is not None:
         base = runs[names.index(baseline)]
         for run in runs:
