@@ -29,7 +29,7 @@ from v2c_data.run import (
     map_items,
     ray_resources,
 )
-from v2c_data.testing import CountingModel, crash_always, crash_once
+from v2c_data.testing import CountingModel, crash_always, crash_once, worker_siblings
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
@@ -61,12 +61,12 @@ def kind(request) -> str:
 
 # ---- the executors, item by item -----------------------------------------------------------------------
 def test_a_hanging_item_times_out_and_does_not_stall_the_rest(kind):
-    started = time.monotonic()
+    # The hanging item sleeps an hour, far past pytest's 900 s timeout: that the run returns at all shows the item
+    # was killed, not awaited (no wall-clock assertion, so a loaded machine cannot fail it).
     stats = RunStats()
-    results = dict(map_items(time.sleep, [(0.05,), (60,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
+    results = dict(map_items(time.sleep, [(0.05,), (3600,), (0.05,)], executor(kind), timeout_s=2, stats=stats))
     assert results[0] is None and results[2] is None
-    assert isinstance(results[1], TaskTimeout) and results[1].reason == "timeout" and "60" in str(results[1])
-    assert time.monotonic() - started < 50  # the 60 s task was killed, not awaited
+    assert isinstance(results[1], TaskTimeout) and results[1].reason == "timeout" and "3600" in str(results[1])
     assert stats.stages["work"]["items"] == 3 and stats.stages["work"]["failed"] == 1
     assert stats.executor == kind and stats.cluster_resources["CPU"] >= 1
 
@@ -104,6 +104,23 @@ def test_an_item_that_kills_its_worker_every_time_is_a_crashed_item(kind):
     """Retried once, then recorded (a file that segfaults its decoder); the other items are unaffected."""
     results = dict(map_items(crash_always, [(1,)], executor(kind), timeout_s=30))
     assert isinstance(results[0], WorkerCrashed) and results[0].reason == "worker_crashed"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts processes in /proc (Linux)")
+def test_a_local_pool_starts_no_more_workers_than_tasks_forked_with_the_preloaded_modules():
+    """Issue 22: one clip with four jobs is one worker (a phone clip's run paid for three idle imports); the
+    workers are forks of a forkserver that imported the modules given to start_forkserver."""
+    import multiprocessing.forkserver
+
+    from v2c_data.run import map_guarded, start_forkserver
+
+    fresh = multiprocessing.forkserver._forkserver._forkserver_pid is None
+    start_forkserver(["v2c_data.pipeline.analyse"])
+    [(_, (running, preloaded))] = list(map_guarded(worker_siblings, [()], jobs=4, timeout_s=60))
+    assert running == 1
+    assert preloaded or not fresh  # a forkserver an earlier test of this process started keeps its modules
+    got = dict(map_guarded(worker_siblings, [()] * 3, jobs=2, timeout_s=60))
+    assert sorted(got) == [0, 1, 2] and all(count <= 2 for count, _ in got.values())
 
 
 def test_model_stage_is_loaded_once_and_sees_only_successes(kind):

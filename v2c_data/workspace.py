@@ -31,6 +31,8 @@ at once instead of waiting or interleaving.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import json
 import os
 import tempfile
@@ -138,6 +140,25 @@ def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -
         pq.write_table(table, tmp, compression="zstd", row_group_size=64_000, write_page_checksum=True)
 
 
+def exchange_paths(a: Path, b: Path) -> bool:
+    """Swap two existing paths (folders) in one atomic step: Linux ``renameat2(RENAME_EXCHANGE)``.
+
+    Returns False, touching nothing, where the system or the filesystem cannot (then the caller renames in two
+    steps); raises OSError for any other failure.
+    """
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # not glibc / not Linux
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None = None) -> pa.Table:
     """Read ``path`` and check it against ``table_schema``; a missing file is an empty table.
 
@@ -153,8 +174,12 @@ def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None 
         table_schema = pa.schema([table_schema.field(c) for c in columns])
     if not path.exists():
         return schema.empty(table_schema)
-    try:
-        table = pq.read_table(path, columns=columns, page_checksum_verification=True)
+    try:  # ParquetFile, not pq.read_table: the dataset layer behind read_table imports pandas (~0.4 s a process)
+        file = pq.ParquetFile(path, page_checksum_verification=True)
+        absent = [c for c in columns or () if c not in file.schema_arrow.names]
+        if absent:
+            raise pa.ArrowInvalid(f"no columns {absent} in the file")
+        table = file.read(columns=columns)
     except (pa.ArrowInvalid, OSError) as err:
         raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
     return schema.validate(table, table_schema, str(path))
