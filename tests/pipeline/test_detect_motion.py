@@ -75,8 +75,25 @@ def test_a_still_or_missing_clip_has_no_boxes_and_settings_name_the_parameters()
     assert len(MotionDetector().detect(still[:0], np.arange(0), "c")) == 0
     detector = load_detector("motion")
     assert detector == MotionDetector() and detector.needs_frames
-    assert detector.settings() == {"diff_threshold": 40, "min_area_frac": 0.004, "reach_px": 12, "name": "motion",
-                                   "needs_frames": True}  # fmt: skip
+    assert detector.settings() == {"diff_threshold": 40, "min_area_frac": 0.004, "reach_px": 12, "detect_size": 120,
+                                   "name": "motion", "needs_frames": True}  # fmt: skip
+
+
+def test_a_larger_frame_is_analysed_at_detect_size_and_its_boxes_scaled_back():
+    """The drawn scene at twice its size (240 px short side): detected at 120 px, the same boxes to within the
+    scale (2 px), in the large frame's pixels; ``detect_size=None`` works at 240 px (the pixel-exact boxes)."""
+    large = np.stack([cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for f in scene()])
+    small = MotionDetector().detect(scene(), np.array([5, 12, 16]), "c")
+    for detector in (MotionDetector(reach_px=24), MotionDetector(reach_px=24, detect_size=None)):  # twice the reach
+        found = detector.detect(large, np.array([5, 12, 16]), "c")
+        assert len(found) == len(small)
+        for t in (5, 12, 16):
+            for hand in (True, False):
+                got, want = sorted(boxes(found, t, hand)), sorted((2 * np.array(boxes(small, t, hand), int).reshape(-1, 4)).tolist())
+                assert len(got) == len(want) and np.abs(np.array(got) - np.array(want)).max(initial=0) <= 2
+    # the static box the arm does not come near stays background at the larger size too
+    still = np.stack([cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for f in scene(carried=False)])
+    assert boxes(MotionDetector(reach_px=24).detect(still, np.array([16]), "c"), 16, hand=False) == []
 
 
 @pytest.mark.parametrize("num_frames", [1, 2, 5, 30])

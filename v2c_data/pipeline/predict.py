@@ -285,7 +285,8 @@ def _warm_imports() -> None:
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
     run_settings = _run_settings(settings)
     try:
-        start_run(paths, run_settings, settings.identity())
+        # the detector's own settings define the boxes too (e.g. the motion detector's detect_size)
+        start_run(paths, run_settings, [*settings.identity(), "detector_settings"])
     except RunSettingsError as err:
         raise PredictError(str(err)) from err
     actions = _load_actions(settings.action, ws, settings.run) if settings.action else None

@@ -220,7 +220,8 @@ def start_run(paths: RunPaths, run_settings: dict, identity: Iterable[str]) -> N
     its identity: :class:`RunSettingsError` names the ``identity`` keys whose value differs."""
     if paths.settings.is_file():
         stored = load_run_settings(paths.table.parent.parent, paths.table.stem) or {}
-        mismatched = sorted(k for k in identity if stored.get(k) != run_settings.get(k))
+        as_stored = json.loads(json.dumps(run_settings))  # tuples as lists, as read back
+        mismatched = sorted(k for k in identity if stored.get(k) != as_stored.get(k))
         if mismatched:
             raise RunSettingsError(
                 f"run {paths.table.stem!r} ({paths.settings}) was made with other settings ({', '.join(mismatched)}); "

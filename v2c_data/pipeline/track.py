@@ -95,17 +95,25 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
 
     ids = tracks.track_id.copy()
     next_id = int(ids.max()) + 1 if len(ids) and ids.max() >= 0 else 0
-    frames = np.unique(tracks.frame_index[ids < 0])
+    unlinked = ids < 0
+    frames = np.unique(tracks.frame_index[unlinked])
     for kind in np.unique(tracks.kind):
+        # the unlinked rows of this kind, grouped by frame (ascending row order within a frame)
+        mine = np.flatnonzero(unlinked & (tracks.kind == kind))
+        mine = mine[np.argsort(tracks.frame_index[mine], kind="stable")]
+        starts = np.searchsorted(tracks.frame_index[mine], frames, "left")
+        ends = np.searchsorted(tracks.frame_index[mine], frames, "right")
         live: dict[int, tuple[np.ndarray, int]] = {}  # id -> (last box, position of the last frame seen)
-        for position, frame in enumerate(frames):
-            rows = np.flatnonzero((tracks.frame_index == frame) & (tracks.kind == kind) & (ids < 0))
+        for position in range(len(frames)):
+            rows = mine[starts[position] : ends[position]]
             live = {tid: last for tid, last in live.items() if position - last[1] <= max_gap + 1}
             matched: set[int] = set()
             if live and rows.size:
                 live_ids = list(live)
                 iou = iou_matrix(np.stack([live[t][0] for t in live_ids]), tracks.xyxy[rows])
-                for i, j in zip(*linear_sum_assignment(-iou), strict=True):
+                # one trajectory, one box: the only assignment (no solver call)
+                pairs = ((0,), (0,)) if iou.shape == (1, 1) else linear_sum_assignment(-iou)
+                for i, j in zip(*pairs, strict=True):
                     if iou[i, j] >= max(min_iou, 1e-12):
                         ids[rows[j]] = live_ids[i]
                         matched.add(int(j))
