@@ -89,7 +89,8 @@ def test_a_larger_frame_is_analysed_at_detect_size_and_its_boxes_scaled_back():
         assert len(found) == len(small)
         for t in (5, 12, 16):
             for hand in (True, False):
-                got, want = sorted(boxes(found, t, hand)), sorted((2 * np.array(boxes(small, t, hand), int).reshape(-1, 4)).tolist())
+                got = sorted(boxes(found, t, hand))
+                want = sorted((2 * np.array(boxes(small, t, hand), int).reshape(-1, 4)).tolist())
                 assert len(got) == len(want) and np.abs(np.array(got) - np.array(want)).max(initial=0) <= 2
     # the static box the arm does not come near stays background at the larger size too
     still = np.stack([cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for f in scene(carried=False)])

@@ -14,8 +14,8 @@ it in any frame of the clip, so the container the hand approaches has a track ov
 static region must also be there in the first and the last frame: otherwise it is something that stayed
 put for half the clip (a resting arm), not a fixture of the scene.
 
-All of it works on frames downscaled to ``detect_size`` px on the short side (area filter; kernels and
-distances scaled with them), boxes scaled back: the background model, morphology and components cost a
+All of it works on frames downscaled to ``detect_size`` px on the short side (area filter; ``reach_px``
+scaled with them), boxes scaled back: the background model, morphology and components cost about a
 quarter at half the size.
 
 It is a fallback for offline use: good on a fixed camera and a plain table, not a replacement for a
@@ -47,10 +47,10 @@ class MotionDetector:
     reach_px: how close a moving region must come to a static region for it to be reported (pixels of the
         frames given; scaled with them when they are downscaled).
     detect_size: short side (px) the background model, morphology and components work at: larger frames
-        are area-downscaled to it (the kernels and ``reach_px`` scaled with them, ``min_area_frac`` is a
-        fraction anyway) and the boxes scaled back to the frames' pixels; None, or frames no larger: their
-        own size. At the default 240 px working size this is half the size, a quarter of the pixels (~3x
-        faster); boxes are on the frames' pixel grid to within the scale (2 px at 240 px).
+        are area-downscaled to it (``reach_px`` scaled with them; ``min_area_frac`` is a fraction anyway; the
+        3 and 5 px morphology kernels are in the downscaled frame's pixels) and the boxes scaled back to the
+        frames' pixels; None, or frames no larger: their own size. At the default 240 px working size this
+        is half the size, a quarter of the pixels; the boxes' edges then fall on every other pixel.
     """
 
     diff_threshold: int = 40
@@ -76,10 +76,10 @@ class MotionDetector:
         background = median_frame(frames)
         min_area = self.min_area_frac * height * width
         ends = (frames[0], frames[-1])
-        statics = self._static_boxes(background, min_area, ends, grid)
+        statics = self._static_boxes(background, min_area, ends)
         requested = [int(i) for i in np.asarray(frame_indices, dtype=np.int64)]
         visited = sorted(set(requested) | (set(range(len(frames))) if statics else set()))
-        moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends, grid) for i in visited}
+        moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends) for i in visited}
         reach = self.reach_px * grid.scale
         reached = [s for s in statics if any(_near(s, box, reach) for m in moving_at.values() for box, _ in m)]
         at, boxes, kinds = [], [], []  # one Tracks for the clip (not one per frame, merged)
@@ -94,14 +94,11 @@ class MotionDetector:
         xyxy = np.asarray(boxes, np.float64)
         return Tracks.from_boxes(at, xyxy * grid.back if grid.scaled else xyxy, kinds)
 
-    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple,
-                     grid: _Grid) -> list:  # fmt: skip
+    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
         threshold = self.diff_threshold
         diff = _channel_max(cv2.absdiff(frame, background))
-        mask = (diff > threshold).view(np.uint8)
-        if grid.open_small is not None:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, grid.open_small)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, grid.kernel)
+        mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
         count, labels, stats, _ = _components(mask)
         height, width = mask.shape
         rows = []
@@ -123,11 +120,10 @@ class MotionDetector:
             hx1, hy1, hx2, hy2 = _box(hand if hand.any() else region)
             rows.append(((hx1 + x, hy1 + y, hx2 + x, hy2 + y), "hand"))
             # the rest of the region, opened: on its box padded by the kernel's reach, as on the whole frame
-            pad = grid.reach
-            px1, py1, px2, py2 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, width), min(y + h + pad, height)
+            px1, py1, px2, py2 = max(x - 2, 0), max(y - 2, 0), min(x + w + 2, width), min(y + h + 2, height)
             rest = np.zeros((py2 - py1, px2 - px1), np.uint8)
             rest[y - py1 : y - py1 + h, x - px1 : x - px1 + w] = region & ~region_skin
-            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, grid.kernel)
+            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _KERNEL5)
             sub_count, sub_labels, sub_stats, _ = _components(rest)
             for sub in range(1, sub_count):
                 sx, sy, sw, sh, sub_area = (int(v) for v in sub_stats[sub])
@@ -141,10 +137,10 @@ class MotionDetector:
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
-    def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple, grid: _Grid) -> list:
+    def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
         smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
         mask = (_channel_max(cv2.absdiff(background, smooth)) > self.diff_threshold).view(np.uint8)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, grid.kernel)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL5)
         count, labels, stats, _ = _components(mask)
         in_ends = cv2.max(*(_channel_max(cv2.absdiff(end, background)) for end in ends)) < self.diff_threshold
         return [
@@ -161,35 +157,26 @@ _KERNEL5 = np.ones((5, 5), np.uint8)
 @dataclass(frozen=True)
 class _Grid:
     """Where the detector works: ``size`` (width, height) of the frames it sees, ``scale`` = that / the
-    frames' size, ``back`` the factors (x, y, x, y) that turn its boxes into the frames' pixels, and the
-    morphology kernels scaled with it (3 and 5 px at full size; odd, a 1 px opening is none)."""
+    frames' size and ``back`` the factors (x, y, x, y) that turn its boxes into the frames' pixels (None when
+    it works on the frames as given). Distances given in the frames' pixels (``reach_px``) are scaled; the
+    morphology kernels (3 and 5 px) are in the detection frame's pixels."""
 
     size: tuple[int, int]
     scale: float
     back: np.ndarray | None
-    open_small: np.ndarray | None
-    kernel: np.ndarray
 
     @property
     def scaled(self) -> bool:
         return self.back is not None
 
-    @property
-    def reach(self) -> int:
-        """Pixels a :attr:`kernel` opening reaches beyond a region's box."""
-        return len(self.kernel) // 2
-
     @staticmethod
     def of(height: int, width: int, detect_size: int | None) -> _Grid:
         short = min(height, width)
         if detect_size is None or short <= detect_size:
-            return _Grid((width, height), 1.0, None, _KERNEL3, _KERNEL5)
+            return _Grid((width, height), 1.0, None)
         scale = detect_size / short
         size = (max(1, round(width * scale)), max(1, round(height * scale)))
-        back = np.array([width / size[0], height / size[1]] * 2)
-        small, large = (max(1, int(k * scale)) | 1 for k in (3, 5))
-        open_small = None if small == 1 else np.ones((small, small), np.uint8)
-        return _Grid(size, scale, back, open_small, np.ones((large, large), np.uint8))
+        return _Grid(size, scale, np.array([width / size[0], height / size[1]] * 2))
 
 
 def _channel_max(image: np.ndarray) -> np.ndarray:
