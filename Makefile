@@ -59,8 +59,9 @@ demo-build: $(VENV)/.core
 demo-predict: $(VENV)/.core
 	$(VENV)/bin/v2c predict $(WS) --jobs 2
 
-# The suite on every core: -n auto starts one pytest worker per CPU; --dist loadfile keeps a test file on one worker,
-# so a module's Ray cluster, review server or METEOR JVM starts once. The slowest tests are listed at the end.
+# The suite on every core: -n auto starts one pytest worker per CPU; --dist loadfile keeps a test file on one worker
+# (a module's Ray cluster, review server or METEOR JVM starts once), and tests/conftest.py spreads the benchmark
+# smoke runs over the workers. The slowest tests are listed at the end.
 test: $(VENV)/.test
 	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 

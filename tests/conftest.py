@@ -43,3 +43,26 @@ def real_ssv2() -> Path:
     if not (REAL_SSV2 / "something-something-v2-validation.json").is_file():
         pytest.skip(f"real SSv2 files not found at {REAL_SSV2}")
     return REAL_SSV2
+
+
+
+
+# Test files whose tests are independent subprocess runs: under `pytest -n` their tests spread over the workers.
+SPREAD_FILES = ("tests/test_benchmarks.py",)
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """``pytest -n N --dist loadfile`` (how ``make test`` runs the suite) keeps each test file on one worker, so its
+    module fixtures (a Ray cluster, a review server, METEOR's JVM, a pre-annotated sample) start once; the benchmark
+    smoke runs, each its own subprocess and the longest tests, are spread over the workers instead (one worker
+    taking them all would leave the others idle). xdist's own ``loadgroup`` marks do not reach pytest 9's node ids."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SpreadSubprocessFiles(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            path = nodeid.split("::", 1)[0]
+            return nodeid if path in SPREAD_FILES else path
+
+    return SpreadSubprocessFiles(config, log)
