@@ -373,23 +373,30 @@ export.export_workspace(sys.argv[1], "v1", force=True)
 """
 
 
-def test_kill_9_during_an_export_never_leaves_a_partial_folder(tmp_path: Path):
+def _export_killed_at(tmp_path: Path, script: str, said: str, rows: int) -> tuple[Workspace, dict]:
+    """Export v1 from ``rows`` clips, keep only a fifth, then run ``script`` (a forced re-export of v1 that prints
+    ``said`` at the moment to kill it) and SIGKILL it there. Returns the workspace and v1's files before."""
     ws = Workspace.create(tmp_path / "ws")
-    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(500)]
-    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
+    clips = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(rows)]
+    ws.write_clips(schema.from_rows(clips, schema.CLIPS, "clips"))
     export_workspace(ws, "v1")
     before = {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()}
-    ws.write_clips(schema.from_rows(rows[:100], schema.CLIPS, "clips"))  # the new export would differ
-    # Killed once the new export is written in full in its hidden folder, just before it would replace v1:
-    # the kill always lands inside the export (the check below never depends on timing).
-    proc = subprocess.Popen([sys.executable, "-c", PAUSED_EXPORT, str(ws.root)], stdout=subprocess.PIPE, text=True)
+    ws.write_clips(schema.from_rows(clips[: rows // 5], schema.CLIPS, "clips"))  # the new export would differ
+    proc = subprocess.Popen([sys.executable, "-c", script, str(ws.root)], stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "written", "the export never reached its manifest"
+        assert proc.stdout.readline().strip() == said, f"the export never got to {said!r}"
         assert [p for p in ws.exports_dir.iterdir() if p.name.startswith(".v1.")], "no hidden folder"
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode == -signal.SIGKILL
+    return ws, before
+
+
+def test_kill_9_during_an_export_never_leaves_a_partial_folder(tmp_path: Path):
+    # Killed once the new export is written in full in its hidden folder, just before it would replace v1:
+    # the kill always lands inside the export (the check below never depends on timing).
+    ws, before = _export_killed_at(tmp_path, PAUSED_EXPORT, "written", rows=500)
     assert {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()} == before  # the old one, whole
     for split in schema.EXPORT_SPLITS:
         load_export(ws.exports_dir / "v1", split)  # every checksum matches
@@ -416,18 +423,7 @@ export.export_workspace(sys.argv[1], "v1", force=True)
 
 
 def test_a_crash_between_the_two_renames_gives_the_old_export_back(tmp_path: Path):
-    ws = Workspace.create(tmp_path / "ws")
-    rows = [_clip(f"ssv2:{i}", "train", "train", "pick", "cup") for i in range(50)]
-    ws.write_clips(schema.from_rows(rows, schema.CLIPS, "clips"))
-    export_workspace(ws, "v1")
-    before = {p.name: p.read_bytes() for p in (ws.exports_dir / "v1").iterdir()}
-    ws.write_clips(schema.from_rows(rows[:10], schema.CLIPS, "clips"))
-    proc = subprocess.Popen([sys.executable, "-c", TWO_STEP_EXPORT, str(ws.root)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "set aside", "the export never set the old folder aside"
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
+    ws, before = _export_killed_at(tmp_path, TWO_STEP_EXPORT, "set aside", rows=50)
     assert not (ws.exports_dir / "v1").exists()  # the crash window: the old export only under its hidden name
     with pytest.raises(ExportError, match="exists"):  # the next export gives it its name back, and asks
         export_workspace(ws, "v1")
