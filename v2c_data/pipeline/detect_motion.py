@@ -14,6 +14,10 @@ it in any frame of the clip, so the container the hand approaches has a track ov
 static region must also be there in the first and the last frame: otherwise it is something that stayed
 put for half the clip (a resting arm), not a fixture of the scene.
 
+All of it works on frames downscaled to ``detect_size`` px on the short side (area filter; ``reach_px``
+scaled with them), boxes scaled back: the background model, morphology and components cost about a
+quarter at half the size.
+
 It is a fallback for offline use: good on a fixed camera and a plain table, not a replacement for a
 hand-object detector in cluttered scenes.
 """
@@ -40,12 +44,19 @@ class MotionDetector:
         low-contrast objects; lowering it picks up compression noise and shadows.
     min_area_frac: smallest region, as a fraction of the frame area. Raising it drops small objects;
         lowering it lets noise specks become objects.
-    reach_px: how close a moving region must come to a static region for it to be reported.
+    reach_px: how close a moving region must come to a static region for it to be reported (pixels of the
+        frames given; scaled with them when they are downscaled).
+    detect_size: short side (px) the background model, morphology and components work at: larger frames
+        are area-downscaled to it (``reach_px`` scaled with them; ``min_area_frac`` is a fraction anyway; the
+        3 and 5 px morphology kernels are in the downscaled frame's pixels) and the boxes scaled back to the
+        frames' pixels; None, or frames no larger: their own size. At the default 240 px working size this
+        is half the size, a quarter of the pixels; the boxes' edges then fall on every other pixel.
     """
 
     diff_threshold: int = 40
     min_area_frac: float = 0.004
     reach_px: int = 12
+    detect_size: int | None = 120
     name: str = "motion"
     needs_frames: bool = True
 
@@ -56,22 +67,32 @@ class MotionDetector:
         """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
         if frames is None or len(frames) == 0:
             return Tracks.empty()
-        background = median_frame(np.asarray(frames))
+        frames = np.asarray(frames)
         height, width = frames.shape[1:3]
+        grid = _Grid.of(height, width, self.detect_size)
+        if grid.scaled:
+            frames = np.stack([cv2.resize(f, grid.size, interpolation=cv2.INTER_AREA) for f in frames])
+            height, width = frames.shape[1:3]
+        background = median_frame(frames)
         min_area = self.min_area_frac * height * width
         ends = (frames[0], frames[-1])
         statics = self._static_boxes(background, min_area, ends)
         requested = [int(i) for i in np.asarray(frame_indices, dtype=np.int64)]
         visited = sorted(set(requested) | (set(range(len(frames))) if statics else set()))
         moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends) for i in visited}
-        reached = [s for s in statics if any(_near(s, box, self.reach_px) for m in moving_at.values() for box, _ in m)]
-        parts = []
+        reach = self.reach_px * grid.scale
+        reached = [s for s in statics if any(_near(s, box, reach) for m in moving_at.values() for box, _ in m)]
+        at, boxes, kinds = [], [], []  # one Tracks for the clip (not one per frame, merged)
         for frame_index in requested:
             moving = moving_at[frame_index]
             rows = moving + [(box, "object") for box in reached if not _covered(box, moving)]
-            if rows:
-                parts.append(Tracks.from_boxes([frame_index] * len(rows), [r[0] for r in rows], [r[1] for r in rows]))
-        return Tracks.merge(parts)
+            at.extend([frame_index] * len(rows))
+            boxes.extend(r[0] for r in rows)
+            kinds.extend(r[1] for r in rows)
+        if not at:
+            return Tracks.empty()
+        xyxy = np.asarray(boxes, np.float64)
+        return Tracks.from_boxes(at, xyxy * grid.back if grid.scaled else xyxy, kinds)
 
     def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
         threshold = self.diff_threshold
@@ -131,6 +152,31 @@ class MotionDetector:
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 _KERNEL5 = np.ones((5, 5), np.uint8)
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """Where the detector works: ``size`` (width, height) of the frames it sees, ``scale`` = that / the
+    frames' size and ``back`` the factors (x, y, x, y) that turn its boxes into the frames' pixels (None when
+    it works on the frames as given). Distances given in the frames' pixels (``reach_px``) are scaled; the
+    morphology kernels (3 and 5 px) are in the detection frame's pixels."""
+
+    size: tuple[int, int]
+    scale: float
+    back: np.ndarray | None
+
+    @property
+    def scaled(self) -> bool:
+        return self.back is not None
+
+    @staticmethod
+    def of(height: int, width: int, detect_size: int | None) -> _Grid:
+        short = min(height, width)
+        if detect_size is None or short <= detect_size:
+            return _Grid((width, height), 1.0, None)
+        scale = detect_size / short
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        return _Grid(size, scale, np.array([width / size[0], height / size[1]] * 2))
 
 
 def _channel_max(image: np.ndarray) -> np.ndarray:
