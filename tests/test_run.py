@@ -222,8 +222,11 @@ def test_ctrl_c_keeps_the_parts_and_the_other_executor_finishes_the_run(ray_clus
     root = _copy(sample_workspace_readonly, tmp_path / "ws")
     ids = _clip_ids(sample_workspace_readonly)
     address = ray_cluster if first == "ray" else None
-    code = ("import sys; from v2c_data.pipeline.predict import PredictSettings, predict; "
-            "predict(sys.argv[1], PredictSettings(run='r', executor=sys.argv[2], ray_address=sys.argv[3] or None, "
+    # After its first part (3 clips) the run waits for the SIGINT, so the kill never comes after the last clip,
+    # however loaded the machine.
+    code = ("import sys, time; import v2c_data.pipeline.predict as p; "
+            "write = p.write_part; p.write_part = lambda *args: (write(*args), time.sleep(600)); "
+            "p.predict(sys.argv[1], p.PredictSettings(run='r', executor=sys.argv[2], ray_address=sys.argv[3] or None, "
             "jobs=1, flush_every=3), clip_ids=sys.argv[4:], progress=False)")  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     child = subprocess.Popen([sys.executable, "-c", code, str(root), first, address or "", *ids], env=env,
@@ -238,7 +241,7 @@ def test_ctrl_c_keeps_the_parts_and_the_other_executor_finishes_the_run(ray_clus
     assert "KeyboardInterrupt" in output
     assert not (root / "predictions" / "r.parquet").exists()
     kept = load_predictions(root, "r")
-    assert 3 <= kept.num_rows < NUM_CLIPS and len(set(kept["clip_id"].to_pylist())) == kept.num_rows
+    assert kept.num_rows == 3 and len(set(kept["clip_id"].to_pylist())) == kept.num_rows < NUM_CLIPS
     report = predict(root, _settings(then), clip_ids=ids, progress=False)  # the lock was released
     assert report["skipped"] == kept.num_rows
     assert pq.read_table(root / "predictions" / "r.parquet").to_pylist() == local_run.to_pylist()
