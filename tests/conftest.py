@@ -45,12 +45,11 @@ def real_ssv2() -> Path:
     return REAL_SSV2
 
 
-
-
 # Test files whose tests are independent subprocess runs: under `pytest -n` their tests spread over the workers.
 SPREAD_FILES = ("tests/test_benchmarks.py",)
 
 
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: without xdist (`-p no:xdist`) it is simply not called
 def pytest_xdist_make_scheduler(config, log):
     """``pytest -n N --dist loadfile`` (how ``make test`` runs the suite) keeps each test file on one worker, so its
     module fixtures (a Ray cluster, a review server, METEOR's JVM, a pre-annotated sample) start once; the benchmark
