@@ -23,10 +23,27 @@ def build_sample_workspace(root: Path) -> Workspace:
     return Workspace.open(root)
 
 
+def session_folder(tmp_path_factory) -> Path:
+    """This test session's base temp folder, the same for every pytest-xdist worker of one ``pytest -n`` run
+    (each worker's own base temp is a ``popen-gwN`` folder inside it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def sample_workspace_readonly(tmp_path_factory) -> Workspace:
-    """The sample workspace, built once per session. Do not modify it: use ``sample_workspace``."""
-    return build_sample_workspace(tmp_path_factory.mktemp("sample") / "ws")
+    """The sample workspace, built once per test session (the first pytest-xdist worker to need it builds it
+    under a lock, the others wait and open the same folder). Do not modify it: use ``sample_workspace``."""
+    from filelock import FileLock
+
+    folder = session_folder(tmp_path_factory) / "sample"
+    built = folder.with_name("sample.built")  # written last: a worker that failed mid-build leaves none
+    with FileLock(folder.with_name("sample.lock")):
+        if not built.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            build_sample_workspace(folder / "ws")
+            built.touch()
+    return Workspace.open(folder / "ws")
 
 
 @pytest.fixture()
@@ -48,13 +65,33 @@ def real_ssv2() -> Path:
 # Test files whose tests are independent subprocess runs: under `pytest -n` their tests spread over the workers.
 SPREAD_FILES = ("tests/test_benchmarks.py",)
 
+# Rough seconds of the slowest work units (a test file, or one test of SPREAD_FILES), from a `--durations` run on
+# the 2-core machine; only their order matters. `make test` hands the costliest waiting unit out first, so the
+# long ones start early and the last minutes are many short files shared by both workers (each unit not named
+# here counts a tenth of a second per test).
+SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_json"
+UNIT_SECONDS = {
+    "tests/test_evaluate.py": 95, "tests/action/test_train.py": 90, "tests/pipeline/test_keyframes.py": 85,
+    "tests/test_run.py": 75, f"{SMOKE}[bench_evaluate]": 70, f"{SMOKE}[bench_loop]": 50,
+    "tests/review/test_browser_restart.py": 45, "tests/test_demo.py": 45, "tests/review/test_browser.py": 42,
+    "tests/review/test_browser_intent.py": 40, "tests/test_evaluate_notebook.py": 40, f"{SMOKE}[bench_action]": 30,
+    "tests/pipeline/test_predict.py": 28, "tests/test_learn.py": 22, f"{SMOKE}[bench_predict]": 22,
+    "tests/test_ssv2.py": 22, "tests/review/test_app.py": 18, "tests/test_notebooks.py": 17,
+    f"{SMOKE}[bench_run]": 16, f"{SMOKE}[bench_agreement]": 15,
+}  # fmt: skip
+
 
 @pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: without xdist (`-p no:xdist`) it is simply not called
 def pytest_xdist_make_scheduler(config, log):
     """``pytest -n N --dist loadfile`` (how ``make test`` runs the suite) keeps each test file on one worker, so its
     module fixtures (a Ray cluster, a review server, METEOR's JVM, a pre-annotated sample) start once; the benchmark
     smoke runs, each its own subprocess and the longest tests, are spread over the workers instead (one worker
-    taking them all would leave the others idle). xdist's own ``loadgroup`` marks do not reach pytest 9's node ids."""
+    taking them all would leave the others idle). xdist's own ``loadgroup`` marks do not reach pytest 9's node ids.
+
+    Two changes to xdist's order keep both workers busy to the end: the costliest waiting unit goes out first
+    (``UNIT_SECONDS``; xdist orders by number of tests, which put the long single-test units last), and a worker
+    gets its next unit only when it is down to its last test (xdist's "at most two left" let one worker queue
+    up three long benchmark runs while the other ran out of work)."""
     if config.getoption("dist") != "loadfile":
         return None
     from xdist.scheduler import LoadFileScheduling
@@ -63,5 +100,18 @@ def pytest_xdist_make_scheduler(config, log):
         def _split_scope(self, nodeid: str) -> str:
             path = nodeid.split("::", 1)[0]
             return nodeid if path in SPREAD_FILES else path
+
+        def _assign_work_unit(self, node) -> None:
+            def cost(scope: str) -> float:
+                return UNIT_SECONDS.get(scope, 0.1 * len(self.workqueue[scope]))
+
+            self.workqueue.move_to_end(max(self.workqueue, key=cost), last=False)
+            super()._assign_work_unit(node)
+
+        def _reschedule(self, node) -> None:
+            # A worker runs a test once it knows the next one (for fixture teardown), so one queued test is the least.
+            if not node.shutting_down and self.workqueue and self._pending_of(self.assigned_work[node]) > 1:
+                return
+            super()._reschedule(node)
 
     return SpreadSubprocessFiles(config, log)
