@@ -65,19 +65,19 @@ def real_ssv2() -> Path:
 # Test files whose tests are independent subprocess runs: under `pytest -n` their tests spread over the workers.
 SPREAD_FILES = ("tests/test_benchmarks.py",)
 
-# Rough seconds of the slowest work units (a test file, or one test of SPREAD_FILES), from a `--durations` run on
-# the 2-core machine; only their order matters. `make test` hands the costliest waiting unit out first, so the
+# Rough seconds of the slowest work units (a test file, or one test of SPREAD_FILES) on the 2-core machine, from
+# `--durations` runs; only their order matters. `make test` hands the costliest waiting unit out first, so the
 # long ones start early and the last minutes are many short files shared by both workers (each unit not named
 # here counts a tenth of a second per test).
 SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_json"
 UNIT_SECONDS = {
-    "tests/test_evaluate.py": 95, "tests/action/test_train.py": 90, "tests/pipeline/test_keyframes.py": 85,
-    "tests/test_run.py": 75, f"{SMOKE}[bench_evaluate]": 70, f"{SMOKE}[bench_loop]": 50,
-    "tests/review/test_browser_restart.py": 45, "tests/test_demo.py": 45, "tests/review/test_browser.py": 42,
-    "tests/review/test_browser_intent.py": 40, "tests/test_evaluate_notebook.py": 40, f"{SMOKE}[bench_action]": 30,
-    "tests/pipeline/test_predict.py": 28, "tests/test_learn.py": 22, f"{SMOKE}[bench_predict]": 22,
-    "tests/test_ssv2.py": 22, "tests/review/test_app.py": 18, "tests/test_notebooks.py": 17,
-    f"{SMOKE}[bench_run]": 16, f"{SMOKE}[bench_agreement]": 15,
+    "tests/test_run.py": 150, "tests/review/test_browser.py": 60, "tests/review/test_browser_intent.py": 55,
+    "tests/review/test_browser_restart.py": 50, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
+    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 42, f"{SMOKE}[bench_loop]": 42,
+    "tests/test_evaluate_notebook.py": 40, "tests/test_learn.py": 35, f"{SMOKE}[bench_run]": 32,
+    "tests/pipeline/test_predict.py": 30, "tests/review/test_app.py": 25, "tests/test_ssv2.py": 22,
+    "tests/pipeline/test_keyframes.py": 20, f"{SMOKE}[bench_action]": 18, "tests/test_notebooks.py": 15,
+    f"{SMOKE}[bench_agreement]": 15, "tests/test_export.py": 15, f"{SMOKE}[bench_predict]": 13,
 }  # fmt: skip
 
 
