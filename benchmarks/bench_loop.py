@@ -171,63 +171,151 @@ def at_half(result: dict) -> dict:
     return next((p for p in result["points"] if p["reviewed"] == result["half"]), result["points"][-1])
 
 
+def run_seed(seed: int, every: int, smoke: bool, workspace: Path | None) -> dict[str, dict]:
+    """Both replays (uncertainty order, id order) on the sample built with ``seed``."""
+    root = workspace or Path(tempfile.mkdtemp(prefix=f"bench-loop-{seed}-"))
+    try:
+        ws = build_workspace(root, seed, smoke)
+        return {order: replay(ws, order, every, seed) for order in ("uncertainty", "id")}
+    finally:
+        if workspace is None:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def _summed(result: dict, key: str) -> int:
+    return sum(p[key] for p in result["points"] if "action" in p)
+
+
+def seed_figures(results: dict[str, dict]) -> dict:
+    """The figures of one seed: at half reviewed, and summed over every retrain."""
+    loop, base = results["uncertainty"], results["id"]
+    half, half_id = at_half(loop), at_half(base)
+    return {
+        "clips": loop["clips"], "half": loop["half"],
+        "action": half["action"], "action_id": half_id["action"],
+        "object": half["object"], "object_id": half_id["object"],
+        "command": half["command"], "command_id": half_id["command"],
+        "confidence_right": half.get("confidence_right"), "confidence_wrong": half.get("confidence_wrong"),
+        "confidence_right_proposed": half.get("confidence_right_proposed"),
+        "confidence_wrong_proposed": half.get("confidence_wrong_proposed"), "without_command": half["without_command"],
+        "half_first_uncertainty": half["errors_first_uncertainty"], "half_first_id": half["errors_first_id"],
+        "half_first_possible": half["errors_first_possible"],
+        "summed_first_uncertainty": _summed(loop, "errors_first_uncertainty"),
+        "summed_first_id": _summed(loop, "errors_first_id"),
+        "summed_first_possible": _summed(loop, "errors_first_possible"),
+        "own_first_id": _summed(base, "errors_first_id"),
+        "corrections": 100 * loop["corrections"] / loop["clips"],
+        "corrections_id": 100 * base["corrections"] / base["clips"],
+        "learn_seconds": loop["learn_seconds"] + base["learn_seconds"],
+    }  # fmt: skip
+
+
+def report_one(report: Report, f: dict) -> None:
+    """One seed: every figure (the issue's targets at half of the labelled clips reviewed first)."""
+    report.add("action_accuracy_at_half", f["action"], unit="", baseline=f["action_id"], baseline_name="id order",
+               target=">= 0.6", note=f"{f['half']} of {f['clips']} reviewed")  # fmt: skip
+    report.add("object_accuracy_at_half", f["object"], unit="", baseline=f["object_id"], baseline_name="id order",
+               target=">= 0.6")  # fmt: skip
+    report.add("command_accuracy_at_half", f["command"], unit="", baseline=f["command_id"], baseline_name="id order")
+    if f["confidence_right"] is not None and f["confidence_wrong"] is not None:
+        report.add("confidence_right_vs_wrong", f["confidence_right"], unit="", baseline=f["confidence_wrong"],
+                   baseline_name="wrong proposals", target="ratio > 1")  # fmt: skip
+    if f["confidence_right_proposed"] is not None and f["confidence_wrong_proposed"] is not None:
+        report.add("confidence_right_vs_wrong_proposed", f["confidence_right_proposed"], unit="",
+                   baseline=f["confidence_wrong_proposed"], baseline_name="wrong proposals with a command",
+                   target="ratio > 1", note=f"{f['without_command']} clips without a command left out")  # fmt: skip
+    report.add("errors_in_first_20pct_at_half", f["half_first_uncertainty"], unit="errors",
+               baseline=f["half_first_id"], baseline_name="id order", target=">= 1.5x (the issue's target)",
+               note=f"of at most {f['half_first_possible']}")  # fmt: skip
+    report.add("errors_in_first_20pct", f["summed_first_uncertainty"], unit="errors", baseline=f["summed_first_id"],
+               baseline_name="id order", note="summed over every retrain")  # fmt: skip
+    possible = max(f["summed_first_possible"], 1)
+    report.add("errors_in_first_20pct_share_of_possible", f["summed_first_uncertainty"] / possible, unit="",
+               baseline=f["summed_first_id"] / possible, baseline_name="id order",
+               note=f"of the {f['summed_first_possible']} errors the first 20% could hold, summed over the retrains")
+    report.add("errors_in_first_20pct_own_replays", f["summed_first_uncertainty"], unit="errors",
+               baseline=f["own_first_id"], baseline_name="id order on its own replay",
+               note="each order's queue after its own reviews")  # fmt: skip
+    report.add("corrections_per_100_clips", f["corrections"], unit="", baseline=f["corrections_id"],
+               baseline_name="id order")  # fmt: skip
+
+
+def report_pooled(report: Report, figures: dict[int, dict]) -> None:
+    """Several seeds: each seed's figures at half, then the errors pooled over the seeds (the verdict)."""
+    for seed, f in figures.items():
+        report.add(f"seed{seed}_action_accuracy_at_half", f["action"], unit="", baseline=f["action_id"],
+                   baseline_name="id order", target=">= 0.6", note=f"{f['half']} of {f['clips']} reviewed")
+        report.add(f"seed{seed}_object_accuracy_at_half", f["object"], unit="", baseline=f["object_id"],
+                   baseline_name="id order", target=">= 0.6")  # fmt: skip
+        report.add(f"seed{seed}_command_accuracy_at_half", f["command"], unit="", baseline=f["command_id"],
+                   baseline_name="id order")  # fmt: skip
+        if f["confidence_right"] is not None and f["confidence_wrong"] is not None:
+            report.add(f"seed{seed}_confidence_right_vs_wrong", f["confidence_right"], unit="",
+                       baseline=f["confidence_wrong"], baseline_name="wrong proposals", target="ratio > 1")
+        report.add(f"seed{seed}_errors_in_first_20pct_at_half", f["half_first_uncertainty"], unit="errors",
+                   baseline=f["half_first_id"], baseline_name="id order", note=f"of at most {f['half_first_possible']}")
+        report.add(f"seed{seed}_errors_in_first_20pct_summed", f["summed_first_uncertainty"], unit="errors",
+                   baseline=f["summed_first_id"], baseline_name="id order", note="summed over every retrain")
+    values = list(figures.values())
+    seeds = ",".join(str(s) for s in figures)
+    report.add("errors_in_first_20pct_at_half_pooled", sum(f["half_first_uncertainty"] for f in values),
+               unit="errors", baseline=sum(f["half_first_id"] for f in values), baseline_name="id order",
+               target=">= 1.5x (the issue's target)",
+               note=f"seeds {seeds}; of at most {sum(f['half_first_possible'] for f in values)}")  # fmt: skip
+    report.add("errors_in_first_20pct_summed_pooled", sum(f["summed_first_uncertainty"] for f in values),
+               unit="errors", baseline=sum(f["summed_first_id"] for f in values), baseline_name="id order",
+               note=f"seeds {seeds}, summed over every retrain; of at most "
+                    f"{sum(f['summed_first_possible'] for f in values)}")  # fmt: skip
+    report.add("action_accuracy_at_half_lowest", min(f["action"] for f in values), unit="",
+               baseline=min(f["action_id"] for f in values), baseline_name="id order", target=">= 0.6",
+               note="the lowest seed")  # fmt: skip
+    report.add("object_accuracy_at_half_lowest", min(f["object"] for f in values), unit="",
+               baseline=min(f["object_id"] for f in values), baseline_name="id order", target=">= 0.6",
+               note="the lowest seed")  # fmt: skip
+    ratios = [f["confidence_right"] / f["confidence_wrong"] for f in values
+              if f["confidence_right"] is not None and f["confidence_wrong"]]  # fmt: skip
+    if ratios:
+        report.add("confidence_right_over_wrong_lowest", min(ratios), unit="", target="> 1",
+                   note="the lowest seed's ratio of mean confidences")  # fmt: skip
+    report.add("corrections_per_100_clips_mean", float(np.mean([f["corrections"] for f in values])), unit="",
+               baseline=float(np.mean([f["corrections_id"] for f in values])), baseline_name="id order")
+
+
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--seed", type=int, default=0, help="sample and learning seed (another seed: a held-out run)")
+    parser.add_argument("--seeds", help="several seeds, comma-separated (e.g. 0,7,3,11,19): each seed's figures "
+                        "and the errors pooled over them")  # fmt: skip
     parser.add_argument("--every", type=int, default=5, help="retrain every K decisions")
-    parser.add_argument("--workspace", type=Path, help="keep the workspace here (default: a temporary folder)")
-    parser.add_argument("--png", type=Path, help="write the accuracy curves here")
+    parser.add_argument("--workspace", type=Path, help="keep the workspace here (default: a temporary folder; with "
+                        "--seeds, one folder per seed under it)")  # fmt: skip
+    parser.add_argument("--png", type=Path, help="write the accuracy curves here (the first seed)")
     parser.add_argument("--points", type=Path, help="write every retrain's scores (both orders) here as JSON")
     args = parser.parse_args()
     if args.smoke:
         args.every = 2
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else [args.seed]
     report = Report("loop", args)
-    root = args.workspace or Path(tempfile.mkdtemp(prefix="bench-loop-"))
-    try:
-        ws = build_workspace(root, args.seed, args.smoke)
-        results = {order: replay(ws, order, args.every, args.seed) for order in ("uncertainty", "id")}
-    finally:
-        if args.workspace is None:
-            shutil.rmtree(root, ignore_errors=True)
-    loop, base = results["uncertainty"], results["id"]
-    half, half_id = at_half(loop), at_half(base)
-    report.add("action_accuracy_at_half", half["action"], unit="", baseline=half_id["action"],
-               baseline_name="id order", target=">= 0.6", note=f"{loop['half']} of {loop['clips']} reviewed")
-    report.add("object_accuracy_at_half", half["object"], unit="", baseline=half_id["object"],
-               baseline_name="id order", target=">= 0.6")
-    report.add("command_accuracy_at_half", half["command"], unit="", baseline=half_id["command"],
-               baseline_name="id order")  # fmt: skip
-    if half.get("confidence_right") is not None and half.get("confidence_wrong") is not None:
-        report.add("confidence_right_vs_wrong", half["confidence_right"], unit="", baseline=half["confidence_wrong"],
-                   baseline_name="wrong proposals", target="ratio > 1")  # fmt: skip
-    if half.get("confidence_right_proposed") is not None and half.get("confidence_wrong_proposed") is not None:
-        report.add("confidence_right_vs_wrong_proposed", half["confidence_right_proposed"], unit="",
-                   baseline=half["confidence_wrong_proposed"], baseline_name="wrong proposals with a command",
-                   target="ratio > 1", note=f"{half['without_command']} clips without a command left out")  # fmt: skip
-    first_u = sum(p["errors_first_uncertainty"] for p in loop["points"] if "action" in p)
-    first_id = sum(p["errors_first_id"] for p in loop["points"] if "action" in p)
-    report.add("errors_in_first_20pct", first_u, unit="errors", baseline=first_id, baseline_name="id order",
-               target=">= 1.5x", note="summed over every retrain")  # fmt: skip
-    possible = sum(p["errors_first_possible"] for p in loop["points"] if "action" in p)
-    report.add("errors_in_first_20pct_share_of_possible", first_u / max(possible, 1), unit="",
-               baseline=first_id / max(possible, 1), baseline_name="id order",
-               note=f"of the {possible} errors the first 20% could hold (most proposals are wrong early on)")
-    own_id = sum(p["errors_first_id"] for p in base["points"] if "action" in p)
-    report.add("errors_in_first_20pct_own_replays", first_u, unit="errors", baseline=own_id,
-               baseline_name="id order on its own replay", note="each order's queue after its own reviews")
-    report.add("errors_in_first_20pct_at_half", half["errors_first_uncertainty"], unit="errors",
-               baseline=half["errors_first_id"], baseline_name="id order", target=">= 1.5x")  # fmt: skip
-    report.add("corrections_per_100_clips", 100 * loop["corrections"] / loop["clips"], unit="",
-               baseline=100 * base["corrections"] / base["clips"], baseline_name="id order")  # fmt: skip
-    seconds = loop["learn_seconds"] + base["learn_seconds"]
+    runs: dict[int, dict] = {}
+    for seed in seeds:
+        workspace = args.workspace if len(seeds) == 1 or args.workspace is None else args.workspace / f"seed-{seed}"
+        runs[seed] = run_seed(seed, args.every, args.smoke, workspace)
+        print(f"seed {seed}: done", flush=True)
+    figures = {seed: seed_figures(results) for seed, results in runs.items()}
+    if len(seeds) == 1:
+        report_one(report, figures[seeds[0]])
+    else:
+        report_pooled(report, figures)
+    seconds = [s for f in figures.values() for s in f["learn_seconds"]]
     report.add("learn_seconds", float(np.median(seconds)), unit="s", baseline=float(np.max(seconds)),
                baseline_name="slowest (the first: embeds every clip)", target="< 300 s on CPU")  # fmt: skip
     if args.points:
         import json
 
-        args.points.write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
+        payload = runs[seeds[0]] if len(seeds) == 1 else {str(seed): results for seed, results in runs.items()}
+        args.points.write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
     if args.png:
-        draw(results, args.png, args.seed)
+        draw(runs[seeds[0]], args.png, seeds[0])
         print(f"curve written to {args.png}")
     report.finish()
 

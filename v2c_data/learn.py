@@ -58,6 +58,8 @@ from v2c_data.action.head import (
     frame_motion,
     sample_frames,
     track_features,
+    trajectory_prior,
+    trajectory_summary,
 )
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.embed import FeatureCache, LazyEmbedder
@@ -87,6 +89,7 @@ class LearnSettings:
     base: str | None = None  # the run whose crops and tracks are used; None: the newest run that is not learned
     embedder: str | None = None  # v2c_data.pipeline.embed spec; None: ImageNet MobileNetV2
     action_model: str = "head"  # head | tsm | label
+    action_prior: bool = True  # head only: mix in the trajectory prior (action.head.trajectory_prior)
     seed: int = 0
     folds: int = 5
     device: str | None = None
@@ -550,16 +553,20 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
             resolved = ws.resolve_video(c) if c.get("video_path") else None
             video_paths.append(resolved)
         motion_x = clip_features(ws, embedder, video_paths)
-        track_x = np.stack([track_features(base_rows.get(c)) for c in ids])
+        track_x = np.stack([np.concatenate([track_features(base_rows.get(c)), trajectory_summary(base_rows.get(c))])
+                            for c in ids])  # fmt: skip
         x = np.concatenate([_clean(motion_x), track_x], axis=1)
-        head, report = ActionHead.fit(x[reviewed_rows], actions, settings.folds, settings.seed)
+        prior = np.stack([trajectory_prior(base_rows.get(c)) for c in ids]) if settings.action_prior else None
+        head, report = ActionHead.fit(x[reviewed_rows], actions, settings.folds, settings.seed,
+                                      prior=None if prior is None else prior[reviewed_rows])  # fmt: skip
         cv_action = dict(zip([ids[i] for i in reviewed_rows], report.pop("cv_predictions"), strict=True))
         backbone = embedder.spec or "mobilenetv2"
         action_report |= report | {"features": f"{backbone} frozen, {NUM_FRAMES} frames at {FRAME_SIZE}px: where "
                                    f"the feature map changes, a {MOTION_GRID}x{MOTION_GRID} grid per step; the base "
-                                   "run's object track (path and box shape)", "balanced": "class_weight=balanced",
+                                   "run's object track (path, box shape and trajectory_summary)",
+                                   "balanced": "class_weight=balanced",
                                    "dims": int(x.shape[1])}
-        for clip_id, ranked, confidence in zip(ids, head.predict(x), head.confidence(x), strict=True):
+        for clip_id, ranked, confidence in zip(ids, head.predict(x, prior), head.confidence(x, prior), strict=True):
             topk_of[clip_id] = ranked
             confidence_of[clip_id] = float(confidence)
     elif settings.action_model == "tsm":

@@ -39,3 +39,72 @@ def test_the_temperature_makes_cross_validated_probabilities_sharper_when_the_cl
     head, report = ActionHead.fit(x, y, folds=5, seed=0)
     assert report["temperature"] <= 1.0
     assert head.predict(x[:1])[0][0][1] > 0.9
+
+
+def _prediction(path: list[tuple[float, float]], widths: list[float] | None = None) -> dict:
+    """A base-run row whose selected object track follows ``path`` (box centres, px; frame 240 px high)."""
+    widths = widths or [34.0] * len(path)
+    boxes = [[x - w / 2, y - 13, x + w / 2, y + 13] for (x, y), w in zip(path, widths, strict=True)]
+    track = {"track_id": 1, "frame_index": list(range(len(path))), "xyxy": boxes}
+    return {"height": 240, "num_frames": len(path), "tracks": [track], "object_selection": {"track_id": 1},
+            "target_selection": None}
+
+
+def _line(start, end, n=30, arc=0.0):
+    t = np.linspace(0, 1, n)
+    x = start[0] + (end[0] - start[0]) * t
+    y = start[1] + (end[1] - start[1]) * t - arc * np.sin(np.pi * t)
+    return list(zip(x.tolist(), y.tolist(), strict=True))
+
+
+def test_the_trajectory_prior_reads_the_objects_path():
+    from v2c_data.action.head import trajectory_prior
+    from v2c_data.schema import PRIMITIVES
+
+    def top(prediction):
+        return PRIMITIVES[int(np.argmax(trajectory_prior(prediction)))]
+
+    assert top({"height": 240, "tracks": [], "object_selection": None}) == "touch"  # nothing moved
+    assert top(_prediction(_line((200, 150), (200, 80)))) == "pick"  # lifted and kept up
+    assert top(_prediction(_line((200, 60), (200, 150)))) == "drop"  # fell
+    assert top(_prediction(_line((200, 150), (120, 150)))) in ("push", "pull")  # slid along the table
+    carried = _line((200, 150), (80, 115), arc=50)
+    assert top(_prediction(carried)) in ("put", "move")  # carried over to somewhere else
+    tilted = [34.0] * 15 + [24.0] * 15
+    assert top(_prediction(carried, tilted)) == "pour"  # carried and turned on its side
+    p = trajectory_prior(_prediction(carried))
+    assert abs(p.sum() - 1) < 1e-9 and p.min() > 0  # every action keeps some probability
+
+
+def test_with_the_prior_an_action_nobody_reviewed_is_proposed_from_the_path_and_the_head_decides_the_rest():
+    from v2c_data.action.head import trajectory_prior
+    from v2c_data.schema import PRIMITIVES
+
+    rng = np.random.default_rng(0)
+    # reviewed: pushes (slide left) and pulls (slide right) and puts (carried); nobody reviewed a pick
+    rows, actions = [], []
+    for action, path in (("push", lambda: _line((200, 150), (120 + rng.normal(0, 3), 150))),
+                         ("pull", lambda: _line((200, 150), (280 + rng.normal(0, 3), 150))),
+                         ("put", lambda: _line((200, 150), (80 + rng.normal(0, 3), 115), arc=50))):  # fmt: skip
+        for _ in range(6):
+            rows.append(_prediction(path()))
+            actions.append(action)
+    from v2c_data.action.head import trajectory_summary
+
+    def features(predictions):
+        return np.stack([trajectory_summary(p) for p in predictions]) + 0.01 * rng.standard_normal((len(predictions), 7))
+
+    x = features(rows)
+    prior = np.stack([trajectory_prior(p) for p in rows])
+    head, report = ActionHead.fit(x, actions, folds=3, seed=0, prior=prior)
+    assert report["prior_power"] >= 0 and report["cv_accuracy"] >= 0.8
+    new = [_prediction(_line((200, 150), (200, 80))), _prediction(_line((200, 150), (285, 150))),
+           _prediction(_line((200, 150), (118, 150)))]  # a pick, a pull, a push  # fmt: skip
+    new_prior = np.stack([trajectory_prior(p) for p in new])
+    new_x = features(new)
+    ranked = head.predict(new_x, new_prior)
+    assert [r[0][0] for r in ranked] == ["pick", "pull", "push"], ranked
+    assert {a for a, _ in ranked[0]} == set(PRIMITIVES)
+    assert np.allclose(head.confidence(new_x, new_prior), [r[0][1] for r in ranked])
+    # the same head without the prior cannot name the pick
+    assert head.predict(new_x[:1])[0][0][0] != "pick"

@@ -4,9 +4,11 @@ On CPU at the sample's size this replaces fine-tuning the TSM (the stated choice
 clip, :data:`NUM_FRAMES` frames go through a frozen pretrained network (:mod:`v2c_data.pipeline.embed`, ImageNet
 MobileNetV2 by default) and the features say **where** its feature map changes between consecutive frames (a
 :data:`MOTION_GRID` x :data:`MOTION_GRID` grid per step, in time order, normalised to sum 1); the base run's
-selected object track adds its path and box shape. :class:`ActionHead` is a multinomial logistic regression on
-them, standardised, class-balanced (``class_weight="balanced"``: every class weighs the same in the loss, the
-convex equivalent of class-balanced sampling), its L2 strength picked by k-fold cross-validation. The TSM path
+selected object track adds its path, box shape and :func:`trajectory_summary`. :class:`ActionHead` is a multinomial
+logistic regression on them, standardised, class-balanced (``class_weight="balanced"``: every class weighs the same
+in the loss, the convex equivalent of class-balanced sampling), its L2 strength picked by k-fold cross-validation;
+:func:`trajectory_prior` (what the object's path says, from the method's object branch) is multiplied in, so the
+first proposals already name actions nobody has reviewed yet, and the head takes over as examples come in. The TSM path
 (fine-tuning :mod:`.train`, scoring with :mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
 
 Torch is imported only when features are computed (:func:`frame_motion`); :func:`v2c_data.learn.clip_features`
@@ -98,6 +100,87 @@ def track_features(prediction: dict | None) -> np.ndarray:
     return out
 
 
+SUMMARY_POINTS = 16  # times at which the selected track is read for the summary and the prior
+SUMMARY_NAMES = ("reach", "dx", "dy", "lift", "fall", "arc", "tilt")
+
+
+def trajectory_summary(prediction: dict | None) -> np.ndarray:
+    """A few numbers about the selected object's path, in frame heights (zeros without a track):
+
+    ``reach`` (the farthest it got from where it started), ``dx`` and ``dy`` (where it ended, ``dy`` positive
+    downwards), ``lift`` (how far above its start it got), ``fall`` (how far below its start), ``arc`` (how far above
+    both its start and its end: carried over something), ``tilt`` (how much narrower its box got than at the start, a
+    log ratio: a box turned on its side, as in pouring). These are what :func:`trajectory_prior` reads, and the action
+    head gets them as features too.
+    """
+    out = np.zeros(len(SUMMARY_NAMES), np.float32)
+    selection = (prediction or {}).get("object_selection")
+    tracks = (prediction or {}).get("tracks") or []
+    if not selection:
+        return out
+    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
+    if track is None or not track.get("frame_index"):
+        return out
+    frames = np.asarray(track["frame_index"], float)
+    boxes = np.asarray(track["xyxy"], float)
+    height = float((prediction or {}).get("height") or 240)
+    times = np.linspace(frames.min(), frames.max(), SUMMARY_POINTS)
+    x = (np.interp(times, frames, (boxes[:, 0] + boxes[:, 2]) / 2) - (boxes[0, 0] + boxes[0, 2]) / 2) / height
+    y = (np.interp(times, frames, (boxes[:, 1] + boxes[:, 3]) / 2) - (boxes[0, 1] + boxes[0, 3]) / 2) / height
+    w = np.maximum(np.interp(times, frames, boxes[:, 2] - boxes[:, 0]), 1.0)
+    narrower = np.log(w / w[0])
+    out[:] = (float(np.hypot(x, y).max()), x[-1], y[-1], max(0.0, -y.min()), max(0.0, y.max()),
+              max(0.0, min(0.0, y[-1]) - y.min()), max(0.0, -narrower.min()))  # fmt: skip
+    return out
+
+
+def _ramp(value: float, at: float, width: float) -> float:
+    """A soft threshold: 0 well below ``at``, 1 well above it, 0.5 at it."""
+    return float(1.0 / (1.0 + np.exp(-(value - at) / width)))
+
+
+def trajectory_prior(prediction: dict | None) -> np.ndarray:
+    """What the object's path alone says about the action: a distribution over :data:`v2c_data.schema.PRIMITIVES`.
+
+    The object branch of the method (motion trajectories of the selected object): no movement -> touch (or open,
+    close: a lid moves, not the object); lifted and put down elsewhere (carried: an arc) -> put or move, and pour
+    when the box turns over on the way; lifted and kept up -> pick; falling -> drop; slid along the table without
+    a lift -> push or pull (which one the path does not say: that is left to the learned head). Soft thresholds
+    on :func:`trajectory_summary` (fractions of the frame height), so nothing here is learned; the head corrects
+    it as reviewed examples come in (:meth:`ActionHead.fit` weighs the two by cross-validation).
+    """
+    from v2c_data.schema import PRIMITIVES
+
+    reach, dx, _dy, lift, fall, arc, tilt = (float(v) for v in trajectory_summary(prediction))
+    moved = _ramp(reach, 0.08, 0.02)
+    across = _ramp(abs(dx), 0.15, 0.03)
+    groups = {
+        "drop": _ramp(fall, 0.15, 0.03) * (1 - across),
+        "pick": _ramp(lift, 0.15, 0.03) * (1 - across) * (1 - _ramp(fall, 0.1, 0.03)),
+        "carry": across * _ramp(arc, 0.05, 0.02),
+        "slide": across * (1 - _ramp(lift, 0.06, 0.02)),
+    }
+    total = sum(groups.values())
+    if total < 1e-3:  # moved, but like nothing above: spread evenly over the moving kinds
+        groups, total = {k: 1.0 for k in groups}, float(len(groups))
+    poured = _ramp(tilt, 0.1, 0.03)
+    p = dict.fromkeys(PRIMITIVES, 0.0)
+    p["touch"], p["open"], p["close"] = 0.6 * (1 - moved), 0.2 * (1 - moved), 0.2 * (1 - moved)
+    share = {k: moved * v / total for k, v in groups.items()}
+    p["drop"] += share["drop"]
+    p["pick"] += share["pick"]
+    p["pour"] += share["carry"] * (0.1 + 0.7 * poured)
+    p["put"] += share["carry"] * (0.45 - 0.35 * poured)
+    p["move"] += share["carry"] * (0.45 - 0.35 * poured) + share["slide"] * 0.1
+    p["push"] += share["slide"] * 0.45
+    p["pull"] += share["slide"] * 0.45
+    out = np.asarray([p[a] for a in PRIMITIVES]) + PRIOR_FLOOR
+    return out / out.sum()
+
+
+PRIOR_FLOOR = 0.01  # every action keeps a little prior probability
+
+
 def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
     order = np.random.default_rng(seed).permutation(n)
     return [order[i::k] for i in range(min(k, n))]
@@ -132,93 +215,205 @@ def _tempered(p: np.ndarray, temperature: float) -> np.ndarray:
     return e / e.sum(1, keepdims=True)
 
 
+HEAD_POWERS = (0.5, 1.0, 2.0)  # the head's exponent in the product with the trajectory prior, tried on the CV
+PRIOR_POWERS = (0.0, 0.5, 1.0, 2.0)  # the prior's exponent (0: the prior is not used)
+HEAD_FLOOR = 1e-3  # the head's smallest probability in the product (an action it has never seen)
+
+
 class ActionHead:
     """Class-balanced logistic regression on the action features (see the module docstring), with a calibrated
-    confidence.
+    confidence, and optionally a trajectory prior (:func:`trajectory_prior`) that it overrides as reviewed
+    examples come in.
 
     The probabilities are temperature-scaled (the temperature that minimises the log-loss of the cross-validated
-    predictions), and :meth:`predict` also returns each clip's **coverage**: how near its features are to a
-    reviewed clip, ``exp(-max(0, d / d_ref - 1))`` with ``d`` the distance to the nearest reviewed clip (the
-    features standardised as the model sees them) and ``d_ref`` the median of that distance among the reviewed
-    clips themselves (each left out). A clip unlike every reviewed one (an action nobody has reviewed yet) gets a
-    low coverage, so the uncertainty order shows it early, as the namer's "unknown" does for names.
+    predictions), and :meth:`coverage` says how near a clip's features are to a reviewed clip,
+    ``exp(-max(0, d / d_ref - 1))`` with ``d`` the distance to the nearest reviewed clip (the features standardised
+    as the model sees them) and ``d_ref`` the median of that distance among the reviewed clips themselves (each
+    left out). A clip unlike every reviewed one (an action nobody has reviewed yet) gets a low coverage.
+
+    Without a prior, the confidence is the top probability times the coverage. With a prior, the action's
+    distribution is the product ``(c * head + (1 - c) * uniform) ** a * prior ** b``, normalised, with ``c`` the
+    coverage (the head's probabilities, at least :data:`HEAD_FLOOR`, over every primitive: 0 for an action nobody
+    has reviewed yet). Where the head has seen nothing like the clip, its factor is flat and the path's prior speaks
+    (it knows every action, including ones nobody has reviewed yet); where the prior cannot tell actions apart
+    (put and move, push and pull) the head decides; an action the path rules out (an "open" for an object that
+    slid across the table) loses whatever the head says. ``a`` and ``b`` are picked by the Brier score of the
+    cross-validated predictions (each fold's head and coverage from its own training clips; ``b = 0`` is among
+    them), so a prior that does not fit the data is turned off. The confidence is the product's top probability.
     """
 
     def __init__(self, model, classes: list[str], temperature: float = 1.0, reference: np.ndarray | None = None,
-                 reference_distance: float | None = None):  # fmt: skip
+                 reference_distance: float | None = None, centre: np.ndarray | None = None,
+                 scale: np.ndarray | None = None, head_power: float | None = None, prior_power: float = 1.0,
+                 reviewed: int = 0):  # fmt: skip
         self.model = model
         self.classes = classes
         self.temperature = temperature
         self.reference = reference  # standardised features of the reviewed clips
         self.reference_distance = reference_distance
+        self.centre, self.scale = centre, scale  # the standardisation (the model's scaler's, also without a model)
+        self.head_power = head_power  # a; None: fit without a prior
+        self.prior_power = prior_power  # b
+        self.reviewed = reviewed
 
     def _standardise(self, x: np.ndarray) -> np.ndarray | None:
-        if self.model is None:
+        if self.centre is None:
             return None
-        return np.clip(self.model[0].transform(x), -Z_CLIP, Z_CLIP)
+        return np.clip((x - self.centre) / self.scale, -Z_CLIP, Z_CLIP)
 
-    @classmethod
-    def fit(cls, x: np.ndarray, actions: list[str], folds: int, seed: int) -> tuple[ActionHead | None, dict]:
-        classes = sorted(set(actions))
-        y = np.array([classes.index(a) for a in actions])
-        report: dict = {"classes": dict(sorted(Counter(actions).items()))}
-        if len(classes) == 1:
-            return cls(None, classes), {**report, "cv_accuracy": None, "cv_predictions": [classes[0]] * len(y)}
-        best = None
-        splits = _folds(len(y), folds, seed)
-        for c in ACTION_C_GRID:
-            proba = np.full((len(y), len(classes)), 1.0 / len(classes))
-            for test in splits:
-                train = np.setdiff1d(np.arange(len(y)), test)
-                if len(set(y[train])) < 2:
-                    if len(train):
-                        proba[test] = np.eye(len(classes))[int(np.bincount(y[train]).argmax())]
-                    continue
-                proba[test] = _proba(_fit_head(x[train], y[train], c, seed), x[test], len(classes))
-            accuracy = float(np.mean(proba.argmax(1) == y))
-            loss = float(-np.log(np.maximum(proba[np.arange(len(y)), y], 1e-12)).mean())
-            if best is None or accuracy > best[0] + 1e-9 or (abs(accuracy - best[0]) <= 1e-9 and loss < best[1]):
-                best = (accuracy, loss, c, proba)
-        accuracy, _, c, proba = best
-        losses = [-np.log(np.maximum(_tempered(proba, t)[np.arange(len(y)), y], 1e-12)).mean() for t in TEMPERATURES]
-        temperature = TEMPERATURES[int(np.argmin(losses))]
-        model = _fit_head(x, y, c, seed)
-        head = cls(model, classes, temperature)
-        z = head._standardise(x)
+    @staticmethod
+    def _reference(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float | None]:
+        """Standardisation of ``x`` (as sklearn's StandardScaler), its rows standardised, their median nearest
+        distance (each left out; None with one row)."""
+        centre = x.mean(0)
+        scale = x.std(0)
+        scale = np.where(scale > 0, scale, 1.0)
+        z = np.clip((x - centre) / scale, -Z_CLIP, Z_CLIP)
+        if len(x) < 2:
+            return centre, scale, z, None
         d = np.linalg.norm(z[:, None, :] - z[None, :, :], axis=2)
         np.fill_diagonal(d, np.inf)
-        nearest = d.min(1)
-        head.reference, head.reference_distance = z, float(np.median(nearest[np.isfinite(nearest)]))
-        report |= {"cv_accuracy": round(accuracy, 4), "C": c, "cv_predictions": [classes[k] for k in proba.argmax(1)],
-                   "folds": len(splits), "temperature": round(temperature, 4),
-                   "coverage_reference_distance": round(head.reference_distance, 4),
-                   "confidence": "top-1 probability (temperature fit on the CV predictions) times the coverage"}
+        return centre, scale, z, float(np.median(d.min(1)))
+
+    @staticmethod
+    def _coverage(z: np.ndarray, reference: np.ndarray, reference_distance: float | None) -> np.ndarray:
+        if not reference_distance:
+            return np.ones(len(z))
+        d = np.linalg.norm(z[:, None, :] - reference[None, :, :], axis=2).min(1)
+        return np.exp(-np.maximum(0.0, d / reference_distance - 1.0))
+
+    @staticmethod
+    def _mix(head_p: np.ndarray, coverage: np.ndarray, prior: np.ndarray, head_power: float,
+             prior_power: float) -> np.ndarray:  # fmt: skip
+        """``(coverage * head + (1 - coverage) * uniform) ** a * prior ** b``, normalised per row."""
+        covered = coverage[:, None] * head_p + (1 - coverage[:, None]) / head_p.shape[1]
+        logits = head_power * np.log(np.maximum(covered, HEAD_FLOOR)) + prior_power * np.log(prior)
+        logits -= logits.max(1, keepdims=True)
+        e = np.exp(logits)
+        return e / e.sum(1, keepdims=True)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, actions: list[str], folds: int, seed: int,
+            prior: np.ndarray | None = None) -> tuple[ActionHead | None, dict]:  # fmt: skip
+        """Fit on the reviewed clips' features ``x`` and ``actions``; ``prior``: their :func:`trajectory_prior`
+        rows (over :data:`v2c_data.schema.PRIMITIVES`), or None for no prior."""
+        from v2c_data.schema import PRIMITIVES
+
+        classes = sorted(set(actions))
+        if prior is not None and not set(classes) <= set(PRIMITIVES):
+            prior = None
+        y = np.array([classes.index(a) for a in actions])
+        report: dict = {"classes": dict(sorted(Counter(actions).items()))}
+        centre, scale, z, reference_distance = cls._reference(x)
+        splits = _folds(len(y), folds, seed)
+        proba = np.tile(np.eye(len(classes))[0], (len(y), 1))
+        c, temperature, accuracy = None, 1.0, None
+        model = None
+        if len(classes) > 1:
+            best = None
+            for c_try in ACTION_C_GRID:
+                cv = np.full((len(y), len(classes)), 1.0 / len(classes))
+                for test in splits:
+                    train = np.setdiff1d(np.arange(len(y)), test)
+                    if len(set(y[train])) < 2:
+                        if len(train):
+                            cv[test] = np.eye(len(classes))[int(np.bincount(y[train]).argmax())]
+                        continue
+                    cv[test] = _proba(_fit_head(x[train], y[train], c_try, seed), x[test], len(classes))
+                acc = float(np.mean(cv.argmax(1) == y))
+                loss = float(-np.log(np.maximum(cv[np.arange(len(y)), y], 1e-12)).mean())
+                if best is None or acc > best[0] + 1e-9 or (abs(acc - best[0]) <= 1e-9 and loss < best[1]):
+                    best = (acc, loss, c_try, cv)
+            accuracy, _, c, proba = best
+            losses = [-np.log(np.maximum(_tempered(proba, t)[np.arange(len(y)), y], 1e-12)).mean()
+                      for t in TEMPERATURES]  # fmt: skip
+            temperature = TEMPERATURES[int(np.argmin(losses))]
+            proba = _tempered(proba, temperature)
+            model = _fit_head(x, y, c, seed)
+        head = cls(model, classes, temperature, z, reference_distance, centre, scale, reviewed=len(y))
+        cv_predictions = [classes[k] for k in proba.argmax(1)]
+        if prior is not None:
+            # the cross-validated mixture: each fold's head (``proba``) and coverage from its own training clips
+            index = [PRIMITIVES.index(a) for a in classes]
+            head_all = np.zeros((len(y), len(PRIMITIVES)))
+            head_all[:, index] = proba
+            coverage = np.ones(len(y))
+            sizes = np.full(len(y), len(y))
+            for test in splits:
+                train = np.setdiff1d(np.arange(len(y)), test)
+                sizes[test] = len(train)
+                if len(train) == 0:
+                    head_all[test] = 0.0
+                    coverage[test] = 0.0
+                    continue
+                f_centre, f_scale, f_z, f_ref = cls._reference(x[train])
+                coverage[test] = cls._coverage(np.clip((x[test] - f_centre) / f_scale, -Z_CLIP, Z_CLIP), f_z, f_ref)
+                if len(set(y[train])) < 2:  # the fold's head knows one class: it says that class
+                    head_all[test] = 0.0
+                    head_all[test, index[int(y[train][0])]] = 1.0
+            truth = np.array([PRIMITIVES.index(a) for a in actions])
+            best_prior = None
+            for a in HEAD_POWERS:
+                for b in PRIOR_POWERS:
+                    mixed = cls._mix(head_all, coverage, prior, a, b)
+                    loss = float(((mixed - np.eye(len(PRIMITIVES))[truth]) ** 2).sum(1).mean())  # Brier
+                    if best_prior is None or loss < best_prior[0] - 1e-12:
+                        best_prior = (loss, a, b, mixed)
+            _, head.head_power, head.prior_power, mixed = best_prior
+            accuracy = float(np.mean(mixed.argmax(1) == truth))
+            cv_predictions = [PRIMITIVES[k] for k in mixed.argmax(1)]
+            prior_accuracy = float(np.mean(prior.argmax(1) == truth))
+            report |= {"prior": "trajectory_prior (the object's path): product (coverage * head + (1 - coverage) "
+                                "* uniform) ** a * prior ** b, a and b by the Brier score of the CV predictions",
+                       "head_power": head.head_power, "prior_power": head.prior_power,
+                       "prior_accuracy": round(prior_accuracy, 4), "cv_brier": round(best_prior[0], 4)}
+        report |= {"cv_accuracy": None if accuracy is None else round(accuracy, 4), "C": c,
+                   "cv_predictions": cv_predictions, "folds": len(splits), "temperature": round(temperature, 4),
+                   "coverage_reference_distance": None if reference_distance is None else round(reference_distance, 4),
+                   "confidence": "the top probability of the mixture with the trajectory prior" if prior is not None
+                   else "top-1 probability (temperature fit on the CV predictions) times the coverage"}  # fmt: skip
         return head, report
 
-    def confidence(self, x: np.ndarray) -> np.ndarray:
-        """Per row, the confidence that the top action is right: its temperature-scaled probability times
-        :meth:`coverage`."""
+    def _head_proba(self, x: np.ndarray) -> np.ndarray:
+        if self.model is None:
+            return np.tile(np.eye(len(self.classes))[0], (len(x), 1))
+        return _tempered(_proba(self.model, x, len(self.classes)), self.temperature)
+
+    def _mixed(self, x: np.ndarray, prior: np.ndarray) -> np.ndarray:
+        from v2c_data.schema import PRIMITIVES
+
+        head_all = np.zeros((len(x), len(PRIMITIVES)))
+        head_all[:, [PRIMITIVES.index(a) for a in self.classes]] = self._head_proba(x)
+        return self._mix(head_all, self.coverage(x), prior, self.head_power, self.prior_power)
+
+    def confidence(self, x: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
+        """Per row, the confidence that the top action is right: with a prior, the mixture's top probability;
+        without, the temperature-scaled top probability times :meth:`coverage` (1 with one class known)."""
+        if prior is not None and self.head_power is not None:
+            return self._mixed(x, prior).max(1)
         if self.model is None:
             return np.ones(len(x))
-        return _tempered(_proba(self.model, x, len(self.classes)), self.temperature).max(1) * self.coverage(x)
+        return self._head_proba(x).max(1) * self.coverage(x)
 
     def coverage(self, x: np.ndarray) -> np.ndarray:
         """Per row, ``exp(-max(0, d / d_ref - 1))`` (see the class docstring); 1 without a reference."""
         if self.reference is None or not self.reference_distance:
             return np.ones(len(x))
-        z = self._standardise(x)
-        d = np.linalg.norm(z[:, None, :] - self.reference[None, :, :], axis=2).min(1)
-        return np.exp(-np.maximum(0.0, d / self.reference_distance - 1.0))
+        return self._coverage(self._standardise(x), self.reference, self.reference_distance)
 
-    def predict(self, x: np.ndarray) -> list[list[tuple[str, float]]]:
-        """Per row, every known action with its (temperature-scaled) probability, best first."""
-        if self.model is None:
-            return [[(self.classes[0], 1.0)] for _ in range(len(x))]
-        p = _tempered(_proba(self.model, x, len(self.classes)), self.temperature)
+    def predict(self, x: np.ndarray, prior: np.ndarray | None = None) -> list[list[tuple[str, float]]]:
+        """Per row, every action with its probability, best first: the mixture with ``prior`` over every
+        primitive when the head was fit with one, else the known actions' (temperature-scaled) probabilities."""
+        if prior is not None and self.head_power is not None:
+            from v2c_data.schema import PRIMITIVES
+
+            p, names = self._mixed(x, prior), list(PRIMITIVES)
+        else:
+            p, names = self._head_proba(x), self.classes
         out = []
         for row in p:
             order = np.argsort(-row, kind="stable")
-            out.append([(self.classes[k], float(row[k])) for k in order])
+            out.append([(names[k], float(row[k])) for k in order])
         return out
 
 
