@@ -408,19 +408,21 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
 @click.option("--action-model", type=click.Choice(["head", "tsm", "label"]), default="head", show_default=True,
               help="head: class-balanced logistic head on frozen features (CPU, seconds); tsm: fine-tune the TSM "
               "(GPU / Ray); label: copy the label primitive.")
+@click.option("--action-prior/--no-action-prior", default=True, show_default=True,
+              help="With --action-model head: multiply in what the object's path says (lift, slide, fall, tilt).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the cross-validation folds and the solver.")
 @click.option("--device", help="torch device (default: cuda when present, else cpu).")
 @click.option("--tsm-epochs", type=click.IntRange(1), default=10, show_default=True, help="With --action-model tsm.")
 @click.option("--pretrained", type=EXISTING_FILE, help="With --action-model tsm: a torchvision resnet50 state dict.")
 @executor_options
-def learn_command(workspace: Path, run: str, base: str | None, embedder: str | None, action_model: str, seed: int,
-                  device: str | None, tsm_epochs: int, pretrained: Path | None, executor: str,
-                  ray_address: str | None) -> None:  # fmt: skip
+def learn_command(workspace: Path, run: str, base: str | None, embedder: str | None, action_model: str,
+                  action_prior: bool, seed: int, device: str | None, tsm_epochs: int, pretrained: Path | None,
+                  executor: str, ray_address: str | None) -> None:  # fmt: skip
     """Train the namer and the action model on WORKSPACE's reviewed clips and predict every clip (a run)."""
     from v2c_data.learn import LearnSettings, learn, summary_lines
 
-    card = learn(workspace, LearnSettings(run=run, base=base, embedder=embedder, action_model=action_model, seed=seed,
-                                          device=device, tsm_epochs=tsm_epochs,
+    card = learn(workspace, LearnSettings(run=run, base=base, embedder=embedder, action_model=action_model,
+                                          action_prior=action_prior, seed=seed, device=device, tsm_epochs=tsm_epochs,
                                           tsm_pretrained=str(pretrained) if pretrained else None, executor=executor,
                                           ray_address=ray_address))  # fmt: skip
     for line in summary_lines(card):

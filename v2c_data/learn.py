@@ -20,12 +20,17 @@ come out "unknown"), so the score is calibrated: a crop unlike every class score
 
 **Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
 :mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
-of the clip, and the base run's object track, into a class-balanced logistic regression whose L2 strength is
-picked by cross-validation; its probabilities are temperature-scaled on the cross-validated predictions, and
-``action_score`` (the confidence that the action is right) is the top probability times the head's
-**coverage** of the clip (low for a clip unlike every reviewed one, e.g. an action nobody has reviewed yet, so
-the uncertainty order shows it early). Trains in seconds once the features are cached (``WS/learn/cache/``);
-the first run embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead
+of the clip, and the base run's object track (its path, box shape and a few numbers about it), into a
+class-balanced logistic regression whose L2 strength is picked by cross-validation; its probabilities are
+temperature-scaled on the cross-validated predictions. The **trajectory prior**
+(:func:`v2c_data.action.head.trajectory_prior`, the method's object branch: no movement -> touch, lifted and
+kept up -> pick, carried -> put or move, turned over on the way -> pour, fallen -> drop, slid -> push or pull)
+is multiplied in, the head's factor flattened where it does not cover the clip (a clip unlike every reviewed
+one), the two exponents picked on the cross-validated predictions (``action_prior=False``: no prior; then the
+confidence is the top probability times the coverage). So the first proposals already name actions nobody has
+reviewed, and the head decides what the path cannot (put or move, push or pull). ``action_score`` (the
+confidence that the action is right) is the top probability of the product. Trains in seconds once the
+features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead
 (:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips, class-balanced by
 repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run executor: a GPU,
 or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no action learning).
@@ -759,7 +764,8 @@ class BackgroundLearner:
 
         s = self.settings
         command = [sys.executable, "-m", "v2c_data.cli", "learn", str(self.ws.root), "--run", s.run,
-                   "--action-model", s.action_model, "--seed", str(s.seed)]  # fmt: skip
+                   "--action-model", s.action_model, "--seed", str(s.seed),
+                   "--action-prior" if s.action_prior else "--no-action-prior"]  # fmt: skip
         for flag, value in (("--base", s.base), ("--embedder", s.embedder), ("--device", s.device)):
             if value:
                 command += [flag, value]
