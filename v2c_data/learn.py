@@ -30,10 +30,11 @@ one), the two exponents picked on the cross-validated predictions (``action_prio
 confidence is the top probability times the coverage). So the first proposals already name actions nobody has
 reviewed, and the head decides what the path cannot (put or move, push or pull). ``action_score`` (the
 confidence that the action is right) is the top probability of the product. Trains in seconds once the
-features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead
-(:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips, class-balanced by
-repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run executor: a GPU,
-or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no action learning).
+features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes
+the TSM instead (:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips,
+class-balanced by repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run
+executor: a GPU, or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no
+action learning).
 
 Deterministic for a seed: the folds, the solver and the feature order depend on nothing else.
 

@@ -92,7 +92,8 @@ def test_with_the_prior_an_action_nobody_reviewed_is_proposed_from_the_path_and_
     from v2c_data.action.head import trajectory_summary
 
     def features(predictions):
-        return np.stack([trajectory_summary(p) for p in predictions]) + 0.01 * rng.standard_normal((len(predictions), 7))
+        summary = np.stack([trajectory_summary(p) for p in predictions])
+        return summary + 0.01 * rng.standard_normal(summary.shape)
 
     x = features(rows)
     prior = np.stack([trajectory_prior(p) for p in rows])
