@@ -20,15 +20,21 @@ come out "unknown"), so the score is calibrated: a crop unlike every class score
 
 **Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
 :mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
-of the clip, and the base run's object track, into a class-balanced logistic regression whose L2 strength is
-picked by cross-validation; its probabilities are temperature-scaled on the cross-validated predictions, and
-``action_score`` (the confidence that the action is right) is the top probability times the head's
-**coverage** of the clip (low for a clip unlike every reviewed one, e.g. an action nobody has reviewed yet, so
-the uncertainty order shows it early). Trains in seconds once the features are cached (``WS/learn/cache/``);
-the first run embeds every clip. ``action_model="tsm"`` fine-tunes the TSM instead
-(:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips, class-balanced by
-repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run executor: a GPU,
-or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no action learning).
+of the clip, and the base run's object track (its path, box shape and a few numbers about it), into a
+class-balanced logistic regression whose L2 strength is picked by cross-validation; its probabilities are
+temperature-scaled on the cross-validated predictions. The **trajectory prior**
+(:func:`v2c_data.action.head.trajectory_prior`, the method's object branch: no movement -> touch, lifted and
+kept up -> pick, carried -> put or move, turned over on the way -> pour, fallen -> drop, slid -> push or pull)
+is multiplied in, the head's factor flattened where it does not cover the clip (a clip unlike every reviewed
+one), the two exponents picked on the cross-validated predictions (``action_prior=False``: no prior; then the
+confidence is the top probability times the coverage). So the first proposals already name actions nobody has
+reviewed, and the head decides what the path cannot (put or move, push or pull). ``action_score`` (the
+confidence that the action is right) is the top probability of the product. Trains in seconds once the
+features are cached (``WS/learn/cache/``); the first run embeds every clip. ``action_model="tsm"`` fine-tunes
+the TSM instead (:func:`v2c_data.action.head.tsm_topk`: :mod:`v2c_data.action.train` on the reviewed clips,
+class-balanced by repeating the rarer classes, then ``v2c test-action``'s model stage over every clip on the run
+executor: a GPU, or Ray's model actors at SSv2 scale). ``action_model="label"`` copies the label primitive (no
+action learning).
 
 Deterministic for a seed: the folds, the solver and the feature order depend on nothing else.
 
@@ -58,6 +64,8 @@ from v2c_data.action.head import (
     frame_motion,
     sample_frames,
     track_features,
+    trajectory_prior,
+    trajectory_summary,
 )
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.embed import FeatureCache, LazyEmbedder
@@ -87,6 +95,7 @@ class LearnSettings:
     base: str | None = None  # the run whose crops and tracks are used; None: the newest run that is not learned
     embedder: str | None = None  # v2c_data.pipeline.embed spec; None: ImageNet MobileNetV2
     action_model: str = "head"  # head | tsm | label
+    action_prior: bool = True  # head only: mix in the trajectory prior (action.head.trajectory_prior)
     seed: int = 0
     folds: int = 5
     device: str | None = None
@@ -550,16 +559,20 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
             resolved = ws.resolve_video(c) if c.get("video_path") else None
             video_paths.append(resolved)
         motion_x = clip_features(ws, embedder, video_paths)
-        track_x = np.stack([track_features(base_rows.get(c)) for c in ids])
+        track_x = np.stack([np.concatenate([track_features(base_rows.get(c)), trajectory_summary(base_rows.get(c))])
+                            for c in ids])  # fmt: skip
         x = np.concatenate([_clean(motion_x), track_x], axis=1)
-        head, report = ActionHead.fit(x[reviewed_rows], actions, settings.folds, settings.seed)
+        prior = np.stack([trajectory_prior(base_rows.get(c)) for c in ids]) if settings.action_prior else None
+        head, report = ActionHead.fit(x[reviewed_rows], actions, settings.folds, settings.seed,
+                                      prior=None if prior is None else prior[reviewed_rows])  # fmt: skip
         cv_action = dict(zip([ids[i] for i in reviewed_rows], report.pop("cv_predictions"), strict=True))
         backbone = embedder.spec or "mobilenetv2"
         action_report |= report | {"features": f"{backbone} frozen, {NUM_FRAMES} frames at {FRAME_SIZE}px: where "
                                    f"the feature map changes, a {MOTION_GRID}x{MOTION_GRID} grid per step; the base "
-                                   "run's object track (path and box shape)", "balanced": "class_weight=balanced",
+                                   "run's object track (path, box shape and trajectory_summary)",
+                                   "balanced": "class_weight=balanced",
                                    "dims": int(x.shape[1])}
-        for clip_id, ranked, confidence in zip(ids, head.predict(x), head.confidence(x), strict=True):
+        for clip_id, ranked, confidence in zip(ids, head.predict(x, prior), head.confidence(x, prior), strict=True):
             topk_of[clip_id] = ranked
             confidence_of[clip_id] = float(confidence)
     elif settings.action_model == "tsm":
@@ -752,7 +765,8 @@ class BackgroundLearner:
 
         s = self.settings
         command = [sys.executable, "-m", "v2c_data.cli", "learn", str(self.ws.root), "--run", s.run,
-                   "--action-model", s.action_model, "--seed", str(s.seed)]  # fmt: skip
+                   "--action-model", s.action_model, "--seed", str(s.seed),
+                   "--action-prior" if s.action_prior else "--no-action-prior"]  # fmt: skip
         for flag, value in (("--base", s.base), ("--embedder", s.embedder), ("--device", s.device)):
             if value:
                 command += [flag, value]
