@@ -376,8 +376,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
     if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
         motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
-        # scipy.optimize: tracking's assignment solver (~0.5-1 s to import), else paid by every worker at its first clip
-        _start_workers("v2c_data.pipeline.analyse", *motion, "scipy.optimize")
+        # not scipy.optimize (~0.5 s): tracking solves its small assignment problems without it
+        _start_workers("v2c_data.pipeline.analyse", *motion)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
