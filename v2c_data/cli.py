@@ -377,7 +377,7 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
         motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
         # not scipy.optimize (~0.5 s): tracking solves its small assignment problems without it
-        _start_workers("v2c_data.pipeline.analyse", *motion)
+        _start_workers("v2c_data.pipeline.analyse", "v2c_data.video", *motion)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -455,7 +455,7 @@ def _media_height(value: str) -> int | None:
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
     if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
-        _start_workers("v2c_data.pipeline.keyframes")
+        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
@@ -475,7 +475,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
     if kwargs["executor"] == "local":
-        _start_workers("v2c_data.pipeline.keyframes")
+        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,

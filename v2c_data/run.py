@@ -330,8 +330,15 @@ def in_background(fn: Callable[[], object]) -> None:
 
 
 def _modules_of(task: Sequence) -> list[str]:
-    """The modules of the functions in ``task`` (what a worker imports to unpickle it)."""
-    return sorted({f.__module__ for f in task if callable(f) and getattr(f, "__module__", None)} - {"__main__"})
+    """The modules of the functions in ``task`` (what a worker imports to unpickle it), with the modules each
+    declares its work imports later (its ``WORKER_IMPORTS``, e.g. PyAV's ``v2c_data.video``, imported in the
+    functions that decode so that the main process, which only needs the module's classes, does not)."""
+    import sys
+
+    modules = {f.__module__ for f in task if callable(f) and getattr(f, "__module__", None)} - {"__main__"}
+    for name in list(modules):
+        modules.update(getattr(sys.modules.get(name), "WORKER_IMPORTS", ()))
+    return sorted(modules)
 
 
 def _wait_timeout(wait_s: float) -> float | None:

@@ -216,10 +216,25 @@ def validate(table: pa.Table, schema: pa.Schema, where: str) -> pa.Table:
     if extra:
         raise SchemaError(f"{where}: unexpected columns {extra}; expected exactly {schema.names}")
     table = table.select(schema.names)
+    target = schema.remove_metadata()
+    if table.schema.equals(target):  # the same types up to field names and metadata (a table read back: lists'
+        return _relabelled(table, target)  # child is "element" in Parquet, "item" here): no cast needed
     try:
-        return table.cast(schema.remove_metadata())
+        return table.cast(target)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
         raise SchemaError(f"{where}: column types do not match the schema: {err}") from err
+
+
+def _relabelled(table: pa.Table, target: pa.Schema) -> pa.Table:
+    """``table.cast(target)`` for a table whose types equal ``target``'s but for nested field names and
+    metadata: the same buffers viewed with ``target``'s types (a cast imports pyarrow.compute, ~0.1 s a process)."""
+    columns = []
+    for column, field in zip(table.columns, target, strict=True):
+        if column.type.equals(field.type, check_metadata=True):
+            columns.append(column)
+        else:
+            columns.append(pa.chunked_array([chunk.view(field.type) for chunk in column.chunks], field.type))
+    return pa.Table.from_arrays(columns, schema=target)
 
 
 def empty(schema: pa.Schema) -> pa.Table:

@@ -41,7 +41,6 @@ from pathlib import Path
 
 import filelock
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from v2c_data import schema
@@ -430,6 +429,8 @@ class Workspace:
         Kept rows stay in their order and ``new`` rows follow in theirs, so the same history of writes
         gives the same file. Returns the table written.
         """
+        import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
         current = self.load_clips()
         if drop_source is not None:
             current = current.filter(pc.not_equal(current["source"], drop_source))
@@ -445,6 +446,8 @@ class Workspace:
 
     def update_clips(self, rows: list[dict], where: str = "updated clips") -> None:
         """Replace the clips of ``rows`` (by id) where they stand, keeping the table's row order."""
+        import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
         current = self.load_clips()
         new = schema.from_rows(rows, schema.CLIPS, where)
         unknown = pc.invert(pc.is_in(new["clip_id"], value_set=current["clip_id"]))
@@ -466,6 +469,8 @@ class Workspace:
     ) -> None:
         """Replace the rejections of ``source`` (optionally only those of ``source_file``, or of any of
         ``source_files``) with ``rows``."""
+        import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
         current = self.load_rejected()
         mask = pc.equal(current["source"], source)
         if source_file is not None:

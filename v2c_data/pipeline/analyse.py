@@ -3,7 +3,9 @@
 This module is what a worker imports (the function it runs and the classes it unpickles: :class:`ClipTask`,
 :class:`PredictSettings`, :class:`ClipAnalysis`), so it imports only numpy, OpenCV, PyAV and the pipeline's
 light modules (no pyarrow, no label grammar, no rich): a fresh worker, or the forkserver that forks the
-workers, pays little more than those three. The run around it (stage 2, the tables) is
+workers, pays little more than those three. OpenCV and PyAV (:mod:`v2c_data.video`) are imported where a
+clip is decoded (:data:`WORKER_IMPORTS`, which the forkserver imports once), not at load: the main process
+needs this module's classes only. The run around it (stage 2, the tables) is
 :mod:`v2c_data.pipeline.predict`, which re-exports these names.
 """
 
@@ -29,6 +31,10 @@ from v2c_data.pipeline.keyframes import (
 from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
+
+WORKER_IMPORTS = ("v2c_data.video",)
+"""What a worker imports at its first clip (PyAV, OpenCV): a forkserver imports it once
+(``v2c_data.run.start_forkserver``); the main process of ``v2c predict`` does not."""
 
 
 @dataclass(frozen=True)

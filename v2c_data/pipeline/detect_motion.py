@@ -27,10 +27,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
-import cv2
 import numpy as np
 
 from v2c_data.pipeline.tracks import Tracks
+
+# OpenCV is imported in the functions that use it: the main process of `v2c predict` loads this detector for
+# its settings only (the workers, which detect, have it imported by their forkserver).
 
 _SKIN_LOW = np.array([0, 138, 80], np.uint8)  # YCrCb
 _SKIN_HIGH = np.array([255, 175, 125], np.uint8)
@@ -65,6 +67,8 @@ class MotionDetector:
 
     def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
         """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
+        import cv2
+
         if frames is None or len(frames) == 0:
             return Tracks.empty()
         frames = np.asarray(frames)
@@ -95,6 +99,8 @@ class MotionDetector:
         return Tracks.from_boxes(at, xyxy * grid.back if grid.scaled else xyxy, kinds)
 
     def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
+        import cv2
+
         threshold = self.diff_threshold
         diff = _channel_max(cv2.absdiff(frame, background))
         mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
@@ -138,6 +144,8 @@ class MotionDetector:
         return rows
 
     def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
+        import cv2
+
         smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
         mask = (_channel_max(cv2.absdiff(background, smooth)) > self.diff_threshold).view(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL5)
@@ -181,6 +189,8 @@ class _Grid:
 
 def _channel_max(image: np.ndarray) -> np.ndarray:
     """Per-pixel max over B, G, R of an (H, W, 3) uint8 image, as (H, W) (OpenCV: ~50x numpy's ``max(axis=2)``)."""
+    import cv2
+
     if image.ndim == 2:
         return image
     b, g, r = cv2.split(image)
@@ -195,6 +205,8 @@ def median_frame(frames: np.ndarray) -> np.ndarray:
     255 frames, which leaves the middle values in place), each comparator one OpenCV min and max over a
     whole frame, pruned to the comparators the middle outputs depend on.
     """
+    import cv2
+
     count = len(frames)
     if count == 1:
         return frames[0].copy()
@@ -245,6 +257,8 @@ def _median_network(size: int, outputs: tuple[int, ...]) -> tuple[tuple[int, int
 
 def _components(mask: np.ndarray):
     """``connectedComponentsWithStats`` (8-connected) with 16-bit labels where they fit (~5x faster here)."""
+    import cv2
+
     fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
     return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
 
@@ -252,6 +266,8 @@ def _components(mask: np.ndarray):
 def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int) -> np.ndarray:
     """Pixels of ``frame[window]`` that look like both end frames there: the larger of the two end
     differences (max over B, G, R) is under ``threshold``."""
+    import cv2
+
     part = frame[window]
     first, last = (_channel_max(cv2.absdiff(part, end[window])) for end in ends)
     return cv2.max(first, last) < threshold

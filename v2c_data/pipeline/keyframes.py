@@ -29,15 +29,23 @@ import heapq
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
-from v2c_data import video
 from v2c_data.errors import V2CError
 
+if TYPE_CHECKING:
+    from v2c_data import video
+
+WORKER_IMPORTS = ("v2c_data.video",)
+"""What a worker of this module's scans imports at its first file (PyAV, OpenCV): a forkserver imports it once
+(``v2c_data.run.start_forkserver``)."""
+
 # pyarrow, rich, run and workspace are imported in fill_keyframes: the worker processes that scan videos
-# (scan_video here, ingest's scan_recording) import only this module, numpy, OpenCV and PyAV.
+# (scan_video here, ingest's scan_recording) import only this module, numpy, OpenCV and PyAV. OpenCV and
+# v2c_data.video (PyAV) are imported in the functions that use them, so a process that only needs the
+# constants (the main process of `v2c predict`, whose workers decode) imports neither.
 
 DEFAULT_TAU = 0.75
 """Threshold on ``Delta_i`` (mean absolute grey change, 0-255), used by ingest, ``v2c keyframes`` and
@@ -66,11 +74,15 @@ def frame_motion(previous_gray: np.ndarray, gray: np.ndarray) -> float:
     """``Delta`` of ``gray`` against ``previous_gray``: mean absolute grey-level change (float)."""
     if previous_gray.shape != gray.shape:
         raise ValueError(f"frame shapes differ: {previous_gray.shape} vs {gray.shape}")
+    import cv2
+
     return cv2.norm(previous_gray, gray, cv2.NORM_L1) / gray.size  # sum |a - b| / (H W), in one pass
 
 
 def to_gray(frame_bgr: np.ndarray) -> np.ndarray:
     """Grayscale (H, W) uint8 of one BGR (H, W, 3) frame; a gray frame is returned as is."""
+    import cv2
+
     return frame_bgr if frame_bgr.ndim == 2 else cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2GRAY)
 
 
@@ -217,6 +229,8 @@ class VideoScan:
 def _write_keyframes(selector: StreamingSelector, out: Path) -> tuple[np.ndarray, list, bool, list[str]]:
     """The selector's keyframes written as ``out/keyframes/NNNNNN.jpg`` (stale ones removed): indices, frames,
     fallback and the file names relative to ``out``."""
+    from v2c_data import video
+
     indices, frames, fallback = selector.result()
     keyframe_dir = out / KEYFRAME_DIR
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
@@ -242,6 +256,8 @@ def scan_video(
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used.
     """
+    from v2c_data import video
+
     out = Path(out_dir)
     selector = StreamingSelector(tau=tau, top_m=top_m)
     with video.VideoReader(path) as reader:
@@ -259,9 +275,9 @@ def scan_video(
 
 
 def scan_recording(
-    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = video.DEFAULT_MEDIA_HEIGHT,
+    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = 240,
     tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
-) -> VideoScan:  # fmt: skip
+) -> VideoScan:  # fmt: skip (height: video.DEFAULT_MEDIA_HEIGHT, which this module does not import at load)
     """Ingest's one pass over a recording: count its frames, score keyframes by the one rule of ingest,
     ``v2c keyframes`` and ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep
     the top-M as JPEGs of those frames under ``out_dir/keyframes/``, and write the playable copy (kept,
@@ -271,6 +287,8 @@ def scan_recording(
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
     half-written is left behind then.
     """
+    from v2c_data import video
+
     out = Path(out_dir)
     selector = StreamingSelector(tau=tau, top_m=top_m)
     with video.VideoReader(path) as reader:

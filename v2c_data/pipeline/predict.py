@@ -296,7 +296,9 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         unknown = sorted(set(clip_ids) - set(clips["clip_id"].to_pylist()))
         if unknown:
             raise WorkspaceError(f"{ws.clips_path}: no clips {unknown[:5]}")
-        clips = clips.filter(pa.compute.is_in(clips["clip_id"], value_set=pa.array(clip_ids)))
+        import pyarrow.compute as pc  # only here: ~0.1 s to import
+
+        clips = clips.filter(pc.is_in(clips["clip_id"], value_set=pa.array(clip_ids)))
     resumed = paths.table.exists() or paths.part_files()  # a new run reads no table (and pyarrow imports nothing)
     done = set(load_predictions(ws, settings.run, ["clip_id"])["clip_id"].to_pylist()) if resumed else set()
     pending = list(_tasks(ws, clips, done, settings.run))

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from v2c_data.pipeline.boxes import crop as crop_box
@@ -129,6 +128,8 @@ class BatchSelection:
 
 def blur_scores(frames: np.ndarray, tracks: Tracks) -> np.ndarray:
     """``B``: variance of the Laplacian of each box's gray crop in ``frames`` (T, H, W[, 3]); nan if empty."""
+    import cv2  # here: the main process of `v2c predict` imports this module for SelectionParams only
+
     scores = np.full(len(tracks), np.nan)
     for row, (frame, box) in enumerate(zip(tracks.frame_index, tracks.xyxy, strict=True)):
         crop = crop_box(frames[frame], box) if 0 <= frame < len(frames) else None
