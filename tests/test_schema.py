@@ -51,6 +51,20 @@ def test_every_table_schema_round_trips_through_parquet(name, tmp_path):
     assert validate(pq.read_table(tmp_path / "t.parquet"), table_schema, name).equals(rows)
 
 
+@pytest.mark.parametrize("name", sorted(TABLES))
+def test_a_table_read_back_is_validated_as_a_cast_would_give_it(name, tmp_path):
+    """Parquet names a list's child "element", the schemas "item": validate views the same buffers with the
+    schema's types (no pyarrow.compute import) and gives exactly what the cast gives."""
+    table_schema = TABLES[name]
+    rows = from_rows([{"clip_id": "ssv2:1"}, {"clip_id": "self:ab"}], table_schema, name)
+    pq.write_table(rows, tmp_path / "t.parquet")
+    read = pq.read_table(tmp_path / "t.parquet")
+    validated = validate(read, table_schema, name)
+    cast = read.select(table_schema.names).cast(table_schema.remove_metadata())
+    assert validated.schema.equals(cast.schema, check_metadata=True) and validated.equals(cast)
+    validated.validate(full=True)
+
+
 def test_from_rows_fills_nested_columns_and_names_where_a_bad_value_is():
     topk = [{"action": "put", "score": 0.7}, {"action": "move", "score": 0.2}]
     row = {"clip_id": "ssv2:1", "split": "test", "action": "put", "action_id": 3, "action_score": 0.7,

@@ -169,9 +169,15 @@ def codec_name(stream) -> str:
     return _CODEC_NAMES.get(name, name)
 
 
-def upright(image: np.ndarray, rotation: int) -> np.ndarray:
-    """``image`` turned ``rotation`` degrees clockwise (0, 90, 180, 270), as the display matrix asks."""
-    return cv2.rotate(image, _ROTATE[rotation]) if rotation in _ROTATE else image
+def upright(image: np.ndarray, rotation: int, out: np.ndarray | None = None) -> np.ndarray:
+    """``image`` turned ``rotation`` degrees clockwise (0, 90, 180, 270), as the display matrix asks; written
+    into ``out`` (an array of the upright shape) when given."""
+    if rotation in _ROTATE:
+        return cv2.rotate(image, _ROTATE[rotation]) if out is None else cv2.rotate(image, _ROTATE[rotation], dst=out)
+    if out is None:
+        return image
+    np.copyto(out, image)
+    return out
 
 
 _LUMA_FIRST = ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21")
@@ -242,23 +248,34 @@ def _reformat(frame: av.VideoFrame, **options) -> av.VideoFrame:
     return converter.reformat(frame, **options)
 
 
-def frame_bgr_sized(frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int]) -> np.ndarray:
+def frame_bgr_sized(
+    frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int], out: np.ndarray | None = None
+) -> np.ndarray:
     """The frame as upright BGR of ``size_wh`` (upright width, height), scaled in the decoder's converter
-    (swscale, area filter) when that is not its own size."""
+    (swscale, area filter) when that is not its own size. With ``out`` (a (height, width, 3) uint8 array) the
+    pixels are written there (no array of its own, no reference kept to the converted frame)."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
     if tuple(size_wh) == upright_wh:
-        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation)
+        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation, out)
     stored = size_wh if rotation in (0, 180) else size_wh[::-1]
     small = _reformat(frame, width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
-    return upright(small.to_ndarray(), rotation)
+    return upright(small.to_ndarray(), rotation, out)
 
 
-def frame_bgr_short(frame: av.VideoFrame, rotation: int, short_side: int | None) -> np.ndarray:
+def frame_bgr_short(
+    frame: av.VideoFrame, rotation: int, short_side: int | None, out: np.ndarray | None = None
+) -> np.ndarray:
     """The frame as upright BGR with its short side at most ``short_side`` px (:func:`short_side_size`; None:
-    as stored). The one conversion of the analysis frames (keyframe scoring; detection and tracking in
-    ``v2c predict``) of ingest, ``v2c keyframes`` and ``v2c predict``."""
+    as stored), written into ``out`` when given (:func:`frame_bgr_sized`). The one conversion of the analysis
+    frames (keyframe scoring; detection and tracking in ``v2c predict``) of ingest, ``v2c keyframes`` and
+    ``v2c predict``."""
+    return frame_bgr_sized(frame, rotation, upright_short_size(frame, rotation, short_side), out)
+
+
+def upright_short_size(frame: av.VideoFrame, rotation: int, short_side: int | None) -> tuple[int, int]:
+    """``(width, height)`` of :func:`frame_bgr_short`'s picture of ``frame``."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
-    return frame_bgr_sized(frame, rotation, short_side_size(*upright_wh, short_side))
+    return short_side_size(*upright_wh, short_side)
 
 
 class VideoReader:

@@ -101,3 +101,12 @@ def test_a_larger_frame_is_analysed_at_detect_size_and_its_boxes_scaled_back():
 def test_median_background_matches_numpy_on_the_drawn_clip(num_frames):
     frames = scene(static=False)[10 - num_frames // 3 : 10 - num_frames // 3 + num_frames]
     assert np.array_equal(median_frame(frames), np.median(frames, axis=0).astype(np.uint8))
+
+
+def test_a_clip_downscaled_as_one_tall_image_has_the_pixels_of_frame_by_frame():
+    from v2c_data.pipeline.detect_motion import _downscaled
+
+    frames = np.random.default_rng(1).integers(0, 256, (5, 240, 426, 3), np.uint8)
+    for size in ((213, 120), (142, 80), (200, 113)):  # whole factors (one call) and not (frame by frame)
+        expected = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+        assert np.array_equal(_downscaled(frames, size), expected)

@@ -97,3 +97,14 @@ def test_small_assignments_keep_the_pairs_scipys_solver_keeps():
         cost = np.where(finite, gated, 1e6)
         expected = sorted((int(i), int(j)) for i, j in zip(*linear_sum_assignment(cost), strict=True) if finite[i, j])
         assert _kept_pairs(cost, finite, 1e-6) == expected
+
+
+def test_the_trackers_float_iou_equals_iou_matrix():
+    from v2c_data.pipeline.track import _small_iou
+
+    rng = np.random.default_rng(2)
+    for _ in range(500):
+        a = rng.choice([0.0, 1.5, 10.0, 30.25, 99.0], size=(rng.integers(1, 4), 4))
+        b = rng.choice([0.0, 1.5, 10.0, 30.25, 99.0], size=(rng.integers(1, 4), 4))
+        a[:, 2:] += a[:, :2] * rng.integers(0, 2)  # some inverted or empty boxes, some proper ones
+        assert np.array_equal(_small_iou(a.tolist(), b.tolist()), iou_matrix(a, b))

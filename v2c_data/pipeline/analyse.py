@@ -81,6 +81,7 @@ class ClipTask:
     video_path: str | None
     media_dir: str
     crop_prefix: str  # relative to WS/media
+    decode_threads: bool = True  # FFmpeg's threads: for a worker alone on the machine; busy workers decode on one
 
 
 @dataclass
@@ -132,34 +133,37 @@ class Decoded:
         return self.scale != (1.0, 1.0)
 
 
-def _decode(path: str, settings: PredictSettings) -> Decoded:
+def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decoded:
     """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
     scored for keyframes on the way; of the full-size frames only the keyframe candidates' are held (at most
     ``top_m``, as decoded: 3 MB each at 1080p), when the analysis frames are smaller than the source."""
-    from v2c_data.video import SlotSampler, VideoReader, frame_bgr_short
+    from v2c_data.video import SlotSampler, VideoReader, frame_bgr_short, upright_short_size
 
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
-    frames, indices = [], []
+    indices = []
+    frames = None  # (capacity, H, W, 3): the analysis frames are converted into it, no array of their own
     scaled = None  # known at the first frame: whether the analysis frames are smaller than the source
-    with VideoReader(path) as reader:
+    with VideoReader(path, threads=threads) as reader:
         slots = SlotSampler(min(KEYFRAME_FPS, reader.fps))
         for index, time_s, raw in reader.decoded():
             if slots.take(time_s) is None:
                 continue
-            frame = frame_bgr_short(raw, reader.rotation, settings.working_size)
-            if scaled is None:
-                scaled = frame.shape[:2] != (raw.height, raw.width)[:: 1 if reader.rotation in (0, 180) else -1]
+            if frames is None:
+                width, height = upright_short_size(raw, reader.rotation, settings.working_size)
+                frames = np.empty((_capacity(reader), height, width, 3), np.uint8)
+                scaled = (width, height) != (raw.width, raw.height)[:: 1 if reader.rotation in (0, 180) else -1]
+            elif len(indices) == len(frames):
+                frames = np.concatenate([frames, np.empty_like(frames)])
+            frame = frame_bgr_short(raw, reader.rotation, settings.working_size, out=frames[len(indices)])
             if settings.keyframes:
                 selector.add(index, to_gray(frame), payload=raw if scaled else None)
-            frames.append(frame)
             indices.append(index)
         size = reader.upright_size()
         num_frames = reader.num_decoded
         rotation = reader.rotation
-    if not frames:
+    if not indices:
         raise OSError(f"{path}: no frames could be decoded")
-    stacked = np.stack(frames)
-    del frames
+    stacked = frames[: len(indices)]
     width, height = size
     scale = (width / stacked.shape[2], height / stacked.shape[1])
     source_index = np.asarray(indices, np.int64)
@@ -172,6 +176,13 @@ def _decode(path: str, settings: PredictSettings) -> Decoded:
         keyframes = source_index[_uniform(len(source_index), settings.top_m)]
     return Decoded(stacked, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
                    originals)  # fmt: skip
+
+
+def _capacity(reader) -> int:
+    """Analysis frames to make room for: the frames the container declares, at :data:`KEYFRAME_FPS` (grown
+    when it says too few)."""
+    ratio = min(1.0, KEYFRAME_FPS / reader.fps) if reader.fps else 1.0
+    return max(16, int(reader.declared_frames * ratio) + 2)
 
 
 def _uniform(count: int, top_m: int) -> np.ndarray:
@@ -329,7 +340,7 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
             return result
     else:
         try:
-            decoded = _decode(task.video_path, settings)
+            decoded = _decode(task.video_path, settings, task.decode_threads)
         except OSError as err:
             result.reason = "unreadable_video"
             result.detail.append(str(err))

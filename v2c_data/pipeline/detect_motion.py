@@ -67,7 +67,6 @@ class MotionDetector:
 
     def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
         """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
-        import cv2
 
         if frames is None or len(frames) == 0:
             return Tracks.empty()
@@ -75,7 +74,7 @@ class MotionDetector:
         height, width = frames.shape[1:3]
         grid = _Grid.of(height, width, self.detect_size)
         if grid.scaled:
-            frames = np.stack([cv2.resize(f, grid.size, interpolation=cv2.INTER_AREA) for f in frames])
+            frames = _downscaled(frames, grid.size)
             height, width = frames.shape[1:3]
         background = median_frame(frames)
         min_area = self.min_area_frac * height * width
@@ -187,6 +186,20 @@ class _Grid:
         return _Grid(size, scale, np.array([width / size[0], height / size[1]] * 2))
 
 
+def _downscaled(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Every frame area-downscaled to ``size`` (width, height). By whole factors (240 px frames at 120 px) each
+    output pixel is the mean of its block, which never spans two frames: the clip is then resized as one tall
+    image (one call, the same pixels as frame by frame)."""
+    import cv2
+
+    count, height, width = frames.shape[:3]
+    if height % size[1] == 0 and width % size[0] == 0:
+        tall = frames.reshape(count * height, width, *frames.shape[3:])
+        small = cv2.resize(tall, (size[0], count * size[1]), interpolation=cv2.INTER_AREA)
+        return small.reshape(count, size[1], size[0], *frames.shape[3:])
+    return np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+
+
 def _channel_max(image: np.ndarray) -> np.ndarray:
     """Per-pixel max over B, G, R of an (H, W, 3) uint8 image, as (H, W) (OpenCV: ~50x numpy's ``max(axis=2)``)."""
     import cv2
@@ -269,14 +282,14 @@ def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int)
     import cv2
 
     part = frame[window]
-    first, last = (_channel_max(cv2.absdiff(part, end[window])) for end in ends)
-    return cv2.max(first, last) < threshold
+    # max over both ends and B, G, R in any order: the larger difference per channel first, one channel max
+    return _channel_max(cv2.max(*(cv2.absdiff(part, end[window]) for end in ends))) < threshold
 
 
 def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:
     """A region that looks like the first and the last frame there is background the median got wrong
     (an arm that rested there half the clip), not something present now."""
-    return bool(same_as_ends[region].mean() > 0.8)
+    return np.count_nonzero(same_as_ends & region) / np.count_nonzero(region) > 0.8  # their mean, exactly
 
 
 def _odd(value: int) -> int:

@@ -144,20 +144,21 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
     next_id = int(ids.max()) + 1 if len(ids) and ids.max() >= 0 else 0
     unlinked = ids < 0
     frames = np.unique(tracks.frame_index[unlinked])
+    boxes = np.asarray(tracks.xyxy, np.float64).tolist()
     for kind in np.unique(tracks.kind):
         # the unlinked rows of this kind, grouped by frame (ascending row order within a frame)
         mine = np.flatnonzero(unlinked & (tracks.kind == kind))
         mine = mine[np.argsort(tracks.frame_index[mine], kind="stable")]
         starts = np.searchsorted(tracks.frame_index[mine], frames, "left")
         ends = np.searchsorted(tracks.frame_index[mine], frames, "right")
-        live: dict[int, tuple[np.ndarray, int]] = {}  # id -> (last box, position of the last frame seen)
+        live: dict[int, tuple[list, int]] = {}  # id -> (last box, position of the last frame seen)
         for position in range(len(frames)):
             rows = mine[starts[position] : ends[position]]
             live = {tid: last for tid, last in live.items() if position - last[1] <= max_gap + 1}
             matched: set[int] = set()
             if live and rows.size:
                 live_ids = list(live)
-                iou = iou_matrix(np.stack([live[t][0] for t in live_ids]), tracks.xyxy[rows])
+                iou = _small_iou([live[t][0] for t in live_ids], [boxes[r] for r in rows])
                 for i, j in _kept_pairs(-iou, iou >= max(min_iou, 1e-12), 1e-9):
                     ids[rows[j]] = live_ids[i]
                     matched.add(j)
@@ -165,8 +166,23 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
                 if j not in matched:
                     ids[row] = next_id
                     next_id += 1
-                live[int(ids[row])] = (tracks.xyxy[row], position)
+                live[int(ids[row])] = (boxes[row], position)
     return tracks.with_track_id(ids)
+
+
+def _small_iou(a: list, b: list) -> np.ndarray:
+    """:func:`iou_matrix` of a few boxes given as lists of floats: the same operations in the same order on
+    Python floats (no array overhead per pair), so the same values."""
+    out = []
+    for ax1, ay1, ax2, ay2 in a:
+        area_a = max(ax2 - ax1, 0.0) * max(ay2 - ay1, 0.0)
+        row = []
+        for bx1, by1, bx2, by2 in b:
+            inter = max(min(ax2, bx2) - max(ax1, bx1), 0.0) * max(min(ay2, by2) - max(ay1, by1), 0.0)
+            union = area_a + max(bx2 - bx1, 0.0) * max(by2 - by1, 0.0) - inter
+            row.append(inter / union if union > 0 else 0.0)
+        out.append(row)
+    return np.array(out, np.float64).reshape(len(a), len(b))
 
 
 def _stitch(tracks: Tracks, relinked: np.ndarray, stitch_gap: int, frames: np.ndarray | None) -> Tracks:
