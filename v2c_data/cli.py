@@ -537,6 +537,25 @@ def main(argv: list[str] | None = None) -> None:
             raise
         click.echo(f"error: {err}", err=True)
         sys.exit(1)
+    if argv is None:  # the console script (a caller passing argv, such as a test, gets the normal return)
+        _exit_done()
+
+
+def _exit_done() -> None:
+    """End the ``v2c`` process after a command that finished: the exit handlers run (multiprocessing's, the
+    temporary files', logging's) and the streams are flushed, but the interpreter's teardown of every module
+    and object (0.1-0.3 s with pyarrow, pandas, numpy and OpenCV loaded) is skipped. Every file v2c writes is
+    closed by then (atomic writes, context managers)."""
+    import atexit
+    import os
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(0)
 
 
 if __name__ == "__main__":
