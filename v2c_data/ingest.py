@@ -41,10 +41,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.compute as pc
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from v2c_data import schema, video
+from v2c_data import schema
 from v2c_data.errors import V2CError
 from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its worker imports only keyframes
     DEFAULT_TAU,
@@ -53,7 +52,12 @@ from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its wo
     scan_new_recording,
 )
 from v2c_data.run import Executor, default_jobs, in_background, map_items
+from v2c_data.video_files import VIDEO_SUFFIXES, sha256_file
 from v2c_data.workspace import Workspace
+
+# PyAV and OpenCV (v2c_data.video) and pyarrow.compute are imported where they are used: the main process of
+# `v2c ingest` lists and hashes the files and starts the workers (which decode) first, and pyarrow.compute
+# (~0.1 s) is needed only to write the rows (imported in the background meanwhile, _warm_imports).
 
 SOURCE = "self"
 FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
@@ -226,7 +230,7 @@ def find_videos(directory: str | Path) -> list[Path]:
     root = Path(directory)
     if not root.is_dir():
         raise V2CError(f"{root}: not a folder of videos")
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in video.VIDEO_SUFFIXES and not p.is_dir())
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_SUFFIXES and not p.is_dir())
 
 
 def _hash_or_reason(path: Path) -> tuple[str | None, str | None, str | None]:
@@ -236,7 +240,7 @@ def _hash_or_reason(path: Path) -> tuple[str | None, str | None, str | None]:
             return None, "not_a_regular_file", f"{path}: not a regular file"
         if path.stat().st_size == 0:
             return None, "empty", f"{path}: empty file (0 bytes)"
-        return video.sha256_file(path), None, None
+        return sha256_file(path), None, None
     except OSError as err:
         return None, "unreadable", f"{path}: cannot be read ({err.strerror or err})"
 
@@ -281,7 +285,7 @@ def ingest_recorded(
     workspace: str | Path,
     labels: str | Path | None = None,
     fps: float = 12.0,
-    height: int | None = video.DEFAULT_MEDIA_HEIGHT,
+    height: int | None = 240,  # video.DEFAULT_MEDIA_HEIGHT (PyAV is not imported at load here)
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
     jobs: int | None = None,
@@ -317,6 +321,8 @@ def ingest_recorded(
 def _warm_imports() -> None:
     """What writing the clip rows imports: the label grammar (each row's object set) and pandas, which pyarrow
     imports at its first conversion of Python values."""
+    import pyarrow.compute  # noqa: F401 - the rows' merge into clips.parquet
+
     from v2c_data import objects  # noqa: F401
 
     schema.empty(schema.CLIPS)
@@ -363,6 +369,8 @@ class _Ingest:
             hashes = list(pool.map(_hash_or_reason, self.files))
         existing = {}
         if self.ws.clips_path.exists():  # a new workspace reads no table (pyarrow would import pandas for it)
+            import pyarrow.compute as pc
+
             clips = self.ws.load_clips()
             existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
         tasks, task_files, seen = [], [], {}
@@ -424,7 +432,9 @@ class _Ingest:
                     self.pending_rows.append(scan_to_row(clip_id, self.ws.stored_path(path), result, prefix,
                                                          self.label_of.get(name)))  # fmt: skip
                     self.counts["ingested"] += 1
-                    policy = video.playable_policy(result.info)
+                    from v2c_data.video import playable_policy  # once the workers run (PyAV)
+
+                    policy = playable_policy(result.info)
                     self.counts[f"copy_{policy}"] += 1
                     self.outcome(name, _OUTCOMES[policy], clip_id, _copy_detail(result, policy), policy=policy)
                     self.counts["labels_applied"] += name in self.label_of
@@ -457,6 +467,8 @@ class _Ingest:
         touched = [str(p) for p in self.files] + ([self.labels_path] if self.labels_path else [])
         self.ws.replace_rejected(SOURCE, schema.from_rows(rows, schema.REJECTED, "ingest rejections"),
                                  source_files=touched)  # fmt: skip
+        import pyarrow.compute as pc
+
         clips = self.ws.load_clips()
         stored = [self.ws.stored_path(p) for p in self.files] + [str(p) for p in self.files]
         mine = clips.filter(pc.is_in(clips["video_path"], value_set=pa.array(stored, pa.string())))

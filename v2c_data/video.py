@@ -23,7 +23,6 @@ preset :data:`TRANSCODE_PRESET`, yuv420p).
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import sys
@@ -39,9 +38,9 @@ import numpy as np
 from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
 from v2c_data.run import TaskTimeout
+from v2c_data.video_files import VIDEO_SUFFIXES, sha256_file  # noqa: F401 - re-exported (no PyAV needed for them)
 
 WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
-VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
 TRUNCATED_RATIO = 0.75
 """A file that decodes to fewer than this share of the frames its container declares is ``truncated``.
 Raising it flags files that lost only a few frames (and variable-frame-rate phone videos whose nominal
@@ -120,15 +119,6 @@ class VideoInfo:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Hex sha256 of the file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(chunk_bytes):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def container_of(path: str | Path) -> str | None:
