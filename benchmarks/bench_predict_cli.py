@@ -5,13 +5,16 @@ Figures (targets from issue 22):
 
 - ``sample``: ``v2c predict WS`` on the 77-clip generated sample (a new process, default ``--jobs``: the
   machine's cores) and with ``--jobs 1``, against a plain decode of the same 77 videos (PyAV, threaded, every
-  frame, in this process): <= 3x. Also ``analyse_clip`` of every clip in this process, one after another (the
-  per-clip work on one core without any process start), against the same decode.
+  frame, in this process): <= 3x, the figure the target is judged on. Also the same command against that decode
+  in a new process (``python -c``: the interpreter's start and ``import av`` included, as the command pays them
+  too), and ``analyse_clip`` of every clip in this process, one after another (the per-clip work on one core
+  without any process start), against the in-process decode.
 - ``phone``: one 4 s 1080x1920 portrait H.264 clip (stored 1920x1080 with a 90-degree display matrix, 30 fps,
   AAC, as phones write it), ingested with ``v2c ingest``, then ``v2c predict``: wall time against its own
   plain decode (<= 5x) and the peak resident memory of any process of the command's tree, polled every 10 ms
-  with psutil (<= 600 MB; the tree's sum is shown too). Also ``analyse_clip`` of that clip in this process
-  (the per-clip work without process starts) against the same decode.
+  with psutil (<= 600 MB; the tree's sum is shown too). Also the command against its decode in a new process,
+  and ``analyse_clip`` of that clip in this process (the per-clip work without process starts) against the
+  in-process decode.
 - ``motion detector``: ms per frame at 240 px on the sample's frames (<= 5 ms).
 
 Best of ``--repeats`` for each figure, baselines interleaved with the runs they are compared with.
@@ -38,7 +41,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
-from bench_ingest import make_clip  # noqa: E402
+from bench_ingest import fresh_decode, make_clip  # noqa: E402
 
 from v2c_data import video  # noqa: E402
 from v2c_data.pipeline.detect_motion import MotionDetector  # noqa: E402
@@ -91,6 +94,12 @@ class TreePeak:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def timed(fn, *args) -> float:
+    started = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - started
 
 
 def run_cli(args: list[str]) -> tuple[float, int, int]:
@@ -148,11 +157,12 @@ def main() -> None:
         ws, videos = sample_workspace(root / "sample", args.clips)
         pristine = root / "sample-pristine"
         shutil.copytree(ws, pristine)
-        best = {"decode": float("inf"), "jobs default": float("inf"), "jobs 1": float("inf"), "analyse": float("inf")}
+        best = {key: float("inf") for key in ("decode", "fresh decode", "jobs default", "jobs 1", "analyse")}
         peaks = {}
         tasks = [task for task, _ in _tasks(Workspace.open(ws), Workspace.open(ws).load_clips(), set(), "bench")]
         for repeat in range(args.repeats):
             best["decode"] = min(best["decode"], plain_decode(videos))
+            best["fresh decode"] = min(best["fresh decode"], timed(fresh_decode, videos))
             threads = cv2.getNumThreads()
             cv2.setNumThreads(1)  # as in the workers (v2c_data.run._serve)
             started = time.perf_counter()  # the per-clip work alone: one process, no process starts
@@ -172,6 +182,9 @@ def main() -> None:
                    baseline=best["decode"], baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
         report.add("sample: v2c predict --jobs 1", best["jobs 1"], "s", baseline=best["decode"],
                    baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
+        report.add(f"sample: v2c predict (--jobs default = {cores}) vs a fresh decode", best["jobs default"], "s",
+                   baseline=best["fresh decode"], baseline_name="decode in a new process",
+                   note="both pay an interpreter start")  # fmt: skip
         report.add("sample: analyse_clip of every clip in this process", best["analyse"], "s", baseline=best["decode"],
                    baseline_name="plain decode", note="per-clip work, one process, OpenCV on 1 thread")  # fmt: skip
         report.add("sample: peak RSS, any process", peaks["jobs default"][0] / 2**20, "MB")
@@ -183,10 +196,11 @@ def main() -> None:
         phone_ws = root / "phone-ws"
         run_cli(["ingest", str(recordings), "--workspace", str(phone_ws)])
         media = root / "phone-media"
-        best = {"decode": float("inf"), "predict": float("inf"), "analyse": float("inf")}
+        best = {"decode": float("inf"), "fresh decode": float("inf"), "predict": float("inf"), "analyse": float("inf")}
         peak_one = peak_sum = 0
         for repeat in range(args.repeats):
             best["decode"] = min(best["decode"], plain_decode([clip]))
+            best["fresh decode"] = min(best["fresh decode"], timed(fresh_decode, [clip]))
             shutil.rmtree(phone_ws / "predictions", ignore_errors=True)
             wall, one, total = run_cli(["predict", str(phone_ws)])
             best["predict"] = min(best["predict"], wall)
@@ -197,6 +211,9 @@ def main() -> None:
         what = f"{args.seconds:g} s 1080x1920 H.264"
         report.add(f"phone: v2c predict ({what})", best["predict"], "s", baseline=best["decode"],
                    baseline_name="its plain decode", target="<= 5x", note="fresh process, default --jobs")  # fmt: skip
+        report.add(f"phone: v2c predict ({what}) vs a fresh decode", best["predict"], "s",
+                   baseline=best["fresh decode"], baseline_name="its decode in a new process",
+                   note="both pay an interpreter start")  # fmt: skip
         report.add("phone: analyse_clip in process", best["analyse"], "s", baseline=best["decode"],
                    baseline_name="its plain decode")  # fmt: skip
         report.add("phone: peak RSS, any process", peak_one / 2**20, "MB", target="<= 600 MB")
