@@ -376,8 +376,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
     if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
         motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
-        # scipy.optimize: tracking's assignment solver (~0.5-1 s to import), else paid by every worker at its first clip
-        _start_workers("v2c_data.pipeline.analyse", *motion, "scipy.optimize")
+        # not scipy.optimize (~0.5 s): tracking solves its small assignment problems without it
+        _start_workers("v2c_data.pipeline.analyse", "v2c_data.video", *motion)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -457,7 +457,7 @@ def _media_height(value: str) -> int | None:
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
     if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
-        _start_workers("v2c_data.pipeline.keyframes")
+        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
@@ -477,7 +477,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
     if kwargs["executor"] == "local":
-        _start_workers("v2c_data.pipeline.keyframes")
+        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,
@@ -539,6 +539,25 @@ def main(argv: list[str] | None = None) -> None:
             raise
         click.echo(f"error: {err}", err=True)
         sys.exit(1)
+    if argv is None:  # the console script (a caller passing argv, such as a test, gets the normal return)
+        _exit_done()
+
+
+def _exit_done() -> None:
+    """End the ``v2c`` process after a command that finished: the exit handlers run (multiprocessing's, the
+    temporary files', logging's) and the streams are flushed, but the interpreter's teardown of every module
+    and object (0.1-0.3 s with pyarrow, pandas, numpy and OpenCV loaded) is skipped. Every file v2c writes is
+    closed by then (atomic writes, context managers)."""
+    import atexit
+    import os
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(0)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ preset :data:`TRANSCODE_PRESET`, yuv420p).
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import sys
@@ -39,9 +38,9 @@ import numpy as np
 from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
 from v2c_data.run import TaskTimeout
+from v2c_data.video_files import VIDEO_SUFFIXES, sha256_file  # noqa: F401 - re-exported (no PyAV needed for them)
 
 WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
-VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
 TRUNCATED_RATIO = 0.75
 """A file that decodes to fewer than this share of the frames its container declares is ``truncated``.
 Raising it flags files that lost only a few frames (and variable-frame-rate phone videos whose nominal
@@ -122,15 +121,6 @@ class VideoInfo:
         return asdict(self)
 
 
-def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Hex sha256 of the file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(chunk_bytes):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def container_of(path: str | Path) -> str | None:
     """The container family recognised from the first bytes (``mp4/mov``, ``matroska/webm``, ``avi``)."""
     with open(path, "rb") as fh:
@@ -169,9 +159,15 @@ def codec_name(stream) -> str:
     return _CODEC_NAMES.get(name, name)
 
 
-def upright(image: np.ndarray, rotation: int) -> np.ndarray:
-    """``image`` turned ``rotation`` degrees clockwise (0, 90, 180, 270), as the display matrix asks."""
-    return cv2.rotate(image, _ROTATE[rotation]) if rotation in _ROTATE else image
+def upright(image: np.ndarray, rotation: int, out: np.ndarray | None = None) -> np.ndarray:
+    """``image`` turned ``rotation`` degrees clockwise (0, 90, 180, 270), as the display matrix asks; written
+    into ``out`` (an array of the upright shape) when given."""
+    if rotation in _ROTATE:
+        return cv2.rotate(image, _ROTATE[rotation]) if out is None else cv2.rotate(image, _ROTATE[rotation], dst=out)
+    if out is None:
+        return image
+    np.copyto(out, image)
+    return out
 
 
 _LUMA_FIRST = ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21")
@@ -242,23 +238,34 @@ def _reformat(frame: av.VideoFrame, **options) -> av.VideoFrame:
     return converter.reformat(frame, **options)
 
 
-def frame_bgr_sized(frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int]) -> np.ndarray:
+def frame_bgr_sized(
+    frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int], out: np.ndarray | None = None
+) -> np.ndarray:
     """The frame as upright BGR of ``size_wh`` (upright width, height), scaled in the decoder's converter
-    (swscale, area filter) when that is not its own size."""
+    (swscale, area filter) when that is not its own size. With ``out`` (a (height, width, 3) uint8 array) the
+    pixels are written there (no array of its own, no reference kept to the converted frame)."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
     if tuple(size_wh) == upright_wh:
-        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation)
+        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation, out)
     stored = size_wh if rotation in (0, 180) else size_wh[::-1]
     small = _reformat(frame, width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
-    return upright(small.to_ndarray(), rotation)
+    return upright(small.to_ndarray(), rotation, out)
 
 
-def frame_bgr_short(frame: av.VideoFrame, rotation: int, short_side: int | None) -> np.ndarray:
+def frame_bgr_short(
+    frame: av.VideoFrame, rotation: int, short_side: int | None, out: np.ndarray | None = None
+) -> np.ndarray:
     """The frame as upright BGR with its short side at most ``short_side`` px (:func:`short_side_size`; None:
-    as stored). The one conversion of the analysis frames (keyframe scoring; detection and tracking in
-    ``v2c predict``) of ingest, ``v2c keyframes`` and ``v2c predict``."""
+    as stored), written into ``out`` when given (:func:`frame_bgr_sized`). The one conversion of the analysis
+    frames (keyframe scoring; detection and tracking in ``v2c predict``) of ingest, ``v2c keyframes`` and
+    ``v2c predict``."""
+    return frame_bgr_sized(frame, rotation, upright_short_size(frame, rotation, short_side), out)
+
+
+def upright_short_size(frame: av.VideoFrame, rotation: int, short_side: int | None) -> tuple[int, int]:
+    """``(width, height)`` of :func:`frame_bgr_short`'s picture of ``frame``."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
-    return frame_bgr_sized(frame, rotation, short_side_size(*upright_wh, short_side))
+    return short_side_size(*upright_wh, short_side)
 
 
 class VideoReader:

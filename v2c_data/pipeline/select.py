@@ -36,7 +36,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from v2c_data.pipeline.boxes import crop as crop_box
@@ -129,14 +128,29 @@ class BatchSelection:
 
 def blur_scores(frames: np.ndarray, tracks: Tracks) -> np.ndarray:
     """``B``: variance of the Laplacian of each box's gray crop in ``frames`` (T, H, W[, 3]); nan if empty."""
+    import cv2  # here: the main process of `v2c predict` imports this module for SelectionParams only
+
     scores = np.full(len(tracks), np.nan)
     for row, (frame, box) in enumerate(zip(tracks.frame_index, tracks.xyxy, strict=True)):
         crop = crop_box(frames[frame], box) if 0 <= frame < len(frames) else None
         if crop is None:
             continue
         gray = crop if crop.ndim == 2 else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-        scores[row] = float(cv2.Laplacian(gray, cv2.CV_64F).var())
+        scores[row] = _variance(cv2.Laplacian(gray, cv2.CV_64F))
     return scores
+
+
+def _variance(values: np.ndarray) -> float:
+    """``values.var()``: the same reductions and divisions in numpy's order, without its per-call overhead.
+
+    >>> values = np.random.default_rng(0).normal(size=(7, 9))
+    >>> _variance(values) == float(values.var())
+    True
+    """
+    mean = values.sum() / values.size
+    deviation = values - mean
+    np.multiply(deviation, deviation, out=deviation)
+    return float(deviation.sum() / values.size)
 
 
 def with_blur(tracks: Tracks, frames: np.ndarray) -> Tracks:
