@@ -543,14 +543,23 @@ def main(argv: list[str] | None = None) -> None:
         _exit_done()
 
 
+def _other_threads_running() -> bool:
+    import threading
+
+    return any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread())
+
+
 def _exit_done() -> None:
     """End the ``v2c`` process after a command that finished: the exit handlers run (multiprocessing's, the
     temporary files', logging's) and the streams are flushed, but the interpreter's teardown of every module
     and object (0.1-0.3 s with pyarrow, pandas, numpy and OpenCV loaded) is skipped. Every file v2c writes is
-    closed by then (atomic writes, context managers)."""
+    closed by then (atomic writes, context managers); with a thread still running that is not a daemon, the
+    process ends the normal way (its exit waits for the thread)."""
     import atexit
     import os
 
+    if _other_threads_running():  # the interpreter waits for them at its exit: let it
+        return
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:

@@ -263,3 +263,18 @@ def test_a_large_clip_is_analysed_small_and_stored_in_source_frames_and_pixels(t
     big = same["xyxy"][same["frame_index"].index(chosen["frame_index"])]
     inside = (min(big[2], x2) - max(big[0], x1)) * (min(big[3], y2) - max(big[1], y1)) / ((x2 - x1) * (y2 - y1))
     assert inside > 0.8, (big, chosen["xyxy"])
+
+
+def test_the_analysis_frames_array_grows_past_its_first_size_with_the_same_frames(tmp_path, monkeypatch):
+    """The analysis frames are converted into one array sized from the container's frame count (capped);
+    a clip with more frames than that room grows it, and the frames, threaded or not, are the same."""
+    from v2c_data.pipeline import analyse
+    from v2c_data.sample import render_clip
+    from v2c_data.video import encode_video
+
+    path = encode_video(tmp_path / "clip.mp4", render_clip("push", np.random.default_rng(5)), fps=12)
+    expected = analyse._decode(str(path), PredictSettings())
+    monkeypatch.setattr(analyse, "INITIAL_FRAMES_BYTES", 1)  # room for one frame: it doubles five times
+    grown = analyse._decode(str(path), PredictSettings(), threads=False)
+    assert np.array_equal(grown.frames, expected.frames) and grown.keyframes.tolist() == expected.keyframes.tolist()
+    assert grown.frames.shape[0] == NUM_FRAMES

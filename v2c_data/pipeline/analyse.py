@@ -150,7 +150,7 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
                 continue
             if frames is None:
                 width, height = upright_short_size(raw, reader.rotation, settings.working_size)
-                frames = np.empty((_capacity(reader), height, width, 3), np.uint8)
+                frames = np.empty((_capacity(reader, width * height * 3), height, width, 3), np.uint8)
                 scaled = (width, height) != (raw.width, raw.height)[:: 1 if reader.rotation in (0, 180) else -1]
             elif len(indices) == len(frames):
                 frames = np.concatenate([frames, np.empty_like(frames)])
@@ -178,11 +178,16 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
                    originals)  # fmt: skip
 
 
-def _capacity(reader) -> int:
-    """Analysis frames to make room for: the frames the container declares, at :data:`KEYFRAME_FPS` (grown
-    when it says too few)."""
+INITIAL_FRAMES_BYTES = 64 << 20
+"""The most the analysis frames' array starts with (it doubles when a clip has more frames)."""
+
+
+def _capacity(reader, frame_bytes: int) -> int:
+    """Analysis frames to make room for first: the frames the container declares, at :data:`KEYFRAME_FPS`,
+    at most :data:`INITIAL_FRAMES_BYTES` (a damaged header may declare hours); the array grows when needed."""
     ratio = min(1.0, KEYFRAME_FPS / reader.fps) if reader.fps else 1.0
-    return max(16, int(reader.declared_frames * ratio) + 2)
+    wanted = max(16, int(reader.declared_frames * ratio) + 2)
+    return max(1, min(wanted, INITIAL_FRAMES_BYTES // max(1, frame_bytes)))
 
 
 def _uniform(count: int, top_m: int) -> np.ndarray:
