@@ -70,21 +70,28 @@ MOTION_DIM = (NUM_FRAMES - 1) * MOTION_GRID * MOTION_GRID
 TRACK_POINTS = NUM_FRAMES
 
 
+def _selected_track(prediction: dict | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The base run's selected object track of a prediction row: its frame indices, its boxes (x1, y1, x2, y2) and
+    the frame height; None when no object was selected or its track is missing or empty."""
+    selection = (prediction or {}).get("object_selection")
+    if not selection:
+        return None
+    tracks = (prediction or {}).get("tracks") or []
+    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
+    if track is None or not track.get("frame_index"):
+        return None
+    height = float((prediction or {}).get("height") or 240)
+    return np.asarray(track["frame_index"], float), np.asarray(track["xyxy"], float), height
+
+
 def track_features(prediction: dict | None) -> np.ndarray:
     """The selected object's path (centre relative to its start, in frame heights) and box shape over time,
     at :data:`TRACK_POINTS` times; zeros and a 0 flag when the base run selected no object."""
-    dim = 4 * TRACK_POINTS + 2
-    out = np.zeros(dim, np.float32)
-    selection = (prediction or {}).get("object_selection")
-    tracks = (prediction or {}).get("tracks") or []
-    if not selection:
+    out = np.zeros(4 * TRACK_POINTS + 2, np.float32)
+    selected = _selected_track(prediction)
+    if selected is None:
         return out
-    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
-    if track is None or not track.get("frame_index"):
-        return out
-    frames = np.asarray(track["frame_index"], float)
-    boxes = np.asarray(track["xyxy"], float)
-    height = float((prediction or {}).get("height") or 240)
+    frames, boxes, height = selected
     total = float((prediction or {}).get("num_frames") or frames.max() + 1)
     times = np.linspace(0, total - 1, TRACK_POINTS)
     cx = np.interp(times, frames, (boxes[:, 0] + boxes[:, 2]) / 2)
@@ -114,16 +121,10 @@ def trajectory_summary(prediction: dict | None) -> np.ndarray:
     head gets them as features too.
     """
     out = np.zeros(len(SUMMARY_NAMES), np.float32)
-    selection = (prediction or {}).get("object_selection")
-    tracks = (prediction or {}).get("tracks") or []
-    if not selection:
+    selected = _selected_track(prediction)
+    if selected is None:
         return out
-    track = next((t for t in tracks if t.get("track_id") == selection.get("track_id")), None)
-    if track is None or not track.get("frame_index"):
-        return out
-    frames = np.asarray(track["frame_index"], float)
-    boxes = np.asarray(track["xyxy"], float)
-    height = float((prediction or {}).get("height") or 240)
+    frames, boxes, height = selected
     times = np.linspace(frames.min(), frames.max(), SUMMARY_POINTS)
     x = (np.interp(times, frames, (boxes[:, 0] + boxes[:, 2]) / 2) - (boxes[0, 0] + boxes[0, 2]) / 2) / height
     y = (np.interp(times, frames, (boxes[:, 1] + boxes[:, 3]) / 2) - (boxes[0, 1] + boxes[0, 3]) / 2) / height
