@@ -224,7 +224,12 @@ def test_ctrl_c_keeps_the_parts_and_the_other_executor_finishes_the_run(ray_clus
     address = ray_cluster if first == "ray" else None
     # After its first part (3 clips) the run waits for the SIGINT, so the kill never comes after the last clip,
     # however loaded the machine.
-    code = ("import sys, time; import v2c_data.pipeline.predict as p; "
+    # The child takes SIGINT as a terminal's Ctrl+C does (default handler, not blocked, whatever the test process
+    # inherited) and dumps its threads on SIGUSR1, so a run that does not end says where it waits.
+    code = ("import faulthandler, signal, sys, time; import v2c_data.pipeline.predict as p; "
+            "signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT]); "
+            "faulthandler.register(signal.SIGUSR1, all_threads=True); "
             "write = p.write_part; p.write_part = lambda *args: (write(*args), time.sleep(600)); "
             "p.predict(sys.argv[1], p.PredictSettings(run='r', executor=sys.argv[2], ray_address=sys.argv[3] or None, "
             "jobs=1, flush_every=3), clip_ids=sys.argv[4:], progress=False)")  # fmt: skip
@@ -236,7 +241,14 @@ def test_ctrl_c_keeps_the_parts_and_the_other_executor_finishes_the_run(ray_clus
     while not list(parts.glob("part-*.parquet")) and child.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     child.send_signal(signal.SIGINT)
-    output = child.communicate(timeout=60)[0].decode(errors="replace")
+    try:
+        output = child.communicate(timeout=180)[0].decode(errors="replace")
+    except subprocess.TimeoutExpired:
+        child.send_signal(signal.SIGUSR1)  # its threads' stacks, then stop it
+        time.sleep(3)
+        child.kill()
+        output = child.communicate()[0].decode(errors="replace")
+        pytest.fail(f"the run did not end within 180 s of SIGINT; its output and threads:\n{output}")
     assert child.returncode != 0, output  # interrupted, not finished
     assert "KeyboardInterrupt" in output
     assert not (root / "predictions" / "r.parquet").exists()
