@@ -52,7 +52,7 @@ from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its wo
     scan_new_recording,
 )
 from v2c_data.run import Executor, default_jobs, in_background, map_items
-from v2c_data.video_files import VIDEO_SUFFIXES, sha256_file
+from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, sha256_file
 from v2c_data.workspace import Workspace
 
 # PyAV and OpenCV (v2c_data.video) and pyarrow.compute are imported where they are used: the main process of
@@ -285,7 +285,7 @@ def ingest_recorded(
     workspace: str | Path,
     labels: str | Path | None = None,
     fps: float = 12.0,
-    height: int | None = 240,  # video.DEFAULT_MEDIA_HEIGHT (PyAV is not imported at load here)
+    height: int | None = DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU,
     top_m: int = DEFAULT_TOP_M,
     jobs: int | None = None,

@@ -38,7 +38,7 @@ import numpy as np
 from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
 from v2c_data.run import TaskTimeout
-from v2c_data.video_files import VIDEO_SUFFIXES, sha256_file  # noqa: F401 - re-exported (no PyAV needed for them)
+from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, sha256_file  # noqa: F401 - re-exported (no PyAV needed for them)
 
 WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
 TRUNCATED_RATIO = 0.75
@@ -59,7 +59,6 @@ higher is smaller and blockier."""
 TRANSCODE_PRESET = "veryfast"
 """libx264 speed preset: ``veryfast`` encodes 240 px at several hundred frames/s per core with files
 about 10-20 % larger than ``medium``; slower presets only shrink the file."""
-DEFAULT_MEDIA_HEIGHT = 240  # px, like SSv2's videos
 
 av.logging.set_level(av.logging.PANIC)  # the reasons are recorded; FFmpeg's log would only interleave
 

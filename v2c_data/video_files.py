@@ -15,6 +15,7 @@ from pathlib import Path
 
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".webm", ".mkv", ".avi")
 """File name endings (lower case) of the files ``v2c ingest`` treats as recordings."""
+DEFAULT_MEDIA_HEIGHT = 240  # px, like SSv2's videos: the short side of ingest's transcoded copies
 
 
 def sha256_file(path: str | Path, chunk_bytes: int = 1 << 20) -> str:

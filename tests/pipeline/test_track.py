@@ -100,11 +100,11 @@ def test_small_assignments_keep_the_pairs_scipys_solver_keeps():
 
 
 def test_the_trackers_float_iou_equals_iou_matrix():
-    from v2c_data.pipeline.track import _small_iou
+    from v2c_data.pipeline.boxes import iou_few
 
     rng = np.random.default_rng(2)
     for _ in range(500):
         a = rng.choice([0.0, 1.5, 10.0, 30.25, 99.0], size=(rng.integers(1, 4), 4))
         b = rng.choice([0.0, 1.5, 10.0, 30.25, 99.0], size=(rng.integers(1, 4), 4))
         a[:, 2:] += a[:, :2] * rng.integers(0, 2)  # some inverted or empty boxes, some proper ones
-        assert np.array_equal(_small_iou(a.tolist(), b.tolist()), iou_matrix(a, b))
+        assert np.array_equal(iou_few(a.tolist(), b.tolist()), iou_matrix(a, b))

@@ -53,6 +53,25 @@ def iou(a_xyxy, b_xyxy) -> np.ndarray:
     return _ratio(inter, area_a[:, None] + area_b[None, :] - inter)
 
 
+def iou_few(a: list, b: list) -> np.ndarray:
+    """:func:`iou` of a few boxes given as lists of Python floats (tracking's per-frame matching): the same
+    operations in the same order on floats, without numpy's overhead per call, so the same values.
+
+    >>> iou_few([[0.0, 0.0, 2.0, 2.0]], [[1.0, 0.0, 3.0, 2.0], [0.0, 0.0, 0.0, 0.0]]).round(3).tolist()
+    [[0.333, 0.0]]
+    """
+    out = []
+    for ax1, ay1, ax2, ay2 in a:
+        area_a = max(ax2 - ax1, 0.0) * max(ay2 - ay1, 0.0)
+        row = []
+        for bx1, by1, bx2, by2 in b:
+            inter = max(min(ax2, bx2) - max(ax1, bx1), 0.0) * max(min(ay2, by2) - max(ay1, by1), 0.0)
+            union = area_a + max(bx2 - bx1, 0.0) * max(by2 - by1, 0.0) - inter
+            row.append(inter / union if union > 0 else 0.0)
+        out.append(row)
+    return np.array(out, np.float64).reshape(len(a), len(b))
+
+
 def iou_rowwise(a_xyxy, b_xyxy) -> np.ndarray:
     """IoU of row i of ``a`` with row i of ``b`` (n,); 0 where the union is 0.
 

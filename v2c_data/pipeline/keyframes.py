@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from v2c_data.errors import V2CError
+from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT
 
 if TYPE_CHECKING:
     from v2c_data import video
@@ -275,9 +276,9 @@ def scan_video(
 
 
 def scan_recording(
-    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = 240,
+    path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = DEFAULT_MEDIA_HEIGHT,
     tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
-) -> VideoScan:  # fmt: skip (height: video.DEFAULT_MEDIA_HEIGHT, which this module does not import at load)
+) -> VideoScan:  # fmt: skip
     """Ingest's one pass over a recording: count its frames, score keyframes by the one rule of ingest,
     ``v2c keyframes`` and ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep
     the top-M as JPEGs of those frames under ``out_dir/keyframes/``, and write the playable copy (kept,

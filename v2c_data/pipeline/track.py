@@ -35,7 +35,7 @@ from itertools import permutations
 
 import numpy as np
 
-from v2c_data.pipeline.boxes import crop, iou
+from v2c_data.pipeline.boxes import crop, iou, iou_few
 from v2c_data.pipeline.tracks import Tracks, TracksError
 
 DEFAULT_MIN_IOU = 0.1
@@ -158,7 +158,7 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
             matched: set[int] = set()
             if live and rows.size:
                 live_ids = list(live)
-                iou = _small_iou([live[t][0] for t in live_ids], [boxes[r] for r in rows])
+                iou = iou_few([live[t][0] for t in live_ids], [boxes[r] for r in rows])
                 for i, j in _kept_pairs(-iou, iou >= max(min_iou, 1e-12), 1e-9):
                     ids[rows[j]] = live_ids[i]
                     matched.add(j)
@@ -168,21 +168,6 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
                     next_id += 1
                 live[int(ids[row])] = (boxes[row], position)
     return tracks.with_track_id(ids)
-
-
-def _small_iou(a: list, b: list) -> np.ndarray:
-    """:func:`iou_matrix` of a few boxes given as lists of floats: the same operations in the same order on
-    Python floats (no array overhead per pair), so the same values."""
-    out = []
-    for ax1, ay1, ax2, ay2 in a:
-        area_a = max(ax2 - ax1, 0.0) * max(ay2 - ay1, 0.0)
-        row = []
-        for bx1, by1, bx2, by2 in b:
-            inter = max(min(ax2, bx2) - max(ax1, bx1), 0.0) * max(min(ay2, by2) - max(ay1, by1), 0.0)
-            union = area_a + max(bx2 - bx1, 0.0) * max(by2 - by1, 0.0) - inter
-            row.append(inter / union if union > 0 else 0.0)
-        out.append(row)
-    return np.array(out, np.float64).reshape(len(a), len(b))
 
 
 def _stitch(tracks: Tracks, relinked: np.ndarray, stitch_gap: int, frames: np.ndarray | None) -> Tracks:
