@@ -51,15 +51,15 @@ def generate(num_pairs: int, seed: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def direct(refs: list[str], hyps: list[str], sets: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
-    """pycocoevalcap called directly on each set, one Meteor for all."""
+def direct(refs: list[str], hyps: list[str], sets: dict[str, np.ndarray], meteor=None) -> dict[str, dict[str, float]]:
+    """pycocoevalcap called directly on each set, one Meteor for all (its own, else the running ``meteor``)."""
     from pycocoevalcap.bleu.bleu import Bleu
     from pycocoevalcap.cider.cider import Cider
     from pycocoevalcap.meteor.meteor import Meteor
     from pycocoevalcap.rouge.rouge import Rouge
     from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
-    meteor = Meteor()
+    meteor = Meteor() if meteor is None else meteor
     results = {}
     for name, rows in sets.items():
         tokenizer = PTBTokenizer()
@@ -71,7 +71,6 @@ def direct(refs: list[str], hyps: list[str], sets: dict[str, np.ndarray]) -> dic
         scores["meteor"] = meteor.compute_score(gts, res)[0]
         scores["cider"] = Cider().compute_score(gts, res)[0]
         results[name] = scores
-    del meteor
     return results
 
 
@@ -117,8 +116,8 @@ def main() -> None:
                 "ours: CommandScorer.score (3 sets)": lambda: _ours(refs, hyps, sets),
                 "ours: evaluate() files -> report": lambda: evaluate([pred_path], gt_path, out=Path(tmp) / "out"),
             }
-            if args.smoke:  # each run starts METEOR's JVM (seconds): smoke runs the fewest that check ours
-                del runs["direct per set (3 sets)"]
+            if args.smoke:  # each run starts METEOR's JVM (~10 CPU-s): smoke runs the fewest that check ours, and the
+                runs = _smoke_runs(runs, refs, hyps, sets)  # direct run scores on the JVM of ours (2 starts, not 3)
             results = {}
             for name, fn in runs.items():
                 wall, cpu, results[name] = timed(fn)
@@ -142,6 +141,24 @@ def main() -> None:
 def _ours(refs: list[str], hyps: list[str], sets: dict[str, np.ndarray]) -> dict:
     with CommandScorer() as scorer:
         return scorer.score(refs, hyps, sets)
+
+
+def _smoke_runs(runs: dict, refs: list[str], hyps: list[str], sets: dict[str, np.ndarray]) -> dict:
+    """The smoke run's runs, in order: ours (its scorer, METEOR's JVM with it, kept open), then the direct overall
+    run on that JVM (pycocoevalcap's own ``Meteor`` object, the scorer's; then the scorer stops), then
+    evaluate() (a JVM of its own). No "direct per set"."""
+    scorer: list[CommandScorer] = []
+
+    def ours() -> dict:
+        scorer.append(CommandScorer())
+        return scorer[0].score(refs, hyps, sets)
+
+    def direct_on_ours() -> dict:
+        with scorer[0]:
+            return direct(refs, hyps, {"overall": sets["overall"]}, meteor=scorer[0]._jar._meteor)
+
+    return {"ours: CommandScorer.score (3 sets)": ours, "direct (overall only)": direct_on_ours,
+            "ours: evaluate() files -> report": runs["ours: evaluate() files -> report"]}  # fmt: skip
 
 
 if __name__ == "__main__":
