@@ -33,7 +33,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-import torchvision
 from torch import nn
 
 from v2c_data.action import ActionError
@@ -108,6 +107,8 @@ class TSM(nn.Module):
         dropout: float = 0.5,
         fold_div: int = 8,
     ) -> None:
+        import torchvision  # here, not at import: a Ray or DataLoader worker decoding test views builds no model
+
         super().__init__()
         self.num_segments = num_segments
         self.base_model = torchvision.models.resnet50(weights=None)
