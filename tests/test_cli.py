@@ -58,3 +58,36 @@ def test_a_second_process_writing_the_workspace_gets_a_lock_error(tmp_path):
     assert "another v2c process is writing this workspace" in blocked.stderr
     assert not (tmp_path / "ws" / "clips.parquet").exists()
     assert subprocess.run(args, capture_output=True, text=True, timeout=120).returncode == 0
+
+
+def test_the_console_script_is_not_run_again_in_its_workers(tmp_path):
+    """multiprocessing runs a script's __main__ again in every process it starts; the `v2c` script's is
+    marked as v2c_data.__main__'s, so its forkserver and workers import no click (nor this CLI)."""
+    import subprocess
+    import sys
+
+    (tmp_path / "probe_modules.py").write_text(
+        "import sys\n\ndef loaded():\n    return sorted(m for m in ('click', 'rich', 'v2c_data.cli') if m in sys.modules)\n"
+    )
+    script = tmp_path / "v2c"  # what pip writes for the console script (argv given: no quick exit)
+    script.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(tmp_path)!r})\n"
+        "from v2c_data.cli import main, _as_package_main\n"
+        "if __name__ == '__main__':\n"
+        "    _as_package_main()\n"
+        "    from probe_modules import loaded\n"
+        "    from v2c_data.run import map_guarded, start_forkserver\n"
+        "    start_forkserver(['probe_modules'])\n"
+        "    print(sys.modules['__main__'].__spec__.name, [r for _, r in map_guarded(loaded, [()], timeout_s=60)])\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split(maxsplit=1) == ["v2c_data.__main__", "[[]]\n"], out.stderr
+
+
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "v2c_data", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "Usage:" in out.stdout

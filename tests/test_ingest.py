@@ -206,6 +206,13 @@ def test_label_to_columns(fields, expected):
     assert set(columns) <= set(schema.CLIPS.names)
 
 
+def test_an_unlabelled_row_has_the_object_set_of_no_object():
+    from v2c_data.ingest import UNLABELLED_OBJECT_SET
+    from v2c_data.objects import clip_object_set
+
+    assert UNLABELLED_OBJECT_SET == clip_object_set(None, None)
+
+
 @pytest.mark.parametrize(("fields", "field", "message"), [
     pytest.param({"command": "juggle balls"}, "command", "not one of the ten primitives", id="unknown-action"),
     pytest.param({"action": "pik", "object": "cup"}, "action", "'pik'", id="unknown-action-column"),

@@ -44,11 +44,27 @@ def cli(ctx: click.Context, debug: bool) -> None:
 
 
 def _start_workers(*modules: str) -> None:
-    """Start the local workers' forkserver now, with the worker-side ``modules`` (and this module, which every
-    worker of a ``v2c`` command imports as the script's main) imported in it once (:func:`run.start_forkserver`)."""
+    """Start the local workers' forkserver now, with the worker-side ``modules`` imported in it once
+    (:func:`run.start_forkserver`). The ``v2c`` script is not run again in the server or its workers (see
+    :func:`_as_package_main`); a script that calls :func:`main` is, so this module is preloaded for it."""
     from v2c_data.run import start_forkserver
 
-    start_forkserver([__name__, *modules])
+    main_module = sys.modules.get("__main__")
+    skips_main = getattr(getattr(main_module, "__spec__", None), "name", "").endswith(".__main__")
+    start_forkserver(list(modules) if skips_main else [__name__, *modules])
+
+
+def _as_package_main() -> None:
+    """Spare the workers of a ``v2c`` command the console script: multiprocessing runs a script's ``__main__``
+    again in every new process (the server's workers here: click, rich and this module, ~0.1 s each) unless
+    ``__main__`` is a package's ``__main__`` module, which the console script is in all but name (``python -m
+    v2c_data`` runs the same :func:`main`); so it is given that module's spec. Nothing the workers run lives
+    in the script."""
+    script = sys.modules.get("__main__")
+    if script is not None and getattr(script, "__spec__", None) is None and getattr(script, "main", None) is main:
+        import importlib.util
+
+        script.__spec__ = importlib.util.find_spec("v2c_data.__main__")
 
 
 # ---- v2c env ---------------------------------------------------------------------------------------
@@ -517,6 +533,8 @@ def doctor_command(workspace: Path, fix_paths: bool) -> None:
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    if argv is None:
+        _as_package_main()
     try:
         cli.main(args=argv, prog_name="v2c", standalone_mode=False)
     except click.exceptions.Abort:

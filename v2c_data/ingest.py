@@ -52,14 +52,16 @@ from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its wo
     scan_new_recording,
 )
 from v2c_data.run import Executor, default_jobs, in_background, map_items
-from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, sha256_file
+from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, playable_policy, sha256_file
 from v2c_data.workspace import Workspace
 
-# PyAV and OpenCV (v2c_data.video) and pyarrow.compute are imported where they are used: the main process of
-# `v2c ingest` lists and hashes the files and starts the workers (which decode) first, and pyarrow.compute
-# (~0.1 s) is needed only to write the rows (imported in the background meanwhile, _warm_imports).
+# The main process of `v2c ingest` never imports PyAV or OpenCV (v2c_data.video): it lists and hashes the files
+# and starts the workers, which decode; the workers' results (VideoInfo) and the copy policy come from
+# v2c_data.video_files. pyarrow.compute (~0.1 s) is needed only to write the rows (imported in the background
+# meanwhile, _warm_imports), the label grammar only for a sidecar's labels.
 
 SOURCE = "self"
+UNLABELLED_OBJECT_SET = "other"  # objects.clip_object_set(None, None), without importing the label grammar (~0.2 s)
 FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
 LABEL_FILE_COLUMNS = ("file", "filename", "video", "path")
 
@@ -253,8 +255,6 @@ def clip_id_of(sha256: str) -> str:
 def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: dict | None) -> dict:
     """One ``clips.parquet`` row of an ingested file (``video_path`` as stored, ``Workspace.stored_path``;
     ``media_prefix``: the clip's folder under WS/media)."""
-    from v2c_data.objects import clip_object_set
-
     info = scan.info
     return {
         "clip_id": clip_id,
@@ -262,7 +262,7 @@ def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: d
         "source_split": SOURCE,
         "video_path": video_path,
         "video_status": "ok",
-        **(label or {"object_set": clip_object_set(None, None)}),
+        **(label or {"object_set": UNLABELLED_OBJECT_SET}),
         "split": "self" if label else "unlabelled",
         "sha256": scan.sha256,
         "num_frames": info.num_frames,
@@ -319,11 +319,9 @@ def ingest_recorded(
 
 
 def _warm_imports() -> None:
-    """What writing the clip rows imports: the label grammar (each row's object set) and pandas, which pyarrow
-    imports at its first conversion of Python values."""
-    import pyarrow.compute  # noqa: F401 - the rows' merge into clips.parquet
-
-    from v2c_data import objects  # noqa: F401
+    """What writing the clip rows imports: pyarrow.compute (their merge into clips.parquet) and pandas, which
+    pyarrow imports at its first conversion of Python values."""
+    import pyarrow.compute  # noqa: F401
 
     schema.empty(schema.CLIPS)
 
@@ -432,8 +430,6 @@ class _Ingest:
                     self.pending_rows.append(scan_to_row(clip_id, self.ws.stored_path(path), result, prefix,
                                                          self.label_of.get(name)))  # fmt: skip
                     self.counts["ingested"] += 1
-                    from v2c_data.video import playable_policy  # once the workers run (PyAV)
-
                     policy = playable_policy(result.info)
                     self.counts[f"copy_{policy}"] += 1
                     self.outcome(name, _OUTCOMES[policy], clip_id, _copy_detail(result, policy), policy=policy)

@@ -310,8 +310,8 @@ def start_forkserver(modules: Sequence[str] = ()) -> None:
     from multiprocessing import forkserver
 
     server = getattr(forkserver, "_forkserver", None)
-    if getattr(server, "_forkserver_pid", None) is None:
-        multiprocessing.set_forkserver_preload(["__main__", *modules])
+    if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
+        multiprocessing.set_forkserver_preload(["__main__", "v2c_data._forkserver", *modules])
     forkserver.ensure_running()
 
 

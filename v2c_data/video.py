@@ -28,7 +28,6 @@ import shutil
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
 from fractions import Fraction
 from pathlib import Path
 
@@ -38,7 +37,18 @@ import numpy as np
 from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
 from v2c_data.run import TaskTimeout
-from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, sha256_file  # noqa: F401 - re-exported (no PyAV needed for them)
+from v2c_data.video_files import (  # noqa: F401 - re-exported: what needs no PyAV lives there (ingest's main process)
+    DEFAULT_MEDIA_HEIGHT,
+    MP4_FORMAT,
+    PLAYABLE_CODECS,
+    PLAYABLE_PIXEL_FORMATS,
+    VIDEO_SUFFIXES,
+    WEBM_FORMAT,
+    VideoInfo,
+    media_format,
+    playable_policy,
+    sha256_file,
+)
 
 WEBM_FOURCC = "VP90"  # OpenCV's VP9 in WebM (used by :class:`WebmWriter` and :func:`write_video`)
 TRUNCATED_RATIO = 0.75
@@ -46,12 +56,6 @@ TRUNCATED_RATIO = 0.75
 Raising it flags files that lost only a few frames (and variable-frame-rate phone videos whose nominal
 count overshoots); lowering it accepts more damaged files as they are."""
 
-PLAYABLE_CODECS: tuple[str, ...] = ("h264", "vp8", "vp9", "av1")
-"""Codecs every current browser decodes (Chromium, Firefox, Safari 17+ for AV1); HEVC is not among them
-(Chromium on Linux has no HEVC decoder)."""
-PLAYABLE_PIXEL_FORMATS: tuple[str, ...] = ("yuv420p", "yuvj420p")
-"""8-bit 4:2:0; browsers refuse or mis-show 10-bit and 4:2:2/4:4:4 H.264, so those are transcoded."""
-MP4_FORMAT, WEBM_FORMAT = "mp4", "webm"
 TRANSCODE_CRF = 23
 """libx264 constant rate factor of transcoded copies: 23 is x264's default, visually clean at 240 px
 (about 150-300 kbit/s at 12 fps). Lower is better quality and larger files (18 is near transparent);
@@ -88,36 +92,6 @@ class VideoTimeout(VideoError, TaskTimeout):
 
     def __init__(self, message: str, reason: str = "timeout"):
         super().__init__(message, reason)
-
-
-@dataclass(frozen=True)
-class VideoInfo:
-    """What probing one video found: frames counted by decoding, fps as a float, upright size.
-
-    ``rotation`` (0/90/180/270, clockwise) is the container's display rotation, already applied to the
-    frames and to ``width``/``height``; ``declared_frames`` is the container's own (untrusted) count, 0 if
-    unknown. ``codec`` is FFmpeg's codec name (``h264``, ``hevc``, ``vp9``, ...), ``container_format``
-    the demuxer's (``mov,mp4,m4a,3gp,3g2,mj2``, ``matroska,webm``, ``avi``), ``pixel_format`` the coded
-    one, ``num_streams`` the streams of all kinds (audio, data, ...) in the file, ``moov_first`` whether
-    an MP4's index precedes its data.
-    """
-
-    path: str
-    num_frames: int
-    fps: float
-    width: int
-    height: int
-    duration_s: float
-    codec: str
-    rotation: int
-    declared_frames: int = 0
-    container_format: str = ""
-    pixel_format: str = ""
-    num_streams: int = 1
-    moov_first: bool = False
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def container_of(path: str | Path) -> str | None:
@@ -486,30 +460,6 @@ def probe(path: str | Path, timeout_s: float | None = None) -> VideoInfo:
 
 
 # ---- the browser-playable copy --------------------------------------------------------------------
-def playable_policy(info: VideoInfo | VideoReader) -> str:
-    """``keep`` (already a clean playable file: one video stream, MP4 with its index at the front, or
-    WebM), ``remux`` (a playable codec in another container, with other streams, or the MP4 index at the
-    end) or ``transcode`` (a codec or pixel format browsers do not play). Known from the container alone,
-    so a :class:`VideoReader` that has not decoded yet can be asked."""
-    if info.codec not in PLAYABLE_CODECS or info.pixel_format not in PLAYABLE_PIXEL_FORMATS:
-        return "transcode"
-    mp4 = info.container_format.startswith("mov,mp4")
-    clean_mp4 = mp4 and info.moov_first and info.codec in ("h264", "av1")
-    clean_webm = info.container_format == "matroska,webm" and info.codec in ("vp8", "vp9", "av1") and not (
-        str(info.path).lower().endswith((".mkv", ".mka")))
-    return "keep" if info.num_streams == 1 and (clean_mp4 or clean_webm) else "remux"
-
-
-def media_format(info: VideoInfo | VideoReader, policy: str) -> str:
-    """``mp4`` or ``webm``: the container of the playable copy (H.264 and transcodes in MP4, VP8/VP9 in
-    WebM, AV1 where it came from)."""
-    if policy == "transcode" or info.codec == "h264":
-        return MP4_FORMAT
-    if info.codec == "av1":
-        return MP4_FORMAT if info.container_format.startswith("mov,mp4") else WEBM_FORMAT
-    return WEBM_FORMAT
-
-
 def _temp_path(path: Path) -> Path:
     return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
 
