@@ -319,11 +319,9 @@ def ingest_recorded(
 
 
 def _warm_imports() -> None:
-    """What writing the clip rows imports: pyarrow.compute (their merge into clips.parquet) and pandas, which
-    pyarrow imports at its first conversion of Python values."""
+    """What writing the clip rows imports: pyarrow.compute, for their merge into clips.parquet (the rows
+    themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
     import pyarrow.compute  # noqa: F401
-
-    schema.empty(schema.CLIPS)
 
 
 class _Ingest:
@@ -366,11 +364,12 @@ class _Ingest:
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             hashes = list(pool.map(_hash_or_reason, self.files))
         existing = {}
-        if self.ws.clips_path.exists():  # a new workspace reads no table (pyarrow would import pandas for it)
+        if self.ws.clips_path.exists():  # a new workspace reads no table
             import pyarrow.compute as pc
 
             clips = self.ws.load_clips()
-            existing = {row["sha256"]: row for row in clips.filter(pc.equal(clips["source"], SOURCE)).to_pylist()}
+            mine = clips.filter(pc.equal(clips["source"], schema.scalar(SOURCE, pa.string())))
+            existing = {row["sha256"]: row for row in mine.to_pylist()}
         tasks, task_files, seen = [], [], {}
         name_of = dict(zip(self.files, self.names, strict=True))
         # of two copies of one video keep the labelled one, then the shorter (original) name: `IMG_0412.MOV`,
@@ -467,7 +466,7 @@ class _Ingest:
 
         clips = self.ws.load_clips()
         stored = [self.ws.stored_path(p) for p in self.files] + [str(p) for p in self.files]
-        mine = clips.filter(pc.is_in(clips["video_path"], value_set=pa.array(stored, pa.string())))
+        mine = clips.filter(pc.is_in(clips["video_path"], value_set=schema.to_array(stored, pa.string())))
         report = {
             "directory": str(self.root),
             "files_found": len(self.files),

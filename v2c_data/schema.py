@@ -238,20 +238,141 @@ def _relabelled(table: pa.Table, target: pa.Schema) -> pa.Table:
 
 
 def empty(schema: pa.Schema) -> pa.Table:
-    """An empty table of ``schema``."""
-    return schema.empty_table()
+    """An empty table of ``schema`` (``schema.empty_table()``, which imports pandas, ~0.3 s of CPU)."""
+    try:
+        return pa.Table.from_arrays([_plain_array([], field.type) for field in schema], schema=schema)
+    except _NotPlain:  # a type the plain converter lacks
+        return schema.empty_table()
 
 
 def from_rows(rows: list[dict], schema: pa.Schema, where: str) -> pa.Table:
     """Build a table of ``schema`` from dict rows; keys not given are null. A value of the wrong type is a
-    :class:`SchemaError` naming ``where`` and the column."""
+    :class:`SchemaError` naming ``where`` and the column.
+
+    Rows of plain Python values (str, int, float, bool, None, lists, tuples and dicts of them) are converted
+    by :func:`to_array`'s own converter, anything else by pyarrow's, with the same result.
+    """
     columns = {name: [row.get(name) for row in rows] for name in schema.names}
     try:
-        table = pa.table(columns, schema=schema)
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
-        bad = next((n for n in schema.names if not _converts(columns[n], schema.field(n).type)), None)
-        raise SchemaError(f"{where}: column {bad!r}: {err}" if bad else f"{where}: {err}") from err
+        table = pa.Table.from_arrays([_plain_array(columns[f.name], f.type) for f in schema], schema=schema)
+    except _NotPlain:
+        try:
+            table = pa.table(columns, schema=schema)
+        except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
+            bad = next((n for n in schema.names if not _converts(columns[n], schema.field(n).type)), None)
+            raise SchemaError(f"{where}: column {bad!r}: {err}" if bad else f"{where}: {err}") from err
     return validate(table, schema, where)
+
+
+def to_array(values: list, type_: pa.DataType) -> pa.Array:
+    """``pa.array(values, type_)``, built from the values' bytes when they are plain Python values (str, int,
+    float, bool, None; lists, tuples and dicts of them for list, fixed-size list and struct types), else by
+    pyarrow. The same array either way; the point is that pyarrow's converter imports pandas (~0.3-0.4 s of CPU
+    a process) at its first use, which a ``v2c`` command writing its rows does not need.
+
+    >>> to_array(["a", None, "ü"], pa.string()).to_pylist()
+    ['a', None, 'ü']
+    >>> to_array([[1, 2], None, []], pa.list_(pa.int32())).to_pylist()
+    [[1, 2], None, []]
+    """
+    try:
+        return _plain_array(values, type_)
+    except _NotPlain:
+        return pa.array(values, type=type_)
+
+
+def scalar(value: object, type_: pa.DataType) -> pa.Scalar:
+    """``pa.scalar(value, type_)`` by :func:`to_array` (a compute function given a Python value converts it with
+    pyarrow's converter, which imports pandas).
+
+    >>> scalar("self", pa.string())
+    <pyarrow.StringScalar: 'self'>
+    """
+    return to_array([value], type_)[0]
+
+
+class _NotPlain(Exception):
+    """A value the plain converter leaves to pyarrow's (a numpy scalar, an out-of-range int, a type it lacks)."""
+
+
+def _typecode(size: int) -> str:
+    from array import array
+
+    return next(code for code in "ilq" if array(code).itemsize == size)
+
+
+_INT_CODES = {pa.int32(): _typecode(4), pa.int64(): _typecode(8)}
+_EXACT_FLOAT_INT = 2**53  # larger ints are not exactly a float64: pyarrow refuses them, so does this
+
+
+def _validity(values: list) -> tuple[pa.Buffer | None, int]:
+    bitmap = bytearray((len(values) + 7) // 8)
+    nulls = 0
+    for i, value in enumerate(values):
+        if value is None:
+            nulls += 1
+        else:
+            bitmap[i >> 3] |= 1 << (i & 7)
+    return (pa.py_buffer(bitmap) if nulls else None), nulls
+
+
+def _plain_array(values: list, type_: pa.DataType) -> pa.Array:
+    """The array of plain Python ``values`` (see :func:`to_array`); raise :class:`_NotPlain` for others."""
+    from array import array
+    from itertools import accumulate
+
+    n = len(values)
+    validity, nulls = _validity(values)
+    try:
+        if type_ == pa.string():
+            if any(type(v) is not str for v in values if v is not None):
+                raise _NotPlain
+            parts = [b"" if v is None else v.encode("utf-8") for v in values]
+            offsets = array(_INT_CODES[pa.int32()], [0, *accumulate(map(len, parts))])
+            return pa.Array.from_buffers(type_, n, [validity, pa.py_buffer(offsets), pa.py_buffer(b"".join(parts))],
+                                         null_count=nulls)  # fmt: skip
+        if type_ in _INT_CODES:
+            if any(type(v) is not int for v in values if v is not None):
+                raise _NotPlain
+            data = array(_INT_CODES[type_], [0 if v is None else v for v in values])
+            return pa.Array.from_buffers(type_, n, [validity, pa.py_buffer(data)], null_count=nulls)
+        if type_ == pa.float64():
+            if any(type(v) is not float and not (type(v) is int and -_EXACT_FLOAT_INT <= v <= _EXACT_FLOAT_INT)
+                   for v in values if v is not None):  # fmt: skip
+                raise _NotPlain
+            data = array("d", [0.0 if v is None else v for v in values])
+            return pa.Array.from_buffers(type_, n, [validity, pa.py_buffer(data)], null_count=nulls)
+        if type_ == pa.bool_():
+            if any(type(v) is not bool for v in values if v is not None):
+                raise _NotPlain
+            bits, _ = _validity([True if v else None for v in values])
+            return pa.Array.from_buffers(type_, n, [validity, bits or pa.py_buffer(b"\xff" * ((n + 7) // 8))],
+                                         null_count=nulls)  # fmt: skip
+        if pa.types.is_list(type_):
+            if any(type(v) not in (list, tuple) for v in values if v is not None):
+                raise _NotPlain
+            flat = [item for v in values if v is not None for item in v]
+            offsets = array(_INT_CODES[pa.int32()], [0, *accumulate(0 if v is None else len(v) for v in values)])
+            child = _plain_array(flat, type_.value_type)
+            return pa.Array.from_buffers(type_, n, [validity, pa.py_buffer(offsets)], null_count=nulls,
+                                         children=[child])  # fmt: skip
+        if pa.types.is_fixed_size_list(type_):
+            size = type_.list_size
+            if any(type(v) not in (list, tuple) or len(v) != size for v in values if v is not None):
+                raise _NotPlain
+            flat = [item for v in values for item in ((None,) * size if v is None else v)]
+            child = _plain_array(flat, type_.value_type)
+            return pa.Array.from_buffers(type_, n, [validity], null_count=nulls, children=[child])
+        if pa.types.is_struct(type_):
+            names = {field.name for field in type_}
+            if any(type(v) is not dict or not v.keys() <= names for v in values if v is not None):
+                raise _NotPlain
+            children = [_plain_array([None if v is None else v.get(field.name) for v in values], field.type)
+                        for field in type_]  # fmt: skip
+            return pa.Array.from_buffers(type_, n, [validity], null_count=nulls, children=children)
+    except (OverflowError, UnicodeEncodeError) as err:  # pyarrow's converter says what is wrong
+        raise _NotPlain from err
+    raise _NotPlain
 
 
 def _converts(values: list, type_: pa.DataType) -> bool:

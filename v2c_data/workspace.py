@@ -433,7 +433,7 @@ class Workspace:
 
         current = self.load_clips()
         if drop_source is not None:
-            current = current.filter(pc.not_equal(current["source"], drop_source))
+            current = current.filter(pc.not_equal(current["source"], schema.scalar(drop_source, pa.string())))
         new = schema.validate(new, schema.CLIPS, "new clips")
         keep = pc.invert(pc.is_in(current["clip_id"], value_set=new["clip_id"]))
         kept = current.filter(keep)
@@ -471,14 +471,14 @@ class Workspace:
         ``source_files``) with ``rows``."""
         import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
 
-        current = self.load_rejected()
-        mask = pc.equal(current["source"], source)
+        current = self.load_rejected()  # Python values given to compute as pyarrow's (schema.scalar: no pandas)
+        mask = pc.equal(current["source"], schema.scalar(source, pa.string()))
         if source_file is not None:
-            mask = pc.and_(mask, pc.equal(current["source_file"], source_file))
+            mask = pc.and_(mask, pc.equal(current["source_file"], schema.scalar(source_file, pa.string())))
         if source_files is not None:
-            listed = pc.is_in(current["source_file"], value_set=pa.array(source_files, pa.string()))
+            listed = pc.is_in(current["source_file"], value_set=schema.to_array(source_files, pa.string()))
             mask = pc.and_(mask, listed)
-        kept = current.filter(pc.invert(pc.fill_null(mask, False)))
+        kept = current.filter(pc.invert(pc.fill_null(mask, schema.scalar(False, pa.bool_()))))
         rows = schema.validate(rows, schema.REJECTED, "rejected rows")
         merged = pa.concat_tables([kept, rows]).sort_by(
             [("source", "ascending"), ("source_file", "ascending"), ("entry_index", "ascending")]

@@ -280,11 +280,11 @@ def _prompt() -> str:
 
 
 def _warm_imports() -> None:
-    """What the main process imports for stage 2: the label grammar of :func:`compose_row`, and pandas, which
-    pyarrow imports at its first conversion of Python values (here the part files' rows)."""
-    from v2c_data import commands  # noqa: F401
+    """What the main process imports for stage 2: the label grammar of :func:`compose_row`, and pyarrow.compute
+    for the run's merge (the rows themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
+    import pyarrow.compute  # noqa: F401
 
-    schema.empty(schema.PREDICTIONS)
+    from v2c_data import commands  # noqa: F401
 
 
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
@@ -303,7 +303,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
             raise WorkspaceError(f"{ws.clips_path}: no clips {unknown[:5]}")
         import pyarrow.compute as pc  # only here: ~0.1 s to import
 
-        clips = clips.filter(pc.is_in(clips["clip_id"], value_set=pa.array(clip_ids)))
+        clips = clips.filter(pc.is_in(clips["clip_id"], value_set=schema.to_array(list(clip_ids), pa.string())))
     resumed = paths.table.exists() or paths.part_files()  # a new run reads no table (and pyarrow imports nothing)
     done = set(load_predictions(ws, settings.run, ["clip_id"])["clip_id"].to_pylist()) if resumed else set()
     pending = list(_tasks(ws, clips, done, settings.run))

@@ -160,7 +160,7 @@ def load_predictions(workspace: str | os.PathLike | Workspace, run: str, columns
     if not table.num_rows:
         return table
     last = {clip_id: i for i, clip_id in enumerate(table["clip_id"].to_pylist())}
-    return table.take(sorted(last.values())).sort_by("clip_id")
+    return table.take(schema.to_array(sorted(last.values()), pa.int64())).sort_by("clip_id")  # to_array: no pandas
 
 
 def run_of_file(path: str | os.PathLike) -> tuple[Workspace, str] | None:
