@@ -67,7 +67,8 @@ def test_the_console_script_is_not_run_again_in_its_workers(tmp_path):
     import sys
 
     (tmp_path / "probe_modules.py").write_text(
-        "import sys\n\ndef loaded():\n    return sorted(m for m in ('click', 'rich', 'v2c_data.cli') if m in sys.modules)\n"
+        "import sys\n\n\ndef loaded():\n"
+        "    return sorted(m for m in ('click', 'rich', 'v2c_data.cli') if m in sys.modules)\n"
     )
     script = tmp_path / "v2c"  # what pip writes for the console script (argv given: no quick exit)
     script.write_text(
