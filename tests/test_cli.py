@@ -92,3 +92,33 @@ def test_python_dash_m_runs_the_cli():
 
     out = subprocess.run([sys.executable, "-m", "v2c_data", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "Usage:" in out.stdout
+
+
+@pytest.mark.parametrize(("args", "started"), [
+    pytest.param(["ingest", "clips", "--workspace", "ws"], True, id="ingest"),
+    pytest.param(["--debug", "predict", "ws", "--detector=hands"], True, id="predict"),
+    pytest.param(["predict", "ws", "--executor", "ray"], False, id="ray"),
+    pytest.param(["ingest", "--help"], False, id="help"),
+    pytest.param(["export", "ws", "--name", "a"], False, id="no-workers"),
+])  # fmt: skip
+def test_the_console_script_starts_its_workers_server_before_click(tmp_path, args, started):
+    """v2c_data._early: `v2c ingest|predict|keyframes` start the forkserver before the CLI imports click."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "v2c"
+    script.write_text(
+        "import sys\n"
+        f"sys.argv = ['v2c', *{args!r}]\n"
+        "from multiprocessing import forkserver\n"
+        "seen = {}\n"
+        "class Hook:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'click' and not seen:\n"
+        "            seen['server'] = getattr(forkserver._forkserver, '_forkserver_pid', None) is not None\n"
+        "sys.meta_path.insert(0, Hook())\n"
+        "from v2c_data.cli import main\n"
+        "print(seen['server'])\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == str(started), out.stderr

@@ -9,10 +9,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import click
-from rich.console import Console
+from v2c_data import _early
 
-from v2c_data.errors import V2CError
+_early.start_early()  # a command's workers' server, before click and rich (v2c_data._early)
+
+import click  # noqa: E402
+from rich.console import Console  # noqa: E402
+
+from v2c_data.errors import V2CError  # noqa: E402
 
 console = Console(stderr=True)
 
@@ -391,9 +395,7 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
     if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
-        motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
-        # not scipy.optimize (~0.5 s): tracking solves its small assignment problems without it
-        _start_workers("v2c_data.pipeline.analyse", "v2c_data.video", *motion)
+        _start_workers(*_early.worker_modules("predict", options["detector"]))  # models: not preloaded
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -473,7 +475,7 @@ def _media_height(value: str) -> int | None:
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
     if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
-        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
+        _start_workers(*_early.worker_modules("ingest"))
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
@@ -493,7 +495,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
     if kwargs["executor"] == "local":
-        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
+        _start_workers(*_early.worker_modules("keyframes"))
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,

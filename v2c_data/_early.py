@@ -1,0 +1,80 @@
+"""The workers' forkserver of a ``v2c`` command, started before the CLI imports click and rich.
+
+``v2c predict``, ``v2c ingest`` and ``v2c keyframes`` run their per-clip work in worker processes forked from
+a forkserver that imports numpy, OpenCV, PyAV and the stage's modules once (:func:`v2c_data.run.start_forkserver`).
+Started here, at the top of :mod:`v2c_data.cli`, when this process is the ``v2c`` console script (or ``python -m
+v2c_data``), the server's imports overlap with the CLI's own (click, rich: ~0.06-0.1 s) instead of following
+them. The command is read from ``sys.argv`` as click will read it, only as far as needed: the first argument
+not starting with ``-`` (the group's options take no value); ``--executor ray``, ``-h``/``--help`` and
+``--version`` start nothing, and a wrong guess costs a server that is never used. The command itself then
+asks for the same server (:data:`WORKER_MODULES`), a no-op once it runs.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+WORKER_MODULES: dict[str, tuple[str, ...]] = {
+    "predict": ("v2c_data.pipeline.analyse", "v2c_data.video"),
+    "ingest": ("v2c_data.pipeline.keyframes", "v2c_data.video"),
+    "keyframes": ("v2c_data.pipeline.keyframes", "v2c_data.video"),
+}
+"""What each command's workers import, preloaded in the server (never a model's packages)."""
+MOTION_MODULES: tuple[str, ...] = ("v2c_data.pipeline.detect_motion",)
+"""Added for ``v2c predict`` with the motion detector (the default); not scipy.optimize: tracking solves its
+small assignment problems without it."""
+SCRIPT_NAMES = ("v2c", "v2c.exe", "v2c-script.py")
+
+
+def worker_modules(command: str, detector: str | None = "motion") -> tuple[str, ...]:
+    """The modules the server preloads for ``command`` (``predict``'s with ``detector``)."""
+    return WORKER_MODULES[command] + (MOTION_MODULES if command == "predict" and detector == "motion" else ())
+
+
+def _option(args: list[str], name: str) -> str | None:
+    """The value of ``--name X`` or ``--name=X`` in ``args`` (the last one given), else None."""
+    value = None
+    for i, arg in enumerate(args):
+        if arg == name and i + 1 < len(args):
+            value = args[i + 1]
+        elif arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def command_workers(args: list[str]) -> tuple[str, ...] | None:
+    """The server's modules for the command line ``args`` (``sys.argv[1:]``), None when it needs no server.
+
+    >>> command_workers(["--debug", "ingest", "clips/", "--workspace", "ws"])
+    ('v2c_data.pipeline.keyframes', 'v2c_data.video')
+    >>> command_workers(["predict", "ws", "--executor", "ray"]) is None
+    True
+    >>> command_workers(["predict", "ws", "--detector=hands"])
+    ('v2c_data.pipeline.analyse', 'v2c_data.video')
+    """
+    command = next((arg for arg in args if not arg.startswith("-")), None)
+    if command not in WORKER_MODULES or {"-h", "--help", "--version"} & set(args):
+        return None
+    if (_option(args, "--executor") or "local") != "local":
+        return None
+    return worker_modules(command, _option(args, "--detector") or "motion")
+
+
+def _is_the_command() -> bool:
+    """Whether this process runs ``v2c`` itself: the console script, or ``python -m v2c_data``."""
+    main = sys.modules.get("__main__")
+    if getattr(getattr(main, "__spec__", None), "name", None) == "v2c_data.__main__":
+        return True
+    return getattr(main, "__spec__", None) is None and os.path.basename(getattr(main, "__file__", "")) in SCRIPT_NAMES
+
+
+def start_early() -> None:
+    """Start the server for this process's command line when this process is ``v2c`` and the command needs it."""
+    if not _is_the_command():
+        return
+    modules = command_workers(sys.argv[1:])
+    if modules is not None:
+        from v2c_data.run import start_forkserver
+
+        start_forkserver(modules)
