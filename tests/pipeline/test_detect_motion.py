@@ -110,3 +110,32 @@ def test_a_clip_downscaled_as_one_tall_image_has_the_pixels_of_frame_by_frame():
     for size in ((213, 120), (142, 80), (200, 113)):  # whole factors (one call) and not (frame by frame)
         expected = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         assert np.array_equal(_downscaled(frames, size), expected)
+
+
+def test_components_labelled_in_the_box_of_the_mask_are_the_whole_masks_in_the_same_order():
+    """The labelling within the nonzero pixels' box (started at even coordinates): the same components, in the
+    same label order, with the same stats (moved by the box's origin) and label images, as on the whole mask."""
+    from v2c_data.pipeline.detect_motion import _components, _components_in_box
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        height, width = rng.integers(3, 60, 2)
+        mask = np.zeros((height, width), np.uint8)
+        for _ in range(rng.integers(0, 8)):  # blobs and specks anywhere, some at the edges, some touching
+            x, y = rng.integers(0, width), rng.integers(0, height)
+            mask[y : y + rng.integers(1, 9), x : x + rng.integers(1, 9)] = 1
+        if trial % 3 == 0:
+            mask &= (rng.random(mask.shape) < 0.6).astype(np.uint8)  # ragged shapes
+        count, labels, stats, _ = _components(mask)
+        got_count, got_labels, got_stats, (ox, oy) = _components_in_box(mask)
+        assert got_count == count
+        if count == 1:
+            continue
+        assert ox % 2 == 0 and oy % 2 == 0
+        moved = got_stats.copy()
+        moved[1:, 0] += ox
+        moved[1:, 1] += oy
+        assert np.array_equal(moved[1:], stats[1:])
+        whole = np.zeros_like(labels)
+        whole[oy : oy + got_labels.shape[0], ox : ox + got_labels.shape[1]] = got_labels
+        assert np.array_equal(whole, labels)

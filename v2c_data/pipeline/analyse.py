@@ -111,7 +111,9 @@ class Decoded:
     into source pixels (1.0 when the source is no larger); ``keyframes`` are source frame numbers, chosen
     while decoding by the one keyframe rule (:class:`StreamingSelector`, as ingest and ``v2c keyframes``).
     ``originals`` are the decoded (PyAV) source frames of the keyframes, by source frame number, when the
-    analysis frames are scaled: crops are cut from them without decoding the video again.
+    analysis frames are scaled: crops are cut from them without decoding the video again. ``gray`` (T, H, W) are
+    the analysis frames in grayscale as keyframe scoring saw them (None when keyframes are not scored): the
+    crops' sharpness B(o) is measured on them (the same pixels as converting each crop).
     """
 
     frames: np.ndarray
@@ -123,6 +125,7 @@ class Decoded:
     keyframes: np.ndarray
     rotation: int = 0
     originals: dict = field(default_factory=dict)
+    gray: np.ndarray | None = None
 
     def positions(self, source_frames) -> np.ndarray:
         """Analysis positions of source frame numbers (each must be an analysis frame)."""
@@ -142,6 +145,7 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
     indices = []
     frames = None  # (capacity, H, W, 3): the analysis frames are converted into it, no array of their own
+    grays = None  # (capacity, H, W): their gray pictures, for keyframe scoring and the crops' sharpness
     scaled = None  # known at the first frame: whether the analysis frames are smaller than the source
     with VideoReader(path, threads=threads) as reader:
         slots = SlotSampler(min(KEYFRAME_FPS, reader.fps))
@@ -151,12 +155,14 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
             if frames is None:
                 width, height = upright_short_size(raw, reader.rotation, settings.working_size)
                 frames = np.empty((_capacity(reader, width * height * 3), height, width, 3), np.uint8)
+                grays = np.empty(frames.shape[:3], np.uint8) if settings.keyframes else None
                 scaled = (width, height) != (raw.width, raw.height)[:: 1 if reader.rotation in (0, 180) else -1]
             elif len(indices) == len(frames):
                 frames = np.concatenate([frames, np.empty_like(frames)])
+                grays = np.concatenate([grays, np.empty_like(grays)]) if grays is not None else None
             frame = frame_bgr_short(raw, reader.rotation, settings.working_size, out=frames[len(indices)])
             if settings.keyframes:
-                selector.add(index, to_gray(frame), payload=raw if scaled else None)
+                selector.add(index, to_gray(frame, out=grays[len(indices)]), payload=raw if scaled else None)
             indices.append(index)
         size = reader.upright_size()
         num_frames = reader.num_decoded
@@ -175,7 +181,7 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
     else:
         keyframes = source_index[_uniform(len(source_index), settings.top_m)]
     return Decoded(stacked, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
-                   originals)  # fmt: skip
+                   originals, grays[: len(indices)] if grays is not None else None)  # fmt: skip
 
 
 INITIAL_FRAMES_BYTES = 64 << 20
@@ -372,7 +378,7 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
         return result
     tracks = track(boxes, settings.min_iou, settings.max_gap, settings.stitch_gap, frames)
     if frames is not None:
-        tracks = with_blur(tracks, frames)
+        tracks = with_blur(tracks, decoded.gray if decoded.gray is not None else frames)
     instances = np.isin(tracks.frame_index, indices)
     if settings.selection:
         selection = select(tracks, settings.selection_params, instances)

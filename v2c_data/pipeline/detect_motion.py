@@ -104,17 +104,18 @@ class MotionDetector:
         diff = _channel_max(cv2.absdiff(frame, background))
         mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
-        count, labels, stats, _ = _components(mask)
+        count, labels, stats, (ox, oy) = _components_in_box(mask)
         height, width = mask.shape
         rows = []
         for label in range(1, count):
             x, y, w, h, area = (int(v) for v in stats[label])
             if area < min_area:
                 continue
+            x, y = x + ox, y + oy
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
             # the region's box: every test below is per pixel, so it is computed there only (same values)
             window = (slice(y, y + h), slice(x, x + w))
-            region = labels[window] == label
+            region = labels[y - oy : y - oy + h, x - ox : x - ox + w] == label
             if _is_ghost(region, _same_as_ends(frame, ends, window, threshold)):
                 continue
             if not at_edge:
@@ -274,6 +275,21 @@ def _components(mask: np.ndarray):
 
     fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
     return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
+
+
+def _components_in_box(mask: np.ndarray):
+    """:func:`_components` of ``mask`` labelled within the box of its nonzero pixels only (most of a frame's
+    mask is empty), with that box's origin ``(x, y)``: labels and stats are relative to it. The box starts at
+    even coordinates, so the labelling's 2 x 2 blocks are the whole mask's and its labels come in the same
+    order; nothing nonzero is outside it. An empty mask has the background only (count 1)."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask)
+    if not w:
+        return 1, None, None, (0, 0)
+    ox, oy = x & ~1, y & ~1
+    count, labels, stats, _ = _components(mask[oy : y + h, ox : x + w])
+    return count, labels, stats, (ox, oy)
 
 
 def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int) -> np.ndarray:

@@ -80,11 +80,14 @@ def frame_motion(previous_gray: np.ndarray, gray: np.ndarray) -> float:
     return cv2.norm(previous_gray, gray, cv2.NORM_L1) / gray.size  # sum |a - b| / (H W), in one pass
 
 
-def to_gray(frame_bgr: np.ndarray) -> np.ndarray:
-    """Grayscale (H, W) uint8 of one BGR (H, W, 3) frame; a gray frame is returned as is."""
+def to_gray(frame_bgr: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Grayscale (H, W) uint8 of one BGR (H, W, 3) frame, written into ``out`` when given; a gray frame is
+    returned as is."""
     import cv2
 
-    return frame_bgr if frame_bgr.ndim == 2 else cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2GRAY)
+    if frame_bgr.ndim == 2:
+        return frame_bgr
+    return cv2.cvtColor(frame_bgr, cv2.COLOR_BGR2GRAY, dst=out)
 
 
 def motion_scores(gray: np.ndarray) -> np.ndarray:

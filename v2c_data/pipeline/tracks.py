@@ -70,7 +70,7 @@ class Tracks:
             if not isinstance(column, np.ndarray) or column.shape != shape:
                 found = getattr(column, "shape", type(column).__name__)
                 raise TracksError(f"Tracks.{name} must be an array of shape {shape}, got {found}")
-        bad_kind = set(np.unique(self.kind).tolist()) - set(KINDS)
+        bad_kind = set(self.kind.tolist()) - set(KINDS)  # not np.unique: it sorts, and imports numpy.ma (~10 ms)
         if bad_kind:
             raise TracksError(f"Tracks.kind must be one of {KINDS}, got {sorted(bad_kind)}")
         if n and bool(((self.xyxy[:, 2] < self.xyxy[:, 0]) | (self.xyxy[:, 3] < self.xyxy[:, 1])).any()):
