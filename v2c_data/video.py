@@ -34,8 +34,7 @@ from pathlib import Path
 
 import av
 import numpy as np
-import numpy.ma  # noqa: F401 - np.unique imports it at its first call (~10-15 ms): here, in the forkserver that
-#                  preloads this module for the workers, once, not in every worker at its first clip
+import numpy.ma  # noqa: F401 - np.unique imports it at its first call (~10-15 ms): in the forkserver, once
 
 from v2c_data._opencv import cv2  # OpenCV with v2c's log settings (FFmpeg chatter about bad files off)
 from v2c_data.errors import V2CError
