@@ -107,10 +107,8 @@ class MotionDetector:
         count, labels, stats, (ox, oy) = _components_in_box(mask)
         height, width = mask.shape
         rows = []
-        for label in range(1, count):
-            x, y, w, h, area = (int(v) for v in stats[label])
-            if area < min_area:
-                continue
+        large = np.flatnonzero(stats[1:count, 4] >= min_area) + 1 if count > 1 else ()  # most are specks
+        for label, (x, y, w, h, _) in zip(large, stats[large].tolist() if len(large) else (), strict=True):
             x, y = x + ox, y + oy
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
             # the region's box: every test below is per pixel, so it is computed there only (same values)
@@ -131,12 +129,11 @@ class MotionDetector:
             rest[y - py1 : y - py1 + h, x - px1 : x - px1 + w] = region & ~region_skin
             rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _KERNEL5)
             sub_count, sub_labels, sub_stats, _ = _components(rest)
-            for sub in range(1, sub_count):
-                sx, sy, sw, sh, sub_area = (int(v) for v in sub_stats[sub])
+            large_subs = np.flatnonzero(sub_stats[1:sub_count, 4] >= min_area) + 1
+            for sub, (sx, sy, sw, sh, _) in zip(large_subs, sub_stats[large_subs].tolist(), strict=True):
                 sub_labels_box = sub_labels[sy : sy + sh, sx : sx + sw] == sub
                 sx, sy = sx + px1, sy + py1
-                touches_edge = sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height
-                if sub_area < min_area or touches_edge:
+                if sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height:  # touches the frame's edge
                     continue
                 sub_window = (slice(sy, sy + sh), slice(sx, sx + sw))
                 if not _is_ghost(sub_labels_box, _same_as_ends(frame, ends, sub_window, threshold)):
