@@ -140,7 +140,7 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
     """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
     scored for keyframes on the way; of the full-size frames only the keyframe candidates' are held (at most
     ``top_m``, as decoded: 3 MB each at 1080p), when the analysis frames are smaller than the source."""
-    from v2c_data.video import SlotSampler, VideoReader, frame_bgr_short, upright_short_size
+    from v2c_data.video import SlotSampler, VideoReader, frame_bgr_sized, upright_short_size
 
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
     indices = []
@@ -160,7 +160,7 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True) -> Decod
             elif len(indices) == len(frames):
                 frames = np.concatenate([frames, np.empty_like(frames)])
                 grays = np.concatenate([grays, np.empty_like(grays)]) if grays is not None else None
-            frame = frame_bgr_short(raw, reader.rotation, settings.working_size, out=frames[len(indices)])
+            frame = frame_bgr_sized(raw, reader.rotation, (width, height), out=frames[len(indices)])  # the first's size
             if settings.keyframes:
                 selector.add(index, to_gray(frame, out=grays[len(indices)]), payload=raw if scaled else None)
             indices.append(index)
@@ -378,7 +378,7 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
         return result
     tracks = track(boxes, settings.min_iou, settings.max_gap, settings.stitch_gap, frames)
     if frames is not None:
-        tracks = with_blur(tracks, decoded.gray if decoded.gray is not None else frames)
+        tracks = with_blur(tracks, decoded.gray if decoded.gray is not None else frames, objects_only=True)
     instances = np.isin(tracks.frame_index, indices)
     if settings.selection:
         selection = select(tracks, settings.selection_params, instances)

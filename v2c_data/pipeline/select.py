@@ -126,12 +126,14 @@ class BatchSelection:
     role: np.ndarray
 
 
-def blur_scores(frames: np.ndarray, tracks: Tracks) -> np.ndarray:
-    """``B``: variance of the Laplacian of each box's gray crop in ``frames`` (T, H, W[, 3]); nan if empty."""
+def blur_scores(frames: np.ndarray, tracks: Tracks, objects_only: bool = False) -> np.ndarray:
+    """``B``: variance of the Laplacian of each box's gray crop in ``frames`` (T, H, W[, 3]); nan if empty, and
+    for hand boxes with ``objects_only`` (selection reads the B of object boxes only: hands are never chosen)."""
     import cv2  # here: the main process of `v2c predict` imports this module for SelectionParams only
 
     scores = np.full(len(tracks), np.nan)
-    for row, (frame, box) in enumerate(zip(tracks.frame_index, tracks.xyxy, strict=True)):
+    rows = np.flatnonzero(tracks.is_object) if objects_only else range(len(tracks))
+    for row, frame, box in zip(rows, tracks.frame_index[rows].tolist(), tracks.xyxy[rows], strict=True):
         crop = crop_box(frames[frame], box) if 0 <= frame < len(frames) else None
         if crop is None:
             continue
@@ -153,9 +155,10 @@ def _variance(values: np.ndarray) -> float:
     return float(deviation.sum() / values.size)
 
 
-def with_blur(tracks: Tracks, frames: np.ndarray) -> Tracks:
-    """A copy of ``tracks`` with the ``blur`` column computed from ``frames`` (the original is unchanged)."""
-    return tracks.with_blur(blur_scores(frames, tracks))
+def with_blur(tracks: Tracks, frames: np.ndarray, objects_only: bool = False) -> Tracks:
+    """A copy of ``tracks`` with the ``blur`` column computed from ``frames`` (the original is unchanged);
+    see :func:`blur_scores`."""
+    return tracks.with_blur(blur_scores(frames, tracks, objects_only))
 
 
 def hand_overlap(clip: np.ndarray, tracks: Tracks) -> np.ndarray:
