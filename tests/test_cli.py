@@ -58,3 +58,67 @@ def test_a_second_process_writing_the_workspace_gets_a_lock_error(tmp_path):
     assert "another v2c process is writing this workspace" in blocked.stderr
     assert not (tmp_path / "ws" / "clips.parquet").exists()
     assert subprocess.run(args, capture_output=True, text=True, timeout=120).returncode == 0
+
+
+def test_the_console_script_is_not_run_again_in_its_workers(tmp_path):
+    """multiprocessing runs a script's __main__ again in every process it starts; the `v2c` script's is
+    marked as v2c_data.__main__'s, so its forkserver and workers import no click (nor this CLI)."""
+    import subprocess
+    import sys
+
+    (tmp_path / "probe_modules.py").write_text(
+        "import sys\n\n\ndef loaded():\n"
+        "    return sorted(m for m in ('click', 'rich', 'v2c_data.cli') if m in sys.modules)\n"
+    )
+    script = tmp_path / "v2c"  # what pip writes for the console script (argv given: no quick exit)
+    script.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(tmp_path)!r})\n"
+        "from v2c_data.cli import main, _as_package_main\n"
+        "if __name__ == '__main__':\n"
+        "    _as_package_main()\n"
+        "    from probe_modules import loaded\n"
+        "    from v2c_data.run import map_guarded, start_forkserver\n"
+        "    start_forkserver(['probe_modules'])\n"
+        "    print(sys.modules['__main__'].__spec__.name, [r for _, r in map_guarded(loaded, [()], timeout_s=60)])\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split(maxsplit=1) == ["v2c_data.__main__", "[[]]\n"], out.stderr
+
+
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "v2c_data", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "Usage:" in out.stdout
+
+
+@pytest.mark.parametrize(("args", "started"), [
+    pytest.param(["ingest", "clips", "--workspace", "ws"], True, id="ingest"),
+    pytest.param(["--debug", "predict", "ws", "--detector=hands"], True, id="predict"),
+    pytest.param(["predict", "ws", "--executor", "ray"], False, id="ray"),
+    pytest.param(["ingest", "--help"], False, id="help"),
+    pytest.param(["export", "ws", "--name", "a"], False, id="no-workers"),
+])  # fmt: skip
+def test_the_console_script_starts_its_workers_server_before_click(tmp_path, args, started):
+    """v2c_data._early: `v2c ingest|predict|keyframes` start the forkserver before the CLI imports click."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "v2c"
+    script.write_text(
+        "import sys\n"
+        f"sys.argv = ['v2c', *{args!r}]\n"
+        "from multiprocessing import forkserver\n"
+        "seen = {}\n"
+        "class Hook:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'click' and not seen:\n"
+        "            seen['server'] = getattr(forkserver._forkserver, '_forkserver_pid', None) is not None\n"
+        "sys.meta_path.insert(0, Hook())\n"
+        "from v2c_data.cli import main\n"
+        "print(seen['server'])\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == str(started), out.stderr
