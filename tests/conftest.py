@@ -8,9 +8,15 @@ from pathlib import Path
 
 import pytest
 
-from v2c_data.sample import write_sample
-from v2c_data.ssv2 import build_ssv2
-from v2c_data.workspace import Workspace
+# One OpenMP / BLAS thread per process unless the caller says otherwise: under `pytest -n auto` every core already
+# runs a worker (and its Ray, DataLoader or subprocess children), so torch's and sklearn's extra threads only spin
+# waiting for each other (test_learn took half the CPU with one). Set before anything imports torch; subprocesses
+# (benchmark smokes, notebook kernels, `make demo-check`, Ray workers) inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from v2c_data.sample import write_sample  # noqa: E402
+from v2c_data.ssv2 import build_ssv2  # noqa: E402
+from v2c_data.workspace import Workspace  # noqa: E402
 
 REAL_SSV2 = Path(os.environ.get("V2C_SSV2_DIR", Path(__file__).resolve().parents[2] / "shared" / "ssv2"))
 
@@ -73,8 +79,8 @@ SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_js
 UNIT_SECONDS = {
     "tests/test_run.py": 150, "tests/review/test_browser.py": 60, "tests/review/test_browser_intent.py": 55,
     "tests/review/test_browser_restart.py": 50, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
-    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 42, f"{SMOKE}[bench_loop]": 42,
-    "tests/test_evaluate_notebook.py": 40, "tests/test_learn.py": 35, f"{SMOKE}[bench_run]": 32,
+    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 30, f"{SMOKE}[bench_loop]": 42,
+    "tests/test_evaluate_notebook.py": 30, "tests/test_learn.py": 25, f"{SMOKE}[bench_run]": 32,
     "tests/pipeline/test_predict.py": 30, "tests/review/test_app.py": 25, "tests/test_ssv2.py": 22,
     "tests/pipeline/test_keyframes.py": 20, f"{SMOKE}[bench_action]": 18, "tests/test_notebooks.py": 15,
     f"{SMOKE}[bench_agreement]": 15, "tests/test_export.py": 15, f"{SMOKE}[bench_predict]": 13,
