@@ -13,11 +13,15 @@ in this run, interleaved, best of ``--repeats``:
 - whole ingest, fresh: ``v2c ingest FOLDER --workspace WS`` as a user runs it (a new process, default
   ``--jobs``, worker processes under the timeout), against the same in-process decode and against a plain
   decode in a new process (``python -c``: interpreter start and ``import av`` included);
+- the fresh runs load v2c's bytecode, compiled first as ``pip install`` compiles it (an editable checkout under
+  ``PYTHONDONTWRITEBYTECODE=1`` has none, and every new process would compile v2c's modules from source:
+  ``--no-bytecode`` measures that);
 - old OpenCV path: what ingest did before (OpenCV decode, keyframes, a 12 fps / 240 px VP8 WebM with
   OpenCV, thumbnail, sha256), for comparison;
 - plain OpenCV decode, for information.
 
     .venv/bin/python benchmarks/bench_ingest.py [--clips 4] [--frames 90] [--width 1920 --height 1080] [--sets h264]
+        [--no-bytecode]
 """
 
 from __future__ import annotations
@@ -139,6 +143,16 @@ def fresh_decode(paths: list[Path]) -> None:
     subprocess.run([sys.executable, "-c", FRESH_DECODE, *map(str, paths)], check=True)
 
 
+def compile_v2c() -> None:
+    """Write the bytecode of v2c's modules (``__pycache__``, as ``pip install`` does): a fresh ``v2c`` then loads
+    it, as an installed v2c does, instead of compiling every module it imports."""
+    import compileall
+
+    import v2c_data
+
+    compileall.compile_dir(str(Path(v2c_data.__file__).parent), quiet=1)
+
+
 def timed(fn, *args) -> tuple[float, object]:
     started = time.perf_counter()
     result = fn(*args)
@@ -153,10 +167,15 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=1080)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sets", default="h264,hevc", help="comma-separated: h264, hevc")
+    parser.add_argument("--no-bytecode", action="store_true",
+                        help="do not compile v2c's bytecode first (fresh processes compile the modules they import)")
     args = parser.parse_args()
     if args.smoke:
         args.clips, args.frames, args.width, args.height, args.repeats = 2, 12, 320, 180, 1
     report = Report("ingest", args)
+    if not args.no_bytecode and not args.smoke:  # (a smoke run writes nothing into the checkout)
+        compile_v2c()
+    fresh_note = "; v2c compiled by each process" if args.no_bytecode else "; v2c's bytecode compiled first"
     cv2.setNumThreads(1)  # as in the ingest workers (v2c_data.video._serve)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -189,9 +208,10 @@ def main() -> None:
             report.add(f"{name}: whole ingest, warm ({copy})", best["ingest"], baseline=best["pyav"],
                        baseline_name="plain PyAV decode", target=TARGETS[name], note=size)  # fmt: skip
             report.add(f"{name}: fresh `v2c ingest` ({copy})", best["fresh"], baseline=best["pyav"],
-                       baseline_name="plain PyAV decode", target=TARGETS[name], note=size)  # fmt: skip
+                       baseline_name="plain PyAV decode", target=TARGETS[name], note=size + fresh_note)  # fmt: skip
             report.add(f"{name}: fresh `v2c ingest` vs a fresh decode", best["fresh"], baseline=best["fresh decode"],
-                       baseline_name="decode in a new process", target=TARGETS[name], note=size)  # fmt: skip
+                       baseline_name="decode in a new process", target=TARGETS[name],
+                       note=size + fresh_note)  # fmt: skip
             report.add(f"{name}: old OpenCV path (VP8 copy)", best["old"], baseline=best["pyav"],
                        baseline_name="plain PyAV decode", note=size)  # fmt: skip
             report.add(f"{name}: plain OpenCV decode", best["opencv"], baseline=best["pyav"],
