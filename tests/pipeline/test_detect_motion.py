@@ -139,3 +139,13 @@ def test_components_labelled_in_the_box_of_the_mask_are_the_whole_masks_in_the_s
         whole = np.zeros_like(labels)
         whole[oy : oy + got_labels.shape[0], ox : ox + got_labels.shape[1]] = got_labels
         assert np.array_equal(whole, labels)
+
+
+def test_median_background_matches_numpy_for_every_count_of_frames():
+    """Every padding of the network (counts just above and below powers of two), random and two-valued frames."""
+    rng = np.random.default_rng(3)
+    for count in [*range(1, 41), 63, 64, 65, 100]:
+        frames = rng.integers(0, 256, (count, 4, 6, 3), np.uint8)
+        if count % 2:
+            frames = np.where(frames < 128, 0, 255).astype(np.uint8)  # many ties with the padding's values
+        assert np.array_equal(median_frame(frames), np.median(frames, axis=0).astype(np.uint8)), count

@@ -214,7 +214,8 @@ def median_frame(frames: np.ndarray) -> np.ndarray:
 
     Batcher's odd-even merge sorting network over the frames (padded to a power of two with as many 0 as
     255 frames, which leaves the middle values in place), each comparator one OpenCV min and max over a
-    whole frame, pruned to the comparators the middle outputs depend on.
+    whole frame, pruned to the comparators the middle outputs depend on (:func:`_median_plan`: the padding's
+    comparators only move a frame, so none of them is computed).
     """
     import cv2
 
@@ -222,17 +223,49 @@ def median_frame(frames: np.ndarray) -> np.ndarray:
     if count == 1:
         return frames[0].copy()
     shape = frames.shape[1:]
+    plan, low_pad, lower, upper = _median_plan(count)
     size = 1 << (count - 1).bit_length()
-    low_pad = (size - count) // 2
-    zeros, full = np.zeros(shape, np.uint8), np.full(shape, 255, np.uint8)
-    wires = [zeros] * low_pad + list(frames) + [full] * (size - count - low_pad)
-    wires = [w.reshape(shape[0], -1) for w in wires]
-    lower, upper = low_pad + (count - 1) // 2, low_pad + count // 2
-    for i, j in _median_network(size, (lower, upper)):
-        wires[i], wires[j] = cv2.min(wires[i], wires[j]), cv2.max(wires[i], wires[j])
+    wires = [None] * low_pad + [f.reshape(shape[0], -1) for f in frames] + [None] * (size - count - low_pad)
+    for compare, i, j in plan:
+        if compare:
+            wires[i], wires[j] = cv2.min(wires[i], wires[j]), cv2.max(wires[i], wires[j])
+        else:
+            wires[i], wires[j] = wires[j], wires[i]
     if lower == upper:
         return wires[lower].reshape(shape)
     return ((wires[lower].astype(np.uint16) + wires[upper]) >> 1).astype(np.uint8).reshape(shape)
+
+
+@lru_cache(maxsize=64)
+def _median_plan(count: int) -> tuple[tuple[tuple[bool, int, int], ...], int, int, int]:
+    """How :func:`median_frame` finds the middle of ``count`` frames: ``(steps, low_pad, lower, upper)``.
+
+    The frames are wires ``low_pad .. low_pad + count - 1`` of Batcher's network for the next power of two,
+    the others padding known to be 0 (below) or 255 (above); ``lower`` and ``upper`` are the wires that end
+    with the middle values. A step ``(True, i, j)`` is a comparator (min to ``i``, max to ``j``) of two frames;
+    a comparator with padding on one side only moves the frame, ``(False, i, j)`` (swap ``i`` and ``j``) or
+    nothing, since 0 <= value <= 255. Comparators the middle wires do not depend on are left out."""
+    size = 1 << (count - 1).bit_length()
+    low_pad = (size - count) // 2
+    lower, upper = low_pad + (count - 1) // 2, low_pad + count // 2
+    rank = [0] * low_pad + [1] * count + [2] * (size - count - low_pad)  # 0 and 2: padding 0 / 255; 1: a frame
+    steps = []
+    for i, j in _median_network(size, tuple(range(size))):  # the whole network: every comparator
+        if rank[i] == rank[j] == 1:
+            steps.append((True, i, j))
+        elif rank[i] > rank[j]:  # the smaller value moves to i
+            steps.append((False, i, j))
+            rank[i], rank[j] = rank[j], rank[i]
+    needed, kept = {lower, upper}, []
+    for step in reversed(steps):
+        compare, i, j = step
+        if not compare:
+            kept.append(step)
+            needed = {j if w == i else i if w == j else w for w in needed}
+        elif i in needed or j in needed:
+            kept.append(step)
+            needed |= {i, j}
+    return tuple(reversed(kept)), low_pad, lower, upper
 
 
 @lru_cache(maxsize=64)
