@@ -17,9 +17,13 @@ Figures (targets from issue 22):
   in-process decode.
 - ``motion detector``: ms per frame at 240 px on the sample's frames (<= 5 ms).
 
-Best of ``--repeats`` for each figure, baselines interleaved with the runs they are compared with.
+Best of ``--repeats`` for each figure, baselines interleaved with the runs they are compared with. The fresh
+commands load v2c's bytecode, compiled first as ``pip install`` compiles it (an editable checkout under
+``PYTHONDONTWRITEBYTECODE=1``, as on this project's machine, has none, and every new process, the command, its
+forkserver, would compile the v2c modules it imports from source: ~0.5 CPU-s a run; ``--no-bytecode`` measures
+that).
 
-    .venv/bin/python benchmarks/bench_predict_cli.py [--repeats 3] [--clips 77] [--smoke] [--json PATH]
+    .venv/bin/python benchmarks/bench_predict_cli.py [--repeats 3] [--clips 77] [--no-bytecode] [--smoke] [--json PATH]
 """
 
 from __future__ import annotations
@@ -133,6 +137,16 @@ def phone_clip(path: Path, seconds: float) -> Path:
     return video.encode_video(path, frames, fps=30, rotation=90, audio=True)
 
 
+def compile_v2c() -> None:
+    """Write the bytecode of v2c's modules (``__pycache__``, as ``pip install`` does): a fresh ``v2c`` then loads
+    it, as an installed v2c does, instead of compiling every module it imports."""
+    import compileall
+
+    import v2c_data
+
+    compileall.compile_dir(str(Path(v2c_data.__file__).parent), quiet=1)
+
+
 def motion_ms_per_frame(videos: list[Path]) -> float:
     clips = [video.read_frames(p) for p in videos]
     detector = MotionDetector()
@@ -147,10 +161,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--clips", type=int, default=77, help="sample clips (77: the whole generated sample)")
     parser.add_argument("--seconds", type=float, default=4.0, help="length of the phone clip")
+    parser.add_argument("--no-bytecode", action="store_true",
+                        help="do not compile v2c's bytecode first (fresh processes compile the modules they import)")
     args = parser.parse_args()
     if args.smoke:
         args.repeats, args.clips, args.seconds = 1, 2, 0.5
     report = Report("predict_cli", args)
+    if not args.no_bytecode and not args.smoke:  # (a smoke run writes nothing into the checkout)
+        compile_v2c()
+    compiled = "v2c compiled by each process" if args.no_bytecode else "v2c's bytecode compiled first"
     cores = len(os.sched_getaffinity(0))
     with tempfile.TemporaryDirectory(prefix="bench-predict-cli-", dir="/tmp") as tmp:
         root = Path(tmp)
@@ -177,7 +196,7 @@ def main() -> None:
                 wall, one, total = run_cli(["predict", str(ws), *extra])
                 best[name] = min(best[name], wall)
                 peaks[name] = max(peaks.get(name, (0, 0)), (one, total))
-        note = f"{len(videos)} clips, fresh `v2c predict`"
+        note = f"{len(videos)} clips, fresh `v2c predict`; {compiled}"
         report.add(f"sample: v2c predict (--jobs default = {cores})", best["jobs default"], "s",
                    baseline=best["decode"], baseline_name="plain decode", target="<= 3x", note=note)  # fmt: skip
         report.add("sample: v2c predict --jobs 1", best["jobs 1"], "s", baseline=best["decode"],
@@ -210,7 +229,8 @@ def main() -> None:
             best["analyse"] = min(best["analyse"], time.perf_counter() - started)
         what = f"{args.seconds:g} s 1080x1920 H.264"
         report.add(f"phone: v2c predict ({what})", best["predict"], "s", baseline=best["decode"],
-                   baseline_name="its plain decode", target="<= 5x", note="fresh process, default --jobs")  # fmt: skip
+                   baseline_name="its plain decode", target="<= 5x",
+                   note=f"fresh process, default --jobs; {compiled}")  # fmt: skip
         report.add(f"phone: v2c predict ({what}) vs a fresh decode", best["predict"], "s",
                    baseline=best["fresh decode"], baseline_name="its decode in a new process",
                    note="both pay an interpreter start")  # fmt: skip
