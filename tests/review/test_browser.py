@@ -40,19 +40,47 @@ def browser():
             chromium.close()
 
 
-@pytest.fixture
-def context(browser):
-    """A fresh browser profile (own localStorage) per test."""
+@pytest.fixture(scope="module")
+def tab(browser):
+    """One browser context and page per test module, which ``page`` clears before each test. A page load in
+    the page's live renderer costs about a third of the CPU of one in a new context or a new page (a new
+    renderer process, the Gradio app's JS compiled again)."""
     ctx = browser.new_context(viewport=VIEWPORT)
     try:
-        yield ctx
+        tab = ctx.new_page()
+        tab.visited = set()  # the origins the page has been on: their storage is cleared before the next test
+        tab.on("framenavigated", lambda frame: tab.visited.add("/".join(frame.url.split("/")[:3])))
+        yield tab
     finally:
         ctx.close()
 
 
-def open_page(context, url: str, reviewer: str | None = "ana", path: str = ""):
+@pytest.fixture
+def page(tab):
+    """The module's page as a fresh browser profile has it: on about:blank, no cookies, no localStorage or
+    sessionStorage, no permissions granted, 1280x720, the mouse at 0,0 (checked before the test starts). A
+    test that needs a second profile (a second reviewer) opens a context of its own."""
+    ctx = tab.context
+    if tab.url.startswith("http"):  # sessionStorage belongs to the tab: cleared from its page (no test leaves two)
+        tab.evaluate("sessionStorage.clear()")
+    tab.goto("about:blank")  # the last test's page is gone, its scripts with it, before its storage is cleared
+    cdp = ctx.new_cdp_session(tab)
+    try:
+        for site in sorted(o for o in tab.visited if o.startswith("http")):  # localStorage, IndexedDB, caches
+            cdp.send("Storage.clearDataForOrigin", {"origin": site, "storageTypes": "all"})
+    finally:
+        cdp.detach()
+    tab.visited.clear()
+    ctx.clear_cookies()
+    ctx.clear_permissions()
+    tab.set_viewport_size(VIEWPORT)
+    tab.mouse.move(0, 0)
+    assert ctx.storage_state() == {"cookies": [], "origins": []}
+    return tab
+
+
+def open_page(page, url: str, reviewer: str | None = "ana", path: str = ""):
     """Load the page; type the reviewer name (focus starts in the empty name field) and Esc to the clip."""
-    page = context.new_page()
     page.goto(url.rstrip("/") + "/" + path)
     page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
     if reviewer and page.evaluate("document.activeElement.id") == "v2c-reviewer":
@@ -102,8 +130,8 @@ def in_viewport(page, selector: str) -> dict:
     return box
 
 
-def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, context, tmp_path):
-    page = open_page(context, running_app[0])
+def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, page, tmp_path):
+    open_page(page, running_app[0])
     page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
     assert in_viewport(page, "#v2c-video")["width"] >= 480
     for selector in ["#v2c-predicted", "#v2c-label", "#v2c-object", "#v2c-preposition", "#v2c-target",
@@ -122,8 +150,8 @@ def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, cont
     page.screenshot(path=str(tmp_path / "review-1280x720.png"))
 
 
-def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, context):
-    page = open_page(context, running_app[0])
+def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, page):
+    open_page(page, running_app[0])
     clip = shown(page)
     page.keyboard.press("o")
     page.keyboard.press("Control+a")
@@ -140,8 +168,8 @@ def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, context):
     assert page.evaluate("['', document.activeElement.value].includes(String(getSelection()))")
 
 
-def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     first = shown(page)
     for _ in range(5):
@@ -156,8 +184,8 @@ def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_ap
         assert "ignored: still waiting for the server" in page.evaluate("window.v2c.statusLog.join(' | ')")
 
 
-def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("f")
@@ -178,8 +206,8 @@ def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, con
     ("<img src=x onerror=alert(1)>", "has '<', '=', '(', '1', ')': use letters, spaces, hyphens"),
     ("<b>cup</b>", "has '<', '>', '/': use letters, spaces, hyphens"),
 ])  # fmt: skip
-def test_junk_names_are_refused_visibly(running_app, context, review_workspace, name, shown_error):
-    page = open_page(context, running_app[0])
+def test_junk_names_are_refused_visibly(running_app, page, review_workspace, name, shown_error):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("o")
@@ -193,8 +221,8 @@ def test_junk_names_are_refused_visibly(running_app, context, review_workspace, 
     assert not page.evaluate("window.alerted === true")
 
 
-def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("2")  # pick
@@ -211,9 +239,9 @@ def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_
     assert [(r["clip_id"], r["command"], r["new_names"]) for r in rows] == [(clip, "pick zorblat", "zorblat")]
 
 
-def test_excluded_clips_only_on_purpose(running_app, context, review_workspace):
+def test_excluded_clips_only_on_purpose(running_app, page, review_workspace):
     excluded = {c["clip_id"] for c in review_workspace.load_clips().to_pylist() if c["split"] == "excluded"}
-    page = open_page(context, running_app[0])
+    open_page(page, running_app[0])
     page.wait_for_selector("#v2c-queue tbody tr")
     listed = set(page.locator("#v2c-queue tbody tr").evaluate_all("rows => rows.map(r => r.dataset.clip)"))
     assert listed and not listed & excluded and shown(page) not in excluded
@@ -235,8 +263,8 @@ def test_excluded_clips_only_on_purpose(running_app, context, review_workspace):
     assert [r["clip_id"] for r in journal(review_workspace, start)] == [clip]
 
 
-def test_reload_keeps_the_place_and_the_reviewer(running_app, context):
-    page = open_page(context, running_app[0], reviewer="gil")
+def test_reload_keeps_the_place_and_the_reviewer(running_app, page):
+    open_page(page, running_app[0], reviewer="gil")
     page.keyboard.press("j")
     page.wait_for_function("() => !window.v2c.state.busy && location.search.startsWith('?clip=')")
     page.keyboard.press("j")
@@ -248,11 +276,11 @@ def test_reload_keeps_the_place_and_the_reviewer(running_app, context):
     assert shown(page) == clip and page.locator("#v2c-reviewer").input_value() == "gil"
 
 
-def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, browser, review_workspace):
-    contexts = [browser.new_context(viewport=VIEWPORT) for _ in range(2)]
+def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, browser, page, review_workspace):
+    other = browser.new_context(viewport=VIEWPORT)  # ben's own profile (the reviewer name is kept in it)
     try:
-        ana = open_page(contexts[0], running_app[0], reviewer="ana2")
-        ben = open_page(contexts[1], running_app[0], reviewer="ben2")
+        ana = open_page(page, running_app[0], reviewer="ana2")
+        ben = open_page(other.new_page(), running_app[0], reviewer="ben2")
         assert shown(ana) != shown(ben)  # two reviewers do not start on the same clip
         clip = shown(ana)
         ben.goto(running_app[0] + f"?clip={clip}")
@@ -278,12 +306,11 @@ def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, 
         wait_idle(ana)
         assert shown(ana) == clip and ana.locator("#v2c-where").inner_text() == "1 of 1 in this queue"
     finally:
-        for ctx in contexts:
-            ctx.close()
+        other.close()
 
 
-def test_export_on_an_existing_name_asks_before_replacing(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_export_on_an_existing_name_asks_before_replacing(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     page.keyboard.press("/")
     for _ in range(6):
         page.keyboard.press("Tab")
@@ -313,8 +340,8 @@ def test_export_on_an_existing_name_asks_before_replacing(running_app, context, 
     assert manifest.stat().st_mtime_ns != before
 
 
-def test_undo_key_restores_and_names_the_undoer(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="hal")
+def test_undo_key_restores_and_names_the_undoer(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="hal")
     clip = shown(page)
     page.keyboard.press("r")
     wait_status(page, f"Saved {clip}: rejected")
@@ -342,7 +369,7 @@ def start_server(ws_root: Path, port: int) -> subprocess.Popen:
     raise AssertionError(f"review server did not start: {proc.stderr.read().decode()[-2000:]}")
 
 
-def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, context, tmp_path):
+def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, page, tmp_path):
     import shutil
 
     root = tmp_path / "ws"
@@ -350,7 +377,7 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
     port = free_port()
     server = start_server(root, port)
     try:
-        page = open_page(context, f"http://127.0.0.1:{port}/", reviewer="ida")
+        open_page(page, f"http://127.0.0.1:{port}/", reviewer="ida")
         page.evaluate("""() => { window.confirmed = [];
             new MutationObserver(() => { const t = document.getElementById('v2c-status').innerText;
               const m = t.match(/^Saved (\\S+): .*\\(revision (\\d+)\\)/);
@@ -385,8 +412,8 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
         server.wait(timeout=10)
 
 
-def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, context):
-    page = open_page(context, running_app[0], reviewer=None, path="?clip=ssv2:404404")
+def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, page):
+    open_page(page, running_app[0], reviewer=None, path="?clip=ssv2:404404")
     text = wait_status(page, "Refused: clip 'ssv2:404404' is not in this workspace")
     assert page.locator("#v2c-status.error").is_visible() and "pick one from the queue" in text
     assert shown(page).startswith("ssv2:") and shown(page) != "ssv2:404404"

@@ -1,4 +1,4 @@
-# ruff: noqa: F811 - the tests take the imported fixtures (browser, context) as arguments
+# ruff: noqa: F811 - the tests take the imported fixtures (browser, tab, page) as arguments
 """The review page stores only what the annotator meant and never misleads (issue 18): each test is one repro,
 driven by keyboard or mouse in Debian's chromium, checking the journal for what was stored and the page
 for what the annotator saw."""
@@ -11,12 +11,13 @@ import pytest
 from test_browser import (  # noqa: F401 - fixtures shared with the first browser tests
     CHROMIUM,
     browser,
-    context,
     head,
     journal,
     open_page,
+    page,
     shown,
     status,
+    tab,
     wait_idle,
     wait_status,
 )
@@ -40,8 +41,8 @@ def tab_to(page, element_id: str, limit: int = 30) -> int:
     raise AssertionError(f"Tab never reached #{element_id}")
 
 
-def open_clip(context, url: str, clip: str, reviewer: str = "ana"):
-    page = open_page(context, url, reviewer=reviewer)
+def open_clip(page, url: str, clip: str, reviewer: str = "ana"):
+    open_page(page, url, reviewer=reviewer)
     if shown(page) != clip:
         page.goto(url.rstrip("/") + f"/?clip={clip}")
         page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
@@ -50,8 +51,8 @@ def open_clip(context, url: str, clip: str, reviewer: str = "ana"):
 
 
 # ---- 1-5: stores only what was meant -------------------------------------------------------------------
-def test_a_hotkey_typed_on_the_preposition_never_changes_it(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="pia")
+def test_a_hotkey_typed_on_the_preposition_never_changes_it(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="pia")
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("9")  # pour: a transfer with a preposition
@@ -78,8 +79,8 @@ def test_a_hotkey_typed_on_the_preposition_never_changes_it(running_app, context
     assert page.locator("#v2c-preposition").input_value() not in (new,)
 
 
-def test_o_and_t_select_the_whole_name_so_typing_replaces_it(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="quin")
+def test_o_and_t_select_the_whole_name_so_typing_replaces_it(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="quin")
     start = head(review_workspace)
     clip = shown(page)
     assert page.locator("#v2c-object").input_value()  # a predicted name to replace
@@ -97,9 +98,9 @@ def test_o_and_t_select_the_whole_name_so_typing_replaces_it(running_app, contex
     assert [(r["object"], r["target"]) for r in journal(review_workspace, start)] == [("cup", "bowl")]
 
 
-def test_enter_and_space_on_a_tab_focused_button_act_on_the_clip_not_the_button(running_app, context,
+def test_enter_and_space_on_a_tab_focused_button_act_on_the_clip_not_the_button(running_app, page,
                                                                                 review_workspace):  # fmt: skip
-    page = open_page(context, running_app[0], reviewer="rio")
+    open_page(page, running_app[0], reviewer="rio")
     start = head(review_workspace)
     clip = shown(page)
     tab_to(page, "v2c-reject")
@@ -117,9 +118,9 @@ def test_enter_and_space_on_a_tab_focused_button_act_on_the_clip_not_the_button(
     assert page.evaluate("document.getElementById('v2c-video').paused") != paused
 
 
-def test_a_pasted_newline_shows_the_name_that_will_be_stored_and_asks(running_app, context, review_workspace):
-    context.grant_permissions(["clipboard-read", "clipboard-write"])
-    page = open_page(context, running_app[0], reviewer="sol")
+def test_a_pasted_newline_shows_the_name_that_will_be_stored_and_asks(running_app, page, review_workspace):
+    page.context.grant_permissions(["clipboard-read", "clipboard-write"])
+    open_page(page, running_app[0], reviewer="sol")
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("8")  # pull
@@ -139,8 +140,8 @@ def test_a_pasted_newline_shows_the_name_that_will_be_stored_and_asks(running_ap
     assert [r["object"] for r in journal(review_workspace, start)] == ["banana"]
 
 
-def test_a_question_belongs_to_its_clip_moving_away_cancels_it(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="tam")
+def test_a_question_belongs_to_its_clip_moving_away_cancels_it(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="tam")
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("2")
@@ -167,9 +168,9 @@ def test_a_question_belongs_to_its_clip_moving_away_cancels_it(running_app, cont
 
 
 # ---- 6: after a click, the keys keep working -----------------------------------------------------------
-def test_after_a_click_focus_returns_to_the_clip_and_a_key_that_does_nothing_says_why(running_app, context,
+def test_after_a_click_focus_returns_to_the_clip_and_a_key_that_does_nothing_says_why(running_app, page,
                                                                                       review_workspace):  # fmt: skip
-    page = open_page(context, running_app[0], reviewer="uma")
+    open_page(page, running_app[0], reviewer="uma")
     start = head(review_workspace)
     first = shown(page)
     page.locator("#v2c-next").click()
@@ -201,41 +202,38 @@ def red_edges(image: np.ndarray) -> tuple[int, int, int, int]:
 
 
 @pytest.mark.parametrize("viewport", [{"width": 1280, "height": 720}, {"width": 1024, "height": 640}])
-def test_a_box_of_known_video_coordinates_lands_on_its_screen_pixels(running_app, browser, review_workspace,
+def test_a_box_of_known_video_coordinates_lands_on_its_screen_pixels(running_app, page, review_workspace,
                                                                     viewport):  # fmt: skip
     clip = review_workspace.predicted[0]
-    ctx = browser.new_context(viewport=viewport)
-    try:
-        page = open_clip(ctx, running_app[0], clip, reviewer="vic")
-        page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
-        view = page.evaluate("window.v2c.state.view")
-        sel = next(s for s in view["selections"] if s["role"] == "object")
-        page.evaluate("f => { const v = document.getElementById('v2c-video'); v.pause(); v.currentTime = f; }",
-                      (sel["frame"] + 0.2) / view["fps"])  # fmt: skip
-        page.wait_for_function("f => document.getElementById('v2c-frame').innerText === `frame ${f}`",
-                               arg=sel["frame"])  # fmt: skip
-        page.wait_for_timeout(200)
-        stage = page.locator("#v2c-stage")
-        image = cv2.imdecode(np.frombuffer(stage.screenshot(), np.uint8), cv2.IMREAD_COLOR)  # the stage's pixels
-        box = stage.bounding_box()
-        size = page.evaluate("(() => { const v = document.getElementById('v2c-video'); "
-                             "return [v.videoWidth, v.videoHeight]; })()")  # fmt: skip
-        scale = min(box["width"] / size[0], box["height"] / size[1])  # object-fit: contain, letterboxed
-        left = (box["width"] - size[0] * scale) / 2
-        top = (box["height"] - size[1] * scale) / 2
-        assert top > 10  # a 16:9 video in a 4:3 stage: the letterbox is real
-        fx, fy = size[0] / view["width"], size[1] / view["height"]  # decoded-frame pixels -> video pixels
-        x0, y0, x1, y1 = sel["xyxy"]
-        expected = (left + x0 * fx * scale, top + y0 * fy * scale, left + x1 * fx * scale, top + y1 * fy * scale)
-        found = red_edges(image)
-        assert all(abs(f - e) <= 3 for f, e in zip(found, expected, strict=True)), (found, expected)
-    finally:
-        ctx.close()
+    page.set_viewport_size(viewport)  # before the page loads: it is laid out at this size from the start
+    open_clip(page, running_app[0], clip, reviewer="vic")
+    page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
+    view = page.evaluate("window.v2c.state.view")
+    sel = next(s for s in view["selections"] if s["role"] == "object")
+    page.evaluate("f => { const v = document.getElementById('v2c-video'); v.pause(); v.currentTime = f; }",
+                  (sel["frame"] + 0.2) / view["fps"])  # fmt: skip
+    page.wait_for_function("f => document.getElementById('v2c-frame').innerText === `frame ${f}`",
+                           arg=sel["frame"])  # fmt: skip
+    page.wait_for_timeout(200)
+    stage = page.locator("#v2c-stage")
+    image = cv2.imdecode(np.frombuffer(stage.screenshot(), np.uint8), cv2.IMREAD_COLOR)  # the stage's pixels
+    box = stage.bounding_box()
+    size = page.evaluate("(() => { const v = document.getElementById('v2c-video'); "
+                         "return [v.videoWidth, v.videoHeight]; })()")  # fmt: skip
+    scale = min(box["width"] / size[0], box["height"] / size[1])  # object-fit: contain, letterboxed
+    left = (box["width"] - size[0] * scale) / 2
+    top = (box["height"] - size[1] * scale) / 2
+    assert top > 10  # a 16:9 video in a 4:3 stage: the letterbox is real
+    fx, fy = size[0] / view["width"], size[1] / view["height"]  # decoded-frame pixels -> video pixels
+    x0, y0, x1, y1 = sel["xyxy"]
+    expected = (left + x0 * fx * scale, top + y0 * fy * scale, left + x1 * fx * scale, top + y1 * fy * scale)
+    found = red_edges(image)
+    assert all(abs(f - e) <= 3 for f, e in zip(found, expected, strict=True)), (found, expected)
 
 
 # ---- 10, 11: any script; the mouse confirms --------------------------------------------------------------
-def test_names_in_other_scripts_are_names(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="wen")
+def test_names_in_other_scripts_are_names(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="wen")
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("2")
@@ -256,8 +254,8 @@ def test_names_in_other_scripts_are_names(running_app, context, review_workspace
     assert "has '2': use letters" in wait_status(page, "Refused:")  # a refusal says what is wrong
 
 
-def test_a_mouse_user_confirms_a_new_name_with_the_question_buttons(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="xia")
+def test_a_mouse_user_confirms_a_new_name_with_the_question_buttons(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="xia")
     start = head(review_workspace)
     clip = shown(page)
     page.locator("#v2c-actions button[data-action=pick]").click()
@@ -281,45 +279,42 @@ CONTROLS = ["#v2c-predicted", "#v2c-label", "#v2c-object", "#v2c-preposition", "
 
 
 @pytest.mark.parametrize("size", [(1024, 640), (1280, 720), (1920, 1080)])
-def test_layout_works_from_1024x640_to_1920x1080(running_app, browser, tmp_path, size):
+def test_layout_works_from_1024x640_to_1920x1080(running_app, page, tmp_path, size):
     width, height = size
-    ctx = browser.new_context(viewport={"width": width, "height": height})
-    try:
-        page = open_page(ctx, running_app[0], reviewer="yan")
-        page.wait_for_selector("#v2c-queue tbody tr")
-        page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
-        page.wait_for_timeout(300)
-        page.screenshot(path=str(tmp_path / f"review-{width}x{height}.png"))
-        for selector in CONTROLS:  # every control is on the page, reachable (scrolling allowed) and not cut
-            el = page.locator(selector).first
-            el.scroll_into_view_if_needed()
-            box = el.bounding_box()
-            assert box and box["x"] >= 0 and box["x"] + box["width"] <= width + 0.5, (selector, box)
-            assert 0 <= box["y"] and box["y"] + box["height"] <= height + 0.5, (selector, box)
-        for button in page.locator("#v2c-panel button:visible").all():  # "5 op": no button text is cut
-            assert button.evaluate("b => b.scrollWidth <= b.clientWidth + 1"), button.inner_text()
-        for el in page.locator(".v2c-top > *").all():  # the top bar's text is whole, and on hover too
-            assert el.evaluate("e => e.scrollWidth <= e.clientWidth + 1"), el.inner_text()
-        assert page.locator("#v2c-progress").get_attribute("title")
-        ids = page.locator("#v2c-queue tbody tr").evaluate_all(
-            "rows => rows.map(r => [r.dataset.clip, r.cells[0].innerText, r.cells[0].title])")
-        for clip, cell, title in ids:  # the distinguishing end of each id shows, the full one on hover
-            assert title == clip and (cell == clip or (cell.startswith("…") and clip.endswith(cell[1:]))), (clip, cell)
-        assert len({cell for _, cell, _ in ids}) == len(ids)
-        video = page.locator("#v2c-video").bounding_box()
-        if (width, height) == (1920, 1080):
-            assert video["width"] >= 900  # the video takes the room a big screen gives
-        elif (width, height) == (1280, 720):
-            assert video["width"] >= 480 and page.evaluate("document.getElementById('v2c-root').scrollHeight <= "
-                                                           "innerHeight + 1")  # fmt: skip
-    finally:
-        ctx.close()
+    page.set_viewport_size({"width": width, "height": height})  # before the page loads, as a new window would be
+    open_page(page, running_app[0], reviewer="yan")
+    page.wait_for_selector("#v2c-queue tbody tr")
+    page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
+    page.wait_for_timeout(300)
+    page.screenshot(path=str(tmp_path / f"review-{width}x{height}.png"))
+    for selector in CONTROLS:  # every control is on the page, reachable (scrolling allowed) and not cut
+        el = page.locator(selector).first
+        el.scroll_into_view_if_needed()
+        box = el.bounding_box()
+        assert box and box["x"] >= 0 and box["x"] + box["width"] <= width + 0.5, (selector, box)
+        assert 0 <= box["y"] and box["y"] + box["height"] <= height + 0.5, (selector, box)
+    for button in page.locator("#v2c-panel button:visible").all():  # "5 op": no button text is cut
+        assert button.evaluate("b => b.scrollWidth <= b.clientWidth + 1"), button.inner_text()
+    for el in page.locator(".v2c-top > *").all():  # the top bar's text is whole, and on hover too
+        assert el.evaluate("e => e.scrollWidth <= e.clientWidth + 1"), el.inner_text()
+    assert page.locator("#v2c-progress").get_attribute("title")
+    ids = page.locator("#v2c-queue tbody tr").evaluate_all(
+        "rows => rows.map(r => [r.dataset.clip, r.cells[0].innerText, r.cells[0].title])")
+    for clip, cell, title in ids:  # the distinguishing end of each id shows, the full one on hover
+        assert title == clip and (cell == clip or (cell.startswith("…") and clip.endswith(cell[1:]))), (clip, cell)
+    assert len({cell for _, cell, _ in ids}) == len(ids)
+    video = page.locator("#v2c-video").bounding_box()
+    if (width, height) == (1920, 1080):
+        assert video["width"] >= 900  # the video takes the room a big screen gives
+    elif (width, height) == (1280, 720):
+        assert video["width"] >= 480 and page.evaluate("document.getElementById('v2c-root').scrollHeight <= "
+                                                       "innerHeight + 1")  # fmt: skip
 
 
 # ---- 13: the smaller ones ----------------------------------------------------------------------------------
-def test_a_flag_never_shows_a_new_name_and_a_confirmed_name_is_not_asked_again(running_app, context,
+def test_a_flag_never_shows_a_new_name_and_a_confirmed_name_is_not_asked_again(running_app, page,
                                                                                review_workspace):  # fmt: skip
-    page = open_page(context, running_app[0], reviewer="zed")
+    open_page(page, running_app[0], reviewer="zed")
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("o")
@@ -348,10 +343,15 @@ def test_a_flag_never_shows_a_new_name_and_a_confirmed_name_is_not_asked_again(r
     assert [r["status"] for r in journal(review_workspace, start)] == ["flagged", "corrected", "corrected"]
 
 
-def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_message(running_app, context):
-    page = open_page(context, running_app[0], reviewer="abe")
+def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_message(running_app, page):
+    open_page(page, running_app[0], reviewer="abe")
     views = []
-    page.on("request", lambda r: views.append(r.url) if r.url.endswith("/v2c/api/view") else None)
+
+    def count(request) -> None:
+        if request.url.endswith("/v2c/api/view"):
+            views.append(request.url)
+
+    page.on("request", count)
     page.keyboard.press("/")
     for _ in range(3):
         page.keyboard.press("Tab")  # split -> action -> object set -> status
@@ -362,11 +362,13 @@ def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_
         page.keyboard.press("ArrowUp")  # back to "any": clips match
     page.wait_for_timeout(800)
     wait_idle(page)
+    page.remove_listener("request", count)  # the page serves the module's next tests
     assert len(views) <= 1, views
     assert "no clip matches" not in status(page)
 
 
-def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(running_app, browser, review_workspace):
+def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(running_app, browser, page,
+                                                                              review_workspace):  # fmt: skip
     import uuid
 
     import httpx
@@ -378,12 +380,12 @@ def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(ru
                 "decision_id": str(uuid.uuid4())}  # fmt: skip
         assert httpx.post(f"{api}/decide", json=body, timeout=30).status_code == 200
     seen = []
-    for _ in range(2):  # two fresh profiles (own localStorage) of the same reviewer
-        ctx = browser.new_context(viewport={"width": 1280, "height": 720})
-        try:
-            page = open_page(ctx, running_app[0], reviewer="ann3")
-            wait_idle(page)
-            seen.append(page.locator("#v2c-notices").inner_text())
-        finally:
-            ctx.close()
+    other = browser.new_context(viewport={"width": 1280, "height": 720})
+    try:  # two fresh profiles (own localStorage) of the same reviewer: the module's page (cleared), a new one
+        for profile in (page, other.new_page()):
+            open_page(profile, running_app[0], reviewer="ann3")
+            wait_idle(profile)
+            seen.append(profile.locator("#v2c-notices").inner_text())
+    finally:
+        other.close()
     assert f"bob3 saved {clip}" in seen[0] and seen[1] == "", seen

@@ -1,4 +1,4 @@
-# ruff: noqa: F811 - the tests take the imported fixtures (browser, context) as arguments
+# ruff: noqa: F811 - the tests take the imported fixtures (browser, tab, page) as arguments
 """Nothing is lost across a kill and a restart (issue 18 item 7): the review server under --auth, stopped with
 SIGSTOP while a decision is in flight and killed with SIGKILL, restarted on the same port; the page keeps
 the decision with its id until the server confirms it, asks after reconnecting whether it was stored, says
@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_browser import CHROMIUM, REPO, browser, context, shown, status, wait_status  # noqa: F401 - fixtures shared with the first browser tests
+from test_browser import CHROMIUM, REPO, browser, page, shown, status, tab, wait_status  # noqa: F401 - fixtures shared with the first browser tests
 
 from v2c_data.review.store import ReviewStore
 from v2c_data.testing import free_port
@@ -66,8 +66,7 @@ def login(ctx, url: str) -> None:
     assert answer.status == 200, answer.text()
 
 
-def open_logged_in(ctx, url: str):
-    page = ctx.new_page()
+def open_logged_in(page, url: str):
     page.goto(url + "/")
     page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
     page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=15_000)
@@ -81,13 +80,13 @@ def stored(root: Path) -> list[dict]:
         return store.to_table().to_pylist()
 
 
-def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and_says_so(served, context):
+def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and_says_so(served, page):
     root, users, port = served
     url = f"http://127.0.0.1:{port}"
     server = start(root, port, users)
     try:
-        login(context, url)
-        page = open_logged_in(context, url)
+        login(page.context, url)
+        open_logged_in(page, url)
         # 1. stopped with the request in flight, then let go: it was stored; the page asks and says so
         clip = shown(page)
         os.kill(server.pid, signal.SIGSTOP)
@@ -117,13 +116,13 @@ def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and
         stop(server)
 
 
-def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, context):
+def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, page):
     root, users, port = served
     url = f"http://127.0.0.1:{port}"
     server = start(root, port, users)
     try:
-        login(context, url)
-        page = open_logged_in(context, url)
+        login(page.context, url)
+        open_logged_in(page, url)
         page.keyboard.press("Enter")
         wait_status(page, "Saved")
         os.kill(server.pid, signal.SIGSTOP)
@@ -133,11 +132,11 @@ def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, 
         wait_status(page, "Not confirmed yet", timeout=30_000)
         pending = page.evaluate("window.v2c.state.pending.id")
         stop(server)
-        context.clear_cookies()  # the login is gone too
+        page.context.clear_cookies()  # the login is gone too
         server = start(root, port, users)
         told = wait_status(page, "log in", timeout=60_000)
         assert "sends it after the login" in told
-        login(context, url)
+        login(page.context, url)
         page.reload()  # the new page finds the kept decision, asks the server, resends it with the same id
         page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
         told = wait_status(page, f"Saved {clip}", timeout=60_000)
