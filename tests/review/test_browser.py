@@ -4,6 +4,7 @@ was stored, and the page for what the annotator saw."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -352,30 +353,103 @@ def test_undo_key_restores_and_names_the_undoer(running_app, page, review_worksp
     assert (row["clip_id"], row["reviewer"], row["status"], row["author"]) == (clip, "hal", "undone", None)
 
 
-def start_server(ws_root: Path, port: int) -> subprocess.Popen:
-    code = f"from v2c_data.review.app import launch; launch({str(ws_root)!r}, port={port})"
+ZYGOTE = r"""
+import json, os, signal, sys
+from v2c_data.review.app import launch  # imported once: each server is a fork of this process
+signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the servers
+for line in sys.stdin:
+    job = json.loads(line)
+    pid = os.fork()
+    if pid == 0:
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+        null = os.open(os.devnull, os.O_RDWR)
+        log = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+        os.dup2(null, 0), os.dup2(null, 1), os.dup2(log, 2)
+        try:
+            launch(job["root"], port=job["port"], auth_file=job["auth_file"])
+        finally:
+            os._exit(1)
+    print(pid, flush=True)
+"""
+
+
+class Forked:
+    """A review server forked from the module's zygote (not this process's child: it is gone once it ends)."""
+
+    def __init__(self, pid: int, log: Path) -> None:
+        self.pid, self.log = pid, log
+
+    def poll(self) -> int | None:
+        try:
+            os.kill(self.pid, 0)
+        except ProcessLookupError:
+            return -signal.SIGKILL
+        with open(f"/proc/{self.pid}/stat") as stat:  # a zombie not reaped yet has ended too
+            return -signal.SIGKILL if stat.read().rsplit(")", 1)[1].split()[0] == "Z" else None
+
+    def wait(self, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        while (code := self.poll()) is None:
+            if time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"review server {self.pid}", timeout)
+            time.sleep(0.05)
+        return code
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def zygote(tmp_path_factory):
+    """Starts review servers as `v2c review` would (a fresh ``launch`` in a new process), for the tests that
+    stop, kill and restart them: a process that imported the review app (Gradio: 4-5 CPU-s) once forks each."""
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-c", ZYGOTE], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    folder = tmp_path_factory.mktemp("servers")
+    started: list[Forked] = []
+
+    def start(root: Path, port: int, auth_file: Path | None = None) -> Forked:
+        log = folder / f"server-{len(started)}.log"
+        proc.stdin.write(json.dumps({"root": str(root), "port": port, "auth_file": auth_file and str(auth_file),
+                                     "log": str(log)}) + "\n")  # fmt: skip
+        proc.stdin.flush()
+        started.append(Forked(int(proc.stdout.readline()), log))
+        return started[-1]
+
+    try:
+        yield start
+    finally:
+        for server in started:
+            server.kill()
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def start_server(zygote, ws_root: Path, port: int, auth_file: Path | None = None, ready: int = 200) -> Forked:
+    """A review server of ``ws_root`` on ``port``, once its API answers (``ready``: 401 under a login)."""
     import httpx
 
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == 200:
-                return proc
+    server = zygote(ws_root, port, auth_file)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and server.poll() is None:
+        try:  # the API is mounted before the page is served
+            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == ready:
+                return server
         except httpx.HTTPError:
             time.sleep(0.2)
-    proc.kill()
-    raise AssertionError(f"review server did not start: {proc.stderr.read().decode()[-2000:]}")
+    server.kill()
+    raise AssertionError(f"review server did not start: {server.log.read_text()[-2000:]}")
 
 
-def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, page, tmp_path):
+def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, page, zygote, tmp_path):
     import shutil
 
     root = tmp_path / "ws"
     shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
     port = free_port()
-    server = start_server(root, port)
+    server = start_server(zygote, root, port)
     try:
         open_page(page, f"http://127.0.0.1:{port}/", reviewer="ida")
         page.evaluate("""() => { window.confirmed = [];
@@ -394,7 +468,7 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, page,
         confirmed = page.evaluate("window.confirmed")
         assert confirmed, "no decision was confirmed before the kill"
         assert "Not confirmed yet: the server did not answer" in status(page)  # the decision is kept
-        server = start_server(root, port)
+        server = start_server(zygote, root, port)
         page.wait_for_function("() => !window.v2c.state.pending && !window.v2c.state.busy", timeout=60_000)
         assert "Saved" in status(page)  # the kept decision: confirmed, or resent with its id
         with ReviewStore(root / "review.sqlite") as store:

@@ -1,4 +1,4 @@
-# ruff: noqa: F811 - the tests take the imported fixtures (browser, tab, page) as arguments
+# ruff: noqa: F811 - the tests take the imported fixtures (browser, tab, page, zygote) as arguments
 """Nothing is lost across a kill and a restart (issue 18 item 7): the review server under --auth, stopped with
 SIGSTOP while a decision is in flight and killed with SIGKILL, restarted on the same port; the page keeps
 the decision with its id until the server confirms it, asks after reconnecting whether it was stored, says
@@ -10,13 +10,20 @@ import json
 import os
 import shutil
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
-from test_browser import CHROMIUM, REPO, browser, page, shown, status, tab, wait_status  # noqa: F401 - fixtures shared with the first browser tests
+from test_browser import (  # noqa: F401 - fixtures shared with the first browser tests
+    CHROMIUM,
+    browser,
+    page,
+    shown,
+    start_server,
+    status,
+    tab,
+    wait_status,
+    zygote,
+)
 
 from v2c_data.review.store import ReviewStore
 from v2c_data.testing import free_port
@@ -27,26 +34,12 @@ pytestmark = [
 ]
 
 
-def start(root: Path, port: int, users: Path) -> subprocess.Popen:
-    code = f"from v2c_data.review.app import launch; launch({str(root)!r}, port={port}, auth_file={str(users)!r})"
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    import httpx
+def start(zygote, root: Path, port: int, users: Path):
+    return start_server(zygote, root, port, auth_file=users, ready=401)  # 401: the API answers, not logged in
 
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:  # 401 (not logged in) is the API answering: it is mounted before the page is served
-            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == 401:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.2)
+
+def stop(proc) -> None:
     proc.kill()
-    raise AssertionError(f"review server did not start: {proc.stderr.read().decode()[-2000:]}")
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
 
 
@@ -80,10 +73,10 @@ def stored(root: Path) -> list[dict]:
         return store.to_table().to_pylist()
 
 
-def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and_says_so(served, page):
+def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and_says_so(served, page, zygote):
     root, users, port = served
     url = f"http://127.0.0.1:{port}"
-    server = start(root, port, users)
+    server = start(zygote, root, port, users)
     try:
         login(page.context, url)
         open_logged_in(page, url)
@@ -106,7 +99,7 @@ def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and
         wait_status(page, "Not confirmed yet", timeout=30_000)
         pending = page.evaluate("window.v2c.state.pending.id")
         stop(server)
-        server = start(root, port, users)  # the same cookie still logs ida in (signed, key in the workspace)
+        server = start(zygote, root, port, users)  # the same cookie still logs ida in (signed, key in the workspace)
         told = wait_status(page, "Sent again after reconnecting", timeout=60_000)
         assert f"Saved {second}" in told
         rows = stored(root)
@@ -116,10 +109,10 @@ def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and
         stop(server)
 
 
-def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, page):
+def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, page, zygote):
     root, users, port = served
     url = f"http://127.0.0.1:{port}"
-    server = start(root, port, users)
+    server = start(zygote, root, port, users)
     try:
         login(page.context, url)
         open_logged_in(page, url)
@@ -133,7 +126,7 @@ def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, 
         pending = page.evaluate("window.v2c.state.pending.id")
         stop(server)
         page.context.clear_cookies()  # the login is gone too
-        server = start(root, port, users)
+        server = start(zygote, root, port, users)
         told = wait_status(page, "log in", timeout=60_000)
         assert "sends it after the login" in told
         login(page.context, url)
