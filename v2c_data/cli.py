@@ -9,10 +9,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import click
-from rich.console import Console
+from v2c_data import _early
 
-from v2c_data.errors import V2CError
+_early.start_early()  # a command's workers' server, before click and rich (v2c_data._early)
+
+import click  # noqa: E402
+from rich.console import Console  # noqa: E402
+
+from v2c_data.errors import V2CError  # noqa: E402
 
 console = Console(stderr=True)
 
@@ -44,11 +48,27 @@ def cli(ctx: click.Context, debug: bool) -> None:
 
 
 def _start_workers(*modules: str) -> None:
-    """Start the local workers' forkserver now, with the worker-side ``modules`` (and this module, which every
-    worker of a ``v2c`` command imports as the script's main) imported in it once (:func:`run.start_forkserver`)."""
+    """Start the local workers' forkserver now, with the worker-side ``modules`` imported in it once
+    (:func:`run.start_forkserver`). The ``v2c`` script is not run again in the server or its workers (see
+    :func:`_as_package_main`); a script that calls :func:`main` is, so this module is preloaded for it."""
     from v2c_data.run import start_forkserver
 
-    start_forkserver([__name__, *modules])
+    main_module = sys.modules.get("__main__")
+    skips_main = getattr(getattr(main_module, "__spec__", None), "name", "").endswith(".__main__")
+    start_forkserver(list(modules) if skips_main else [__name__, *modules])
+
+
+def _as_package_main() -> None:
+    """Spare the workers of a ``v2c`` command the console script: multiprocessing runs a script's ``__main__``
+    again in every new process (the server's workers here: click, rich and this module, ~0.1 s each) unless
+    ``__main__`` is a package's ``__main__`` module, which the console script is in all but name (``python -m
+    v2c_data`` runs the same :func:`main`); so it is given that module's spec. Nothing the workers run lives
+    in the script."""
+    script = sys.modules.get("__main__")
+    if script is not None and getattr(script, "__spec__", None) is None and getattr(script, "main", None) is main:
+        import importlib.util
+
+        script.__spec__ = importlib.util.find_spec("v2c_data.__main__")
 
 
 # ---- v2c env ---------------------------------------------------------------------------------------
@@ -375,9 +395,7 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
     if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
-        motion = ["v2c_data.pipeline.detect_motion"] if options["detector"] == "motion" else []  # models: not preloaded
-        # not scipy.optimize (~0.5 s): tracking solves its small assignment problems without it
-        _start_workers("v2c_data.pipeline.analyse", "v2c_data.video", *motion)
+        _start_workers(*_early.worker_modules("predict", options["detector"]))  # models: not preloaded
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -457,7 +475,7 @@ def _media_height(value: str) -> int | None:
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
     if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
-        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
+        _start_workers(*_early.worker_modules("ingest"))
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
@@ -477,7 +495,7 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
     if kwargs["executor"] == "local":
-        _start_workers("v2c_data.pipeline.keyframes", "v2c_data.video")
+        _start_workers(*_early.worker_modules("keyframes"))
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,
@@ -517,6 +535,8 @@ def doctor_command(workspace: Path, fix_paths: bool) -> None:
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    if argv is None:
+        _as_package_main()
     try:
         cli.main(args=argv, prog_name="v2c", standalone_mode=False)
     except click.exceptions.Abort:
