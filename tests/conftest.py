@@ -71,8 +71,8 @@ SPREAD_FILES = ("tests/test_benchmarks.py",)
 # here counts a tenth of a second per test).
 SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_json"
 UNIT_SECONDS = {
-    "tests/test_run.py": 150, "tests/review/test_browser.py": 60, "tests/review/test_browser_intent.py": 55,
-    "tests/review/test_browser_restart.py": 50, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
+    "tests/test_run.py": 150, "tests/review/test_browser.py": 45, "tests/review/test_browser_intent.py": 35,
+    "tests/review/test_browser_restart.py": 20, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
     "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 42, f"{SMOKE}[bench_loop]": 42,
     "tests/test_evaluate_notebook.py": 40, "tests/test_learn.py": 35, f"{SMOKE}[bench_run]": 32,
     "tests/pipeline/test_predict.py": 30, "tests/review/test_app.py": 25, "tests/test_ssv2.py": 22,
