@@ -4,6 +4,7 @@ was stored, and the page for what the annotator saw."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -40,19 +41,47 @@ def browser():
             chromium.close()
 
 
-@pytest.fixture
-def context(browser):
-    """A fresh browser profile (own localStorage) per test."""
+@pytest.fixture(scope="module")
+def tab(browser):
+    """One browser context and page per test module, which ``page`` clears before each test. A page load in
+    the page's live renderer costs about a third of the CPU of one in a new context or a new page (a new
+    renderer process, the Gradio app's JS compiled again)."""
     ctx = browser.new_context(viewport=VIEWPORT)
     try:
-        yield ctx
+        tab = ctx.new_page()
+        tab.visited = set()  # the origins the page has been on: their storage is cleared before the next test
+        tab.on("framenavigated", lambda frame: tab.visited.add("/".join(frame.url.split("/")[:3])))
+        yield tab
     finally:
         ctx.close()
 
 
-def open_page(context, url: str, reviewer: str | None = "ana", path: str = ""):
+@pytest.fixture
+def page(tab):
+    """The module's page as a fresh browser profile has it: on about:blank, no cookies, no localStorage or
+    sessionStorage, no permissions granted, 1280x720, the mouse at 0,0 (checked before the test starts). A
+    test that needs a second profile (a second reviewer) opens a context of its own."""
+    ctx = tab.context
+    if tab.url.startswith("http"):  # sessionStorage belongs to the tab: cleared from its page (no test leaves two)
+        tab.evaluate("sessionStorage.clear()")
+    tab.goto("about:blank")  # the last test's page is gone, its scripts with it, before its storage is cleared
+    cdp = ctx.new_cdp_session(tab)
+    try:
+        for site in sorted(o for o in tab.visited if o.startswith("http")):  # localStorage, IndexedDB, caches
+            cdp.send("Storage.clearDataForOrigin", {"origin": site, "storageTypes": "all"})
+    finally:
+        cdp.detach()
+    tab.visited.clear()
+    ctx.clear_cookies()
+    ctx.clear_permissions()
+    tab.set_viewport_size(VIEWPORT)
+    tab.mouse.move(0, 0)
+    assert ctx.storage_state() == {"cookies": [], "origins": []}
+    return tab
+
+
+def open_page(page, url: str, reviewer: str | None = "ana", path: str = ""):
     """Load the page; type the reviewer name (focus starts in the empty name field) and Esc to the clip."""
-    page = context.new_page()
     page.goto(url.rstrip("/") + "/" + path)
     page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
     if reviewer and page.evaluate("document.activeElement.id") == "v2c-reviewer":
@@ -102,8 +131,8 @@ def in_viewport(page, selector: str) -> dict:
     return box
 
 
-def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, context, tmp_path):
-    page = open_page(context, running_app[0])
+def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, page, tmp_path):
+    open_page(page, running_app[0])
     page.wait_for_function("() => document.getElementById('v2c-video').readyState >= 2", timeout=15_000)
     assert in_viewport(page, "#v2c-video")["width"] >= 480
     for selector in ["#v2c-predicted", "#v2c-label", "#v2c-object", "#v2c-preposition", "#v2c-target",
@@ -122,8 +151,8 @@ def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, cont
     page.screenshot(path=str(tmp_path / "review-1280x720.png"))
 
 
-def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, context):
-    page = open_page(context, running_app[0])
+def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, page):
+    open_page(page, running_app[0])
     clip = shown(page)
     page.keyboard.press("o")
     page.keyboard.press("Control+a")
@@ -140,8 +169,8 @@ def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, context):
     assert page.evaluate("['', document.activeElement.value].includes(String(getSelection()))")
 
 
-def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     first = shown(page)
     for _ in range(5):
@@ -156,8 +185,8 @@ def test_burst_enter_stores_each_clip_once_with_its_own_base_revision(running_ap
         assert "ignored: still waiting for the server" in page.evaluate("window.v2c.statusLog.join(' | ')")
 
 
-def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("f")
@@ -178,8 +207,8 @@ def test_flag_note_then_enter_enter_flags_only_the_clip_in_view(running_app, con
     ("<img src=x onerror=alert(1)>", "has '<', '=', '(', '1', ')': use letters, spaces, hyphens"),
     ("<b>cup</b>", "has '<', '>', '/': use letters, spaces, hyphens"),
 ])  # fmt: skip
-def test_junk_names_are_refused_visibly(running_app, context, review_workspace, name, shown_error):
-    page = open_page(context, running_app[0])
+def test_junk_names_are_refused_visibly(running_app, page, review_workspace, name, shown_error):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("o")
@@ -193,8 +222,8 @@ def test_junk_names_are_refused_visibly(running_app, context, review_workspace, 
     assert not page.evaluate("window.alerted === true")
 
 
-def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     start = head(review_workspace)
     clip = shown(page)
     page.keyboard.press("2")  # pick
@@ -211,9 +240,9 @@ def test_a_new_name_needs_a_visible_confirmation_and_is_recorded_as_new(running_
     assert [(r["clip_id"], r["command"], r["new_names"]) for r in rows] == [(clip, "pick zorblat", "zorblat")]
 
 
-def test_excluded_clips_only_on_purpose(running_app, context, review_workspace):
+def test_excluded_clips_only_on_purpose(running_app, page, review_workspace):
     excluded = {c["clip_id"] for c in review_workspace.load_clips().to_pylist() if c["split"] == "excluded"}
-    page = open_page(context, running_app[0])
+    open_page(page, running_app[0])
     page.wait_for_selector("#v2c-queue tbody tr")
     listed = set(page.locator("#v2c-queue tbody tr").evaluate_all("rows => rows.map(r => r.dataset.clip)"))
     assert listed and not listed & excluded and shown(page) not in excluded
@@ -235,8 +264,8 @@ def test_excluded_clips_only_on_purpose(running_app, context, review_workspace):
     assert [r["clip_id"] for r in journal(review_workspace, start)] == [clip]
 
 
-def test_reload_keeps_the_place_and_the_reviewer(running_app, context):
-    page = open_page(context, running_app[0], reviewer="gil")
+def test_reload_keeps_the_place_and_the_reviewer(running_app, page):
+    open_page(page, running_app[0], reviewer="gil")
     page.keyboard.press("j")
     page.wait_for_function("() => !window.v2c.state.busy && location.search.startsWith('?clip=')")
     page.keyboard.press("j")
@@ -248,11 +277,11 @@ def test_reload_keeps_the_place_and_the_reviewer(running_app, context):
     assert shown(page) == clip and page.locator("#v2c-reviewer").input_value() == "gil"
 
 
-def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, browser, review_workspace):
-    contexts = [browser.new_context(viewport=VIEWPORT) for _ in range(2)]
+def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, browser, page, review_workspace):
+    other = browser.new_context(viewport=VIEWPORT)  # ben's own profile (the reviewer name is kept in it)
     try:
-        ana = open_page(contexts[0], running_app[0], reviewer="ana2")
-        ben = open_page(contexts[1], running_app[0], reviewer="ben2")
+        ana = open_page(page, running_app[0], reviewer="ana2")
+        ben = open_page(other.new_page(), running_app[0], reviewer="ben2")
         assert shown(ana) != shown(ben)  # two reviewers do not start on the same clip
         clip = shown(ana)
         ben.goto(running_app[0] + f"?clip={clip}")
@@ -278,12 +307,11 @@ def test_two_reviewers_start_apart_and_a_conflict_is_shown_to_both(running_app, 
         wait_idle(ana)
         assert shown(ana) == clip and ana.locator("#v2c-where").inner_text() == "1 of 1 in this queue"
     finally:
-        for ctx in contexts:
-            ctx.close()
+        other.close()
 
 
-def test_export_on_an_existing_name_asks_before_replacing(running_app, context, review_workspace):
-    page = open_page(context, running_app[0])
+def test_export_on_an_existing_name_asks_before_replacing(running_app, page, review_workspace):
+    open_page(page, running_app[0])
     page.keyboard.press("/")
     for _ in range(6):
         page.keyboard.press("Tab")
@@ -313,8 +341,8 @@ def test_export_on_an_existing_name_asks_before_replacing(running_app, context, 
     assert manifest.stat().st_mtime_ns != before
 
 
-def test_undo_key_restores_and_names_the_undoer(running_app, context, review_workspace):
-    page = open_page(context, running_app[0], reviewer="hal")
+def test_undo_key_restores_and_names_the_undoer(running_app, page, review_workspace):
+    open_page(page, running_app[0], reviewer="hal")
     clip = shown(page)
     page.keyboard.press("r")
     wait_status(page, f"Saved {clip}: rejected")
@@ -325,32 +353,105 @@ def test_undo_key_restores_and_names_the_undoer(running_app, context, review_wor
     assert (row["clip_id"], row["reviewer"], row["status"], row["author"]) == (clip, "hal", "undone", None)
 
 
-def start_server(ws_root: Path, port: int) -> subprocess.Popen:
-    code = f"from v2c_data.review.app import launch; launch({str(ws_root)!r}, port={port})"
+ZYGOTE = r"""
+import json, os, signal, sys
+from v2c_data.review.app import launch  # imported once: each server is a fork of this process
+signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the servers
+for line in sys.stdin:
+    job = json.loads(line)
+    pid = os.fork()
+    if pid == 0:
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+        null = os.open(os.devnull, os.O_RDWR)
+        log = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+        os.dup2(null, 0), os.dup2(null, 1), os.dup2(log, 2)
+        try:
+            launch(job["root"], port=job["port"], auth_file=job["auth_file"])
+        finally:
+            os._exit(1)
+    print(pid, flush=True)
+"""
+
+
+class Forked:
+    """A review server forked from the module's zygote (not this process's child: it is gone once it ends)."""
+
+    def __init__(self, pid: int, log: Path) -> None:
+        self.pid, self.log = pid, log
+
+    def poll(self) -> int | None:
+        try:
+            os.kill(self.pid, 0)
+        except ProcessLookupError:
+            return -signal.SIGKILL
+        with open(f"/proc/{self.pid}/stat") as stat:  # a zombie not reaped yet has ended too
+            return -signal.SIGKILL if stat.read().rsplit(")", 1)[1].split()[0] == "Z" else None
+
+    def wait(self, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        while (code := self.poll()) is None:
+            if time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"review server {self.pid}", timeout)
+            time.sleep(0.05)
+        return code
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def zygote(tmp_path_factory):
+    """Starts review servers as `v2c review` would (a fresh ``launch`` in a new process), for the tests that
+    stop, kill and restart them: a process that imported the review app (Gradio: 4-5 CPU-s) once forks each."""
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-c", ZYGOTE], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    folder = tmp_path_factory.mktemp("servers")
+    started: list[Forked] = []
+
+    def start(root: Path, port: int, auth_file: Path | None = None) -> Forked:
+        log = folder / f"server-{len(started)}.log"
+        proc.stdin.write(json.dumps({"root": str(root), "port": port, "auth_file": auth_file and str(auth_file),
+                                     "log": str(log)}) + "\n")  # fmt: skip
+        proc.stdin.flush()
+        started.append(Forked(int(proc.stdout.readline()), log))
+        return started[-1]
+
+    try:
+        yield start
+    finally:
+        for server in started:
+            server.kill()
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def start_server(zygote, ws_root: Path, port: int, auth_file: Path | None = None, ready: int = 200) -> Forked:
+    """A review server of ``ws_root`` on ``port``, once its API answers (``ready``: 401 under a login)."""
     import httpx
 
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == 200:
-                return proc
+    server = zygote(ws_root, port, auth_file)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and server.poll() is None:
+        try:  # the API is mounted before the page is served
+            if httpx.get(f"http://127.0.0.1:{port}/v2c/api/ping", timeout=1).status_code == ready:
+                return server
         except httpx.HTTPError:
             time.sleep(0.2)
-    proc.kill()
-    raise AssertionError(f"review server did not start: {proc.stderr.read().decode()[-2000:]}")
+    server.kill()
+    raise AssertionError(f"review server did not start: {server.log.read_text()[-2000:]}")
 
 
-def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, context, tmp_path):
+def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, page, zygote, tmp_path):
     import shutil
 
     root = tmp_path / "ws"
     shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
     port = free_port()
-    server = start_server(root, port)
+    server = start_server(zygote, root, port)
     try:
-        page = open_page(context, f"http://127.0.0.1:{port}/", reviewer="ida")
+        open_page(page, f"http://127.0.0.1:{port}/", reviewer="ida")
         page.evaluate("""() => { window.confirmed = [];
             new MutationObserver(() => { const t = document.getElementById('v2c-status').innerText;
               const m = t.match(/^Saved (\\S+): .*\\(revision (\\d+)\\)/);
@@ -367,7 +468,7 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
         confirmed = page.evaluate("window.confirmed")
         assert confirmed, "no decision was confirmed before the kill"
         assert "Not confirmed yet: the server did not answer" in status(page)  # the decision is kept
-        server = start_server(root, port)
+        server = start_server(zygote, root, port)
         page.wait_for_function("() => !window.v2c.state.pending && !window.v2c.state.busy", timeout=60_000)
         assert "Saved" in status(page)  # the kept decision: confirmed, or resent with its id
         with ReviewStore(root / "review.sqlite") as store:
@@ -385,8 +486,8 @@ def test_kill_9_mid_burst_keeps_every_confirmed_decision(review_workspace, conte
         server.wait(timeout=10)
 
 
-def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, context):
-    page = open_page(context, running_app[0], reviewer=None, path="?clip=ssv2:404404")
+def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, page):
+    open_page(page, running_app[0], reviewer=None, path="?clip=ssv2:404404")
     text = wait_status(page, "Refused: clip 'ssv2:404404' is not in this workspace")
     assert page.locator("#v2c-status.error").is_visible() and "pick one from the queue" in text
     assert shown(page).startswith("ssv2:") and shown(page) != "ssv2:404404"
