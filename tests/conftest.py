@@ -79,7 +79,7 @@ SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_js
 UNIT_SECONDS = {
     "tests/test_run.py": 150, "tests/review/test_browser.py": 45, "tests/review/test_browser_intent.py": 35,
     "tests/review/test_browser_restart.py": 20, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
-    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 30, f"{SMOKE}[bench_loop]": 42,
+    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 30, f"{SMOKE}[bench_loop]": 30,
     "tests/test_evaluate_notebook.py": 30, "tests/test_learn.py": 25, f"{SMOKE}[bench_run]": 32,
     "tests/pipeline/test_predict.py": 30, "tests/review/test_app.py": 25, "tests/test_ssv2.py": 22,
     "tests/pipeline/test_keyframes.py": 20, f"{SMOKE}[bench_action]": 18, "tests/test_notebooks.py": 15,
