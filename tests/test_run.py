@@ -29,7 +29,7 @@ from v2c_data.run import (
     map_items,
     ray_resources,
 )
-from v2c_data.testing import CountingModel, crash_always, crash_once, worker_siblings
+from v2c_data.testing import CountingModel, crash_always, crash_once, touch, worker_siblings
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
@@ -121,6 +121,22 @@ def test_a_local_pool_starts_no_more_workers_than_tasks_forked_with_the_preloade
     assert preloaded or not fresh  # a forkserver an earlier test of this process started keeps its modules
     got = dict(map_guarded(worker_siblings, [()] * 3, jobs=2, timeout_s=60))
     assert sorted(got) == [0, 1, 2] and all(count <= 2 for count, _ in got.values())
+
+
+def test_a_free_worker_has_its_next_task_while_the_caller_handles_a_result(tmp_path):
+    """Issue 22: a worker gets its next clip before the caller writes the last one's result, not after (it sat
+    idle while predict wrote rows and crops). The caller holds result 0 here; task 1 starts all the same."""
+    from v2c_data.run import map_guarded
+
+    markers = [str(tmp_path / f"started-{i}") for i in range(3)]
+    results = map_guarded(touch, [(m,) for m in markers], jobs=1, timeout_s=60)
+    assert next(results) == (0, markers[0])
+    for _ in range(600):  # up to a minute for the worker to start task 1
+        if Path(markers[1]).exists():
+            break
+        time.sleep(0.1)
+    assert Path(markers[1]).exists(), "the worker got no task while the caller held a result"
+    assert list(results) == [(1, markers[1]), (2, markers[2])]
 
 
 def test_model_stage_is_loaded_once_and_sees_only_successes(kind):

@@ -370,19 +370,25 @@ def map_guarded(
     crashes = [0] * len(tasks)
     workers: list[_Worker] = []
     failed_starts = 0
+
+    def dispatch() -> None:
+        for worker in workers:
+            if worker.ready and worker.task is None and pending:
+                worker.task = pending.pop()
+                worker.conn.send((fn, tasks[worker.task]))
+                worker.deadline = time.monotonic() + timeout_s if timeout_s is not None else float("inf")
+
     try:
         while pending or any(w.task is not None for w in workers):
             idle = sum(w.task is None for w in workers)  # starting or ready for a task
             while pending and len(workers) < max(1, jobs) and idle < len(pending):  # no more workers than tasks
                 workers.append(_Worker(context))
                 idle += 1
-            for worker in workers:
-                if worker.ready and worker.task is None and pending:
-                    worker.task = pending.pop()
-                    worker.conn.send((fn, tasks[worker.task]))
-                    worker.deadline = time.monotonic() + timeout_s if timeout_s is not None else float("inf")
+            dispatch()
             wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()
             ready = wait([w.conn for w in workers], timeout=_wait_timeout(wait_s))
+            finished: list[tuple[int, object, bool]] = []  # (index, result or error message, is it one), handed
+            # to the caller once the free workers have their next task; an error message is classified then
             for worker in list(workers):
                 if worker.conn in ready:
                     try:
@@ -404,17 +410,22 @@ def map_guarded(
                             if crashes[index] <= CRASH_RETRIES:
                                 pending.append(index)
                             else:
-                                yield index, WorkerCrashed(f"{_what(tasks[index])}: worker process died")
+                                died = WorkerCrashed(f"{_what(tasks[index])}: worker process died")
+                                finished.append((index, died, False))
                         continue
                     if message[0] == "ok":
-                        yield index, message[1]
+                        finished.append((index, message[1], False))
                     else:
-                        yield index, _checked(tasks[index], message[1], message[2])
+                        finished.append((index, message, True))
                 elif worker.task is not None and time.monotonic() >= worker.deadline:
                     index = worker.task
                     worker.kill()
                     workers.remove(worker)
-                    yield index, TaskTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
+                    timed_out = TaskTimeout(f"{_what(tasks[index])}: no result after {timeout_s:g} s (worker killed)")
+                    finished.append((index, timed_out, False))
+            dispatch()  # a free worker computes its next task while the caller handles these results
+            for index, outcome, is_error in finished:  # a bug raises only after the results before it
+                yield index, _checked(tasks[index], outcome[1], outcome[2]) if is_error else outcome
     except BaseException:  # Ctrl+C, a bug, or the caller stopped early: busy workers are not waited for
         for worker in workers:
             worker.kill()

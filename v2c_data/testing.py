@@ -87,6 +87,12 @@ def crash_once(marker: str, value: object) -> object:
     return value
 
 
+def touch(path: str) -> str:
+    """Create ``path`` (a task that says it started) and return it."""
+    Path(path).touch()
+    return path
+
+
 def worker_siblings(_: object = None) -> tuple[int, bool]:
     """In a local worker: how many processes its parent (the forkserver) has running now, this one included,
     and whether this process had ``v2c_data.pipeline.analyse`` imported before its task came (forked with it).
