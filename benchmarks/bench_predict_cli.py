@@ -45,7 +45,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
-from bench_ingest import fresh_decode, make_clip  # noqa: E402
+from bench_ingest import compile_v2c, fresh_decode, make_clip  # noqa: E402
 
 from v2c_data import video  # noqa: E402
 from v2c_data.pipeline.detect_motion import MotionDetector  # noqa: E402
@@ -135,16 +135,6 @@ def phone_clip(path: Path, seconds: float) -> Path:
     """A portrait phone clip: 1920x1080 stored, 90-degree display matrix (1080x1920 upright), 30 fps H.264 + AAC."""
     frames = make_clip(int(round(30 * seconds)), 1080, 1920, seed=3)
     return video.encode_video(path, frames, fps=30, rotation=90, audio=True)
-
-
-def compile_v2c() -> None:
-    """Write the bytecode of v2c's modules (``__pycache__``, as ``pip install`` does): a fresh ``v2c`` then loads
-    it, as an installed v2c does, instead of compiling every module it imports."""
-    import compileall
-
-    import v2c_data
-
-    compileall.compile_dir(str(Path(v2c_data.__file__).parent), quiet=1)
 
 
 def motion_ms_per_frame(videos: list[Path]) -> float:
