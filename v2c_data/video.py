@@ -205,11 +205,13 @@ _CONVERTERS = threading.local()
 def _reformat(frame: av.VideoFrame, **options) -> av.VideoFrame:
     """``frame.reformat(**options)`` with this thread's one converter, whose swscale context is kept from one
     frame to the next of the same size and format (``VideoFrame.reformat`` builds a new one per frame: ~40% of
-    the conversion of a 426x240 frame). Same pixels."""
+    the conversion of a 426x240 frame), on this thread only: PyAV's default (``threads=0``) lets swscale
+    split every frame over the machine's cores, which costs about twice the CPU for a 426x240 frame (and no
+    wall time saved even at 1080p here); the workers keep every core busy anyway. Same pixels."""
     converter = getattr(_CONVERTERS, "converter", None)
     if converter is None:
         converter = _CONVERTERS.converter = av.video.reformatter.VideoReformatter()
-    return converter.reformat(frame, **options)
+    return converter.reformat(frame, threads=1, **options)
 
 
 def frame_bgr_sized(
@@ -286,6 +288,8 @@ class VideoReader:
         self.stream = self._container.streams.video[0]
         if threads:
             self.stream.thread_type = "AUTO"
+        else:  # one thread: FFmpeg's default (0, "auto") starts a pool of slice threads for every file opened
+            self.stream.codec_context.thread_count = 1
         rate = self.stream.average_rate or self.stream.guessed_rate or self.stream.base_rate
         self.fps = float(rate) if rate else 0.0
         if not (np.isfinite(self.fps) and 0 < self.fps <= 1000):
