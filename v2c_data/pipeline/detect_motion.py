@@ -24,6 +24,7 @@ hand-object detector in cluttered scenes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -82,7 +83,10 @@ class MotionDetector:
         statics = self._static_boxes(background, min_area, ends)
         requested = [int(i) for i in np.asarray(frame_indices, dtype=np.int64)]
         visited = sorted(set(requested) | (set(range(len(frames))) if statics else set()))
-        moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends) for i in visited}
+        # the per-pixel tests as ranges around the background and the end frames (OpenCV's inRange: one call)
+        still = _within(background, math.floor(self.diff_threshold))  # |frame - background| <= threshold
+        like_ends = [_within(end, math.ceil(self.diff_threshold) - 1) for end in ends]  # |frame - end| < threshold
+        moving_at = {i: self._frame_boxes(frames[i], still, min_area, like_ends) for i in visited}
         reach = self.reach_px * grid.scale
         reached = [s for s in statics if any(_near(s, box, reach) for m in moving_at.values() for box, _ in m)]
         at, boxes, kinds = [], [], []  # one Tracks for the clip (not one per frame, merged)
@@ -97,31 +101,37 @@ class MotionDetector:
         xyxy = np.asarray(boxes, np.float64)
         return Tracks.from_boxes(at, xyxy * grid.back if grid.scaled else xyxy, kinds)
 
-    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
+    def _frame_boxes(self, frame: np.ndarray, still: tuple | None, min_area: float, like_ends: list) -> list:
+        """The frame's moving regions: pixels whose difference to the background (max over B, G, R) is over
+        the threshold (``still``: :func:`_within` the background), opened and closed, as boxes and kinds."""
         import cv2
 
-        threshold = self.diff_threshold
-        diff = _channel_max(cv2.absdiff(frame, background))
-        mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
+        if still is None:  # a negative threshold: every pixel differs
+            foreground = np.ones(frame.shape[:2], np.uint8)
+        else:
+            foreground = (cv2.inRange(frame, *still) == 0).view(np.uint8)
+        mask = cv2.morphologyEx(foreground, cv2.MORPH_OPEN, _KERNEL3)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
         count, labels, stats, (ox, oy) = _components_in_box(mask)
+        if count <= 1:
+            return []
         height, width = mask.shape
         rows = []
-        large = np.flatnonzero(stats[1:count, 4] >= min_area) + 1 if count > 1 else ()  # most are specks
-        for label, (x, y, w, h, _) in zip(large, stats[large].tolist() if len(large) else (), strict=True):
+        for label, (x, y, w, h, area) in enumerate(stats[1:count].tolist(), start=1):
+            if area < min_area:  # most are specks
+                continue
             x, y = x + ox, y + oy
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
             # the region's box: every test below is per pixel, so it is computed there only (same values)
             window = (slice(y, y + h), slice(x, x + w))
             region = labels[y - oy : y - oy + h, x - ox : x - ox + w] == label
-            if _is_ghost(region, _same_as_ends(frame, ends, window, threshold)):
+            if _is_ghost(region, area, _same_as_ends(frame, like_ends, window)):
                 continue
             if not at_edge:
                 rows.append(((x, y, x + w, y + h), "object"))
                 continue
             region_skin = cv2.inRange(cv2.cvtColor(frame[window], cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
-            hand = region & region_skin
-            hx1, hy1, hx2, hy2 = _box(hand if hand.any() else region)
+            hx1, hy1, hx2, hy2 = _box(region & region_skin, region)
             rows.append(((hx1 + x, hy1 + y, hx2 + x, hy2 + y), "hand"))
             # the rest of the region, opened: on its box padded by the kernel's reach, as on the whole frame
             px1, py1, px2, py2 = max(x - 2, 0), max(y - 2, 0), min(x + w + 2, width), min(y + h + 2, height)
@@ -129,14 +139,15 @@ class MotionDetector:
             rest[y - py1 : y - py1 + h, x - px1 : x - px1 + w] = region & ~region_skin
             rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _KERNEL5)
             sub_count, sub_labels, sub_stats, _ = _components(rest)
-            large_subs = np.flatnonzero(sub_stats[1:sub_count, 4] >= min_area) + 1
-            for sub, (sx, sy, sw, sh, _) in zip(large_subs, sub_stats[large_subs].tolist(), strict=True):
+            for sub, (sx, sy, sw, sh, sub_area) in enumerate(sub_stats[1:sub_count].tolist(), start=1):
+                if sub_area < min_area:
+                    continue
                 sub_labels_box = sub_labels[sy : sy + sh, sx : sx + sw] == sub
                 sx, sy = sx + px1, sy + py1
                 if sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height:  # touches the frame's edge
                     continue
                 sub_window = (slice(sy, sy + sh), slice(sx, sx + sw))
-                if not _is_ghost(sub_labels_box, _same_as_ends(frame, ends, sub_window, threshold)):
+                if not _is_ghost(sub_labels_box, sub_area, _same_as_ends(frame, like_ends, sub_window)):
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
@@ -303,7 +314,7 @@ def _components(mask: np.ndarray):
     """``connectedComponentsWithStats`` (8-connected) with 16-bit labels where they fit (~5x faster here)."""
     import cv2
 
-    fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
+    fits = mask.size // 4 < 65535  # an 8-connected image has at most ~H W / 4 components; 65535: uint16's max
     return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
 
 
@@ -322,29 +333,53 @@ def _components_in_box(mask: np.ndarray):
     return count, labels, stats, (ox, oy)
 
 
-def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int) -> np.ndarray:
-    """Pixels of ``frame[window]`` that look like both end frames there: the larger of the two end
-    differences (max over B, G, R) is under ``threshold``."""
+def _within(image: np.ndarray, distance: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(low, high)`` for ``cv2.inRange``: the pixels ``p`` with ``|p - image| <= distance`` in every channel
+    (``image -+ distance``, saturated at 0 and 255, which changes no answer for uint8 pixels); None when no
+    pixel is (a negative distance)."""
     import cv2
 
+    if distance < 0:
+        return None
+    distance = min(int(distance), 255)
+    scalar = (distance,) * 4
+    return cv2.subtract(image, scalar), cv2.add(image, scalar)
+
+
+def _same_as_ends(frame: np.ndarray, like_ends: list, window: tuple) -> np.ndarray | None:
+    """Pixels of ``frame[window]`` that look like both end frames there, (h, w) uint8 (255 where they do): the
+    larger of the two end differences (max over B, G, R) is under the threshold (``like_ends``: :func:`_within`
+    each end frame). None when no pixel can (a threshold of 0 or less)."""
+    import cv2
+
+    if like_ends[0] is None:
+        return None
     part = frame[window]
-    # max over both ends and B, G, R in any order: the larger difference per channel first, one channel max
-    return _channel_max(cv2.max(*(cv2.absdiff(part, end[window]) for end in ends))) < threshold
+    (low_a, high_a), (low_b, high_b) = like_ends
+    return cv2.inRange(part, low_a[window], high_a[window]) & cv2.inRange(part, low_b[window], high_b[window])
 
 
-def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:
-    """A region that looks like the first and the last frame there is background the median got wrong
-    (an arm that rested there half the clip), not something present now."""
-    return np.count_nonzero(same_as_ends & region) / np.count_nonzero(region) > 0.8  # their mean, exactly
+def _is_ghost(region: np.ndarray, area: int, same_as_ends: np.ndarray | None) -> bool:
+    """A region (bool mask on its box, ``area`` pixels set) that looks like the first and the last frame there
+    is background the median got wrong (an arm that rested there half the clip), not something present now."""
+    if same_as_ends is None:
+        return False
+    return np.count_nonzero(same_as_ends & region) / area > 0.8  # their mean, exactly
 
 
 def _odd(value: int) -> int:
     return max(3, min(255, value | 1))
 
 
-def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
-    ys, xs = np.nonzero(mask)
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+def _box(mask: np.ndarray, otherwise: np.ndarray | None = None) -> tuple[int, int, int, int]:
+    """``(x1, y1, x2, y2)`` of the nonzero pixels of the 2-D bool or uint8 ``mask`` (exclusive ends), or of
+    ``otherwise``'s when ``mask`` has none (OpenCV's bounding rectangle of a mask: no index arrays)."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    if not w and otherwise is not None:
+        x, y, w, h = cv2.boundingRect(otherwise.view(np.uint8))
+    return x, y, x + w, y + h
 
 
 def _near(a: tuple, b: tuple, margin: int) -> bool:
