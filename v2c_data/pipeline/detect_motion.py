@@ -66,17 +66,28 @@ class MotionDetector:
     def settings(self) -> dict:
         return asdict(self)
 
+    def detection_size(self, height: int, width: int) -> tuple[int, int] | None:
+        """``(width, height)`` this detector works at for frames of ``height`` x ``width`` (area-downscaled to
+        it), or None: at their own size. A caller that decodes may hand the frames downscaled to it as
+        ``frames.downscaled`` (``v2c_data.pipeline.analyse.FrameList``)."""
+        grid = _Grid.of(height, width, self.detect_size)
+        return grid.size if grid.scaled else None
+
     def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
-        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
+        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR: an array, or a sequence of
+        (H, W, 3) arrays, whose ``downscaled`` attribute, when set, holds them at :meth:`detection_size`."""
 
         if frames is None or len(frames) == 0:
             return Tracks.empty()
-        frames = np.asarray(frames)
-        height, width = frames.shape[1:3]
+        height, width = frames[0].shape[:2]
         grid = _Grid.of(height, width, self.detect_size)
         if grid.scaled:
-            frames = _downscaled(frames, grid.size)
+            ready = getattr(frames, "downscaled", None)
+            ready_ok = ready is not None and len(ready) == len(frames) and ready.shape[2:0:-1] == grid.size
+            frames = ready if ready_ok else _downscaled(frames, grid.size)
             height, width = frames.shape[1:3]
+        else:
+            frames = np.asarray(frames)
         background = median_frame(frames)
         min_area = self.min_area_frac * height * width
         ends = (frames[0], frames[-1])
@@ -198,9 +209,16 @@ class _Grid:
 def _downscaled(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Every frame area-downscaled to ``size`` (width, height). By whole factors (240 px frames at 120 px) each
     output pixel is the mean of its block, which never spans two frames: the clip is then resized as one tall
-    image (one call, the same pixels as frame by frame)."""
+    image (one call, the same pixels as frame by frame). ``frames``: an array, or a sequence of frames (each
+    resized)."""
     import cv2
 
+    if not isinstance(frames, np.ndarray):
+        first = np.asarray(frames[0])
+        out = np.empty((len(frames), size[1], size[0], *first.shape[2:]), first.dtype)
+        for position, frame in enumerate(frames):
+            cv2.resize(np.asarray(frame), size, dst=out[position], interpolation=cv2.INTER_AREA)
+        return out
     count, height, width = frames.shape[:3]
     if height % size[1] == 0 and width % size[0] == 0:
         tall = frames.reshape(count * height, width, *frames.shape[3:])
