@@ -26,9 +26,8 @@ import os
 import tempfile
 from pathlib import Path
 
-import gradio as gr
-
 from v2c_data.errors import V2CError
+from v2c_data.review._gradio import gr  # Gradio without its stub rewriting at import (see there)
 from v2c_data.review.api import (  # noqa: F401 - re-exported: the names the app's callers know
     API,
     DECISION_KINDS,
