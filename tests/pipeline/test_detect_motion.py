@@ -110,6 +110,7 @@ def test_a_clip_downscaled_as_one_tall_image_has_the_pixels_of_frame_by_frame():
     for size in ((213, 120), (142, 80), (200, 113)):  # whole factors (one call) and not (frame by frame)
         expected = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         assert np.array_equal(_downscaled(frames, size), expected)
+        assert np.array_equal(_downscaled(list(frames), size), expected)  # a sequence of frames: each resized
 
 
 def test_components_labelled_in_the_box_of_the_mask_are_the_whole_masks_in_the_same_order():
@@ -149,3 +150,39 @@ def test_median_background_matches_numpy_for_every_count_of_frames():
         if count % 2:
             frames = np.where(frames < 128, 0, 255).astype(np.uint8)  # many ties with the padding's values
         assert np.array_equal(median_frame(frames), np.median(frames, axis=0).astype(np.uint8)), count
+
+
+def test_opened_and_closed_in_three_passes_is_morphology_open_then_close():
+    """Erode 3, dilate 7, erode 5 == open 3 x 3 then close 5 x 5 (OpenCV's default borders), on random masks
+    of every shape from 1 px wide up, blobs touching the edges included."""
+    from v2c_data.pipeline.detect_motion import _opened_closed
+
+    rng = np.random.default_rng(11)
+    kernel3, kernel5 = np.ones((3, 3), np.uint8), np.ones((5, 5), np.uint8)
+    for trial in range(400):
+        height, width = rng.integers(1, 50, 2)
+        mask = (rng.random((height, width)) < rng.choice([0.05, 0.3, 0.6, 0.9])).astype(np.uint8)
+        if trial % 4 == 0:
+            mask[: rng.integers(0, height + 1), : rng.integers(0, width + 1)] = 1  # a block at the corner
+        expected = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel3), cv2.MORPH_CLOSE, kernel5)
+        assert np.array_equal(_opened_closed(mask), expected), (trial, height, width)
+
+
+def test_frames_handed_over_downscaled_give_the_boxes_of_the_array():
+    """``v2c predict`` hands the detector its frames as a FrameList with ``downscaled`` made while decoding:
+    the same boxes as the stacked array (which the detector downscales itself), and as a FrameList without."""
+    from v2c_data.pipeline.analyse import FrameList
+
+    frames = np.stack([cv2.resize(f, (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST) for f in scene(static=True)])
+    detector = MotionDetector()
+    size = detector.detection_size(*frames.shape[1:3])
+    assert size == (W, H) and detector.detection_size(H, W) is None  # 240 px: downscaled to 120; 120 px: not
+    listed = FrameList(list(frames))
+    listed.downscaled = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+    expected = detector.detect(frames, np.arange(len(frames)), "c")
+    assert len(expected) > 0
+    for given in (listed, FrameList(list(frames))):  # with its downscaled frames, and without
+        got = detector.detect(given, np.arange(len(frames)), "c")
+        assert got.frame_index.tolist() == expected.frame_index.tolist()
+        assert np.array_equal(got.xyxy, expected.xyxy) and got.kind.tolist() == expected.kind.tolist()
+    assert np.array_equal(np.asarray(listed), frames) and listed.shape == frames.shape

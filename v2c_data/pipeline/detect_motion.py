@@ -121,8 +121,7 @@ class MotionDetector:
             foreground = np.ones(frame.shape[:2], np.uint8)
         else:
             foreground = (cv2.inRange(frame, *still) == 0).view(np.uint8)
-        mask = cv2.morphologyEx(foreground, cv2.MORPH_OPEN, _KERNEL3)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
+        mask = _opened_closed(foreground)
         count, labels, stats, (ox, oy) = _components_in_box(mask)
         if count <= 1:
             return []
@@ -179,6 +178,7 @@ class MotionDetector:
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 _KERNEL5 = np.ones((5, 5), np.uint8)
+_KERNEL7 = np.ones((7, 7), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -204,6 +204,15 @@ class _Grid:
         scale = detect_size / short
         size = (max(1, round(width * scale)), max(1, round(height * scale)))
         return _Grid(size, scale, np.array([width / size[0], height / size[1]] * 2))
+
+
+def _opened_closed(mask: np.ndarray) -> np.ndarray:
+    """``mask`` opened by 3 x 3 and then closed by 5 x 5 (``cv2.morphologyEx``, default borders), in three
+    passes instead of four: erode 3, dilate 3, dilate 5, erode 5, where the two dilations are one by 7 x 7
+    (flat rectangles: 3 (+) 5 = 7; within the image's rectangle the same at its edges, which count as absent)."""
+    import cv2
+
+    return cv2.erode(cv2.dilate(cv2.erode(mask, _KERNEL3), _KERNEL7), _KERNEL5)
 
 
 def _downscaled(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
