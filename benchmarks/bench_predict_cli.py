@@ -11,10 +11,10 @@ Figures (targets from issue 22):
   without any process start), against the in-process decode.
 - ``phone``: one 4 s 1080x1920 portrait H.264 clip (stored 1920x1080 with a 90-degree display matrix, 30 fps,
   AAC, as phones write it), ingested with ``v2c ingest``, then ``v2c predict``: wall time against its own
-  plain decode (<= 5x) and the peak resident memory of any process of the command's tree, polled every 10 ms
-  with psutil (<= 600 MB; the tree's sum is shown too). Also the command against its decode in a new process,
-  and ``analyse_clip`` of that clip in this process (the per-clip work without process starts) against the
-  in-process decode.
+  plain decode (<= 5x) and the peak resident memory of any process of the command's tree (:class:`TreePeak`:
+  each process's own peak, read from ``/proc``; <= 600 MB; the tree's sum is shown too). Also the command
+  against its decode in a new process, and ``analyse_clip`` of that clip in this process (the per-clip work
+  without process starts) against the in-process decode.
 - ``motion detector``: ms per frame at 240 px on the sample's frames (<= 5 ms).
 
 Best of ``--repeats`` for each figure, baselines interleaved with the runs they are compared with. The fresh
@@ -55,6 +55,7 @@ from v2c_data.ssv2 import build_ssv2  # noqa: E402
 from v2c_data.workspace import Workspace  # noqa: E402
 
 V2C = str(Path(sys.executable).with_name("v2c"))
+PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 
 def plain_decode(paths: list[Path]) -> float:
@@ -70,29 +71,69 @@ def plain_decode(paths: list[Path]) -> float:
 
 
 class TreePeak:
-    """Polls the resident memory of a process and all its descendants; keeps the peak of any one and of the sum."""
+    """Polls the resident memory of a process and all its descendants; keeps the peak of any one and of the sum.
 
-    def __init__(self, pid: int, every_s: float = 0.01):
-        self.root, self.every_s = psutil.Process(pid), every_s
+    Cheap, so that it does not take a core's share from the command it measures: every 50 ms a poll lists
+    ``/proc``, reads the parent of the pids it has not seen before (a new process of the tree is a child of one
+    in it) and two small files of each tree process (``statm``: its resident size now; ``VmHWM`` in ``status``:
+    its peak so far, the one-process figure, so no peak between two polls is missed; the sum is sampled).
+    psutil's ``children(recursive=True)`` every 10 ms, as before, read every process of the machine each time:
+    ~0.24 CPU-s a second here, a quarter of a core taken from the command. psutil where there is no ``/proc``.
+    """
+
+    def __init__(self, pid: int, every_s: float = 0.05):
+        self.root, self.every_s = pid, every_s
         self.peak_one = self.peak_sum = 0
+        self._tree, self._seen = {pid}, set()
+        self._proc = os.path.isdir(f"/proc/{pid}")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)
         self._thread.start()
 
+    def _pids(self) -> set[int]:
+        if not self._proc:
+            try:
+                root = psutil.Process(self.root)
+                return {root.pid, *(p.pid for p in root.children(recursive=True))}
+            except psutil.Error:
+                return set()
+        pids = {int(name) for name in os.listdir("/proc") if name.isdigit()}
+        for pid in sorted(pids - self._seen):
+            try:
+                with open(f"/proc/{pid}/stat", "rb") as f:
+                    parent = int(f.read().rsplit(b")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if parent in self._tree:
+                self._tree.add(pid)
+        self._seen = pids
+        self._tree &= pids
+        return set(self._tree)
+
+    def _sizes(self, pid: int) -> tuple[int, int] | None:
+        """Resident bytes now and the process's peak so far."""
+        if not self._proc:
+            try:
+                rss = psutil.Process(pid).memory_info().rss
+            except psutil.Error:
+                return None
+            return rss, rss
+        try:
+            with open(f"/proc/{pid}/statm") as f:
+                now = int(f.read().split()[1]) * PAGE
+            with open(f"/proc/{pid}/status") as f:
+                peak = next((int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:")), now)
+        except (OSError, ValueError, IndexError):
+            return None
+        return now, peak
+
     def _poll(self) -> None:
         while not self._stop.is_set():
-            try:
-                procs = [self.root, *self.root.children(recursive=True)]
-            except psutil.Error:
+            sizes = [s for pid in self._pids() if (s := self._sizes(pid)) is not None]
+            if not sizes:
                 break
-            sizes = []
-            for proc in procs:
-                try:
-                    sizes.append(proc.memory_info().rss)
-                except psutil.Error:
-                    pass
-            if sizes:
-                self.peak_one, self.peak_sum = max(self.peak_one, max(sizes)), max(self.peak_sum, sum(sizes))
+            self.peak_one = max(self.peak_one, *(peak for _, peak in sizes))
+            self.peak_sum = max(self.peak_sum, sum(now for now, _ in sizes))
             time.sleep(self.every_s)
 
     def stop(self) -> None:

@@ -12,10 +12,12 @@ and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) 
 ``status``/``reason``/``detail`` saying what it has and why.
 
 Work is resumable: rows are written in part files (``predictions/.RUN.parts/``) every ``flush_every``
-clips and merged atomically into ``RUN.parquet`` at the end (:mod:`v2c_data.pipeline.runs` owns these
-files); a rerun skips clips already in either. Clip analysis runs on the run's executor (:mod:`v2c_data.run`:
-``jobs`` local processes, or Ray Data tasks), each clip under ``timeout_s``; naming is the executor's model
-stage (in the main process locally, an actor on Ray), batched over ``batch_size`` clips' crops.
+clips and merged atomically into ``RUN.parquet`` at the end with the last rows, which need no part of their
+own (:mod:`v2c_data.pipeline.runs` owns these files); a rerun skips clips already in either. The biggest
+videos are analysed first, so the run ends on small clips. Clip analysis runs on the run's executor
+(:mod:`v2c_data.run`: ``jobs`` local processes, or Ray Data tasks), each clip under ``timeout_s``; naming is
+the executor's model stage (in the main process locally, an actor on Ray), batched over ``batch_size`` clips'
+crops.
 The run's settings are kept in ``RUN.json`` and in the Parquet metadata (``b"v2c.run"``); resuming a run
 with other settings is an error.
 
@@ -209,6 +211,19 @@ def _tasks(ws: Workspace, clips: pa.Table, done: set[str], run: str) -> Iterator
         yield task, ClipContext(row["primitive"], row["preposition"])
 
 
+def _longest_first(tasks: list[ClipTask]) -> list[ClipTask]:
+    """``tasks`` with the biggest videos first (a clip's work grows with its file), so that the run ends on
+    small clips and no worker waits long for the last one; clips without a readable video last."""
+
+    def size(task: ClipTask) -> int:
+        try:
+            return os.stat(task.video_path).st_size if task.video_path else -1
+        except OSError:
+            return -1
+
+    return sorted(tasks, key=size, reverse=True)
+
+
 def _executor(settings: PredictSettings):
     from v2c_data.run import Executor
 
@@ -279,12 +294,15 @@ def _prompt() -> str:
     return PROMPT
 
 
-def _warm_imports() -> None:
-    """What the main process imports for stage 2: the label grammar of :func:`compose_row`, and pyarrow.compute
-    for the run's merge (the rows themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
+def _warm_imports(named: bool) -> None:
+    """What the main process imports for stage 2: pyarrow.compute for the run's merge, and the label grammar of
+    :func:`compose_row` when a namer names objects (without names no command is composed; the grammar's
+    import, ~0.2 CPU-s, would only take a core from the workers). The rows themselves are converted without
+    pandas (:func:`v2c_data.schema.from_rows`)."""
     import pyarrow.compute  # noqa: F401
 
-    from v2c_data import commands  # noqa: F401
+    if named:
+        from v2c_data import commands  # noqa: F401
 
 
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
@@ -314,28 +332,29 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
 
     stats = RunStats()
 
-    def flush() -> None:
+    def flush(last: bool = False) -> list[dict]:
+        """The batch's rows, written as the next part unless they are the run's ``last`` (merged from memory)."""
         nonlocal part_number
-        if not batch:
-            return
         started = time.perf_counter()
         rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, named) for a in batch]
-        write_part(paths, rows, part_number)
+        if rows and not last:
+            write_part(paths, rows, part_number)
+            part_number += 1
         stats.add("write", items=len(rows), failed=sum(r["status"] == "failed" for r in rows),
                   seconds=time.perf_counter() - started)  # fmt: skip
-        part_number += 1
         batch.clear()
+        return rows
 
-    in_background(_warm_imports)  # while the workers analyse the first clips
+    in_background(lambda: _warm_imports(named))  # while the workers analyse the first clips
     with progress_bar(progress) as bar:
         job = bar.add_task(f"predict {settings.run}", total=len(pending), counts="")
-        for analysis in _analyses([task for task, _ in pending], settings, stats):
+        for analysis in _analyses(_longest_first([task for task, _ in pending]), settings, stats):
             batch.append(analysis)
             if len(batch) >= settings.flush_every:
                 flush()
             bar.update(job, advance=1, counts=stage_counts(stats))
-        flush()
-    table = finish_run(paths, run_settings, stats.run_keys())
+        last_rows = flush(last=True)
+    table = finish_run(paths, run_settings, stats.run_keys(), last_rows)  # the last rows: no part written, read back
     statuses = table["status"].to_pylist()
     reasons = [r for r in table["reason"].to_pylist() if r]
     return {

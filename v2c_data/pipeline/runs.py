@@ -154,8 +154,17 @@ def load_predictions(workspace: str | os.PathLike | Workspace, run: str, columns
     if columns is not None and "clip_id" not in columns:
         columns = ["clip_id", *columns]
     paths = RunPaths.of(_workspace(workspace), run)
+    return _latest(_stored(paths, columns))
+
+
+def _stored(paths: RunPaths, columns: list[str] | None = None) -> list[pa.Table]:
+    """The run's merged file (empty when absent) and its parts, oldest first, each checked on read."""
     tables = [read_parquet(paths.table, schema.PREDICTIONS, columns)]
-    tables += [read_parquet(part, schema.PREDICTIONS, columns) for part in paths.part_files()]
+    return tables + [read_parquet(part, schema.PREDICTIONS, columns) for part in paths.part_files()]
+
+
+def _latest(tables: list[pa.Table]) -> pa.Table:
+    """``tables`` (oldest first) as one, the latest row of each clip, sorted by clip id."""
     table = pa.concat_tables(tables)
     if not table.num_rows:
         return table
@@ -230,10 +239,11 @@ def start_run(paths: RunPaths, run_settings: dict, identity: Iterable[str]) -> N
     write_json_atomic(paths.settings, run_settings)
 
 
-def finish_run(paths: RunPaths, run_settings: dict, stats: dict | None = None) -> pa.Table:
-    """End a run: ``RUN.json`` gets ``stats`` (the run's counts and times) added, then :func:`merge_run`."""
+def finish_run(paths: RunPaths, run_settings: dict, stats: dict | None = None, rows: list[dict] = ()) -> pa.Table:
+    """End a run: ``RUN.json`` gets ``stats`` (the run's counts and times) added, then :func:`merge_run` with the
+    last ``rows`` (PREDICTIONS rows not written as a part)."""
     write_json_atomic(paths.settings, {**run_settings, **(stats or {})})
-    return merge_run(paths, run_settings)
+    return merge_run(paths, run_settings, rows)
 
 
 def write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
@@ -242,9 +252,18 @@ def write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
     write_parquet_atomic(paths.parts / f"part-{number:06d}.parquet", table, schema.PREDICTIONS)
 
 
-def merge_run(paths: RunPaths, run_settings: dict) -> pa.Table:
-    """Fold the parts into ``RUN.parquet`` (atomic; settings in its metadata) and remove them."""
-    table = load_predictions(paths.table.parent.parent, paths.table.stem)
+def merge_run(paths: RunPaths, run_settings: dict, rows: list[dict] = ()) -> pa.Table:
+    """Fold the parts, and ``rows`` (the run's last PREDICTIONS rows, newer than any part), into ``RUN.parquet``
+    (atomic; settings in its metadata) and remove the parts.
+
+    The last rows of a run go straight into the merged file instead of a part that would be written, synced
+    and read back at once: until the merged file replaces them, the parts hold every row but those, which a
+    run killed meanwhile analyses again when it is resumed, as it would any clip after its last part.
+    """
+    tables = _stored(paths)
+    if rows:
+        tables.append(schema.from_rows(list(rows), schema.PREDICTIONS, str(paths.table)))
+    table = _latest(tables)
     table = table.replace_schema_metadata({SETTINGS_KEY: json.dumps(run_settings, sort_keys=True).encode()})
     with atomic_path(paths.table) as tmp:
         pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
