@@ -86,6 +86,29 @@ def test_the_console_script_is_not_run_again_in_its_workers(tmp_path):
     assert out.stdout.split(maxsplit=1) == ["v2c_data.__main__", "[[]]\n"], out.stderr
 
 
+def test_the_console_scripts_early_server_and_resource_tracker_are_forks_of_it(tmp_path):
+    """v2c_data._early starts the forkserver and multiprocessing's resource tracker as forks of the `v2c` process
+    (same command line: no new interpreter), and the workers are forks of that server."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "v2c"
+    script.write_text(
+        "import os, sys\n"
+        "sys.argv = ['v2c', 'keyframes', 'clips']\n"
+        "from v2c_data.cli import main, _as_package_main\n"
+        "_as_package_main()\n"
+        "from multiprocessing import forkserver, resource_tracker\n"
+        "from v2c_data.run import map_guarded\n"
+        "server, tracker = forkserver._forkserver._forkserver_pid, resource_tracker._resource_tracker._pid\n"
+        "line = lambda pid: open(f'/proc/{pid}/cmdline', 'rb').read()\n"
+        "parents = [r for _, r in map_guarded(os.getppid, [(), ()], jobs=2)]\n"
+        "print(line(server) == line(os.getpid()), line(tracker) == line(os.getpid()), parents == [server] * 2)\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split() == ["True", "True", "True"], out.stderr
+
+
 def test_python_dash_m_runs_the_cli():
     import subprocess
     import sys

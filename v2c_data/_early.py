@@ -4,10 +4,12 @@
 a forkserver that imports numpy, OpenCV, PyAV and the stage's modules once (:func:`v2c_data.run.start_forkserver`).
 Started here, at the top of :mod:`v2c_data.cli`, when this process is the ``v2c`` console script (or ``python -m
 v2c_data``), the server's imports overlap with the CLI's own (click, rich: ~0.06-0.1 s) instead of following
-them. The command is read from ``sys.argv`` as click will read it, only as far as needed: the first argument
-not starting with ``-`` (the group's options take no value); ``--executor ray``, ``-h``/``--help`` and
-``--version`` start nothing, and a wrong guess costs a server that is never used. The command itself then
-asks for the same server (:data:`WORKER_MODULES`), a no-op once it runs.
+them; the server (and multiprocessing's resource tracker) are forks of this process, which has imported
+nothing heavy yet, not new interpreters (:func:`v2c_data.run.start_forkserver`). The command is read from
+``sys.argv`` as click will read it, only as far as needed: the first argument not starting with ``-`` (the
+group's options take no value); ``--executor ray``, ``-h``/``--help`` and ``--version`` start nothing, and a
+wrong guess costs a server that is never used. The command itself then asks for the same server
+(:data:`WORKER_MODULES`), a no-op once it runs.
 """
 
 from __future__ import annotations
@@ -77,4 +79,4 @@ def start_early() -> None:
     if modules is not None:
         from v2c_data.run import start_forkserver
 
-        start_forkserver(modules)
+        start_forkserver(modules, fork=True)  # nothing heavy imported yet, one thread: the server is a fork

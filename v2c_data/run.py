@@ -31,6 +31,7 @@ import os
 import pickle
 import signal
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -297,7 +298,7 @@ class _Worker:
             self.kill()
 
 
-def start_forkserver(modules: Sequence[str] = ()) -> None:
+def start_forkserver(modules: Sequence[str] = (), fork: bool = False) -> None:
     """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
 
     Each worker is then a fork of a process that has already imported what the work needs (a worker of
@@ -306,13 +307,102 @@ def start_forkserver(modules: Sequence[str] = ()) -> None:
     with the caller's. ``modules`` should be light and must not start threads at import (the workers are
     forks of the server). A no-op for the modules when the server already runs (they are then what its
     first start imported; workers import the rest themselves, as before).
+
+    With ``fork`` (the ``v2c`` command's own early start, :mod:`v2c_data._early`, before it imports anything
+    heavy) the server and multiprocessing's resource tracker are forks of this process instead of new
+    interpreters, where this process has a single thread (:func:`_fork_helpers`).
     """
     from multiprocessing import forkserver
 
     server = getattr(forkserver, "_forkserver", None)
     if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
         multiprocessing.set_forkserver_preload(["__main__", "v2c_data._forkserver", *modules])
+        if fork and _single_threaded() and _fork_helpers(server, modules):
+            return
     forkserver.ensure_running()
+
+
+def _single_threaded() -> bool:
+    """Whether this process has one thread, C threads included (Linux: ``/proc/self/task``)."""
+    try:
+        return len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
+
+
+def _forked(keep: Sequence[int], run: Callable[[], object]) -> int:
+    """Fork a child that keeps only the file descriptors ``keep`` (as a spawned helper would have them), runs
+    ``run`` and ends without this process's teardown; return its pid."""
+    for stream in (sys.stdout, sys.stderr):  # what is buffered is written once, not once more by the child
+        with contextlib.suppress(Exception):
+            stream.flush()
+    pid = os.fork()
+    if pid:
+        return pid
+    code = 1
+    try:
+        previous = -1
+        for fd in sorted(set(keep)):
+            if fd > previous + 1:  # (never an empty range: closerange(0, 0) closes every descriptor)
+                os.closerange(previous + 1, fd)
+            previous = fd
+        os.closerange(previous + 1, os.sysconf("SC_OPEN_MAX"))
+        run()
+        code = 0
+    except SystemExit as stop:
+        code = stop.code if isinstance(stop.code, int) else 0
+    except BaseException:  # noqa: BLE001 - the helper's own error, on its stderr
+        traceback.print_exc()
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+        import posix  # its _exit itself, whatever replaced os._exit: this child never returns into the caller
+
+        posix._exit(code)
+    return 0  # not reached
+
+
+def _fork_helpers(server, modules: Sequence[str]) -> bool:
+    """Start multiprocessing's resource tracker and the forkserver as forks of this process, not new
+    interpreters: each spawned one starts Python again (~0.04 CPU-s and its latency) and, for the server,
+    imports multiprocessing again before its preloads. They then run the standard library's own loops
+    (``resource_tracker.main``, ``forkserver.main``) with the file descriptors a spawned one gets, so
+    everything after is multiprocessing's usual forkserver. Only where this process has one thread (a fork
+    copies no other thread; ``v2c`` does it before it imports anything heavy); False where it cannot."""
+    import signal as signals
+    import socket as sockets
+    from multiprocessing import connection, forkserver, resource_tracker, util
+
+    tracker = resource_tracker._resource_tracker
+    if getattr(tracker, "_fd", 0) is not None or not hasattr(os, "fork") or server is None:
+        return False
+    stderr = sys.stderr.fileno() if sys.stderr is not None else 2
+    r, w = os.pipe()
+    signals.pthread_sigmask(signals.SIG_BLOCK, (signals.SIGINT, signals.SIGTERM))  # as resource_tracker does
+    try:
+        pid = _forked([stderr, r], lambda: resource_tracker.main(r))
+    finally:
+        signals.pthread_sigmask(signals.SIG_UNBLOCK, (signals.SIGINT, signals.SIGTERM))
+        os.close(r)
+    tracker._fd, tracker._pid = w, pid
+    with sockets.socket(sockets.AF_UNIX) as listener:
+        address = connection.arbitrary_address("AF_UNIX")
+        listener.bind(address)
+        if not util.is_abstract_socket_namespace(address):
+            os.chmod(address, 0o600)
+        listener.listen()
+        alive_r, alive_w = os.pipe()
+        preload = ["__main__", *modules]  # (forked: no __main__ to import again, nor v2c_data._forkserver's exit)
+        try:
+            pid = _forked([0, 1, 2, listener.fileno(), alive_r],
+                          lambda: forkserver.main(listener.fileno(), alive_r, preload))  # fmt: skip
+        except BaseException:
+            os.close(alive_w)
+            raise
+        finally:
+            os.close(alive_r)
+    server._forkserver_address, server._forkserver_alive_fd, server._forkserver_pid = address, alive_w, pid
+    return True
 
 
 def in_background(fn: Callable[[], object]) -> None:
@@ -333,8 +423,6 @@ def _modules_of(task: Sequence) -> list[str]:
     """The modules of the functions in ``task`` (what a worker imports to unpickle it), with the modules each
     declares its work imports later (its ``WORKER_IMPORTS``, e.g. PyAV's ``v2c_data.video``, imported in the
     functions that decode so that the main process, which only needs the module's classes, does not)."""
-    import sys
-
     modules = {f.__module__ for f in task if callable(f) and getattr(f, "__module__", None)} - {"__main__"}
     for name in list(modules):
         modules.update(getattr(sys.modules.get(name), "WORKER_IMPORTS", ()))
