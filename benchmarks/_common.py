@@ -34,8 +34,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 
-def make_parser(doc: str | None) -> argparse.ArgumentParser:
-    """An argument parser with the shared flags; the description is the docstring's first line."""
+def make_parser(doc: str | None, fresh_commands: bool = False) -> argparse.ArgumentParser:
+    """An argument parser with the shared flags; the description is the docstring's first line. A script that
+    runs fresh ``v2c`` commands (``fresh_commands``) also gets ``--no-bytecode`` (see :func:`prepare_bytecode`)."""
     parser = argparse.ArgumentParser(
         description=(doc or "").strip().splitlines()[0] if doc else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -43,7 +44,29 @@ def make_parser(doc: str | None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, one repeat, no targets: checks it runs")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
+    if fresh_commands:
+        parser.add_argument("--no-bytecode", action="store_true",
+                            help="do not compile v2c's bytecode first (fresh processes compile the modules they "
+                                 "import)")  # fmt: skip
     return parser
+
+
+def compile_v2c() -> None:
+    """Write the bytecode of v2c's modules (``__pycache__``, as ``pip install`` does): a fresh ``v2c`` then loads
+    it, as an installed v2c does, instead of compiling every module it imports."""
+    import compileall
+
+    import v2c_data
+
+    compileall.compile_dir(str(Path(v2c_data.__file__).parent), quiet=1)
+
+
+def prepare_bytecode(args: argparse.Namespace) -> str:
+    """Compile v2c's bytecode for the fresh commands to come (:func:`compile_v2c`) unless ``--no-bytecode`` or
+    ``--smoke`` (a smoke run writes nothing into the checkout); return what the figures' notes say about it."""
+    if not args.no_bytecode and not args.smoke:
+        compile_v2c()
+    return "v2c compiled by each process" if args.no_bytecode else "v2c's bytecode compiled first"
 
 
 @dataclass

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Report, make_parser  # noqa: E402
+from _common import Report, make_parser, prepare_bytecode  # noqa: E402
 
 from v2c_data import video  # noqa: E402
 from v2c_data.ingest import ingest_recorded  # noqa: E402
@@ -143,16 +143,6 @@ def fresh_decode(paths: list[Path]) -> None:
     subprocess.run([sys.executable, "-c", FRESH_DECODE, *map(str, paths)], check=True)
 
 
-def compile_v2c() -> None:
-    """Write the bytecode of v2c's modules (``__pycache__``, as ``pip install`` does): a fresh ``v2c`` then loads
-    it, as an installed v2c does, instead of compiling every module it imports."""
-    import compileall
-
-    import v2c_data
-
-    compileall.compile_dir(str(Path(v2c_data.__file__).parent), quiet=1)
-
-
 def timed(fn, *args) -> tuple[float, object]:
     started = time.perf_counter()
     result = fn(*args)
@@ -160,22 +150,18 @@ def timed(fn, *args) -> tuple[float, object]:
 
 
 def main() -> None:
-    parser = make_parser(__doc__)
+    parser = make_parser(__doc__, fresh_commands=True)
     parser.add_argument("--clips", type=int, default=4)
     parser.add_argument("--frames", type=int, default=90)
     parser.add_argument("--width", type=int, default=1920, help="stored width (the phone's landscape sensor)")
     parser.add_argument("--height", type=int, default=1080)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sets", default="h264,hevc", help="comma-separated: h264, hevc")
-    parser.add_argument("--no-bytecode", action="store_true",
-                        help="do not compile v2c's bytecode first (fresh processes compile the modules they import)")
     args = parser.parse_args()
     if args.smoke:
         args.clips, args.frames, args.width, args.height, args.repeats = 2, 12, 320, 180, 1
     report = Report("ingest", args)
-    if not args.no_bytecode and not args.smoke:  # (a smoke run writes nothing into the checkout)
-        compile_v2c()
-    fresh_note = "; v2c compiled by each process" if args.no_bytecode else "; v2c's bytecode compiled first"
+    fresh_note = "; " + prepare_bytecode(args)
     cv2.setNumThreads(1)  # as in the ingest workers (v2c_data.video._serve)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

@@ -44,8 +44,8 @@ import numpy as np
 import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Report, make_parser  # noqa: E402
-from bench_ingest import compile_v2c, fresh_decode, make_clip  # noqa: E402
+from _common import Report, make_parser, prepare_bytecode  # noqa: E402
+from bench_ingest import fresh_decode, make_clip  # noqa: E402
 
 from v2c_data import video  # noqa: E402
 from v2c_data.pipeline.detect_motion import MotionDetector  # noqa: E402
@@ -188,19 +188,15 @@ def motion_ms_per_frame(videos: list[Path]) -> float:
 
 
 def main() -> None:
-    parser = make_parser(__doc__)
+    parser = make_parser(__doc__, fresh_commands=True)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--clips", type=int, default=77, help="sample clips (77: the whole generated sample)")
     parser.add_argument("--seconds", type=float, default=4.0, help="length of the phone clip")
-    parser.add_argument("--no-bytecode", action="store_true",
-                        help="do not compile v2c's bytecode first (fresh processes compile the modules they import)")
     args = parser.parse_args()
     if args.smoke:
         args.repeats, args.clips, args.seconds = 1, 2, 0.5
     report = Report("predict_cli", args)
-    if not args.no_bytecode and not args.smoke:  # (a smoke run writes nothing into the checkout)
-        compile_v2c()
-    compiled = "v2c compiled by each process" if args.no_bytecode else "v2c's bytecode compiled first"
+    compiled = prepare_bytecode(args)
     cores = len(os.sched_getaffinity(0))
     with tempfile.TemporaryDirectory(prefix="bench-predict-cli-", dir="/tmp") as tmp:
         root = Path(tmp)

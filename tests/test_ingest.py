@@ -206,11 +206,19 @@ def test_label_to_columns(fields, expected):
     assert set(columns) <= set(schema.CLIPS.names)
 
 
-def test_an_unlabelled_row_has_the_object_set_of_no_object():
-    from v2c_data.ingest import UNLABELLED_OBJECT_SET
-    from v2c_data.objects import clip_object_set
+def test_an_unlabelled_row_has_the_object_set_of_no_object_without_the_label_grammar():
+    """ingest's unlabelled rows take objects.OTHER_SET, clip_object_set(None, None); importing ingest (and so
+    objects) imports none of the grammar's packages (yaml, lemminflect, rapidfuzz)."""
+    import subprocess
+    import sys
 
-    assert UNLABELLED_OBJECT_SET == clip_object_set(None, None)
+    from v2c_data.objects import OTHER_SET, clip_object_set
+
+    assert clip_object_set(None, None) == OTHER_SET
+    code = ("import sys, v2c_data.ingest as i; "
+            "print(sorted(m for m in ('yaml', 'lemminflect', 'rapidfuzz', 'v2c_data.commands') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "[]", out.stderr
 
 
 @pytest.mark.parametrize(("fields", "field", "message"), [

@@ -45,6 +45,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from v2c_data import schema
 from v2c_data.errors import V2CError
+from v2c_data.objects import OTHER_SET
 from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its worker imports only keyframes
     DEFAULT_TAU,
     DEFAULT_TOP_M,
@@ -61,7 +62,6 @@ from v2c_data.workspace import Workspace
 # meanwhile, _warm_imports), the label grammar only for a sidecar's labels.
 
 SOURCE = "self"
-UNLABELLED_OBJECT_SET = "other"  # objects.clip_object_set(None, None), without importing the label grammar (~0.2 s)
 FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
 LABEL_FILE_COLUMNS = ("file", "filename", "video", "path")
 
@@ -262,7 +262,7 @@ def scan_to_row(clip_id: str, video_path: str, scan, media_prefix: str, label: d
         "source_split": SOURCE,
         "video_path": video_path,
         "video_status": "ok",
-        **(label or {"object_set": UNLABELLED_OBJECT_SET}),
+        **(label or {"object_set": OTHER_SET}),  # clip_object_set(None, None)
         "split": "self" if label else "unlabelled",
         "sha256": scan.sha256,
         "num_frames": info.num_frames,

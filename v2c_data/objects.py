@@ -29,14 +29,15 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-import yaml
-from lemminflect import getLemma
-from rapidfuzz import fuzz, process
-from rapidfuzz.distance import DamerauLevenshtein
-
 from v2c_data.errors import V2CError
 
+# yaml, lemminflect and rapidfuzz are imported where they are used (~0.1-0.2 s): a module that only needs
+# OTHER_SET (ingest's unlabelled rows) does not pay for the grammar.
+
 OBJECTS_YAML = Path(str(resources.files("v2c_data") / "annotations" / "objects.yaml"))
+OTHER_SET = "other"
+"""The set of a name outside the categories, and of a clip with neither object nor target named
+(``clip_object_set(None, None)``, an unlabelled clip's)."""
 
 DETERMINERS = frozenset(
     "a an the some any my your his her its our their this that these those another each every "
@@ -88,6 +89,8 @@ class VocabularyError(V2CError, ValueError):
 
 def load_vocabulary(path: str | Path = OBJECTS_YAML) -> Vocabulary:
     """Read a categories file (same shape as ``annotations/objects.yaml``)."""
+    import yaml
+
     try:
         data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
@@ -130,6 +133,8 @@ def _lemma(word: str) -> str:
     known = vocabulary().aliases
     if word in known or not (word.endswith("s") or word in IRREGULAR_PLURALS):
         return word
+    from lemminflect import getLemma
+
     lemmas = getLemma(word, upos="NOUN")
     if not lemmas or word in lemmas:
         return word
@@ -139,6 +144,10 @@ def _lemma(word: str) -> str:
 @functools.lru_cache(maxsize=50_000)
 def _fuzzy(head: str) -> str | None:
     """The category whose name or alias is within typo distance of ``head``, if ``head`` is no English noun."""
+    from lemminflect import getLemma
+    from rapidfuzz import fuzz, process
+    from rapidfuzz.distance import DamerauLevenshtein
+
     if len(head) < FUZZY_MIN_LENGTH or getLemma(head, upos="NOUN", lemmatize_oov=False):
         return None  # a real English noun (speaker, cooler, market) is not a typo of a category
     aliases = vocabulary().aliases
@@ -167,7 +176,7 @@ def _normalize_cached(text: str) -> tuple[str | None, str]:
     vocab = vocabulary()
     tokens = _head_phrase(_clean(text).split())
     if not tokens:
-        return None, "other"
+        return None, OTHER_SET
     head = _lemma(tokens[-1])
     tokens = [*tokens[:-1], head]
     for k in range(len(tokens), 0, -1):
@@ -176,7 +185,7 @@ def _normalize_cached(text: str) -> tuple[str | None, str]:
         if name:
             return name, vocab.sets[name]
     name = _fuzzy(head)
-    return (name, vocab.sets[name]) if name else (head, "other")
+    return (name, vocab.sets[name]) if name else (head, OTHER_SET)
 
 
 def normalize(text: str) -> ObjectName:
@@ -187,7 +196,7 @@ def normalize(text: str) -> ObjectName:
 
 def object_set_of(name: str | None) -> str:
     """The set (standard | novel | other) of a canonical name; unknown names are ``other``."""
-    return vocabulary().sets.get(name, "other") if name else "other"
+    return vocabulary().sets.get(name, OTHER_SET) if name else OTHER_SET
 
 
 def clip_object_set(object_name: str | None, target_name: str | None) -> str:
@@ -195,4 +204,4 @@ def clip_object_set(object_name: str | None, target_name: str | None) -> str:
     sets = (object_set_of(object_name), object_set_of(target_name))
     if "novel" in sets:
         return "novel"
-    return "standard" if sets[0] == "standard" else "other"
+    return "standard" if sets[0] == "standard" else OTHER_SET
