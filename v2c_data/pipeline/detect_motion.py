@@ -164,8 +164,15 @@ class MotionDetector:
     def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
         import cv2
 
-        smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
-        mask = (_channel_max(cv2.absdiff(background, smooth)) > self.diff_threshold).view(np.uint8)
+        # the background against its large-scale median (max over B, G, R): the median of each channel by
+        # itself (OpenCV's one-channel median is ~1.5x faster than its three-channel one; the same pixels)
+        size = _odd(min(background.shape[:2]) // 2)
+        planes = cv2.split(background) if background.ndim == 3 else (background,)
+        diff = None
+        for plane in planes:
+            plane_diff = cv2.absdiff(plane, cv2.medianBlur(plane, size))
+            diff = plane_diff if diff is None else cv2.max(diff, plane_diff)
+        mask = (diff > self.diff_threshold).view(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL5)
         count, labels, stats, _ = _components(mask)
         in_ends = cv2.max(*(_channel_max(cv2.absdiff(end, background)) for end in ends)) < self.diff_threshold
