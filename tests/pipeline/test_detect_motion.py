@@ -168,21 +168,17 @@ def test_opened_and_closed_in_three_passes_is_morphology_open_then_close():
         assert np.array_equal(_opened_closed(mask), expected), (trial, height, width)
 
 
-def test_frames_handed_over_downscaled_give_the_boxes_of_the_array():
-    """``v2c predict`` hands the detector its frames as a FrameList with ``downscaled`` made while decoding:
-    the same boxes as the stacked array (which the detector downscales itself), and as a FrameList without."""
-    from v2c_data.pipeline.analyse import FrameList
-
+def test_frames_handed_over_downscaled_give_the_boxes_of_the_frames():
+    """``v2c predict`` hands the detector its frames downscaled while decoding (``downscaled=``): the same boxes
+    as the frames alone (which the detector downscales itself); frames of another size are not used."""
     frames = np.stack([cv2.resize(f, (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST) for f in scene(static=True)])
     detector = MotionDetector()
     size = detector.detection_size(*frames.shape[1:3])
     assert size == (W, H) and detector.detection_size(H, W) is None  # 240 px: downscaled to 120; 120 px: not
-    listed = FrameList(list(frames))
-    listed.downscaled = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+    small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
     expected = detector.detect(frames, np.arange(len(frames)), "c")
     assert len(expected) > 0
-    for given in (listed, FrameList(list(frames))):  # with its downscaled frames, and without
-        got = detector.detect(given, np.arange(len(frames)), "c")
+    for given in (small, small[:, :-2], None):  # the right size, a wrong one (ignored), none
+        got = detector.detect(frames, np.arange(len(frames)), "c", downscaled=given)
         assert got.frame_index.tolist() == expected.frame_index.tolist()
         assert np.array_equal(got.xyxy, expected.xyxy) and got.kind.tolist() == expected.kind.tolist()
-    assert np.array_equal(np.asarray(listed), frames) and listed.shape == frames.shape

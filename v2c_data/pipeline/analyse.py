@@ -113,10 +113,11 @@ class Decoded:
     ``originals`` are the decoded (PyAV) source frames of the keyframes, by source frame number, when the
     analysis frames are scaled: crops are cut from them without decoding the video again. ``gray`` (T, H, W) are
     the analysis frames in grayscale as keyframe scoring saw them (None when keyframes are not scored): the
-    crops' sharpness B(o) is measured on them (the same pixels as converting each crop).
+    crops' sharpness B(o) is measured on them (the same pixels as converting each crop). ``downscaled`` are the
+    analysis frames area-downscaled to the detector's working size while decoding (None unless it has one).
     """
 
-    frames: FrameList
+    frames: np.ndarray
     source_index: np.ndarray
     num_frames: int
     width: int
@@ -126,6 +127,7 @@ class Decoded:
     rotation: int = 0
     originals: dict = field(default_factory=dict)
     gray: np.ndarray | None = None
+    downscaled: np.ndarray | None = None
 
     def positions(self, source_frames) -> np.ndarray:
         """Analysis positions of source frame numbers (each must be an analysis frame)."""
@@ -136,44 +138,25 @@ class Decoded:
         return self.scale != (1.0, 1.0)
 
 
-class FrameList(list):
-    """The analysis frames, one upright (H, W, 3) BGR array each as the decoder's converter made them (not
-    copied into one (T, H, W, 3) array: ~1 ms of a 30-frame 426x240 clip); ``np.asarray`` stacks them, and
-    ``shape``, ``ndim`` and ``dtype`` are the stacked array's. ``downscaled`` (None, or a (T, h, w, 3) array)
-    are the same frames area-downscaled to the motion detector's size, made while decoding (cache-hot):
-    :meth:`MotionDetector.detect <v2c_data.pipeline.detect_motion.MotionDetector.detect>` uses them."""
-
-    ndim = 4
-    downscaled: np.ndarray | None = None
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return (len(self), *self[0].shape) if self else (0,)
-
-    @property
-    def dtype(self):
-        return self[0].dtype if self else np.dtype(np.uint8)
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        stacked = np.stack(self) if self else np.empty((0, 0, 0, 3), np.uint8)
-        return stacked if dtype is None else stacked.astype(dtype, copy=False)
-
-
 def _decode(path: str, settings: PredictSettings, threads: bool = True, detection_size=None) -> Decoded:
     """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
     scored for keyframes on the way; of the full-size frames only the keyframe candidates' are held (at most
     ``top_m``, as decoded: 3 MB each at 1080p), when the analysis frames are smaller than the source.
 
-    ``detection_size(height, width)`` (a detector's, see :class:`MotionDetector`), when given, is the
+    ``detection_size(height, width)`` (a detector's: ``MotionDetector.detection_size``), when given, is the
     (width, height) the detector works at for analysis frames of that size, or None: the analysis frames
-    are area-downscaled to it on the way (:attr:`FrameList.downscaled`)."""
+    are area-downscaled to it on the way, cache-hot (:attr:`Decoded.downscaled`).
+
+    Each converted frame is copied into one array at once: holding the converter's own arrays instead (PyAV
+    allocates each, 300 KB at 426x240) costs more than the copy, since glibc then returns the freed heap to the
+    kernel after every clip and the next clip's frames page-fault in again (~2,500 faults a sample clip)."""
     import cv2
 
     from v2c_data.video import SlotSampler, VideoReader, frame_bgr_sized, upright_short_size
 
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
     indices = []
-    frames = FrameList()  # the analysis frames, each the converter's own array (no copy)
+    frames = None  # (capacity, H, W, 3): the analysis frames are converted into it, no array of their own
     grays = None  # (capacity, H, W): their gray pictures, for keyframe scoring and the crops' sharpness
     small = None  # (capacity, h, w, 3): the analysis frames at the detector's size, when it asked
     scaled = None  # known at the first frame: whether the analysis frames are smaller than the source
@@ -185,16 +168,16 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
             position = len(indices)
             if scaled is None:
                 width, height = upright_short_size(raw, reader.rotation, settings.working_size)
-                capacity = _capacity(reader, width * height * 3)
-                grays = np.empty((capacity, height, width), np.uint8) if settings.keyframes else None
+                frames = np.empty((_capacity(reader, width * height * 3), height, width, 3), np.uint8)
+                grays = np.empty(frames.shape[:3], np.uint8) if settings.keyframes else None
                 small_wh = detection_size(height, width) if detection_size is not None else None
-                small = np.empty((capacity, small_wh[1], small_wh[0], 3), np.uint8) if small_wh else None
+                small = np.empty((len(frames), small_wh[1], small_wh[0], 3), np.uint8) if small_wh else None
                 scaled = (width, height) != (raw.width, raw.height)[:: 1 if reader.rotation in (0, 180) else -1]
-            elif grays is not None and position == len(grays) or small is not None and position == len(small):
+            elif position == len(frames):
+                frames = np.concatenate([frames, np.empty_like(frames)])
                 grays = np.concatenate([grays, np.empty_like(grays)]) if grays is not None else None
                 small = np.concatenate([small, np.empty_like(small)]) if small is not None else None
-            frame = frame_bgr_sized(raw, reader.rotation, (width, height))  # the first's size
-            frames.append(frame)
+            frame = frame_bgr_sized(raw, reader.rotation, (width, height), out=frames[position])  # the first's size
             if small is not None:
                 cv2.resize(frame, small_wh, dst=small[position], interpolation=cv2.INTER_AREA)
             if settings.keyframes:
@@ -205,10 +188,9 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
         rotation = reader.rotation
     if not indices:
         raise OSError(f"{path}: no frames could be decoded")
-    if small is not None:
-        frames.downscaled = small[: len(indices)]
+    stacked = frames[: len(indices)]
     width, height = size
-    scale = (width / frames.shape[2], height / frames.shape[1])
+    scale = (width / stacked.shape[2], height / stacked.shape[1])
     source_index = np.asarray(indices, np.int64)
     originals = {}
     if settings.keyframes:
@@ -217,8 +199,9 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
         originals = {int(i): raw for i, raw in zip(chosen, payloads, strict=True) if raw is not None}
     else:
         keyframes = source_index[_uniform(len(source_index), settings.top_m)]
-    return Decoded(frames, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
-                   originals, grays[: len(indices)] if grays is not None else None)  # fmt: skip
+    return Decoded(stacked, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
+                   originals, grays[: len(indices)] if grays is not None else None,
+                   small[: len(indices)] if small is not None else None)  # fmt: skip
 
 
 INITIAL_FRAMES_BYTES = 64 << 20
@@ -409,6 +392,8 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
             boxes = _to_analysis(detector.detect(frames, decoded.source_index[detect_at], task.clip_id), decoded)
         else:
             hint = {"keyframes": indices} if getattr(detector, "uses_keyframes", False) else {}
+            if decoded is not None and decoded.downscaled is not None:
+                hint["downscaled"] = decoded.downscaled
             boxes = detector.detect(frames, detect_at, task.clip_id, **hint)
     except V2CError as err:
         result.reason = result.reason or "detector_error"

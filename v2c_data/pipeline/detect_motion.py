@@ -68,23 +68,23 @@ class MotionDetector:
 
     def detection_size(self, height: int, width: int) -> tuple[int, int] | None:
         """``(width, height)`` this detector works at for frames of ``height`` x ``width`` (area-downscaled to
-        it), or None: at their own size. A caller that decodes may hand the frames downscaled to it as
-        ``frames.downscaled`` (``v2c_data.pipeline.analyse.FrameList``)."""
+        it), or None: at their own size. A caller that decodes may hand :meth:`detect` the frames downscaled to
+        it (``downscaled=``), as ``v2c predict`` does while decoding."""
         grid = _Grid.of(height, width, self.detect_size)
         return grid.size if grid.scaled else None
 
-    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
-        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR: an array, or a sequence of
-        (H, W, 3) arrays, whose ``downscaled`` attribute, when set, holds them at :meth:`detection_size`."""
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
+               downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR; ``downscaled``: the same
+        frames area-downscaled to :meth:`detection_size` already (used when it is that size)."""
 
         if frames is None or len(frames) == 0:
             return Tracks.empty()
         height, width = frames[0].shape[:2]
         grid = _Grid.of(height, width, self.detect_size)
         if grid.scaled:
-            ready = getattr(frames, "downscaled", None)
-            ready_ok = ready is not None and len(ready) == len(frames) and ready.shape[2:0:-1] == grid.size
-            frames = ready if ready_ok else _downscaled(frames, grid.size)
+            ready = downscaled is not None and len(downscaled) == len(frames) and downscaled.shape[2:0:-1] == grid.size
+            frames = downscaled if ready else _downscaled(np.asarray(frames), grid.size)
             height, width = frames.shape[1:3]
         else:
             frames = np.asarray(frames)
