@@ -393,9 +393,13 @@ def _fork_helpers(server, modules: Sequence[str]) -> bool:
         listener.listen()
         alive_r, alive_w = os.pipe()
         preload = ["__main__", *modules]  # (forked: no __main__ to import again, nor v2c_data._forkserver's exit)
+
+        def serve() -> None:  # Ctrl+C is the command's, from the start (the server's own loop ignores it too)
+            signals.signal(signals.SIGINT, signals.SIG_IGN)
+            forkserver.main(listener.fileno(), alive_r, preload)
+
         try:
-            pid = _forked([0, 1, 2, listener.fileno(), alive_r],
-                          lambda: forkserver.main(listener.fileno(), alive_r, preload))  # fmt: skip
+            pid = _forked([0, 1, 2, listener.fileno(), alive_r], serve)
         except BaseException:
             os.close(alive_w)
             raise
