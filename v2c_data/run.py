@@ -288,11 +288,17 @@ class _Worker:
         self.process.join()
         self.conn.close()
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Ask the worker to end; with ``wait``, wait for it (killed after 5 s). Asking every worker first and
+        then waiting (:meth:`join`) lets them end at once."""
         try:
             self.conn.send(None)
         except OSError:
             pass
+        if wait:
+            self.join()
+
+    def join(self) -> None:
         self.process.join(timeout=5)
         if self.process.is_alive():
             self.kill()
@@ -524,7 +530,9 @@ def map_guarded(
         raise
     else:
         for worker in workers:
-            worker.stop()
+            worker.stop(wait=False)
+        for worker in workers:
+            worker.join()
 
 
 class _Guard:

@@ -240,10 +240,28 @@ def start_run(paths: RunPaths, run_settings: dict, identity: Iterable[str]) -> N
 
 
 def finish_run(paths: RunPaths, run_settings: dict, stats: dict | None = None, rows: list[dict] = ()) -> pa.Table:
-    """End a run: ``RUN.json`` gets ``stats`` (the run's counts and times) added, then :func:`merge_run` with the
-    last ``rows`` (PREDICTIONS rows not written as a part)."""
-    write_json_atomic(paths.settings, {**run_settings, **(stats or {})})
-    return merge_run(paths, run_settings, rows)
+    """End a run: ``RUN.json`` gets ``stats`` (the run's counts and times) added while :func:`merge_run` merges,
+    with the last ``rows`` (PREDICTIONS rows not written as a part). The two files do not depend on each other
+    (the settings in both are the run's, checked at its start): written at once, their syncs overlap."""
+    import threading
+
+    failed: list[BaseException] = []
+
+    def settings() -> None:
+        try:
+            write_json_atomic(paths.settings, {**run_settings, **(stats or {})})
+        except BaseException as err:  # noqa: BLE001 - raised below, in the caller's thread
+            failed.append(err)
+
+    writer = threading.Thread(target=settings, name="v2c-run-settings")
+    writer.start()
+    try:
+        table = merge_run(paths, run_settings, rows)
+    finally:
+        writer.join()
+    if failed:
+        raise failed[0]
+    return table
 
 
 def write_part(paths: RunPaths, rows: list[dict], number: int) -> None:
