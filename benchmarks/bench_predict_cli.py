@@ -8,7 +8,8 @@ Figures (targets from issue 22):
   frame, in this process): <= 3x, the figure the target is judged on. Also the same command against that decode
   in a new process (``python -c``: the interpreter's start and ``import av`` included, as the command pays them
   too), and ``analyse_clip`` of every clip in this process, one after another (the per-clip work on one core
-  without any process start), against the in-process decode.
+  without any process start), against the in-process decode; the command less that work shared by its workers
+  is an estimate of what a fresh command pays besides the clips (its fixed part).
 - ``phone``: one 4 s 1080x1920 portrait H.264 clip (stored 1920x1080 with a 90-degree display matrix, 30 fps,
   AAC, as phones write it), ingested with ``v2c ingest``, then ``v2c predict``: wall time against its own
   plain decode (<= 5x) and the peak resident memory of any process of the command's tree (:class:`TreePeak`:
@@ -233,6 +234,9 @@ def main() -> None:
                    note="both pay an interpreter start")  # fmt: skip
         report.add("sample: analyse_clip of every clip in this process", best["analyse"], "s", baseline=best["decode"],
                    baseline_name="plain decode", note="per-clip work, one process, OpenCV on 1 thread")  # fmt: skip
+        report.add(f"sample: the fresh command's fixed part (v2c predict - analyse_clip of every clip / {cores})",
+                   best["jobs default"] - best["analyse"] / cores, "s", target="<= 0.6 s (issue 22's seventh round)",
+                   note="an estimate: as if each worker analysed its clips as fast as one process alone")  # fmt: skip
         report.add("sample: peak RSS, any process", peaks["jobs default"][0] / 2**20, "MB")
         report.add("motion detector at 240 px", motion_ms_per_frame(videos[: min(len(videos), 20)]), "ms/frame",
                    target="<= 5")  # fmt: skip
