@@ -61,8 +61,12 @@ demo-predict: $(VENV)/.core
 
 # The suite on every core: -n auto starts one pytest worker per CPU; --dist loadfile keeps a test file on one worker
 # (a module's Ray cluster, review server or METEOR JVM starts once), and tests/conftest.py spreads the benchmark
-# smoke runs over the workers. The slowest tests are listed at the end.
+# smoke runs over the workers. The slowest tests are listed at the end. v2c's bytecode is compiled first, as a
+# `pip install` compiles a package: the suite starts many fresh interpreters (CLI runs, benchmark smokes, Ray
+# workers, forkservers, notebook kernels), and under PYTHONDONTWRITEBYTECODE=1 each would compile the v2c modules it
+# imports from source (~0.3 CPU-s a process that imports most of them).
 test: $(VENV)/.test
+	$(PY) -m compileall -q v2c_data benchmarks
 	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 lint: $(VENV)/.test

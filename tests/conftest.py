@@ -71,19 +71,28 @@ def real_ssv2() -> Path:
 # Test files whose tests are independent subprocess runs: under `pytest -n` their tests spread over the workers.
 SPREAD_FILES = ("tests/test_benchmarks.py",)
 
-# Rough seconds of the slowest work units (a test file, or one test of SPREAD_FILES) on the 2-core machine, from
-# `--durations` runs; only their order matters. `make test` hands the costliest waiting unit out first, so the
-# long ones start early and the last minutes are many short files shared by both workers (each unit not named
-# here counts a tenth of a second per test).
+# Rough CPU seconds of the costliest work units (a test file, or one test of SPREAD_FILES) on the 2-core machine, from
+# per-test process-tree CPU (pytest-xdist workers, Ray, chromium and subprocesses included); only their order matters.
+# `make test` hands the costliest waiting unit out first, so the long ones start early and the last minutes are many
+# short files shared by both workers (each unit not named here counts a tenth of a second per test). A unit missing
+# here is handed out late: a heavy one left out makes a tail where one worker runs it and the other idles.
 SMOKE = "tests/test_benchmarks.py::test_smoke_run_prints_its_table_and_writes_json"
+BREAKS = "tests/test_benchmarks.py::test_smoke_run_fails_when_the_measured_code_breaks"
 UNIT_SECONDS = {
-    "tests/test_run.py": 150, "tests/review/test_browser.py": 45, "tests/review/test_browser_intent.py": 35,
-    "tests/review/test_browser_restart.py": 20, "tests/action/test_train.py": 50, "tests/test_evaluate.py": 45,
-    "tests/test_demo.py": 45, f"{SMOKE}[bench_evaluate]": 30, f"{SMOKE}[bench_loop]": 30,
-    "tests/test_evaluate_notebook.py": 30, "tests/test_learn.py": 25, f"{SMOKE}[bench_run]": 32,
-    "tests/pipeline/test_predict.py": 30, "tests/review/test_app.py": 25, "tests/test_ssv2.py": 22,
-    "tests/pipeline/test_keyframes.py": 20, f"{SMOKE}[bench_action]": 18, "tests/test_notebooks.py": 15,
-    f"{SMOKE}[bench_agreement]": 15, "tests/test_export.py": 15, f"{SMOKE}[bench_predict]": 13,
+    "tests/test_run.py": 126, "tests/review/test_browser.py": 105, "tests/review/test_browser_intent.py": 75,
+    "tests/review/test_browser_restart.py": 65, "tests/pipeline/test_predict.py": 56,
+    "tests/test_evaluate_notebook.py": 40, "tests/pipeline/test_detect_hands.py": 38, "tests/test_demo.py": 36,
+    "tests/test_evaluate.py": 30, "tests/action/test_train.py": 28, f"{SMOKE}[bench_evaluate]": 27,
+    f"{SMOKE}[bench_run]": 26, "tests/test_learn.py": 22, f"{SMOKE}[bench_predict]": 20,
+    "tests/pipeline/test_embed.py": 20, "tests/test_export.py": 18, f"{SMOKE}[bench_loop]": 16,
+    f"{SMOKE}[bench_review_browser]": 15, "tests/action/test_model.py": 14, f"{SMOKE}[bench_action]": 13,
+    "tests/pipeline/test_detect_zero_shot.py": 12, "tests/review/test_team.py": 12, f"{SMOKE}[bench_predict_cli]": 12,
+    f"{SMOKE}[bench_review]": 8.5, "tests/test_export_diff.py": 7.5, "tests/test_core_imports.py": 7.4,
+    f"{SMOKE}[bench_agreement]": 7.3, "tests/test_ssv2.py": 22, f"{BREAKS}[bench_review]": 6.8,
+    "tests/review/test_app.py": 6.7, f"{SMOKE}[bench_ingest]": 6.2, "tests/test_browser_video.py": 5.3,
+    "tests/test_notebooks.py": 5.1, "tests/test_video.py": 5.0, "tests/review/test_store.py": 4.8,
+    "tests/pipeline/test_keyframes.py": 4.8, "tests/test_cli.py": 4.6, "tests/test_sample.py": 4.6,
+    f"{SMOKE}[bench_store]": 4.2,
 }  # fmt: skip
 
 
