@@ -288,11 +288,17 @@ class _Worker:
         self.process.join()
         self.conn.close()
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Ask the worker to end; with ``wait``, wait for it (killed after 5 s). Asking every worker first and
+        then waiting (:meth:`join`) lets them end at once."""
         try:
             self.conn.send(None)
         except OSError:
             pass
+        if wait:
+            self.join()
+
+    def join(self) -> None:
         self.process.join(timeout=5)
         if self.process.is_alive():
             self.kill()
@@ -393,9 +399,13 @@ def _fork_helpers(server, modules: Sequence[str]) -> bool:
         listener.listen()
         alive_r, alive_w = os.pipe()
         preload = ["__main__", *modules]  # (forked: no __main__ to import again, nor v2c_data._forkserver's exit)
+
+        def serve() -> None:  # Ctrl+C is the command's, from the start (the server's own loop ignores it too)
+            signals.signal(signals.SIGINT, signals.SIG_IGN)
+            forkserver.main(listener.fileno(), alive_r, preload)
+
         try:
-            pid = _forked([0, 1, 2, listener.fileno(), alive_r],
-                          lambda: forkserver.main(listener.fileno(), alive_r, preload))  # fmt: skip
+            pid = _forked([0, 1, 2, listener.fileno(), alive_r], serve)
         except BaseException:
             os.close(alive_w)
             raise
@@ -520,7 +530,9 @@ def map_guarded(
         raise
     else:
         for worker in workers:
-            worker.stop()
+            worker.stop(wait=False)
+        for worker in workers:
+            worker.join()
 
 
 class _Guard:
