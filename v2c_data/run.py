@@ -304,7 +304,7 @@ class _Worker:
             self.kill()
 
 
-def start_forkserver(modules: Sequence[str] = (), fork: bool = False) -> None:
+def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True) -> None:
     """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
 
     Each worker is then a fork of a process that has already imported what the work needs (a worker of
@@ -317,12 +317,15 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False) -> None:
     With ``fork`` (the ``v2c`` command's own early start, :mod:`v2c_data._early`, before it imports anything
     heavy) the server and multiprocessing's resource tracker are forks of this process instead of new
     interpreters, where this process has a single thread (:func:`_fork_helpers`).
+
+    ``main=False`` leaves out multiprocessing's default preload of this process's ``__main__`` (for work
+    defined there): a Ray worker's guard (:class:`_Guard`), whose ``__main__`` is Ray's ``default_worker.py``.
     """
     from multiprocessing import forkserver
 
     server = getattr(forkserver, "_forkserver", None)
     if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
-        multiprocessing.set_forkserver_preload(["__main__", "v2c_data._forkserver", *modules])
+        multiprocessing.set_forkserver_preload([*(["__main__"] if main else []), "v2c_data._forkserver", *modules])
         if fork and _single_threaded() and _fork_helpers(server, modules):
             return
     forkserver.ensure_running()
@@ -535,6 +538,31 @@ def map_guarded(
             worker.join()
 
 
+@contextlib.contextmanager
+def _without_main() -> Iterator[None]:
+    """Processes started in this block do not import this process's ``__main__``.
+
+    multiprocessing's children run the parent's ``__main__`` again (as ``__mp_main__``, for work defined there).
+    In a Ray worker that is Ray's ``default_worker.py``, so each guarded child imported all of Ray again,
+    ~0.5-0.8 CPU-s, and used none of it: its work (``fn``, :func:`_serve`) is importable by name.
+    """
+    from multiprocessing import spawn
+
+    prepare = spawn.get_preparation_data
+
+    def without_main(name: str) -> dict:
+        data = prepare(name)
+        data.pop("init_main_from_path", None)
+        data.pop("init_main_from_name", None)
+        return data
+
+    spawn.get_preparation_data = without_main
+    try:
+        yield
+    finally:
+        spawn.get_preparation_data = prepare
+
+
 class _Guard:
     """One child process that runs calls one at a time under a timeout, kept across calls (Ray workers)."""
 
@@ -542,8 +570,10 @@ class _Guard:
         self.worker: _Worker | None = None
 
     def call(self, fn: Callable, args: tuple, timeout_s: float) -> tuple[str, object, str | None]:
-        if self.worker is None:
-            self.worker = _Worker(multiprocessing.get_context("forkserver"))
+        if self.worker is None:  # the server preloads the task's modules, not __main__ (see start_forkserver)
+            start_forkserver(_modules_of((fn, *args)), main=False)
+            with _without_main():
+                self.worker = _Worker(multiprocessing.get_context("forkserver"))
             if not self.worker.conn.poll(60) or self.worker.conn.recv() != "ready":
                 self._drop()
                 return "error", WorkerCrashed("guarded worker process did not start"), None
