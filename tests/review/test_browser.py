@@ -41,26 +41,44 @@ def browser():
             chromium.close()
 
 
+class Tabs:
+    """The module's page (``current``); ``renew`` closes its context and opens the next one."""
+
+    def __init__(self, browser) -> None:
+        self.browser, self.current = browser, None
+        self.renew()
+
+    def renew(self):
+        if self.current is not None:
+            self.current.context.close()
+        tab = self.browser.new_context(viewport=VIEWPORT).new_page()
+        tab.visited = set()  # the origins the page has been on: their storage is cleared before the next test
+        tab.clocked = False  # a test that installs Playwright's fake clock sets it: the clock stays with the context
+        tab.on("framenavigated", lambda frame: tab.visited.add("/".join(frame.url.split("/")[:3])))
+        self.current = tab
+        return tab
+
+
 @pytest.fixture(scope="module")
 def tab(browser):
     """One browser context and page per test module, which ``page`` clears before each test. A page load in
     the page's live renderer costs about a third of the CPU of one in a new context or a new page (a new
     renderer process, the Gradio app's JS compiled again)."""
-    ctx = browser.new_context(viewport=VIEWPORT)
+    tabs = Tabs(browser)
     try:
-        tab = ctx.new_page()
-        tab.visited = set()  # the origins the page has been on: their storage is cleared before the next test
-        tab.on("framenavigated", lambda frame: tab.visited.add("/".join(frame.url.split("/")[:3])))
-        yield tab
+        yield tabs
     finally:
-        ctx.close()
+        tabs.current.context.close()
 
 
 @pytest.fixture
 def page(tab):
     """The module's page as a fresh browser profile has it: on about:blank, no cookies, no localStorage or
-    sessionStorage, no permissions granted, 1280x720, the mouse at 0,0 (checked before the test starts). A
-    test that needs a second profile (a second reviewer) opens a context of its own."""
+    sessionStorage, no permissions granted, no fake clock, 1280x720, the mouse at 0,0 (checked before the test
+    starts). A test that needs a second profile (a second reviewer) opens a context of its own."""
+    if tab.current.clocked:  # Playwright cannot take its clock off a context: the next test gets a new one
+        tab.renew()
+    tab = tab.current
     ctx = tab.context
     if tab.url.startswith("http"):  # sessionStorage belongs to the tab: cleared from its page (no test leaves two)
         tab.evaluate("sessionStorage.clear()")
@@ -77,6 +95,7 @@ def page(tab):
     tab.set_viewport_size(VIEWPORT)
     tab.mouse.move(0, 0)
     assert ctx.storage_state() == {"cookies": [], "origins": []}
+    assert tab.evaluate("typeof globalThis.__pwClock") == "undefined"  # real timers (no test's clock)
     return tab
 
 

@@ -343,30 +343,6 @@ def test_a_flag_never_shows_a_new_name_and_a_confirmed_name_is_not_asked_again(r
     assert [r["status"] for r in journal(review_workspace, start)] == ["flagged", "corrected", "corrected"]
 
 
-def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_message(running_app, page):
-    open_page(page, running_app[0], reviewer="abe")
-    views = []
-
-    def count(request) -> None:
-        if request.url.endswith("/v2c/api/view"):
-            views.append(request.url)
-
-    page.on("request", count)
-    page.keyboard.press("/")
-    for _ in range(3):
-        page.keyboard.press("Tab")  # split -> action -> object set -> status
-    assert page.evaluate("document.activeElement.dataset.filter") == "status"
-    for _ in range(4):  # unreviewed, accepted, corrected, rejected: intermediate queues
-        page.keyboard.press("ArrowDown")
-    for _ in range(4):
-        page.keyboard.press("ArrowUp")  # back to "any": clips match
-    page.wait_for_timeout(800)
-    wait_idle(page)
-    page.remove_listener("request", count)  # the page serves the module's next tests
-    assert len(views) <= 1, views
-    assert "no clip matches" not in status(page)
-
-
 def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(running_app, browser, page,
                                                                               review_workspace):  # fmt: skip
     import uuid
@@ -389,3 +365,35 @@ def test_a_conflict_notice_is_shown_once_not_again_in_a_fresh_browser_profile(ru
     finally:
         other.close()
     assert f"bob3 saved {clip}" in seen[0] and seen[1] == "", seen
+
+
+# Last in the module: its fake clock makes the module's page renew itself for any test after it.
+def test_arrowing_through_the_status_filter_loads_one_queue_and_leaves_no_stale_message(running_app, page):
+    # The page loads the queue once the filter has not moved for 300 ms. The key presses come 100 ms apart by
+    # the page's clock (Playwright's, paused between them), however slowly a loaded machine delivers them.
+    open_page(page, running_app[0], reviewer="abe")
+    views = []
+
+    def count(request) -> None:
+        if request.url.endswith("/v2c/api/view"):
+            views.append(request.url)
+
+    page.on("request", count)
+    page.keyboard.press("/")
+    for _ in range(3):
+        page.keyboard.press("Tab")  # split -> action -> object set -> status
+    assert page.evaluate("document.activeElement.dataset.filter") == "status"
+    wait_idle(page)
+    page.clocked = True  # the clock stays with the page's context: the next test's `page` is a new one
+    page.clock.install()
+    page.clock.pause_at(page.evaluate("Date.now()") + 1000)
+    for key in ["ArrowDown"] * 4 + ["ArrowUp"] * 4:  # unreviewed, accepted, corrected, rejected, back to "any"
+        page.keyboard.press(key)
+        page.clock.run_for(100)
+    page.clock.run_for(300)  # the filter stood still for 300 ms
+    page.clock.resume()
+    page.wait_for_timeout(800)
+    wait_idle(page)
+    page.remove_listener("request", count)
+    assert len(views) <= 1, views
+    assert "no clip matches" not in status(page)
