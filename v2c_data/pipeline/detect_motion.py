@@ -24,6 +24,7 @@ hand-object detector in cluttered scenes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -65,24 +66,38 @@ class MotionDetector:
     def settings(self) -> dict:
         return asdict(self)
 
-    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
-        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR."""
+    def detection_size(self, height: int, width: int) -> tuple[int, int] | None:
+        """``(width, height)`` this detector works at for frames of ``height`` x ``width`` (area-downscaled to
+        it), or None: at their own size. A caller that decodes may hand :meth:`detect` the frames downscaled to
+        it (``downscaled=``), as ``v2c predict`` does while decoding."""
+        grid = _Grid.of(height, width, self.detect_size)
+        return grid.size if grid.scaled else None
+
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
+               downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """Boxes at ``frame_indices`` of the decoded clip ``frames`` (T, H, W, 3) BGR; ``downscaled``: the same
+        frames area-downscaled to :meth:`detection_size` already (used when it is that size)."""
 
         if frames is None or len(frames) == 0:
             return Tracks.empty()
-        frames = np.asarray(frames)
-        height, width = frames.shape[1:3]
+        height, width = frames[0].shape[:2]
         grid = _Grid.of(height, width, self.detect_size)
         if grid.scaled:
-            frames = _downscaled(frames, grid.size)
+            ready = downscaled is not None and len(downscaled) == len(frames) and downscaled.shape[2:0:-1] == grid.size
+            frames = downscaled if ready else _downscaled(np.asarray(frames), grid.size)
             height, width = frames.shape[1:3]
+        else:
+            frames = np.asarray(frames)
         background = median_frame(frames)
         min_area = self.min_area_frac * height * width
         ends = (frames[0], frames[-1])
         statics = self._static_boxes(background, min_area, ends)
         requested = [int(i) for i in np.asarray(frame_indices, dtype=np.int64)]
         visited = sorted(set(requested) | (set(range(len(frames))) if statics else set()))
-        moving_at = {i: self._frame_boxes(frames[i], background, min_area, ends) for i in visited}
+        # the per-pixel tests as ranges around the background and the end frames (OpenCV's inRange: one call)
+        still = _within(background, math.floor(self.diff_threshold))  # |frame - background| <= threshold
+        like_ends = [_within(end, math.ceil(self.diff_threshold) - 1) for end in ends]  # |frame - end| < threshold
+        moving_at = {i: self._frame_boxes(frames[i], still, min_area, like_ends) for i in visited}
         reach = self.reach_px * grid.scale
         reached = [s for s in statics if any(_near(s, box, reach) for m in moving_at.values() for box, _ in m)]
         at, boxes, kinds = [], [], []  # one Tracks for the clip (not one per frame, merged)
@@ -97,31 +112,36 @@ class MotionDetector:
         xyxy = np.asarray(boxes, np.float64)
         return Tracks.from_boxes(at, xyxy * grid.back if grid.scaled else xyxy, kinds)
 
-    def _frame_boxes(self, frame: np.ndarray, background: np.ndarray, min_area: float, ends: tuple) -> list:
+    def _frame_boxes(self, frame: np.ndarray, still: tuple | None, min_area: float, like_ends: list) -> list:
+        """The frame's moving regions: pixels whose difference to the background (max over B, G, R) is over
+        the threshold (``still``: :func:`_within` the background), opened and closed, as boxes and kinds."""
         import cv2
 
-        threshold = self.diff_threshold
-        diff = _channel_max(cv2.absdiff(frame, background))
-        mask = cv2.morphologyEx((diff > threshold).view(np.uint8), cv2.MORPH_OPEN, _KERNEL3)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL5)
+        if still is None:  # a negative threshold: every pixel differs
+            foreground = np.ones(frame.shape[:2], np.uint8)
+        else:
+            foreground = (cv2.inRange(frame, *still) == 0).view(np.uint8)
+        mask = _opened_closed(foreground)
         count, labels, stats, (ox, oy) = _components_in_box(mask)
+        if count <= 1:
+            return []
         height, width = mask.shape
         rows = []
-        large = np.flatnonzero(stats[1:count, 4] >= min_area) + 1 if count > 1 else ()  # most are specks
-        for label, (x, y, w, h, _) in zip(large, stats[large].tolist() if len(large) else (), strict=True):
+        for label, (x, y, w, h, area) in enumerate(stats[1:count].tolist(), start=1):
+            if area < min_area:  # most are specks
+                continue
             x, y = x + ox, y + oy
             at_edge = x == 0 or y == 0 or x + w >= width or y + h >= height
             # the region's box: every test below is per pixel, so it is computed there only (same values)
             window = (slice(y, y + h), slice(x, x + w))
             region = labels[y - oy : y - oy + h, x - ox : x - ox + w] == label
-            if _is_ghost(region, _same_as_ends(frame, ends, window, threshold)):
+            if _is_ghost(region, area, _same_as_ends(frame, like_ends, window)):
                 continue
             if not at_edge:
                 rows.append(((x, y, x + w, y + h), "object"))
                 continue
             region_skin = cv2.inRange(cv2.cvtColor(frame[window], cv2.COLOR_BGR2YCrCb), _SKIN_LOW, _SKIN_HIGH) > 0
-            hand = region & region_skin
-            hx1, hy1, hx2, hy2 = _box(hand if hand.any() else region)
+            hx1, hy1, hx2, hy2 = _box(region & region_skin, region)
             rows.append(((hx1 + x, hy1 + y, hx2 + x, hy2 + y), "hand"))
             # the rest of the region, opened: on its box padded by the kernel's reach, as on the whole frame
             px1, py1, px2, py2 = max(x - 2, 0), max(y - 2, 0), min(x + w + 2, width), min(y + h + 2, height)
@@ -129,22 +149,30 @@ class MotionDetector:
             rest[y - py1 : y - py1 + h, x - px1 : x - px1 + w] = region & ~region_skin
             rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _KERNEL5)
             sub_count, sub_labels, sub_stats, _ = _components(rest)
-            large_subs = np.flatnonzero(sub_stats[1:sub_count, 4] >= min_area) + 1
-            for sub, (sx, sy, sw, sh, _) in zip(large_subs, sub_stats[large_subs].tolist(), strict=True):
+            for sub, (sx, sy, sw, sh, sub_area) in enumerate(sub_stats[1:sub_count].tolist(), start=1):
+                if sub_area < min_area:
+                    continue
                 sub_labels_box = sub_labels[sy : sy + sh, sx : sx + sw] == sub
                 sx, sy = sx + px1, sy + py1
                 if sx == 0 or sy == 0 or sx + sw >= width or sy + sh >= height:  # touches the frame's edge
                     continue
                 sub_window = (slice(sy, sy + sh), slice(sx, sx + sw))
-                if not _is_ghost(sub_labels_box, _same_as_ends(frame, ends, sub_window, threshold)):
+                if not _is_ghost(sub_labels_box, sub_area, _same_as_ends(frame, like_ends, sub_window)):
                     rows.append(((sx, sy, sx + sw, sy + sh), "object"))
         return rows
 
     def _static_boxes(self, background: np.ndarray, min_area: float, ends: tuple) -> list:
         import cv2
 
-        smooth = cv2.medianBlur(background, _odd(min(background.shape[:2]) // 2))
-        mask = (_channel_max(cv2.absdiff(background, smooth)) > self.diff_threshold).view(np.uint8)
+        # the background against its large-scale median (max over B, G, R): the median of each channel by
+        # itself (OpenCV's one-channel median is ~1.5x faster than its three-channel one; the same pixels)
+        size = _odd(min(background.shape[:2]) // 2)
+        planes = cv2.split(background) if background.ndim == 3 else (background,)
+        diff = None
+        for plane in planes:
+            plane_diff = cv2.absdiff(plane, cv2.medianBlur(plane, size))
+            diff = plane_diff if diff is None else cv2.max(diff, plane_diff)
+        mask = (diff > self.diff_threshold).view(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL5)
         count, labels, stats, _ = _components(mask)
         in_ends = cv2.max(*(_channel_max(cv2.absdiff(end, background)) for end in ends)) < self.diff_threshold
@@ -157,6 +185,7 @@ class MotionDetector:
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 _KERNEL5 = np.ones((5, 5), np.uint8)
+_KERNEL7 = np.ones((7, 7), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -184,12 +213,28 @@ class _Grid:
         return _Grid(size, scale, np.array([width / size[0], height / size[1]] * 2))
 
 
+def _opened_closed(mask: np.ndarray) -> np.ndarray:
+    """``mask`` opened by 3 x 3 and then closed by 5 x 5 (``cv2.morphologyEx``, default borders), in three
+    passes instead of four: erode 3, dilate 3, dilate 5, erode 5, where the two dilations are one by 7 x 7
+    (flat rectangles: 3 (+) 5 = 7; within the image's rectangle the same at its edges, which count as absent)."""
+    import cv2
+
+    return cv2.erode(cv2.dilate(cv2.erode(mask, _KERNEL3), _KERNEL7), _KERNEL5)
+
+
 def _downscaled(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Every frame area-downscaled to ``size`` (width, height). By whole factors (240 px frames at 120 px) each
     output pixel is the mean of its block, which never spans two frames: the clip is then resized as one tall
-    image (one call, the same pixels as frame by frame)."""
+    image (one call, the same pixels as frame by frame). ``frames``: an array, or a sequence of frames (each
+    resized)."""
     import cv2
 
+    if not isinstance(frames, np.ndarray):
+        first = np.asarray(frames[0])
+        out = np.empty((len(frames), size[1], size[0], *first.shape[2:]), first.dtype)
+        for position, frame in enumerate(frames):
+            cv2.resize(np.asarray(frame), size, dst=out[position], interpolation=cv2.INTER_AREA)
+        return out
     count, height, width = frames.shape[:3]
     if height % size[1] == 0 and width % size[0] == 0:
         tall = frames.reshape(count * height, width, *frames.shape[3:])
@@ -303,7 +348,7 @@ def _components(mask: np.ndarray):
     """``connectedComponentsWithStats`` (8-connected) with 16-bit labels where they fit (~5x faster here)."""
     import cv2
 
-    fits = mask.size // 4 < np.iinfo(np.uint16).max  # an 8-connected image has at most ~H W / 4 components
+    fits = mask.size // 4 < 65535  # an 8-connected image has at most ~H W / 4 components; 65535: uint16's max
     return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U if fits else cv2.CV_32S)
 
 
@@ -322,29 +367,53 @@ def _components_in_box(mask: np.ndarray):
     return count, labels, stats, (ox, oy)
 
 
-def _same_as_ends(frame: np.ndarray, ends: tuple, window: tuple, threshold: int) -> np.ndarray:
-    """Pixels of ``frame[window]`` that look like both end frames there: the larger of the two end
-    differences (max over B, G, R) is under ``threshold``."""
+def _within(image: np.ndarray, distance: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(low, high)`` for ``cv2.inRange``: the pixels ``p`` with ``|p - image| <= distance`` in every channel
+    (``image -+ distance``, saturated at 0 and 255, which changes no answer for uint8 pixels); None when no
+    pixel is (a negative distance)."""
     import cv2
 
+    if distance < 0:
+        return None
+    distance = min(int(distance), 255)
+    scalar = (distance,) * 4
+    return cv2.subtract(image, scalar), cv2.add(image, scalar)
+
+
+def _same_as_ends(frame: np.ndarray, like_ends: list, window: tuple) -> np.ndarray | None:
+    """Pixels of ``frame[window]`` that look like both end frames there, (h, w) uint8 (255 where they do): the
+    larger of the two end differences (max over B, G, R) is under the threshold (``like_ends``: :func:`_within`
+    each end frame). None when no pixel can (a threshold of 0 or less)."""
+    import cv2
+
+    if like_ends[0] is None:
+        return None
     part = frame[window]
-    # max over both ends and B, G, R in any order: the larger difference per channel first, one channel max
-    return _channel_max(cv2.max(*(cv2.absdiff(part, end[window]) for end in ends))) < threshold
+    (low_a, high_a), (low_b, high_b) = like_ends
+    return cv2.inRange(part, low_a[window], high_a[window]) & cv2.inRange(part, low_b[window], high_b[window])
 
 
-def _is_ghost(region: np.ndarray, same_as_ends: np.ndarray) -> bool:
-    """A region that looks like the first and the last frame there is background the median got wrong
-    (an arm that rested there half the clip), not something present now."""
-    return np.count_nonzero(same_as_ends & region) / np.count_nonzero(region) > 0.8  # their mean, exactly
+def _is_ghost(region: np.ndarray, area: int, same_as_ends: np.ndarray | None) -> bool:
+    """A region (bool mask on its box, ``area`` pixels set) that looks like the first and the last frame there
+    is background the median got wrong (an arm that rested there half the clip), not something present now."""
+    if same_as_ends is None:
+        return False
+    return np.count_nonzero(same_as_ends & region) / area > 0.8  # their mean, exactly
 
 
 def _odd(value: int) -> int:
     return max(3, min(255, value | 1))
 
 
-def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
-    ys, xs = np.nonzero(mask)
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+def _box(mask: np.ndarray, otherwise: np.ndarray | None = None) -> tuple[int, int, int, int]:
+    """``(x1, y1, x2, y2)`` of the nonzero pixels of the 2-D bool or uint8 ``mask`` (exclusive ends), or of
+    ``otherwise``'s when ``mask`` has none (OpenCV's bounding rectangle of a mask: no index arrays)."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    if not w and otherwise is not None:
+        x, y, w, h = cv2.boundingRect(otherwise.view(np.uint8))
+    return x, y, x + w, y + h
 
 
 def _near(a: tuple, b: tuple, margin: int) -> bool:
