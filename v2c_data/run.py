@@ -374,13 +374,16 @@ def _fork_helpers(server, modules: Sequence[str]) -> bool:
     imports multiprocessing again before its preloads. They then run the standard library's own loops
     (``resource_tracker.main``, ``forkserver.main``) with the file descriptors a spawned one gets, so
     everything after is multiprocessing's usual forkserver. Only where this process has one thread (a fork
-    copies no other thread; ``v2c`` does it before it imports anything heavy); False where it cannot."""
+    copies no other thread; ``v2c`` does it before it imports anything heavy) and on the Python the project is
+    checked on (3.11: the private state of ``forkserver`` and ``resource_tracker`` it sets is that version's;
+    another version gets multiprocessing's own spawned helpers); False where it cannot."""
     import signal as signals
     import socket as sockets
     from multiprocessing import connection, forkserver, resource_tracker, util
 
     tracker = resource_tracker._resource_tracker
-    if getattr(tracker, "_fd", 0) is not None or not hasattr(os, "fork") or server is None:
+    if sys.version_info[:2] != (3, 11) or getattr(tracker, "_fd", 0) is not None or not hasattr(os, "fork") \
+            or server is None:  # fmt: skip
         return False
     stderr = sys.stderr.fileno() if sys.stderr is not None else 2
     r, w = os.pipe()
