@@ -1,6 +1,9 @@
 import csv
 import json
+import os
 import shutil
+import tempfile
+from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -256,16 +259,23 @@ entries = st.one_of(
 )
 
 
+SHM = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(train=st.lists(entries, max_size=12), validation=st.lists(entries, max_size=6))
 def test_no_input_crashes_the_build_and_every_entry_is_accounted_for(tmp_path_factory, train, validation):
-    root = tmp_path_factory.mktemp("prop")
-    report, clips, rejected = build(root, train, validation)
-    assert report["input_entries"] == len(train) + len(validation) == len(clips) + len(rejected)
-    placed = sum(n for s, n in report["splits"].items() if s != "excluded")
-    assert placed + sum(report["excluded"].values()) + sum(report["rejected"].values()) == report["input_entries"]
-    assert not ((clips["split"] == "train") & (clips["object_set"] == "novel")).any()
-    shutil.rmtree(root)
+    # 60 builds, each writing its files atomically (two fsyncs a file): in RAM where the machine has a tmpfs, so
+    # the examples wait for no disk (the build's output is what is checked here, not its durability)
+    root = Path(tempfile.mkdtemp(prefix="v2c-prop-", dir=SHM)) if SHM else tmp_path_factory.mktemp("prop")
+    try:
+        report, clips, rejected = build(root, train, validation)
+        assert report["input_entries"] == len(train) + len(validation) == len(clips) + len(rejected)
+        placed = sum(n for s, n in report["splits"].items() if s != "excluded")
+        assert placed + sum(report["excluded"].values()) + sum(report["rejected"].values()) == report["input_entries"]
+        assert not ((clips["split"] == "train") & (clips["object_set"] == "novel")).any()
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 # ---- the real files -------------------------------------------------------------------------------
