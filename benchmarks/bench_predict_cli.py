@@ -214,7 +214,8 @@ def main() -> None:
             cv2.setNumThreads(1)  # as in the workers (v2c_data.run._serve)
             started = time.perf_counter()  # the per-clip work alone: one process, no process starts
             for task in tasks:
-                mine = replace(task, media_dir=str(root / "sample-media"), crop_prefix=f"{task.crop_prefix}-{repeat}")
+                mine = replace(task, media_dir=str(root / "sample-media"), crop_prefix=f"{task.crop_prefix}-{repeat}",
+                               decode_threads=False)  # as the workers of a --jobs 2+ run decode  # fmt: skip
                 analyse_clip(mine, PredictSettings())
             best["analyse"] = min(best["analyse"], time.perf_counter() - started)
             cv2.setNumThreads(threads)
@@ -233,7 +234,8 @@ def main() -> None:
                    baseline=best["fresh decode"], baseline_name="decode in a new process",
                    note="both pay an interpreter start")  # fmt: skip
         report.add("sample: analyse_clip of every clip in this process", best["analyse"], "s", baseline=best["decode"],
-                   baseline_name="plain decode", note="per-clip work, one process, OpenCV on 1 thread")  # fmt: skip
+                   baseline_name="plain decode",
+                   note="per-clip work, one process, OpenCV and the decoder on 1 thread")  # fmt: skip
         report.add(f"sample: the fresh command's fixed part (v2c predict - analyse_clip of every clip / {cores})",
                    best["jobs default"] - best["analyse"] / cores, "s", target="<= 0.6 s (issue 22's seventh round)",
                    note="an estimate: as if each worker analysed its clips as fast as one process alone")  # fmt: skip
