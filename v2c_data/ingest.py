@@ -418,7 +418,9 @@ class _Ingest:
         last_flush = time.monotonic()
         with Progress(*columns, disable=not progress, transient=True) as bar:
             task_id = bar.add_task("ingest", total=len(tasks), counts=self._counts_text())
-            for index, result in map_items(scan_new_recording, tasks, self.executor, timeout_s=timeout_s):
+            threads = self.executor.alone(len(tasks))  # FFmpeg's decoder threads only for a worker alone
+            items = [(*task, threads) for task in tasks]
+            for index, result in map_items(scan_new_recording, items, self.executor, timeout_s=timeout_s):
                 path, name, sha = task_files[index]
                 clip_id = clip_id_of(sha)
                 if isinstance(result, BaseException):

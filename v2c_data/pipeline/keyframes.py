@@ -280,13 +280,14 @@ def scan_video(
 
 def scan_recording(
     path: str | Path, out_dir: str | Path, sample_fps: float = 12.0, height: int | None = DEFAULT_MEDIA_HEIGHT,
-    tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M,
+    tau: float = DEFAULT_TAU, top_m: int = DEFAULT_TOP_M, threads: bool = True,
 ) -> VideoScan:  # fmt: skip
     """Ingest's one pass over a recording: count its frames, score keyframes by the one rule of ingest,
     ``v2c keyframes`` and ``v2c predict`` (:data:`KEYFRAME_FPS`, gray at :data:`WORKING_SHORT_SIDE` px), keep
     the top-M as JPEGs of those frames under ``out_dir/keyframes/``, and write the playable copy (kept,
     remuxed while decoding, or transcoded at ``sample_fps`` with ``height`` px on the upright short side; see
-    :mod:`v2c_data.ingest`) and a thumbnail.
+    :mod:`v2c_data.ingest`) and a thumbnail. ``threads``: FFmpeg's decoder threads (for a worker alone on the
+    machine, :meth:`v2c_data.run.Executor.alone`; the same frames either way).
 
     Raises :class:`~v2c_data.video.VideoError` (with a ``reason``) for files that cannot be used; nothing
     half-written is left behind then.
@@ -295,7 +296,7 @@ def scan_recording(
 
     out = Path(out_dir)
     selector = StreamingSelector(tau=tau, top_m=top_m)
-    with video.VideoReader(path) as reader:
+    with video.VideoReader(path, threads=threads) as reader:
         policy = video.playable_policy(reader)
         media_file = f"video.{video.media_format(reader, policy)}"
         media_fps = min(float(sample_fps), reader.fps) if policy == "transcode" else reader.fps
@@ -344,9 +345,9 @@ def scan_recording(
 
 
 def scan_new_recording(path: str, out_dir: str, sha256: str, fps: float, height: int | None, tau: float,
-                       top_m: int) -> VideoScan:  # fmt: skip
+                       top_m: int, threads: bool = True) -> VideoScan:  # fmt: skip
     """Ingest's worker task: :func:`scan_recording` of a new file whose hash is known already."""
-    scan = scan_recording(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m)
+    scan = scan_recording(path, out_dir, sample_fps=fps, height=height, tau=tau, top_m=top_m, threads=threads)
     return type(scan)(**{**scan.__dict__, "sha256": sha256})
 
 

@@ -234,14 +234,12 @@ def _analyses(tasks: list[ClipTask], settings: PredictSettings, stats) -> Iterab
     """Stage 1 of every task on the run's executor, then the namer (a model stage) on the analyses."""
     from dataclasses import replace
 
-    from v2c_data.run import ModelStage, default_jobs, map_items
+    from v2c_data.run import ModelStage, map_items
 
     executor = _executor(settings)
     named = settings.namer is not None and settings.namer != "none"
     models = [ModelStage("name", NameStage, (settings.namer,), settings.batch_size)] if named else []
-    # FFmpeg's decoder threads pay only where one worker has the machine (one clip, or --jobs 1); workers that
-    # keep every core busy decode on their own thread (the threads cost ~10% more CPU for the same frames)
-    alone = min(executor.jobs or default_jobs(), len(tasks)) <= 1 and executor.kind == "local"
+    alone = executor.alone(len(tasks))  # FFmpeg's decoder threads only where one worker has the machine
     items = [(task if alone else replace(task, decode_threads=False), settings) for task in tasks]
     for index, result in map_items(analyse_clip, items, executor, timeout_s=settings.timeout_s, models=models,
                                    stage="analyse", stats=stats):  # fmt: skip
