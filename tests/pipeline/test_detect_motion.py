@@ -110,7 +110,6 @@ def test_a_clip_downscaled_as_one_tall_image_has_the_pixels_of_frame_by_frame():
     for size in ((213, 120), (142, 80), (200, 113)):  # whole factors (one call) and not (frame by frame)
         expected = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         assert np.array_equal(_downscaled(frames, size), expected)
-        assert np.array_equal(_downscaled(list(frames), size), expected)  # a sequence of frames: each resized
 
 
 def test_components_labelled_in_the_box_of_the_mask_are_the_whole_masks_in_the_same_order():

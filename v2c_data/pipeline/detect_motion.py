@@ -225,16 +225,9 @@ def _opened_closed(mask: np.ndarray) -> np.ndarray:
 def _downscaled(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Every frame area-downscaled to ``size`` (width, height). By whole factors (240 px frames at 120 px) each
     output pixel is the mean of its block, which never spans two frames: the clip is then resized as one tall
-    image (one call, the same pixels as frame by frame). ``frames``: an array, or a sequence of frames (each
-    resized)."""
+    image (one call, the same pixels as frame by frame)."""
     import cv2
 
-    if not isinstance(frames, np.ndarray):
-        first = np.asarray(frames[0])
-        out = np.empty((len(frames), size[1], size[0], *first.shape[2:]), first.dtype)
-        for position, frame in enumerate(frames):
-            cv2.resize(np.asarray(frame), size, dst=out[position], interpolation=cv2.INTER_AREA)
-        return out
     count, height, width = frames.shape[:3]
     if height % size[1] == 0 and width % size[0] == 0:
         tall = frames.reshape(count * height, width, *frames.shape[3:])
