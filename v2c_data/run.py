@@ -739,6 +739,36 @@ def ray_resources(resources: dict[str, float], workers: int, models: Sequence[Mo
     return {"num_cpus": round(min(1.0, max(left, 0.1) / max(workers, 1)), 3)}, actors
 
 
+RAY_BLOCK_ROWS = 64  # items per Ray task at most: what a killed run loses per worker, and how often results come
+RAY_ROUNDS = 4  # Ray tasks per worker at least, while blocks stay under RAY_BLOCK_ROWS
+
+
+def _ray_blocks(items: int, workers: int) -> int:
+    """How many blocks (Ray tasks) ``items`` are split into for ``workers`` tasks at a time.
+
+    Each Ray task costs a round trip through Ray Data's scheduler between two blocks of the same worker (~0.1-0.2 s
+    on 2 cores, where the driver and the raylet share the cores with the busy workers): with per-clip work of
+    ~25 ms that is 4-8 clips' work per block, so blocks are as large as :data:`RAY_BLOCK_ROWS` allows, but at least
+    :data:`RAY_ROUNDS` per worker (a multiple of ``workers``) so that every worker gets its share. Items are striped
+    over the blocks (block ``b`` has items ``b``, ``b + blocks``, ...), so blocks cost the same and the workers end
+    together whatever the order of the items (predict's come biggest first).
+
+    >>> _ray_blocks(1000, 2), _ray_blocks(1000, 1), _ray_blocks(77, 2), _ray_blocks(3, 2), _ray_blocks(0, 4)
+    (16, 16, 8, 3, 1)
+    """
+    if items <= 0:
+        return 1
+    per_worker = max(RAY_ROUNDS, -(-items // (workers * RAY_BLOCK_ROWS)))
+    return max(1, min(items, per_worker * workers))
+
+
+def _ray_results(dataset) -> Iterator[tuple[int, bytes]]:
+    """``(index, payload)`` of every output row, read a block at a time (cheaper for the driver than a row at a
+    time: no per-row dict)."""
+    for batch in dataset.iter_batches(batch_size=None, batch_format="pyarrow"):
+        yield from zip(batch.column("index").to_pylist(), batch.column("payload").to_pylist(), strict=True)
+
+
 def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[tuple[int, object]]:
     ray = _import_ray()
     resources = connect_ray(executor.ray_address)
@@ -747,9 +777,10 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
     if not tasks:
         return
     task_args, actor_args = ray_resources(resources, workers, models)
-    per_block = max(1, min(32, len(tasks) // (16 * workers)))  # small blocks: no idle tail on short runs
-    rows = [{"index": i, "payload": pickle.dumps(tuple(task))} for i, task in enumerate(tasks)]
-    dataset = ray.data.from_items(rows, override_num_blocks=-(-len(rows) // per_block))
+    blocks = _ray_blocks(len(tasks), workers)
+    order = [i for block in range(blocks) for i in range(block, len(tasks), blocks)]  # block b: items b, b+B, ...
+    rows = [{"index": i, "payload": pickle.dumps(tuple(tasks[i]))} for i in order]
+    dataset = ray.data.from_items(rows, override_num_blocks=blocks)
     dataset = dataset.map_batches(_ray_batch, fn_kwargs={"fn": fn, "timeout_s": timeout_s}, batch_size=None,
                                   compute=ray.data.TaskPoolStrategy(size=workers), **task_args)  # fmt: skip
     for model, args in zip(models, actor_args, strict=True):
@@ -757,12 +788,11 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
         dataset = dataset.map_batches(_ModelActor, fn_constructor_args=(model,), batch_size=model.batch_size,
                                       compute=pool, **args)  # fmt: skip
     seen: set[int] = set()
-    for row in dataset.iter_rows():
-        index = int(row["index"])
+    for index, payload in _ray_results(dataset):
         if index in seen:  # a retried task's output delivered twice
             continue
         seen.add(index)
-        status, value, trace, seconds, *model_seconds = pickle.loads(row["payload"])
+        status, value, trace, seconds, *model_seconds = pickle.loads(payload)
         if status == "fatal":
             raise value
         stats.add(stage, items=1, failed=status != "ok", seconds=seconds)

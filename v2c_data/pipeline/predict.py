@@ -230,17 +230,24 @@ def _executor(settings: PredictSettings):
     return Executor(settings.executor, settings.jobs, settings.ray_address)
 
 
-def _analyses(tasks: list[ClipTask], settings: PredictSettings, stats) -> Iterable[ClipAnalysis]:
-    """Stage 1 of every task on the run's executor, then the namer (a model stage) on the analyses."""
+def work_items(tasks: list[ClipTask], settings: PredictSettings, executor) -> list[tuple[ClipTask, PredictSettings]]:
+    """The executor's items for ``tasks``: FFmpeg's decoder threads only where one local worker has the machine
+    (:meth:`v2c_data.run.Executor.alone`); workers that keep every core busy (and Ray's tasks) decode on one
+    thread. ``benchmarks/bench_run.py`` maps the same items."""
     from dataclasses import replace
 
+    alone = executor.alone(len(tasks))
+    return [(task if alone else replace(task, decode_threads=False), settings) for task in tasks]
+
+
+def _analyses(tasks: list[ClipTask], settings: PredictSettings, stats) -> Iterable[ClipAnalysis]:
+    """Stage 1 of every task on the run's executor, then the namer (a model stage) on the analyses."""
     from v2c_data.run import ModelStage, map_items
 
     executor = _executor(settings)
     named = settings.namer is not None and settings.namer != "none"
     models = [ModelStage("name", NameStage, (settings.namer,), settings.batch_size)] if named else []
-    alone = executor.alone(len(tasks))  # FFmpeg's decoder threads only where one worker has the machine
-    items = [(task if alone else replace(task, decode_threads=False), settings) for task in tasks]
+    items = work_items(tasks, settings, executor)
     for index, result in map_items(analyse_clip, items, executor, timeout_s=settings.timeout_s, models=models,
                                    stage="analyse", stats=stats):  # fmt: skip
         yield _failed_analysis(tasks[index], result) if isinstance(result, BaseException) else result
