@@ -762,6 +762,28 @@ def _ray_blocks(items: int, workers: int) -> int:
     return max(1, min(items, per_worker * workers))
 
 
+def _ray_dataset(ray, rows: list[dict], blocks: int, reserve: bool):
+    """``rows`` as a Ray dataset of ``blocks`` blocks; without ``reserve``, with Ray Data's per-operator resource
+    reservation off (the dataset keeps the context it was made with).
+
+    The reservation keeps a share of the cluster for each operator of a pipeline so that none starves the
+    others (a model actor after the tasks). With the per-item tasks alone it only holds tasks back: items
+    that sleep 25 ms on 2 tasks at a time ran at 0.78 of the ideal rate with it and 0.88-0.93 without (Ray
+    2.61, 600 items, load ~4 on 2 cores; one task at a time was 0.95-0.96 either way), i.e. the second worker
+    waited for its next block. With a model stage it stays on."""
+    from ray.data import DataContext
+
+    context = DataContext.get_current()
+    before = getattr(context, "op_resource_reservation_enabled", None)
+    if before is None or reserve:
+        return ray.data.from_items(rows, override_num_blocks=blocks)
+    context.op_resource_reservation_enabled = False
+    try:
+        return ray.data.from_items(rows, override_num_blocks=blocks)
+    finally:
+        context.op_resource_reservation_enabled = before
+
+
 def _ray_results(dataset) -> Iterator[tuple[int, bytes]]:
     """``(index, payload)`` of every output row, read a block at a time (cheaper for the driver than a row at a
     time: no per-row dict)."""
@@ -780,7 +802,7 @@ def _ray_map(fn, tasks, executor, timeout_s, models, stage, stats) -> Iterator[t
     blocks = _ray_blocks(len(tasks), workers)
     order = [i for block in range(blocks) for i in range(block, len(tasks), blocks)]  # block b: items b, b+B, ...
     rows = [{"index": i, "payload": pickle.dumps(tuple(tasks[i]))} for i in order]
-    dataset = ray.data.from_items(rows, override_num_blocks=blocks)
+    dataset = _ray_dataset(ray, rows, blocks, reserve=bool(models))
     dataset = dataset.map_batches(_ray_batch, fn_kwargs={"fn": fn, "timeout_s": timeout_s}, batch_size=None,
                                   compute=ray.data.TaskPoolStrategy(size=workers), **task_args)  # fmt: skip
     for model, args in zip(models, actor_args, strict=True):
