@@ -155,6 +155,26 @@ def test_resources_fit_two_cores_with_a_model_actor():
     assert gpu_actor["num_gpus"] == 1 and gpu_actor["actors"] == 2
 
 
+def test_ray_items_are_striped_over_equal_blocks_each_returned_once(ray_cluster):
+    """Issue 22: a few large blocks (Ray Data's scheduler round trip between a worker's blocks cost more than a
+    clip), items striped over them so the blocks cost the same; without a model stage the items' dataset runs
+    without Ray Data's per-operator reservation (it held the second task back), the session's context untouched."""
+    from ray.data import DataContext
+
+    from v2c_data.run import RAY_BLOCK_ROWS, _ray_blocks, _ray_dataset
+
+    assert _ray_blocks(1000, 2) == 16 and _ray_blocks(1000, 2) % 2 == 0 and 1000 / 16 <= RAY_BLOCK_ROWS
+    assert _ray_blocks(10**6, 64) * RAY_BLOCK_ROWS >= 10**6 and _ray_blocks(3, 8) == 3
+    ray = pytest.importorskip("ray")
+    context = DataContext.get_current()
+    before = context.op_resource_reservation_enabled
+    alone, staged = (_ray_dataset(ray, [{"index": 0}], 1, reserve=r) for r in (False, True))
+    assert alone.context.op_resource_reservation_enabled is False and staged.context.op_resource_reservation_enabled
+    assert context.op_resource_reservation_enabled == before
+    got = list(map_items(abs, [(-i,) for i in range(37)], Executor("ray", 2)))
+    assert sorted(got) == [(i, i) for i in range(37)]
+
+
 def test_an_unreachable_ray_address_is_refused_at_once():
     from v2c_data.run import _check_reachable
 
