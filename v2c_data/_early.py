@@ -9,7 +9,9 @@ nothing heavy yet, not new interpreters (:func:`v2c_data.run.start_forkserver`).
 ``sys.argv`` as click will read it, only as far as needed: the first argument not starting with ``-`` (the
 group's options take no value); ``--executor ray``, ``-h``/``--help`` and ``--version`` start nothing, and a
 wrong guess costs a server that is never used. The command itself then asks for the same server
-(:data:`WORKER_MODULES`), a no-op once it runs.
+(:data:`WORKER_MODULES`), a no-op once it runs. The command's workers (``--jobs`` of them, else one per core)
+are forked from the server as soon as its imports are done, while this process still imports the command's
+own modules: its first tasks go to workers already waiting.
 """
 
 from __future__ import annotations
@@ -63,6 +65,21 @@ def command_workers(args: list[str]) -> tuple[str, ...] | None:
     return worker_modules(command, _option(args, "--detector") or "motion")
 
 
+def command_jobs(args: list[str]) -> int:
+    """The local workers the command line ``args`` asks for (``--jobs``, else the machine's cores); 0 when
+    ``--jobs`` is not a number (click then refuses the command line).
+
+    >>> command_jobs(["predict", "ws", "--jobs", "3"]), command_jobs(["ingest", "d", "--jobs=x"])
+    (3, 0)
+    """
+    value = _option(args, "--jobs")
+    if value is None:
+        from v2c_data.run import default_jobs
+
+        return default_jobs()
+    return int(value) if value.isdigit() else 0
+
+
 def _is_the_command() -> bool:
     """Whether this process runs ``v2c`` itself: the console script, or ``python -m v2c_data``."""
     main = sys.modules.get("__main__")
@@ -79,4 +96,5 @@ def start_early() -> None:
     if modules is not None:
         from v2c_data.run import start_forkserver
 
-        start_forkserver(modules, fork=True)  # nothing heavy imported yet, one thread: the server is a fork
+        # nothing heavy imported yet, one thread: the server is a fork; the workers start as soon as it is ready
+        start_forkserver(modules, fork=True, workers=command_jobs(sys.argv[1:]))

@@ -13,12 +13,26 @@ from v2c_data import _early
 
 _early.start_early()  # a command's workers' server, before click and rich (v2c_data._early)
 
+import functools  # noqa: E402
+
 import click  # noqa: E402
-from rich.console import Console  # noqa: E402
 
 from v2c_data.errors import V2CError  # noqa: E402
 
-console = Console(stderr=True)
+
+@functools.cache
+def _console():
+    """The commands' rich console on stderr, made at its first use: ``v2c ingest`` and ``v2c predict`` need
+    rich only for their progress bars, imported while their workers start (~0.03 s)."""
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def __getattr__(name: str):
+    if name == "console":  # ``cli.console``, as before
+        return _console()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
@@ -218,7 +232,7 @@ def agreement_command(workspace: Path, out: Path | None, seed: int) -> None:
     """
     from v2c_data.review.agreement import summary_lines, write_agreement
 
-    with console.status("reading the journal and computing agreement"):
+    with _console().status("reading the journal and computing agreement"):
         report = write_agreement(workspace, out, seed=seed)
     for line in summary_lines(report.result):
         click.echo(line)
@@ -249,7 +263,7 @@ def train_command(export_dir: Path, run_dir: Path, pretrained: Path | None, vide
     from v2c_data.action.train import TrainConfig, train_action
 
     config = TrainConfig(**{key: value for key, value in options.items() if value is not None})
-    report = train_action(export_dir, run_dir, config, pretrained=pretrained, video_root=video_root, console=console)
+    report = train_action(export_dir, run_dir, config, pretrained=pretrained, video_root=video_root, console=_console())
     click.echo(f"trained {report.epochs_done}/{config.epochs} epochs; checkpoint {report.checkpoint}"
                f" ({report.num_bad_clips} unreadable clips skipped)")
 
@@ -283,7 +297,7 @@ def test_action_command(checkpoint: Path, export_dir: Path, splits: tuple[str, .
     from v2c_data.action.test import run_action_test
 
     report = run_action_test(checkpoint, export_dir, splits=splits or None, num_crops=int(num_crops),
-                             num_clips=int(num_clips), console=console, **options)
+                             num_clips=int(num_clips), console=_console(), **options)
     for split, m in report.metrics.items():
         top1 = "-" if m["top1"] is None else f"{m['top1']:.3f}"  # fractions, as `v2c evaluate` prints them
         top5 = "-" if m["top5"] is None else f"{m['top5']:.3f}"
@@ -312,12 +326,12 @@ def evaluate_command(predictions: tuple[str, ...], ground_truth: Path, splits: s
     from v2c_data.evaluate import evaluate
 
     split_names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-    with console.status("scoring (pycocoevalcap; METEOR's JVM takes a few seconds to start)"):
+    with _console().status("scoring (pycocoevalcap; METEOR's JVM takes a few seconds to start)"):
         report = evaluate(list(predictions), ground_truth, splits=split_names, by=by, baseline=baseline,
                           out=out, tokenizer=tokenizer, meteor=meteor)
     click.echo(report.to_frame().to_string(index=False, float_format=lambda v: f"{v:.3f}", na_rep="-"))
     for note in report.notes + [f"{run.name}: {note}" for run in report.runs for note in run.notes]:
-        console.print(f"[yellow]note:[/yellow] {note}", markup=True, highlight=False)
+        _console().print(f"[yellow]note:[/yellow] {note}", markup=True, highlight=False)
     if out is not None:
         click.echo(f"report written to {out}/report.md, report.json, report.csv")
 
@@ -540,7 +554,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="v2c", standalone_mode=False)
     except click.exceptions.Abort:
-        console.print("aborted")
+        _console().print("aborted")
         sys.exit(130)
     except click.ClickException as err:
         err.show()

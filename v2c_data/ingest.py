@@ -40,10 +40,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import pyarrow as pa
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-from v2c_data import schema
 from v2c_data.errors import V2CError
 from v2c_data.objects import OTHER_SET
 from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its worker imports only keyframes
@@ -52,14 +48,16 @@ from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its wo
     VideoScan,
     scan_new_recording,
 )
-from v2c_data.run import Executor, default_jobs, in_background, map_items
+from v2c_data.run import Executor, default_jobs, in_background, map_items, progress_bar
 from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, playable_policy, sha256_file
 from v2c_data.workspace import Workspace
 
 # The main process of `v2c ingest` never imports PyAV or OpenCV (v2c_data.video): it lists and hashes the files
 # and starts the workers, which decode; the workers' results (VideoInfo) and the copy policy come from
-# v2c_data.video_files. pyarrow.compute (~0.1 s) is needed only to write the rows (imported in the background
-# meanwhile, _warm_imports), the label grammar only for a sidecar's labels.
+# v2c_data.video_files. pyarrow (~0.1 s with pyarrow.compute) is needed only to write the rows (imported in the
+# background meanwhile, _warm_imports) or to read an earlier clips.parquet, rich only for the progress bar (made
+# by a thread, run.progress_bar), the label grammar only for a sidecar's labels: none of them delays the workers'
+# first files.
 
 SOURCE = "self"
 FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
@@ -319,9 +317,12 @@ def ingest_recorded(
 
 
 def _warm_imports() -> None:
-    """What writing the clip rows imports: pyarrow.compute, for their merge into clips.parquet (the rows
-    themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
+    """What writing the clip rows imports: pyarrow, the schemas and pyarrow.compute, for their merge into
+    clips.parquet (the rows themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
     import pyarrow.compute  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+
+    from v2c_data import schema  # noqa: F401
 
 
 class _Ingest:
@@ -356,6 +357,8 @@ class _Ingest:
 
     def flush(self) -> None:
         if self.pending_rows:
+            from v2c_data import schema
+
             rows = sorted(self.pending_rows, key=lambda row: row["clip_id"])  # same files, same order
             self.ws.replace_clips(schema.from_rows(rows, schema.CLIPS, "ingested clips"))
             self.pending_rows = []
@@ -365,7 +368,10 @@ class _Ingest:
             hashes = list(pool.map(_hash_or_reason, self.files))
         existing = {}
         if self.ws.clips_path.exists():  # a new workspace reads no table
+            import pyarrow as pa
             import pyarrow.compute as pc
+
+            from v2c_data import schema
 
             clips = self.ws.load_clips()
             mine = clips.filter(pc.equal(clips["source"], schema.scalar(SOURCE, pa.string())))
@@ -413,10 +419,8 @@ class _Ingest:
         return self._finish()
 
     def _decode(self, tasks, task_files, jobs, timeout_s, progress) -> None:
-        columns = [TextColumn("ingest"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[counts]}"),
-                   TimeElapsedColumn()]  # fmt: skip
         last_flush = time.monotonic()
-        with Progress(*columns, disable=not progress, transient=True) as bar:
+        with progress_bar(progress) as bar:  # rich imported by a thread, while the workers take their first files
             task_id = bar.add_task("ingest", total=len(tasks), counts=self._counts_text())
             threads = self.executor.alone(len(tasks))  # FFmpeg's decoder threads only for a worker alone
             items = [(*task, threads) for task in tasks]
@@ -461,11 +465,14 @@ class _Ingest:
                  "detail": (f"line {b.line}: " if b.line else "") + b.detail}
                 for b in self.bad_labels
             ]  # fmt: skip
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        from v2c_data import schema
+
         touched = [str(p) for p in self.files] + ([self.labels_path] if self.labels_path else [])
         self.ws.replace_rejected(SOURCE, schema.from_rows(rows, schema.REJECTED, "ingest rejections"),
                                  source_files=touched)  # fmt: skip
-        import pyarrow.compute as pc
-
         clips = self.ws.load_clips()
         stored = [self.ws.stored_path(p) for p in self.files] + [str(p) for p in self.files]
         mine = clips.filter(pc.is_in(clips["video_path"], value_set=schema.to_array(stored, pa.string())))

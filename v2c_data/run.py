@@ -186,13 +186,66 @@ def stage_counts(stats: RunStats) -> str:
     return " · ".join(parts)
 
 
-def progress_bar(enabled: bool = True):
-    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def progress_bar(enabled: bool = True) -> _Bar:
+    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`), as a context
+    manager with rich's ``add_task`` and ``update``; rich itself is imported and the bar started by a thread
+    (:class:`_Bar`)."""
+    return _Bar(enabled)
 
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[counts]}"),
-               TimeElapsedColumn()]  # fmt: skip
-    return Progress(*columns, disable=not enabled, transient=True)
+
+class _Bar:
+    """A transient rich progress bar made by a thread: rich's import (~0.03 s) and the bar's start then
+    overlap with the start of the workers (the first tasks are sent meanwhile) instead of delaying them.
+    ``add_task`` and ``update`` made before the bar is up are applied to it once it is; leaving the block
+    waits for it and stops it, as rich's own block does. Disabled, it imports nothing and shows nothing."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self._lock = threading.Lock()
+        self._progress = None
+        self._tasks: list[tuple[str, dict]] = []  # our task id -> (description, add_task's keywords)
+        self._updates: list[tuple[int, dict]] = []  # made before the bar was up
+        self._thread: threading.Thread | None = None
+
+    def _start(self) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
+        progress = Progress(*columns, transient=True)
+        progress.__enter__()
+        with self._lock:
+            for description, fields in self._tasks:
+                progress.add_task(description, **fields)  # rich numbers its tasks 0, 1, ... as we do
+            for task_id, fields in self._updates:
+                progress.update(task_id, **fields)
+            self._progress = progress
+
+    def __enter__(self) -> _Bar:
+        if self.enabled:
+            self._thread = threading.Thread(target=self._start, name="v2c-progress", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            if self._progress is not None:
+                self._progress.__exit__(*exc)
+
+    def add_task(self, description: str, **fields) -> int:
+        with self._lock:
+            self._tasks.append((description, fields))
+            if self._progress is not None:
+                return self._progress.add_task(description, **fields)
+        return len(self._tasks) - 1
+
+    def update(self, task_id: int, **fields) -> None:
+        with self._lock:
+            if self._progress is not None:
+                self._progress.update(task_id, **fields)
+            elif self.enabled:
+                self._updates.append((task_id, fields))
 
 
 def map_items(
@@ -315,7 +368,7 @@ class _Worker:
             self.kill()
 
 
-def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True) -> None:
+def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True, workers: int = 0) -> None:
     """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
 
     Each worker is then a fork of a process that has already imported what the work needs (a worker of
@@ -331,6 +384,10 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
 
     ``main=False`` leaves out multiprocessing's default preload of this process's ``__main__`` (for work
     defined there): a Ray worker's guard (:class:`_Guard`), whose ``__main__`` is Ray's ``default_worker.py``.
+
+    ``workers`` (the ``v2c`` command's own start, which knows its ``--jobs``): that many workers are forked
+    from the server as soon as its imports are done, from a thread of this process, while this process goes
+    on with its own imports; :func:`map_guarded` takes them before it starts any (:func:`_prestarted`).
     """
     from multiprocessing import forkserver
 
@@ -338,8 +395,45 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
     if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
         multiprocessing.set_forkserver_preload([*(["__main__"] if main else []), "v2c_data._forkserver", *modules])
         if fork and _single_threaded() and _fork_helpers(server, modules):
+            _prestart(workers)
             return
     forkserver.ensure_running()
+    _prestart(workers)
+
+
+_PRESTARTED: list[_Worker] = []
+"""Workers started ahead of the first :func:`map_guarded` (``start_forkserver(workers=N)``), not yet taken."""
+_prestarting: list[threading.Thread] = []
+
+
+def _prestart(count: int) -> None:
+    """Start ``count`` workers from a daemon thread: each start waits for the server's preloads (a worker is
+    forked once they are done), which this process need not wait for. A worker never taken idles until this
+    process ends (multiprocessing ends its daemonic children at exit; a worker whose caller died gets EOF)."""
+    if count <= 0:
+        return
+
+    def start() -> None:
+        context = multiprocessing.get_context("forkserver")
+        with contextlib.suppress(Exception):  # map_guarded then starts its own, and meets the error itself
+            for _ in range(count):
+                _PRESTARTED.append(_Worker(context))
+
+    thread = threading.Thread(target=start, name="v2c-workers", daemon=True)
+    _prestarting.append(thread)
+    thread.start()
+
+
+def _prestarted() -> _Worker | None:
+    """A worker started ahead (:func:`_prestart`) that is still alive, or None."""
+    while _prestarting:
+        _prestarting.pop().join()
+    while _PRESTARTED:
+        worker = _PRESTARTED.pop(0)
+        if worker.process.is_alive():
+            return worker
+        worker.kill()
+    return None
 
 
 def _single_threaded() -> bool:
@@ -497,7 +591,7 @@ def map_guarded(
         while pending or any(w.task is not None for w in workers):
             idle = sum(w.task is None for w in workers)  # starting or ready for a task
             while pending and len(workers) < max(1, jobs) and idle < len(pending):  # no more workers than tasks
-                workers.append(_Worker(context))
+                workers.append(_prestarted() or _Worker(context))
                 idle += 1
             dispatch()
             wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()

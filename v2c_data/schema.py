@@ -1,7 +1,8 @@
 """Arrow schemas of every workspace table, declared once and checked on write and read.
 
 The ten primitives and their ids live here too (like HF datasets' ``ClassLabel``): every table that
-stores an action id uses :data:`PRIMITIVES` to map it.
+stores an action id uses :data:`PRIMITIVES` to map it (declared in :mod:`v2c_data._vocabulary` with the
+other plain values, which need no pyarrow).
 
 >>> PRIMITIVES.index("put")
 3
@@ -15,20 +16,16 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from v2c_data._vocabulary import (  # noqa: F401 - declared there without pyarrow, re-exported here
+    EXPORT_SPLITS,
+    OBJECT_SETS,
+    PRIMITIVES,
+    SCHEMA_VERSION,
+    SOURCES,
+    SPLITS,
+    TRANSFER_PRIMITIVES,
+)
 from v2c_data.errors import V2CError
-
-PRIMITIVES: tuple[str, ...] = ("touch", "pick", "move", "put", "open", "close", "push", "pull", "pour", "drop")
-"""The ten manipulation primitives, in the paper's order; the position is the action id."""
-
-TRANSFER_PRIMITIVES: frozenset[str] = frozenset({"move", "put", "pour"})
-"""Primitives whose command may add ``preposition target``; the others name only the object."""
-
-SPLITS: tuple[str, ...] = ("train", "test", "test_novel", "self", "excluded", "unlabelled")
-EXPORT_SPLITS: tuple[str, ...] = ("train", "test", "test_novel", "self")
-OBJECT_SETS: tuple[str, ...] = ("standard", "novel", "other")
-SOURCES: tuple[str, ...] = ("ssv2", "self")
-
-SCHEMA_VERSION = 1
 
 CLIPS = pa.schema(
     [

@@ -38,13 +38,16 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import filelock
-import pyarrow as pa
-import pyarrow.parquet as pq
-
-from v2c_data import schema
+from v2c_data import _vocabulary
 from v2c_data.errors import V2CError
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+# pyarrow (~0.1 s with numpy), its Parquet module and the schemas are imported where a table is read or written,
+# not with this module: `v2c ingest` creates and locks its workspace and starts its workers before it needs one.
 
 
 class WorkspaceError(V2CError, RuntimeError):
@@ -121,6 +124,45 @@ def atomic_path(path: Path) -> Iterator[Path]:
         tmp_path.unlink(missing_ok=True)
 
 
+@contextlib.contextmanager
+def held_lock(path: Path, message: str) -> Iterator[None]:
+    """Hold the lock file ``path`` (an advisory ``flock`` of the whole file, as the ``filelock`` package takes
+    it, so either sees the other); raise :class:`WorkspaceLocked` with ``message`` at once if another process
+    holds it. The file stays in place. Where ``flock`` is missing or the filesystem refuses it, ``filelock``
+    itself takes the lock (its import, ~0.01-0.04 s, is then paid)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        fcntl = None
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644) if fcntl is not None else None
+    try:
+        if fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError as err:
+                raise WorkspaceLocked(message) from err
+            except OSError:  # no flock on this filesystem (ENOSYS, ENOLCK, ...): filelock's own fallbacks
+                os.close(fd)
+                fd = None
+        if fd is None:
+            import filelock
+
+            lock = filelock.FileLock(str(path), timeout=0)
+            try:
+                lock.acquire()
+            except filelock.Timeout as err:
+                raise WorkspaceLocked(message) from err
+            try:
+                yield
+            finally:
+                lock.release()
+            return
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # closing the descriptor ends its flock
+
+
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
@@ -134,6 +176,10 @@ def write_json_atomic(path: Path, obj: object) -> None:
 
 def write_parquet_atomic(path: Path, table: pa.Table, table_schema: pa.Schema) -> None:
     """Validate ``table`` against ``table_schema`` and write it atomically (deterministic bytes)."""
+    import pyarrow.parquet as pq
+
+    from v2c_data import schema
+
     table = schema.validate(table, table_schema, str(path))
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=64_000, write_page_checksum=True)
@@ -165,6 +211,11 @@ def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None 
     few columns cost a fraction of its rows. Pages written with checksums (every table written here) are
     verified, so a changed byte is an error.
     """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from v2c_data import schema
+
     path = Path(path)
     if columns is not None:
         unknown = [c for c in columns if c not in table_schema.names]
@@ -234,7 +285,7 @@ class Workspace:
     def clip_media_dir(self, clip_id: str) -> Path:
         """``WS/media/<source>/<id>/``: where a clip's playable video, keyframes and crops go."""
         source, _, key = clip_id.partition(":")
-        if not key or "/" in key or "\\" in key or key in {".", ".."} or source not in schema.SOURCES:
+        if not key or "/" in key or "\\" in key or key in {".", ".."} or source not in _vocabulary.SOURCES:
             raise WorkspaceError(f"clip id {clip_id!r} is not of the form ssv2:<id> or self:<hash>")
         return self.media_dir / source / key
 
@@ -247,7 +298,7 @@ class Workspace:
         if not ws.meta_path.exists():
             write_json_atomic(
                 ws.meta_path,
-                {"name": name or ws.root.name, "schema_version": schema.SCHEMA_VERSION, "sources": {},
+                {"name": name or ws.root.name, "schema_version": _vocabulary.SCHEMA_VERSION, "sources": {},
                  "paths": PATH_RULE},
             )  # fmt: skip
         return ws.open(ws.root)
@@ -263,9 +314,9 @@ class Workspace:
             )
         meta = ws.load_meta()
         version = meta.get("schema_version")
-        if version != schema.SCHEMA_VERSION:
+        if version != _vocabulary.SCHEMA_VERSION:
             raise WorkspaceError(
-                f"{ws.meta_path}: schema version {version!r}, this v2c reads version {schema.SCHEMA_VERSION}"
+                f"{ws.meta_path}: schema version {version!r}, this v2c reads version {_vocabulary.SCHEMA_VERSION}"
             )
         return ws
 
@@ -309,18 +360,10 @@ class Workspace:
     @contextlib.contextmanager
     def lock(self, what: str = "write") -> Iterator[None]:
         """Hold the workspace's writer lock; raise :class:`WorkspaceLocked` at once if another holds it."""
-        lock = filelock.FileLock(str(self.root / ".lock"), timeout=0)
-        try:
-            lock.acquire()
-        except filelock.Timeout as err:
-            raise WorkspaceLocked(
-                f"{self.root}: another v2c process is writing this workspace (lock {self.root / '.lock'}); "
-                f"wait for it to finish and retry the {what}"
-            ) from err
-        try:
+        message = (f"{self.root}: another v2c process is writing this workspace (lock {self.root / '.lock'}); "
+                   f"wait for it to finish and retry the {what}")  # fmt: skip
+        with held_lock(self.root / ".lock", message):
             yield
-        finally:
-            lock.release()
 
     # ---- stored paths --------------------------------------------------------------------------
     @property
@@ -382,6 +425,8 @@ class Workspace:
         (``demo-workspace/sources/x.webm`` -> ``sources/x.webm``). Paths found nowhere are left as they are
         and counted as ``missing``.
         """
+        import pyarrow as pa
+
         search = [Path.cwd()] if search is None else [Path(p) for p in search]
         with self.lock("path fix"):
             clips = self.load_clips()
@@ -414,13 +459,19 @@ class Workspace:
 
     # ---- tables --------------------------------------------------------------------------------
     def load_clips(self) -> pa.Table:
+        from v2c_data import schema
+
         return read_parquet(self.clips_path, schema.CLIPS)
 
     def load_rejected(self) -> pa.Table:
+        from v2c_data import schema
+
         return read_parquet(self.rejected_path, schema.REJECTED)
 
     def write_clips(self, clips: pa.Table) -> None:
         """Replace ``clips.parquet`` with ``clips``, in the given order (equal inputs give equal bytes)."""
+        from v2c_data import schema
+
         write_parquet_atomic(self.clips_path, clips, schema.CLIPS)
 
     def replace_clips(self, new: pa.Table, *, drop_source: str | None = None) -> pa.Table:
@@ -429,7 +480,10 @@ class Workspace:
         Kept rows stay in their order and ``new`` rows follow in theirs, so the same history of writes
         gives the same file. Returns the table written.
         """
+        import pyarrow as pa
         import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
+        from v2c_data import schema
 
         current = self.load_clips()
         if drop_source is not None:
@@ -446,7 +500,10 @@ class Workspace:
 
     def update_clips(self, rows: list[dict], where: str = "updated clips") -> None:
         """Replace the clips of ``rows`` (by id) where they stand, keeping the table's row order."""
+        import pyarrow as pa
         import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
+        from v2c_data import schema
 
         current = self.load_clips()
         new = schema.from_rows(rows, schema.CLIPS, where)
@@ -469,7 +526,10 @@ class Workspace:
     ) -> None:
         """Replace the rejections of ``source`` (optionally only those of ``source_file``, or of any of
         ``source_files``) with ``rows``."""
+        import pyarrow as pa
         import pyarrow.compute as pc  # here, not at load: ~0.1 s to import, and most commands never filter
+
+        from v2c_data import schema
 
         current = self.load_rejected()  # Python values given to compute as pyarrow's (schema.scalar: no pandas)
         mask = pc.equal(current["source"], schema.scalar(source, pa.string()))

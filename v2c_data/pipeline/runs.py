@@ -32,7 +32,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-import filelock
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -40,8 +39,8 @@ from v2c_data import schema
 from v2c_data.errors import V2CError
 from v2c_data.workspace import (
     Workspace,
-    WorkspaceLocked,
     atomic_path,
+    held_lock,
     read_parquet,
     write_json_atomic,
     write_parquet_atomic,
@@ -212,16 +211,8 @@ def run_lock(paths: RunPaths, command: str = "v2c predict") -> Iterator[None]:
     """Hold the writer's lock of one run (``.RUN.lock``); raise :class:`WorkspaceLocked` at once when another
     process holds it. Other runs of the workspace stay writable."""
     paths.parts.parent.mkdir(parents=True, exist_ok=True)
-    lock = filelock.FileLock(str(paths.lock), timeout=0)
-    try:
-        lock.acquire()
-    except filelock.Timeout as err:
-        run = paths.table.stem
-        raise WorkspaceLocked(f"{paths.table}: another `{command} --run {run}` is writing it") from err
-    try:
+    with held_lock(paths.lock, f"{paths.table}: another `{command} --run {paths.table.stem}` is writing it"):
         yield
-    finally:
-        lock.release()
 
 
 def start_run(paths: RunPaths, run_settings: dict, identity: Iterable[str]) -> None:
