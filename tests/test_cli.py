@@ -109,6 +109,60 @@ def test_the_console_scripts_early_server_and_resource_tracker_are_forks_of_it(t
     assert out.stdout.split() == ["True", "True", "True"], out.stderr
 
 
+def test_the_console_scripts_workers_are_started_ahead_and_taken_by_the_first_map(tmp_path):
+    """`v2c ... --jobs 3` forks its three workers from the early server before the command asks for any
+    (v2c_data._early, run._prestart); map_guarded takes them (their pids do the tasks); the one left over ends
+    with the process."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    script = tmp_path / "v2c"
+    script.write_text(
+        "import os, sys\n"
+        "sys.argv = ['v2c', 'keyframes', 'clips', '--jobs', '3']\n"
+        "from v2c_data.cli import main, _as_package_main\n"
+        "_as_package_main()\n"
+        "from v2c_data import run\n"
+        "run._prestarting[0].join(60)\n"
+        "ahead = [w.process.pid for w in run._PRESTARTED]\n"
+        "done = sorted({r for _, r in run.map_guarded(os.getpid, [(), (), (), ()], jobs=2)})\n"
+        "print(len(ahead), set(done) <= set(ahead[:2]), run._PRESTARTED[0].process.pid == ahead[2])\n"
+        "print(ahead[2])\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    first, left = out.stdout.splitlines()
+    assert first.split() == ["3", "True", "True"], out.stderr
+    for _ in range(100):  # (its server, which reaps it, ends with the process too)
+        status = Path(f"/proc/{left}/status")
+        if not status.exists() or "zombie" in status.read_text().lower():
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"the worker not taken, pid {left}, still runs")
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_progress_bar_thread_applies_what_came_before_it(enabled, capsys):
+    """run.progress_bar: rich's bar is made by a thread; tasks and updates made before it is up reach it, and
+    the block's end waits for it. Disabled, it imports nothing."""
+    from v2c_data.run import progress_bar
+
+    with progress_bar(enabled) as bar:
+        job = bar.add_task("predict x", total=3, counts="")
+        bar.update(job, advance=1, counts="a")
+        bar.update(job, advance=1, counts="b")
+        if enabled:
+            bar._thread.join()
+            task = bar._progress.tasks[job]
+            assert (task.description, task.total, task.completed, task.fields["counts"]) == ("predict x", 3, 2, "b")
+            bar.update(job, advance=1)
+            assert bar._progress.tasks[job].completed == 3
+        else:
+            assert bar._thread is None and bar._progress is None
+
+
 def test_python_dash_m_runs_the_cli():
     import subprocess
     import sys

@@ -65,6 +65,23 @@ def test_a_second_writer_gets_a_clear_lock_error(tmp_path):
         pass
 
 
+def test_the_workspace_lock_and_the_filelock_package_see_each_other(tmp_path):
+    """Workspace.lock takes a flock of `.lock` itself (no filelock import on the way to a command's workers):
+    a filelock.FileLock on the same file (v2c learn's run lock, older v2c) and it exclude each other, and the
+    file stays in place after release."""
+    import filelock
+
+    ws = Workspace.create(tmp_path)
+    with ws.lock(), pytest.raises(filelock.Timeout):
+        filelock.FileLock(str(tmp_path / ".lock"), timeout=0).acquire()
+    with filelock.FileLock(str(tmp_path / ".lock"), timeout=0):
+        with pytest.raises(WorkspaceLocked, match="another v2c process is writing this workspace"), ws.lock():
+            pass
+    with ws.lock():
+        pass
+    assert (tmp_path / ".lock").is_file()
+
+
 def test_clip_media_dir_rejects_traversal(tmp_path):
     ws = Workspace.create(tmp_path)
     assert ws.clip_media_dir("ssv2:123") == ws.media_dir / "ssv2" / "123"
