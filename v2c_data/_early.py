@@ -88,12 +88,27 @@ def _is_the_command() -> bool:
     return getattr(main, "__spec__", None) is None and os.path.basename(getattr(main, "__file__", "")) in SCRIPT_NAMES
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+"""What OpenBLAS (numpy's) reads for its thread count at load; set by the user, they are left alone."""
+
+
+def one_blas_thread() -> None:
+    """Load numpy's OpenBLAS with one thread in this process and those it starts (``OPENBLAS_NUM_THREADS=1``)
+    unless the user chose a count. At load OpenBLAS starts a thread per core that spins before it sleeps:
+    ~0.05 CPU-s per process importing numpy here (the command, its server; the workers are its forks), taken
+    from the imports the workers wait for. The local workers are one per core and their per-clip work makes
+    no large matrix products (the same reason each runs OpenCV on one thread, ``run._serve``)."""
+    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
 def start_early() -> None:
     """Start the server for this process's command line when this process is ``v2c`` and the command needs it."""
     if not _is_the_command():
         return
     modules = command_workers(sys.argv[1:])
     if modules is not None:
+        one_blas_thread()  # before numpy loads, here or in the server (a fork of this process)
         from v2c_data.run import start_forkserver
 
         # nothing heavy imported yet, one thread: the server is a fork; the workers start as soon as it is ready
