@@ -143,6 +143,19 @@ def test_the_console_scripts_workers_are_started_ahead_and_taken_by_the_first_ma
         raise AssertionError(f"the worker not taken, pid {left}, still runs")
 
 
+@pytest.mark.parametrize("args", [["predict", "{tmp}"], ["ingest", "/nonexistent-folder", "--workspace", "{tmp}/ws"]])
+def test_a_command_that_fails_before_its_workers_says_only_its_error(tmp_path, args):
+    """The workers started ahead of a command that fails first (not a workspace, a usage error) end quietly:
+    the user sees the command's one-line error, no worker's traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    v2c = str(Path(sys.executable).with_name("v2c"))
+    out = subprocess.run([v2c, *(a.format(tmp=tmp_path) for a in args)], capture_output=True, text=True, timeout=120)
+    assert out.returncode in (1, 2) and "Traceback" not in out.stderr and "rror" in out.stderr, out.stderr
+
+
 @pytest.mark.parametrize("enabled", [True, False])
 def test_the_progress_bar_thread_applies_what_came_before_it(enabled, capsys):
     """run.progress_bar: rich's bar is made by a thread; tasks and updates made before it is up reach it, and

@@ -324,8 +324,12 @@ def _serve(conn) -> None:
 
     cv2.setNumThreads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the caller's: it stops the workers
-    conn.send("ready")
-    while (task := conn.recv()) is not None:
+    try:
+        conn.send("ready")
+        task = conn.recv()
+    except (EOFError, OSError):  # the caller has gone: a worker started ahead (_prestart) it never needed
+        return
+    while task is not None:
         fn, args = task
         try:
             conn.send(("ok", fn(*args)))
@@ -335,6 +339,10 @@ def _serve(conn) -> None:
                 conn.send(("error", err, trace))
             except Exception:  # noqa: BLE001 - unpicklable exception: keep its text
                 conn.send(("error", RuntimeError(f"{type(err).__name__}: {err}"), trace))
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):  # the caller has gone
+            return
 
 
 class _Worker:
