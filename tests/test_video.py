@@ -80,6 +80,31 @@ def test_rotated_video_is_decoded_upright(tmp_path, degrees):
     assert expected
 
 
+@pytest.mark.parametrize("degrees", [0, 90, 180, 270])
+def test_stored_picture_turned_upright_is_the_sized_picture_and_scores_the_same(tmp_path, degrees):
+    """Ingest scores keyframes on the frames as stored and turns only the kept ones upright
+    (:func:`video.frame_bgr_stored`): the same pixels once turned, and the same motion scores (a sum over the
+    pixels), at the source's size and scaled down."""
+    from v2c_data.pipeline.keyframes import frame_motion, to_gray
+
+    rng = np.random.default_rng(degrees)
+    frames = rng.integers(0, 255, (4, 96, 160, 3), dtype=np.uint8)
+    path = video.encode_video(tmp_path / "phone.mp4", frames, fps=12, rotation=degrees)
+    with VideoReader(path) as reader:
+        raws = [raw for _, _, raw in reader.decoded()]
+        rotation = reader.rotation
+        upright_wh = reader.upright_size()
+    assert rotation == degrees
+    for size in (upright_wh, video.short_side_size(*upright_wh, 48)):
+        stored = [video.frame_bgr_stored(raw, rotation, size) for raw in raws]
+        sized = [video.frame_bgr_sized(raw, rotation, size) for raw in raws]
+        for a, b in zip(stored, sized, strict=True):
+            assert np.array_equal(video.upright(a, rotation), b)
+        assert [frame_motion(to_gray(a), to_gray(b)) for a, b in zip(stored, stored[1:])] == [
+            frame_motion(to_gray(a), to_gray(b)) for a, b in zip(sized, sized[1:])
+        ]
+
+
 def _truncated(src: Path, dst: Path) -> Path:
     data = src.read_bytes()
     dst.write_bytes(data[: len(data) // 2])

@@ -220,12 +220,18 @@ def frame_bgr_sized(
     """The frame as upright BGR of ``size_wh`` (upright width, height), scaled in the decoder's converter
     (swscale, area filter) when that is not its own size. With ``out`` (a (height, width, 3) uint8 array) the
     pixels are written there (no array of its own, no reference kept to the converted frame)."""
+    return upright(frame_bgr_stored(frame, rotation, size_wh), rotation, out)
+
+
+def frame_bgr_stored(frame: av.VideoFrame, rotation: int, size_wh: tuple[int, int]) -> np.ndarray:
+    """:func:`frame_bgr_sized`'s picture before it is turned upright: the stored orientation, the same pixels
+    (``upright(frame_bgr_stored(f, r, s), r)`` is ``frame_bgr_sized(f, r, s)``). For what does not depend on the
+    orientation (a gray frame's motion score: a sum over its pixels), so only the frames kept are turned."""
     upright_wh = (frame.width, frame.height) if rotation in (0, 180) else (frame.height, frame.width)
     if tuple(size_wh) == upright_wh:
-        return upright(_reformat(frame, format="bgr24").to_ndarray(), rotation, out)
+        return _reformat(frame, format="bgr24").to_ndarray()
     stored = size_wh if rotation in (0, 180) else size_wh[::-1]
-    small = _reformat(frame, width=stored[0], height=stored[1], format="bgr24", interpolation="AREA")
-    return upright(small.to_ndarray(), rotation, out)
+    return _reformat(frame, width=stored[0], height=stored[1], format="bgr24", interpolation="AREA").to_ndarray()
 
 
 def frame_bgr_short(

@@ -230,12 +230,15 @@ class VideoScan:
     thumbnail_file: str | None = None
 
 
-def _write_keyframes(selector: StreamingSelector, out: Path) -> tuple[np.ndarray, list, bool, list[str]]:
+def _write_keyframes(selector: StreamingSelector, out: Path, rotation: int = 0) -> tuple[np.ndarray, list, bool,
+                                                                                      list[str]]:  # fmt: skip
     """The selector's keyframes written as ``out/keyframes/NNNNNN.jpg`` (stale ones removed): indices, frames,
-    fallback and the file names relative to ``out``."""
+    fallback and the file names relative to ``out``. ``rotation``: the kept frames' turn to upright (frames
+    scored as stored, :func:`v2c_data.video.frame_bgr_stored`); the frames returned are upright."""
     from v2c_data import video
 
     indices, frames, fallback = selector.result()
+    frames = [video.upright(frame, rotation) for frame in frames]
     keyframe_dir = out / KEYFRAME_DIR
     for stale in keyframe_dir.glob("*.jpg") if keyframe_dir.is_dir() else ():
         stale.unlink()
@@ -314,13 +317,14 @@ def scan_recording(
                     upright_wh = reader.upright_size()
                     work_wh = video.short_side_size(*upright_wh, WORKING_SHORT_SIDE)
                     media_wh = video.media_size(*upright_wh, height)
-                small = None
+                stored = None  # scored as stored: a frame's score is a sum over its pixels, the same turned
                 if key_slots.last_taken:
-                    small = video.frame_bgr_sized(frame, reader.rotation, work_wh)
-                    selector.add(index, to_gray(small), payload=small)
+                    stored = video.frame_bgr_stored(frame, reader.rotation, work_wh)
+                    selector.add(index, to_gray(stored), payload=stored)
                 if slot is not None:
-                    same = small is not None and media_wh == work_wh
-                    picture = small if same else video.frame_bgr_sized(frame, reader.rotation, media_wh)
+                    same = stored is not None and media_wh == work_wh
+                    picture = (video.upright(stored, reader.rotation) if same else
+                               video.frame_bgr_sized(frame, reader.rotation, media_wh))  # fmt: skip
                     if writer is None:
                         writer = video.H264Writer(out / media_file, media_fps, media_wh)
                     writer.write(picture, slot)
@@ -338,7 +342,7 @@ def scan_recording(
     for stale in out.glob("video.*"):
         if stale.name != media_file:
             stale.unlink()
-    indices, frames, fallback, names = _write_keyframes(selector, out)
+    indices, frames, fallback, names = _write_keyframes(selector, out, reader.rotation)
     video.write_jpeg(out / THUMBNAIL_NAME, frames[len(frames) // 2])
     return VideoScan(info=info, keyframes=indices, keyframe_files=names, fallback=fallback, media_file=media_file,
                      media_fps=media_fps, thumbnail_file=THUMBNAIL_NAME)  # fmt: skip
