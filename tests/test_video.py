@@ -100,8 +100,8 @@ def test_stored_picture_turned_upright_is_the_sized_picture_and_scores_the_same(
         sized = [video.frame_bgr_sized(raw, rotation, size) for raw in raws]
         for a, b in zip(stored, sized, strict=True):
             assert np.array_equal(video.upright(a, rotation), b)
-        assert [frame_motion(to_gray(a), to_gray(b)) for a, b in zip(stored, stored[1:])] == [
-            frame_motion(to_gray(a), to_gray(b)) for a, b in zip(sized, sized[1:])
+        assert [frame_motion(to_gray(a), to_gray(b)) for a, b in zip(stored, stored[1:], strict=False)] == [
+            frame_motion(to_gray(a), to_gray(b)) for a, b in zip(sized, sized[1:], strict=False)
         ]
 
 
