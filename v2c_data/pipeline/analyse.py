@@ -117,7 +117,7 @@ class Decoded:
     analysis frames area-downscaled to the detector's working size while decoding (None unless it has one).
     """
 
-    frames: np.ndarray
+    frames: FrameList
     source_index: np.ndarray
     num_frames: int
     width: int
@@ -138,6 +138,51 @@ class Decoded:
         return self.scale != (1.0, 1.0)
 
 
+class FrameList(list):
+    """The analysis frames, one upright (H, W, 3) BGR array each as the decoder's converter made them (not
+    copied into one (T, H, W, 3) array: ~1 ms of a 30-frame 426x240 clip); ``np.asarray`` stacks them, and
+    ``shape``, ``ndim`` and ``dtype`` are the stacked array's."""
+
+    ndim = 4
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self[0].shape) if self else (0,)
+
+    @property
+    def dtype(self):
+        return self[0].dtype if self else np.dtype(np.uint8)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        stacked = np.stack(self) if self else np.empty((0, 0, 0, 3), np.uint8)
+        return stacked if dtype is None else stacked.astype(dtype, copy=False)
+
+
+_HEAP_KEPT = []
+
+
+def _keep_heap() -> None:
+    """Fix glibc's malloc thresholds once per process at their dynamic maximum (32 MB: larger blocks are
+    mapped; up to 64 MB free at the heap's top is kept, not returned to the system). By default they grow
+    with the largest block freed so far, and a clip's frames (30 converter buffers of 300 KB at 426x240)
+    freed at its end would be returned and page-faulted in again by the next (~2,500 faults, more than the
+    copy into one array they replace). A no-op where the C library has no ``mallopt``."""
+    if _HEAP_KEPT:
+        return
+    _HEAP_KEPT.append(True)
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    mallopt(m_mmap_threshold, 32 << 20)
+    mallopt(m_trim_threshold, 64 << 20)
+
+
 def _decode(path: str, settings: PredictSettings, threads: bool = True, detection_size=None) -> Decoded:
     """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
     scored for keyframes on the way; of the full-size frames only the keyframe candidates' are held (at most
@@ -147,16 +192,17 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
     (width, height) the detector works at for analysis frames of that size, or None: the analysis frames
     are area-downscaled to it on the way, cache-hot (:attr:`Decoded.downscaled`).
 
-    Each converted frame is copied into one array at once: holding the converter's own arrays instead (PyAV
-    allocates each, 300 KB at 426x240) costs more than the copy, since glibc then returns the freed heap to the
-    kernel after every clip and the next clip's frames page-fault in again (~2,500 faults a sample clip)."""
+    The converter's own arrays are held (:class:`FrameList`, no copy into one array), with glibc's malloc
+    thresholds fixed (:func:`_keep_heap`) so that their memory is not returned after every clip and faulted
+    in again by the next."""
     import cv2
 
     from v2c_data.video import SlotSampler, VideoReader, frame_bgr_sized, upright_short_size
 
+    _keep_heap()
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
     indices = []
-    frames = None  # (capacity, H, W, 3): the analysis frames are converted into it, no array of their own
+    frames = FrameList()  # the analysis frames, each the converter's own array (no copy)
     grays = None  # (capacity, H, W): their gray pictures, for keyframe scoring and the crops' sharpness
     small = None  # (capacity, h, w, 3): the analysis frames at the detector's size, when it asked
     scaled = None  # known at the first frame: whether the analysis frames are smaller than the source
@@ -168,16 +214,17 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
             position = len(indices)
             if scaled is None:
                 width, height = upright_short_size(raw, reader.rotation, settings.working_size)
-                frames = np.empty((_capacity(reader, width * height * 3), height, width, 3), np.uint8)
-                grays = np.empty(frames.shape[:3], np.uint8) if settings.keyframes else None
+                capacity = _capacity(reader, width * height * 3)
+                grays = np.empty((capacity, height, width), np.uint8) if settings.keyframes else None
                 small_wh = detection_size(height, width) if detection_size is not None else None
-                small = np.empty((len(frames), small_wh[1], small_wh[0], 3), np.uint8) if small_wh else None
+                small = np.empty((capacity, small_wh[1], small_wh[0], 3), np.uint8) if small_wh else None
                 scaled = (width, height) != (raw.width, raw.height)[:: 1 if reader.rotation in (0, 180) else -1]
-            elif position == len(frames):
-                frames = np.concatenate([frames, np.empty_like(frames)])
+            elif position == capacity:
+                capacity *= 2
                 grays = np.concatenate([grays, np.empty_like(grays)]) if grays is not None else None
                 small = np.concatenate([small, np.empty_like(small)]) if small is not None else None
-            frame = frame_bgr_sized(raw, reader.rotation, (width, height), out=frames[position])  # the first's size
+            frame = frame_bgr_sized(raw, reader.rotation, (width, height))  # the first's size
+            frames.append(frame)
             if small is not None:
                 cv2.resize(frame, small_wh, dst=small[position], interpolation=cv2.INTER_AREA)
             if settings.keyframes:
@@ -188,9 +235,8 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
         rotation = reader.rotation
     if not indices:
         raise OSError(f"{path}: no frames could be decoded")
-    stacked = frames[: len(indices)]
     width, height = size
-    scale = (width / stacked.shape[2], height / stacked.shape[1])
+    scale = (width / frames[0].shape[1], height / frames[0].shape[0])
     source_index = np.asarray(indices, np.int64)
     originals = {}
     if settings.keyframes:
@@ -199,13 +245,14 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
         originals = {int(i): raw for i, raw in zip(chosen, payloads, strict=True) if raw is not None}
     else:
         keyframes = source_index[_uniform(len(source_index), settings.top_m)]
-    return Decoded(stacked, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
+    return Decoded(frames, source_index, int(num_frames), int(width), int(height), scale, keyframes, rotation,
                    originals, grays[: len(indices)] if grays is not None else None,
                    small[: len(indices)] if small is not None else None)  # fmt: skip
 
 
 INITIAL_FRAMES_BYTES = 64 << 20
-"""The most the analysis frames' array starts with (it doubles when a clip has more frames)."""
+"""The most the analysis frames' gray and small arrays start with, counted at the analysis frames' size (they
+double when a clip has more frames)."""
 
 
 def _capacity(reader, frame_bytes: int) -> int:
