@@ -266,15 +266,24 @@ def test_a_large_clip_is_analysed_small_and_stored_in_source_frames_and_pixels(t
 
 
 def test_the_analysis_frames_array_grows_past_its_first_size_with_the_same_frames(tmp_path, monkeypatch):
-    """The analysis frames are converted into one array sized from the container's frame count (capped);
-    a clip with more frames than that room grows it, and the frames, threaded or not, are the same."""
+    """The analysis frames' gray and small arrays are sized from the container's frame count (capped); a clip
+    with more frames than that room grows them, and the frames, threaded or not, are the same. The frames
+    themselves are the converter's arrays, one each (:class:`~v2c_data.pipeline.analyse.FrameList`): every one
+    the decoded frame, none sharing another's pixels, and stacked by ``np.asarray``."""
     from v2c_data.pipeline import analyse
+    from v2c_data.pipeline.detect_motion import MotionDetector
     from v2c_data.sample import render_clip
-    from v2c_data.video import encode_video
+    from v2c_data.video import encode_video, read_frames
 
     path = encode_video(tmp_path / "clip.mp4", render_clip("push", np.random.default_rng(5)), fps=12)
-    expected = analyse._decode(str(path), PredictSettings())
+    size = MotionDetector().detection_size
+    expected = analyse._decode(str(path), PredictSettings(), detection_size=size)
     monkeypatch.setattr(analyse, "INITIAL_FRAMES_BYTES", 1)  # room for one frame: it doubles five times
-    grown = analyse._decode(str(path), PredictSettings(), threads=False)
+    grown = analyse._decode(str(path), PredictSettings(), threads=False, detection_size=size)
     assert np.array_equal(grown.frames, expected.frames) and grown.keyframes.tolist() == expected.keyframes.tolist()
-    assert grown.frames.shape[0] == NUM_FRAMES
+    assert np.array_equal(grown.gray, expected.gray) and np.array_equal(grown.downscaled, expected.downscaled)
+    assert grown.frames.shape[0] == NUM_FRAMES == len(grown.gray) == len(grown.downscaled)
+    stacked = np.asarray(grown.frames)
+    assert stacked.shape == grown.frames.shape and stacked.dtype == grown.frames.dtype == np.uint8
+    assert np.array_equal(stacked, read_frames(path))  # 240 px already: the frames as decoded
+    assert not any(np.shares_memory(a, b) for a, b in zip(grown.frames, grown.frames[1:], strict=False))
