@@ -1,17 +1,22 @@
-"""``v2c predict`` per-clip cost by stage: decode, keyframes, detection, tracking, selection, naming.
+"""``v2c predict`` per-clip cost by stage: decode, keyframes, detection, tracking, selection, crops, naming.
 
 On the bundled sample's videos (SSv2-like: 240 px, 12 fps, 30 frames), per clip, mean over ``--clips``
-clips, with the stages of :func:`v2c_data.pipeline.predict.analyse_clip` and its defaults (detection and
-tracking on every decoded frame, keyframes for the instances), for two detectors:
+clips, the stages of :func:`v2c_data.pipeline.predict.analyse_clip` as its workers run them (the same functions,
+on one thread: FFmpeg's decoder and swscale on one thread, OpenCV's ``setNumThreads(1)``), in CPU seconds of
+this process, for two detectors:
 
 - ``motion``: the offline frame-difference detector;
 - ``zero-shot``: :class:`~v2c_data.pipeline.detect_zero_shot.ZeroShotDetector` on a *tiny random* OWLv2
   (one layer, 32 px input, built here from a config). Its cost is the transformers code path (processor,
   batching, post-processing), not a real model's: real OWLv2/Grounding DINO cost far more per frame.
 
-Naming runs the CLIP namer on the selected crops with a tiny random CLIP (same caveat). Every figure is
-compared with the decode of the same clips in this run (ratio = stage / decode). The end-to-end
-``analyse_clip`` per clip (all of stage 1, crops written) is reported too.
+The stages: ``decode pass`` (the one streaming pass, :func:`v2c_data.pipeline.analyse._decode`: every frame
+decoded, the 12 fps slots converted to BGR, gray and scored for keyframes, and downscaled for the motion
+detector), ``detection`` (every analysis frame, as by default), ``tracking``, ``sharpness`` (B(o) of the object
+boxes), ``selection``, ``crops`` (cut and written as JPEG) and ``naming`` (the CLIP namer on the selected crops,
+a tiny random CLIP: same caveat). Every figure is compared with a plain PyAV decode of the same clip on one
+thread in this run (ratio = stage / decode). The end-to-end ``analyse_clip`` per clip (all of stage 1, crops
+written) is reported too.
 
 ``--detector hands`` (real MediaPipe weights) is timed on real footage instead, Debian opencv-doc's
 ``cup.mp4`` and ``box.mp4``, per analysis frame against their decode (:func:`hands_on_real_footage`).
@@ -31,13 +36,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
 
+from v2c_data.pipeline import analyse  # noqa: E402
 from v2c_data.pipeline.detect import load_detector  # noqa: E402
 from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, keyframes_of  # noqa: E402
 from v2c_data.pipeline.predict import ClipTask, PredictSettings, analyse_clip  # noqa: E402
 from v2c_data.pipeline.select import SelectionParams, select, with_blur  # noqa: E402
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track  # noqa: E402
 from v2c_data.sample import write_sample  # noqa: E402
-from v2c_data.video import read_frames  # noqa: E402
+from v2c_data.video import write_jpeg  # noqa: E402
 
 WORDS = ["hand", "object", "apple", "cup", "bottle", "box", "spoon", "a", "photo", "of", "."]
 
@@ -84,40 +90,65 @@ def tiny_clip(path: Path) -> Path:
     return path
 
 
-def stage_costs(paths: list[Path], detector, namer) -> dict[str, float]:
-    """Mean seconds per clip of each stage over ``paths``."""
-    totals = dict.fromkeys(("decode", "keyframes", "detection", "tracking", "selection", "naming"), 0.0)
+STAGES = ("decode", "decode pass", "detection", "tracking", "sharpness", "selection", "crops", "naming")
+
+
+def plain_decode(path: Path) -> int:
+    """The baseline: PyAV decodes every frame of ``path`` on one thread (as a busy worker's reader), nothing else."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.codec_context.thread_count = 1
+        return sum(1 for _ in container.decode(stream))
+
+
+def stage_costs(paths: list[Path], spec: str, namer, media: Path) -> dict[str, float]:
+    """Mean CPU seconds per clip of each stage over ``paths``, the stages of ``analyse_clip`` one by one."""
+    settings = PredictSettings(detector=spec)
+    detector = load_detector(spec)
+    totals = dict.fromkeys(STAGES, 0.0)
     for path in paths:
-        clock = time.perf_counter()
-        frames = read_frames(path)
-        totals["decode"] += (now := time.perf_counter()) - clock
-        indices = keyframes_of(frames, DEFAULT_TAU, DEFAULT_TOP_M).indices
-        totals["keyframes"] += (clock := time.perf_counter()) - now
-        boxes = detector.detect(frames, np.arange(len(frames)), path.stem)
-        totals["detection"] += (now := time.perf_counter()) - clock
-        tracks = track(boxes, DEFAULT_MIN_IOU, DEFAULT_MAX_GAP, DEFAULT_STITCH_GAP, frames)
-        totals["tracking"] += (clock := time.perf_counter()) - now
-        tracks = with_blur(tracks, frames)
+        clock = time.process_time()
+        plain_decode(path)
+        totals["decode"] += (now := time.process_time()) - clock
+        decoded = analyse._decode(str(path), settings, threads=False,
+                                  detection_size=getattr(detector, "detection_size", None))  # fmt: skip
+        totals["decode pass"] += (clock := time.process_time()) - now
+        indices = decoded.positions(decoded.keyframes)
+        hint = {"keyframes": indices} if getattr(detector, "uses_keyframes", False) else {}
+        if decoded.downscaled is not None:
+            hint["downscaled"] = decoded.downscaled
+        boxes = detector.detect(decoded.frames, np.arange(len(decoded.frames)), path.stem, **hint)
+        totals["detection"] += (now := time.process_time()) - clock
+        tracks = track(boxes, DEFAULT_MIN_IOU, DEFAULT_MAX_GAP, DEFAULT_STITCH_GAP, decoded.frames)
+        totals["tracking"] += (clock := time.process_time()) - now
+        tracks = with_blur(tracks, decoded.gray, objects_only=True)
+        totals["sharpness"] += (now := time.process_time()) - clock
         selection = select(tracks, SelectionParams(), np.isin(tracks.frame_index, indices))
-        totals["selection"] += (now := time.perf_counter()) - clock
+        totals["selection"] += (clock := time.process_time()) - now
+        chosen = [c for c in (selection.object, selection.target) if c is not None]
+        task = ClipTask(path.stem, str(path), str(media), f"stages/{path.stem}")
+        sources = analyse._source_frames(task, decoded, {c.frame_index for c in chosen})
         crops = []
-        for choice in (selection.object, selection.target):
-            if choice is not None:
-                x1, y1, x2, y2 = (int(round(v)) for v in choice.xyxy)
-                crop = frames[choice.frame_index, max(y1, 0) : y2, max(x1, 0) : x2]
-                if crop.shape[0] >= 2 and crop.shape[1] >= 2:
-                    crops.append(np.ascontiguousarray(crop))
+        for key, choice in zip(("object", "target"), chosen, strict=False):
+            crop = analyse._crop(sources.get(choice.frame_index), choice.xyxy)
+            if crop is not None:
+                write_jpeg(media / f"{task.crop_prefix}-{key}-t{choice.frame_index}.jpg", crop)
+                crops.append(crop)
+        totals["crops"] += (now := time.process_time()) - clock
         namer.name_crops(crops)
-        totals["naming"] += time.perf_counter() - now
+        totals["naming"] += time.process_time() - now
     return {stage: seconds / len(paths) for stage, seconds in totals.items()}
 
 
 def end_to_end(paths: list[Path], spec: str, media: Path) -> float:
+    """Mean CPU seconds per clip of ``analyse_clip`` as a busy worker runs it (decoder on one thread)."""
     settings = PredictSettings(detector=spec)
-    started = time.perf_counter()
+    started = time.process_time()
     for path in paths:
-        analyse_clip(ClipTask(path.stem, str(path), str(media), f"bench/{path.stem}"), settings)
-    return (time.perf_counter() - started) / len(paths)
+        analyse_clip(ClipTask(path.stem, str(path), str(media), f"bench/{path.stem}", decode_threads=False), settings)
+    return (time.process_time() - started) / len(paths)
 
 
 def hands_on_real_footage(report: Report, smoke: bool, root: Path) -> None:
@@ -172,6 +203,9 @@ def main() -> None:
     from v2c_data.pipeline.vlm import ClipNamer
 
     report = Report("predict", args)
+    import cv2
+
+    cv2.setNumThreads(1)  # as predict's workers (v2c_data.run)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         sample = write_sample(root / "sample", num_train=args.clips, num_validation=0, num_test=0)
@@ -180,17 +214,16 @@ def main() -> None:
         owl = tiny_owlv2(root / "tiny-owlv2")
         detectors = {"motion": "motion", "zero-shot": f"zero-shot:{owl}"}
         for name, spec in detectors.items():
-            detector = load_detector(spec)
             if not args.smoke:
-                stage_costs(paths[:1], detector, namer)  # loads the models, warms caches
-            costs = stage_costs(paths, detector, namer)
+                stage_costs(paths[:1], spec, namer, root / "media")  # loads the models, warms caches
+            costs = stage_costs(paths, spec, namer, root / "media")
             for stage, seconds in costs.items():
-                report.add(f"{name}: {stage}", seconds * 1000, unit="ms/clip", baseline=costs["decode"] * 1000,
-                           baseline_name="decode")  # fmt: skip
+                report.add(f"{name}: {stage}", seconds * 1000, unit="CPU ms/clip", baseline=costs["decode"] * 1000,
+                           baseline_name="plain decode, one thread")  # fmt: skip
             total = end_to_end(paths, spec, root / "media")
-            report.add(f"{name}: analyse_clip (stage 1, all)", total * 1000, unit="ms/clip",
-                       baseline=costs["decode"] * 1000, baseline_name="decode",
-                       note="tiny random models" if name != "motion" else None)  # fmt: skip
+            report.add(f"{name}: analyse_clip (stage 1, all)", total * 1000, unit="CPU ms/clip",
+                       baseline=costs["decode"] * 1000, baseline_name="plain decode, one thread",
+                       note="tiny random models" if name != "motion" else "all but naming")  # fmt: skip
         hands_on_real_footage(report, args.smoke, root)
     report.finish()
 
