@@ -287,3 +287,4 @@ def test_the_analysis_frames_array_grows_past_its_first_size_with_the_same_frame
     assert stacked.shape == grown.frames.shape and stacked.dtype == grown.frames.dtype == np.uint8
     assert np.array_equal(stacked, read_frames(path))  # 240 px already: the frames as decoded
     assert not any(np.shares_memory(a, b) for a, b in zip(grown.frames, grown.frames[1:], strict=False))
+

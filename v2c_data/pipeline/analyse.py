@@ -170,12 +170,10 @@ def _keep_heap() -> None:
     if _HEAP_KEPT:
         return
     _HEAP_KEPT.append(True)
-    import ctypes
-    import ctypes.util
+    import ctypes  # not ctypes.util.find_library: it runs ldconfig in a subprocess (~16 ms)
 
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(None).mallopt  # the process's own symbols: the C library's where it has mallopt
     except (OSError, AttributeError):
         return
     m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
