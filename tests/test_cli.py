@@ -157,11 +157,13 @@ def test_a_command_that_fails_before_its_workers_says_only_its_error(tmp_path, a
 
 
 @pytest.mark.parametrize("enabled", [True, False])
-def test_the_progress_bar_thread_applies_what_came_before_it(enabled, capsys):
+def test_the_progress_bar_thread_applies_what_came_before_it(enabled, monkeypatch):
     """run.progress_bar: rich's bar is made by a thread; tasks and updates made before it is up reach it, and
     the block's end waits for it. Disabled, it imports nothing."""
     from v2c_data.run import progress_bar
 
+    monkeypatch.delenv("TTY_COMPATIBLE", raising=False)
+    monkeypatch.setenv("FORCE_COLOR", "1")  # a terminal, as rich decides (pytest's own stdout is not one)
     with progress_bar(enabled) as bar:
         job = bar.add_task("predict x", total=3, counts="")
         bar.update(job, advance=1, counts="a")
@@ -174,6 +176,34 @@ def test_the_progress_bar_thread_applies_what_came_before_it(enabled, capsys):
             assert bar._progress.tasks[job].completed == 3
         else:
             assert bar._thread is None and bar._progress is None
+
+
+def test_the_progress_bar_imports_no_rich_where_rich_would_show_nothing():
+    """With standard output a pipe (no FORCE_COLOR / TTY_COMPATIBLE), rich's transient bar draws nothing and
+    leaves one empty line (checked on rich itself), so run.progress_bar does not import rich: the same output."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE", "TTY_INTERACTIVE")}
+    rich_alone = (
+        "from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn\n"
+        "with Progress(TextColumn('{task.description}'), BarColumn(), MofNCompleteColumn(),"
+        " TextColumn('{task.fields[counts]}'), TimeElapsedColumn(), transient=True) as bar:\n"
+        "    job = bar.add_task('predict x', total=2, counts='')\n"
+        "    bar.update(job, advance=2, counts='done')\n"
+    )
+    ours = (
+        "import sys\n"
+        "from v2c_data.run import progress_bar\n"
+        "with progress_bar() as bar:\n"
+        "    job = bar.add_task('predict x', total=2, counts='')\n"
+        "    bar.update(job, advance=2, counts='done')\n"
+        "print('rich' in sys.modules, file=sys.stderr)\n"
+    )
+    rich_out = subprocess.run([sys.executable, "-c", rich_alone], capture_output=True, env=env, timeout=60, check=True)
+    out = subprocess.run([sys.executable, "-c", ours], capture_output=True, env=env, timeout=60, check=True)
+    assert rich_out.stdout == out.stdout == b"\n" and out.stderr.strip() == b"False", out.stderr
 
 
 def test_python_dash_m_runs_the_cli():

@@ -193,14 +193,35 @@ def progress_bar(enabled: bool = True) -> _Bar:
     return _Bar(enabled)
 
 
+def _shown() -> bool:
+    """Whether a transient rich bar on standard output would show anything: rich draws it only on a terminal
+    (its own test: ``TTY_COMPATIBLE``, then ``FORCE_COLOR``, then ``isatty``) or in Jupyter, and a transient one
+    leaves nothing behind elsewhere but the empty line its stop prints (:meth:`_Bar.__exit__` prints it too), so
+    a command whose output goes to a file or a pipe needs no rich (~0.05 CPU-s, imported beside the workers)."""
+    import builtins
+
+    if hasattr(builtins, "get_ipython"):  # IPython or Jupyter: rich's own rules (a widget there)
+        return True
+    compatible, force = os.environ.get("TTY_COMPATIBLE", ""), os.environ.get("FORCE_COLOR")
+    if compatible in ("0", "1"):
+        return compatible == "1"
+    if force is not None:
+        return force != ""
+    try:
+        return sys.stdout is not None and sys.stdout.isatty()
+    except (AttributeError, ValueError):  # no isatty, or a closed stream
+        return False
+
+
 class _Bar:
     """A transient rich progress bar made by a thread: rich's import (~0.03 s) and the bar's start then
     overlap with the start of the workers (the first tasks are sent meanwhile) instead of delaying them.
     ``add_task`` and ``update`` made before the bar is up are applied to it once it is; leaving the block
-    waits for it and stops it, as rich's own block does. Disabled, it imports nothing and shows nothing."""
+    waits for it and stops it, as rich's own block does. Disabled, or with nowhere to show it (:func:`_shown`),
+    it imports nothing and shows nothing."""
 
     def __init__(self, enabled: bool = True):
-        self.enabled = enabled
+        self.requested, self.enabled = enabled, enabled and _shown()
         self._lock = threading.Lock()
         self._progress = None
         self._tasks: list[tuple[str, dict]] = []  # our task id -> (description, add_task's keywords)
@@ -232,6 +253,8 @@ class _Bar:
             self._thread.join()
             if self._progress is not None:
                 self._progress.__exit__(*exc)
+        elif self.requested and os.environ.get("TTY_INTERACTIVE") != "1":
+            print(file=sys.stdout)  # what rich's bar leaves where it shows nothing: its non-interactive stop's line
 
     def add_task(self, description: str, **fields) -> int:
         with self._lock:
