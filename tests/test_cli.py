@@ -125,7 +125,8 @@ def test_the_console_scripts_workers_are_started_ahead_and_taken_by_the_first_ma
         "from v2c_data.cli import main, _as_package_main\n"
         "_as_package_main()\n"
         "from v2c_data import run\n"
-        "run._prestarting[0].join(60)\n"
+        "with run._prestarting:\n"
+        "    run._prestarting.wait_for(lambda: not run._prestart_left[0], 60)\n"
         "ahead = [w.process.pid for w in run._PRESTARTED]\n"
         "done = sorted({r for _, r in run.map_guarded(os.getpid, [(), (), (), ()], jobs=2)})\n"
         "print(len(ahead), set(done) <= set(ahead[:2]), run._PRESTARTED[0].process.pid == ahead[2])\n"
@@ -141,6 +142,25 @@ def test_the_console_scripts_workers_are_started_ahead_and_taken_by_the_first_ma
         time.sleep(0.1)
     else:
         raise AssertionError(f"the worker not taken, pid {left}, still runs")
+
+
+def test_at_most_eight_workers_are_started_ahead(tmp_path):
+    """`--jobs 20`: eight started ahead (run._PRESTART_MAX); map_guarded starts the rest itself, as before."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "v2c"
+    script.write_text(
+        "import sys\n"
+        "sys.argv = ['v2c', 'keyframes', 'clips', '--jobs', '20']\n"
+        "from v2c_data.cli import main\n"
+        "from v2c_data import run\n"
+        "with run._prestarting:\n"
+        "    run._prestarting.wait_for(lambda: not run._prestart_left[0], 60)\n"
+        "print(len(run._PRESTARTED))\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "8", out.stderr
 
 
 @pytest.mark.parametrize("args", [["predict", "{tmp}"], ["ingest", "/nonexistent-folder", "--workspace", "{tmp}/ws"]])

@@ -434,37 +434,56 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
 
 _PRESTARTED: list[_Worker] = []
 """Workers started ahead of the first :func:`map_guarded` (``start_forkserver(workers=N)``), not yet taken."""
-_prestarting: list[threading.Thread] = []
+_prestarting = threading.Condition()
+_prestart_left = [0]  # workers the thread has still to start (under _prestarting)
+_PRESTART_MAX = 8
+"""At most this many workers are started ahead (a run with fewer clips than workers leaves the rest idle until
+it ends); :func:`map_guarded` starts any others itself, as always."""
 
 
 def _prestart(count: int) -> None:
-    """Start ``count`` workers from a daemon thread: each start waits for the server's preloads (a worker is
-    forked once they are done), which this process need not wait for. A worker never taken idles until this
-    process ends (multiprocessing ends its daemonic children at exit; a worker whose caller died gets EOF)."""
+    """Start ``min(count, _PRESTART_MAX)`` workers from a daemon thread: each start waits for the server's
+    preloads (a worker is forked once they are done), which this process need not wait for. A worker never
+    taken idles until this process ends (multiprocessing ends its daemonic children at exit; a worker whose
+    caller has gone ends by itself, :func:`_serve`)."""
+    count = min(count, _PRESTART_MAX)
     if count <= 0:
         return
 
     def start() -> None:
         context = multiprocessing.get_context("forkserver")
-        with contextlib.suppress(Exception):  # map_guarded then starts its own, and meets the error itself
+        try:
             for _ in range(count):
-                _PRESTARTED.append(_Worker(context))
+                worker = _Worker(context)
+                with _prestarting:
+                    _PRESTARTED.append(worker)
+                    _prestart_left[0] -= 1
+                    _prestarting.notify_all()
+        except Exception:  # noqa: BLE001, S110 - map_guarded then starts its own, and meets the error itself
+            pass
+        finally:
+            with _prestarting:
+                _prestart_left[0] = 0
+                _prestarting.notify_all()
 
-    thread = threading.Thread(target=start, name="v2c-workers", daemon=True)
-    _prestarting.append(thread)
-    thread.start()
+    with _prestarting:
+        _prestart_left[0] += count
+    threading.Thread(target=start, name="v2c-workers", daemon=True).start()
 
 
 def _prestarted() -> _Worker | None:
-    """A worker started ahead (:func:`_prestart`) that is still alive, or None."""
-    while _prestarting:
-        _prestarting.pop().join()
-    while _PRESTARTED:
-        worker = _PRESTARTED.pop(0)
-        if worker.process.is_alive():
-            return worker
-        worker.kill()
-    return None
+    """A worker started ahead (:func:`_prestart`) that is still alive, waiting for the next one while the thread
+    still starts them; None when none is (left)."""
+    with _prestarting:
+        while True:
+            while not _PRESTARTED and _prestart_left[0] > 0:
+                _prestarting.wait()
+            if not _PRESTARTED:
+                return None
+            worker = _PRESTARTED.pop(0)
+            if worker.process.is_alive():
+                return worker
+            worker.kill()
 
 
 def _single_threaded() -> bool:
