@@ -125,6 +125,18 @@ def _kept_pairs(cost: np.ndarray, keep: np.ndarray, tolerance: float) -> list[tu
         return []
     if cost.shape == (1, 1):  # the only assignment
         return [(0, 0)] if keep[0, 0] else []
+    if cost.shape == (2, 2):  # tracking's most common problem: its two assignments, on Python floats
+        (c00, c01), (c10, c11) = cost.tolist()
+        (k00, k01), (k10, k11) = keep.tolist()
+        straight, crossed = c00 + c11, c01 + c10  # the same sums, in the same order, as the enumeration's
+        least = min(straight, crossed) + tolerance
+        kept = set()
+        if straight <= least:
+            kept.add(tuple(pair for pair, kept_pair in (((0, 0), k00), ((1, 1), k11)) if kept_pair))
+        if crossed <= least:
+            kept.add(tuple(pair for pair, kept_pair in (((0, 1), k01), ((1, 0), k10)) if kept_pair))
+        if len(kept) == 1:
+            return list(kept.pop())
     found = _assignments(*cost.shape)
     if found is not None:
         rows, cols = found
