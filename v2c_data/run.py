@@ -186,13 +186,89 @@ def stage_counts(stats: RunStats) -> str:
     return " · ".join(parts)
 
 
-def progress_bar(enabled: bool = True):
-    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def progress_bar(enabled: bool = True) -> _Bar:
+    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`), as a context
+    manager with rich's ``add_task`` and ``update``; rich itself is imported and the bar started by a thread
+    (:class:`_Bar`)."""
+    return _Bar(enabled)
 
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[counts]}"),
-               TimeElapsedColumn()]  # fmt: skip
-    return Progress(*columns, disable=not enabled, transient=True)
+
+def _shown() -> bool:
+    """Whether a transient rich bar on standard output would show anything: rich draws it only on a terminal
+    (its own test: ``TTY_COMPATIBLE``, then ``FORCE_COLOR``, then ``isatty``) or in Jupyter, and a transient one
+    leaves nothing behind elsewhere but the empty line its stop prints (:meth:`_Bar.__exit__` prints it too), so
+    a command whose output goes to a file or a pipe needs no rich (~0.05 CPU-s, imported beside the workers)."""
+    import builtins
+
+    if hasattr(builtins, "get_ipython"):  # IPython or Jupyter: rich's own rules (a widget there)
+        return True
+    compatible, force = os.environ.get("TTY_COMPATIBLE", ""), os.environ.get("FORCE_COLOR")
+    if compatible in ("0", "1"):
+        return compatible == "1"
+    if force is not None:
+        return force != ""
+    try:
+        return sys.stdout is not None and sys.stdout.isatty()
+    except (AttributeError, ValueError):  # no isatty, or a closed stream
+        return False
+
+
+class _Bar:
+    """A transient rich progress bar made by a thread: rich's import (~0.03 s) and the bar's start then
+    overlap with the start of the workers (the first tasks are sent meanwhile) instead of delaying them.
+    ``add_task`` and ``update`` made before the bar is up are applied to it once it is; leaving the block
+    waits for it and stops it, as rich's own block does. Disabled, or with nowhere to show it (:func:`_shown`),
+    it imports nothing and shows nothing."""
+
+    def __init__(self, enabled: bool = True):
+        self.requested, self.enabled = enabled, enabled and _shown()
+        self._lock = threading.Lock()
+        self._progress = None
+        self._tasks: list[tuple[str, dict]] = []  # our task id -> (description, add_task's keywords)
+        self._updates: list[tuple[int, dict]] = []  # made before the bar was up
+        self._thread: threading.Thread | None = None
+
+    def _start(self) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
+        progress = Progress(*columns, transient=True)
+        progress.__enter__()
+        with self._lock:
+            for description, fields in self._tasks:
+                progress.add_task(description, **fields)  # rich numbers its tasks 0, 1, ... as we do
+            for task_id, fields in self._updates:
+                progress.update(task_id, **fields)
+            self._progress = progress
+
+    def __enter__(self) -> _Bar:
+        if self.enabled:
+            self._thread = threading.Thread(target=self._start, name="v2c-progress", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            if self._progress is not None:
+                self._progress.__exit__(*exc)
+        elif self.requested and os.environ.get("TTY_INTERACTIVE") != "1":
+            print(file=sys.stdout)  # what rich's bar leaves where it shows nothing: its non-interactive stop's line
+
+    def add_task(self, description: str, **fields) -> int:
+        with self._lock:
+            self._tasks.append((description, fields))
+            if self._progress is not None:
+                return self._progress.add_task(description, **fields)
+        return len(self._tasks) - 1
+
+    def update(self, task_id: int, **fields) -> None:
+        with self._lock:
+            if self._progress is not None:
+                self._progress.update(task_id, **fields)
+            elif self.enabled:
+                self._updates.append((task_id, fields))
 
 
 def map_items(
@@ -271,8 +347,12 @@ def _serve(conn) -> None:
 
     cv2.setNumThreads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the caller's: it stops the workers
-    conn.send("ready")
-    while (task := conn.recv()) is not None:
+    try:
+        conn.send("ready")
+        task = conn.recv()
+    except (EOFError, OSError):  # the caller has gone: a worker started ahead (_prestart) it never needed
+        return
+    while task is not None:
         fn, args = task
         try:
             conn.send(("ok", fn(*args)))
@@ -282,6 +362,10 @@ def _serve(conn) -> None:
                 conn.send(("error", err, trace))
             except Exception:  # noqa: BLE001 - unpicklable exception: keep its text
                 conn.send(("error", RuntimeError(f"{type(err).__name__}: {err}"), trace))
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):  # the caller has gone
+            return
 
 
 class _Worker:
@@ -315,7 +399,7 @@ class _Worker:
             self.kill()
 
 
-def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True) -> None:
+def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True, workers: int = 0) -> None:
     """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
 
     Each worker is then a fork of a process that has already imported what the work needs (a worker of
@@ -331,6 +415,10 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
 
     ``main=False`` leaves out multiprocessing's default preload of this process's ``__main__`` (for work
     defined there): a Ray worker's guard (:class:`_Guard`), whose ``__main__`` is Ray's ``default_worker.py``.
+
+    ``workers`` (the ``v2c`` command's own start, which knows its ``--jobs``): that many workers are forked
+    from the server as soon as its imports are done, from a thread of this process, while this process goes
+    on with its own imports; :func:`map_guarded` takes them before it starts any (:func:`_prestarted`).
     """
     from multiprocessing import forkserver
 
@@ -338,8 +426,64 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
     if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
         multiprocessing.set_forkserver_preload([*(["__main__"] if main else []), "v2c_data._forkserver", *modules])
         if fork and _single_threaded() and _fork_helpers(server, modules):
+            _prestart(workers)
             return
     forkserver.ensure_running()
+    _prestart(workers)
+
+
+_PRESTARTED: list[_Worker] = []
+"""Workers started ahead of the first :func:`map_guarded` (``start_forkserver(workers=N)``), not yet taken."""
+_prestarting = threading.Condition()
+_prestart_left = [0]  # workers the thread has still to start (under _prestarting)
+_PRESTART_MAX = 8
+"""At most this many workers are started ahead (a run with fewer clips than workers leaves the rest idle until
+it ends); :func:`map_guarded` starts any others itself, as always."""
+
+
+def _prestart(count: int) -> None:
+    """Start ``min(count, _PRESTART_MAX)`` workers from a daemon thread: each start waits for the server's
+    preloads (a worker is forked once they are done), which this process need not wait for. A worker never
+    taken idles until this process ends (multiprocessing ends its daemonic children at exit; a worker whose
+    caller has gone ends by itself, :func:`_serve`)."""
+    count = min(count, _PRESTART_MAX)
+    if count <= 0:
+        return
+
+    def start() -> None:
+        context = multiprocessing.get_context("forkserver")
+        try:
+            for _ in range(count):
+                worker = _Worker(context)
+                with _prestarting:
+                    _PRESTARTED.append(worker)
+                    _prestart_left[0] -= 1
+                    _prestarting.notify_all()
+        except Exception:  # noqa: BLE001, S110 - map_guarded then starts its own, and meets the error itself
+            pass
+        finally:
+            with _prestarting:
+                _prestart_left[0] = 0
+                _prestarting.notify_all()
+
+    with _prestarting:
+        _prestart_left[0] += count
+    threading.Thread(target=start, name="v2c-workers", daemon=True).start()
+
+
+def _prestarted() -> _Worker | None:
+    """A worker started ahead (:func:`_prestart`) that is still alive, waiting for the next one while the thread
+    still starts them; None when none is (left)."""
+    with _prestarting:
+        while True:
+            while not _PRESTARTED and _prestart_left[0] > 0:
+                _prestarting.wait()
+            if not _PRESTARTED:
+                return None
+            worker = _PRESTARTED.pop(0)
+            if worker.process.is_alive():
+                return worker
+            worker.kill()
 
 
 def _single_threaded() -> bool:
@@ -497,7 +641,7 @@ def map_guarded(
         while pending or any(w.task is not None for w in workers):
             idle = sum(w.task is None for w in workers)  # starting or ready for a task
             while pending and len(workers) < max(1, jobs) and idle < len(pending):  # no more workers than tasks
-                workers.append(_Worker(context))
+                workers.append(_prestarted() or _Worker(context))
                 idle += 1
             dispatch()
             wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()
