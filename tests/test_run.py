@@ -158,7 +158,8 @@ def test_resources_fit_two_cores_with_a_model_actor():
 def test_ray_items_are_striped_over_equal_blocks_each_returned_once(ray_cluster):
     """Issue 22: a few large blocks (Ray Data's scheduler round trip between a worker's blocks cost more than a
     clip), items striped over them so the blocks cost the same; without a model stage the items' dataset runs
-    without Ray Data's per-operator reservation (it held the second task back), the session's context untouched."""
+    without Ray Data's per-operator reservation and downstream backpressure (they held the second task back), the
+    session's context untouched."""
     from ray.data import DataContext
 
     from v2c_data.run import RAY_BLOCK_ROWS, _ray_blocks, _ray_dataset
@@ -170,6 +171,8 @@ def test_ray_items_are_striped_over_equal_blocks_each_returned_once(ray_cluster)
     before = context.op_resource_reservation_enabled
     alone, staged = (_ray_dataset(ray, [{"index": 0}], 1, reserve=r) for r in (False, True))
     assert alone.context.op_resource_reservation_enabled is False and staged.context.op_resource_reservation_enabled
+    assert alone.context.downstream_capacity_backpressure_ratio is None
+    assert staged.context.downstream_capacity_backpressure_ratio == context.downstream_capacity_backpressure_ratio
     assert context.op_resource_reservation_enabled == before
     got = list(map_items(abs, [(-i,) for i in range(37)], Executor("ray", 2)))
     assert sorted(got) == [(i, i) for i in range(37)]

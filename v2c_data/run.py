@@ -907,25 +907,31 @@ def _ray_blocks(items: int, workers: int) -> int:
 
 
 def _ray_dataset(ray, rows: list[dict], blocks: int, reserve: bool):
-    """``rows`` as a Ray dataset of ``blocks`` blocks; without ``reserve``, with Ray Data's per-operator resource
-    reservation off (the dataset keeps the context it was made with).
+    """``rows`` as a Ray dataset of ``blocks`` blocks; without ``reserve``, with two of Ray Data's throttles off
+    (the dataset keeps the context it was made with; the session's is left as it was).
 
-    The reservation keeps a share of the cluster for each operator of a pipeline so that none starves the
-    others (a model actor after the tasks). With the per-item tasks alone it only holds tasks back: items
-    that sleep 25 ms on 2 tasks at a time ran at 0.78 of the ideal rate with it and 0.88-0.93 without (Ray
-    2.61, 600 items, load ~4 on 2 cores; one task at a time was 0.95-0.96 either way), i.e. the second worker
-    waited for its next block. With a model stage it stays on."""
+    Ray Data's per-operator resource reservation keeps a share of the cluster for each operator of a pipeline
+    so that none starves the others (a model actor after the tasks), and its downstream-capacity backpressure
+    holds an operator back while its output waits. With the per-item tasks alone (their output read by this
+    process as it comes) both only held the second task back: items that sleep 25 ms on 2 tasks at a time ran
+    at 0.67-0.68 of the ideal rate with the reservation and 0.91-0.94 without (Ray 2.61, 600 items, load ~4 on
+    2 cores); with real clips one of 2 workers then still sat idle for ~3 s of a 17 s run (438 / 562 clips),
+    58-60 clips/s, and without the backpressure as well both did 500, 67-68 clips/s (load 1.7-1.9). With a
+    model stage both stay on."""
     from ray.data import DataContext
 
     context = DataContext.get_current()
-    before = getattr(context, "op_resource_reservation_enabled", None)
-    if before is None or reserve:
+    changes = {"op_resource_reservation_enabled": False, "downstream_capacity_backpressure_ratio": None}
+    before = {name: getattr(context, name) for name in changes if hasattr(context, name)}
+    if reserve or not before:
         return ray.data.from_items(rows, override_num_blocks=blocks)
-    context.op_resource_reservation_enabled = False
+    for name in before:
+        setattr(context, name, changes[name])
     try:
         return ray.data.from_items(rows, override_num_blocks=blocks)
     finally:
-        context.op_resource_reservation_enabled = before
+        for name, value in before.items():
+            setattr(context, name, value)
 
 
 def _ray_results(dataset) -> Iterator[tuple[int, bytes]]:
