@@ -427,6 +427,22 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
     click.echo("status: " + ", ".join(f"{k} {v}" for k, v in report["statuses"].items()))
     if report["reasons"]:
         click.echo("reasons: " + ", ".join(f"{k} {v}" for k, v in report["reasons"].items()))
+    for hint in _predict_hints(report["reasons"], settings.detector):
+        click.echo(f"hint: {hint}")
+
+
+def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
+    """What a user can do about the reasons a run left, in the options' words (printed after its counts)."""
+    hints = []
+    if reasons.get("no_namer"):
+        hints.append(f"{reasons['no_namer']} clips have commands without object names because no namer was given: "
+                     "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
+                     "and run `v2c learn` to train a namer on them")  # fmt: skip
+    if reasons.get("too_many_objects") and detector == "motion":
+        hints.append(f"{reasons['too_many_objects']} clips had more than two moving regions at a hand: the default "
+                     "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "
+                     "try --detector hands")  # fmt: skip
+    return hints
 
 
 # ---- v2c learn -------------------------------------------------------------------------------------
