@@ -109,6 +109,7 @@ def stage_costs(paths: list[Path], spec: str, namer, media: Path) -> dict[str, f
     detector = load_detector(spec)
     totals = dict.fromkeys(STAGES, 0.0)
     for path in paths:
+        plain_decode(path)  # untimed: the file in the page cache and FFmpeg's first-use costs paid, for both passes
         clock = time.process_time()
         plain_decode(path)
         totals["decode"] += (now := time.process_time()) - clock
