@@ -268,7 +268,8 @@ def test_predict_hints_name_what_to_do():
     from v2c_data.cli import _predict_hints
 
     hints = _predict_hints({"no_namer": 56, "no_detections": 20, "too_many_objects": 1}, "motion")
-    assert len(hints) == 2 and "--vlm MODEL" in hints[0] and "v2c learn" in hints[0] and hints[0].startswith("56 ")
-    assert hints[1].startswith("1 clips") and "--detector hands" in hints[1]
+    assert len(hints) == 2 and hints[0].startswith("56 clips have commands")
+    assert "--vlm MODEL" in hints[0] and "v2c learn" in hints[0]
+    assert hints[1].startswith("1 clip has more than two") and "--detector hands" in hints[1]
     assert _predict_hints({"too_many_objects": 3}, "hands") == []  # already the hand model: no advice to switch
     assert _predict_hints({}, "motion") == []

@@ -435,14 +435,19 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
     """What a user can do about the reasons a run left, in the options' words (printed after its counts)."""
     hints = []
     if reasons.get("no_namer"):
-        hints.append(f"{reasons['no_namer']} clips have commands without object names because no namer was given: "
+        hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
                      "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
                      "and run `v2c learn` to train a namer on them")  # fmt: skip
     if reasons.get("too_many_objects") and detector == "motion":
-        hints.append(f"{reasons['too_many_objects']} clips had more than two moving regions at a hand: the default "
+        hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "
                      "try --detector hands")  # fmt: skip
     return hints
+
+
+def _clips(count: int) -> str:
+    """``1 clip has`` / ``56 clips have``: the count as a hint's subject."""
+    return f"{count} clip has" if count == 1 else f"{count} clips have"
 
 
 # ---- v2c learn -------------------------------------------------------------------------------------

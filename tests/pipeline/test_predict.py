@@ -198,7 +198,7 @@ def test_cli_predict_and_usage_errors(sample_workspace):
     assert result.exit_code == 0, result.output
     assert "1 clips (1 new, 0 already done)" in result.output
     row = load_predictions(sample_workspace, "cli").to_pylist()[0]
-    hinted = "hint: 1 clips have commands without object names because no namer was given" in result.output
+    hinted = "hint: 1 clip has commands without object names because no namer was given" in result.output
     assert hinted == (row["reason"] == "no_namer"), result.output  # what to do about it, in the options' words
     result = runner.invoke(cli, ["predict", str(sample_workspace.root), "--vlm", "a", "--namer", "clip:b"])
     assert result.exit_code == 2 and "not both" in result.output
