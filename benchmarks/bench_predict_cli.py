@@ -237,7 +237,7 @@ def main() -> None:
                    baseline_name="plain decode",
                    note="per-clip work, one process, OpenCV and the decoder on 1 thread")  # fmt: skip
         report.add(f"sample: the fresh command's fixed part (v2c predict - analyse_clip of every clip / {cores})",
-                   best["jobs default"] - best["analyse"] / cores, "s", target="<= 0.35 s (issue 22's seventh round)",
+                   best["jobs default"] - best["analyse"] / cores, "s", target="aim <= 0.35 s (not the issue's)",
                    note="an estimate: as if each worker analysed its clips as fast as one process alone")  # fmt: skip
         report.add("sample: peak RSS, any process", peaks["jobs default"][0] / 2**20, "MB")
         report.add("motion detector at 240 px", motion_ms_per_frame(videos[: min(len(videos), 20)]), "ms/frame",
