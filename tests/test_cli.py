@@ -273,3 +273,37 @@ def test_predict_hints_name_what_to_do():
     assert hints[1].startswith("1 clip has more than two") and "--detector hands" in hints[1]
     assert _predict_hints({"too_many_objects": 3}, "hands") == []  # already the hand model: no advice to switch
     assert _predict_hints({}, "motion") == []
+
+
+def test_ctrl_c_while_the_command_imports_ends_as_aborted():
+    """Ctrl+C in a command's first moments (cli and click still importing) ends as it does later: "aborted",
+    exit 130, no traceback. The interrupt is raised by an import hook when click is imported."""
+    import subprocess
+    import sys
+
+    script = """
+import sys
+class Interrupt:
+    def find_spec(self, name, path=None, target=None):
+        if name == "click":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+sys.argv = ["v2c", "--help"]
+from v2c_data._entry import main
+main()
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 130, done
+    assert done.stdout.strip() == "aborted" and "Traceback" not in done.stderr, done
+
+
+def test_forkserver_fork_of_a_gone_caller_is_quiet(capsys):
+    from v2c_data._forkserver import _quiet_orphan
+
+    _quiet_orphan(EOFError, EOFError("Ran out of input"), None)  # its start-up data never came: nothing printed
+    assert capsys.readouterr().err == ""
+    try:
+        raise ValueError("a real error")
+    except ValueError as err:
+        _quiet_orphan(ValueError, err, err.__traceback__)
+    assert "ValueError: a real error" in capsys.readouterr().err

@@ -32,5 +32,16 @@ def _quick_exit() -> None:
     os._exit(0)
 
 
+def _quiet_orphan(kind, value, trace) -> None:
+    """The server's and its forks' ``sys.excepthook``: a worker forked for a caller that has gone meanwhile (Ctrl+C
+    while the ``v2c`` command starts its workers) finds the pipe of its start-up data empty and raises EOFError
+    before any v2c code runs; it ends without a traceback. Anything else is printed as usual. (In a worker, an
+    EOFError from the work itself is sent to the caller as the task's error, :func:`v2c_data.run._serve`.)"""
+    if issubclass(kind, EOFError):
+        return
+    sys.__excepthook__(kind, value, trace)
+
+
 if _in_forkserver():
     atexit.register(_quick_exit)  # last registered, first run: before multiprocessing's own handler
+    sys.excepthook = _quiet_orphan  # multiprocessing.forkserver prints a fork's uncaught error with it
