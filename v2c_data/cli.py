@@ -29,11 +29,6 @@ def _console():
     return Console(stderr=True)
 
 
-def __getattr__(name: str):
-    if name == "console":  # ``cli.console``, as before
-        return _console()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
