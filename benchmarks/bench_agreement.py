@@ -87,7 +87,7 @@ def make_workspace(root: Path, num_clips: int, num_decisions: int, seed: int = 0
 
 
 def _median_times(fns: dict, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
-    """Median wall and CPU seconds of each function, run round by round (interleaved, so a noisy machine
+    """Median wall and CPU seconds of each function, run in turn (interleaved, so a noisy machine
     hits all alike). CPU time (this process, all threads) moves less than wall time on a loaded machine."""
     for fn in fns.values():
         fn()  # warm-up: imports, page cache

@@ -90,7 +90,7 @@ def timed(fn) -> tuple[float, float, object]:
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--pairs", type=int, default=12_480, help="generated (reference, hypothesis) pairs")
-    parser.add_argument("--repeat", type=int, default=1, help="rounds of all four runs; the best counts")
+    parser.add_argument("--repeat", type=int, default=1, help="repeats of all four runs; the best counts")
     args = parser.parse_args()
     if args.smoke:
         args.pairs, args.repeat = 40, 1

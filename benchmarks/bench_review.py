@@ -5,7 +5,7 @@ Targets (issue 3): open the next clip < 300 ms, save a decision < 50 ms at the 9
 The app runs in this process (``launch(block=False)``); the client is one kept-alive HTTP connection,
 the path the page's own JS takes. Each call is measured from request to parsed answer; every answer must
 be a 200, or the script stops with a non-zero exit (so a renamed handler breaks it at once). Baseline, in the
-same run through the same connection: ``GET /v2c/api/ping``, a no-op. Calls are interleaved round by round,
+same run through the same connection: ``GET /v2c/api/ping``, a no-op. Calls are interleaved in turn,
 so a noisy machine hits all alike.
 
     python benchmarks/bench_review.py [--clips 150000] [--decisions 50000] [--calls 200] [--smoke] [--json PATH]

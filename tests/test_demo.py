@@ -58,7 +58,7 @@ def test_make_demo_check_with_a_relative_workspace(venv, tmp_path):
 
 @pytest.mark.slow
 def test_the_demo_workspace_moved_after_the_build_still_works(venv, sample_workspace_readonly, tmp_path):
-    # The session's sample workspace is what `make demo-build` writes (`v2c sample` and `v2c ssv2 build` with the
+    # The test run's sample workspace is what `make demo-build` writes (`v2c sample` and `v2c ssv2 build` with the
     # same defaults; the test above runs demo-build itself): built in another folder, then copied here and moved.
     built = tmp_path / "here" / "demo-workspace"
     shutil.copytree(sample_workspace_readonly.root, built)

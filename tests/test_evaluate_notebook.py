@@ -21,8 +21,8 @@ def test_evaluate_notebook_runs(sample_workspace_readonly, tmp_path, monkeypatch
         KernelSpecManager().get_kernel_spec("python3")
     except NoSuchKernel:
         pytest.fail("no 'python3' Jupyter kernel: run `python -m ipykernel install --sys-prefix`")
-    # The notebook builds the sample with the very calls of the session's sample fixture (write_sample, build_ssv2
-    # with videos), or copies $V2C_SAMPLE_WORKSPACE: given the session's build, it skips a build of its own.
+    # The notebook builds the sample with the very calls of the test run's sample fixture (write_sample, build_ssv2
+    # with videos), or copies $V2C_SAMPLE_WORKSPACE: given the test run's build, it skips a build of its own.
     monkeypatch.setenv("V2C_SAMPLE_WORKSPACE", str(sample_workspace_readonly.root))
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     client = nbclient.NotebookClient(notebook, timeout=600, kernel_name="python3",

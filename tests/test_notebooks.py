@@ -11,7 +11,7 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 @pytest.mark.parametrize("name", ["explore_splits.ipynb"])
 def test_notebook_runs(name, sample_workspace, tmp_path, monkeypatch):
-    # The notebook explores $V2C_WORKSPACE, else builds the sample itself with the very calls of the session's
+    # The notebook explores $V2C_WORKSPACE, else builds the sample itself with the very calls of the test run's
     # sample fixture (write_sample, build_ssv2 with videos): given a copy of that build, it skips a second one.
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("V2C_WORKSPACE", str(sample_workspace.root))

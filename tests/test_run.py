@@ -159,7 +159,7 @@ def test_ray_items_are_striped_over_equal_blocks_each_returned_once(ray_cluster)
     """Issue 22: a few large blocks (Ray Data's scheduler round trip between a worker's blocks cost more than a
     clip), items striped over them so the blocks cost the same; without a model stage the items' dataset runs
     without Ray Data's per-operator reservation and downstream backpressure (they held the second task back), the
-    session's context untouched."""
+    global DataContext untouched."""
     from ray.data import DataContext
 
     from v2c_data.run import RAY_BLOCK_ROWS, _ray_blocks, _ray_dataset

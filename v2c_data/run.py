@@ -908,7 +908,7 @@ def _ray_blocks(items: int, workers: int) -> int:
 
 def _ray_dataset(ray, rows: list[dict], blocks: int, reserve: bool):
     """``rows`` as a Ray dataset of ``blocks`` blocks; without ``reserve``, with two of Ray Data's throttles off
-    (the dataset keeps the context it was made with; the session's is left as it was).
+    (the dataset keeps the context it was made with; the global one is left as it was).
 
     Ray Data's per-operator resource reservation keeps a share of the cluster for each operator of a pipeline
     so that none starves the others (a model actor after the tasks), and its downstream-capacity backpressure
