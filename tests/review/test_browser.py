@@ -167,7 +167,9 @@ def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, page
     assert page.evaluate("document.documentElement.scrollHeight <= innerHeight + 1")
     assert page.locator("#v2c-score").inner_text().startswith("top-1 0.400")  # a model's score
     assert page.locator(".v2c-mark").count() == 1  # the keyframe, on the timeline
-    page.screenshot(path=str(tmp_path / "review-1280x720.png"))
+    # `make docs-pictures` sets V2C_DOCS_PICTURES=docs/assets: this screenshot is the docs' picture of the page
+    pictures = Path(os.environ.get("V2C_DOCS_PICTURES") or tmp_path)
+    page.screenshot(path=str(pictures / "review-page.png"))
 
 
 def test_tab_walk_does_not_cross_filters_or_swap_the_clip(running_app, page):
