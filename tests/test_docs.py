@@ -24,7 +24,7 @@ ASSETS = ROOT / "docs" / "assets"
 
 def build(root: Path, site: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": str(root)}
-    return subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--quiet", "--site-dir", str(site)],
+    return subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
                           cwd=root, env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
 
 
@@ -62,7 +62,7 @@ def test_the_workspace_page_has_every_declared_schema_and_column(site):
 def test_the_api_page_renders_the_docstrings_and_their_examples(site):
     html = (site / "reference" / "api" / "index.html").read_text(encoding="utf-8")
     assert 'id="v2c_data.workspace.Workspace"' in html and 'id="v2c_data.review.store.ReviewStore"' in html
-    assert "language-pycon" in html  # doctests shown as console blocks, never read as Markdown links
+    assert '<span class="gp">&gt;&gt;&gt; </span>' in html  # doctests highlighted as console sessions
 
 
 def test_a_broken_link_fails_the_build(tmp_path):

@@ -18,7 +18,7 @@ PROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["
 
 def test_version_and_env_show_pyproject_s_version():
     version = PROJECT["version"]
-    shown = CliRunner().invoke(cli, ["--version"])
+    shown = CliRunner().invoke(cli, ["--version"], prog_name="v2c")
     assert shown.exit_code == 0 and shown.output.strip() == f"v2c, version {version}"
     env = CliRunner().invoke(cli, ["env"])
     assert env.exit_code == 0 and f"v2c-data: {version}\n" in env.output
