@@ -92,7 +92,7 @@ UNIT_SECONDS = {
     "tests/review/test_app.py": 6.7, f"{SMOKE}[bench_ingest]": 6.2, "tests/test_browser_video.py": 5.3,
     "tests/test_notebooks.py": 5.1, "tests/test_video.py": 5.0, "tests/review/test_store.py": 4.8,
     "tests/pipeline/test_keyframes.py": 4.8, "tests/test_cli.py": 4.6, "tests/test_sample.py": 4.6,
-    f"{SMOKE}[bench_store]": 4.2,
+    f"{SMOKE}[bench_store]": 4.2, "tests/test_wheel.py": 16, "tests/test_docs.py": 8,
 }  # fmt: skip
 
 
