@@ -82,7 +82,7 @@ docs: $(VENV)/.docs
 
 docs-pictures: $(VENV)/.test
 	V2C_DOCS_PICTURES=$(CURDIR)/docs/assets $(PY) -m pytest -q -p no:cacheprovider tests/test_docs.py \
-	  tests/review/test_browser.py -k "pictures or layout_fits"
+	  tests/review/test_browser.py -k "predicted_boxes or layout_fits"
 
 lint: $(VENV)/.test
 	$(VENV)/bin/ruff check v2c_data tests benchmarks
