@@ -78,7 +78,7 @@ $(VENV)/.docs: $(VENV)/.core pyproject.toml
 	touch $@
 
 docs: $(VENV)/.docs
-	$(VENV)/bin/mkdocs build --strict --site-dir site
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
 
 docs-pictures: $(VENV)/.test
 	V2C_DOCS_PICTURES=$(CURDIR)/docs/assets $(PY) -m pytest -q -p no:cacheprovider tests/test_docs.py \

@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+from html import unescape
 from pathlib import Path
 
 import cv2
@@ -45,7 +46,7 @@ def test_the_site_builds_strictly_with_every_page_of_the_nav(site):
 
 
 def test_the_cli_page_is_click_s_own_help_for_every_command(site):
-    html = (site / "reference" / "cli" / "index.html").read_text(encoding="utf-8")
+    html = unescape((site / "reference" / "cli" / "index.html").read_text(encoding="utf-8"))
     for name, command in v2c_data.cli.cli.commands.items():
         assert f'id="v2c-{name}"' in html, name
         assert command.get_short_help_str(limit=40).split("...")[0][:30] in html, name
