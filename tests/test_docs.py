@@ -18,6 +18,7 @@ import pytest
 
 import v2c_data.cli
 from v2c_data import schema
+from v2c_data.review.store import DECISIONS
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT / "docs" / "assets"
@@ -54,10 +55,12 @@ def test_the_cli_page_is_click_s_own_help_for_every_command(site):
 
 def test_the_workspace_page_has_every_declared_schema_and_column(site):
     html = (site / "reference" / "workspace" / "index.html").read_text(encoding="utf-8")
-    for name in ["CLIPS", "EXPORT", "ACTION_PREDICTIONS", "REJECTED", "PREDICTIONS", "TRACK", "SELECTION"]:
+    for name in ["CLIPS", "EXPORT", "ACTION_PREDICTIONS", "REJECTED", "PREDICTIONS", "TRACK", "SELECTION",
+                 "DECISIONS", "DIFF"]:  # fmt: skip
         assert f'id="{name.lower()}"' in html, name
-    for field in schema.PREDICTIONS:
+    for field in [*schema.PREDICTIONS, *DECISIONS]:
         assert f"<code>{field.name}</code>" in html, field.name
+    assert "<td>D(o) = sum of centre steps, pixels</td>" in html  # the comment beside TRACK.displacement
 
 
 def test_the_api_page_renders_the_docstrings_and_their_examples(site):
