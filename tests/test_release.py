@@ -39,3 +39,14 @@ def test_changelog_has_an_entry_for_this_version_newest_first():
     assert releases and releases[0] == "Unreleased"
     assert PROJECT["version"] in releases
     assert "keepachangelog.com" in text
+
+
+def test_readme_is_short_and_its_links_resolve():
+    """The README is read in five minutes; the rest lives in docs/ (issue 35)."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= 250
+    targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
+    local = [t for t in targets if "://" not in t]
+    assert "docs/getting-started.md" in local and "docs/assets/review-page.png" in local
+    missing = [t for t in local if not (ROOT / t).exists()]
+    assert not missing, f"README.md links to missing files: {missing}"
