@@ -40,7 +40,6 @@ def run(args: list, cwd: Path, env: dict, timeout: float = 300) -> subprocess.Co
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> dict:
     """Build the wheel, install it into a fresh venv; return its paths and a clean environment for its commands."""
-    pytest.importorskip("build", reason="the test extra's `build` builds the wheel")
     tmp = tmp_path_factory.mktemp("wheel")
     source = tmp / "source"  # a copy, so that the build writes nothing into the checkout (build/, *.egg-info)
     source.mkdir()
