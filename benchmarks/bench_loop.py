@@ -17,7 +17,7 @@ Figures (targets of issue 20 at half of the labelled clips reviewed, uncertainty
   >= 1.5x; both on the uncertainty replay's remaining clips, summed over the retrains; also as a share of the errors the
   first 20% could hold, and against id order on its own replay); corrections_per_100_clips (uncertainty order vs
   id order); learn_seconds (a retrain, CPU).
-``--png`` draws the accuracy curves against the number of clips reviewed (the README's figure).
+``--png`` draws the accuracy curves against the number of clips reviewed (the figure of docs/guides/loop.md).
 
     python benchmarks/bench_loop.py --png benchmarks/figures/loop.png      # the sample, seed 0, K = 5
     python benchmarks/bench_loop.py --seed 7                               # a held-out simulation
