@@ -48,9 +48,16 @@ def test_the_site_builds_strictly_with_every_page_of_the_nav(site):
 
 def test_the_cli_page_is_click_s_own_help_for_every_command(site):
     html = unescape((site / "reference" / "cli" / "index.html").read_text(encoding="utf-8"))
-    for name, command in v2c_data.cli.cli.commands.items():
-        assert f'id="v2c-{name}"' in html, name
-        assert command.get_short_help_str(limit=40).split("...")[0][:30] in html, name
+    def walk(group, path):
+        for name, command in group.commands.items():
+            yield f"{path}-{name}", command
+            yield from walk(command, f"{path}-{name}") if hasattr(command, "commands") else ()
+
+    for anchor, command in walk(v2c_data.cli.cli, "v2c"):
+        assert f'id="{anchor}"' in html, anchor
+        assert command.get_short_help_str(limit=40).split("...")[0][:30] in html, anchor
+        for option in command.params:
+            assert option.opts[0] in html or not option.opts[0].startswith("-"), (anchor, option.opts[0])
 
 
 def test_the_workspace_page_has_every_declared_schema_and_column(site):
