@@ -11,6 +11,10 @@ A detector is chosen by name, ``NAME[:ARG]``:
   held beside them, segmented with GrabCut seeded by the fingers (:mod:`.detect_hands`; keys ``stride``,
   ``model`` = lite | full, ``min_conf``, ``max_hands``, ``objects`` = grabcut | none, ``window``,
   ``mirrored``); needs ``mediapipe`` 0.10.14-0.10.21 (see there how to install it);
+- ``hands+oid[:key=value,...]`` (offline, real weights; the default for self-recorded clips): MediaPipe hands
+  and the Open Images SSD proposal the hand touches, detected sparsely and interpolated between
+  (:mod:`.detect_hands_oid`; keys ``stride``, ``model``, ``min_conf``, ``min_score``, ``pad``); needs the SSD's
+  weights (``make weights``) and ``ai-edge-litert``;
 - ``hands+zero-shot:MODEL[,key=value...]``: MediaPipe hands with a zero-shot detector's objects;
 - ``zero-shot:MODEL[,key=value...]``: an open-vocabulary detector of transformers (Grounding DINO, OWLv2,
   OWL-ViT; a hub id or a local folder) prompted for ``hand`` and the object names
@@ -26,7 +30,7 @@ takes ``keyframes=`` (the clip's keyframes) in ``detect``, to run its model ther
 >>> load_detector("yolo")
 Traceback (most recent call last):
 ...
-v2c_data.pipeline.detect_base.DetectorError: unknown detector 'yolo'; expected one of motion, hands, ...
+v2c_data.pipeline.detect_base.DetectorError: unknown detector 'yolo'; expected one of motion, hands, hands+oid, ...
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from v2c_data.pipeline.detect_base import Detector, DetectorError
 
 __all__ = ["DETECTOR_NAMES", "Detector", "DetectorError", "load_detector"]
 
-DETECTOR_NAMES = ("motion", "hands", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
+DETECTOR_NAMES = ("motion", "hands", "hands+oid", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
                   "hands+zero-shot:MODEL")  # fmt: skip
 
 
@@ -68,6 +72,10 @@ def load_detector(spec: str) -> Detector:
         from v2c_data.pipeline.detect_hands import parse_spec as parse_hands
 
         return parse_hands(arg)
+    if name == "hands+oid":
+        from v2c_data.pipeline.detect_hands_oid import parse_spec as parse_hands_oid
+
+        return parse_hands_oid(arg)
     if name == "hands+zero-shot":
         from v2c_data.pipeline.detect_hands import parse_combined
 

@@ -52,6 +52,7 @@ FINGERTIPS = (4, 8, 12, 16, 20)
 MODELS = {"lite": 0, "full": 1}
 SEGMENT_SIDE = 128  # GrabCut runs on the window scaled to this longer side (pixels)
 GRABCUT_ITERATIONS = 3
+GRABCUT_SEED = 12345  # OpenCV's RNG state before every GrabCut (its k-means initialisation)
 MIN_OBJECT_FRAC = 0.08  # of the hand box's area: smaller foreground is a speck
 MAX_OBJECT_FRAC = 0.7  # of the window's area: larger is the background leaking in
 MOVING_GREY, STILL_GREY = 40, 15  # colour change from the background: moving / surely still
@@ -100,6 +101,8 @@ class HandsDetector:
     objects: ``grabcut`` (the held object, segmented beside the hand) or ``none`` (hands only).
     window: side of the window searched for the object, in hand sizes. Raising it finds large objects held
         at one end; lowering it keeps the background out.
+    static: run the landmarker on every sampled frame on its own (static-image mode) instead of seeding each
+        frame from the one before (video mode); slower per frame, but right for frames far apart.
     """
 
     stride: int = 3
@@ -110,6 +113,7 @@ class HandsDetector:
     window: float = 2.2
     pad: float = 0.1
     mirrored: bool = False
+    static: bool = False
     name: str = "hands"
     needs_frames: bool = True
     uses_keyframes: bool = True
@@ -136,7 +140,7 @@ class HandsDetector:
     def _hands_model(self):
         mp = _import_mediapipe()
         return mp.solutions.hands.Hands(
-            static_image_mode=False,
+            static_image_mode=self.static,
             max_num_hands=self.max_hands,
             model_complexity=MODELS[self.model],
             min_detection_confidence=self.min_conf,
@@ -144,7 +148,7 @@ class HandsDetector:
         )
 
     def hands_at(self, frames: np.ndarray, sample: np.ndarray) -> list[HandSample]:
-        """MediaPipe hands in ``frames[sample]`` (visited in order, video mode)."""
+        """MediaPipe hands in ``frames[sample]`` (visited in order; video mode unless ``static``)."""
         height, width = frames.shape[1:3]
         found: list[HandSample] = []
         with self._hands_model() as model:
@@ -192,6 +196,9 @@ def _grabcut_foreground(crop: np.ndarray, mask: np.ndarray) -> np.ndarray | None
     """GrabCut of ``crop`` from the seed ``mask`` (updated in place): the (probable) foreground, opened by a 5x5
     square, as uint8 0/1; None when OpenCV refuses the seeds."""
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut seeds its colour models' k-means from OpenCV's per-thread RNG: reset it, so that a crop gives the
+    # same foreground whatever ran before it in this worker (another clip, another order, another --jobs)
+    cv2.setRNGSeed(GRABCUT_SEED)
     try:
         cv2.grabCut(crop, mask, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
     except cv2.error:
@@ -715,7 +722,7 @@ def available() -> bool:
     return True
 
 
-SPEC_KEYS = ("stride", "model", "min_conf", "max_hands", "objects", "window", "pad", "mirrored")
+SPEC_KEYS = ("stride", "model", "min_conf", "max_hands", "objects", "window", "pad", "mirrored", "static")
 
 
 def parse_options(options: list[str]) -> tuple[dict, list[str]]:
@@ -736,7 +743,7 @@ def parse_options(options: list[str]) -> tuple[dict, list[str]]:
                 kwargs[key] = int(value)
             elif key in ("min_conf", "window", "pad"):
                 kwargs[key] = float(value)
-            elif key == "mirrored":
+            elif key in ("mirrored", "static"):
                 if value not in ("true", "false"):
                     raise ValueError("expected true or false")
                 kwargs[key] = value == "true"

@@ -1,0 +1,331 @@
+"""The ``hands+oid`` detector: MediaPipe hands and the Open Images SSD's proposal that the hand touches.
+
+Made for real, hand-held footage (SSv2 clips, phone recordings), where frame differences (``motion``) see the
+camera move and GrabCut beside the fingers (``hands``) cuts a patch out of the clutter.
+
+**Sparse detection.** Both models run on every ``stride``-th requested frame only (the first and the last
+included): MediaPipe's hand landmarker in static-image mode (every frame on its own: no state from frame to
+frame or from clip to clip, so a clip gives the same boxes whatever ran before it in the worker), and the Open
+Images SSD (:mod:`v2c_data.models.oid_ssd`), whose boxes are used class-agnostically (its 24 class names are
+often wrong for a held object; the best one is kept as the track's ``label``) with its ``Person`` boxes (the
+arm) apart.
+
+**Association.** In each sampled frame every proposal gets a score (:func:`proposal_scores`): how many
+fingertips lie on it (the hand touches it), how near it is to the fingers otherwise, the detector's
+confidence, minus penalties for being the hand itself (a box the hand fills), the arm (a ``Person`` box) or
+the background (most of the frame). One path through the sampled frames, one proposal (or none) a frame, is
+then chosen by dynamic programming (:func:`choose_path`): the sum of the scores plus how well consecutive boxes
+overlap once the camera's own motion between the frames is undone (a homography from background corners
+tracked with optical flow, RANSAC; :func:`camera_motion`). So the object stays chosen while the hand hides it
+or leaves it for a moment, and a camera pan does not move it to another box.
+
+**Tracking between.** Hand boxes are linked over the sampled frames (same side, near) and object boxes come
+as one track; the frames in between get boxes interpolated linearly (score 0.5: not measured), and the ends
+are held for up to ``stride - 1`` frames. The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses
+from these tracks as from any detector's.
+
+Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 4), ``model`` (``lite`` |
+``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2). Needs ``mediapipe`` (see
+:mod:`.detect_hands`), ``ai-edge-litert`` and the SSD's weights (``make weights``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from v2c_data.pipeline import boxes as box_math
+from v2c_data.pipeline.detect_base import DetectorError
+from v2c_data.pipeline.detect_hands import (
+    FINGERTIPS,
+    HandsDetector,
+    HandSample,
+    hand_size,
+    link_hands,
+    requested_frames,
+)
+from v2c_data.pipeline.tracks import Tracks
+
+TOUCH_REACH = 0.15  # of the hand's size: a fingertip this close to a box touches it
+NEAR_SCALE = 1.0  # hand sizes over which the nearness to the fingers falls by 1/e
+HAND_FILL = 0.8  # a proposal this much covered by a hand box, and not much larger than it, is the hand
+ARM_IOU = 0.7  # a proposal overlapping a ``Person`` box this much is the arm
+BACKGROUND_FRAC = 0.45  # of the frame's area: larger proposals are penalised (a table, the floor)
+CONTINUITY = 1.0  # weight of consecutive boxes' overlap in the path
+SIZE_CHANGE = 0.3  # penalty per unit of |log area ratio| between consecutive boxes
+CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
+MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
+CORNERS = 120  # background corners tracked for the camera motion
+WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "hand": 0.8, "arm": 0.5, "background": 2.0}
+"""How the proposal score weighs its terms (see :func:`proposal_scores`)."""
+
+
+@dataclass
+class HandsOidDetector:
+    """MediaPipe hands plus the touched Open Images SSD proposal (see the module docstring).
+
+    stride: run both models on every ``stride``-th requested frame. Raising it makes detection cheaper but
+        interpolated boxes lag fast hands and objects; 1 runs them on every frame.
+    model, min_conf, pad: the MediaPipe hand model (``lite`` | ``full``), its detection confidence (raising it
+        drops blurred, cut-off hands; lowering it lets hand-like clutter in) and the hand box's padding.
+    min_score: the SSD's lowest proposal confidence. Raising it keeps only boxes of classes it knows; lowering
+        it offers more clutter to the association.
+    """
+
+    stride: int = 4
+    model: str = "full"
+    min_conf: float = 0.3
+    min_score: float = 0.03
+    pad: float = 0.2
+    name: str = "hands+oid"
+    needs_frames: bool = True
+    uses_keyframes: bool = True
+    _ssd: object = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise DetectorError(f"hands+oid stride must be >= 1, got {self.stride}")
+        if not 0 <= self.min_score < 1:
+            raise DetectorError(f"hands+oid min_score must lie in [0, 1), got {self.min_score}")
+        self._hands = HandsDetector(stride=1, model=self.model, min_conf=self.min_conf, objects="none", pad=self.pad,
+                                    static=True)  # fmt: skip
+
+    def settings(self) -> dict:
+        from v2c_data.models.weights import WEIGHTS as FILES
+
+        return {"name": self.name, "stride": self.stride, "min_score": self.min_score,
+                "hands": self._hands.settings(), "oid_ssd_sha256": FILES["oid-ssd"].sha256}  # fmt: skip
+
+    def ssd(self):
+        """The Open Images SSD, loaded once per process (:class:`DetectorError` naming ``make weights`` when its
+        weights or LiteRT are missing)."""
+        if self._ssd is None:
+            from v2c_data.models.oid_ssd import OidSsd
+            from v2c_data.models.weights import WeightsError
+
+            try:
+                self._ssd = OidSsd(min_score=self.min_score)
+            except (WeightsError, ImportError) as err:
+                raise DetectorError(f"detector {self.name}: {err}") from err
+        return self._ssd
+
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
+               keyframes: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """Hand and object boxes at ``frame_indices`` of ``frames`` (T, H, W, 3) BGR."""
+        requested = requested_frames(frames, frame_indices)
+        if not requested.size:
+            return Tracks.empty()
+        ssd = self.ssd()
+        sample = np.unique(np.r_[requested[:: self.stride], requested[-1]])
+        hands = self._hands.hands_at(frames, sample)
+        by_frame = {int(f): [h for h in hands if h.frame_index == f] for f in sample}
+        proposals = {int(f): ssd.propose(frames[int(f)]) for f in sample}
+        shape = frames.shape[1:3]
+        motion = camera_motion(frames, sample, by_frame)
+        path = choose_path(sample, proposals, by_frame, shape, motion)
+        hold = self.stride - 1
+        parts = []
+        for track_id, chain in enumerate(link_hands(hands)):
+            at = [h.frame_index for h in chain]
+            rows = spread(at, [h.box for h in chain], requested, hold)
+            sides = {h.frame_index: h.side for h in chain}
+            parts.append(_rows_to_tracks(rows, "hand", track_id, side=lambda f, s=sides, a=at: s[_nearest(a, f)]))
+        if path:
+            at = sorted(path)
+            rows = spread(at, [path[f][0] for f in at], requested, hold)
+            labels = {f: path[f][1] for f in at}
+            parts.append(_rows_to_tracks(rows, "object", len(parts), label=lambda f, m, lb=labels: lb[f] if m else None))
+        return Tracks.merge(parts) if parts else Tracks.empty()
+
+
+def _nearest(at: list[int], frame: int) -> int:
+    return min(at, key=lambda f: (abs(f - frame), f))
+
+
+def _rows_to_tracks(rows: list[tuple[int, np.ndarray, bool]], kind: str, track_id: int, side=None,
+                    label=None) -> Tracks:  # fmt: skip
+    """One track's ``(frame, box, measured)`` rows as :class:`Tracks` (score 1 measured, 0.5 interpolated)."""
+    frames = [f for f, _, _ in rows]
+    return Tracks.from_boxes(
+        frames, np.array([b for _, b, _ in rows], np.float64), [kind] * len(rows), track_id=[track_id] * len(rows),
+        score=[1.0 if m else 0.5 for _, _, m in rows],
+        contact=["none" if kind == "hand" else None] * len(rows),
+        side=[side(f) if side else None for f in frames],
+        label=[label(f, m) if label else None for f, _, m in rows],
+    )  # fmt: skip
+
+
+def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: int,
+           max_gap: int = MAX_GAP) -> list[tuple[int, np.ndarray, bool]]:  # fmt: skip
+    """``(frame, box, measured)`` at every requested frame from ``hold`` frames before the first measured box
+    to ``hold`` after the last: measured boxes as they are, linear interpolation between two measured boxes at
+    most ``max_gap`` frames apart, the end boxes held.
+
+    >>> rows = spread([2, 6], [np.zeros(4), np.full(4, 4.0)], np.arange(10), 1)
+    >>> [(f, float(b[0]), m) for f, b, m in rows]
+    [(1, 0.0, False), (2, 0.0, True), (3, 1.0, False), (4, 2.0, False), (5, 3.0, False), (6, 4.0, True), (7, 4.0, False)]
+    """
+    out: list[tuple[int, np.ndarray, bool]] = []
+    first, last = at[0], at[-1]
+    for frame in requested[(requested >= first - hold) & (requested < first)]:
+        out.append((int(frame), boxes[0], False))
+    for k, frame in enumerate(at):
+        out.append((int(frame), np.asarray(boxes[k], np.float64), True))
+        if k + 1 < len(at) and at[k + 1] - frame <= max_gap:
+            nxt = at[k + 1]
+            for between in requested[(requested > frame) & (requested < nxt)]:
+                w = (between - frame) / (nxt - frame)
+                out.append((int(between), (1 - w) * boxes[k] + w * boxes[k + 1], False))
+    for frame in requested[(requested > last) & (requested <= last + hold)]:
+        out.append((int(frame), boxes[-1], False))
+    return out
+
+
+# ---- association ----------------------------------------------------------------------------------
+def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray, hands: list[HandSample],
+                    shape: tuple[int, int]) -> np.ndarray:  # fmt: skip
+    """How likely each proposal (n, 4) is the object a hand in the frame touches (higher is likelier)::
+
+        touch * (fingertips on the box) + near * exp(-gap to the fingers / hand size) + score * confidence
+        - hand * (the box is a hand) - arm * (the box is a Person box) - background * (area beyond 45 %)
+
+    with :data:`WEIGHTS`. Without a hand in the frame only the confidence and the penalties count.
+
+    >>> hand = HandSample(0, np.array([[50.0, 50], *[[60.0, 40]] * 19, [62.0, 42]]), "right", 1.0,
+    ...                   np.array([45.0, 35, 67, 55]))
+    >>> boxes = np.array([[58.0, 30, 90, 60], [150.0, 150, 190, 190], [0.0, 0, 200, 200]])
+    >>> s = proposal_scores(boxes, np.array([0.1, 0.1, 0.1]), np.zeros((0, 4)), [hand], (200, 200))
+    >>> int(np.argmax(s))
+    0
+    """
+    height, width = shape
+    n = len(xyxy)
+    out = WEIGHTS["score"] * np.asarray(score, np.float64)
+    if not n:
+        return out
+    areas = box_math.area(xyxy)
+    frac = areas / float(height * width)
+    out -= WEIGHTS["background"] * np.clip(frac - BACKGROUND_FRAC, 0, None)
+    if len(person_xyxy):
+        out -= WEIGHTS["arm"] * (box_math.iou(xyxy, person_xyxy).max(1) > ARM_IOU)
+    touch = np.zeros(n)
+    near = np.zeros(n)
+    is_hand = np.zeros(n, bool)
+    for hand in hands:
+        size = hand_size(hand.landmarks)
+        reach = TOUCH_REACH * size
+        tips = hand.landmarks[list(FINGERTIPS)]
+        grown = xyxy + np.array([-reach, -reach, reach, reach])
+        inside = ((tips[None, :, 0] >= grown[:, None, 0]) & (tips[None, :, 0] <= grown[:, None, 2])
+                  & (tips[None, :, 1] >= grown[:, None, 1]) & (tips[None, :, 1] <= grown[:, None, 3]))  # fmt: skip
+        touch = np.maximum(touch, inside.mean(1))
+        dx = np.maximum(np.maximum(xyxy[:, None, 0] - tips[None, :, 0], tips[None, :, 0] - xyxy[:, None, 2]), 0)
+        dy = np.maximum(np.maximum(xyxy[:, None, 1] - tips[None, :, 1], tips[None, :, 1] - xyxy[:, None, 3]), 0)
+        gap = np.hypot(dx, dy).min(1)
+        near = np.maximum(near, np.exp(-gap / (NEAR_SCALE * size)))
+        covered = box_math.intersection_over_smaller(xyxy, hand.box[None])[:, 0]
+        is_hand |= (covered > HAND_FILL) & (areas < 1.5 * box_math.area(hand.box)[0]) & (
+            areas > 0.4 * box_math.area(hand.box)[0]
+        )
+    return out + WEIGHTS["touch"] * touch + WEIGHTS["near"] * near - WEIGHTS["hand"] * is_hand
+
+
+def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
+                motion: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str]]:  # fmt: skip
+    """The held object over the sampled frames: frame -> (box, class name), by dynamic programming over each
+    frame's best :data:`CANDIDATES` proposals and "none" (see the module docstring). ``motion[f]`` maps the
+    previous sampled frame's pixels onto frame ``f``'s (the camera's motion; identity when absent). Empty when
+    no frame has a proposal."""
+    frames = [int(f) for f in sample]
+    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: boxes, unary, labels
+    for f in frames:
+        p = proposals[f]
+        unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape)
+        order = np.argsort(-unary, kind="stable")[:CANDIDATES]
+        states.append((p.xyxy[order], unary[order], p.label[order]))
+    if not any(len(s[0]) for s in states):
+        return {}
+    # value[k][j]: best total ending in state j of frame k (the last state of each frame is "none", unary 0)
+    value = [np.r_[states[0][1], 0.0]]
+    back: list[np.ndarray] = []
+    for k in range(1, len(frames)):
+        prev_boxes, (boxes, unary, _) = states[k - 1][0], states[k]
+        warped = _warp(prev_boxes, motion.get(frames[k]) if motion else None)
+        pair = np.zeros((len(prev_boxes) + 1, len(boxes) + 1))
+        if len(prev_boxes) and len(boxes):
+            overlap = box_math.iou(warped, boxes)
+            ratio = np.abs(np.log(np.maximum(box_math.area(boxes), 1.0)[None] / np.maximum(
+                box_math.area(warped), 1.0)[:, None]))  # fmt: skip
+            pair[:-1, :-1] = CONTINUITY * overlap - SIZE_CHANGE * ratio
+        total = value[-1][:, None] + pair
+        back.append(np.argmax(total, 0))
+        value.append(total.max(0) + np.r_[unary, 0.0])
+    j = int(np.argmax(value[-1]))
+    path: dict[int, tuple[np.ndarray, str]] = {}
+    for k in range(len(frames) - 1, -1, -1):
+        boxes, _, labels = states[k]
+        if j < len(boxes):
+            path[frames[k]] = (boxes[j], str(labels[j]))
+        if k:
+            j = int(back[k - 1][j])
+    return path
+
+
+def _warp(xyxy: np.ndarray, homography: np.ndarray | None) -> np.ndarray:
+    """Boxes moved by a 3x3 homography: the box around their four warped corners."""
+    if homography is None or not len(xyxy):
+        return xyxy
+    corners = np.stack([xyxy[:, [0, 1]], xyxy[:, [2, 1]], xyxy[:, [2, 3]], xyxy[:, [0, 3]]], 1).reshape(-1, 1, 2)
+    moved = cv2.perspectiveTransform(corners.astype(np.float64), homography).reshape(-1, 4, 2)
+    return np.concatenate([moved.min(1), moved.max(1)], 1)
+
+
+def camera_motion(frames: np.ndarray, sample: np.ndarray, hands: dict[int, list[HandSample]]) -> dict[int, np.ndarray]:
+    """Per sampled frame (but the first), the homography from the previous sampled frame's pixels to its own:
+    corners away from the hands tracked with pyramidal Lucas-Kanade flow, fitted with RANSAC. Frames where too
+    few corners follow are left out (no motion assumed)."""
+    out: dict[int, np.ndarray] = {}
+    height, width = frames.shape[1:3]
+    previous = None
+    for f in (int(i) for i in sample):
+        gray = cv2.cvtColor(np.asarray(frames[f]), cv2.COLOR_BGR2GRAY)
+        if previous is not None:
+            prev_f, prev_gray = previous
+            mask = np.full((height, width), 255, np.uint8)
+            for hand in hands.get(prev_f, []):
+                x1, y1, x2, y2 = hand.box.astype(int)
+                mask[max(y1, 0) : y2, max(x1, 0) : x2] = 0
+            points = cv2.goodFeaturesToTrack(prev_gray, CORNERS, 0.01, 8, mask=mask)
+            if points is not None and len(points) >= 8:
+                moved, status, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, points, None)
+                good = status.ravel() == 1
+                if good.sum() >= 8:
+                    homography, _ = cv2.findHomography(points[good], moved[good], cv2.RANSAC, 3.0)
+                    if homography is not None:
+                        out[f] = homography
+        previous = (f, gray)
+    return out
+
+
+SPEC_KEYS = ("stride", "model", "min_conf", "min_score", "pad")
+
+
+def parse_spec(arg: str) -> HandsOidDetector:
+    """``key=value,...`` (the part after ``hands+oid:``) -> a :class:`HandsOidDetector`.
+
+    >>> d = parse_spec("stride=2,model=lite")
+    >>> d.stride, d.model, d.min_score
+    (2, 'lite', 0.03)
+    """
+    kwargs: dict = {}
+    for option in (part.strip() for part in arg.split(",") if part.strip()):
+        key, sep, value = option.partition("=")
+        if not sep or key not in SPEC_KEYS:
+            raise DetectorError(f"hands+oid option {option!r}: expected key=value with key one of {', '.join(SPEC_KEYS)}")
+        try:
+            kwargs[key] = int(value) if key == "stride" else value if key == "model" else float(value)
+        except ValueError as err:
+            raise DetectorError(f"hands+oid option {option!r}: {err}") from err
+    return HandsOidDetector(**kwargs)
