@@ -58,7 +58,9 @@ SIZE_CHANGE = 0.3  # penalty per unit of |log area ratio| between consecutive bo
 CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
-WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "hand": 0.8, "arm": 0.5, "background": 2.0}
+MOVING_GREY = 30  # grey change (0-255) of a pixel, camera motion undone, that counts as the scene moving
+WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "score_alone": 1.0, "moving": 0.5, "hand": 0.8, "arm": 0.5,
+           "background": 2.0}
 """How the proposal score weighs its terms (see :func:`proposal_scores`)."""
 
 
@@ -124,7 +126,7 @@ class HandsOidDetector:
         proposals = {int(f): ssd.propose(frames[int(f)]) for f in sample}
         shape = frames.shape[1:3]
         motion = camera_motion(frames, sample, by_frame)
-        path = choose_path(sample, proposals, by_frame, shape, motion)
+        path = choose_path(sample, proposals, by_frame, shape, motion, moving_share(frames, sample, motion, proposals))
         hold = self.stride - 1
         parts = []
         for track_id, chain in enumerate(link_hands(hands)):
@@ -185,7 +187,7 @@ def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: 
 
 # ---- association ----------------------------------------------------------------------------------
 def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray, hands: list[HandSample],
-                    shape: tuple[int, int]) -> np.ndarray:  # fmt: skip
+                    shape: tuple[int, int], moving: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """How likely each proposal (n, 4) is the object a hand in the frame touches (higher is likelier)::
 
         touch * (fingertips on the box) + near * exp(-gap to the fingers / hand size) + score * confidence
@@ -202,9 +204,11 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
     """
     height, width = shape
     n = len(xyxy)
-    out = WEIGHTS["score"] * np.asarray(score, np.float64)
+    out = WEIGHTS["score" if hands else "score_alone"] * np.asarray(score, np.float64)
     if not n:
         return out
+    if moving is not None:
+        out += WEIGHTS["moving"] * np.asarray(moving, np.float64)
     areas = box_math.area(xyxy)
     frac = areas / float(height * width)
     out -= WEIGHTS["background"] * np.clip(frac - BACKGROUND_FRAC, 0, None)
@@ -233,7 +237,8 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
 
 
 def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
-                motion: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str]]:  # fmt: skip
+                motion: dict[int, np.ndarray] | None = None,
+                moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str]]:  # fmt: skip
     """The held object over the sampled frames: frame -> (box, class name), by dynamic programming over each
     frame's best :data:`CANDIDATES` proposals and "none" (see the module docstring). ``motion[f]`` maps the
     previous sampled frame's pixels onto frame ``f``'s (the camera's motion; identity when absent). Empty when
@@ -242,7 +247,8 @@ def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandS
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: boxes, unary, labels
     for f in frames:
         p = proposals[f]
-        unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape)
+        unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
+                                None if moving is None else moving.get(f))
         order = np.argsort(-unary, kind="stable")[:CANDIDATES]
         states.append((p.xyxy[order], unary[order], p.label[order]))
     if not any(len(s[0]) for s in states):
@@ -287,25 +293,51 @@ def camera_motion(frames: np.ndarray, sample: np.ndarray, hands: dict[int, list[
     corners away from the hands tracked with pyramidal Lucas-Kanade flow, fitted with RANSAC. Frames where too
     few corners follow are left out (no motion assumed)."""
     out: dict[int, np.ndarray] = {}
+    grays = {int(f): cv2.cvtColor(np.asarray(frames[int(f)]), cv2.COLOR_BGR2GRAY) for f in sample}
     height, width = frames.shape[1:3]
-    previous = None
-    for f in (int(i) for i in sample):
-        gray = cv2.cvtColor(np.asarray(frames[f]), cv2.COLOR_BGR2GRAY)
-        if previous is not None:
-            prev_f, prev_gray = previous
-            mask = np.full((height, width), 255, np.uint8)
-            for hand in hands.get(prev_f, []):
-                x1, y1, x2, y2 = hand.box.astype(int)
-                mask[max(y1, 0) : y2, max(x1, 0) : x2] = 0
-            points = cv2.goodFeaturesToTrack(prev_gray, CORNERS, 0.01, 8, mask=mask)
-            if points is not None and len(points) >= 8:
-                moved, status, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, points, None)
-                good = status.ravel() == 1
-                if good.sum() >= 8:
-                    homography, _ = cv2.findHomography(points[good], moved[good], cv2.RANSAC, 3.0)
-                    if homography is not None:
-                        out[f] = homography
-        previous = (f, gray)
+    order = [int(f) for f in sample]
+    for prev_f, f in zip(order, order[1:], strict=False):
+        mask = np.full((height, width), 255, np.uint8)
+        for hand in hands.get(prev_f, []):
+            x1, y1, x2, y2 = hand.box.astype(int)
+            mask[max(y1, 0) : y2, max(x1, 0) : x2] = 0
+        points = cv2.goodFeaturesToTrack(grays[prev_f], CORNERS, 0.01, 8, mask=mask)
+        if points is None or len(points) < 8:
+            continue
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(grays[prev_f], grays[f], points, None)
+        good = status.ravel() == 1
+        if good.sum() >= 8:
+            homography, _ = cv2.findHomography(points[good], moved[good], cv2.RANSAC, 3.0)
+            if homography is not None:
+                out[f] = homography
+    return out
+
+
+def moving_share(frames: np.ndarray, sample: np.ndarray, motion: dict[int, np.ndarray], proposals: dict) -> dict:
+    """Per sampled frame, the share of each proposal's pixels that changed against the neighbouring sampled frame
+    once the camera's motion is undone (:func:`camera_motion`): what moved in the scene, not with the camera.
+    The first frame is compared with the second, every other one with the one before."""
+    order = [int(f) for f in sample]
+    out = {}
+    height, width = frames.shape[1:3]
+    for k, f in enumerate(order):
+        p = proposals[f]
+        if len(order) < 2 or not len(p.xyxy):
+            out[f] = np.zeros(len(p.xyxy))
+            continue
+        other = order[k - 1] if k else order[1]
+        homography = motion.get(f if k else other)
+        a = cv2.GaussianBlur(cv2.cvtColor(np.asarray(frames[other]), cv2.COLOR_BGR2GRAY), (5, 5), 0)
+        b = cv2.GaussianBlur(cv2.cvtColor(np.asarray(frames[f]), cv2.COLOR_BGR2GRAY), (5, 5), 0)
+        if homography is not None:
+            if not k:  # frame f is before ``other``: bring ``other`` back onto f
+                homography = np.linalg.inv(homography)
+            a = cv2.warpPerspective(a, homography, (width, height), borderMode=cv2.BORDER_REPLICATE)
+        changed = (cv2.absdiff(a, b) > MOVING_GREY).astype(np.float64)
+        integral = cv2.integral(changed)
+        x1, y1, x2, y2 = np.round(p.xyxy).astype(int).clip(0, [width, height, width, height]).T
+        inside = integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]
+        out[f] = inside / np.maximum((x2 - x1) * (y2 - y1), 1)
     return out
 
 
