@@ -33,7 +33,8 @@ SCRIPT_NAMES = ("v2c", "v2c.exe", "v2c-script.py")
 
 def worker_modules(command: str, detector: str | None = "motion") -> tuple[str, ...]:
     """The modules the server preloads for ``command`` (``predict``'s with ``detector``)."""
-    return WORKER_MODULES[command] + (MOTION_MODULES if command == "predict" and detector == "motion" else ())
+    motion = detector in ("motion", "auto")  # auto: motion on SSv2 clips (hands+oid's models load on first use)
+    return WORKER_MODULES[command] + (MOTION_MODULES if command == "predict" and motion else ())
 
 
 def _option(args: list[str], name: str) -> str | None:
@@ -62,7 +63,7 @@ def command_workers(args: list[str]) -> tuple[str, ...] | None:
         return None
     if (_option(args, "--executor") or "local") != "local":
         return None
-    return worker_modules(command, _option(args, "--detector") or "motion")
+    return worker_modules(command, _option(args, "--detector") or "auto")
 
 
 def command_jobs(args: list[str]) -> int:

@@ -370,8 +370,10 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @cli.command("predict")
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--run", default="default", show_default=True, help="Run name: writes predictions/RUN.parquet.")
-@click.option("--detector", default="motion", show_default=True,
-              help="motion | hands[:stride=3,model=full|lite,min_conf=0.3,objects=grabcut|none] (MediaPipe, offline) | "
+@click.option("--detector", default="auto", show_default=True,
+              help="auto (hands+oid on self-recorded clips, motion on SSv2 clips) | hands+oid[:stride=6,model=full|"
+                   "lite,min_score=0.03] (MediaPipe hands + the Open Images SSD; weights: make weights) | "
+                   "motion | hands[:stride=3,model=full|lite,min_conf=0.3,objects=grabcut|none] (MediaPipe, offline) | "
                    "something-else:PATH | hand-object:WEIGHTS | zero-shot:MODEL[,hand_threshold=0.3,"
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
                    "hands+zero-shot:MODEL[,...]")
@@ -433,10 +435,10 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
         hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
                      "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
                      "and run `v2c learn` to train a namer on them")  # fmt: skip
-    if reasons.get("too_many_objects") and detector == "motion":
+    if reasons.get("too_many_objects") and detector in ("motion", "auto"):
         hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "
-                     "try --detector hands")  # fmt: skip
+                     "try --detector hands+oid")  # fmt: skip
     return hints
 
 

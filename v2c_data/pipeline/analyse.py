@@ -42,7 +42,7 @@ class PredictSettings:
     """What a run does; stored with its predictions. The :data:`SPEED_KNOBS` only change speed."""
 
     run: str = "default"
-    detector: str = "motion"
+    detector: str = "auto"  # hands+oid on self-recorded clips, motion on the others (pipeline.detect)
     namer: str | None = None  # vlm model / folder, ``clip:MODEL``, or None
     action: str | None = None  # TSM checkpoint, or ACTION_PREDICTIONS Parquet written by `v2c test-action`
     keyframes: bool = True

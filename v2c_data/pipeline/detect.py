@@ -2,7 +2,9 @@
 
 A detector is chosen by name, ``NAME[:ARG]``:
 
-- ``motion`` (default, offline, no weights): moving regions from frame differences against the clip's
+- ``auto`` (the default): ``hands+oid`` on self-recorded clips (``self:`` ids: real, hand-held footage) and
+  ``motion`` on the others (SSv2 clips, the generated sample); see :class:`AutoDetector`;
+- ``motion`` (offline, no weights): moving regions from frame differences against the clip's
   background; the hand is the moving region entering from the frame edge (:mod:`.detect_motion`);
 - ``something-else:PATH``: the Something-Else box annotations of SSv2 clips (:mod:`.detect_something_else`);
 - ``hand-object:WEIGHTS``: Shan et al. (CVPR 2020) hand-object detector, when its code and weights are
@@ -27,19 +29,27 @@ takes ``keyframes=`` (the clip's keyframes) in ``detect``, to run its model ther
 >>> detector = load_detector("motion")
 >>> detector.name, detector.needs_frames
 ('motion', True)
+>>> load_detector("auto").for_clip("self:0123abcd").name
+'hands+oid'
 >>> load_detector("yolo")
 Traceback (most recent call last):
 ...
-v2c_data.pipeline.detect_base.DetectorError: unknown detector 'yolo'; expected one of motion, hands, hands+oid, ...
+v2c_data.pipeline.detect_base.DetectorError: unknown detector 'yolo'; expected one of auto, motion, hands, ...
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+import numpy as np
+
 from v2c_data.pipeline.detect_base import Detector, DetectorError
+from v2c_data.pipeline.tracks import Tracks
 
-__all__ = ["DETECTOR_NAMES", "Detector", "DetectorError", "load_detector"]
+__all__ = ["DETECTOR_NAMES", "AutoDetector", "Detector", "DetectorError", "load_detector"]
 
-DETECTOR_NAMES = ("motion", "hands", "hands+oid", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
+DEFAULT_DETECTOR = "auto"
+DETECTOR_NAMES = ("auto", "motion", "hands", "hands+oid", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
                   "hands+zero-shot:MODEL")  # fmt: skip
 
 
@@ -48,6 +58,10 @@ def load_detector(spec: str) -> Detector:
     ``hand-object:WEIGHTS``, ``zero-shot:MODEL``, ``hands+zero-shot:MODEL``). Models are loaded on first use,
     not here."""
     name, _, arg = spec.partition(":")
+    if name == "auto":
+        if arg:
+            raise DetectorError(f"detector auto takes no options, got {spec!r}; name the detector to set its options")
+        return AutoDetector()
     if name == "motion":
         from v2c_data.pipeline.detect_motion import MotionDetector
 
@@ -83,3 +97,44 @@ def load_detector(spec: str) -> Detector:
             raise DetectorError("detector hands+zero-shot needs a model: hands+zero-shot:MODEL")
         return parse_combined(arg)
     raise DetectorError(f"unknown detector {spec!r}; expected one of {', '.join(DETECTOR_NAMES)}")
+
+
+@dataclass
+class AutoDetector:
+    """The default detector: by the clip's source, ``hands+oid`` for self-recorded clips (real footage, often
+    hand-held, where frame differences see the camera move) and ``motion`` for the rest (SSv2 clips; the
+    generated sample, on which the motion detector was built). It is not a detector of its own: each clip's
+    boxes are exactly those of the detector :meth:`for_clip` names."""
+
+    name: str = "auto"
+    needs_frames: bool = True
+    uses_keyframes: bool = True
+    _detectors: dict = field(default_factory=dict, repr=False)
+
+    def for_clip(self, clip_id: str) -> Detector:
+        """The detector that runs on ``clip_id`` (built once per process)."""
+        spec = "hands+oid" if clip_id.startswith("self:") else "motion"
+        if spec not in self._detectors:
+            self._detectors[spec] = load_detector(spec)
+        return self._detectors[spec]
+
+    def detection_size(self, height: int, width: int) -> tuple[int, int] | None:
+        """The motion detector's working size (the frames are downscaled to it while decoding, for SSv2 clips)."""
+        return self.for_clip("ssv2:").detection_size(height, width)
+
+    def settings(self) -> dict:
+        """The two detectors' names and the motion detector's settings; hands+oid's parameters are its defaults in
+        this version of v2c (stored with the run), and are not read here: that would import OpenCV and MediaPipe's
+        metadata into the main process of ``v2c predict`` (~0.1 s) for no box."""
+        from v2c_data.models.weights import WEIGHTS
+
+        return {"name": self.name, "self": {"name": "hands+oid", "oid_ssd_sha256": WEIGHTS["oid-ssd"].sha256},
+                "other": self.for_clip("ssv2:").settings()}  # fmt: skip
+
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
+               keyframes: np.ndarray | None = None, downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """The boxes of :meth:`for_clip`'s detector."""
+        detector = self.for_clip(clip_id)
+        if detector.name == "motion":
+            return detector.detect(frames, frame_indices, clip_id, downscaled=downscaled)
+        return detector.detect(frames, frame_indices, clip_id, keyframes=keyframes)

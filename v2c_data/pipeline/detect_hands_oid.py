@@ -24,7 +24,7 @@ as one track; the frames in between get boxes interpolated linearly (score 0.5: 
 are held for up to ``stride - 1`` frames. The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses
 from these tracks as from any detector's.
 
-Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 4), ``model`` (``lite`` |
+Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 6), ``model`` (``lite`` |
 ``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2). Needs ``mediapipe`` (see
 :mod:`.detect_hands`), ``ai-edge-litert`` and the SSD's weights (``make weights``).
 """
@@ -59,7 +59,7 @@ CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
 MOVING_GREY = 30  # grey change (0-255) of a pixel, camera motion undone, that counts as the scene moving
-WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "score_alone": 1.0, "moving": 0.5, "hand": 0.8, "arm": 0.5,
+WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "score_alone": 1.0, "moving": 0.5, "outside": 1.0, "hand": 0.8, "arm": 0.5,
            "background": 2.0}
 """How the proposal score weighs its terms (see :func:`proposal_scores`)."""
 
@@ -76,7 +76,7 @@ class HandsOidDetector:
         it offers more clutter to the association.
     """
 
-    stride: int = 4
+    stride: int = 6
     model: str = "full"
     min_conf: float = 0.3
     min_score: float = 0.03
@@ -216,6 +216,7 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
         out -= WEIGHTS["arm"] * (box_math.iou(xyxy, person_xyxy).max(1) > ARM_IOU)
     touch = np.zeros(n)
     near = np.zeros(n)
+    outside = np.zeros(n)
     is_hand = np.zeros(n, bool)
     for hand in hands:
         size = hand_size(hand.landmarks)
@@ -230,10 +231,13 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
         gap = np.hypot(dx, dy).min(1)
         near = np.maximum(near, np.exp(-gap / (NEAR_SCALE * size)))
         covered = box_math.intersection_over_smaller(xyxy, hand.box[None])[:, 0]
+        inter = covered * np.minimum(areas, box_math.area(hand.box)[0])
+        outside = np.maximum(outside, (1.0 - inter / np.maximum(areas, 1.0)) * np.maximum(inside.mean(1), near))
         is_hand |= (covered > HAND_FILL) & (areas < 1.5 * box_math.area(hand.box)[0]) & (
             areas > 0.4 * box_math.area(hand.box)[0]
         )
-    return out + WEIGHTS["touch"] * touch + WEIGHTS["near"] * near - WEIGHTS["hand"] * is_hand
+    return (out + WEIGHTS["touch"] * touch + WEIGHTS["near"] * near + WEIGHTS["outside"] * outside
+            - WEIGHTS["hand"] * is_hand)
 
 
 def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
