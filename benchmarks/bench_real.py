@@ -145,7 +145,7 @@ def detector_seconds(spec: str, paths: list[Path]) -> tuple[float, int]:
         decoded = _decode(str(path), settings)
         hint = {"keyframes": decoded.positions(decoded.keyframes)} if getattr(detector, "uses_keyframes", False) else {}
         started = time.perf_counter()
-        detector.detect(decoded.frames, np.arange(len(decoded.frames)), path.stem, **hint)
+        detector.detect(decoded.frames, np.arange(len(decoded.frames)), f"self:{path.stem}", **hint)  # as ingested
         total += time.perf_counter() - started
         frames += len(decoded.frames)
     return total, frames

@@ -48,9 +48,8 @@ from v2c_data.pipeline.tracks import Tracks
 
 __all__ = ["DETECTOR_NAMES", "AutoDetector", "Detector", "DetectorError", "load_detector"]
 
-DEFAULT_DETECTOR = "auto"
-DETECTOR_NAMES = ("auto", "motion", "hands", "hands+oid", "something-else:PATH", "hand-object:WEIGHTS", "zero-shot:MODEL",
-                  "hands+zero-shot:MODEL")  # fmt: skip
+DETECTOR_NAMES = ("auto", "motion", "hands", "hands+oid", "something-else:PATH", "hand-object:WEIGHTS",
+                  "zero-shot:MODEL", "hands+zero-shot:MODEL")  # fmt: skip
 
 
 def load_detector(spec: str) -> Detector:

@@ -40,8 +40,8 @@ from v2c_data.pipeline import boxes as box_math
 from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.detect_hands import (
     FINGERTIPS,
-    HandsDetector,
     HandSample,
+    HandsDetector,
     hand_size,
     link_hands,
     requested_frames,
@@ -59,7 +59,7 @@ CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
 MOVING_GREY = 30  # grey change (0-255) of a pixel, camera motion undone, that counts as the scene moving
-WEIGHTS = {"touch": 1.0, "near": 0.5, "score": 1.0, "score_alone": 1.0, "moving": 0.5, "outside": 1.0, "hand": 0.8, "arm": 0.5,
+WEIGHTS = {"touch": 1.0, "near": 0.5, "outside": 1.0, "score": 1.0, "moving": 0.5, "hand": 0.8, "arm": 0.5,
            "background": 2.0}
 """How the proposal score weighs its terms (see :func:`proposal_scores`)."""
 
@@ -138,7 +138,8 @@ class HandsOidDetector:
             at = sorted(path)
             rows = spread(at, [path[f][0] for f in at], requested, hold)
             labels = {f: path[f][1] for f in at}
-            parts.append(_rows_to_tracks(rows, "object", len(parts), label=lambda f, m, lb=labels: lb[f] if m else None))
+            parts.append(_rows_to_tracks(rows, "object", len(parts),
+                                         label=lambda f, m, lb=labels: lb[f] if m else None))  # fmt: skip
         return Tracks.merge(parts) if parts else Tracks.empty()
 
 
@@ -166,8 +167,8 @@ def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: 
     most ``max_gap`` frames apart, the end boxes held.
 
     >>> rows = spread([2, 6], [np.zeros(4), np.full(4, 4.0)], np.arange(10), 1)
-    >>> [(f, float(b[0]), m) for f, b, m in rows]
-    [(1, 0.0, False), (2, 0.0, True), (3, 1.0, False), (4, 2.0, False), (5, 3.0, False), (6, 4.0, True), (7, 4.0, False)]
+    >>> [(f, float(b[0]), m) for f, b, m in rows][:3], [(f, float(b[0]), m) for f, b, m in rows][-3:]
+    ([(1, 0.0, False), (2, 0.0, True), (3, 1.0, False)], [(5, 3.0, False), (6, 4.0, True), (7, 4.0, False)])
     """
     out: list[tuple[int, np.ndarray, bool]] = []
     first, last = at[0], at[-1]
@@ -204,7 +205,7 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
     """
     height, width = shape
     n = len(xyxy)
-    out = WEIGHTS["score" if hands else "score_alone"] * np.asarray(score, np.float64)
+    out = WEIGHTS["score"] * np.asarray(score, np.float64)
     if not n:
         return out
     if moving is not None:
@@ -292,7 +293,8 @@ def _warp(xyxy: np.ndarray, homography: np.ndarray | None) -> np.ndarray:
     return np.concatenate([moved.min(1), moved.max(1)], 1)
 
 
-def camera_motion(frames: np.ndarray, sample: np.ndarray, hands: dict[int, list[HandSample]]) -> dict[int, np.ndarray]:
+def camera_motion(frames: np.ndarray, sample: np.ndarray,
+                  hands: dict[int, list[HandSample]]) -> dict[int, np.ndarray]:  # fmt: skip
     """Per sampled frame (but the first), the homography from the previous sampled frame's pixels to its own:
     corners away from the hands tracked with pyramidal Lucas-Kanade flow, fitted with RANSAC. Frames where too
     few corners follow are left out (no motion assumed)."""
@@ -359,7 +361,8 @@ def parse_spec(arg: str) -> HandsOidDetector:
     for option in (part.strip() for part in arg.split(",") if part.strip()):
         key, sep, value = option.partition("=")
         if not sep or key not in SPEC_KEYS:
-            raise DetectorError(f"hands+oid option {option!r}: expected key=value with key one of {', '.join(SPEC_KEYS)}")
+            expected = ", ".join(SPEC_KEYS)
+            raise DetectorError(f"hands+oid option {option!r}: expected key=value with key one of {expected}")
         try:
             kwargs[key] = int(value) if key == "stride" else value if key == "model" else float(value)
         except ValueError as err:
