@@ -68,14 +68,33 @@ demo: demo-build demo-predict
 demo-check: demo-build demo-predict
 	$(PY) tests/demo_check.py $(WS)
 
+# The demo also shows real footage: opencv-doc's cup.mp4 and box.mp4 (a hand moving a cup, a box), unpacked into
+# .cache/opencv-doc/demo and ingested beside the generated sample as self-recorded clips, which `v2c predict`'s
+# default detector (auto) pre-annotates with hands+oid: MediaPipe and the Open Images SSD ($(VENV)/.real).
+DEMO_REAL := $(OPENCV_DOC)/demo
+OPENCV_DOC_HTML := /usr/share/doc/opencv-doc/opencv4/html
+
 demo-build: $(VENV)/.core
 	$(VENV)/bin/v2c sample $(WS)
 	$(VENV)/bin/v2c ssv2 build --workspace $(WS) \
 	  --labels $(WS)/sources/ssv2/labels.json --train $(WS)/sources/ssv2/train.json \
 	  --validation $(WS)/sources/ssv2/validation.json --test $(WS)/sources/ssv2/test.json \
 	  --videos $(WS)/sources/ssv2/videos
+	@if $(MAKE) --no-print-directory opencv-doc; then \
+	  mkdir -p $(DEMO_REAL) && for clip in cup box; do \
+	    gz=$(OPENCV_DOC)/$$clip.mp4.gz; test -f $$gz || gz=$(OPENCV_DOC_HTML)/$$clip.mp4.gz; \
+	    test -f $(DEMO_REAL)/$$clip.mp4 || gzip -dc $$gz > $(DEMO_REAL)/$$clip.mp4; done && \
+	  $(VENV)/bin/v2c ingest $(DEMO_REAL) --workspace $(WS); \
+	else echo "warning: could not get opencv-doc's clips; the demo shows the generated sample only"; fi
 
-demo-predict: $(VENV)/.core
+# What the real-footage detector needs: MediaPipe (its wheel carries the hand models), LiteRT and the SSD weights.
+$(VENV)/.real: $(VENV)/.core
+	$(PY) -m pip install -q -e '.[hands]'
+	$(PY) -m pip install -q --no-deps 'mediapipe==0.10.21'
+	$(MAKE) --no-print-directory weights
+	touch $@
+
+demo-predict: $(VENV)/.real
 	$(VENV)/bin/v2c predict $(WS) --jobs 2
 
 # The suite on every core: -n auto starts one pytest worker per CPU; --dist loadfile keeps a test file on one worker

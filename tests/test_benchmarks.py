@@ -44,13 +44,29 @@ def scripts() -> list:
     return [pytest.param(script, id=script.stem) for script in SCRIPTS]
 
 
+def _real_footage() -> bool:
+    """Whether the real test footage (never shipped) is beside the checkout or at ``$V2C_REAL_DIR``."""
+    real = Path(os.environ.get("V2C_REAL_DIR") or ROOT.parent / "shared" / "real")
+    return (real / "something_else" / "videos").is_dir()
+
+
+NEEDS_REAL_FOOTAGE = {"bench_real"}
+
+
+def smoke_scripts() -> list:
+    """:func:`scripts`, those that measure real footage skipped where it is absent."""
+    skip = pytest.mark.skipif(not _real_footage(), reason="no real footage at ../shared/real or $V2C_REAL_DIR")
+    return [pytest.param(script, id=script.stem, marks=[skip] if script.stem in NEEDS_REAL_FOOTAGE else [])
+            for script in SCRIPTS]  # fmt: skip
+
+
 def test_every_script_is_found():
     names = {script.stem for script in SCRIPTS}
     assert {"bench_build", "bench_select", "bench_store", "bench_evaluate", "bench_action", "bench_review",
             "bench_review_browser", "bench_ingest", "bench_predict", "bench_agreement"} <= names  # fmt: skip
 
 
-@pytest.mark.parametrize("script", scripts())
+@pytest.mark.parametrize("script", smoke_scripts())
 def test_smoke_run_prints_its_table_and_writes_json(script, tmp_path):
     json_path = tmp_path / "figures.json"
     done = run_benchmark(script, "--smoke", "--json", str(json_path))

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from demo_check import demo_check
 
+from v2c_data.testing import opencv_doc_clip
 from v2c_data.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,6 +34,7 @@ def venv(tmp_path) -> Path:
     for shim in (root / "bin").iterdir():
         shim.chmod(0o755)
     (root / ".core").touch()
+    (root / ".real").touch()  # the real-footage detector's install: this interpreter has it (or its tests skip)
     return root
 
 
@@ -50,10 +52,12 @@ def make(venv: Path, workspace: Path, *targets: str) -> str:
 def test_make_demo_check_with_a_relative_workspace(venv, tmp_path):
     workspace = tmp_path / "demo-workspace"
     out = make(venv, workspace, "demo-check")
-    assert "no_video" not in out and "demo check passed: 77 clips predicted" in out
+    real = 2 if opencv_doc_clip("cup.mp4", tmp_path) and opencv_doc_clip("box.mp4", tmp_path) else 0  # beside it
+    assert "no_video" not in out and f"demo check passed: {77 + real} clips predicted" in out
     assert "page 200; first clip ssv2:" in out
     clips = Workspace.open(workspace).load_clips()
-    assert all(p.startswith("sources/ssv2/videos/") for p in clips["video_path"].drop_null().to_pylist())
+    ssv2 = [row["video_path"] for row in clips.to_pylist() if row["source"] == "ssv2" and row["video_path"]]
+    assert ssv2 and all(p.startswith("sources/ssv2/videos/") for p in ssv2)
 
 
 @pytest.mark.slow

@@ -53,7 +53,8 @@ def test_one_valid_row_per_clip_with_reasons(predicted):
     clips = Workspace.open(root).load_clips()
     table = pq.read_table(root / "predictions" / "motion.parquet")
     assert schema.validate(table, schema.PREDICTIONS, "run").num_rows == clips.num_rows == report["clips"]
-    assert json.loads(table.schema.metadata[b"v2c.run"])["detector"] == "motion"
+    run = json.loads(table.schema.metadata[b"v2c.run"])
+    assert run["detector"] == "auto" and run["detector_settings"]["other"]["name"] == "motion"  # SSv2 clips: motion
     rows = table.to_pylist()
     assert all(r["status"] in schema.PREDICTION_STATUSES for r in rows)
     assert all(r["reason"] in schema.PREDICTION_REASONS for r in rows if r["reason"])
