@@ -34,7 +34,6 @@ def _litert() -> bool:
 
 
 READY = detect_hands.available() and _litert() and has_weights("oid-ssd")
-needs_models = pytest.mark.skipif(not READY, reason="mediapipe, ai-edge-litert or the SSD weights (make weights) absent")
 
 
 # ---- pure parts ------------------------------------------------------------------------------------

@@ -16,8 +16,10 @@ confidence, minus penalties for being the hand itself (a box the hand fills), th
 the background (most of the frame). One path through the sampled frames, one proposal (or none) a frame, is
 then chosen by dynamic programming (:func:`choose_path`): the sum of the scores plus how well consecutive boxes
 overlap once the camera's own motion between the frames is undone (a homography from background corners
-tracked with optical flow, RANSAC; :func:`camera_motion`). So the object stays chosen while the hand hides it
-or leaves it for a moment, and a camera pan does not move it to another box.
+tracked with optical flow, RANSAC; :func:`camera_motion`). Each frame also offers the previous frame's best
+boxes again, moved with the camera, at a fraction of their score: where the SSD loses the object (hidden by the
+hand, small, blurred) the path can carry it on. So the object stays chosen while the hand hides it or leaves
+it for a moment, and a camera pan does not move it to another box.
 
 **Tracking between.** Hand boxes are linked over the sampled frames (same side, near) and object boxes come
 as one track; the frames in between get boxes interpolated linearly (score 0.5: not measured), and the ends
@@ -52,10 +54,11 @@ TOUCH_REACH = 0.15  # of the hand's size: a fingertip this close to a box touche
 NEAR_SCALE = 1.0  # hand sizes over which the nearness to the fingers falls by 1/e
 HAND_FILL = 0.8  # a proposal this much covered by a hand box, and not much larger than it, is the hand
 ARM_IOU = 0.7  # a proposal overlapping a ``Person`` box this much is the arm
-BACKGROUND_FRAC = 0.45  # of the frame's area: larger proposals are penalised (a table, the floor)
+BACKGROUND_FRAC = 0.55  # of the frame's area: larger proposals are penalised (a table, the floor)
 CONTINUITY = 1.0  # weight of consecutive boxes' overlap in the path
 SIZE_CHANGE = 0.3  # penalty per unit of |log area ratio| between consecutive boxes
 CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
+CARRY, CARRIED = 0.3, 2  # the previous frame's best CARRIED boxes are offered again, at CARRY times their score
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
 MOVING_GREY = 30  # grey change (0-255) of a pixel, camera motion undone, that counts as the scene moving
@@ -192,7 +195,7 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
     """How likely each proposal (n, 4) is the object a hand in the frame touches (higher is likelier)::
 
         touch * (fingertips on the box) + near * exp(-gap to the fingers / hand size) + score * confidence
-        - hand * (the box is a hand) - arm * (the box is a Person box) - background * (area beyond 45 %)
+        - hand * (the box is a hand) - arm * (the box is a Person box) - background * (area beyond 55 %)
 
     with :data:`WEIGHTS`. Without a hand in the frame only the confidence and the penalties count.
 
@@ -255,7 +258,15 @@ def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandS
         unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
                                 None if moving is None else moving.get(f))
         order = np.argsort(-unary, kind="stable")[:CANDIDATES]
-        states.append((p.xyxy[order], unary[order], p.label[order]))
+        boxes, unary, labels = p.xyxy[order], unary[order], p.label[order]
+        if states and CARRY > 0 and len(states[-1][0]):
+            # the previous frame's best boxes, moved with the camera: the object where the SSD lost it
+            prev_boxes, prev_unary, prev_labels = (part[:CARRIED] for part in states[-1])
+            carried = _warp(prev_boxes, motion.get(f) if motion else None)
+            boxes = np.concatenate([boxes, carried])
+            unary = np.concatenate([unary, CARRY * np.minimum(prev_unary, unary.max(initial=0.0))])
+            labels = np.concatenate([labels, prev_labels])
+        states.append((boxes, unary, labels))
     if not any(len(s[0]) for s in states):
         return {}
     # value[k][j]: best total ending in state j of frame k (the last state of each frame is "none", unary 0)
