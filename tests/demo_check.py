@@ -2,7 +2,8 @@
 
 ``python tests/demo_check.py WS [--port P]`` checks that no clip of the default run failed with
 ``no_video``, starts ``v2c review WS`` (the same command `make demo` ends with) on a free port, fetches the
-page and the first clip's video over HTTP (both must answer 200, the video with WebM bytes), and stops
+page and the first clip's video over HTTP (both must answer 200, the video with WebM or MP4 bytes: the sample's
+clips are WebM, opencv-doc's real clips beside them are remuxed H.264 MP4), and stops
 the server. Exit 0 when all is well, else 1 with one line saying what failed.
 """
 
@@ -21,6 +22,12 @@ from pathlib import Path
 from v2c_data.testing import free_port
 
 WEBM_MAGIC = b"\x1a\x45\xdf\xa3"
+MP4_BOX = b"ftyp"  # an MP4 file opens with its ftyp box: 4 bytes of size, then these
+
+
+def is_video(data: bytes) -> bool:
+    """Whether ``data`` opens like a WebM or an MP4 file."""
+    return data.startswith(WEBM_MAGIC) or data[4:8] == MP4_BOX
 
 
 class DemoCheckError(Exception):
@@ -96,7 +103,7 @@ def check_review(url: str, server: subprocess.Popen, timeout_s: float = 180) -> 
         raise DemoCheckError(f"first clip {view['clip']}: no playable video on its page")
     video_url = url + view["video"]
     status, data = http_get(video_url)
-    if status != 200 or not data.startswith(WEBM_MAGIC):
+    if status != 200 or not is_video(data):
         raise DemoCheckError(f"first clip {view['clip']}: GET {video_url} answered {status} ({len(data)} bytes)")
     return {"clip_id": view["clip"], "page_bytes": len(page), "video_url": video_url, "video_bytes": len(data)}
 

@@ -435,6 +435,12 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
         hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
                      "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
                      "and run `v2c learn` to train a namer on them")  # fmt: skip
+    if reasons.get("detector_error") and detector.partition(":")[0] in ("auto", "hands+oid"):
+        from v2c_data.models.weights import WEIGHTS, has_weights
+
+        if not has_weights("oid-ssd"):
+            hints.append(f"{_clips(reasons['detector_error'])} no boxes because the real-footage detector's weights "
+                         f"are missing: run `{WEIGHTS['oid-ssd'].make_target}` (or give --detector motion)")
     if reasons.get("too_many_objects") and detector in ("motion", "auto"):
         hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "

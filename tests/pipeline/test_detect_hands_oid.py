@@ -63,6 +63,15 @@ def test_missing_weights_are_named_in_one_line_with_the_make_target(tmp_path, mo
     assert "make weights" in message and "\n" not in message and str(tmp_path) in message
 
 
+def test_predict_hints_at_make_weights_when_the_weights_are_missing(tmp_path, monkeypatch):
+    from v2c_data.cli import _predict_hints
+
+    monkeypatch.setenv("V2C_MODELS_DIR", str(tmp_path))
+    hints = _predict_hints({"detector_error": 2}, "auto")
+    assert len(hints) == 1 and hints[0].startswith("2 clips have no boxes") and "`make weights`" in hints[0]
+    assert _predict_hints({"detector_error": 2}, "motion") == []
+
+
 def test_spread_interpolates_between_measured_boxes_and_holds_the_ends():
     rows = spread([10, 20], [np.array([0.0, 0, 10, 10]), np.array([10.0, 0, 20, 10])], np.arange(40), 2)
     frames = [f for f, _, _ in rows]
