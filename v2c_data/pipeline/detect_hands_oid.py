@@ -58,6 +58,7 @@ BACKGROUND_FRAC = 0.55  # of the frame's area: larger proposals are penalised (a
 CONTINUITY = 1.0  # weight of consecutive boxes' overlap in the path
 SIZE_CHANGE = 0.3  # penalty per unit of |log area ratio| between consecutive boxes
 CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
+ARM_HAND_SCORE, ARM_HAND_FRAC = 0.2, 0.5  # a Person box this confident and at most this large is a hand
 CARRY, CARRIED = 0.3, 2  # the previous frame's best CARRIED boxes are offered again, at CARRY times their score
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
@@ -137,6 +138,9 @@ class HandsOidDetector:
             rows = spread(at, [h.box for h in chain], requested, hold)
             sides = {h.frame_index: h.side for h in chain}
             parts.append(_rows_to_tracks(rows, "hand", track_id, side=lambda f, s=sides, a=at: s[_nearest(a, f)]))
+        for chain in arm_hands(proposals, by_frame, shape):
+            at = sorted(chain)
+            parts.append(_rows_to_tracks(spread(at, [chain[f] for f in at], requested, hold), "hand", len(parts)))
         if path:
             at = sorted(path)
             rows = spread(at, [path[f][0] for f in at], requested, hold)
@@ -187,6 +191,30 @@ def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: 
     for frame in requested[(requested > last) & (requested <= last + hold)]:
         out.append((int(frame), boxes[-1], False))
     return out
+
+
+def arm_hands(proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int]) -> list[dict]:
+    """Hand boxes where MediaPipe found none: the SSD's best ``Person`` box of the frame when it is confident
+    (:data:`ARM_HAND_SCORE`) and no larger than :data:`ARM_HAND_FRAC` of the frame (in a close-up of a
+    manipulation the person seen is the hand and its wrist), linked over consecutive sampled frames while they
+    overlap. They count as hands for the selection (its hand overlap) but do not seed the association, which
+    needs the fingertips. Returns chains of frame -> box."""
+    height, width = shape
+    chains: list[dict] = []
+    last = None
+    for f in sorted(proposals):
+        p = proposals[f]
+        fits = (p.person_score >= ARM_HAND_SCORE) & (box_math.area(p.person_xyxy) <= ARM_HAND_FRAC * height * width)
+        if hands.get(f) or not fits.any():
+            last = None
+            continue
+        box = p.person_xyxy[np.flatnonzero(fits)[np.argmax(p.person_score[fits])]]
+        if last is not None and box_math.iou(box[None], last[None])[0, 0] > 0.1:
+            chains[-1][f] = box
+        else:
+            chains.append({f: box})
+        last = box
+    return chains
 
 
 # ---- association ----------------------------------------------------------------------------------
