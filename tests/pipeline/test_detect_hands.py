@@ -197,3 +197,19 @@ def test_hands_with_a_zero_shot_detector_on_real_frames(footage, tmp_path):
     assert objects.num_objects > 0 and (objects.track_id == -1).all()
     assert set(objects.frame_index.tolist()) <= set(sample_frames(np.arange(len(frames)), 2, np.array([5])).tolist())
     assert detector.settings()["hands"]["stride"] == 2
+
+
+def test_clips_in_either_order_give_the_same_boxes(footage):
+    """Issue 30: GrabCut draws its k-means start from OpenCV's per-thread RNG, so a clip's object boxes depended on
+    the clips a worker had segmented before it (``--jobs 2`` gave other tracks than ``--jobs 1``)."""
+    from v2c_data.pipeline.analyse import PredictSettings, _decode
+
+    frames = {name: _decode(str(footage / name), PredictSettings()).frames for name in ("cup.mp4", "box.mp4")}
+    detector = HandsDetector(stride=12)
+    seen = {}
+    for order, names in enumerate((("cup.mp4", "box.mp4"), ("box.mp4", "cup.mp4"))):
+        for name in names:
+            boxes = detector.detect(frames[name], np.arange(len(frames[name])), f"self:{name}")
+            seen[name, order] = (boxes.frame_index.tolist(), boxes.xyxy.round(6).tolist(), boxes.kind.tolist())
+    for name in frames:
+        assert seen[name, 0] == seen[name, 1], f"{name}: other boxes after another clip"
