@@ -38,7 +38,8 @@ opencv-python-headless, numpy 2 and protobuf 5, and ``--no-deps`` keeps those in
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -132,7 +133,8 @@ class HandsDetector:
             raise DetectorError(f"hands max_hands must be >= 1 and window > 0, got {self.max_hands}, {self.window}")
 
     def settings(self) -> dict:
-        data = {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "uses_keyframes"}
+        data = {f.name: getattr(self, f.name) for f in fields(self)
+                if not f.name.startswith("_") and f.name != "uses_keyframes"}  # not asdict: it would copy the model
         data["mediapipe"] = _mediapipe_version()
         return data
 
@@ -147,11 +149,24 @@ class HandsDetector:
             min_tracking_confidence=self.min_conf,
         )
 
+    @contextmanager
+    def _model_for_clip(self):
+        """The landmarker for one clip: in static-image mode one graph kept for the process (it carries nothing
+        from image to image, and its first image costs ~0.2 s of set-up), else a fresh one per clip (video mode
+        seeds each frame from the one before)."""
+        if not self.static:
+            with self._hands_model() as model:
+                yield model
+            return
+        if self._mp is None:
+            self._mp = self._hands_model()
+        yield self._mp
+
     def hands_at(self, frames: np.ndarray, sample: np.ndarray) -> list[HandSample]:
         """MediaPipe hands in ``frames[sample]`` (visited in order; video mode unless ``static``)."""
         height, width = frames.shape[1:3]
         found: list[HandSample] = []
-        with self._hands_model() as model:
+        with self._model_for_clip() as model:
             for index in sample:
                 result = model.process(cv2.cvtColor(frames[int(index)], cv2.COLOR_BGR2RGB))
                 if not result.multi_hand_landmarks:
