@@ -168,3 +168,15 @@ def opencv_doc_clip(name: str, out_dir: str | os.PathLike) -> Path | None:
             shutil.copyfile(found, out)
         return out
     return None
+
+
+def boxes_in_two_orders(detector, frames: dict[str, np.ndarray]) -> dict[str, tuple[tuple, tuple]]:
+    """Per clip name, the boxes ``detector`` gives it (frame, box and kind of each, rounded) when the clips of
+    ``frames`` are detected in their order and in the reverse order by the same detector object, as one worker
+    does with the clips it is given: equal pairs mean no state carried from one clip to the next."""
+    seen: dict[tuple[str, int], tuple] = {}
+    for order, names in enumerate((list(frames), list(frames)[::-1])):
+        for name in names:
+            boxes = detector.detect(frames[name], np.arange(len(frames[name])), f"self:{name}")
+            seen[name, order] = (boxes.frame_index.tolist(), boxes.xyxy.round(6).tolist(), boxes.kind.tolist())
+    return {name: (seen[name, 0], seen[name, 1]) for name in frames}

@@ -1,6 +1,7 @@
-"""Fixtures of the pipeline tests: tiny randomly initialised vision-language and CLIP models on disk.
+"""Fixtures of the pipeline tests: tiny randomly initialised vision-language and CLIP models on disk, and real
+footage (Debian opencv-doc's cup and box clips).
 
-They are built from configs (no download) and saved to a temp folder, so the real ``from_pretrained``
+The models are built from configs (no download) and saved to a temp folder, so the real ``from_pretrained``
 code paths of :mod:`v2c_data.pipeline.vlm` load them by path, offline.
 """
 
@@ -100,3 +101,22 @@ def tiny_clip(tmp_path_factory) -> Path:
     image_processor = CLIPImageProcessor(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
     CLIPProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(path)
     return path
+
+
+@pytest.fixture(scope="session")
+def opencv_doc_footage(tmp_path_factory) -> Path:
+    """A folder holding opencv-doc's ``cup.mp4`` and ``box.mp4`` (a hand moving a cup, a box); skips without them."""
+    from v2c_data.testing import opencv_doc_clip
+
+    folder = tmp_path_factory.mktemp("opencv-doc")
+    if None in [opencv_doc_clip(name, folder) for name in ("cup.mp4", "box.mp4")]:
+        pytest.skip("Debian opencv-doc clips not found (make test unpacks them into .cache/opencv-doc)")
+    return folder
+
+
+@pytest.fixture(scope="session")
+def opencv_doc_frames(opencv_doc_footage) -> dict:
+    """The two clips' analysis frames, as ``v2c predict`` decodes them, by file name."""
+    from v2c_data.pipeline.analyse import PredictSettings, _decode
+
+    return {name: _decode(str(opencv_doc_footage / name), PredictSettings()).frames for name in ("cup.mp4", "box.mp4")}

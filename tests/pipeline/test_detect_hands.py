@@ -20,7 +20,7 @@ from v2c_data.pipeline import detect_hands
 from v2c_data.pipeline.boxes import iou
 from v2c_data.pipeline.detect import DetectorError, load_detector
 from v2c_data.pipeline.detect_hands import HandSample, HandsDetector, interpolate, link_hands, sample_frames
-from v2c_data.testing import opencv_doc_clip
+from v2c_data.testing import boxes_in_two_orders, opencv_doc_clip
 
 LABELS = json.loads((Path(__file__).resolve().parents[1] / "data" / "opencv_doc_boxes.json").read_text())["clips"]
 needs_mediapipe = pytest.mark.skipif(not detect_hands.available(), reason="mediapipe (hands models) not installed")
@@ -89,14 +89,10 @@ def test_mediapipe_imports_beside_ray_transformers_and_torch():
 
 # ---- real footage ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def footage(tmp_path_factory):
+def footage(request):
     if not detect_hands.available():
         pytest.skip("mediapipe (hands models) not installed")
-    folder = tmp_path_factory.mktemp("opencv-doc")
-    clips = {name: opencv_doc_clip(name, folder) for name in ("cup.mp4", "box.mp4")}
-    if None in clips.values():
-        pytest.skip("Debian opencv-doc clips not found (make test unpacks them into .cache/opencv-doc)")
-    return folder
+    return request.getfixturevalue("opencv_doc_footage")
 
 
 @pytest.fixture(scope="module")
@@ -199,17 +195,8 @@ def test_hands_with_a_zero_shot_detector_on_real_frames(footage, tmp_path):
     assert detector.settings()["hands"]["stride"] == 2
 
 
-def test_clips_in_either_order_give_the_same_boxes(footage):
+def test_clips_in_either_order_give_the_same_boxes(footage, opencv_doc_frames):
     """Issue 30: GrabCut draws its k-means start from OpenCV's per-thread RNG, so a clip's object boxes depended on
     the clips a worker had segmented before it (``--jobs 2`` gave other tracks than ``--jobs 1``)."""
-    from v2c_data.pipeline.analyse import PredictSettings, _decode
-
-    frames = {name: _decode(str(footage / name), PredictSettings()).frames for name in ("cup.mp4", "box.mp4")}
-    detector = HandsDetector(stride=12)
-    seen = {}
-    for order, names in enumerate((("cup.mp4", "box.mp4"), ("box.mp4", "cup.mp4"))):
-        for name in names:
-            boxes = detector.detect(frames[name], np.arange(len(frames[name])), f"self:{name}")
-            seen[name, order] = (boxes.frame_index.tolist(), boxes.xyxy.round(6).tolist(), boxes.kind.tolist())
-    for name in frames:
-        assert seen[name, 0] == seen[name, 1], f"{name}: other boxes after another clip"
+    for name, (first, second) in boxes_in_two_orders(HandsDetector(stride=12), opencv_doc_frames).items():
+        assert first == second, f"{name}: other boxes after another clip"

@@ -20,7 +20,7 @@ from v2c_data.pipeline import detect_hands
 from v2c_data.pipeline.boxes import iou
 from v2c_data.pipeline.detect import AutoDetector, DetectorError, load_detector
 from v2c_data.pipeline.detect_hands_oid import HandsOidDetector, choose_path, parse_spec, spread
-from v2c_data.testing import opencv_doc_clip
+from v2c_data.testing import boxes_in_two_orders
 
 LABELS = json.loads((Path(__file__).resolve().parents[1] / "data" / "opencv_doc_boxes.json").read_text())["clips"]
 
@@ -104,14 +104,10 @@ def test_path_keeps_the_object_through_frames_without_a_hand_and_under_camera_mo
 
 # ---- real footage ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def footage(tmp_path_factory):
+def footage(request):
     if not READY:
         pytest.skip("mediapipe, ai-edge-litert or the SSD weights (make weights) absent")
-    folder = tmp_path_factory.mktemp("opencv-doc")
-    clips = {name: opencv_doc_clip(name, folder) for name in ("cup.mp4", "box.mp4")}
-    if None in clips.values():
-        pytest.skip("Debian opencv-doc clips not found (make test unpacks them into .cache/opencv-doc)")
-    return folder
+    return request.getfixturevalue("opencv_doc_footage")
 
 
 @pytest.fixture(scope="module")
@@ -163,16 +159,7 @@ def test_one_and_two_workers_give_the_same_predictions(predicted):
             assert one[key] == two[key], f"{name}: {key} differs between --jobs 1 and --jobs 2"
 
 
-def test_clips_in_either_order_give_the_same_boxes(footage):
+def test_clips_in_either_order_give_the_same_boxes(footage, opencv_doc_frames):
     """The same detector object, used for clip A then B and for B then A (as a worker does), boxes each alike."""
-    from v2c_data.pipeline.analyse import PredictSettings, _decode
-
-    frames = {name: _decode(str(footage / name), PredictSettings()).frames for name in ("cup.mp4", "box.mp4")}
-    detector = HandsOidDetector(stride=12)
-    seen: dict[tuple[str, int], tuple] = {}
-    for order, names in enumerate((("cup.mp4", "box.mp4"), ("box.mp4", "cup.mp4"))):
-        for name in names:
-            boxes = detector.detect(frames[name], np.arange(len(frames[name])), f"self:{name}")
-            seen[name, order] = (boxes.frame_index.tolist(), boxes.xyxy.round(6).tolist(), boxes.kind.tolist())
-    for name in frames:
-        assert seen[name, 0] == seen[name, 1], f"{name}: other boxes after another clip"
+    for name, (first, second) in boxes_in_two_orders(HandsOidDetector(stride=12), opencv_doc_frames).items():
+        assert first == second, f"{name}: other boxes after another clip"

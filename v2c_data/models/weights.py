@@ -14,12 +14,12 @@ is absent or damaged.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from v2c_data.errors import V2CError
+from v2c_data.video_files import sha256_file
 
 
 class WeightsError(V2CError, FileNotFoundError):
@@ -62,15 +62,6 @@ def models_dir() -> Path:
     return Path(__file__).resolve().parents[2] / ".cache" / "models"
 
 
-def sha256_of(path: Path) -> str:
-    """The hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def weight_path(key: str) -> Path:
     """The checked path of weights ``key`` (see :data:`WEIGHTS`); :class:`WeightsError` when absent or damaged."""
     spec = WEIGHTS[key]
@@ -79,7 +70,7 @@ def weight_path(key: str) -> Path:
         raise WeightsError(f"{spec.key} weights not found at {path}; run `{spec.make_target}` (fetches {spec.source})")
     if path not in _CHECKED:
         size = path.stat().st_size
-        if size != spec.size or sha256_of(path) != spec.sha256:
+        if size != spec.size or sha256_file(path) != spec.sha256:
             raise WeightsError(
                 f"{spec.key} weights at {path}: {size} bytes, expected {spec.size} with sha256 {spec.sha256[:12]}...; "
                 f"delete it and run `{spec.make_target}`"
