@@ -107,7 +107,6 @@ class AutoDetector:
 
     name: str = "auto"
     needs_frames: bool = True
-    uses_keyframes: bool = True
     _detectors: dict = field(default_factory=dict, repr=False)
 
     def for_clip(self, clip_id: str) -> Detector:
@@ -131,9 +130,9 @@ class AutoDetector:
                 "other": self.for_clip("ssv2:").settings()}  # fmt: skip
 
     def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
-               keyframes: np.ndarray | None = None, downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
-        """The boxes of :meth:`for_clip`'s detector."""
+               downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
+        """The boxes of :meth:`for_clip`'s detector (``downscaled``: the frames at the motion detector's size)."""
         detector = self.for_clip(clip_id)
         if detector.name == "motion":
             return detector.detect(frames, frame_indices, clip_id, downscaled=downscaled)
-        return detector.detect(frames, frame_indices, clip_id, keyframes=keyframes)
+        return detector.detect(frames, frame_indices, clip_id)

@@ -11,20 +11,23 @@ often wrong for a held object; the best one is kept as the track's ``label``) wi
 arm) apart.
 
 **Association.** In each sampled frame every proposal gets a score (:func:`proposal_scores`): how many
-fingertips lie on it (the hand touches it), how near it is to the fingers otherwise, the detector's
-confidence, minus penalties for being the hand itself (a box the hand fills), the arm (a ``Person`` box) or
-the background (most of the frame). One path through the sampled frames, one proposal (or none) a frame, is
-then chosen by dynamic programming (:func:`choose_path`): the sum of the scores plus how well consecutive boxes
-overlap once the camera's own motion between the frames is undone (a homography from background corners
-tracked with optical flow, RANSAC; :func:`camera_motion`). Each frame also offers the previous frame's best
-boxes again, moved with the camera, at a fraction of their score: where the SSD loses the object (hidden by the
-hand, small, blurred) the path can carry it on. So the object stays chosen while the hand hides it or leaves
-it for a moment, and a camera pan does not move it to another box.
+fingertips lie on it (the hand touches it), how near it is to the fingers otherwise, how much of it lies outside
+the hand (an object reaches past the fingers, the hand does not), the detector's confidence and how much of it
+moves against the background (:func:`moving_share`), minus penalties for being the hand itself (a box the hand
+fills), the arm (a ``Person`` box) or the background (most of the frame). One path through the sampled
+frames, one proposal (or none) a frame, is then chosen by dynamic programming (:func:`choose_path`): the sum
+of the scores plus how well consecutive boxes overlap once the camera's own motion between the frames is
+undone (a homography from background corners tracked with optical flow, RANSAC; :func:`camera_motion`). Each
+frame also offers the previous frame's best boxes again, moved with the camera, at a fraction of their score:
+where the SSD loses the object (hidden by the hand, small, blurred) the path can carry it on. So the object
+stays chosen while the hand hides it or leaves it for a moment, and a camera pan does not move it to another
+box.
 
 **Tracking between.** Hand boxes are linked over the sampled frames (same side, near) and object boxes come
-as one track; the frames in between get boxes interpolated linearly (score 0.5: not measured), and the ends
-are held for up to ``stride - 1`` frames. The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses
-from these tracks as from any detector's.
+as one track; the frames in between get boxes interpolated linearly, and the ends are held for up to
+``stride - 1`` frames (these boxes and the carried ones score 0.5: not measured). Where MediaPipe finds no hand,
+the SSD's confident, hand-sized ``Person`` box is taken as one (:func:`arm_hands`). The selection
+(:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as from any detector's.
 
 Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 6), ``model`` (``lite`` |
 ``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2). Needs ``mediapipe`` (see
@@ -87,7 +90,6 @@ class HandsOidDetector:
     pad: float = 0.2
     name: str = "hands+oid"
     needs_frames: bool = True
-    uses_keyframes: bool = True
     _ssd: object = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -117,8 +119,7 @@ class HandsOidDetector:
                 raise DetectorError(f"detector {self.name}: {err}") from err
         return self._ssd
 
-    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
-               keyframes: np.ndarray | None = None) -> Tracks:  # fmt: skip
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str) -> Tracks:
         """Hand and object boxes at ``frame_indices`` of ``frames`` (T, H, W, 3) BGR."""
         requested = requested_frames(frames, frame_indices)
         if not requested.size:
@@ -144,9 +145,10 @@ class HandsOidDetector:
         if path:
             at = sorted(path)
             rows = spread(at, [path[f][0] for f in at], requested, hold)
-            labels = {f: path[f][1] for f in at}
+            rows = [(f, box, measured and path[f][2]) for f, box, measured in rows]  # a carried box: not measured
+            labels = {f: path[f][1] for f in at if path[f][2]}
             parts.append(_rows_to_tracks(rows, "object", len(parts),
-                                         label=lambda f, m, lb=labels: lb[f] if m else None))  # fmt: skip
+                                         label=lambda f, m, lb=labels: lb.get(f) if m else None))  # fmt: skip
         return Tracks.merge(parts) if parts else Tracks.empty()
 
 
@@ -274,19 +276,22 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
 
 def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
                 motion: dict[int, np.ndarray] | None = None,
-                moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str]]:  # fmt: skip
-    """The held object over the sampled frames: frame -> (box, class name), by dynamic programming over each
-    frame's best :data:`CANDIDATES` proposals and "none" (see the module docstring). ``motion[f]`` maps the
-    previous sampled frame's pixels onto frame ``f``'s (the camera's motion; identity when absent). Empty when
-    no frame has a proposal."""
+                moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
+    """The held object over the sampled frames: frame -> (box, class name, measured), by dynamic programming
+    over each frame's best :data:`CANDIDATES` proposals, the previous frame's best :data:`CARRIED` boxes moved
+    with the camera (not measured) and "none" (see the module docstring). ``motion[f]`` maps the previous sampled
+    frame's pixels onto frame ``f``'s (the camera's motion; identity when absent); ``moving[f]`` is
+    :func:`moving_share`. Empty when no frame has a proposal."""
     frames = [int(f) for f in sample]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: boxes, unary, labels
+    fresh: list[int] = []  # per frame: how many of its states are its own proposals (the rest are carried)
     for f in frames:
         p = proposals[f]
         unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
                                 None if moving is None else moving.get(f))
         order = np.argsort(-unary, kind="stable")[:CANDIDATES]
         boxes, unary, labels = p.xyxy[order], unary[order], p.label[order]
+        fresh.append(len(boxes))
         if states and CARRY > 0 and len(states[-1][0]):
             # the previous frame's best boxes, moved with the camera: the object where the SSD lost it
             prev_boxes, prev_unary, prev_labels = (part[:CARRIED] for part in states[-1])
@@ -317,7 +322,7 @@ def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandS
     for k in range(len(frames) - 1, -1, -1):
         boxes, _, labels = states[k]
         if j < len(boxes):
-            path[frames[k]] = (boxes[j], str(labels[j]))
+            path[frames[k]] = (boxes[j], str(labels[j]), j < fresh[k])
         if k:
             j = int(back[k - 1][j])
     return path
