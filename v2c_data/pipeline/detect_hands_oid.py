@@ -224,10 +224,12 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
                     shape: tuple[int, int], moving: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """How likely each proposal (n, 4) is the object a hand in the frame touches (higher is likelier)::
 
-        touch * (fingertips on the box) + near * exp(-gap to the fingers / hand size) + score * confidence
+        touch * (share of fingertips on the box) + near * exp(-gap to the fingers / hand size)
+        + outside * (share of the box outside the hand, when touched or near) + score * confidence
+        + moving * (share of the box that moves against the background, ``moving``)
         - hand * (the box is a hand) - arm * (the box is a Person box) - background * (area beyond 55 %)
 
-    with :data:`WEIGHTS`. Without a hand in the frame only the confidence and the penalties count.
+    with :data:`WEIGHTS`. Without a hand in the frame only the confidence, the motion and the penalties count.
 
     >>> hand = HandSample(0, np.array([[50.0, 50], *[[60.0, 40]] * 19, [62.0, 42]]), "right", 1.0,
     ...                   np.array([45.0, 35, 67, 55]))
