@@ -230,7 +230,7 @@ def read_parquet(path: Path, table_schema: pa.Schema, columns: list[str] | None 
         if absent:
             raise pa.ArrowInvalid(f"no columns {absent} in the file")
         table = file.read(columns=columns)
-    except (pa.ArrowInvalid, OSError) as err:
+    except (pa.ArrowInvalid, OSError, UnicodeDecodeError) as err:  # a damaged footer can hold undecodable names
         raise WorkspaceError(f"{path}: not a readable Parquet file ({err})") from err
     return schema.validate(table, table_schema, str(path))
 
