@@ -187,10 +187,24 @@ def export_group() -> None:
 
 @export_group.command("write", hidden=True)
 @click.argument("workspace", type=EXISTING_DIR)
-@click.option("--name", required=True, help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -).")
+@click.option("--name", help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -) [the format's "
+              "name for label-studio, cvat, fiftyone; required for parquet].")
 @click.option("--force", is_flag=True, help="Replace an existing export of that name.")
-def export_command(workspace: Path, name: str, force: bool) -> None:
-    """Write the ground truth (train/test/test_novel/self Parquet), dataset card and manifest to exports/NAME/."""
+@click.option("--format", "format_", type=click.Choice(["parquet", "label-studio", "cvat", "fiftyone"]),
+              default="parquet", show_default=True,
+              help="parquet: the ground truth; label-studio, cvat: tasks with the proposals for those tools; "
+                   "fiftyone: a FiftyOne dataset (docs/guides/interop.md).")
+@click.option("--media-url", help="label-studio: prefix of the video URLs [/data/local-files/?d=].")
+def export_command(workspace: Path, name: str | None, force: bool, format_: str, media_url: str | None) -> None:
+    """Write the ground truth (train/test/test_novel/self Parquet), dataset card and manifest to exports/NAME/;
+    or, with --format, the clips and proposals for Label Studio, CVAT or FiftyOne."""
+    if format_ != "parquet":
+        from v2c_data.interop import export_for
+
+        click.echo(export_for(workspace, format_, name=name, force=force, media_url=media_url))
+        return
+    if not name:
+        raise click.UsageError("--name is required for a parquet export (e.g. --name v1)")
     from v2c_data.export import export_workspace
 
     result = export_workspace(workspace, name, force=force)
@@ -213,6 +227,48 @@ def export_diff_command(a: str, b: str, workspace: Path | None, out: Path | None
     if out is not None:
         paths = diff.write(out)
         click.echo(f"diff written to {paths['json']} and {paths['parquet']}")
+
+
+# ---- v2c import ------------------------------------------------------------------------------------
+@cli.group("import")
+def import_group() -> None:
+    """Bring decisions made in Label Studio or CVAT back into the review journal (docs/guides/interop.md)."""
+
+
+def _reviewer_map(values: tuple[str, ...]) -> dict[str, str]:
+    pairs = [value.partition("=") for value in values]
+    bad = [value for value, (_, sep, name) in zip(values, pairs, strict=True) if not sep or not name.strip()]
+    if bad:
+        raise click.BadParameter(f"{bad[0]!r}: expected USER_ID=NAME (e.g. 1=ana)", param_hint="--reviewer")
+    return {user.strip(): name.strip() for user, _, name in pairs}
+
+
+@import_group.command("label-studio")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.argument("export_file", type=EXISTING_FILE)
+@click.option("--reviewer", "reviewers", multiple=True, metavar="USER_ID=NAME",
+              help="Reviewer name of a Label Studio user id (repeatable) [the exported email, else label-studio:ID].")
+@click.option("--confirm-new", is_flag=True, help="Keep object names outside annotations/objects.yaml as new names.")
+def import_label_studio_command(workspace: Path, export_file: Path, reviewers: tuple[str, ...],
+                                confirm_new: bool) -> None:
+    """Store the annotations of a Label Studio JSON export (EXPORT_FILE) as review decisions: all or none."""
+    from v2c_data.interop.label_studio import import_label_studio
+
+    report = import_label_studio(workspace, export_file, reviewers=_reviewer_map(reviewers), confirm_new=confirm_new)
+    click.echo(report.summary())
+
+
+@import_group.command("cvat")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--reviewer", help="Who reviewed in CVAT [the task's assignee, else its owner].")
+@click.option("--confirm-new", is_flag=True, help="Keep object names outside annotations/objects.yaml as new names.")
+def import_cvat_command(workspace: Path, files: tuple[Path, ...], reviewer: str | None, confirm_new: bool) -> None:
+    """Store the decisions of CVAT exports (FILES: "CVAT for video 1.1" XML, or folders of them): all or none."""
+    from v2c_data.interop.cvat import import_cvat
+
+    report = import_cvat(workspace, list(files), reviewer=reviewer, confirm_new=confirm_new)
+    click.echo(report.summary())
 
 
 # ---- v2c agreement ---------------------------------------------------------------------------------

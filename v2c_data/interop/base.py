@@ -1,0 +1,281 @@
+"""What every outside format shares: the clips it is given, and the one door its decisions come back through.
+
+A writer (Label Studio tasks, CVAT XML, a FiftyOne dataset) takes :func:`load_clip_records`: one
+:class:`ClipRecord` per reviewable clip with a video, holding the clip's proposal (the review page's rule,
+:func:`v2c_data.review.queue.suggestion`, over the newest run: the closed loop's newest ``v2c learn`` run first,
+as the queue takes it), that run's boxes as :class:`BoxTrack` (object, target, hands) and the clip's
+effective review decision. A reader turns a file into :class:`ImportedDecision` rows and hands them all to
+:func:`store_decisions`, which checks every one with the journal's own rules before it stores any, then stores
+each through :meth:`ReviewStore.record` (the decision id makes a second import of the same file store
+nothing). A file with one bad entry stores nothing and says which entries are bad, and why.
+
+>>> import tempfile
+>>> from v2c_data.testing import make_clips
+>>> from v2c_data.workspace import Workspace
+>>> ws = Workspace.create(tempfile.mkdtemp())
+>>> ws.write_clips(make_clips({"clip_id": "ssv2:1"}))
+>>> good = ImportedDecision("task 1", "ssv2:1", "ana", "accepted", "pick", "cup", decision_id="t:1")
+>>> bad = ImportedDecision("task 2", "ssv2:2", "ana", "accepted", "pick", "cup", decision_id="t:2")
+>>> store_decisions(ws, [good, bad], source="tasks.json")
+Traceback (most recent call last):
+...
+v2c_data.interop.base.InteropError: tasks.json: 1 of 2 decisions refused, nothing stored:
+  task 2: clip 'ssv2:2' is not in this workspace
+>>> store_decisions(ws, [good], source="tasks.json").stored, store_decisions(ws, [good], source="x").unchanged
+(1, 1)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from v2c_data.errors import V2CError
+from v2c_data.review.store import GROUND_TRUTH_STATUSES, NOT_GIVEN, ReviewError, ReviewStore, normalize_fields
+from v2c_data.workspace import Workspace
+
+ROLES: tuple[str, ...] = ("object", "target", "hand")
+"""The box labels every format uses: the selected object (P1), the target (P2) and each hand track."""
+
+
+class InteropError(V2CError, ValueError):
+    """A file of an outside tool that cannot be read or stored; the message names the file, entry and field."""
+
+
+@dataclass(frozen=True)
+class BoxTrack:
+    """One trajectory of a clip in pixels of its decoded frames: ``frame_index`` (0-based, ascending) and one
+    ``xyxy`` box (and detector ``score``) per frame. ``role`` is one of :data:`ROLES`."""
+
+    role: str
+    track_id: int
+    frame_index: tuple[int, ...]
+    xyxy: tuple[tuple[float, float, float, float], ...]
+    score: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class ClipRecord:
+    """A clip as an outside tool is shown it. Built by :func:`load_clip_records`; never changed in place.
+
+    ``proposal`` is the clip's proposal (action, object, preposition, target, command, source), ``score`` its
+    confidence when a model gave one (None otherwise: a score copied from the label is no confidence),
+    ``decision`` the clip's effective journal row as a dict (None when unreviewed).
+    """
+
+    clip_id: str
+    split: str
+    video: Path
+    width: int | None
+    height: int | None
+    num_frames: int | None
+    fps: float | None
+    label_command: str | None
+    proposal: dict
+    run: str | None
+    score: float | None
+    tracks: tuple[BoxTrack, ...] = ()
+    decision: dict | None = None
+
+
+@dataclass(frozen=True)
+class ImportedDecision:
+    """One decision read from an outside tool's file, before it is stored. ``where`` names its entry in the
+    file (``task 12 annotation 5``); ``decision_id`` is stable for the same entry, so a re-import stores
+    nothing twice; ``proposed`` is the command the annotator was shown (None: none)."""
+
+    where: str
+    clip_id: str
+    reviewer: str
+    status: str
+    action: str | None = None
+    object: str | None = None
+    preposition: str | None = None
+    target: str | None = None
+    note: str | None = None
+    decision_id: str | None = None
+    proposed: str | None = None
+    base_revision: int | None = None
+
+
+@dataclass(frozen=True)
+class ImportReport:
+    """What :func:`store_decisions` did: rows ``stored``, entries already in the journal (``unchanged``), and
+    the stored rows' statuses."""
+
+    source: str
+    stored: int
+    unchanged: int
+    by_status: dict[str, int] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        statuses = ", ".join(f"{status} {n}" for status, n in sorted(self.by_status.items())) or "none"
+        return f"{self.source}: {self.stored} decisions stored ({statuses}), {self.unchanged} already in the journal"
+
+
+def _track_of(track: dict, role: str) -> BoxTrack:
+    return BoxTrack(role, int(track["track_id"]), tuple(track["frame_index"] or ()),
+                    tuple(tuple(box) for box in track["xyxy"] or ()), tuple(track["score"] or ()))  # fmt: skip
+
+
+def box_tracks(prediction: dict | None) -> tuple[BoxTrack, ...]:
+    """The object, target and hand tracks of one PREDICTIONS row (object and target as its selections name
+    them), object first; () without a prediction.
+
+    >>> row = {"tracks": [{"track_id": 0, "kind": "hand", "frame_index": [0], "xyxy": [[0, 0, 5, 5]],
+    ...        "score": [0.9]}, {"track_id": 1, "kind": "object", "frame_index": [0, 1],
+    ...        "xyxy": [[1, 1, 4, 4], [2, 2, 5, 5]], "score": [1.0, 1.0]}],
+    ...        "object_selection": {"track_id": 1}, "target_selection": None}
+    >>> [(t.role, t.track_id, t.frame_index) for t in box_tracks(row)]
+    [('object', 1, (0, 1)), ('hand', 0, (0,))]
+    """
+    if not prediction:
+        return ()
+    by_id = {t["track_id"]: t for t in prediction.get("tracks") or ()}
+    out = []
+    for role in ("object", "target"):
+        selection = prediction.get(f"{role}_selection")
+        if selection and selection.get("track_id") in by_id:
+            out.append(_track_of(by_id[selection["track_id"]], role))
+    out += [_track_of(t, "hand") for t in by_id.values() if t["kind"] == "hand"]
+    return tuple(out)
+
+
+def _model_score(prediction: dict | None) -> float | None:
+    """The proposal's confidence (:func:`v2c_data.learn.proposal_confidence`) when an action model scored it."""
+    import numpy as np
+
+    from v2c_data.learn import proposal_confidence
+
+    if not prediction or prediction.get("action_source") != "model" or prediction.get("action_score") is None:
+        return None
+    names = [(prediction.get(f"{role}_selection") or {}).get("score") for role in ("object", "target")]
+    parts = [np.array([np.nan if s is None else s], float) for s in names]
+    value = proposal_confidence(np.array([prediction["action_score"]], float), *parts,
+                                np.array([bool(prediction.get("command"))]))[0]  # fmt: skip
+    return None if np.isnan(value) else float(value)
+
+
+def newest_run(ws: Workspace):
+    """The run the review queue proposes from: the newest ``v2c learn`` run, else the newest run (or None)."""
+    from v2c_data.learn import latest_learned_run
+    from v2c_data.pipeline.runs import latest_run
+
+    return latest_learned_run(ws) or latest_run(ws)
+
+
+def load_clip_records(workspace: str | os.PathLike | Workspace, clip_ids: Iterable[str] | None = None) -> list[ClipRecord]:
+    """Every clip of the workspace that a reviewer could decide (not ``excluded``) and that has a video file,
+    sorted by clip id, with its proposal from the newest run (:func:`newest_run`), that run's boxes and its
+    effective decision. ``clip_ids`` limits them to those."""
+    from v2c_data.pipeline.runs import load_predictions
+    from v2c_data.review.queue import suggestion
+
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    wanted = None if clip_ids is None else set(clip_ids)
+    info = newest_run(ws)
+    predictions = {}
+    if info is not None:
+        predictions = {row["clip_id"]: row for row in load_predictions(ws, info.name).to_pylist()}
+    with ReviewStore.open(ws) as store:
+        decisions = {row["clip_id"]: row for row in store.latest().to_pylist()}
+    records = []
+    for clip in sorted(ws.load_clips().to_pylist(), key=lambda c: c["clip_id"]):
+        if clip["split"] == "excluded" or (wanted is not None and clip["clip_id"] not in wanted):
+            continue
+        video = ws.resolve_video(clip)
+        if video is None or not video.is_file():
+            continue
+        prediction = predictions.get(clip["clip_id"])
+        width, height, num_frames = (prediction or {}).get("width"), (prediction or {}).get("height"), None
+        num_frames = (prediction or {}).get("num_frames") or clip.get("num_frames")
+        fps = clip.get("fps")
+        if not (width and height and fps and num_frames):
+            from v2c_data.video import probe
+
+            probed = probe(video)
+            width, height = width or probed.width, height or probed.height
+            fps, num_frames = fps or probed.fps, num_frames or probed.num_frames
+        decision = decisions.get(clip["clip_id"])
+        records.append(ClipRecord(
+            clip_id=clip["clip_id"], split=clip["split"], video=video, width=width, height=height,
+            num_frames=num_frames, fps=fps, label_command=clip["command"], proposal=suggestion(clip, prediction),
+            run=info.name if info is not None and prediction else None, score=_model_score(prediction),
+            tracks=box_tracks(prediction), decision=None if decision is None or decision["status"] == "undone"
+            else decision,
+        ))  # fmt: skip
+    return records
+
+
+def _refusal(store: ReviewStore, clip_ids: frozenset[str], d: ImportedDecision, confirm_new: bool) -> str | None:
+    """Why the journal would refuse ``d`` (its own rules: :func:`normalize_fields`, the clip, the names), or None."""
+    if d.clip_id not in clip_ids:
+        return f"clip {d.clip_id!r} is not in this workspace"
+    if not d.reviewer or not d.reviewer.strip() or len(d.reviewer) > 100 or not d.reviewer.isprintable():
+        return f"reviewer {d.reviewer!r} must be 1-100 printable characters"
+    try:
+        parts = normalize_fields(d.clip_id, d.status, d.action, d.object, d.preposition, d.target)
+    except ReviewError as err:
+        return str(err)
+    if d.status == "flagged" and not (d.note or "").strip():
+        return f"clip {d.clip_id}: a flag needs a note saying what to check"
+    if d.status in GROUND_TRUTH_STATUSES and parts["new_names"] and not confirm_new:
+        known = set(_names(d.proposed))  # names the proposal showed are only kept, as on the page
+        confirmed = {n for row in store.history(d.clip_id) for n in (row.object, row.target) if n}
+        new = {role: name for role, name in parts["new_names"].items()
+               if name not in confirmed and name not in known}  # fmt: skip
+        if new:
+            said = "; ".join(f"{role} {name!r} is not in annotations/objects.yaml" for role, name in new.items())
+            return f"clip {d.clip_id}: {said}: type a known name, or import with --confirm-new to add it"
+    return None
+
+
+def store_decisions(workspace: str | os.PathLike | Workspace, decisions: list[ImportedDecision], *, source: str,
+                    confirm_new: bool = False) -> ImportReport:  # fmt: skip
+    """Store ``decisions`` (read from the file ``source``) in the workspace's journal, all of them or none.
+
+    Every decision is first checked by the journal's rules; when any is refused, :class:`InteropError` lists
+    each refused entry with its reason and nothing is stored. Then each goes through
+    :meth:`ReviewStore.record` with its ``decision_id``: an entry already imported is not stored again
+    (``unchanged``). Names outside the vocabulary need ``confirm_new``, as on the review page, unless the
+    proposal the annotator was shown named them.
+    """
+    ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
+    with ReviewStore.open(ws) as store:
+        clip_ids = frozenset(ws.load_clips().column("clip_id").to_pylist()) if ws.clips_path.exists() else frozenset()
+        fresh = [d for d in decisions if d.decision_id is None or store.by_decision_id(d.decision_id) is None]
+        refused = [(d, why) for d in fresh if (why := _refusal(store, clip_ids, d, confirm_new)) is not None]
+        if refused:
+            lines = "\n".join(f"  {d.where}: {why}" for d, why in refused)
+            raise InteropError(f"{source}: {len(refused)} of {len(decisions)} decisions refused, nothing stored:\n"
+                               f"{lines}")  # fmt: skip
+        by_status: dict[str, int] = {}
+        stored = 0
+        for d in fresh:
+            try:
+                row = store.record(d.clip_id, d.reviewer, d.status, action=d.action, object=d.object,
+                                   preposition=d.preposition, target=d.target, note=d.note,
+                                   base_revision=d.base_revision, decision_id=d.decision_id,
+                                   confirm_new=confirm_new, shown_names=_names(d.proposed),
+                                   proposed=d.proposed if d.status == "accepted" else NOT_GIVEN)  # fmt: skip
+            except ReviewError as err:  # checked above: only a journal changed meanwhile by another writer
+                raise InteropError(f"{source}: {d.where}: {err} ({stored} decisions of this file were stored before "
+                                   "it; import the file again to store the rest)") from err  # fmt: skip
+            stored += 1
+            by_status[row.status] = by_status.get(row.status, 0) + 1
+    return ImportReport(source, stored, len(decisions) - len(fresh), by_status)
+
+
+def _names(command: str | None) -> tuple[str, ...]:
+    """Object and target names of a proposed command (the names the annotator was shown)."""
+    if not command:
+        return ()
+    from v2c_data.commands import CommandError, parse_command
+
+    try:
+        parsed = parse_command(command)
+    except CommandError:
+        return ()
+    return tuple(n for n in (parsed.object, parsed.target) if n)
