@@ -3,7 +3,7 @@
 ``python datumaro_cvat.py SRC OUT EDITS`` reads the CVAT XML files of folder SRC (with their frames in
 SRC/images/) with Datumaro's CVAT importer, sets the attributes EDITS names on every box of a label (JSON:
 ``{"object": {"review": "accepted", "name": "apple"}}``), writes the dataset back with Datumaro's CVAT exporter
-(tracks kept: "CVAT for video") into OUT, and prints what it read as JSON: items, boxes per label, attribute
+into OUT ("CVAT for images 1.1": with ``use_track`` it would keep the tracks but write no attributes), and prints what it read as JSON: items, boxes per label, attribute
 names per label.
 """
 
@@ -34,7 +34,7 @@ def main(src: str, out: str, edits: str) -> None:
         edited.append(item.wrap(annotations=annotations))
     for item in edited:
         dataset.put(item)
-    dataset.export(out, "cvat", use_track=True)
+    dataset.export(out, "cvat")
     print(json.dumps({"items": len(dataset), "boxes": dict(boxes),
                       "attributes": {k: sorted(v) for k, v in attributes.items()}}))
 

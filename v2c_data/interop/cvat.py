@@ -162,23 +162,33 @@ def _parse(path: Path):
         raise InteropError(f"{path}: not a readable CVAT XML file ({err})") from err
 
 
-def _track_values(track, where: str) -> dict[str, str]:
-    """A track's attribute values (the first box's; immutable attributes are the same on every box)."""
+def _shape_values(boxes: list, label: str, where: str) -> dict[str, str]:
+    """The attribute values of one track's boxes (or of a label's boxes in an images file): the first box's
+    (immutable attributes are the same on every box)."""
     values: dict[str, str] = {}
-    for box in track.iter("box"):
+    for box in boxes:
         for attribute in box.iter("attribute"):
             values.setdefault(attribute.get("name", ""), " ".join((attribute.text or "").split()))
-    declared = {name for name, _, _ in LABELS[track.get("label")]}
+    declared = {name for name, _, _ in LABELS[label]}
     unknown = sorted(set(values) - declared)
     if unknown:
-        raise InteropError(f"{where}: attribute {unknown[0]!r} is not one of {track.get('label')}'s "
+        raise InteropError(f"{where}: attribute {unknown[0]!r} is not one of {label}'s "
                            f"({', '.join(sorted(declared)) or 'none'})")  # fmt: skip
     return values
 
 
+def _label_of(element, where: str) -> str:
+    label = element.get("label")
+    if label not in LABELS:
+        raise InteropError(f"{where}: label {label!r} is not one of {', '.join(LABELS)}")
+    return label
+
+
 def xml_to_decision(root, clip_ids: dict[str, str], reviewer: str | None, where: str) -> ImportedDecision | None:
     """The decision of one parsed CVAT file (``clip_ids``: clip id and file stem -> clip id), or None when its
-    object track says ``unreviewed``. Raises :class:`InteropError` naming the file and field."""
+    object boxes say ``unreviewed``. Reads "CVAT for video" (``<track>`` elements) and "CVAT for images"
+    (``<image>`` elements, which Datumaro's CVAT exporter writes). Raises :class:`InteropError` naming the file
+    and field."""
     if root.tag != "annotations":
         raise InteropError(f"{where}: root element <{root.tag}>, expected <annotations> (CVAT XML)")
     name = (root.findtext("meta/task/name") or "").strip()
@@ -186,14 +196,19 @@ def xml_to_decision(root, clip_ids: dict[str, str], reviewer: str | None, where:
     if clip_id is None:
         raise InteropError(f"{where}: meta/task/name {name!r} is not a clip of this workspace (v2c names the task "
                            "after the clip: ssv2:ID, or its file stem ssv2_ID)")  # fmt: skip
-    tracks = {"object": [], "target": []}
+    tracks: dict[str, list[dict[str, str]]] = {"object": [], "target": []}
     for i, track in enumerate(root.iter("track")):
-        label = track.get("label")
-        if label not in LABELS:
-            raise InteropError(f"{where}: track {track.get('id', i)}: label {label!r} is not one of "
-                               f"{', '.join(LABELS)}")  # fmt: skip
+        here = f"{where}: track {track.get('id', i)}"
+        label = _label_of(track, here)
         if label in tracks:
-            tracks[label].append(_track_values(track, f"{where}: track {track.get('id', i)}"))
+            tracks[label].append(_shape_values(track.findall("box"), label, here))
+    by_label: dict[str, list] = {}
+    for image in root.iter("image"):
+        for box in image.iter("box"):
+            by_label.setdefault(_label_of(box, f"{where}: image {image.get('id')}"), []).append(box)
+    for label, boxes in by_label.items():
+        if label in tracks and not tracks[label]:
+            tracks[label].append(_shape_values(boxes, label, f"{where}: {label} boxes"))
     for label, found in tracks.items():
         if len(found) > 1:
             raise InteropError(f"{where}: {len(found)} {label} tracks, expected at most one (one clip, one {label})")
