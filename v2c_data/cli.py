@@ -33,7 +33,7 @@ EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
 EXTRAS = {"torch": "models", "torchvision": "models", "transformers": "models", "tokenizers": "models",
-          "PIL": "models", "ray": "ray"}  # fmt: skip
+          "PIL": "models", "ray": "ray", "fiftyone": "fiftyone", "defusedxml": "interop"}  # fmt: skip
 """Optional packages -> the extra of pyproject.toml that installs them (named when a command needs one)."""
 JOBS_HELP = "Workers [local: this machine's cores, --jobs 1 for one; ray: the cluster's CPUs]."
 
@@ -187,8 +187,8 @@ def export_group() -> None:
 
 @export_group.command("write", hidden=True)
 @click.argument("workspace", type=EXISTING_DIR)
-@click.option("--name", help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -) [the format's "
-              "name for label-studio, cvat, fiftyone; required for parquet].")
+@click.option("--name", help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -) [required for "
+              "parquet; label-studio, cvat: the format's name; fiftyone: the dataset's, v2c-<workspace folder>].")
 @click.option("--force", is_flag=True, help="Replace an existing export of that name.")
 @click.option("--format", "format_", type=click.Choice(["parquet", "label-studio", "cvat", "fiftyone"]),
               default="parquet", show_default=True,
