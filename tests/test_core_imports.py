@@ -8,7 +8,7 @@ def test_core_modules_do_not_import_model_packages():
     code = (
         "import sys\n"
         "import v2c_data.cli, v2c_data.ssv2, v2c_data.review.app, v2c_data.export, v2c_data.evaluate\n"
-        "import v2c_data.ingest, v2c_data.pipeline.predict\n"
+        "import v2c_data.ingest, v2c_data.pipeline.predict, v2c_data.interop.label_studio, v2c_data.interop.cvat\n"
         "print(sorted(m for m in ('torch', 'torchvision', 'transformers') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

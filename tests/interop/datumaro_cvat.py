@@ -3,14 +3,13 @@
 ``python datumaro_cvat.py SRC OUT EDITS`` reads the CVAT XML files of folder SRC (with their frames in
 SRC/images/) with Datumaro's CVAT importer, sets the attributes EDITS names on every box of a label (JSON:
 ``{"object": {"review": "accepted", "name": "apple"}}``), writes the dataset back with Datumaro's CVAT exporter
-into OUT ("CVAT for images 1.1": with ``use_track`` it would keep the tracks but write no attributes), and prints what it read as JSON: items, boxes per label, attribute
-names per label.
+into OUT ("CVAT for images 1.1": with ``use_track`` it would keep the tracks but write no attributes), and
+prints what it read as JSON: items, boxes per label, attribute names per label.
 """
 
 import json
 import sys
 from collections import Counter
-
 
 
 def main(src: str, out: str, edits: str) -> None:

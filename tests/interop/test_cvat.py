@@ -122,3 +122,20 @@ def test_a_bad_file_is_one_line_and_stores_nothing(cvat_files, tmp_path, capsys,
         assert store.to_table().num_rows == before
     with pytest.raises(InteropError, match="bad.xml"):
         read_cvat(ws, [bad], reviewer="ben")
+
+
+def test_v2c_export_format_cvat_writes_its_folder_whole_and_replaces_it_only_when_told(cvat_files, capsys):
+    from v2c_data.cli import main
+
+    ws, folder, written = cvat_files
+    main(["export", str(ws.root), "--format", "cvat"])
+    assert f"{written['files']} CVAT for video 1.1 files" in capsys.readouterr().out
+    out = ws.exports_dir / "cvat"
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in folder.glob("*.xml"))
+    with pytest.raises(SystemExit) as exit_:
+        main(["export", str(ws.root), "--format", "cvat"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 1 and "exists: pass --force" in err and err.count("\n") == 1
+    main(["export", str(ws.root), "--format", "cvat", "--force"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in folder.glob("*.xml"))
+    assert [p.name for p in ws.exports_dir.iterdir()] == ["cvat"]  # no temp folder left behind

@@ -167,6 +167,16 @@ def test_label_studio_takes_the_config_tasks_and_predictions(annotated, label_st
     assert all(s["frame"] >= 1 and 0 <= s["x"] <= 100 for r in boxes for s in r["value"]["sequence"])
 
 
+def test_v2c_export_format_label_studio_writes_the_same_tasks(annotated, capsys):
+    from v2c_data.cli import main
+
+    ws = annotated["ws"]
+    main(["export", str(ws.root), "--format", "label-studio", "--name", "ls"])
+    assert f"{len(annotated['tasks'])} tasks" in capsys.readouterr().out
+    assert json.loads((ws.exports_dir / "ls" / TASKS_NAME).read_text()) == annotated["tasks"]
+    assert (ws.exports_dir / "ls" / CONFIG_NAME).read_text() == label_config()
+
+
 def test_the_journal_holds_exactly_what_was_annotated(annotated):
     ws, clips, made = annotated["ws"], annotated["clips"], annotated["made"]
     user = annotated["user"]

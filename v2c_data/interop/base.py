@@ -166,7 +166,8 @@ def newest_run(ws: Workspace):
     return latest_learned_run(ws) or latest_run(ws)
 
 
-def load_clip_records(workspace: str | os.PathLike | Workspace, clip_ids: Iterable[str] | None = None) -> list[ClipRecord]:
+def load_clip_records(workspace: str | os.PathLike | Workspace,
+                      clip_ids: Iterable[str] | None = None) -> list[ClipRecord]:  # fmt: skip
     """Every clip of the workspace that a reviewer could decide (not ``excluded``) and that has a video file,
     sorted by clip id, with its proposal from the newest run (:func:`newest_run`), that run's boxes and its
     effective decision. ``clip_ids`` limits them to those."""

@@ -41,7 +41,14 @@ import xml.etree.ElementTree as ET  # writing only; files are read with defusedx
 from pathlib import Path
 
 from v2c_data.commands import PREPOSITIONS
-from v2c_data.interop.base import ClipRecord, ImportedDecision, ImportReport, InteropError, load_clip_records, store_decisions
+from v2c_data.interop.base import (
+    ClipRecord,
+    ImportedDecision,
+    ImportReport,
+    InteropError,
+    load_clip_records,
+    store_decisions,
+)
 from v2c_data.schema import PRIMITIVES
 from v2c_data.workspace import Workspace, write_bytes_atomic
 
@@ -227,8 +234,8 @@ def xml_to_decision(root, clip_ids: dict[str, str], reviewer: str | None, where:
               "preposition": target.get("preposition") or None, "target": target.get("name") or None,
               "note": obj.get("note") or None}  # fmt: skip
     digest = hashlib.sha256(repr(sorted({**fields, "reviewer": who}.items())).encode()).hexdigest()[:16]
-    return ImportedDecision(where=where, clip_id=clip_id, reviewer=who, decision_id=f"{DECISION_PREFIX}{clip_id}:{digest}",
-                            **fields)  # fmt: skip
+    return ImportedDecision(where=where, clip_id=clip_id, reviewer=who,
+                            decision_id=f"{DECISION_PREFIX}{clip_id}:{digest}", **fields)  # fmt: skip
 
 
 def _xml_files(paths: list[Path]) -> list[Path]:

@@ -69,12 +69,12 @@ MEDIA_URL = "/data/local-files/?d="
 ``LABEL_STUDIO_LOCAL_FILES_DOCUMENT_ROOT=WS``, and add a Local Files storage of ``WS``)."""
 
 # Names of the interface's controls: the one place they are spelled (writer, reader and the docs' table).
-VIDEO, BOX, ACTION, OBJECT, PREPOSITION, TARGET, VERDICT, NOTE = (
-    "video", "box", "action", "object", "preposition", "target", "verdict", "note")  # fmt: skip
+VIDEO, BOX, BOX_LABEL, ACTION, OBJECT, PREPOSITION, TARGET, VERDICT, NOTE = (
+    "video", "box", "box_label", "action", "object", "preposition", "target", "verdict", "note")  # fmt: skip
 VERDICTS = {"reject": "rejected", "flag": "flagged"}
 """``verdict`` choices -> journal status (no verdict: the fields are the decision)."""
 _COLOURS = {"object": "#1f77b4", "target": "#ff7f0e", "hand": "#2ca02c"}
-_CONTROLS = {BOX: "videorectangle", ACTION: "choices", OBJECT: "textarea", PREPOSITION: "choices",
+_CONTROLS = {BOX: "videorectangle", BOX_LABEL: "labels", ACTION: "choices", OBJECT: "textarea", PREPOSITION: "choices",
              TARGET: "textarea", VERDICT: "choices", NOTE: "textarea"}  # fmt: skip
 DECISION_PREFIX = "label-studio:"
 
@@ -92,7 +92,7 @@ def label_config() -> str:
     return f"""<View>
   <Header value="$clip_id"/>
   <Video name="{VIDEO}" value="$video" framerate="$fps"/>
-  <Labels name="box_label" toName="{VIDEO}" allowEmpty="true">
+  <Labels name="{BOX_LABEL}" toName="{VIDEO}" allowEmpty="true">
 {labels}
   </Labels>
   <VideoRectangle name="{BOX}" toName="{VIDEO}"/>
@@ -203,7 +203,7 @@ def _values(result: list, where: str) -> dict[str, str]:
             known = ", ".join(_CONTROLS)
             raise InteropError(f"{where}: result[{i}].from_name {name!r} is not a control of v2c's labelling "
                                f"config ({known}): an export of another project?")  # fmt: skip
-        if name == BOX:
+        if name in (BOX, BOX_LABEL):  # boxes: the journal keeps commands
             continue
         value = region.get("value") or {}
         items = value.get("choices" if _CONTROLS[name] == "choices" else "text")
@@ -240,8 +240,9 @@ def task_to_decisions(task: dict, where: str | None = None, reviewers: dict[str,
             raise InteropError(f"{where}: an annotation without an id (field annotations[].id)")
         here = f"{where} annotation {annotation['id']}"
         decision_id = f"{DECISION_PREFIX}{annotation['id']}@{annotation.get('updated_at') or ''}"
-        common = {"where": here, "clip_id": clip_id, "reviewer": _reviewer(annotation, reviewers or {}), "decision_id": decision_id,
-                  "proposed": proposed, "base_revision": base if isinstance(base, int) else None}  # fmt: skip
+        common = {"where": here, "clip_id": clip_id, "reviewer": _reviewer(annotation, reviewers or {}),
+                  "decision_id": decision_id, "proposed": proposed,
+                  "base_revision": base if isinstance(base, int) else None}  # fmt: skip
         if annotation.get("was_cancelled"):
             out.append(ImportedDecision(status="skipped", **common))
             continue
@@ -280,7 +281,8 @@ def read_label_studio(path: str | os.PathLike, reviewers: dict[str, str] | None 
 
 
 def import_label_studio(workspace: str | os.PathLike | Workspace, path: str | os.PathLike, *,
-                        reviewers: dict[str, str] | None = None, confirm_new: bool = False) -> ImportReport:  # fmt: skip
+                        reviewers: dict[str, str] | None = None,
+                        confirm_new: bool = False) -> ImportReport:  # fmt: skip
     """Store the decisions of a Label Studio JSON export in the workspace's journal: all, or none when any is
     refused (each refused one listed with its reason)."""
     decisions = read_label_studio(path, reviewers)
