@@ -181,6 +181,7 @@ def export_group() -> None:
 
     \b
     v2c export WORKSPACE --name NAME [--force]   write exports/NAME/ (v2c export write --help)
+    v2c export WORKSPACE --format label-studio   tasks for Label Studio (or cvat, fiftyone; docs/guides/interop.md)
     v2c export diff A B [--workspace WS]         what changed from export A to export B
     """
 
