@@ -166,6 +166,19 @@ def newest_run(ws: Workspace):
     return latest_learned_run(ws) or latest_run(ws)
 
 
+def _video_header(video: Path) -> tuple[int, int, float, int] | None:
+    """(width, height, fps, frames) as the container declares them, without decoding (a probe decodes every frame,
+    seconds a clip); None when FFmpeg cannot open the file."""
+    from v2c_data.video import VideoError, VideoReader
+
+    try:
+        with VideoReader(video, threads=False) as reader:
+            return reader.stream.codec_context.width, reader.stream.codec_context.height, reader.fps, \
+                reader.declared_frames  # fmt: skip
+    except VideoError:
+        return None
+
+
 def load_clip_records(workspace: str | os.PathLike | Workspace,
                       clip_ids: Iterable[str] | None = None) -> list[ClipRecord]:  # fmt: skip
     """Every clip of the workspace that a reviewer could decide (not ``excluded``) and that has a video file,
@@ -194,11 +207,11 @@ def load_clip_records(workspace: str | os.PathLike | Workspace,
         num_frames = (prediction or {}).get("num_frames") or clip.get("num_frames")
         fps = clip.get("fps")
         if not (width and height and fps and num_frames):
-            from v2c_data.video import probe
-
-            probed = probe(video)
-            width, height = width or probed.width, height or probed.height
-            fps, num_frames = fps or probed.fps, num_frames or probed.num_frames
+            header = _video_header(video)
+            if header is None:  # a video FFmpeg cannot open: nothing to show in another tool either
+                continue
+            width, height = width or header[0], height or header[1]
+            fps, num_frames = fps or header[2], num_frames or header[3]
         decision = decisions.get(clip["clip_id"])
         records.append(ClipRecord(
             clip_id=clip["clip_id"], split=clip["split"], video=video, width=width, height=height,
