@@ -38,6 +38,8 @@ from v2c_data.workspace import Workspace
 
 ROLES: tuple[str, ...] = ("object", "target", "hand")
 """The box labels every format uses: the selected object (P1), the target (P2) and each hand track."""
+COLOURS: dict[str, str] = {"object": "#1f77b4", "target": "#ff7f0e", "hand": "#2ca02c"}
+"""The colour of each role's boxes in the tools' label specs."""
 
 
 class InteropError(V2CError, ValueError):

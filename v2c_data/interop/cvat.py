@@ -42,6 +42,7 @@ from pathlib import Path
 
 from v2c_data.commands import PREPOSITIONS
 from v2c_data.interop.base import (
+    COLOURS,
     ClipRecord,
     ImportedDecision,
     ImportReport,
@@ -62,7 +63,6 @@ LABELS: dict[str, list[tuple[str, str, tuple[str, ...]]]] = {
     "hand": [],
 }  # fmt: skip
 """The labels' spec: label -> (attribute, CVAT input type, values); declared once, written into every file."""
-_COLOURS = {"object": "#1f77b4", "target": "#ff7f0e", "hand": "#2ca02c"}
 DECISION_PREFIX = "cvat:"
 
 
@@ -76,7 +76,7 @@ def _labels_element() -> ET.Element:
     for name, attributes in LABELS.items():
         label = ET.SubElement(labels, "label")
         ET.SubElement(label, "name").text = name
-        ET.SubElement(label, "color").text = _COLOURS[name]
+        ET.SubElement(label, "color").text = COLOURS[name]
         ET.SubElement(label, "type").text = "rectangle"
         attrs = ET.SubElement(label, "attributes")
         for attr_name, input_type, values in attributes:

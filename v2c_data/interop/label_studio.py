@@ -50,6 +50,7 @@ from xml.sax.saxutils import quoteattr
 
 from v2c_data.commands import PREPOSITIONS
 from v2c_data.interop.base import (
+    COLOURS,
     ROLES,
     ClipRecord,
     ImportedDecision,
@@ -73,7 +74,6 @@ VIDEO, BOX, BOX_LABEL, ACTION, OBJECT, PREPOSITION, TARGET, VERDICT, NOTE = (
     "video", "box", "box_label", "action", "object", "preposition", "target", "verdict", "note")  # fmt: skip
 VERDICTS = {"reject": "rejected", "flag": "flagged"}
 """``verdict`` choices -> journal status (no verdict: the fields are the decision)."""
-_COLOURS = {"object": "#1f77b4", "target": "#ff7f0e", "hand": "#2ca02c"}
 _CONTROLS = {BOX: "videorectangle", BOX_LABEL: "labels", ACTION: "choices", OBJECT: "textarea", PREPOSITION: "choices",
              TARGET: "textarea", VERDICT: "choices", NOTE: "textarea"}  # fmt: skip
 DECISION_PREFIX = "label-studio:"
@@ -85,7 +85,7 @@ def label_config() -> str:
     >>> "<Choice value=\\"pour\\"/>" in label_config(), label_config().count("<Label ")
     (True, 3)
     """
-    labels = "\n".join(f'    <Label value="{role}" background="{_COLOURS[role]}"/>' for role in ROLES)
+    labels = "\n".join(f'    <Label value="{role}" background="{COLOURS[role]}"/>' for role in ROLES)
     actions = "\n".join(f'    <Choice value="{a}"/>' for a in PRIMITIVES)
     prepositions = "\n".join(f"    <Choice value={quoteattr(p)}/>" for p in PREPOSITIONS)
     verdicts = "\n".join(f'    <Choice value="{v}"/>' for v in VERDICTS)
