@@ -33,7 +33,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from v2c_data.errors import V2CError
-from v2c_data.review.store import GROUND_TRUTH_STATUSES, NOT_GIVEN, ReviewError, ReviewStore, normalize_fields
+from v2c_data.review.store import (
+    GROUND_TRUTH_STATUSES,
+    MAX_DECISION_ID_CHARS,
+    MAX_NOTE_CHARS,
+    MAX_REVIEWER_CHARS,
+    NOT_GIVEN,
+    ReviewError,
+    ReviewStore,
+    normalize_fields,
+)
 from v2c_data.workspace import Workspace
 
 ROLES: tuple[str, ...] = ("object", "target", "hand")
@@ -229,8 +238,14 @@ def _refusal(store: ReviewStore, clip_ids: frozenset[str], d: ImportedDecision, 
     """Why the journal would refuse ``d`` (its own rules: :func:`normalize_fields`, the clip, the names), or None."""
     if d.clip_id not in clip_ids:
         return f"clip {d.clip_id!r} is not in this workspace"
-    if not d.reviewer or not d.reviewer.strip() or len(d.reviewer) > 100 or not d.reviewer.isprintable():
-        return f"reviewer {d.reviewer!r} must be 1-100 printable characters"
+    if not d.reviewer or not d.reviewer.strip() or len(d.reviewer) > MAX_REVIEWER_CHARS or not d.reviewer.isprintable():
+        return f"reviewer {d.reviewer!r} must be 1-{MAX_REVIEWER_CHARS} printable characters"
+    if d.decision_id is not None and (len(d.decision_id) > MAX_DECISION_ID_CHARS or not d.decision_id.isprintable()):
+        return f"decision id {d.decision_id[:40]!r} must be 1-{MAX_DECISION_ID_CHARS} printable characters"
+    if d.base_revision is not None and d.base_revision <= 0:
+        return f"base revision {d.base_revision} is not a journal revision"
+    if d.note is not None and len(d.note.strip()) > MAX_NOTE_CHARS:
+        return f"clip {d.clip_id}: note is {len(d.note.strip())} characters long, at most {MAX_NOTE_CHARS} allowed"
     try:
         parts = normalize_fields(d.clip_id, d.status, d.action, d.object, d.preposition, d.target)
     except ReviewError as err:
@@ -261,7 +276,8 @@ def store_decisions(workspace: str | os.PathLike | Workspace, decisions: list[Im
     ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
     with ReviewStore.open(ws) as store:
         clip_ids = frozenset(ws.load_clips().column("clip_id").to_pylist()) if ws.clips_path.exists() else frozenset()
-        fresh = [d for d in decisions if d.decision_id is None or store.by_decision_id(d.decision_id) is None]
+        unique = list({d.decision_id or id(d): d for d in decisions}.values())  # a file given twice: once
+        fresh = [d for d in unique if d.decision_id is None or store.by_decision_id(d.decision_id) is None]
         refused = [(d, why) for d in fresh if (why := _refusal(store, clip_ids, d, confirm_new)) is not None]
         if refused:
             lines = "\n".join(f"  {d.where}: {why}" for d, why in refused)
