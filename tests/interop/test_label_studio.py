@@ -137,9 +137,10 @@ def annotated(label_studio, predicted_workspace, tmp_path_factory):
     by_clip = {t["data"]["clip_id"]: t for t in tasks}
     user = label_studio.call("GET", "/api/current-user/whoami")
     accepted, corrected, skipped, rejected = predicted[:4]
-    shown = by_clip[accepted]["predictions"][0]["result"]  # the proposal, submitted as it is
+    shown = by_clip[accepted]["predictions"][0]["result"]  # the proposal, boxes and fields, submitted as it is
+    assert {r["type"] for r in shown} >= {"videorectangle", "choices", "textarea"}
     made = {
-        accepted: label_studio.annotate(stored[accepted]["id"], [r for r in shown if r["type"] != "videorectangle"]),
+        accepted: label_studio.annotate(stored[accepted]["id"], shown),
         corrected: label_studio.annotate(stored[corrected]["id"], _fields("put", "a red apple", "the bowl", "into")),
         skipped: label_studio.annotate(stored[skipped]["id"], [], was_cancelled=True),
         rejected: label_studio.annotate(stored[rejected]["id"], [
