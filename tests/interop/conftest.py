@@ -3,6 +3,7 @@ outside tools, each in its own virtualenv under .cache/ (``make label-studio``, 
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -16,16 +17,37 @@ CACHE = ROOT / ".cache"
 NUM_PREDICTED = 5
 
 
-@pytest.fixture(scope="module")
-def predicted_workspace(sample_workspace_readonly, tmp_path_factory) -> Workspace:
-    """A private copy of the sample workspace whose first labelled clips went through `v2c predict` (motion
-    detector, tracks, selection; no namer, so the proposals' names come from the labels)."""
-    root = tmp_path_factory.mktemp("interop") / "ws"
-    shutil.copytree(sample_workspace_readonly.root, root)
-    ws = Workspace.open(root)
+@pytest.fixture(scope="session")
+def predicted_readonly(sample_workspace_readonly, tmp_path_factory) -> Path:
+    """The sample workspace whose first labelled clips went through `v2c predict` (motion detector, tracks,
+    selection; no namer, so the proposals' names come from the labels), made once per test session (the first
+    pytest-xdist worker to need it makes it, under a lock). Do not modify it: use ``predicted_workspace``."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()  # every pytest-xdist worker's base temp is inside the session's
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "interop-predicted"
+    done = folder.with_name("interop-predicted.done")
+    with FileLock(folder.with_name("interop-predicted.lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            shutil.copytree(sample_workspace_readonly.root, folder)
+            predict(folder, PredictSettings(jobs=1), clip_ids=_first_labelled(Workspace.open(folder)), progress=False)
+            done.touch()
+    return folder
+
+
+def _first_labelled(ws: Workspace) -> list[str]:
     clips = sorted(c["clip_id"] for c in ws.load_clips().to_pylist() if c["command"] and c["video_path"])
-    predict(ws.root, PredictSettings(jobs=1), clip_ids=clips[:NUM_PREDICTED], progress=False)
-    ws.predicted = clips[:NUM_PREDICTED]
+    return clips[:NUM_PREDICTED]
+
+
+@pytest.fixture(scope="module")
+def predicted_workspace(predicted_readonly, tmp_path_factory) -> Workspace:
+    """A private copy of ``predicted_readonly`` for one test module; ``.predicted`` lists the predicted clips."""
+    root = tmp_path_factory.mktemp("interop") / "ws"
+    shutil.copytree(predicted_readonly, root)
+    ws = Workspace.open(root)
+    ws.predicted = _first_labelled(ws)
     return ws
 
 
