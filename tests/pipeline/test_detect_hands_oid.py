@@ -19,7 +19,14 @@ from v2c_data.models.weights import has_weights
 from v2c_data.pipeline import detect_hands
 from v2c_data.pipeline.boxes import iou
 from v2c_data.pipeline.detect import AutoDetector, DetectorError, load_detector
-from v2c_data.pipeline.detect_hands_oid import HandsOidDetector, choose_path, parse_spec, spread
+from v2c_data.pipeline.detect_hands_oid import (
+    HandsOidDetector,
+    choose_path,
+    choose_target,
+    parse_spec,
+    spread,
+    stays_placeable,
+)
 from v2c_data.testing import boxes_in_two_orders
 
 LABELS = json.loads((Path(__file__).resolve().parents[1] / "data" / "opencv_doc_boxes.json").read_text())["clips"]
@@ -100,6 +107,33 @@ def test_path_keeps_the_object_through_frames_without_a_hand_and_under_camera_mo
     path = choose_path(sample, proposals, {}, (240, 320), {6: pan})
     assert path[0][0].tolist() == obj
     assert path[6][0].tolist() == [130.0, 100, 170, 140]
+
+
+def test_target_is_the_box_beside_the_object_carried_with_the_camera():
+    """Issue 30: the target (P2) is a proposal beside the held object's path, not the object itself nor a far box,
+    and it moves only as the camera does (a 30 px pan between the sampled frames)."""
+    sample = np.array([0, 6])
+    obj, beside, far = [100.0, 100, 140, 140], [140.0, 90, 200, 150], [0.0, 0, 20, 20]
+    proposals = {0: _proposals(obj, beside, far), 6: _proposals([130.0, 100, 170, 140], [170.0, 90, 230, 150], far)}
+    path = {0: (np.array(obj), "Box", True), 6: (np.array([130.0, 100, 170, 140]), "Box", True)}
+    pan = np.array([[1.0, 0, 30], [0, 1, 0], [0, 0, 1]])
+    target = choose_target(sample, proposals, {}, path, {6: pan})
+    boxes = {f: b.tolist() for f, (b, _, _) in target.items()}
+    assert boxes[0] == beside and boxes[6] == pytest.approx([170.0, 90, 230, 150])  # carried with the pan
+    assert choose_target(sample, proposals, {}, {}, {6: pan}) == {}
+
+
+def test_a_target_moving_like_the_object_is_not_offered():
+    """The target must stay placeable: a track that moves and rises as much as the object would become P1."""
+    def rows(dx, dy, y0=0.0):
+        return [(f, np.array([dx * f, y0 + dy * f, dx * f + 10, y0 + dy * f + 10]), True) for f in range(6)]
+
+    assert stays_placeable(rows(0, 0, 50), rows(8, 4))
+    assert not stays_placeable(rows(8, 4, 50), rows(8, 4))
+    assert not stays_placeable(rows(1, 1), rows(0, 0))
+    assert parse_spec("target=0").target is False and parse_spec("").target is True
+    with pytest.raises(DetectorError, match="target=2"):
+        parse_spec("target=2")
 
 
 # ---- real footage ----------------------------------------------------------------------------------

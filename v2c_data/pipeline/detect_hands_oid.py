@@ -69,6 +69,10 @@ MOVING_GREY = 30  # grey change (0-255) of a pixel, camera motion undone, that c
 WEIGHTS = {"touch": 1.0, "near": 0.5, "outside": 1.0, "score": 1.0, "moving": 0.5, "hand": 0.8, "arm": 0.5,
            "background": 2.0}
 """How the proposal score weighs its terms (see :func:`proposal_scores`)."""
+TARGET_WEIGHTS = {"score": 1.0, "near": 0.5, "holds": 0.5, "moving": 1.0, "same": 2.0, "hand": 0.8, "arm": 0.5}
+"""How the target's score weighs its terms (see :func:`target_scores`)."""
+SAME_IOU = 0.5  # a proposal overlapping the held object's box this much is the object, not the target
+TARGET_SUPPORT = 1.0  # weight of the other frames' agreement with a target box
 
 
 @dataclass
@@ -88,6 +92,7 @@ class HandsOidDetector:
     min_conf: float = 0.3
     min_score: float = 0.03
     pad: float = 0.2
+    target: bool = True
     name: str = "hands+oid"
     needs_frames: bool = True
     _ssd: object = field(default=None, repr=False, compare=False)
@@ -103,7 +108,7 @@ class HandsOidDetector:
     def settings(self) -> dict:
         from v2c_data.models.weights import WEIGHTS as FILES
 
-        return {"name": self.name, "stride": self.stride, "min_score": self.min_score,
+        return {"name": self.name, "stride": self.stride, "min_score": self.min_score, "target": self.target,
                 "hands": self._hands.settings(), "oid_ssd_sha256": FILES["oid-ssd"].sha256}  # fmt: skip
 
     def ssd(self):
@@ -131,7 +136,9 @@ class HandsOidDetector:
         proposals = {int(f): ssd.propose(frames[int(f)]) for f in sample}
         shape = frames.shape[1:3]
         motion = camera_motion(frames, sample, by_frame)
-        path = choose_path(sample, proposals, by_frame, shape, motion, moving_share(frames, sample, motion, proposals))
+        moving = moving_share(frames, sample, motion, proposals)
+        path = choose_path(sample, proposals, by_frame, shape, motion, moving)
+        target = choose_target(sample, proposals, by_frame, path, motion, moving) if self.target else {}
         hold = self.stride - 1
         parts = []
         for track_id, chain in enumerate(link_hands(hands)):
@@ -142,11 +149,17 @@ class HandsOidDetector:
         for chain in arm_hands(proposals, by_frame, shape):
             at = sorted(chain)
             parts.append(_rows_to_tracks(spread(at, [chain[f] for f in at], requested, hold), "hand", len(parts)))
-        if path:
-            at = sorted(path)
-            rows = spread(at, [path[f][0] for f in at], requested, hold)
-            rows = [(f, box, measured and path[f][2]) for f, box, measured in rows]  # a carried box: not measured
-            labels = {f: path[f][1] for f in at if path[f][2]}
+        object_rows: list = []
+        for track in (path, target):  # the held object, then the target where it stays placeable
+            if not track:
+                continue
+            at = sorted(track)
+            rows = spread(at, [track[f][0] for f in at], requested, hold)
+            rows = [(f, box, measured and track[f][2]) for f, box, measured in rows]  # a carried box: not measured
+            if track is target and not stays_placeable(rows, object_rows):
+                break
+            object_rows = rows
+            labels = {f: track[f][1] for f in at if track[f][2]}
             parts.append(_rows_to_tracks(rows, "object", len(parts),
                                          label=lambda f, m, lb=labels: lb.get(f) if m else None))  # fmt: skip
         return Tracks.merge(parts) if parts else Tracks.empty()
@@ -277,20 +290,24 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
 
 
 def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
-                motion: dict[int, np.ndarray] | None = None,
-                moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
+                motion: dict[int, np.ndarray] | None = None, moving: dict[int, np.ndarray] | None = None,
+                scores=None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
     """The held object over the sampled frames: frame -> (box, class name, measured), by dynamic programming
     over each frame's best :data:`CANDIDATES` proposals, the previous frame's best :data:`CARRIED` boxes moved
     with the camera (not measured) and "none" (see the module docstring). ``motion[f]`` maps the previous sampled
     frame's pixels onto frame ``f``'s (the camera's motion; identity when absent); ``moving[f]`` is
-    :func:`moving_share`. Empty when no frame has a proposal."""
+    :func:`moving_share`. ``scores(f)``, when given, replaces :func:`proposal_scores` as frame ``f``'s
+    proposal scores (the target's path, :func:`target_scores`). Empty when no frame has a proposal."""
     frames = [int(f) for f in sample]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: boxes, unary, labels
     fresh: list[int] = []  # per frame: how many of its states are its own proposals (the rest are carried)
     for f in frames:
         p = proposals[f]
-        unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
-                                None if moving is None else moving.get(f))
+        if scores is not None:
+            unary = scores(f)
+        else:
+            unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
+                                    None if moving is None else moving.get(f))  # fmt: skip
         order = np.argsort(-unary, kind="stable")[:CANDIDATES]
         boxes, unary, labels = p.xyxy[order], unary[order], p.label[order]
         fresh.append(len(boxes))
@@ -328,6 +345,132 @@ def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandS
         if k:
             j = int(back[k - 1][j])
     return path
+
+
+def target_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray, hands: list[HandSample],
+                  object_box: np.ndarray | None, moving: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """How likely each proposal (n, 4) is the target (P2: the stationary object the held one is moved to or
+    next to), given the held object's box in the frame (``object_box``; None: not known there)::
+
+        score * confidence + near * exp(-gap to the object / the object's size) + holds * (share of the
+        object inside the box) - moving * (share of the box that moves) - same * (the box is the object)
+        - hand * (the box is a hand) - arm * (the box is a Person box)
+
+    with :data:`TARGET_WEIGHTS`. Unlike the object's score, a box filling the frame is not penalised: a target
+    may be the surface the object is put on.
+
+    >>> obj = np.array([100.0, 100, 140, 140])
+    >>> boxes = np.array([[100.0, 100, 140, 140], [140.0, 90, 200, 150], [0.0, 0, 20, 20]])
+    >>> s = target_scores(boxes, np.full(3, 0.1), np.zeros((0, 4)), [], obj)
+    >>> int(np.argmax(s))
+    1
+    """
+    w = TARGET_WEIGHTS
+    out = w["score"] * np.asarray(score, np.float64)
+    if not len(xyxy):
+        return out
+    if moving is not None:
+        out -= w["moving"] * np.asarray(moving, np.float64)
+    if len(person_xyxy):
+        out -= w["arm"] * (box_math.iou(xyxy, person_xyxy).max(1) > ARM_IOU)
+    areas = box_math.area(xyxy)
+    for hand in hands:
+        covered = box_math.intersection_over_smaller(xyxy, hand.box[None])[:, 0]
+        hand_area = box_math.area(hand.box)[0]
+        out -= w["hand"] * ((covered > HAND_FILL) & (areas < 1.5 * hand_area))
+    if object_box is None:
+        return out
+    ob = np.asarray(object_box, np.float64)[None]
+    inside = box_math.intersection_over_smaller(xyxy, ob)[:, 0]
+    part = (areas <= box_math.area(ob)[0]) & (inside > HAND_FILL)  # a part of the object's box
+    out -= w["same"] * ((box_math.iou(xyxy, ob)[:, 0] > SAME_IOU) | part)
+    size = max(float(ob[0, 2] - ob[0, 0]), float(ob[0, 3] - ob[0, 1]), 1.0)
+    dx = np.maximum(np.maximum(xyxy[:, 0] - ob[0, 2], ob[0, 0] - xyxy[:, 2]), 0)
+    dy = np.maximum(np.maximum(xyxy[:, 1] - ob[0, 3], ob[0, 1] - xyxy[:, 3]), 0)
+    out += w["near"] * np.exp(-np.hypot(dx, dy) / size)
+    inter = box_math.intersection_over_smaller(xyxy, ob)[:, 0] * np.minimum(areas, box_math.area(ob)[0])
+    out += w["holds"] * inter / max(float(box_math.area(ob)[0]), 1.0)
+    return out
+
+
+def choose_target(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], path: dict,
+                  motion: dict[int, np.ndarray] | None = None,
+                  moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
+    """The target (P2) over the sampled frames, as :func:`choose_path`'s result: one stationary box, the
+    proposal with the best :func:`target_scores` (against the held object's ``path`` box of its frame, the
+    nearest one where a frame has none) plus its support (how well the other frames' proposals overlap it once
+    the camera's motion is undone), carried to every sampled frame with the camera's motion (measured in its own
+    frame only). So the target moves only as the camera does, and the paper's roles keep it placeable (P2).
+    Empty without an object path or a proposal with a positive value."""
+    if not path:
+        return {}
+    at = sorted(path)
+    frames = [int(f) for f in sample]
+    carried = _carry_all(frames, motion or {})
+    best = None  # (value, frame, row)
+    for k, f in enumerate(frames):
+        p = proposals[f]
+        if not len(p.xyxy):
+            continue
+        unary = target_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), path[_nearest(at, f)][0],
+                              None if moving is None else moving.get(f))  # fmt: skip
+        support = np.zeros(len(p.xyxy))
+        for j, g in enumerate(frames):
+            if j != k and len(proposals[g].xyxy):
+                moved = _warp(p.xyxy, carried(k, j))
+                support += box_math.iou(moved, proposals[g].xyxy).max(1)
+        value = unary + TARGET_SUPPORT * support / max(len(frames) - 1, 1)
+        row = int(np.argmax(value))
+        if best is None or value[row] > best[0]:
+            best = (float(value[row]), k, row)
+    if best is None or best[0] <= 0:
+        return {}
+    _, k, row = best
+    anchor = proposals[frames[k]]
+    label = str(anchor.label[row])
+    return {g: (anchor.xyxy[row] if j == k else _warp(anchor.xyxy[row][None], carried(k, j))[0], label, j == k)
+            for j, g in enumerate(frames)}  # fmt: skip
+
+
+def stays_placeable(target_rows: list, object_rows: list, rel: float = 0.5) -> bool:
+    """Whether a target track of ``(frame, box, measured)`` rows leaves the held object's selection as it is:
+    its path length D and vertical variance V of the centre (the selection's, :mod:`.select`) both below the
+    object track's and one of them at most ``rel`` of it (the selection's relative thresholds), so that the
+    paper's roles keep it placeable (P2) and the object the one that moves most.
+
+    >>> box = lambda x, y: np.array([x, y, x + 10.0, y + 10.0])
+    >>> obj = [(f, box(10 * f, 5 * f), True) for f in range(5)]
+    >>> stays_placeable([(f, box(100, 100), True) for f in range(5)], obj)
+    True
+    >>> stays_placeable([(f, box(10 * f, 100 + 5 * f), True) for f in range(5)], obj)
+    False
+    """
+
+    def stats(rows: list) -> tuple[float, float]:
+        centres = np.array([[(b[0] + b[2]) / 2, (b[1] + b[3]) / 2] for _, b, _ in sorted(rows, key=lambda r: r[0])])
+        if len(centres) < 2:
+            return 0.0, 0.0
+        return float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum()), float(centres[:, 1].var())
+
+    (d_t, v_t), (d_o, v_o) = stats(target_rows), stats(object_rows)
+    return d_t < d_o and v_t < v_o and (d_t <= rel * d_o or v_t <= rel * v_o)
+
+
+def _carry_all(frames: list[int], motion: dict[int, np.ndarray]):
+    """``carried(k, j)``: the homography from sampled frame ``frames[k]``'s pixels to ``frames[j]``'s, chained
+    from ``motion`` (identity where a step is missing)."""
+    steps = [np.eye(3)] + [motion.get(f, np.eye(3)) for f in frames[1:]]
+    to_first = [np.eye(3)]  # frame j -> frame 0
+    for j in range(1, len(frames)):
+        try:
+            to_first.append(to_first[-1] @ np.linalg.inv(steps[j]))
+        except np.linalg.LinAlgError:
+            to_first.append(to_first[-1])
+
+    def carried(k: int, j: int) -> np.ndarray:
+        return np.linalg.inv(to_first[j]) @ to_first[k]
+
+    return carried
 
 
 def _warp(xyxy: np.ndarray, homography: np.ndarray | None) -> np.ndarray:
@@ -393,7 +536,7 @@ def moving_share(frames: np.ndarray, sample: np.ndarray, motion: dict[int, np.nd
     return out
 
 
-SPEC_KEYS = ("stride", "model", "min_conf", "min_score", "pad")
+SPEC_KEYS = ("stride", "model", "min_conf", "min_score", "pad", "target")
 
 
 def parse_spec(arg: str) -> HandsOidDetector:
@@ -410,7 +553,12 @@ def parse_spec(arg: str) -> HandsOidDetector:
             expected = ", ".join(SPEC_KEYS)
             raise DetectorError(f"hands+oid option {option!r}: expected key=value with key one of {expected}")
         try:
-            kwargs[key] = int(value) if key == "stride" else value if key == "model" else float(value)
+            if key == "target":
+                if value not in ("0", "1"):
+                    raise ValueError("expected 0 or 1")
+                kwargs[key] = value == "1"
+            else:
+                kwargs[key] = int(value) if key == "stride" else value if key == "model" else float(value)
         except ValueError as err:
             raise DetectorError(f"hands+oid option {option!r}: {err}") from err
     return HandsOidDetector(**kwargs)
