@@ -8,7 +8,8 @@ the default detector unless ``--detector``), as a user would. Per clip and in to
 - hand recall: annotated hand boxes matched (IoU >= 0.5) by a predicted hand box of the same frame;
 - object rate: annotated frames of the clip's object (its first placeholder) where the selected object's
   track has a box with IoU >= 0.5; the clip's object is *right* when that holds on at least half its frames;
-- the target (second placeholder, where the clip has one) the same way, with the selected target's track;
+- the target (second placeholder, where the clip has one) the same way, with the selected target's track, and
+  its mean IoU over the annotated frames (0 where no target is selected);
 - the run's status and reason per clip (failures counted by reason);
 - cost: ``v2c predict``'s wall time end to end against a plain decode of the same clips (PyAV, every frame),
   and the detector's own time per frame (in this process, on the decoded analysis frames) against that decode.
@@ -101,7 +102,7 @@ def score_clip(row: dict, truth: dict[int, dict]) -> dict:
                 hands.setdefault(frame, []).append(box)
     selected = {key: track_boxes(row, (row[f"{key}_selection"] or {}).get("track_id")) for key in ("object", "target")}
     out = {"hand_frames": 0, "hand_hits": 0, "object_frames": 0, "object_hits": 0, "target_frames": 0,
-           "target_hits": 0}  # fmt: skip
+           "target_hits": 0, "object_iou": 0.0, "target_iou": 0.0}  # fmt: skip
     for frame, entry in truth.items():
         for box in entry["hands"]:
             out["hand_frames"] += 1
@@ -110,7 +111,11 @@ def score_clip(row: dict, truth: dict[int, dict]) -> dict:
             if entry[key] is not None:
                 out[f"{key}_frames"] += 1
                 found = selected[key].get(frame)
-                out[f"{key}_hits"] += found is not None and iou(found, entry[key]) >= MATCH_IOU
+                overlap = iou(found, entry[key]) if found is not None else 0.0
+                out[f"{key}_hits"] += overlap >= MATCH_IOU
+                out[f"{key}_iou"] += overlap
+    for key in ("object", "target"):  # the mean IoU over the annotated frames (0 where nothing is selected)
+        out[f"{key}_iou"] /= max(out[f"{key}_frames"], 1)
     out["right_object"] = out["object_frames"] > 0 and out["object_hits"] >= out["object_frames"] / 2
     out["has_target"] = out["target_frames"] > 0
     out["right_target"] = out["has_target"] and out["target_hits"] >= out["target_frames"] / 2
@@ -200,11 +205,13 @@ def main() -> None:
     detector = run.get("detector") or args.detector
     results = {by_clip[row["clip_id"]]: score_clip(row, truth[by_clip[row["clip_id"]]]) for row in rows}
     print(f"detector {detector}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"{'clip':>7} {'group':8} {'hands':>9} {'object':>9} right {'target':>9} right  status   reason / label")
+    print(f"{'clip':>7} {'group':8} {'hands':>9} {'object':>9} right {'target, IoU':>14} right  status   "
+          "reason / label")
     for video_id in ids:
         r = results[video_id]
         group = "tuned" if video_id in TUNED else "held-out"
-        target = f"{r['target_hits']:>3}/{r['target_frames']:<4}" if r["has_target"] else f"{'-':>9}"
+        target = (f"{r['target_hits']:>3}/{r['target_frames']:<4} {r['target_iou']:.2f}" if r["has_target"]
+                  else f"{'-':>14}")  # fmt: skip
         print(f"{video_id:>7} {group:8} {r['hand_hits']:>3}/{r['hand_frames']:<4} {r['object_hits']:>3}/"
               f"{r['object_frames']:<4} {'yes' if r['right_object'] else 'no':5} {target} "
               f"{('yes' if r['right_target'] else 'no') if r['has_target'] else '-':5}  {r['status']:8} "
@@ -223,6 +230,9 @@ def main() -> None:
                    target=">= 9 of 13" if group == "all" else None, note=f"of {len(chosen)}")
         with_target = [r for r in chosen if r["has_target"]]
         if with_target:
+            hits, frames = sum(r["target_hits"] for r in with_target), sum(r["target_frames"] for r in with_target)
+            report.add(f"{group}: target IoU>=0.5 rate", hits / max(frames, 1), unit="",
+                       note=f"{hits}/{frames} annotated target frames")  # fmt: skip
             report.add(f"{group}: right target", sum(r["right_target"] for r in with_target), unit="clips",
                        note=f"of {len(with_target)} with a target")
         reasons = [r["reason"] or r["status"] for r in chosen if r["status"] == "failed"]
