@@ -23,15 +23,24 @@ where the SSD loses the object (hidden by the hand, small, blurred) the path can
 stays chosen while the hand hides it or leaves it for a moment, and a camera pan does not move it to another
 box.
 
-**Tracking between.** Hand boxes are linked over the sampled frames (same side, near) and object boxes come
-as one track; the frames in between get boxes interpolated linearly, and the ends are held for up to
-``stride - 1`` frames (these boxes and the carried ones score 0.5: not measured). Where MediaPipe finds no hand,
-the SSD's confident, hand-sized ``Person`` box is taken as one (:func:`arm_hands`). The selection
-(:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as from any detector's.
+**The target.** The paper's second role (P2, the stationary object the held one ends near: the box it is
+dropped into, the mirror it is held to) gets a track of its own (:func:`choose_target`): the proposal beside
+the held object's path that best holds it, is not the object, a hand or the arm, does not move and is seen
+again in the other sampled frames, carried to every sampled frame with the camera's motion alone. It is offered
+only while its path length and vertical variance stay below the object's (:func:`stays_placeable`), so that it
+never changes which track the selection takes as the object.
+
+**Tracking between.** Hand boxes are linked over the sampled frames (same side, near), the object's boxes
+come as one track and the target's as another; the frames in between get boxes interpolated linearly, and
+the ends are held for up to ``stride - 1`` frames (these boxes and the carried ones score 0.5: not
+measured). Where MediaPipe finds no hand, the SSD's confident, hand-sized ``Person`` box is taken as one
+(:func:`arm_hands`). The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as
+from any detector's.
 
 Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 6), ``model`` (``lite`` |
-``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2). Needs ``mediapipe`` (see
-:mod:`.detect_hands`), ``ai-edge-litert`` and the SSD's weights (``make weights``).
+``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2), ``target`` (1; 0: no target
+track). Needs ``mediapipe`` (see :mod:`.detect_hands`), ``ai-edge-litert`` and the SSD's weights
+(``make weights``).
 """
 
 from __future__ import annotations
@@ -85,6 +94,8 @@ class HandsOidDetector:
         drops blurred, cut-off hands; lowering it lets hand-like clutter in) and the hand box's padding.
     min_score: the SSD's lowest proposal confidence. Raising it keeps only boxes of classes it knows; lowering
         it offers more clutter to the association.
+    target: propose a target (P2) track beside the held object (see the module docstring); False gives the
+        object and hand tracks only.
     """
 
     stride: int = 6
@@ -290,24 +301,20 @@ def proposal_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray
 
 
 def choose_path(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
-                motion: dict[int, np.ndarray] | None = None, moving: dict[int, np.ndarray] | None = None,
-                scores=None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
+                motion: dict[int, np.ndarray] | None = None,
+                moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
     """The held object over the sampled frames: frame -> (box, class name, measured), by dynamic programming
     over each frame's best :data:`CANDIDATES` proposals, the previous frame's best :data:`CARRIED` boxes moved
     with the camera (not measured) and "none" (see the module docstring). ``motion[f]`` maps the previous sampled
     frame's pixels onto frame ``f``'s (the camera's motion; identity when absent); ``moving[f]`` is
-    :func:`moving_share`. ``scores(f)``, when given, replaces :func:`proposal_scores` as frame ``f``'s
-    proposal scores (the target's path, :func:`target_scores`). Empty when no frame has a proposal."""
+    :func:`moving_share`. Empty when no frame has a proposal."""
     frames = [int(f) for f in sample]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: boxes, unary, labels
     fresh: list[int] = []  # per frame: how many of its states are its own proposals (the rest are carried)
     for f in frames:
         p = proposals[f]
-        if scores is not None:
-            unary = scores(f)
-        else:
-            unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
-                                    None if moving is None else moving.get(f))  # fmt: skip
+        unary = proposal_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), shape,
+                                None if moving is None else moving.get(f))
         order = np.argsort(-unary, kind="stable")[:CANDIDATES]
         boxes, unary, labels = p.xyxy[order], unary[order], p.label[order]
         fresh.append(len(boxes))
@@ -396,7 +403,7 @@ def target_scores(xyxy: np.ndarray, score: np.ndarray, person_xyxy: np.ndarray, 
 def choose_target(sample: np.ndarray, proposals: dict, hands: dict[int, list[HandSample]], path: dict,
                   motion: dict[int, np.ndarray] | None = None,
                   moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
-    """The target (P2) over the sampled frames, as :func:`choose_path`'s result: one stationary box, the
+    """The target (P2) over the sampled frames, frame -> (box, class name, measured): one stationary box, the
     proposal with the best :func:`target_scores` (against the held object's ``path`` box of its frame, the
     nearest one where a frame has none) plus its support (how well the other frames' proposals overlap it once
     the camera's motion is undone), carried to every sampled frame with the camera's motion (measured in its own
