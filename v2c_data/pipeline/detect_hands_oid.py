@@ -82,6 +82,7 @@ TARGET_WEIGHTS = {"score": 1.0, "near": 0.5, "holds": 0.5, "moving": 1.0, "same"
 """How the target's score weighs its terms (see :func:`target_scores`)."""
 SAME_IOU = 0.5  # a proposal overlapping the held object's box this much is the object, not the target
 TARGET_SUPPORT = 1.0  # weight of the other frames' agreement with a target box
+SUPPORT_FRAMES = 8  # sampled frames on either side that are asked for that agreement (linear cost in long clips)
 
 
 @dataclass
@@ -405,9 +406,10 @@ def choose_target(sample: np.ndarray, proposals: dict, hands: dict[int, list[Han
                   moving: dict[int, np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, str, bool]]:  # fmt: skip
     """The target (P2) over the sampled frames, frame -> (box, class name, measured): one stationary box, the
     proposal with the best :func:`target_scores` (against the held object's ``path`` box of its frame, the
-    nearest one where a frame has none) plus its support (how well the other frames' proposals overlap it once
-    the camera's motion is undone), carried to every sampled frame with the camera's motion (measured in its own
-    frame only). So the target moves only as the camera does, and the paper's roles keep it placeable (P2).
+    nearest one where a frame has none) plus its support (how well the proposals of the :data:`SUPPORT_FRAMES`
+    sampled frames on either side overlap it once the camera's motion is undone), carried to every sampled
+    frame with the camera's motion (measured in its own frame only). So the target moves only as the camera
+    does, and the paper's roles keep it placeable (P2).
     Empty without an object path or a proposal with a positive value."""
     if not path:
         return {}
@@ -422,11 +424,12 @@ def choose_target(sample: np.ndarray, proposals: dict, hands: dict[int, list[Han
         unary = target_scores(p.xyxy, p.score, p.person_xyxy, hands.get(f, []), path[_nearest(at, f)][0],
                               None if moving is None else moving.get(f))  # fmt: skip
         support = np.zeros(len(p.xyxy))
-        for j, g in enumerate(frames):
-            if j != k and len(proposals[g].xyxy):
+        others = [j for j in range(max(k - SUPPORT_FRAMES, 0), min(k + SUPPORT_FRAMES + 1, len(frames))) if j != k]
+        for j in others:
+            if len(proposals[frames[j]].xyxy):
                 moved = _warp(p.xyxy, carried(k, j))
-                support += box_math.iou(moved, proposals[g].xyxy).max(1)
-        value = unary + TARGET_SUPPORT * support / max(len(frames) - 1, 1)
+                support += box_math.iou(moved, proposals[frames[j]].xyxy).max(1)
+        value = unary + TARGET_SUPPORT * support / max(len(others), 1)
         row = int(np.argmax(value))
         if best is None or value[row] > best[0]:
             best = (float(value[row]), k, row)
