@@ -79,13 +79,13 @@ def _key(text: str) -> str:
 
 @functools.cache
 def detector_tables() -> dict[str, dict[str, str | None]]:
-    """Per vocabulary (:data:`DETECTOR_TABLES`), class -> name, by the class as spelt in the table and by its key
-    (lower case, no spaces, hyphens, underscores)."""
+    """Per vocabulary (:data:`DETECTOR_TABLES`), class -> name as spelt in the table, and (``VOCABULARY:key``) by
+    its key (lower case, no spaces, hyphens, underscores)."""
     out = {}
     for source, path in DETECTOR_TABLES.items():
         rows = _rows(path)
-        out[source] = {**{_key(r["class"]): r["name"] or None for r in rows},
-                       **{r["class"]: r["name"] or None for r in rows}}  # fmt: skip
+        out[source] = {r["class"]: r["name"] or None for r in rows}
+        out[f"{source}:key"] = {_key(r["class"]): r["name"] or None for r in rows}
     return out
 
 
@@ -95,8 +95,9 @@ def detector_name(label: str | None) -> tuple[str | None, str | None]:
     if not label:
         return None, None
     tables = detector_tables()
-    for key in (label.strip(), _key(label)):  # the exact spelling first: COCO's "book" is not Open Images' "Book"
-        for source, table in tables.items():
+    for suffix, key in (("", label.strip()), (":key", _key(label))):  # the exact spelling first: COCO's "book"
+        for source in DETECTOR_TABLES:  # is not Open Images' "Book"
+            table = tables[source + suffix]
             if key in table:
                 return table[key], source
     return None, None
