@@ -376,8 +376,9 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
                    "hands+zero-shot:MODEL[,...]")
 @click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
-@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the "
-              "newest `v2c learn` namer) or none.")
+@click.option("--namer", help="Instead of --vlm: imagenet (EfficientNet-Lite0, offline; the default where it is "
+              "installed), clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the newest `v2c learn` namer) "
+              "or none.")
 @click.option("--action", type=EXISTING_FILE, help="TSM checkpoint (`v2c train`; scored over the workspace first) "
               "or action predictions Parquet (`v2c test-action`); default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
@@ -410,6 +411,12 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
 
     if vlm and namer:
         raise click.UsageError("give --vlm or --namer, not both")
+    if not vlm and not namer:  # the offline ImageNet namer where its weights are installed
+        from v2c_data.pipeline.vlm import default_namer
+
+        namer, missing = default_namer()
+        if missing:
+            click.echo(f"note: {missing}")
     defaults = PredictSettings()
     settings = PredictSettings(
         namer=vlm or namer, action=str(action) if action else None, keyframes=not no_keyframes,
@@ -431,8 +438,9 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
     hints = []
     if reasons.get("no_namer"):
         hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
-                     "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
-                     "and run `v2c learn` to train a namer on them")  # fmt: skip
+                     "name the crops with --namer imagenet (offline, pip install -e '.[imagenet]'), --vlm MODEL or "
+                     "--namer clip:MODEL, or review some clips (`v2c review`) and run `v2c learn` to train a namer "
+                     "on them")  # fmt: skip
     if reasons.get("too_many_objects") and detector == "motion":
         hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "

@@ -456,8 +456,10 @@ class LearnedNamer:
         return {"kind": "learned", "model": str(self.path), "embedder": self.embedder_spec,
                 "classes": len(self.namer.names)}  # fmt: skip
 
-    def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
+    def propose(self, crops_bgr: list[np.ndarray]) -> list:
+        """A :class:`~v2c_data.pipeline.names.Proposal` per crop: the best name and its calibrated probability."""
         from v2c_data.pipeline.embed import load_embedder
+        from v2c_data.pipeline.names import UNKNOWN, Proposal
 
         if not crops_bgr:
             return []
@@ -465,8 +467,12 @@ class LearnedNamer:
             self._embedder = load_embedder(self.embedder_spec, self.device)
         images = [np.ascontiguousarray(c[..., ::-1]) for c in crops_bgr]
         x = namer_vectors(self._embedder.embed(images), np.stack([colour_histogram(i) for i in images]))
-        names, _ = self.namer.predict(x)
-        return ["" if n in (None, NO_TARGET) else n for n in names]
+        names, scores = self.namer.predict(x, exclude=(NO_TARGET,))
+        return [Proposal(UNKNOWN, None, None, "learned") if n is None else Proposal(n, n, float(s), "learned")
+                for n, s in zip(names, scores, strict=True)]  # fmt: skip
+
+    def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
+        return ["" if p.name is None else p.name for p in self.propose(crops_bgr)]
 
 
 def learned_namer_path(workspace: str | os.PathLike | Workspace, run: str | None = None) -> Path:
@@ -659,14 +665,18 @@ def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, ob
                 "action_topk": [{"action": a, "score": s} for a, s in ranked[:5]], "action_source": "model"}
     for role, name, score in (("object", object_name, object_score), ("target", target_name, target_score)):
         selection = row.get(f"{role}_selection")
-        if selection is not None:
-            scored = name is not None  # NO_TARGET: no name, scored (the confidence that there is no target)
-            if name == NO_TARGET:
-                name = None
-            known = name is not None
-            row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
-                                        "name_set": _name_set(name) if known else None,
-                                        "score": float(score) if scored else None}  # fmt: skip
+        if selection is None:
+            continue
+        if _zero_shot_first(selection, name, score):  # the base run's zero-shot name scores higher: it stays
+            continue
+        scored = name is not None  # NO_TARGET: no name, scored (the confidence that there is no target)
+        if name == NO_TARGET:
+            name = None
+        known = name is not None
+        row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
+                                    "name_set": _name_set(name) if known else None,
+                                    "score": float(score) if scored else None,
+                                    "name_source": "learned" if scored else None}  # fmt: skip
     object_sel, target_sel = row.get("object_selection"), row.get("target_selection")
     composed = _compose(row["action"], (object_sel or {}).get("name"), (target_sel or {}).get("name"),
                         clip.get("primitive"), clip.get("preposition"))  # fmt: skip
@@ -682,6 +692,23 @@ def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, ob
         if row.get("reason") in (None, "no_namer", "unnamed", "no_action"):
             row["reason"] = "no_action" if not row["action"] else ("unnamed" if object_sel else row.get("reason"))
     return row
+
+
+ZERO_SHOT_SOURCES = ("imagenet", "coco", "openimages")
+"""Name sources of the base run that the loop starts from (``v2c predict``'s namers that need no review)."""
+
+
+def _zero_shot_first(selection: dict, learned: str | None, score) -> bool:
+    """Whether the base run's zero-shot name (ImageNet, a detector's class) stays instead of the learned one: where
+    the learned namer has no name for the crop, or scores its own lower than the zero-shot name's calibrated score.
+    So the first proposals are the zero-shot ones, and the learned namer takes over as its names come to score
+    higher (an object nobody has reviewed yet keeps the name that needed no review)."""
+    if selection.get("name_source") not in ZERO_SHOT_SOURCES or not selection.get("name"):
+        return False
+    base = selection.get("score")
+    if learned is None or score is None or np.isnan(score):
+        return True
+    return base is not None and float(base) > float(score)
 
 
 def _name_set(name: str) -> str:

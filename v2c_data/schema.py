@@ -156,10 +156,13 @@ SELECTION = pa.struct(
         ("hand_iou", pa.float64()),  # IoU(o, h) with the hand box in the same frame (0 without a hand)
         ("quality", pa.float64()),  # alpha * B_normalised - beta * IoU, the value argmax'ed
         ("crop_path", pa.string()),  # JPEG relative to WS/media (under ws.clip_media_dir), null without video
-        ("answer", pa.string()),  # the namer's raw answer, null when not named
-        ("name", pa.string()),  # objects.normalize(answer).name
+        ("answer", pa.string()),  # the namer's raw answer ("unknown" under its threshold), null when not named
+        ("name", pa.string()),  # the canonical name (objects.normalize of the answer), null when unknown
         ("name_set", pa.string()),  # standard | novel | other
-        ("score", pa.float64()),  # the namer's calibrated confidence in ``name`` (v2c learn), null when it gives none
+        ("score", pa.float64()),  # the namer's confidence in ``name`` (of its best name when unknown), null if none
+        # where the name came from: imagenet | coco | openimages | learned | vlm | clip (pipeline.names.NAME_SOURCES);
+        # null when not named. Added after version 1's first files: a run written without it reads it as null.
+        ("name_source", pa.string()),
     ]
 )
 """One selected object instance of a clip and what the namer called it."""
@@ -182,7 +185,7 @@ PREDICTIONS = pa.schema(
         ("action", pa.string()),  # top-1 primitive, null when none
         ("action_score", pa.float64()),
         ("action_topk", ACTION_TOPK),
-        ("action_source", pa.string()),  # model | label | none
+        ("action_source", pa.string()),  # model | prior | label_prior | label | none (pipeline.predict)
         ("object", pa.string()),  # canonical name of the object (from object_selection.name)
         ("preposition", pa.string()),  # transfer primitives with a target only
         ("target", pa.string()),  # canonical name of the target (transfer primitives only)

@@ -63,8 +63,18 @@ def test_one_valid_row_per_clip_with_reasons(predicted):
     for r in selected:
         assert (root / "media" / r["object_selection"]["crop_path"]).is_file()
         assert r["object_selection"]["crop_path"].startswith(r["clip_id"].replace(":", "/") + "/crops/")
-    labelled = [r for r in rows if r["action"]]
-    assert labelled and all(r["action_source"] == "label" for r in labelled)
+    primitive = dict(zip(clips["clip_id"].to_pylist(), clips["primitive"].to_pylist(), strict=True))
+    proposed = [r for r in rows if r["action"]]
+    assert proposed  # issue 31: a selected object's path proposes (unlabelled) or scores (labelled) the action
+    for r in proposed:
+        expected = "label" if not r["object_selection"] else "label_prior" if primitive[r["clip_id"]] else "prior"
+        assert r["action_source"] == expected, r
+        if expected != "label":
+            assert len(r["action_topk"]) == len(schema.PRIMITIVES) and 0 < r["action_score"] < 1
+            assert r["action_score"] == next(t["score"] for t in r["action_topk"] if t["action"] == r["action"])
+        if expected == "prior":
+            assert r["action"] == r["action_topk"][0]["action"]
+    assert {r["action_source"] for r in proposed} >= {"label_prior", "prior"}
     assert load_run_settings(root, "motion")["selection"] is True
 
 

@@ -154,8 +154,8 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
 
     Reads a workspace run (``WS/predictions/RUN.parquet``), ``v2c test-action`` output (no command: action
     metrics only) or any Parquet/JSONL/CSV with ``clip_id`` and ``command`` and/or ``action_topk``/``action``.
-    A row whose ``action_source`` is ``label`` (the pipeline copied the clip's label primitive) has ``topk``
-    None: it is not a model's prediction and must not count as one.
+    A row whose ``action_source`` is ``label`` or ``label_prior`` (the pipeline copied the clip's label primitive;
+    the prior only scored it) has ``topk`` None: it is not a model's prediction and must not count as one.
     """
     path = Path(path)
     wanted = ["clip_id", "command", "action", "action_topk", "action_source"]
@@ -183,6 +183,6 @@ def load_predictions(path: str | os.PathLike) -> pd.DataFrame:
     if "topk" in out.columns:
         _check_actions(out["topk"].map(lambda t: t[0] if t else None), out["clip_id"], f"{path}: field 'action'")
         if "action_source" in frame.columns:
-            from_label = (frame["action_source"] == "label").to_numpy()
+            from_label = frame["action_source"].isin(["label", "label_prior"]).to_numpy()  # the label's action
             out["topk"] = [None if label else t for t, label in zip(out["topk"], from_label, strict=True)]
     return out

@@ -34,6 +34,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 
 from v2c_data import schema
@@ -90,12 +91,45 @@ class ClipContext:
     preposition: str | None
 
 
-def _action_of(clip_id: str, context: ClipContext, actions: dict[str, dict] | None) -> dict:
+PRIOR_SOURCE = "prior"
+"""``action_source`` of an action proposed by the trajectory prior (no ``--action``, no label)."""
+LABEL_PRIOR_SOURCE = "label_prior"
+"""``action_source`` of a labelled clip's action scored by the trajectory prior: the action is the label's, its
+``action_score`` the prior's probability of it (a label the object's path contradicts scores low)."""
+
+
+def _prior_row(analysis: ClipAnalysis) -> dict | None:
+    """What :func:`v2c_data.action.head.trajectory_prior` reads of an analysis; None without a selected track."""
+    selection = analysis.selections.get("object")
+    if selection is None or not any(t.get("track_id") == selection.get("track_id") and t.get("frame_index")
+                                    for t in analysis.tracks):  # fmt: skip
+        return None
+    return {"object_selection": selection, "target_selection": analysis.selections.get("target"),
+            "tracks": analysis.tracks, "height": analysis.height, "num_frames": analysis.num_frames}  # fmt: skip
+
+
+def _action_of(analysis: ClipAnalysis, context: ClipContext, actions: dict[str, dict] | None) -> dict:
+    """The action proposal: ``--action``'s (source ``model``); else, where an object was selected, the trajectory
+    prior's (source ``prior``, its distribution as top-k) or, for a labelled clip, the label's action scored by the
+    prior (source ``label_prior``); else the label's (source ``label``, score 1: no evidence) or none."""
     if actions is not None:
-        found = actions.get(clip_id)
+        found = actions.get(analysis.clip_id)
         if found is not None:
             return {**found, "action_source": "model"}
         return {"action": None, "action_score": None, "action_topk": None, "action_source": "none"}
+    row = _prior_row(analysis)
+    if row is not None:
+        from v2c_data.action.head import trajectory_prior
+
+        p = trajectory_prior(row)
+        order = np.argsort(-p, kind="stable")
+        topk = [{"action": schema.PRIMITIVES[k], "score": float(p[k])} for k in order]
+        if context.primitive:
+            score = float(p[schema.PRIMITIVES.index(context.primitive)])
+            return {"action": context.primitive, "action_score": score, "action_topk": topk,
+                    "action_source": LABEL_PRIOR_SOURCE}  # fmt: skip
+        return {"action": topk[0]["action"], "action_score": topk[0]["score"], "action_topk": topk,
+                "action_source": PRIOR_SOURCE}  # fmt: skip
     if context.primitive:
         topk = [{"action": context.primitive, "score": 1.0}]
         return {"action": context.primitive, "action_score": 1.0, "action_topk": topk, "action_source": "label"}
@@ -105,8 +139,9 @@ def _action_of(clip_id: str, context: ClipContext, actions: dict[str, dict] | No
 def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | None, run: str, named: bool) -> dict:
     """The PREDICTIONS row of one analysed (and named) clip."""
     reason, detail = analysis.reason, list(analysis.detail)
-    action = _action_of(analysis.clip_id, context, actions)
+    action = _action_of(analysis, context, actions)
     object_sel, target_sel = analysis.selections.get("object"), analysis.selections.get("target")
+    named = named or bool((object_sel or {}).get("name_source"))  # a detector's class name names it too
     if object_sel is not None and not named and reason is None:
         reason = "no_namer" if analysis.crops else "no_video"
         detail.append("no namer given (--vlm or --namer)" if analysis.crops else "no crop to name")
@@ -114,6 +149,11 @@ def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | No
     if object_sel is not None and named and object_name is None and reason is None:
         reason = "unnamed"
         detail.append(f"the namer's answer {object_sel.get('answer')!r} names no object")
+        if object_sel.get("name_detail"):
+            detail.append(object_sel["name_detail"])
+    for selection in (object_sel, target_sel, *analysis.candidates):
+        if selection is not None:
+            selection.pop("name_detail", None)
     if action["action"] is None and reason is None:
         reason = "no_action"
         detail.append("no action: give --action, or the clip has no label primitive")
@@ -152,17 +192,39 @@ def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | No
     }
 
 
-def name_analyses(analyses: list[ClipAnalysis], namer) -> None:
-    """Fill ``answer``/``name``/``name_set`` of every selection with a crop, in one batched namer call."""
-    if namer is None:
-        return
+NAMER_SOURCES = {"clip": "clip", "learned": "learned", "imagenet": "imagenet"}  # Namer.settings()["kind"] -> source
+
+
+def _proposals(namer, crops: list) -> list:
+    """The namer's :class:`~v2c_data.pipeline.names.Proposal` per crop (answers of namers without scores
+    normalised, their source from their settings' kind: ``vlm`` unless it says otherwise)."""
+    from v2c_data.pipeline.names import Proposal
+
+    if hasattr(namer, "propose"):
+        return namer.propose(crops)
     from v2c_data.objects import normalize
 
+    source = NAMER_SOURCES.get(str((namer.settings() or {}).get("kind")), "vlm")
+    return [Proposal(answer, normalize(answer).name, None, source) for answer in namer.name_crops(crops)]
+
+
+def _name_fields(proposal) -> dict:
+    from v2c_data.objects import object_set_of
+
+    return {"answer": proposal.answer, "name": proposal.name,
+            "name_set": object_set_of(proposal.name) if proposal.name else None, "score": proposal.score,
+            "name_source": proposal.source, "name_detail": proposal.detail}  # fmt: skip
+
+
+def name_analyses(analyses: list[ClipAnalysis], namer) -> None:
+    """Fill ``answer``/``name``/``name_set``/``score``/``name_source`` of every selection with a crop, in one batched
+    namer call (a name below the namer's threshold: answer ``unknown``, no name)."""
+    if namer is None:
+        return
     keys = [(a, key) for a in analyses for key in a.crops]
-    answers = namer.name_crops([a.crops[key] for a, key in keys]) if keys else []
-    for (analysis, key), answer in zip(keys, answers, strict=True):
-        normal = normalize(answer)
-        names = {"answer": answer, "name": normal.name, "name_set": normal.set}
+    proposals = _proposals(namer, [a.crops[key] for a, key in keys]) if keys else []
+    for (analysis, key), proposal in zip(keys, proposals, strict=True):
+        names = _name_fields(proposal)
         if key in ("object", "target") and analysis.selections.get(key) is not None:
             analysis.selections[key].update(names)
         elif key.startswith("c"):
@@ -171,6 +233,30 @@ def name_analyses(analyses: list[ClipAnalysis], namer) -> None:
             selection_key = {0: "object", 1: "target"}.get(position)
             if selection_key and analysis.selections.get(selection_key) is not None:
                 analysis.selections[selection_key].update(names)
+
+
+def detector_names(analysis: ClipAnalysis) -> None:
+    """Name the selections the namer left without a name (none given, or ``unknown``) by their track's detector class
+    (``TRACK.label``) through the COCO / Open Images tables (:func:`v2c_data.pipeline.names.detector_name`); the
+    score is the track's mean box confidence (the detector's, not calibrated as a name)."""
+    from v2c_data.pipeline.names import Proposal, detector_name
+
+    labels = {t.get("track_id"): t for t in analysis.tracks if t.get("label")}
+    if not labels:
+        return
+    for selection in (analysis.selections.get("object"), analysis.selections.get("target"), *analysis.candidates):
+        if selection is None or selection.get("name") or selection.get("track_id") not in labels:
+            continue
+        track = labels[selection["track_id"]]
+        name, source = detector_name(track["label"])
+        if name is None:
+            continue
+        scores = [float(v) for v in track.get("score") or [] if v is not None]
+        before = selection.get("answer")
+        fields = _name_fields(Proposal(track["label"], name, float(np.mean(scores)) if scores else None, source))
+        if before:  # what the namer said stays in the detail
+            fields["name_detail"] = f"{selection.get('name_source')}: {before}"
+        selection.update(fields)
 
 
 # ---- the run ---------------------------------------------------------------------------------------
@@ -287,7 +373,8 @@ def _run_settings(settings: PredictSettings) -> dict:
     return {
         **settings.identity(),
         "detector_settings": detector.settings(),
-        "prompt": None if settings.namer is None or settings.namer.startswith(("clip:", "learned:")) else _prompt(),
+        "prompt": None if settings.namer in (None, "none", "imagenet")
+        or settings.namer.startswith(("clip:", "learned:")) else _prompt(),
         "v2c_version": __version__,
         "schema_version": schema.SCHEMA_VERSION,
     }
@@ -319,6 +406,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         raise PredictError(str(err)) from err
     actions = _load_actions(settings.action, ws, settings.run) if settings.action else None
     named = settings.namer is not None and settings.namer != "none"
+    labels = not settings.detector.startswith("something-else")  # its labels are the annotators' own words
     clips = ws.load_clips()
     if clip_ids is not None:
         unknown = sorted(set(clip_ids) - set(clips["clip_id"].to_pylist()))
@@ -341,6 +429,9 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         """The batch's rows, written as the next part unless they are the run's ``last`` (merged from memory)."""
         nonlocal part_number
         started = time.perf_counter()
+        if labels:
+            for analysis in batch:
+                detector_names(analysis)
         rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, named) for a in batch]
         if rows and not last:
             write_part(paths, rows, part_number)

@@ -9,7 +9,8 @@ changes, so "next" and "where am I" are binary searches. Review statuses come fr
 with them.
 
 Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
-no score last); only scores of an action model count (``action_source == "model"``): a score copied from the
+no score last); only scores of an action model or the trajectory prior count (``action_source`` model, prior or
+label_prior): a score copied from the
 label is no confidence, so a run without model scores falls back to id order, and :meth:`ReviewQueue.order_note`
 says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the SSv2
 label-derived one (both present).
@@ -79,6 +80,8 @@ ORDERS: tuple[str, ...] = ("uncertainty", "id")
 _CLIP_COLUMNS = ["clip_id", "split", "primitive", "object_set", "command"]
 _PREDICTION_COLUMNS = ["clip_id", "action", "action_score", "command"]
 MODEL_SCORE_SOURCE = "model"  # PREDICTIONS.action_source of a score that is a model's confidence
+SCORED_SOURCES = (MODEL_SCORE_SOURCE, "prior", "label_prior")  # sources whose action_score is a confidence (the
+# trajectory prior's, of its own proposal or of the label's action: pipeline.predict), not a copied label
 _TEAM_REBUILD_CLIPS = 500  # more changed clips than this since the last look: read the whole journal again
 _CACHED_QUEUES = 16  # filters whose clip positions are kept (the cache is emptied when the journal changes)
 _CACHED_ROWS = 256  # clip and prediction rows kept as dicts (the tables never change while the queue lives)
@@ -215,7 +218,7 @@ class ReviewQueue:
                 source = np.full(self.predictions.num_rows, MODEL_SCORE_SOURCE, dtype=object)
             self._score_source[has_pred] = source[pred_rows[has_pred]]
             from_model = has_pred.copy()
-            from_model[has_pred] = source[pred_rows[has_pred]] == MODEL_SCORE_SOURCE
+            from_model[has_pred] = np.isin(source[pred_rows[has_pred]], SCORED_SOURCES)
             self._score[from_model] = _confidence(self.predictions, score)[pred_rows[from_model]]
             pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
         self._no_model_scores = None  # what order_note says when no clip has a model score
