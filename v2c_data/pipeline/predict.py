@@ -108,10 +108,27 @@ def _prior_row(analysis: ClipAnalysis) -> dict | None:
             "tracks": analysis.tracks, "height": analysis.height, "num_frames": analysis.num_frames}  # fmt: skip
 
 
-def _action_of(analysis: ClipAnalysis, context: ClipContext, actions: dict[str, dict] | None) -> dict:
+def action_base_rates(primitives: list[str | None]) -> np.ndarray:
+    """How often each primitive is the label among the workspace's labelled clips (add-one smoothed; uniform without
+    labels): the base rate the trajectory prior is multiplied by, so that what the path cannot tell apart (put or
+    move, push or pull) goes to the more frequent action, not to the first in :data:`schema.PRIMITIVES`.
+
+    >>> action_base_rates(["put", "put", None]).round(3).tolist()[:4]
+    [0.083, 0.083, 0.083, 0.25]
+    """
+    counts = np.ones(len(schema.PRIMITIVES))
+    for primitive in primitives:
+        if primitive in schema.PRIMITIVES:
+            counts[schema.PRIMITIVES.index(primitive)] += 1
+    return counts / counts.sum()
+
+
+def _action_of(analysis: ClipAnalysis, context: ClipContext, actions: dict[str, dict] | None,
+               base_rates: np.ndarray | None = None) -> dict:  # fmt: skip
     """The action proposal: ``--action``'s (source ``model``); else, where an object was selected, the trajectory
-    prior's (source ``prior``, its distribution as top-k) or, for a labelled clip, the label's action scored by the
-    prior (source ``label_prior``); else the label's (source ``label``, score 1: no evidence) or none."""
+    prior's times the workspace's ``base_rates`` (:func:`action_base_rates`), normalised (source ``prior``, the
+    distribution as top-k) or, for a labelled clip, the label's action scored by that distribution (source
+    ``label_prior``); else the label's (source ``label``, score 1: no evidence) or none."""
     if actions is not None:
         found = actions.get(analysis.clip_id)
         if found is not None:
@@ -121,7 +138,8 @@ def _action_of(analysis: ClipAnalysis, context: ClipContext, actions: dict[str, 
     if row is not None:
         from v2c_data.action.head import trajectory_prior
 
-        p = trajectory_prior(row)
+        p = trajectory_prior(row) * (1.0 if base_rates is None else base_rates)
+        p = p / p.sum()
         order = np.argsort(-p, kind="stable")
         topk = [{"action": schema.PRIMITIVES[k], "score": float(p[k])} for k in order]
         if context.primitive:
@@ -136,10 +154,11 @@ def _action_of(analysis: ClipAnalysis, context: ClipContext, actions: dict[str, 
     return {"action": None, "action_score": None, "action_topk": None, "action_source": "none"}
 
 
-def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | None, run: str, named: bool) -> dict:
-    """The PREDICTIONS row of one analysed (and named) clip."""
+def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | None, run: str, named: bool,
+                base_rates: np.ndarray | None = None) -> dict:  # fmt: skip
+    """The PREDICTIONS row of one analysed (and named) clip (``base_rates``: :func:`action_base_rates`)."""
     reason, detail = analysis.reason, list(analysis.detail)
-    action = _action_of(analysis, context, actions)
+    action = _action_of(analysis, context, actions, base_rates)
     object_sel, target_sel = analysis.selections.get("object"), analysis.selections.get("target")
     named = named or bool((object_sel or {}).get("name_source"))  # a detector's class name names it too
     if object_sel is not None and not named and reason is None:
@@ -408,6 +427,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
     named = settings.namer is not None and settings.namer != "none"
     labels = not settings.detector.startswith("something-else")  # its labels are the annotators' own words
     clips = ws.load_clips()
+    base_rates = action_base_rates(clips["primitive"].to_pylist())  # of the whole workspace, whatever --clip says
     if clip_ids is not None:
         unknown = sorted(set(clip_ids) - set(clips["clip_id"].to_pylist()))
         if unknown:
@@ -432,7 +452,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         if labels:
             for analysis in batch:
                 detector_names(analysis)
-        rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, named) for a in batch]
+        rows = [compose_row(a, contexts[a.clip_id], actions, settings.run, named, base_rates) for a in batch]
         if rows and not last:
             write_part(paths, rows, part_number)
             part_number += 1
