@@ -100,7 +100,7 @@ def _score(clips: dict[str, dict], pending: list[str], predictions: dict[str, di
     }
 
 
-def replay(ws: Workspace, order: str, every: int, seed: int) -> dict:
+def replay(ws: Workspace, order: str, every: int, seed: int, embedder: str | None = None) -> dict:
     """One simulated review of every labelled clip in ``order``; retrain every ``every`` decisions."""
     for path in (ws.review_db_path, *ws.root.glob("review.sqlite-*")):
         path.unlink(missing_ok=True)
@@ -127,7 +127,7 @@ def replay(ws: Workspace, order: str, every: int, seed: int) -> dict:
             n = len(reviewed)
             if n >= 2 and (n % every == 0 or n == half) and n < len(clips):
                 started = time.perf_counter()
-                learn(ws, LearnSettings(seed=seed))
+                learn(ws, LearnSettings(seed=seed, embedder=embedder))
                 learn_seconds.append(time.perf_counter() - started)
                 queue = ReviewQueue(ws, store)  # re-ranked by the new model
                 predictions = {r["clip_id"]: r for r in load_predictions(ws, "learned").to_pylist()}
@@ -171,12 +171,13 @@ def at_half(result: dict) -> dict:
     return next((p for p in result["points"] if p["reviewed"] == result["half"]), result["points"][-1])
 
 
-def run_seed(seed: int, every: int, smoke: bool, workspace: Path | None) -> dict[str, dict]:
+def run_seed(seed: int, every: int, smoke: bool, workspace: Path | None,
+             embedder: str | None = None) -> dict[str, dict]:  # fmt: skip
     """Both replays (uncertainty order, id order) on the sample built with ``seed``."""
     root = workspace or Path(tempfile.mkdtemp(prefix=f"bench-loop-{seed}-"))
     try:
         ws = build_workspace(root, seed, smoke)
-        return {order: replay(ws, order, every, seed) for order in ("uncertainty", "id")}
+        return {order: replay(ws, order, every, seed, embedder) for order in ("uncertainty", "id")}
     finally:
         if workspace is None:
             shutil.rmtree(root, ignore_errors=True)
@@ -290,6 +291,8 @@ def main() -> None:
     parser.add_argument("--workspace", type=Path, help="keep the workspace here (default: a temporary folder; with "
                         "--seeds, one folder per seed under it)")  # fmt: skip
     parser.add_argument("--png", type=Path, help="write the accuracy curves here (the first seed)")
+    parser.add_argument("--embedder", help="v2c learn's image embedding (default mobilenetv2; efficientnet-lite0: the "
+                        "ImageNet namer's network)")  # fmt: skip
     parser.add_argument("--points", type=Path, help="write every retrain's scores (both orders) here as JSON")
     args = parser.parse_args()
     if args.smoke:
@@ -299,7 +302,7 @@ def main() -> None:
     runs: dict[int, dict] = {}
     for seed in seeds:
         workspace = args.workspace if len(seeds) == 1 or args.workspace is None else args.workspace / f"seed-{seed}"
-        runs[seed] = run_seed(seed, args.every, args.smoke, workspace)
+        runs[seed] = run_seed(seed, args.every, args.smoke, workspace, args.embedder)
         print(f"seed {seed}: done", flush=True)
     figures = {seed: seed_figures(results) for seed, results in runs.items()}
     if len(seeds) == 1:

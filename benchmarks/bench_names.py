@@ -53,7 +53,8 @@ def name_figures(report: Report, crops, smoke: bool) -> None:
     has_class = np.array([t in known for t in truth])
     top5 = np.array([t in [namer.names[k] for k in np.argsort(-m)[:5]] for t, m in zip(truth, mass, strict=True)])
     held = np.array([c.group == "something_else" and c.key.split(":")[1].split("/")[0] in HELD_OUT for c in crops])
-    note = f"{len(crops)} crops ({', '.join(f'{g} {sum(c.group == g for c in crops)}' for g in sorted({c.group for c in crops}))})"
+    groups = sorted({c.group for c in crops})
+    note = f"{len(crops)} crops ({', '.join(f'{g} {sum(c.group == g for c in crops)}' for g in groups)})"
     report.add("proposed_right_share", right.sum() / max(1, proposed.sum()), unit="", target=">= 0.6",
                note=f"{right.sum()} of {proposed.sum()} proposals; {note}")  # fmt: skip
     wrong = proposed & ~right

@@ -324,7 +324,7 @@ def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | Non
             if features_module is None:
                 raise LearnError(f"embedder {model.name}: the action head needs a convolutional feature map "
                                  "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
-            found = frame_motion(features_module, frames, model.device)
+            found = frame_motion(features_module, frames, model.device, model.mean, model.std)
             cache.put(key, found)
         out[i] = found
     cache.save()

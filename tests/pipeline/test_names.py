@@ -68,7 +68,8 @@ def test_named_selections_carry_their_source_and_unknown_composes_no_command(nam
     from v2c_data.pipeline.predict import ClipAnalysis, ClipContext, compose_row, name_analyses
 
     data = pytest.importorskip("skimage.data")
-    crops = {"cup": np.ascontiguousarray(data.coffee()[..., ::-1]), "cat": np.ascontiguousarray(data.chelsea()[..., ::-1])}
+    crops = {"cup": np.ascontiguousarray(data.coffee()[..., ::-1]),
+             "cat": np.ascontiguousarray(data.chelsea()[..., ::-1])}
     analyses = []
     for key, crop in crops.items():
         track = {"track_id": 1, "kind": "object", "frame_index": [0, 5], "xyxy": [[0, 0, 9, 9], [0, 0, 9, 9]]}

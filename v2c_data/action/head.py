@@ -30,14 +30,16 @@ MOTION_GRID = 3  # the feature-change map of a step is pooled to MOTION_GRID x M
 ACTION_C_GRID = (0.01, 0.1, 1.0)  # L2 strengths tried (inverse), picked by cross-validation
 
 
-def frame_motion(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
+def frame_motion(embedder_module, frames_rgb: np.ndarray, device: str, mean=(0.485, 0.456, 0.406),
+                 std=(0.229, 0.224, 0.225)) -> np.ndarray:  # fmt: skip
     """Motion of a clip's sampled frames: where the frozen feature map changes between consecutive frames (a
-    grid per step, normalised to sum 1, so it says where, not how much)."""
+    grid per step, normalised to sum 1, so it says where, not how much); ``mean``/``std``: the network's input
+    normalisation (ImageNet's by default), per channel in 0-1 units."""
     import torch
 
     size = FRAME_SIZE
-    mean = np.asarray((0.485, 0.456, 0.406), np.float32) * 255
-    std = np.asarray((0.229, 0.224, 0.225), np.float32) * 255
+    mean = np.asarray(mean, np.float32) * 255
+    std = np.asarray(std, np.float32) * 255
     import cv2
 
     batch = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames_rgb])

@@ -13,6 +13,8 @@ Backbones (``spec``), none downloaded at run time:
   torchvision's own MobileNetV2 definition through an explicit key map (:func:`mobilenetv2_state_dict`)
   and a strict load, so a different file is refused, not half-loaded.
 - ``mobilenetv2:PATH``: the same network from another state dict (deep-sort's layout or torchvision's).
+- ``efficientnet-lite0``: EfficientNet-Lite0's pooled 1280-d penultimate features (the ImageNet namer's network,
+  :mod:`v2c_data.models.imagenet`, from its PyPI packages), on its own normalisation ``(x - 127) / 128``.
 - ``torchvision:ARCH:PATH``: any torchvision classification model (``resnet18``, ``efficientnet_b0``, ...)
   with a local state dict; its classifier head is replaced by the identity, so the pooled features come out.
 - ``hf:NAME_OR_FOLDER`` (or a bare folder holding a ``config.json``): a transformers vision model and its
@@ -238,6 +240,33 @@ def _mobilenetv2(path: Path | None, device: str, batch_size: int) -> TorchEmbedd
                          channels_last=True)  # fmt: skip
 
 
+class _LiteFeatures:
+    """EfficientNet-Lite0 as an embedder module: ``features`` (the last convolutional map, for the action head's
+    motion features) and, called, the map pooled."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def features(self, batch):
+        return self.model.extract_features(batch)
+
+    def __call__(self, batch):
+        return self.model.extract_features(batch).mean((2, 3))
+
+
+def _efficientnet_lite0(device: str, batch_size: int) -> TorchEmbedder:
+    from v2c_data.models.imagenet import FEATURE_DIM, INPUT_SIZE, MEAN, STD, ImageNetClassifier, ImageNetError
+
+    try:
+        classifier = ImageNetClassifier(device)
+        model = classifier.setup()
+    except ImageNetError as err:
+        raise EmbedError(str(err)) from err
+    mean, std = (MEAN / 255.0,) * 3, (STD / 255.0,) * 3
+    return TorchEmbedder("efficientnet-lite0-imagenet", _LiteFeatures(model), FEATURE_DIM, size=INPUT_SIZE, mean=mean,
+                         std=std, batch_size=batch_size, device=classifier.device, source=str(classifier.path))  # fmt: skip
+
+
 def _headless(model) -> None:
     """Replace a torchvision classifier's head with the identity, so the pooled features come out."""
     import torch.nn as nn
@@ -324,6 +353,8 @@ def load_embedder(spec: str | None = None, device: str | None = None, batch_size
     kind, sep, rest = text.partition(":")
     if kind == "mobilenetv2":
         return _mobilenetv2(Path(rest) if rest else None, _device(device), batch_size)
+    if text == "efficientnet-lite0":
+        return _efficientnet_lite0(_device(device), batch_size)
     if kind == "torchvision" and sep:
         arch, sep2, path = rest.partition(":")
         if not arch or not sep2 or not path:
@@ -334,7 +365,8 @@ def load_embedder(spec: str | None = None, device: str | None = None, batch_size
     if (Path(text) / "config.json").is_file():
         return _huggingface(text, _device(device), batch_size)
     raise EmbedError(
-        f"embedder {text!r}: expected mobilenetv2[:PATH], torchvision:ARCH:PATH, hf:NAME_OR_FOLDER or a model folder"
+        f"embedder {text!r}: expected mobilenetv2[:PATH], efficientnet-lite0, torchvision:ARCH:PATH, hf:NAME_OR_FOLDER "
+        "or a model folder"
     )
 
 
@@ -352,6 +384,10 @@ class LazyEmbedder:
         weights = None
         if text == "mobilenetv2":
             weights = deep_sort_weights()
+        elif text == "efficientnet-lite0":
+            from v2c_data.models.imagenet import weights_path
+
+            weights = weights_path()
         else:
             tail = text.rpartition(":")[2]
             weights = Path(tail) if tail and Path(tail).exists() else None
