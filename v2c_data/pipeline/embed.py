@@ -263,8 +263,9 @@ def _efficientnet_lite0(device: str, batch_size: int) -> TorchEmbedder:
     except ImageNetError as err:
         raise EmbedError(str(err)) from err
     mean, std = (MEAN / 255.0,) * 3, (STD / 255.0,) * 3
-    return TorchEmbedder("efficientnet-lite0-imagenet", _LiteFeatures(model), FEATURE_DIM, size=INPUT_SIZE, mean=mean,
-                         std=std, batch_size=batch_size, device=classifier.device, source=str(classifier.path))  # fmt: skip
+    return TorchEmbedder("efficientnet-lite0-imagenet", _LiteFeatures(model), FEATURE_DIM, size=INPUT_SIZE,
+                         mean=mean, std=std, batch_size=batch_size, device=classifier.device,
+                         source=str(classifier.path))  # fmt: skip
 
 
 def _headless(model) -> None:
