@@ -117,3 +117,30 @@ def test_real_crops_named_right_where_named_and_unknown_where_no_class(namer, tm
     assert len(right) >= 0.6 * len(named) and (not wrong or np.mean(right) > np.mean(wrong)), (right, wrong)
     without = [p for c, p in zip(crops, proposals, strict=True) if c.truth not in namer.names]
     assert sum(p.name is None for p in without) >= 0.5 * len(without)
+
+
+def test_opencv_doc_cup_and_box_are_named_from_the_pipelines_own_crops(namer, tmp_path):
+    """The target of issue 31 on real phone-like footage: ``v2c predict`` (hands detector, the ImageNet namer)
+    proposes ``cup`` and ``box`` for Debian opencv-doc's two clips, with the source beside each name and an action."""
+    from v2c_data.pipeline import detect_hands
+    from v2c_data.testing import opencv_doc_clip
+
+    if not detect_hands.available():
+        pytest.skip("mediapipe (hands models) not installed")
+    clips = {name: opencv_doc_clip(name, tmp_path / "clips") for name in ("cup.mp4", "box.mp4")}
+    if None in clips.values():
+        pytest.skip("Debian opencv-doc clips not found (make test unpacks them into .cache/opencv-doc)")
+    from v2c_data.ingest import ingest_recorded
+    from v2c_data.pipeline.predict import PredictSettings, predict
+    from v2c_data.pipeline.runs import load_predictions
+    from v2c_data.workspace import Workspace
+
+    ingest_recorded(tmp_path / "clips", tmp_path / "ws", jobs=1, progress=False)
+    predict(tmp_path / "ws", PredictSettings(run="named", detector="hands", namer="imagenet", jobs=2), progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    files = {c["clip_id"]: Path(c["video_path"]).name for c in ws.load_clips().to_pylist()}
+    rows = {files[r["clip_id"]]: r for r in load_predictions(ws, "named").to_pylist()}
+    for name, expected in (("cup.mp4", "cup"), ("box.mp4", "box")):
+        selection = rows[name]["object_selection"]
+        assert (selection["name"], selection["name_source"]) == (expected, "imagenet"), selection
+        assert rows[name]["action_source"] == "prior" and rows[name]["command"].endswith(expected)
