@@ -5,8 +5,9 @@ Names (per namer; ``imagenet``: EfficientNet-Lite0 through ``annotations/names_i
 clips at their human boxes, opencv-doc's cup and box at their drawn boxes, scikit-image's and opencv-doc's photos),
   proposed_right_share (top-1 right among the proposals that are not ``unknown``; target >= 0.6),
   mean_score_right_vs_wrong (target: right > wrong), unknown_share_without_class (crops whose category the namer
-  has no class for that end ``unknown``; target >= 0.5), top5_right_share, the same on the Something-Else crops of
-  the clips not used to pick the threshold (``HELD_OUT``), and the opencv-doc clips' proposals (cup, box).
+  has no class for that end ``unknown``; target >= 0.5), top5_right_share, the share right on the Something-Else
+  crops alone, and the opencv-doc clips' crops (cup, box). The threshold and the table were set looking at all of
+  these crops: they are a development set, not a held-out one.
 Actions: the trajectory prior alone (``v2c predict`` without ``--action``: ``action_source`` prior / label_prior,
 the prior times the workspace's label base rates) right on the labelled clips of the sample (bench_loop's seeds;
 target >= 0.6), and on the real clips whose label has a primitive, from their human-drawn object boxes.
@@ -30,7 +31,6 @@ from real_crops import boxes_file, opencv_doc_crops, photo_crops, real_dir, some
 
 from v2c_data.schema import PRIMITIVES  # noqa: E402
 
-HELD_OUT = ("862", "2003", "3201", "44862", "77005", "151201")  # never looked at while picking the threshold
 REAL_LABELLED = {"57082": "drop", "80962": "push"}  # the real clips whose label's template has a primitive
 
 
@@ -52,7 +52,6 @@ def name_figures(report: Report, crops, smoke: bool) -> None:
     right = proposed & (name == truth)
     has_class = np.array([t in known for t in truth])
     top5 = np.array([t in [namer.names[k] for k in np.argsort(-m)[:5]] for t, m in zip(truth, mass, strict=True)])
-    held = np.array([c.group == "something_else" and c.key.split(":")[1].split("/")[0] in HELD_OUT for c in crops])
     groups = sorted({c.group for c in crops})
     note = f"{len(crops)} crops ({', '.join(f'{g} {sum(c.group == g for c in crops)}' for g in groups)})"
     report.add("proposed_right_share", right.sum() / max(1, proposed.sum()), unit="", target=">= 0.6",
@@ -65,10 +64,11 @@ def name_figures(report: Report, crops, smoke: bool) -> None:
                target=">= 0.5", note=f"{(~has_class).sum()} crops of a category without an ImageNet class")
     report.add("top5_right_share", top5[has_class].mean() if has_class.any() else 0.0, unit="",
                note="crops whose category has a class: the right name among the five best")  # fmt: skip
-    if held.any():
-        report.add("held_out_proposed_right_share", (right & held).sum() / max(1, (proposed & held).sum()), unit="",
-                   note=f"Something-Else clips {', '.join(HELD_OUT)}: {(right & held).sum()} of "
-                        f"{(proposed & held).sum()} proposals, {held.sum()} crops")  # fmt: skip
+    se = np.array([c.group == "something_else" for c in crops])
+    if se.any():
+        report.add("something_else_proposed_right_share", (right & se).sum() / max(1, (proposed & se).sum()), unit="",
+                   note=f"SSv2's small crops alone: {(right & se).sum()} of {(proposed & se).sum()} proposals, "
+                        f"{se.sum()} crops")  # fmt: skip
     for clip in ("cup.mp4", "box.mp4"):
         mine = np.array([c.key.startswith(f"opencv-doc:{clip}:") for c in crops])
         if mine.any():

@@ -97,6 +97,7 @@ def test_learn_writes_a_prediction_run_whose_run_json_is_a_model_card(learned):
                             for r in modelled)  # fmt: skip
     named = [r for r in rows if r["object_selection"] and r["object_selection"]["score"] is not None]
     assert named and all(0 < r["object_selection"]["score"] < 1 for r in named)
+    assert {r["object_selection"]["name_source"] for r in named} == {"learned"}  # issue 31: where the name came from
     assert {r["object_selection"]["name"] for r in named} <= set(card["namer"]["classes"])
     for row in rows:
         if row["command"]:  # the grammar's command of its own fields
@@ -132,6 +133,7 @@ def test_names_confirmed_as_new_become_classes_and_predict_uses_the_learned_name
     assert report["clips"] == 1
     named = load_predictions(workspace, "named").to_pylist()[0]
     assert named["object_selection"]["name"] in set(card["namer"]["classes"])
+    assert named["object_selection"]["name_source"] == "learned" and 0 < named["object_selection"]["score"] <= 1
     settings = json.loads((workspace.predictions_dir / "named.json").read_text())
     assert settings["namer"].startswith("learned:") and settings["namer"].endswith("namer.npz")
 
@@ -278,3 +280,15 @@ def test_the_namer_keeps_every_look_of_a_name_and_learns_no_target():
     assert names[0] != NO_TARGET
     _, unknown = namer.predict(unit(rng.standard_normal((1, 16))).astype(np.float32))
     assert unknown[0] < 0.5
+
+
+def test_the_loop_starts_from_the_zero_shot_names():
+    """Issue 31: a base run's zero-shot name stays until the learned namer scores its own name higher."""
+    from v2c_data.learn import _zero_shot_first
+
+    zero_shot = {"name": "cup", "score": 0.6, "name_source": "imagenet"}
+    assert _zero_shot_first(zero_shot, None, float("nan"))  # the learned namer has nothing for the crop
+    assert _zero_shot_first(zero_shot, "bowl", 0.4)
+    assert not _zero_shot_first(zero_shot, "bowl", 0.8)
+    assert not _zero_shot_first({**zero_shot, "name_source": "learned"}, "bowl", 0.1)  # only zero-shot names stay
+    assert not _zero_shot_first({"name": None, "score": 0.1, "name_source": "imagenet"}, "bowl", 0.1)  # unknown

@@ -457,7 +457,8 @@ class LearnedNamer:
                 "classes": len(self.namer.names)}  # fmt: skip
 
     def propose(self, crops_bgr: list[np.ndarray]) -> list:
-        """A :class:`~v2c_data.pipeline.names.Proposal` per crop: the best name and its calibrated probability."""
+        """A :class:`~v2c_data.pipeline.names.Proposal` per crop: the best name and its calibrated probability (no
+        name where the best is :data:`NO_TARGET`)."""
         from v2c_data.pipeline.embed import load_embedder
         from v2c_data.pipeline.names import UNKNOWN, Proposal
 
@@ -467,8 +468,9 @@ class LearnedNamer:
             self._embedder = load_embedder(self.embedder_spec, self.device)
         images = [np.ascontiguousarray(c[..., ::-1]) for c in crops_bgr]
         x = namer_vectors(self._embedder.embed(images), np.stack([colour_histogram(i) for i in images]))
-        names, scores = self.namer.predict(x, exclude=(NO_TARGET,))
-        return [Proposal(UNKNOWN, None, None, "learned") if n is None else Proposal(n, n, float(s), "learned")
+        names, scores = self.namer.predict(x)
+        return [Proposal(UNKNOWN if n is None else "", None, None if n is None else float(s), "learned")
+                if n in (None, NO_TARGET) else Proposal(n, n, float(s), "learned")
                 for n, s in zip(names, scores, strict=True)]  # fmt: skip
 
     def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
