@@ -180,7 +180,7 @@ class ClipNamer:
 IMAGENET_UNKNOWN_BELOW = 0.15
 """The ImageNet namer's threshold: a best name whose classes hold less probability is ``unknown``. On the real crops
 of ``benchmarks/bench_names.py`` (13 Something-Else clips at their human boxes, opencv-doc's cup and box, photos)
-the names it lets through are right in 12 of 15, and 24 of the 27 crops of a category it has no class for end
+the names it lets through are right in 21 of 24, and 24 of the 27 crops of a category it has no class for end
 ``unknown`` (docs/benchmarks/names.md)."""
 IMAGENET_SPEC = "imagenet"
 
