@@ -16,7 +16,9 @@ next training on); a name's similarity to a crop pools the cosines of its exampl
 clip whose reviewed command has no target is an example of :data:`NO_TARGET`, so a target is proposed only where
 it is more likely than none. The score of a class is a softmax over ``similarity / T`` plus an "unknown" logit
 ``b / T``; ``T`` and ``b`` are fit by leave-one-out on the reviewed crops (a crop whose name no other crop has must
-come out "unknown"), so the score is calibrated: a crop unlike every class scores low.
+come out "unknown"), so the score is calibrated: a crop unlike every class scores low. The loop starts from the base
+run's zero-shot names (``v2c predict``'s ImageNet namer, a detector's class: ``name_source`` imagenet, coco,
+openimages): such a name stays until the learned namer scores a name of its own higher (:func:`_zero_shot_first`).
 
 **Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
 :mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
