@@ -25,7 +25,7 @@ $(VENV)/.test: $(VENV)/.core pyproject.toml
 	@command -v chromium >/dev/null || command -v /usr/bin/chromium >/dev/null || \
 	  { (apt-get update -qq && apt-get install -y -qq chromium) || echo "warning: could not install Debian chromium; browser tests will skip"; }
 	@$(MAKE) --no-print-directory opencv-doc || echo "warning: could not get Debian opencv-doc's clips; the real-footage tests will skip"
-	touch $@
+	touch $(VENV)/.imagenet $@
 
 # Real footage for the hands tests: cup.mp4.gz, box.mp4.gz (a hand holding a cup, a box) and vtest.avi (no hands)
 # from Debian's opencv-doc package, unpacked into .cache/opencv-doc (the package itself is not installed).

@@ -33,6 +33,7 @@ def venv(tmp_path) -> Path:
     for shim in (root / "bin").iterdir():
         shim.chmod(0o755)
     (root / ".core").touch()
+    (root / ".imagenet").touch()  # the ImageNet namer: this interpreter's own (installed or not), nothing installed
     return root
 
 
