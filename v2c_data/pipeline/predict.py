@@ -9,8 +9,9 @@ the action of an unlabelled clip and scores the label's of a labelled one; else 
 compose the command. Each name records its ``name_source`` and each action its ``action_source``.
 
 With ``dense_tracking`` (the default) detection and tracking run on every decoded frame, so an object keeps one
-trajectory while it moves fast or is briefly hidden (keyframes can be many frames apart, and a carried object split at release would otherwise come back as its own target); D(o)
-and V(o) use the whole trajectory and the chosen instances (crops, B, hand IoU) are still keyframe boxes.
+trajectory while it moves fast or is briefly hidden (keyframes can be many frames apart, and a carried object split
+at release would otherwise come back as its own target); D(o) and V(o) use the whole trajectory and the chosen
+instances (crops, B, hand IoU) are still keyframe boxes.
 ``dense_tracking=False`` detects on the keyframes only, as the paper describes. One row per clip lands in
 ``WS/predictions/RUN.parquet`` (:data:`schema.PREDICTIONS`) whatever happens, with
 ``status``/``reason``/``detail`` saying what it has and why.
