@@ -98,6 +98,7 @@ def test_learn_writes_a_prediction_run_whose_run_json_is_a_model_card(learned):
     named = [r for r in rows if r["object_selection"] and r["object_selection"]["score"] is not None]
     assert named and all(0 < r["object_selection"]["score"] < 1 for r in named)
     assert {r["object_selection"]["name_source"] for r in named} == {"learned"}  # issue 31: where the name came from
+    assert card["namer"]["zero_shot_kept"] == 0  # the base run has no zero-shot names
     assert {r["object_selection"]["name"] for r in named} <= set(card["namer"]["classes"])
     for row in rows:
         if row["command"]:  # the grammar's command of its own fields

@@ -636,6 +636,8 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
                       "with an unknown logit, temperature and bias fit by leave-one-out",
             "crops": len(labels),
             "classes": namer.counts if namer else {},
+            "zero_shot_kept": sum((r.get(f"{role}_selection") or {}).get("name_source") in ZERO_SHOT_SOURCES
+                                  for r in rows for role in ("object", "target")),  # fmt: skip
             **{k: v for k, v in (namer_report or {}).items() if k != "loo_predictions"},
         },
         "action_model": action_report,
