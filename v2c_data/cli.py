@@ -459,8 +459,9 @@ def _clips(count: int) -> str:
 @click.option("--run", default="learned", show_default=True, help="Run name: writes predictions/RUN.parquet and "
               "RUN.json (the model card), models in learn/RUN/.")
 @click.option("--base", help="Run whose crops and tracks to learn from (default: the newest run not written by learn).")
-@click.option("--embedder", help="Image embedding: mobilenetv2[:PATH] (default, ImageNet), efficientnet-lite0 (the "
-              "ImageNet namer's features), torchvision:ARCH:PATH, hf:MODEL_OR_FOLDER (local only).")
+@click.option("--embedder", help="Image embedding: efficientnet-lite0 (the ImageNet namer's features; the default "
+              "where installed), mobilenetv2[:PATH] (ImageNet; the default otherwise), torchvision:ARCH:PATH, "
+              "hf:MODEL_OR_FOLDER (local only).")
 @click.option("--action-model", type=click.Choice(["head", "tsm", "label"]), default="head", show_default=True,
               help="head: class-balanced logistic head on frozen features (CPU, seconds); tsm: fine-tune the TSM "
               "(GPU / Ray); label: copy the label primitive.")

@@ -9,7 +9,8 @@ per-class counts, cross-validated accuracy on the reviewed set, training time), 
 (``namer.npz``: ``v2c predict --namer learned`` uses it).
 
 **Namer** (object and target): every crop is embedded by an offline pretrained image model
-(:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default) and joined with a hue-saturation histogram.
+(:mod:`v2c_data.pipeline.embed`: EfficientNet-Lite0's ImageNet features where installed, else MobileNetV2;
+:func:`~v2c_data.pipeline.embed.default_embedder`) and joined with a hue-saturation histogram.
 Every reviewed crop is an example of its canonical name (a name the reviewers confirmed as new is a class from the
 next training on); a name's similarity to a crop pools the cosines of its examples near the best match
 (:func:`_pooled`), so a name seen in several looks (carried and as a target) keeps them all. A target crop of a
@@ -95,7 +96,7 @@ class LearnSettings:
 
     run: str = DEFAULT_RUN
     base: str | None = None  # the run whose crops and tracks are used; None: the newest run that is not learned
-    embedder: str | None = None  # v2c_data.pipeline.embed spec; None: ImageNet MobileNetV2
+    embedder: str | None = None  # v2c_data.pipeline.embed spec; None: embed.default_embedder()
     action_model: str = "head"  # head | tsm | label
     action_prior: bool = True  # head only: mix in the trajectory prior (action.head.trajectory_prior)
     seed: int = 0
@@ -532,7 +533,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
     clips = ws.load_clips().sort_by("clip_id").to_pylist()
     base_rows = {row["clip_id"]: row for row in load_predictions(ws, base).to_pylist()}
     ids = [c["clip_id"] for c in clips]
-    embedder = LazyEmbedder(settings.embedder, settings.device)
+    from v2c_data.pipeline.embed import default_embedder
+
+    embedder = LazyEmbedder(settings.embedder or default_embedder(), settings.device)
 
     # namer: object and target crops of every clip, labelled where reviewed
     def crop(clip_id: str, role: str) -> str | None:
@@ -650,7 +653,7 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         "schema_version": schema.SCHEMA_VERSION,
     }
     if namer is not None:
-        namer.save(ws.root / "learn" / settings.run / "namer.npz", settings.embedder)
+        namer.save(ws.root / "learn" / settings.run / "namer.npz", embedder.spec)  # the one it was trained on
     _write_run(ws, paths, rows, card)
     return card
 

@@ -2,14 +2,15 @@
 
 On CPU at the sample's size this replaces fine-tuning the TSM (the stated choice of :mod:`v2c_data.learn`): per
 clip, :data:`NUM_FRAMES` frames go through a frozen pretrained network (:mod:`v2c_data.pipeline.embed`, ImageNet
-MobileNetV2 by default) and the features say **where** its feature map changes between consecutive frames (a
-:data:`MOTION_GRID` x :data:`MOTION_GRID` grid per step, in time order, normalised to sum 1); the base run's
-selected object track adds its path, box shape and :func:`trajectory_summary`. :class:`ActionHead` is a multinomial
-logistic regression on them, standardised, class-balanced (``class_weight="balanced"``: every class weighs the same
-in the loss, the convex equivalent of class-balanced sampling), its L2 strength picked by k-fold cross-validation;
-:func:`trajectory_prior` (what the object's path says, from the method's object branch) is multiplied in, so the
-first proposals already name actions nobody has reviewed yet, and the head takes over as examples come in. The TSM path
-(fine-tuning :mod:`.train`, scoring with :mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
+EfficientNet-Lite0 or MobileNetV2: ``default_embedder``) and the features say **where** its feature map changes
+between consecutive frames (a :data:`MOTION_GRID` x :data:`MOTION_GRID` grid per step, in time order, normalised to
+sum 1); the base run's selected object track adds its path, box shape and :func:`trajectory_summary`.
+:class:`ActionHead` is a multinomial logistic regression on them, standardised, class-balanced
+(``class_weight="balanced"``: every class weighs the same in the loss, the convex equivalent of class-balanced
+sampling), its L2 strength picked by k-fold cross-validation; :func:`trajectory_prior` (what the object's path says,
+from the method's object branch) is multiplied in, so the first proposals already name actions nobody has reviewed
+yet, and the head takes over as examples come in. The TSM path (fine-tuning :mod:`.train`, scoring with
+:mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
 
 Torch is imported only when features are computed (:func:`frame_motion`); :func:`v2c_data.learn.clip_features`
 caches them per video. Like the rest of the package it imports no stage above it (the pipeline, learn).

@@ -371,6 +371,15 @@ def load_embedder(spec: str | None = None, device: str | None = None, batch_size
     )
 
 
+def default_embedder() -> str:
+    """``v2c learn``'s embedding when none is named: EfficientNet-Lite0's features where the ImageNet namer's weights
+    are installed (on the closed loop's sample it names better than MobileNetV2, and ties on real crops:
+    docs/benchmarks/names.md), else MobileNetV2. Nothing is imported to decide."""
+    from v2c_data.models.imagenet import available
+
+    return "efficientnet-lite0" if available() else DEFAULT_SPEC
+
+
 # ---- cached use (v2c learn) ---------------------------------------------------------------------------
 class LazyEmbedder:
     """The embedder of ``spec``, loaded (torch imported) only when a feature is not in the cache yet.
