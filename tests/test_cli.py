@@ -272,6 +272,8 @@ def test_predict_hints_name_what_to_do():
     assert "--vlm MODEL" in hints[0] and "v2c learn" in hints[0]
     assert hints[1].startswith("1 clip has more than two") and "--detector hands" in hints[1]
     assert _predict_hints({"too_many_objects": 3}, "hands") == []  # already the hand model: no advice to switch
+    unnamed = _predict_hints({"unnamed": 2}, "hands")  # issue 31: the namer's unknown is explained, not left bare
+    assert len(unnamed) == 1 and unnamed[0].startswith("2 clips have an object the namer calls unknown")
     assert _predict_hints({}, "motion") == []
 
 

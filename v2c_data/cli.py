@@ -441,6 +441,9 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
                      "name the crops with --namer imagenet (offline, pip install -e '.[imagenet]'), --vlm MODEL or "
                      "--namer clip:MODEL, or review some clips (`v2c review`) and run `v2c learn` to train a namer "
                      "on them")  # fmt: skip
+    if reasons.get("unnamed"):
+        hints.append(f"{_clips(reasons['unnamed'])} an object the namer calls unknown (no name it is sure of): "
+                     "name them in review (`v2c review`), and `v2c learn` learns the names from the reviewed clips")
     if reasons.get("too_many_objects") and detector == "motion":
         hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "
