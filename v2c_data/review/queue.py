@@ -10,8 +10,8 @@ with them.
 
 Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
 no score last); only scores of an action model or the trajectory prior count (``action_source`` model, prior or
-label_prior): a score copied from the
-label is no confidence, so a run without model scores falls back to id order, and :meth:`ReviewQueue.order_note`
+label_prior): a score copied from the label is no confidence, so a run without model scores falls back to id
+order, and :meth:`ReviewQueue.order_note`
 says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the SSv2
 label-derived one (both present).
 
