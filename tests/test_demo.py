@@ -35,6 +35,7 @@ def venv(tmp_path) -> Path:
         shim.chmod(0o755)
     (root / ".core").touch()
     (root / ".real").touch()  # the real-footage detector's install: this interpreter has it (or its tests skip)
+    (root / ".imagenet").touch()  # the ImageNet namer: this interpreter's own (installed or not), nothing installed
     return root
 
 

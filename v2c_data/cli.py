@@ -435,8 +435,9 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
                    "hands+zero-shot:MODEL[,...]")
 @click.option("--vlm", help="VLM naming the crops: a local folder or hub id (e.g. llava-hf/llava-1.5-7b-hf).")
-@click.option("--namer", help="Instead of --vlm: clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the "
-              "newest `v2c learn` namer) or none.")
+@click.option("--namer", help="Instead of --vlm: imagenet (EfficientNet-Lite0, offline; the default where it is "
+              "installed), clip:MODEL (closed-vocabulary ablation), vlm:MODEL, learned (the newest `v2c learn` namer) "
+              "or none.")
 @click.option("--action", type=EXISTING_FILE, help="TSM checkpoint (`v2c train`; scored over the workspace first) "
               "or action predictions Parquet (`v2c test-action`); default: the clip's label primitive.")
 @click.option("--no-keyframes", is_flag=True, help="Ablation: uniform frames instead of keyframes.")
@@ -469,6 +470,12 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
 
     if vlm and namer:
         raise click.UsageError("give --vlm or --namer, not both")
+    if not vlm and not namer:  # the offline ImageNet namer where its weights are installed
+        from v2c_data.pipeline.vlm import default_namer
+
+        namer, missing = default_namer()
+        if missing:
+            click.echo(f"note: {missing}")
     defaults = PredictSettings()
     settings = PredictSettings(
         namer=vlm or namer, action=str(action) if action else None, keyframes=not no_keyframes,
@@ -490,8 +497,12 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
     hints = []
     if reasons.get("no_namer"):
         hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
-                     "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
-                     "and run `v2c learn` to train a namer on them")  # fmt: skip
+                     "name the crops with --namer imagenet (offline, pip install -e '.[imagenet]'), --vlm MODEL or "
+                     "--namer clip:MODEL, or review some clips (`v2c review`) and run `v2c learn` to train a namer "
+                     "on them")  # fmt: skip
+    if reasons.get("unnamed"):
+        hints.append(f"{_clips(reasons['unnamed'])} an object the namer calls unknown (no name it is sure of): "
+                     "name them in review (`v2c review`), and `v2c learn` learns the names from the reviewed clips")
     if reasons.get("detector_error") and detector.partition(":")[0] in ("auto", "hands+oid"):
         from v2c_data.models.weights import WEIGHTS, has_weights
 
@@ -516,7 +527,8 @@ def _clips(count: int) -> str:
 @click.option("--run", default="learned", show_default=True, help="Run name: writes predictions/RUN.parquet and "
               "RUN.json (the model card), models in learn/RUN/.")
 @click.option("--base", help="Run whose crops and tracks to learn from (default: the newest run not written by learn).")
-@click.option("--embedder", help="Image embedding: mobilenetv2[:PATH] (default, ImageNet), torchvision:ARCH:PATH, "
+@click.option("--embedder", help="Image embedding: efficientnet-lite0 (the ImageNet namer's features; the default "
+              "where installed), mobilenetv2[:PATH] (ImageNet; the default otherwise), torchvision:ARCH:PATH, "
               "hf:MODEL_OR_FOLDER (local only).")
 @click.option("--action-model", type=click.Choice(["head", "tsm", "label"]), default="head", show_default=True,
               help="head: class-balanced logistic head on frozen features (CPU, seconds); tsm: fine-tune the TSM "

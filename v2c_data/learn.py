@@ -9,14 +9,17 @@ per-class counts, cross-validated accuracy on the reviewed set, training time), 
 (``namer.npz``: ``v2c predict --namer learned`` uses it).
 
 **Namer** (object and target): every crop is embedded by an offline pretrained image model
-(:mod:`v2c_data.pipeline.embed`, ImageNet MobileNetV2 by default) and joined with a hue-saturation histogram.
+(:mod:`v2c_data.pipeline.embed`: EfficientNet-Lite0's ImageNet features where installed, else MobileNetV2;
+:func:`~v2c_data.pipeline.embed.default_embedder`) and joined with a hue-saturation histogram.
 Every reviewed crop is an example of its canonical name (a name the reviewers confirmed as new is a class from the
 next training on); a name's similarity to a crop pools the cosines of its examples near the best match
 (:func:`_pooled`), so a name seen in several looks (carried and as a target) keeps them all. A target crop of a
 clip whose reviewed command has no target is an example of :data:`NO_TARGET`, so a target is proposed only where
 it is more likely than none. The score of a class is a softmax over ``similarity / T`` plus an "unknown" logit
 ``b / T``; ``T`` and ``b`` are fit by leave-one-out on the reviewed crops (a crop whose name no other crop has must
-come out "unknown"), so the score is calibrated: a crop unlike every class scores low.
+come out "unknown"), so the score is calibrated: a crop unlike every class scores low. The loop starts from the base
+run's zero-shot names (``v2c predict``'s ImageNet namer, a detector's class: ``name_source`` imagenet, coco,
+openimages): such a name stays until the learned namer scores a name of its own higher (:func:`_zero_shot_first`).
 
 **Action model** (the stated choice: on CPU, a head on frozen pretrained features, not a fine-tuned TSM):
 :mod:`v2c_data.action.head`: where the frozen network's feature map changes between :data:`NUM_FRAMES` frames
@@ -93,7 +96,7 @@ class LearnSettings:
 
     run: str = DEFAULT_RUN
     base: str | None = None  # the run whose crops and tracks are used; None: the newest run that is not learned
-    embedder: str | None = None  # v2c_data.pipeline.embed spec; None: ImageNet MobileNetV2
+    embedder: str | None = None  # v2c_data.pipeline.embed spec; None: embed.default_embedder()
     action_model: str = "head"  # head | tsm | label
     action_prior: bool = True  # head only: mix in the trajectory prior (action.head.trajectory_prior)
     seed: int = 0
@@ -324,7 +327,7 @@ def clip_features(ws: Workspace, embedder: LazyEmbedder, videos: list[Path | Non
             if features_module is None:
                 raise LearnError(f"embedder {model.name}: the action head needs a convolutional feature map "
                                  "(the default mobilenetv2 or a torchvision backbone)")  # fmt: skip
-            found = frame_motion(features_module, frames, model.device)
+            found = frame_motion(features_module, frames, model.device, model.mean, model.std)
             cache.put(key, found)
         out[i] = found
     cache.save()
@@ -456,8 +459,11 @@ class LearnedNamer:
         return {"kind": "learned", "model": str(self.path), "embedder": self.embedder_spec,
                 "classes": len(self.namer.names)}  # fmt: skip
 
-    def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
+    def propose(self, crops_bgr: list[np.ndarray]) -> list:
+        """A :class:`~v2c_data.pipeline.names.Proposal` per crop: the best name and its calibrated probability (no
+        name where the best is :data:`NO_TARGET`)."""
         from v2c_data.pipeline.embed import load_embedder
+        from v2c_data.pipeline.names import UNKNOWN, Proposal
 
         if not crops_bgr:
             return []
@@ -465,8 +471,13 @@ class LearnedNamer:
             self._embedder = load_embedder(self.embedder_spec, self.device)
         images = [np.ascontiguousarray(c[..., ::-1]) for c in crops_bgr]
         x = namer_vectors(self._embedder.embed(images), np.stack([colour_histogram(i) for i in images]))
-        names, _ = self.namer.predict(x)
-        return ["" if n in (None, NO_TARGET) else n for n in names]
+        names, scores = self.namer.predict(x)
+        return [Proposal(UNKNOWN if n is None else "", None, None if n is None else float(s), "learned")
+                if n in (None, NO_TARGET) else Proposal(n, n, float(s), "learned")
+                for n, s in zip(names, scores, strict=True)]  # fmt: skip
+
+    def name_crops(self, crops_bgr: list[np.ndarray]) -> list[str]:
+        return ["" if p.name is None else p.name for p in self.propose(crops_bgr)]
 
 
 def learned_namer_path(workspace: str | os.PathLike | Workspace, run: str | None = None) -> Path:
@@ -522,7 +533,9 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
     clips = ws.load_clips().sort_by("clip_id").to_pylist()
     base_rows = {row["clip_id"]: row for row in load_predictions(ws, base).to_pylist()}
     ids = [c["clip_id"] for c in clips]
-    embedder = LazyEmbedder(settings.embedder, settings.device)
+    from v2c_data.pipeline.embed import default_embedder
+
+    embedder = LazyEmbedder(settings.embedder or default_embedder(), settings.device)
 
     # namer: object and target crops of every clip, labelled where reviewed
     def crop(clip_id: str, role: str) -> str | None:
@@ -626,6 +639,8 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
                       "with an unknown logit, temperature and bias fit by leave-one-out",
             "crops": len(labels),
             "classes": namer.counts if namer else {},
+            "zero_shot_kept": sum((r.get(f"{role}_selection") or {}).get("name_source") in ZERO_SHOT_SOURCES
+                                  for r in rows for role in ("object", "target")),  # fmt: skip
             **{k: v for k, v in (namer_report or {}).items() if k != "loo_predictions"},
         },
         "action_model": action_report,
@@ -638,7 +653,7 @@ def learn(workspace: str | os.PathLike | Workspace, settings: LearnSettings = Le
         "schema_version": schema.SCHEMA_VERSION,
     }
     if namer is not None:
-        namer.save(ws.root / "learn" / settings.run / "namer.npz", settings.embedder)
+        namer.save(ws.root / "learn" / settings.run / "namer.npz", embedder.spec)  # the one it was trained on
     _write_run(ws, paths, rows, card)
     return card
 
@@ -659,14 +674,18 @@ def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, ob
                 "action_topk": [{"action": a, "score": s} for a, s in ranked[:5]], "action_source": "model"}
     for role, name, score in (("object", object_name, object_score), ("target", target_name, target_score)):
         selection = row.get(f"{role}_selection")
-        if selection is not None:
-            scored = name is not None  # NO_TARGET: no name, scored (the confidence that there is no target)
-            if name == NO_TARGET:
-                name = None
-            known = name is not None
-            row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
-                                        "name_set": _name_set(name) if known else None,
-                                        "score": float(score) if scored else None}  # fmt: skip
+        if selection is None:
+            continue
+        if _zero_shot_first(selection, name, score):  # the base run's zero-shot name scores higher: it stays
+            continue
+        scored = name is not None  # NO_TARGET: no name, scored (the confidence that there is no target)
+        if name == NO_TARGET:
+            name = None
+        known = name is not None
+        row[f"{role}_selection"] = {**selection, "answer": name, "name": name,
+                                    "name_set": _name_set(name) if known else None,
+                                    "score": float(score) if scored else None,
+                                    "name_source": "learned" if scored else None}  # fmt: skip
     object_sel, target_sel = row.get("object_selection"), row.get("target_selection")
     composed = _compose(row["action"], (object_sel or {}).get("name"), (target_sel or {}).get("name"),
                         clip.get("primitive"), clip.get("preposition"))  # fmt: skip
@@ -682,6 +701,23 @@ def _learned_row(base_row: dict, clip: dict, settings: LearnSettings, ranked, ob
         if row.get("reason") in (None, "no_namer", "unnamed", "no_action"):
             row["reason"] = "no_action" if not row["action"] else ("unnamed" if object_sel else row.get("reason"))
     return row
+
+
+ZERO_SHOT_SOURCES = ("imagenet", "coco", "openimages")
+"""Name sources of the base run that the loop starts from (``v2c predict``'s namers that need no review)."""
+
+
+def _zero_shot_first(selection: dict, learned: str | None, score) -> bool:
+    """Whether the base run's zero-shot name (ImageNet, a detector's class) stays instead of the learned one: where
+    the learned namer has no name for the crop, or scores its own lower than the zero-shot name's calibrated score.
+    So the first proposals are the zero-shot ones, and the learned namer takes over as its names come to score
+    higher (an object nobody has reviewed yet keeps the name that needed no review)."""
+    if selection.get("name_source") not in ZERO_SHOT_SOURCES or not selection.get("name"):
+        return False
+    base = selection.get("score")
+    if learned is None or score is None or np.isnan(score):
+        return True
+    return base is not None and float(base) > float(score)
 
 
 def _name_set(name: str) -> str:

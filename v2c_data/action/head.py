@@ -2,14 +2,15 @@
 
 On CPU at the sample's size this replaces fine-tuning the TSM (the stated choice of :mod:`v2c_data.learn`): per
 clip, :data:`NUM_FRAMES` frames go through a frozen pretrained network (:mod:`v2c_data.pipeline.embed`, ImageNet
-MobileNetV2 by default) and the features say **where** its feature map changes between consecutive frames (a
-:data:`MOTION_GRID` x :data:`MOTION_GRID` grid per step, in time order, normalised to sum 1); the base run's
-selected object track adds its path, box shape and :func:`trajectory_summary`. :class:`ActionHead` is a multinomial
-logistic regression on them, standardised, class-balanced (``class_weight="balanced"``: every class weighs the same
-in the loss, the convex equivalent of class-balanced sampling), its L2 strength picked by k-fold cross-validation;
-:func:`trajectory_prior` (what the object's path says, from the method's object branch) is multiplied in, so the
-first proposals already name actions nobody has reviewed yet, and the head takes over as examples come in. The TSM path
-(fine-tuning :mod:`.train`, scoring with :mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
+EfficientNet-Lite0 or MobileNetV2: ``default_embedder``) and the features say **where** its feature map changes
+between consecutive frames (a :data:`MOTION_GRID` x :data:`MOTION_GRID` grid per step, in time order, normalised to
+sum 1); the base run's selected object track adds its path, box shape and :func:`trajectory_summary`.
+:class:`ActionHead` is a multinomial logistic regression on them, standardised, class-balanced
+(``class_weight="balanced"``: every class weighs the same in the loss, the convex equivalent of class-balanced
+sampling), its L2 strength picked by k-fold cross-validation; :func:`trajectory_prior` (what the object's path says,
+from the method's object branch) is multiplied in, so the first proposals already name actions nobody has reviewed
+yet, and the head takes over as examples come in. The TSM path (fine-tuning :mod:`.train`, scoring with
+:mod:`.test`, GPU or Ray model actors) is :func:`tsm_topk`.
 
 Torch is imported only when features are computed (:func:`frame_motion`); :func:`v2c_data.learn.clip_features`
 caches them per video. Like the rest of the package it imports no stage above it (the pipeline, learn).
@@ -30,14 +31,16 @@ MOTION_GRID = 3  # the feature-change map of a step is pooled to MOTION_GRID x M
 ACTION_C_GRID = (0.01, 0.1, 1.0)  # L2 strengths tried (inverse), picked by cross-validation
 
 
-def frame_motion(embedder_module, frames_rgb: np.ndarray, device: str) -> np.ndarray:
+def frame_motion(embedder_module, frames_rgb: np.ndarray, device: str, mean=(0.485, 0.456, 0.406),
+                 std=(0.229, 0.224, 0.225)) -> np.ndarray:  # fmt: skip
     """Motion of a clip's sampled frames: where the frozen feature map changes between consecutive frames (a
-    grid per step, normalised to sum 1, so it says where, not how much)."""
+    grid per step, normalised to sum 1, so it says where, not how much); ``mean``/``std``: the network's input
+    normalisation (ImageNet's by default), per channel in 0-1 units."""
     import torch
 
     size = FRAME_SIZE
-    mean = np.asarray((0.485, 0.456, 0.406), np.float32) * 255
-    std = np.asarray((0.229, 0.224, 0.225), np.float32) * 255
+    mean = np.asarray(mean, np.float32) * 255
+    std = np.asarray(std, np.float32) * 255
     import cv2
 
     batch = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames_rgb])
