@@ -147,7 +147,8 @@ def test_correction_normalises_free_text_and_composes_by_the_grammar(api, unpred
     composed = post(api, "/compose", clip_id=clip, action="pour", object="Water Bottle", preposition="into",
                     target="a glass").json()  # fmt: skip
     assert composed == {"command": "pour bottle into glass", "error": None, "new_names": {},
-                        "reduced": {"object": {"typed": "Water Bottle", "stored": "bottle", "dropped": ["water"]}}}
+                        "reduced": {"object": {"typed": "Water Bottle", "stored": "bottle", "dropped": ["water"]}},
+                        "unused": {}, "preposition": "into", "target": "glass"}
     assert post(api, "/compose", clip_id=clip, action="pick", object="", preposition=None,
                 target="").json()["error"].endswith("needs an object name, got ''")  # fmt: skip
     shown = view(api, clip)

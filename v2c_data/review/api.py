@@ -67,10 +67,10 @@ from urllib.parse import quote
 from fastapi import Request
 
 from v2c_data import schema
-from v2c_data.commands import PREPOSITIONS
+from v2c_data.commands import DEFAULT_PREPOSITIONS, PREPOSITIONS
 from v2c_data.errors import V2CError
 from v2c_data.objects import vocabulary
-from v2c_data.review.queue import FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
+from v2c_data.review.queue import ADJUDICATE, FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
 from v2c_data.review.store import NewNameError, ReviewStore, dropped_words, normalize_fields
 from v2c_data.review.team import blind_view
 from v2c_data.workspace import Workspace, atomic_path
@@ -101,6 +101,8 @@ KEYS: tuple[tuple[str, str], ...] = (
     ("/", "filters and export (Esc closes)"),
 )
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+POLL_MS = 2000  # with --learn-every: how often an idle page asks for the progress line (a retrain's end shows then)
+LEARN_NICENESS = 15  # the background retrain's niceness: saves keep the CPU they need while it trains
 MAX_INT = 2**63 - 1
 
 
@@ -203,10 +205,15 @@ class ReviewApp:
             return None
         from v2c_data.learn import BackgroundLearner
 
+        class NiceLearner(BackgroundLearner):  # the child runs at a low priority (coreutils' nice)
+            def _command(self) -> list[str]:
+                command = super()._command()
+                return ["nice", "-n", str(LEARN_NICENESS), *command] if shutil.which("nice") else command
+
         def reranked(card: dict) -> None:
             self.queue = ReviewQueue(self.ws, self.store, run=run, double_review=double_review)
 
-        return BackgroundLearner(self.ws, every, on_done=reranked, head_revision=self.store.head_revision)
+        return NiceLearner(self.ws, every, on_done=reranked, head_revision=self.store.head_revision)
 
     def model_info(self, prediction: dict | None) -> dict | None:
         """Which learned model proposed the clip, its scores, and whether it predates the journal's head."""
@@ -240,11 +247,11 @@ class ReviewApp:
             raise ApiError("type your name in the Reviewer field (top left) first")
         return name
 
-    @staticmethod
-    def filter_of(raw: object, reviewer: str | None = None) -> QueueFilter:
+    def filter_of(self, raw: object, reviewer: str | None = None) -> QueueFilter:
         """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value.
 
-        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own)."""
+        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own) and for the
+        ``adjudicate`` list of a reviewer who is not an adjudicator (it leaves out the clips they judged blind)."""
         raw = raw if isinstance(raw, dict) else {}
 
         def pick(name, allowed):
@@ -263,7 +270,8 @@ class ReviewApp:
             status=status,
             disagree=raw.get("disagree") is True,
             order=pick("order", ORDERS) or "uncertainty",
-            reviewer=reviewer if status == SECOND_REVIEW else None,
+            reviewer=reviewer if status == SECOND_REVIEW or (status == ADJUDICATE and not self.is_adjudicator(reviewer))
+            else None,
         )
 
     def _check_clip(self, clip_id: object) -> str:
@@ -300,12 +308,20 @@ class ReviewApp:
         effective = self.store.latest_decision(clip_id) if history else None
         proposal = self.queue.proposal(clip_id)
         fields = {k: proposal[k] for k in ("action", "object", "preposition", "target", "command", "source")}
-        adjudicate = self.queue.team().adjudicate.get(clip_id) if self.is_adjudicator(reviewer) else None
-        first = None if adjudicate else self.queue.blind_for(clip_id, reviewer)
-        if first is not None:  # a blind second review: nothing of the first decision goes to the page
+        adjudicator = self.is_adjudicator(reviewer)
+        adjudicate = self.queue.team().adjudicate.get(clip_id) if adjudicator else None
+        if adjudicator:  # an adjudicator sees every judgement, except of a second review still to be made
+            hidden = adjudicate is None and self.queue.blind_for(clip_id, reviewer) is not None
+        else:
+            hidden = self.queue.hidden_from(clip_id, reviewer)
+        own: list = []
+        if hidden:  # blind: nothing of another reviewer's judgement goes to the page, before or after one's own
             if reviewer:
                 self._blind_base[(reviewer, clip_id)] = revision
-            history, effective, status, revision = [], None, SECOND_REVIEW, None
+            own = [d for d in history if d.reviewer == reviewer and (d.author or d.reviewer) == reviewer]
+            mine = [d for d in own if d.status != "skipped"]
+            history, status, revision = own, SECOND_REVIEW, None
+            effective = mine[-1] if mine and mine[-1].status != "undone" else None
         if effective is not None and effective.action:
             fields = {k: getattr(effective, k) for k in ("action", "object", "preposition", "target", "command")}
             fields["source"] = f"decision {effective.revision}"
@@ -348,8 +364,12 @@ class ReviewApp:
             "message": message,
             "adjudicate": adjudicate,
         }
-        if first is not None:
+        if hidden:
             shown = self._blind(shown, prediction)
+            if own:  # the reviewer's own rows (their blind judgement and what followed it) are theirs to see
+                shown["history"] = [d.to_dict() for d in reversed(own)]
+                if effective is not None:
+                    shown["status"] = effective.status
         if ahead:
             shown["ahead"] = self.view(following, f, reviewer, ahead=False, peek=True) if following else None
         return shown
@@ -405,16 +425,24 @@ class ReviewApp:
         return self.view(found, f, reviewer, message)
 
     def compose(self, clip_id, action, object_text, preposition, target_text) -> dict:
-        """The command the fields give, normalised by the grammar, or the reason they give none."""
-        try:
-            parts = normalize_fields(str(clip_id or "?"), "corrected", action or None, object_text, preposition or None,
+        """The command the fields give, normalised by the grammar, or the reason they give none; with the
+        preposition and target that would be stored (a transfer without a preposition takes its default, a
+        single-object action drops both) and ``unused``: a typed target the action cannot take."""
+        try:  # "accepted": what Enter (and Ctrl+S) send; the store makes it "corrected" when the fields were edited
+            parts = normalize_fields(str(clip_id or "?"), "accepted", action or None, object_text, preposition or None,
                                      target_text)  # fmt: skip
         except V2CError as err:
-            return {"command": None, "error": str(err), "new_names": {}, "reduced": {}}
+            return {"command": None, "error": str(err), "new_names": {}, "reduced": {}, "unused": {},
+                    "preposition": None, "target": None}  # fmt: skip
         reduced = {role: {"typed": " ".join(typed.split()), "stored": parts[role], "dropped": dropped}
                    for role, typed in (("object", object_text), ("target", target_text))
                    if isinstance(typed, str) and (dropped := dropped_words(typed, parts[role]))}  # fmt: skip
-        return {"command": parts["command"], "error": None, "new_names": parts["new_names"], "reduced": reduced}
+        unused = {}
+        if isinstance(target_text, str) and target_text.strip() and parts["target"] is None \
+                and parts["action"] not in schema.TRANSFER_PRIMITIVES:  # fmt: skip
+            unused["target"] = {"typed": " ".join(target_text.split()), "action": parts["action"]}
+        return {"command": parts["command"], "error": None, "new_names": parts["new_names"], "reduced": reduced,
+                "unused": unused, "preposition": parts["preposition"], "target": parts["target"]}  # fmt: skip
 
     # ---- decisions -------------------------------------------------------------------------------
     def decide(self, body: dict, reviewer: str) -> dict:
@@ -423,7 +451,7 @@ class ReviewApp:
         if kind not in DECISION_KINDS:
             raise ApiError(f"kind {str(kind)[:40]!r} is not one of {', '.join(DECISION_KINDS)}")
         clip_id = self._check_clip(body.get("clip_id"))
-        f = self.filter_of(body.get("filters"))
+        f = self.filter_of(body.get("filters"), reviewer)
         base = self._revision(body.get("base_revision"), "base_revision")
         status = DECISION_KINDS[kind]
         if status == "adjudicated" and not self.is_adjudicator(reviewer):
@@ -450,13 +478,14 @@ class ReviewApp:
         clip = self.queue.clip_row(clip_id)
         proposal = self.queue.proposal(clip_id)
         own_names = {clip.get("object"), clip.get("target"), proposal["object"], proposal["target"]} - {None}
+        repeat = self.store.by_decision_id(texts["decision_id"]) is not None  # a resend of a stored decision
         try:  # the store holds the decision rules (accepted or corrected, which fields a status keeps, names)
             decision = self.store.record(clip_id, reviewer, status, note=texts["note"], base_revision=base,
                                          decision_id=texts["decision_id"], confirm_new=body.get("confirm_new") is True,
                                          shown_names=own_names, proposed=proposal["command"], check_dropped=True,
                                          **fields)  # fmt: skip
         except NewNameError as err:
-            raise ApiError(str(err), 409, new_names=err.names, reduced=err.reduced) from err
+            raise ApiError(str(err), 409, new_names=err.names, reduced=err.reduced, unused=err.unused) from err
         except V2CError as err:
             raise ApiError(str(err)) from err
         self._blind_base.pop((reviewer, clip_id), None)
@@ -464,7 +493,11 @@ class ReviewApp:
         if self.learner is not None:  # after the save returned: it only compares revisions, may start a thread
             self.learner.notice(decision.revision)
         shown = self.step(clip_id, +1, f, reviewer)
-        return {"saved": self.saved(decision), "view": shown}
+        saved = self.saved(decision)
+        if repeat and decision.reviewer == reviewer:
+            saved["repeat"] = True
+            saved["text"] += " · stored from the first send, once"
+        return {"saved": saved, "view": shown}
 
     def saved(self, decision) -> dict:
         """What the page is told of a stored decision (``/decide``'s and ``/decision``'s ``saved``)."""
@@ -475,6 +508,12 @@ class ReviewApp:
                  "new_names": decision.new_names}  # fmt: skip
         if decision.conflict:
             saved["conflict"] = self._conflict_text(decision)
+        if decision.status != "adjudicated" and not self.queue.hidden_from(decision.clip_id, decision.reviewer):
+            effective = self.store.latest_decision(decision.clip_id)
+            if effective is not None and effective.status == "adjudicated" and effective.revision != decision.revision:
+                saved["adjudicated"] = effective.revision
+                saved["text"] += (f" · kept in the history, but the adjudication (revision {effective.revision}) still "
+                                  "decides this clip's export")  # fmt: skip
         return saved
 
     def decision(self, body: dict, reviewer: str) -> dict:
@@ -513,7 +552,7 @@ class ReviewApp:
         decision_id = body.get("decision_id")
         if not isinstance(decision_id, str) or not decision_id:
             raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
-        f = self.filter_of(body.get("filters"))
+        f = self.filter_of(body.get("filters"), reviewer)
         try:
             decision = self.store.undo_last(reviewer, decision_id=decision_id)
         except V2CError as err:
@@ -534,8 +573,24 @@ class ReviewApp:
         return {"rows": rows, "total": total, "page": min(page, pages), "pages": pages,
                 "order_note": self.queue.order_note(f)}  # fmt: skip
 
-    def agreement(self) -> dict:
-        """The progress panel's team-review summary; computed once per journal revision (never on a save)."""
+    def agreement(self, viewer: str | None = None) -> dict:
+        """The progress panel's team-review summary; computed once per journal revision (never on a save).
+
+        With double review, only an adjudicator gets kappa and exact match: they move with the first judgement a
+        blind second reviewer must not learn (nor probe by saving and undoing). Anyone else gets the
+        double-reviewed count and the clips to adjudicate less the ones they judged blind: no figure of theirs
+        changes with a judgement hidden from them."""
+        if not self.queue.double_review or self.is_adjudicator(viewer):
+            return self._team_summary()
+        blind = self.queue.blind_judged(viewer)
+        team = self.queue.team()  # kept up to date per save: no journal read here
+        waiting = sum(1 for clip_id in team.adjudicate if self.queue.row_of(clip_id) not in blind)
+        return {"double_reviewed": sum(1 for judges in team.judges.values() if len(judges) >= 2), "kappa": None,
+                "kappa_low": None, "kappa_high": None, "exact_match": None, "adjudicate": waiting,
+                "double_review_share": self.queue.double_review, "revision": team.head,
+                "withheld": "kappa and exact match are shown to adjudicators (blind review)"}  # fmt: skip
+
+    def _team_summary(self) -> dict:
         from v2c_data.review.agreement import team_review
 
         with self._agreement_lock:  # one computation at a time; requests meanwhile wait and reuse it
@@ -597,6 +652,10 @@ class ReviewApp:
             "adjudicator": self.is_adjudicator(login if self.auth is not None else self.fixed_reviewer),
             "double_review": self.queue.double_review,
             "speeds": list(SPEEDS),
+            "transfer_primitives": list(schema.TRANSFER_PRIMITIVES),
+            "default_prepositions": dict(DEFAULT_PREPOSITIONS),
+            "learn": self.learner is not None,
+            "poll_ms": POLL_MS,
         }
 
     # ---- HTTP ------------------------------------------------------------------------------------
@@ -622,7 +681,7 @@ class ReviewApp:
                 login = await user_of(request)
                 if self.auth is not None and login is None:
                     return JSONResponse({"error": "not logged in: reload the page and log in"}, 401)
-                body: object = {}
+                body: object = dict(request.query_params)  # a GET's (the viewer's name: ?reviewer=)
                 if method == "POST":
                     try:
                         body = json.loads(await request.body() or b"{}")
@@ -688,7 +747,8 @@ class ReviewApp:
         route("/export", export)
         route("/config", lambda body, login: self.config(login), "GET")
         route("/ping", lambda body, login: {"ok": True}, "GET")
-        route("/agreement", lambda body, login: self.agreement(), "GET")
+        route("/agreement", lambda body, login: self.agreement(viewer(body, login)), "GET")
+        route("/progress", lambda body, login: {"progress": self.progress(viewer(body, login))})
 
         async def static(name: str):
             if name not in STATIC_FILES:

@@ -59,7 +59,7 @@ from v2c_data.errors import V2CError
 from v2c_data.learn import latest_learned_run, proposal_confidence
 from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.store import DECISIONS, ReviewStore
-from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements
+from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements, judges_in_order
 from v2c_data.workspace import Workspace
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
@@ -326,6 +326,24 @@ class ReviewQueue:
         first = self.team().first[self._row_of[clip_id]]
         return first if first is not None and first != reviewer else None
 
+    def hidden_from(self, clip_id: str, reviewer: str | None) -> bool:
+        """Whether the other judgements of ``clip_id`` are hidden from ``reviewer`` (not an adjudicator): a clip
+        sampled for double review that someone else judged first, which ``reviewer`` is to judge blind
+        (:meth:`blind_for`) or judged blind. After their judgement it stays so, or a look at the clip (or at
+        counts that involve it) would tell them how it compared, and undo would let them change it."""
+        if not self.double_review or not self.has_clip(clip_id) or not self._sampled[self._row_of[clip_id]]:
+            return False
+        judges = self.team().judges.get(self._row_of[clip_id])
+        if not judges or judges[0] == reviewer:
+            return False
+        return len(judges) == 1 or reviewer in judges[1:]
+
+    def blind_judged(self, reviewer: str | None) -> set[int]:
+        """Rows of the clips ``reviewer`` judged after someone else (their blind judgements, sampled clips only)."""
+        if not self.double_review:
+            return set()
+        return {row for row, judges in self.team().judges.items() if reviewer in judges[1:] and self._sampled[row]}
+
     # ---- queries -------------------------------------------------------------------------------
     def _mask(self, f: QueueFilter, team: TeamState | None = None) -> np.ndarray:
         """Which rows match ``f`` now (the caller holds the lock, after :meth:`refresh`)."""
@@ -343,6 +361,8 @@ class ReviewQueue:
             mask &= (team.first != None) & (team.first != f.reviewer)  # noqa: E711 - elementwise on objects
         elif f.status == ADJUDICATE:
             mask &= team.to_adjudicate
+            if f.reviewer is not None:  # not an adjudicator: never the clips they judged blind (see hidden_from)
+                mask[list(self.blind_judged(f.reviewer))] = False
         elif f.status:
             if f.status not in QUEUE_STATUSES:
                 raise QueueError(f"status filter {f.status!r} is not one of {', '.join(FILTER_STATUSES)}")
@@ -395,7 +415,7 @@ class ReviewQueue:
         rows = []
         for row in positions[offset : offset + limit]:
             score = self._score[row]
-            if self.blind_for(str(self.clip_ids[row]), viewer):
+            if self.hidden_from(str(self.clip_ids[row]), viewer) and self._reviewer[row] != viewer:
                 rows.append({"clip_id": str(self.clip_ids[row]), "split": self._split[row],
                              "primitive": self._primitive[row], "score": None if np.isnan(score) else
                              round(float(score), 3), "score_source": self._score_source[row],
@@ -459,6 +479,10 @@ class ReviewQueue:
         return (at + 1 if found else None), len(positions)
 
     # ---- one clip --------------------------------------------------------------------------------
+    def row_of(self, clip_id: str) -> int | None:
+        """The clip's row in :attr:`clips` (None for an unknown id)."""
+        return self._row_of.get(clip_id)
+
     def has_clip(self, clip_id: str) -> bool:
         return isinstance(clip_id, str) and clip_id in self._row_of
 
@@ -528,8 +552,9 @@ class TeamState:
     """What double review and adjudication need from the journal at revision ``head``, per clip row.
 
     ``first``: the one reviewer who judged a sampled clip (None when the clip is not sampled, or judged by
-    nobody or by two or more); ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries
-    (every judgement side by side) by clip id. Every rule is per clip (undo rows undo rows of their own clip),
+    nobody or by two or more); ``judges``: clip row -> its judges in order (:func:`judges_in_order`);
+    ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries (every judgement side by
+    side) by clip id. Every rule is per clip (undo rows undo rows of their own clip),
     so :meth:`update` recomputes only the clips that changed.
     """
 
@@ -537,6 +562,7 @@ class TeamState:
     first: np.ndarray
     to_adjudicate: np.ndarray
     adjudicate: dict[str, dict]
+    judges: dict[int, tuple[str, ...]]
 
     @classmethod
     def of(cls, store: ReviewStore, head: int, sampled: np.ndarray, clip_ids: np.ndarray,
@@ -545,17 +571,16 @@ class TeamState:
         first = np.full(n, None, dtype=object)
         to_adjudicate = np.zeros(n, dtype=bool)
         if head == 0:
-            return cls(head, first, to_adjudicate, {})
+            return cls(head, first, to_adjudicate, {}, {})
         frame = journal_frame(store.to_table())
         marks = judgements(frame)
-        judged = marks.groupby("clip_id")["reviewer"].agg(list)
-        for clip_id, names in judged.items():
-            row = row_of.get(clip_id)
-            if row is not None and sampled[row] and len(names) == 1:
+        judges = {row_of[c]: names for c, names in judges_in_order(frame).items() if c in row_of}
+        for row, names in judges.items():
+            if sampled[row] and len(names) == 1:
                 first[row] = names[0]
         entries = {e["clip_id"]: e for e in adjudicate_set(frame, marks) if e["clip_id"] in row_of}
         to_adjudicate[[row_of[c] for c in entries]] = True
-        return cls(head, first, to_adjudicate, entries)
+        return cls(head, first, to_adjudicate, entries, judges)
 
     def update(self, store: ReviewStore, clip_ids: set[str], head: int, sampled: np.ndarray,
                row_of: dict[str, int]) -> None:  # fmt: skip
@@ -568,6 +593,11 @@ class TeamState:
             frame = journal_frame(history)
             marks = judgements(frame)
             self.first[row] = marks["reviewer"].iloc[0] if sampled[row] and len(marks) == 1 else None
+            names = judges_in_order(frame).get(clip_id)
+            if names:
+                self.judges[row] = names
+            else:
+                self.judges.pop(row, None)
             entry = adjudicate_set(frame, marks)
             self.to_adjudicate[row] = bool(entry)
             if entry:

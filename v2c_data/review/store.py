@@ -93,7 +93,7 @@ import pyarrow.parquet as pq
 from v2c_data.commands import PREPOSITIONS, CommandError, from_fields
 from v2c_data.errors import V2CError
 from v2c_data.objects import normalize, vocabulary
-from v2c_data.schema import PRIMITIVES
+from v2c_data.schema import PRIMITIVES, TRANSFER_PRIMITIVES
 
 if TYPE_CHECKING:
     from v2c_data.workspace import Workspace
@@ -195,13 +195,16 @@ class ReviewError(V2CError, ValueError):
 
 
 class NewNameError(ReviewError):
-    """Names the reviewer must confirm: outside the vocabulary (``names``: role -> canonical name), or typed
-    text that normalising shortens (``reduced``: role -> ``{"typed", "stored", "dropped"}``)."""
+    """Names the reviewer must confirm: outside the vocabulary (``names``: role -> canonical name), typed
+    text that normalising shortens (``reduced``: role -> ``{"typed", "stored", "dropped"}``), or a typed target
+    the action cannot take (``unused``: role -> ``{"typed", "action"}``; a single-object primitive drops it)."""
 
-    def __init__(self, message: str, names: dict[str, str], reduced: dict[str, dict] | None = None):
+    def __init__(self, message: str, names: dict[str, str], reduced: dict[str, dict] | None = None,
+                 unused: dict[str, dict] | None = None):  # fmt: skip
         super().__init__(message)
         self.names = names
         self.reduced = reduced or {}
+        self.unused = unused or {}  # role -> {"typed", "action"}: typed text the action's grammar leaves out
 
 
 NOT_GIVEN = object()
@@ -334,10 +337,11 @@ def normalize_fields(
         if preposition not in PREPOSITIONS:
             raise ReviewError(f"{where}: preposition {preposition!r} is not one of {', '.join(PREPOSITIONS)}")
     if status in GROUND_TRUTH_STATUSES:
+        article = "an" if status[0] in "aeiou" else "a"
         if action is None:
-            raise ReviewError(f"{where}: a {status} decision needs an action (one of {', '.join(PRIMITIVES)})")
+            raise ReviewError(f"{where}: {article} {status} decision needs an action (one of {', '.join(PRIMITIVES)})")
         if object_name is None:
-            raise ReviewError(f"{where}: a {status} decision needs an object name, got {object_text!r}")
+            raise ReviewError(f"{where}: {article} {status} decision needs an object name, got {object_text!r}")
     command = None
     if action and object_name:
         try:
@@ -452,7 +456,8 @@ class ReviewStore:
         ground-truth statuses (accepted, corrected, adjudicated) name new objects (a flag or a rejection is
         never asked about its names, nor lists them). With ``check_dropped``, typed text that normalising
         shortens beyond articles, plurals and case (``apple banana`` -> ``banana``) needs ``confirm_new``
-        too, so the reviewer sees the name that will be stored.
+        too, so the reviewer sees the name that will be stored; so does a target given with an action that takes
+        none (a single-object primitive: the grammar leaves it out of the row).
 
         ``command`` is optional: the command is always rendered here from the fields; a given one must
         equal the rendering (a mismatch means the client's view is stale or forged). ``base_revision``
@@ -589,12 +594,20 @@ class ReviewStore:
                 dropped = dropped_words(typed, parts[role])
                 if dropped and typed.strip() not in shown_names:
                     reduced[role] = {"typed": " ".join(typed.split()), "stored": parts[role], "dropped": dropped}
-        if (unconfirmed or reduced) and not confirm_new:
+        unused = {}
+        if check_dropped and status in GROUND_TRUTH_STATUSES and target and target.strip() and parts["target"] is None \
+                and parts["action"] not in TRANSFER_PRIMITIVES:  # fmt: skip
+            unused["target"] = {"typed": " ".join(target.split()), "action": parts["action"]}
+        if (unconfirmed or reduced or unused) and not confirm_new:
             said = [f"{role} {name!r} not in annotations/objects.yaml" for role, name in unconfirmed.items()]
             said += [f"{role} {r['typed']!r} would be stored as {r['stored']!r} (leaves out "
                      f"{' '.join(r['dropped'])!r})" for role, r in reduced.items()]  # fmt: skip
+            said += [f"{r['action']} takes no {role}: {r['typed']!r} would not be stored (the command is "
+                     f"{parts['command']!r})" for role, r in unused.items()]  # fmt: skip
             what = "confirm it as a new name, or type a known one" if unconfirmed else "confirm it, or edit the name"
-            raise NewNameError(f"{where}: {'; '.join(said)}: {what}", unconfirmed, reduced)
+            if unused and not (unconfirmed or reduced):
+                what = "confirm to save it without the target, or edit the target (or pick a move, put or pour)"
+            raise NewNameError(f"{where}: {'; '.join(said)}: {what}", unconfirmed, reduced, unused)
         sent = _clean_text(command, "command", where, 400)
         if sent is not None and " ".join(sent.split()) != parts["command"]:
             raise ReviewError(f"{where}: command {sent!r} does not match its fields, which give {parts['command']!r}")

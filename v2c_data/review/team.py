@@ -110,6 +110,31 @@ def judgements(journal: pa.Table | pd.DataFrame) -> pd.DataFrame:
     return df.reset_index(drop=True)
 
 
+def judges_in_order(journal: pa.Table | pd.DataFrame) -> dict[str, tuple[str, ...]]:
+    """Per clip, the reviewers with a judgement of it (see :func:`judgements`), in the order of their first
+    judgement row: the first is the clip's *first reviewer*, the others judged it after someone else had (blind,
+    when the clip was sampled for double review).
+
+    >>> from v2c_data import schema
+    >>> rows = [{"revision": r, "clip_id": "ssv2:1", "reviewer": who, "status": "accepted", "conflict": False}
+    ...         for r, who in ((1, "ana"), (2, "ben"), (3, "ana"))]
+    >>> judges_in_order(schema.from_rows(rows, DECISIONS, "journal"))
+    {'ssv2:1': ('ana', 'ben')}
+    """
+    df = _frame(journal)
+    if df.empty:
+        return {}
+    own = df["status"].isin(JUDGEMENT_STATUSES).to_numpy() & df["undoes"].isna().to_numpy() & ~_undone(df)
+    marks = judgements(df)  # the reviewers whose latest judgement stands
+    standing = set(zip(marks["clip_id"], marks["reviewer"], strict=True))
+    rows = df.loc[own, ["clip_id", "reviewer"]].drop_duplicates(keep="first")
+    out: dict[str, tuple[str, ...]] = {}
+    for clip_id, reviewer in zip(rows["clip_id"], rows["reviewer"], strict=True):
+        if (clip_id, reviewer) in standing:
+            out[clip_id] = (*out.get(clip_id, ()), reviewer)
+    return out
+
+
 # ---- effective decisions and adjudication -----------------------------------------------------------
 def effective_decisions(journal: pa.Table | pd.DataFrame) -> pa.Table:
     """One row per clip (:data:`DECISIONS`, sorted by clip id): the decision the export takes.
