@@ -70,7 +70,18 @@ from v2c_data import schema
 from v2c_data.commands import DEFAULT_PREPOSITIONS, PREPOSITIONS
 from v2c_data.errors import V2CError
 from v2c_data.objects import vocabulary
-from v2c_data.review.queue import ADJUDICATE, FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
+from v2c_data.review.queue import (
+    ADJUDICATE,
+    FILTER_STATUSES,
+    ORDERS,
+    SECOND_REVIEW,
+    UNKNOWN_NAME,
+    Claims,
+    QueueFilter,
+    ReviewQueue,
+    is_unknown,
+    proposal_sources,
+)
 from v2c_data.review.store import NewNameError, ReviewStore, dropped_words, normalize_fields
 from v2c_data.review.team import blind_view
 from v2c_data.workspace import Workspace, atomic_path
@@ -164,9 +175,10 @@ def _selections(prediction: dict | None) -> list[dict]:
     for role in ("object", "target"):
         sel = (prediction or {}).get(f"{role}_selection")
         if sel and sel.get("xyxy"):
+            unknown = is_unknown(sel)
             out.append({"role": role, "frame": sel.get("frame_index"), "xyxy": list(sel["xyxy"]),
-                        "name": sel.get("name"), "answer": sel.get("answer"),
-                        "crop": sel.get("crop_path")})  # fmt: skip
+                        "name": None if unknown else sel.get("name"), "answer": sel.get("answer"),
+                        "unknown": unknown, "crop": sel.get("crop_path")})  # fmt: skip
     return out
 
 
@@ -308,6 +320,9 @@ class ReviewApp:
         effective = self.store.latest_decision(clip_id) if history else None
         proposal = self.queue.proposal(clip_id)
         fields = {k: proposal[k] for k in ("action", "object", "preposition", "target", "command", "source")}
+        if fields["source"] == "prediction" and UNKNOWN_NAME in (fields["object"], fields["target"]):
+            # a namer's "unknown" is no name: the field starts empty, for the reviewer to name
+            fields = {**fields, "command": None, **{r: None for r in ("object", "target") if fields[r] == UNKNOWN_NAME}}
         adjudicator = self.is_adjudicator(reviewer)
         adjudicate = self.queue.team().adjudicate.get(clip_id) if adjudicator else None
         if adjudicator:  # an adjudicator sees every judgement, except of a second review still to be made
@@ -356,6 +371,7 @@ class ReviewApp:
                 "topk": [{"action": t.get("action"), "score": t.get("score")}
                          for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
                 "model": self.model_info(prediction),
+                "sources": proposal_sources(prediction),
             },  # fmt: skip
             "label": {"command": clip.get("command"), "text": clip.get("label")},
             "fields": fields,

@@ -141,6 +141,52 @@ def suggestion(clip: dict, prediction: dict | None) -> dict:
     return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
+UNKNOWN_NAME = "unknown"
+"""What a namer answers for a crop below its threshold: shown as unknown, never put in a field as a name."""
+
+
+def _finite(value: object) -> float | None:
+    return float(value) if isinstance(value, int | float) and np.isfinite(value) else None
+
+
+def is_unknown(selection: dict | None) -> bool:
+    """Whether a selection's namer gave no usable name (its name is :data:`UNKNOWN_NAME`, or its answer is)."""
+    selection = selection or {}
+    name, answer = selection.get("name"), selection.get("answer")
+    return name == UNKNOWN_NAME or (name is None and isinstance(answer, str) and answer.strip().lower() == UNKNOWN_NAME)
+
+
+def proposal_sources(prediction: dict | None) -> list[dict]:
+    """Where each part of a prediction's proposal comes from, and its score, for the page.
+
+    ``[{"role": "action" | "object" | "target", "name", "source", "score", "unknown"}]``: the action's
+    ``action_source`` (model | label | prior | none) and ``action_score`` (a label's score is no confidence: none
+    shown), each selection's ``name_source`` (imagenet, coco, openimages, learned, vlm, clip; absent from older
+    runs) and ``score``. Read with ``get``: runs written before these columns existed give None for them.
+
+    >>> proposal_sources({"action": "pick", "action_source": "prior", "action_score": 0.62,
+    ...                   "object_selection": {"name": "cup", "name_source": "imagenet", "score": 0.81}})[1]
+    {'role': 'object', 'name': 'cup', 'source': 'imagenet', 'score': 0.81, 'unknown': False}
+    """
+    if not prediction:
+        return []
+    out = []
+    if prediction.get("action"):
+        source = prediction.get("action_source") or MODEL_SCORE_SOURCE
+        score = _finite(prediction.get("action_score")) if source != "label" else None
+        out.append({"role": "action", "name": prediction["action"], "source": source, "score": score,
+                    "unknown": False})  # fmt: skip
+    for role in ("object", "target"):
+        selection = prediction.get(f"{role}_selection") or {}
+        name = selection.get("name") or prediction.get(role)
+        if not selection and not name:
+            continue
+        unknown = is_unknown(selection) or name == UNKNOWN_NAME
+        out.append({"role": role, "name": None if unknown else name, "source": selection.get("name_source"),
+                    "score": _finite(selection.get("score")), "unknown": unknown})  # fmt: skip
+    return out
+
+
 def suggestions(clips: pa.Table, predictions: pa.Table | None) -> pa.Table:
     """:func:`suggestion` for many clips at once (the same rule, in Arrow; a test checks both agree).
 

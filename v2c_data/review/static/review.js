@@ -22,8 +22,8 @@
     <div class="v2c-col">
       <div class="v2c-small" id="v2c-queue-info"></div>
       <div class="v2c-note-line" id="v2c-order-note"></div>
-      <table id="v2c-queue"><colgroup><col style="width:29%"><col style="width:14%"><col style="width:14%">
-        <col style="width:16%"><col style="width:10%"><col style="width:17%"></colgroup>
+      <table id="v2c-queue"><colgroup><col class="v2c-q-clip"><col class="v2c-q-split"><col class="v2c-q-act">
+        <col class="v2c-q-score"><col class="v2c-q-st"><col class="v2c-q-by"></colgroup>
         <thead><tr><th>clip</th><th>split</th><th title="action">act</th><th>score</th>
         <th title="status: — unreviewed, ok accepted, fix corrected, rej rejected, flag flagged, ! conflict">st</th>
         <th title="reviewer">by</th></tr></thead>
@@ -47,15 +47,17 @@
       <div><b id="v2c-clip"></b> · <span id="v2c-where"></span> · <span id="v2c-clip-status"></span></div>
       <div id="v2c-excluded" class="v2c-hidden"></div>
       <div class="v2c-cmd">Predicted: <b id="v2c-predicted"></b> <span class="v2c-small" id="v2c-score"></span></div>
+      <div class="v2c-small" id="v2c-sources" title="where each proposed part comes from, and its score"></div>
       <div class="v2c-cmd">Label: <b id="v2c-label"></b> <span class="v2c-small" id="v2c-label-text"></span></div>
       <div id="v2c-team" class="v2c-hidden"></div>
       <div id="v2c-actions"></div>
       <div class="v2c-fields">
         <label>Object (O)<input id="v2c-object" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
-        <label>Preposition<select id="v2c-preposition"></select></label>
-        <label>Target (T)<input id="v2c-target" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
+        <label id="v2c-preposition-label">Preposition<select id="v2c-preposition"></select></label>
+        <label id="v2c-target-label">Target (T)<input id="v2c-target" maxlength="200" autocomplete="off" list="v2c-vocabulary"></label>
       </div>
       <datalist id="v2c-vocabulary"></datalist>
+      <div class="v2c-small" id="v2c-dropped"></div>
       <div class="v2c-field">Command (composed by the grammar)<div id="v2c-command"></div></div>
       <label class="v2c-field">Note (N; flag reason, Enter flags)<input id="v2c-note" maxlength="2000" autocomplete="off"></label>
       <div class="v2c-buttons">
@@ -100,11 +102,13 @@
   const state = {
     cfg: null, view: null, busy: false, filters: {}, page: 1, rate: 1, action: null,
     askNew: null, askReplace: null, seenNotice: 0, composeSeq: 0, notices: [], pending: null,
+    typed: {}, composed: null, flagAsked: false, learnMessage: undefined,
   };
   const timings = [];
   const statusLog = [];
+  const captions = [];  // the captions drawn over the video last (text, box, colours): what the tests read
   window.v2c = {
-    timings, state, statusLog,
+    timings, state, statusLog, captions,
     ping: async () => { const t = performance.now(); await fetch(API + '/ping'); return performance.now() - t; },
   };
 
@@ -200,6 +204,7 @@
       }
     }
     text($('v2c-score'), score);
+    showSources(pred);
     text($('v2c-label'), view.label.command || '—');
     text($('v2c-label-text'), view.label.text ? `“${view.label.text}”` : '');
     text($('v2c-order-note'), view.order_note || '');
@@ -210,8 +215,11 @@
       $('v2c-preposition').value = f.preposition || '';
       $('v2c-target').value = f.target || '';
       $('v2c-note').value = '';
+      state.typed = {};
+      state.composed = null;
       showCommand(f.command, null, {});
       state.edited = false;
+      markDropped();
     }
     showVideo(view, previous);
     showHistory(view.history, view.blind);
@@ -324,6 +332,45 @@
     state.action = action || null;
     state.edited = true;
     for (const b of $('v2c-actions').children) b.classList.toggle('on', b.dataset.action === state.action);
+    markDropped();
+  }
+
+  // Where each proposed part comes from (the prediction run's sources: model, prior, label; a namer's
+  // imagenet, coco, clip, vlm, learned...) and its score; a name the namer could not give shows as unknown.
+  function showSources(pred) {
+    const el = $('v2c-sources');
+    el.replaceChildren();
+    for (const p of (pred && pred.sources) || []) {
+      if (el.childNodes.length) el.appendChild(document.createTextNode(' · '));
+      const span = document.createElement('span');
+      span.dataset.role = p.role;
+      const from = [p.source, p.score != null ? p.score.toFixed(2) : null].filter((v) => v != null).join(' ');
+      text(span, `${p.role}: ${p.unknown ? 'unknown' : p.name}${from ? ' · ' + from : ''}`);
+      if (p.unknown) span.className = 'v2c-unknown';
+      el.appendChild(span);
+    }
+  }
+
+  const takesTarget = (action) => !!action && state.cfg.transfer_primitives.includes(action);
+
+  // Fields the grammar leaves out of the command are greyed and say so (they are not sent unless typed: a
+  // target typed for an action that takes none is asked about by the server). An empty preposition shows
+  // the default the grammar will store.
+  function markDropped() {
+    if (!state.cfg) return;
+    const action = state.action;
+    const target = $('v2c-target').value.trim();
+    const noTarget = !takesTarget(action);
+    const noPrep = noTarget || !target;
+    $('v2c-target-label').classList.toggle('v2c-dropped', noTarget && !!target);
+    $('v2c-preposition-label').classList.toggle('v2c-dropped', noPrep && !!$('v2c-preposition').value);
+    const said = [];
+    if (noTarget && target) said.push(`${action || 'no action'} takes no target: “${target}” is not stored`);
+    else if (noPrep && $('v2c-preposition').value) said.push(`no target: the preposition “${$('v2c-preposition').value}” is not stored`);
+    text($('v2c-dropped'), said.join(' · '));
+    const blank = $('v2c-preposition').options[0];
+    const fallback = !noPrep ? (state.composed && state.composed.preposition) || state.cfg.default_prepositions[action] : null;
+    text(blank, fallback && !$('v2c-preposition').value ? `${fallback} (default)` : '—');
   }
 
   function showCommand(command, error, newNames, reduced) {
@@ -342,13 +389,21 @@
     const fields = currentFields();
     try {
       const {data} = await api('/compose', {clip_id: view.clip, ...fields});
-      if (seq === state.composeSeq && state.view === view) showCommand(data.command, data.error, data.new_names, data.reduced);
+      if (seq === state.composeSeq && state.view === view) {
+        state.composed = {key: JSON.stringify(fields), error: data.error, preposition: data.preposition};
+        showCommand(data.command, data.error, data.new_names, data.reduced);
+        markDropped();
+      }
     } catch (err) { /* the next save says it */ }
   }
 
+  // What is sent: a greyed target (the action takes none) only when it was typed, so the server asks about it.
   function currentFields() {
-    return {action: state.action, object: $('v2c-object').value, preposition: $('v2c-preposition').value || null,
-      target: $('v2c-target').value};
+    const target = $('v2c-target').value;
+    const sendTarget = takesTarget(state.action) || state.typed.target;
+    return {action: state.action, object: $('v2c-object').value,
+      preposition: sendTarget && target.trim() ? $('v2c-preposition').value || null : null,
+      target: sendTarget ? target : null};
   }
 
   function showNotices(notices) {
@@ -364,6 +419,14 @@
 
   function showProgress(p) {
     if (!p) return;
+    const learned = p.learn ? `${p.learn.state}|${p.learn.message || ''}` : null;
+    if (state.learnMessage !== undefined && learned && learned !== state.learnMessage && p.learn.message &&
+        p.learn.state !== 'training') {  // a retrain just ended (or failed): said at once, and the list re-ranked
+      state.notices.unshift(`${p.learn.state === 'failed' ? '⚠ ' : ''}${p.learn.message}`);
+      showNotices([]);
+      loadQueue();
+    }
+    state.learnMessage = learned;
     const by = Object.entries(p.by_status || {}).filter(([s, n]) => s !== 'unreviewed' && n).map(([s, n]) => `${s} ${n}`);
     const el = $('v2c-progress');
     text(el, `Reviewed ${p.reviewed.toLocaleString()} / ${p.total.toLocaleString()}` +
@@ -396,24 +459,25 @@
 
   function refused(data, status) {
     setStatus(`Refused: ${data.error || status}`, 'error');
-    const field = /: (object|target|note) /.exec(data.error || '');  // a refused name or note: focus goes to the fix
-    if (field) $(`v2c-${field[1]}`).focus();
+    // a refused (or missing) name or note: focus goes to the field to fix, its text selected
+    const field = /\b(object|target|note)\b/.exec((data.error || '').replace(/^clip \S+: /, ''));
+    if (field) { const el = $(`v2c-${field[1]}`); el.focus(); el.select(); }
   }
 
   // The team-review summary: fetched on load, when the drawer opens, on a click, and once the keys pause after
   // saves (the server computes it once per journal revision), never as part of a save or during a burst.
   async function loadAgreement() {
     let answer;
-    try { answer = await api('/agreement'); } catch (err) { return; }
+    try { answer = await api(`/agreement?reviewer=${encodeURIComponent(reviewer())}`); } catch (err) { return; }
     if (!answer.ok) return;
     const a = answer.data;
     const num = (v) => (v == null ? '—' : v.toFixed(2));
     const kappa = num(a.kappa) + (a.kappa_low != null ? ` [${num(a.kappa_low)}, ${num(a.kappa_high)}]` : '');
     const el = $('v2c-agreement');
-    text(el, `Team: ${a.double_reviewed} double-reviewed · κ ${kappa} · exact ${num(a.exact_match)}` +
-      ` · ${a.adjudicate} to adjudicate`);
+    text(el, `Team: ${a.double_reviewed} double-reviewed` +
+      (a.withheld ? '' : ` · κ ${kappa} · exact ${num(a.exact_match)}`) + ` · ${a.adjudicate} to adjudicate`);
     el.title = `${el.textContent} (team review, click to refresh: double-reviewed clips, Cohen's kappa on actions, ` +
-      'exact match on commands, clips waiting for adjudication)';
+      'exact match on commands, clips waiting for adjudication)' + (a.withheld ? `; ${a.withheld}` : '');
   }
 
   function afterAnswer(data, saved) {
@@ -465,32 +529,44 @@
     const note = $('v2c-note').value;
     if (kind === 'flag' && !note.trim()) {
       $('v2c-note').focus();
+      state.flagAsked = true;
       setStatus('Type what needs a second look, then Enter flags the clip (Esc: cancel).', 'ask');
       return;
     }
+    state.flagAsked = false;
     closeQuestion();
     const payload = {kind, clip_id: view.clip, base_revision: view.revision ?? null, note: note || null, ...fields,
       confirm_new: confirmNew};
     const id = newId();
-    keepPending({id, clip: view.clip, kind, view, body: {...common(), ...payload, decision_id: id}});
+    keepPending({id, clip: view.clip, kind, view, body: {...common(), ...payload, decision_id: id},
+      shown: {object: $('v2c-object').value, preposition: $('v2c-preposition').value, target: $('v2c-target').value,
+        typed: {...state.typed}}});
     focusStage();
     // The clip after this one is shown at once (the server sent it ahead); the save is confirmed meanwhile, and
     // keys that decide or move wait for it. A save that fails brings this clip back and says why.
-    const ahead = view.ahead && view.ahead.clip ? view.ahead : null;
+    // What the page can check is checked first: a decision that cannot be stored (no action, no object name,
+    // fields the grammar refused) keeps its clip on screen while the server says why.
+    const composed = state.composed && state.composed.key === JSON.stringify(fields) ? state.composed : null;
+    const needsFields = ['accept', 'correct', 'adjudicate'].includes(kind);
+    const savable = !needsFields || (fields.action && fields.object.trim() && !(composed && composed.error));
+    const ahead = savable && view.ahead && view.ahead.clip ? view.ahead : null;
     state.ahead = ahead ? {from: view.clip, to: ahead.clip, shownAt: null} : null;
+    const sent = send(keyAt);  // the request leaves first; the next clip is drawn while the server stores this one
     if (ahead) { showView(ahead); state.ahead.shownAt = performance.now(); }
-    setStatus(`Saving ${kind} of ${view.clip}…` + (ahead ? ` (next: ${ahead.clip})` : ''), 'pending');
-    await send(keyAt);
+    if (state.pending) setStatus(`Saving ${kind} of ${view.clip}…` + (ahead ? ` (next: ${ahead.clip})` : ''), 'pending');
+    await sent;
   }
 
   function bringBack(p) {  // the clip a save was about, on screen again (its save failed or waits), as it was typed
     if (state.ahead && p.view && state.view && state.view.clip !== p.clip) {
       showView(p.view, true);
       const b = p.body;
+      const was = p.shown || b;
+      $('v2c-object').value = was.object || '';
+      $('v2c-preposition').value = was.preposition || '';
+      $('v2c-target').value = was.target || '';
+      state.typed = {...(was.typed || {})};
       setAction(b.action);
-      $('v2c-object').value = b.object || '';
-      $('v2c-preposition').value = b.preposition || '';
-      $('v2c-target').value = b.target || '';
       $('v2c-note').value = b.note || '';
       state.edited = false;
       compose();
@@ -570,8 +646,8 @@
           focusStage();
           return;
         }
-        setStatus(`Reconnected: ${p.clip} was not stored (the server never got it); sending it again with the same ` +
-          'decision id…');
+        setStatus(`Reconnected: the server has not stored ${p.clip} yet (the first send may still be queued there); ` +
+          'sending it again with the same decision id, so it is stored once either way…');
         state.reconnecting = false;
         await send(null);
         const after = $('v2c-status').textContent;
@@ -597,11 +673,18 @@
     const names = Object.entries(data.new_names || {}).map(([r, n]) => `${r} “${n}” is not in annotations/objects.yaml`);
     const cut = Object.entries(data.reduced || {}).map(([r, x]) =>
       `${r} “${x.typed}” will be stored as “${x.stored}” (without “${x.dropped.join(' ')}”)`);
-    state.askNew = {kind: p.kind, clip: p.clip};
-    const what = names.length ? 'save it as a new name' : 'save it so';
-    setStatus(`${names.length ? 'New name: ' : 'Check the name: '}${[...names, ...cut].join('; ')}. Enter: ${what} · ` +
-      'Esc: go back and edit it.', 'ask');
-    text($('v2c-confirm'), names.length ? 'Save as a new name (Enter)' : 'Save as shown (Enter)');
+    const unused = Object.entries(data.unused || {}).map(([r, x]) =>
+      `${x.action} takes no ${r}: “${x.typed}” will not be stored`);
+    // the field the question is about (Esc or "Edit" goes back to it): the first role it names
+    const roles = [...Object.keys(data.new_names || {}), ...Object.keys(data.reduced || {}), ...Object.keys(data.unused || {})];
+    const field = roles.find((r) => r === 'object' || r === 'target') || 'object';
+    state.askNew = {kind: p.kind, clip: p.clip, field};
+    const what = names.length ? 'save it as a new name' : unused.length && !cut.length ? `save it without the ${field}` : 'save it so';
+    const head = names.length ? 'New name: ' : unused.length && !cut.length ? 'Not in the command: ' : 'Check the name: ';
+    setStatus(`${head}${[...names, ...cut, ...unused].join('; ')}. Enter: ${what} · Esc: go back and edit the ${field}.`, 'ask');
+    text($('v2c-confirm'), names.length ? 'Save as a new name (Enter)'
+      : unused.length && !cut.length ? `Save without the ${field} (Enter)` : 'Save as shown (Enter)');
+    text($('v2c-edit'), `Edit the ${field} (Esc)`);
     $('v2c-question').classList.remove('v2c-hidden');
   }
 
@@ -618,9 +701,10 @@
   }
 
   function editQuestion() {
+    const field = (state.askNew && state.askNew.field) || 'object';
     closeQuestion();
-    setStatus('Not saved: edit the name.');
-    const o = $('v2c-object'); o.focus(); o.select();
+    setStatus(`Not saved: edit the ${field} (Enter saves it, Esc leaves the field).`);
+    const el = $(`v2c-${field}`); el.focus(); el.select();
   }
 
   function undo(keyAt) {
@@ -643,6 +727,9 @@
     return show('/view', {clip_id: view && view.clip ? view.clip : null, step: n}, keyAt);
   }
 
+  // The queue's split column: short names that fit its width at 1024x640 (the full one on hover).
+  const SPLIT_SHORT = {test_novel: 'novel', unlabelled: 'unlab.', excluded: 'excl.'};
+
   async function loadQueue() {
     const seq = (state.queueSeq = (state.queueSeq || 0) + 1);
     let answer;
@@ -662,7 +749,7 @@
       const short = {unreviewed: '—', accepted: 'ok', corrected: 'fix', rejected: 'rej', flagged: 'flag',
         adjudicated: 'adj', second_review: '2nd'};
       const status = (short[r.status] || r.status) + (r.conflict ? '!' : '');
-      const cells = [r.clip_id, (r.split || '').replace('test_novel', 'novel').replace('unlabelled', 'unlab.'),
+      const cells = [r.clip_id, SPLIT_SHORT[r.split] || r.split || '',
         r.primitive, score, status, r.reviewer || ''];
       const titles = [r.clip_id, r.split, r.primitive, score, r.status + (r.conflict ? ' (conflict)' : ''), r.reviewer];
       cells.forEach((v, i) => { const td = tr.insertCell(); text(td, v); td.title = titles[i] || ''; });
@@ -765,8 +852,9 @@
     const n = prep.options.length;
     prep.selectedIndex = (prep.selectedIndex + dir + n) % n;
     state.edited = true;
+    markDropped();
     compose();
-    setStatus(`Preposition: ${prep.value || '—'} (↑/↓ or P change it)`);
+    setStatus(`Preposition: ${prep.options[prep.selectedIndex].text} (↑/↓ or P change it)`);
   }
 
   function onKey(e) {
@@ -796,7 +884,11 @@
     }
     if (isTyping(t)) {
       if (t.id === 'v2c-reviewer' && (k === 'Escape' || k === 'Enter')) { e.preventDefault(); nameEntered(); }
-      else if (k === 'Escape') { e.preventDefault(); focusStage(); }
+      else if (k === 'Escape') {
+        e.preventDefault();
+        if (t.id === 'v2c-note' && state.flagAsked) { state.flagAsked = false; setStatus('Flag cancelled: nothing saved.'); }
+        focusStage();
+      }
       else if (k === 'Enter' && t.id === 'v2c-note') { e.preventDefault(); decide('flag', at); }
       else if (k === 'Enter' && ['v2c-object', 'v2c-target'].includes(t.id)) { e.preventDefault(); decide('correct', at); }
       return;
@@ -861,6 +953,7 @@
       if (canvas.height !== h) canvas.height = h;
       const ctx = canvas.getContext('2d');
       ctx.clearRect(0, 0, w, h);
+      captions.length = 0;
       if (view && view.clip && video.videoWidth) {
         const fps = view.fps || 12;
         const frame = Math.round(video.currentTime * fps);
@@ -875,9 +968,20 @@
           ctx.strokeStyle = sel.role === 'object' ? '#f43f5e' : '#22d3ee';
           ctx.lineWidth = 2;
           ctx.strokeRect(dx + x0 * sx, dy + y0 * sy, (x1 - x0) * sx, (y1 - y0) * sy);
-          ctx.fillStyle = ctx.strokeStyle;
-          ctx.font = '12px system-ui';
-          ctx.fillText(`${sel.role}: ${sel.name || '?'}`, dx + x0 * sx + 2, dy + y0 * sy - 3);
+          // the caption: bold white text on a solid chip of the box's colour, darkened (contrast >= 4.5 on any frame)
+          const label = `${sel.role}: ${sel.unknown || !sel.name ? 'unknown' : sel.name}`;
+          ctx.font = 'bold 14px system-ui, sans-serif';
+          const tw = Math.ceil(ctx.measureText(label).width) + 8, th = 19;
+          const cx = Math.max(0, Math.min(w - tw, dx + x0 * sx));
+          let cy = dy + y0 * sy - th;
+          if (cy < 0) cy = dy + y0 * sy;  // no room above the box: inside its top edge
+          const bg = sel.role === 'object' ? '#9f1239' : '#155e75';
+          ctx.fillStyle = bg;
+          ctx.fillRect(cx, cy, tw, th);
+          ctx.fillStyle = '#ffffff';
+          ctx.textBaseline = 'middle';
+          ctx.fillText(label, cx + 4, cy + th / 2 + 1);
+          captions.push({text: label, x: cx, y: cy, w: tw, h: th, fg: '#ffffff', bg, font: ctx.font});
         }
         const duration = video.duration || 0;
         if (duration) $('v2c-playhead').style.left = `${100 * video.currentTime / duration}%`;
@@ -894,6 +998,17 @@
     }
   }
 
+  // With a background retrain (--learn-every), an idle page asks for the progress line every few seconds, so a
+  // retrain's end ("model retrained ... queue re-ranked") shows when it happens, not at the next key.
+  function pollProgress() {
+    setInterval(async () => {
+      if (state.busy || state.pending || document.hidden) return;
+      let answer;
+      try { answer = await api('/progress', {reviewer: reviewer()}); } catch (err) { return; }
+      if (answer.ok && !state.busy) showProgress(answer.data.progress);
+    }, state.cfg.poll_ms || 2000);
+  }
+
   async function start(root) {
     root.innerHTML = TEMPLATE;
     let cfg;
@@ -905,6 +1020,7 @@
       setStatus(`The review server did not answer (${err.message}): reload the page.`, 'error'); return;
     }
     state.cfg = cfg;
+    if (cfg.learn) pollProgress();
     $('v2c-adjudicate').classList.toggle('v2c-hidden', !cfg.adjudicator);
     $('v2c-agreement').addEventListener('click', loadAgreement);
     loadAgreement();
@@ -950,10 +1066,16 @@
       if (!inDrawer && !isTyping(e.target) && e.target.id !== 'v2c-preposition' && !e.target.closest('.v2c-top')) focusStage();
     });
     for (const id of ['v2c-object', 'v2c-target', 'v2c-note']) {
-      $(id).addEventListener('input', () => { state.edited = true; if (id !== 'v2c-note') compose(); });
+      $(id).addEventListener('input', () => {
+        state.edited = true;
+        if (id === 'v2c-note') return;
+        state.typed[id.slice(4)] = true;  // typed by the reviewer (a typed target is always sent: see currentFields)
+        markDropped();
+        compose();
+      });
     }
     // the preposition is keyboard-owned (↑/↓, P): a click opens it, typing in it never changes it
-    prep.addEventListener('change', compose);
+    prep.addEventListener('change', () => { markDropped(); compose(); });
     const video = $('v2c-video');
     video.addEventListener('loadedmetadata', () => { video.playbackRate = state.rate; drawMarks(); });
     $('v2c-timeline').addEventListener('click', (e) => {
