@@ -369,7 +369,8 @@
     else if (noPrep && $('v2c-preposition').value) said.push(`no target: the preposition “${$('v2c-preposition').value}” is not stored`);
     text($('v2c-dropped'), said.join(' · '));
     const blank = $('v2c-preposition').options[0];
-    const fallback = !noPrep ? (state.composed && state.composed.preposition) || state.cfg.default_prepositions[action] : null;
+    const composed = state.composed && state.composed.key === JSON.stringify(currentFields()) ? state.composed : null;
+    const fallback = !noPrep ? (composed && composed.preposition) || state.cfg.default_prepositions[action] : null;
     text(blank, fallback && !$('v2c-preposition').value ? `${fallback} (default)` : '—');
   }
 
