@@ -252,15 +252,11 @@ def test_queue_columns_are_whole_and_video_captions_legible(running_app, page, r
 
 # ---- 8: the background retrain's message, when it happens --------------------------------------------------
 def test_a_background_retrain_message_shows_when_it_happens(review_workspace, page, tmp_path):
-    from v2c_data.learn import LearnSettings
-
     root = tmp_path / "ws"
     shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
     port = free_port()
-    demo, app = launch(root, port=port, block=False, learn_every=1)
-    # a retrain that fails at once (a base run that does not exist): the page is told the same way either way
-    app.learner.settings = LearnSettings(base="no-such-run")
-    try:
+    demo, app = launch(root, port=port, block=False, learn_every=1)  # a retrain after every decision
+    try:  # the first one ends at once (one decision is too few to learn from): the page is told as of any end
         open_page(page, f"http://127.0.0.1:{port}/", reviewer="gus")
         clip = shown(page)
         page.keyboard.press("Enter")
@@ -272,7 +268,7 @@ def test_a_background_retrain_message_shows_when_it_happens(review_workspace, pa
         page.wait_for_function("() => document.getElementById('v2c-notices').innerText.includes('retraining failed')",
                                timeout=30_000)  # no key pressed: the page asked by itself
         assert "retraining failed" in page.locator("#v2c-progress").inner_text()
-        assert "no-such-run" in page.locator("#v2c-notices").inner_text()
+        assert "at least 2 are needed to learn" in page.locator("#v2c-notices").inner_text()
         assert "progress" in requests and not {"view", "decide"} & set(requests), requests
     finally:
         demo.close()
@@ -298,8 +294,7 @@ def test_no_answer_of_a_blind_second_review_changes_with_the_hidden_judgement(re
             context = browser.new_context(viewport={"width": 1280, "height": 720})
             try:
                 ben = context.new_page()
-                answers = []
-                ben.on("response", lambda r: answers.append(r) if "/v2c/api/" in r.url else None)
+                bodies = []
                 seen = {}
                 for clip in (agreeing, differing):
                     open_clip(ben, url, clip, reviewer="ben")
@@ -313,13 +308,15 @@ def test_no_answer_of_a_blind_second_review_changes_with_the_hidden_judgement(re
                     summary = api.get("/agreement", params={"reviewer": "ben"}).json()
                     listed = api.post("/queue", json={"reviewer": "ben", "filters": {"status": "adjudicate"},
                                                       "page": 1}).json()["rows"]  # fmt: skip
+                    for step in (0, -1, 1):  # what the page would get for it and around it, as ben
+                        bodies.append(api.post("/view", json={"clip_id": clip, "step": step, "reviewer": "ben"}).text)
                     open_clip(ben, url, clip, reviewer="ben")  # the clip again, after the judgement
                     seen[clip] = {"bar": ben.locator("#v2c-agreement").inner_text(),
                                   "summary": {k: v for k, v in summary.items() if k not in ("double_reviewed",
                                                                                            "revision")},
                                   "listed": [r["clip_id"] for r in listed],
                                   "status": ben.locator("#v2c-clip-status").inner_text(),
-                                  "history": ben.locator("#v2c-history").inner_text()}
+                                  "reviewers": ben.locator("#v2c-history td:nth-child(3)").all_inner_texts()}
                     assert "Olga" not in ben.locator("body").inner_text()
                     assert "kazoo" not in ben.locator("body").inner_text()
             finally:
@@ -328,11 +325,11 @@ def test_no_answer_of_a_blind_second_review_changes_with_the_hidden_judgement(re
                 seen[clip]["bar"] = seen[clip]["bar"].split("·", 1)[1]  # past the double-reviewed count
             assert seen[agreeing] == seen[differing], seen
             assert seen[differing]["summary"]["adjudicate"] == 0 and seen[differing]["summary"]["kappa"] is None
-            assert seen[differing]["status"] == "second review (blind)" and "ben" in seen[differing]["history"]
-            bodies = [r.text() for r in answers]
-            assert not [b for b in bodies if "Olga" in b or "kazoo" in b]
+            assert seen[differing]["status"] == "second review (blind) · yours: accepted"
+            assert seen[differing]["reviewers"] == ["ben"]  # only ben's own row of the clip
+            assert bodies and not [b for b in bodies if "Olga" in b or "kazoo" in b]
             # the judgements did differ: an adjudicator is told
-            assert app.agreement(None)["adjudicate"] == 0  # no name: no adjudicator either
+            assert app.agreement("ben")["adjudicate"] == 0 and app.agreement("Olga")["adjudicate"] == 1
             app.everyone_adjudicates = True
             assert app.agreement(None)["adjudicate"] == 1 and app.agreement(None)["exact_match"] == 0.5
     finally:

@@ -182,7 +182,7 @@
     }
     text($('v2c-clip'), view.clip);
     text($('v2c-where'), view.where);
-    text($('v2c-clip-status'), view.blind ? 'second review (blind)'
+    text($('v2c-clip-status'), view.blind ? 'second review (blind)' + (view.status !== 'second_review' ? ` · yours: ${view.status}` : '')
       : view.status + (view.revision ? ` (revision ${view.revision})` : ''));
     const ex = $('v2c-excluded');
     ex.classList.toggle('v2c-hidden', !view.excluded_reason);
@@ -287,7 +287,12 @@
   function showHistory(rows, blind) {
     const box = $('v2c-history');
     box.replaceChildren();
-    if (blind) { text(box, 'Blind second review: earlier decisions of this clip are hidden. Decide on your own.'); return; }
+    if (blind && !rows.length) { text(box, 'Blind second review: earlier decisions of this clip are hidden. Decide on your own.'); return; }
+    if (blind) {
+      const note = document.createElement('div');
+      text(note, 'Blind second review: only your own decisions of this clip are shown; an adjudicator compares them.');
+      box.appendChild(note);
+    }
     if (!rows.length) { text(box, 'No decision yet.'); return; }
     const table = document.createElement('table');
     const head = table.insertRow();
@@ -932,6 +937,7 @@
     focusStage();
     if (!reviewer()) { setStatus('Type your name in the Reviewer field (top left) first.', 'error'); return; }
     setStatus(`Reviewing as ${reviewer()}.`);
+    loadAgreement();
     state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
     // the first clip no one else has open; or the clip in view again, now as this reviewer (their claim, and
     // what they may see of it: a blind second review hides its first decision)
@@ -1024,7 +1030,6 @@
     if (cfg.learn) pollProgress();
     $('v2c-adjudicate').classList.toggle('v2c-hidden', !cfg.adjudicator);
     $('v2c-agreement').addEventListener('click', loadAgreement);
-    loadAgreement();
     const actions = $('v2c-actions');
     cfg.primitives.forEach((a, i) => {
       const b = document.createElement('button');
@@ -1051,6 +1056,7 @@
     if (cfg.reviewer_fixed) { name.value = cfg.reviewer || ''; name.readOnly = true; name.tabIndex = -1; }
     else name.value = localStorage.getItem('v2c-reviewer') || '';
     name.addEventListener('input', () => localStorage.setItem('v2c-reviewer', name.value.trim()));
+    loadAgreement();  // as this reviewer: a blind second reviewer's summary leaves out their blind clips
     state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
     name.addEventListener('change', () => {
       state.seenNotice = parseInt(localStorage.getItem(noticeKey()) || '0', 10) || 0;
