@@ -9,7 +9,13 @@ page to show the next clip; the page itself records each key's event time, when 
 when the next clip was on screen (``window.v2c.timings``, ``performance.now()`` clock). Baseline, in the same
 run and page: the page's own no-op round trip (``window.v2c.ping()``: ``fetch`` of ``/v2c/api/ping``).
 
+``--retrain`` (issue 34: no save over 300 ms while a retrain runs): a small sample, pre-annotated (``v2c
+predict``, the base run with crops) and half reviewed, served with ``--learn-every 1``; Enter is pressed until
+the background retrain (``v2c learn`` in a child process) has ended, and the saves made while it ran are
+reported; ``--learn-nice 0`` runs the child at the server's own priority, for comparison with the default.
+
     python benchmarks/bench_review_browser.py [--clips 150000] [--decisions 200] [--smoke] [--json PATH]
+    python benchmarks/bench_review_browser.py --retrain [--learn-nice 15] [--json PATH]
 """
 
 from __future__ import annotations
@@ -34,11 +40,15 @@ def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--clips", type=int, default=150_000)
     parser.add_argument("--decisions", type=int, default=200, help="keyboard decisions (Enter presses)")
+    parser.add_argument("--retrain", action="store_true", help="saves while a background retrain runs (see above)")
+    parser.add_argument("--learn-nice", type=int, default=None, help="the retrain's niceness (default: the app's)")
     args = parser.parse_args()
     if args.smoke:
         args.clips, args.decisions = 200, 4
     if not Path(CHROMIUM).exists():
         raise SystemExit(f"{CHROMIUM} not found: install Debian's chromium (apt-get install chromium)")
+    if args.retrain:
+        return retrain(args)
     from playwright.sync_api import sync_playwright
 
     from v2c_data.review.app import launch  # Gradio: imported after the arguments, so --help is quick
@@ -49,13 +59,7 @@ def main() -> None:
         demo, app = launch(ws.root, port=free_port(), block=False)
         try:
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-                page = browser.new_page(viewport={"width": 1280, "height": 720})
-                page.goto(f"http://127.0.0.1:{demo.server_port}/")
-                page.wait_for_selector("#v2c-root[data-ready]", timeout=60_000)
-                page.keyboard.type("bench")
-                page.keyboard.press("Enter")
-                page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=60_000)
+                browser, page = open_review(pw, demo.server_port)
                 ping = [page.evaluate("window.v2c.ping()") for _ in range(args.decisions)]
                 for i in range(args.decisions):
                     page.keyboard.press("Enter")
@@ -101,6 +105,89 @@ def main() -> None:
                baseline_name="page no-op round trip p50", note=f"{len(paused)} more decisions after Space")
     report.add("next clip shown p99, video paused", p["paused"][1], "ms", baseline=p["ping"][1],
                baseline_name="page no-op round trip p99")
+    report.finish()
+
+
+def open_review(pw, port: int):
+    """Chromium on the review page at ``port``, as reviewer "bench", a clip in view."""
+    browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+    page = browser.new_page(viewport={"width": 1280, "height": 720})
+    page.goto(f"http://127.0.0.1:{port}/")
+    page.wait_for_selector("#v2c-root[data-ready]", timeout=60_000)
+    page.keyboard.type("bench")
+    page.keyboard.press("Enter")
+    page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=60_000)
+    return browser, page
+
+
+def retrain_workspace(root: Path):
+    """The sample (24 train clips), pre-annotated with crops, its first half of labelled clips reviewed."""
+    from v2c_data.pipeline.predict import PredictSettings, predict
+    from v2c_data.sample import write_sample
+    from v2c_data.ssv2 import build_ssv2
+    from v2c_data.workspace import Workspace
+
+    paths = write_sample(root, num_train=24, num_validation=6, num_test=2)
+    build_ssv2(labels=paths.labels, train=paths.train, validation=paths.validation, test=paths.test,
+               videos=paths.videos, workspace=root)  # fmt: skip
+    predict(root, PredictSettings(run="default", jobs=1), progress=False)
+    ws = Workspace.open(root)
+    labelled = [c for c in ws.load_clips().sort_by("clip_id").to_pylist() if c["command"] and c["split"] != "excluded"]
+    with ReviewStore.open(ws) as store:
+        for clip in labelled[len(labelled) // 2 :]:
+            store.record(clip["clip_id"], "seed", "corrected", action=clip["primitive"], object=clip["object"],
+                         preposition=clip["preposition"], target=clip["target"], confirm_new=True)  # fmt: skip
+    return ws
+
+
+def retrain(args) -> None:
+    import time
+
+    from playwright.sync_api import sync_playwright
+
+    from v2c_data.review import api
+    from v2c_data.review.app import launch
+
+    if args.learn_nice is not None:
+        api.LEARN_NICENESS = args.learn_nice
+    report = Report("review_browser_retrain", args)
+    with tempfile.TemporaryDirectory(prefix="v2c-bench-retrain-") as tmp:
+        ws = retrain_workspace(Path(tmp) / "ws")
+        demo, app = launch(ws.root, port=free_port(), block=False, learn_every=1)
+        during, outside = [], []
+        try:
+            with sync_playwright() as pw:
+                browser, page = open_review(pw, demo.server_port)
+                deadline = time.monotonic() + (60 if args.smoke else 900)
+                i = 0
+                while time.monotonic() < deadline:
+                    training = app.learner.status()["state"] == "training"
+                    page.keyboard.press("Enter")
+                    page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
+                                           timeout=60_000)  # fmt: skip
+                    t = page.evaluate(f"window.v2c.timings[{i}]")
+                    (during if training and app.learner.status()["state"] == "training" else outside).append(
+                        t["saved"] - t["key"])
+                    i += 1
+                    if app.learner.runs >= 1:  # the first retrain ended (another may start on the saves since)
+                        break
+                    page.wait_for_timeout(150)  # a reviewer's pace, not a tight loop
+                status = app.learner.status()
+                browser.close()
+        finally:
+            demo.close()
+            app.close()
+    if not during:
+        raise SystemExit(f"no save was made while the retrain ran ({status})")
+    nice = api.LEARN_NICENESS
+    report.add("key press -> \"Saved\" max while retraining", max(during), "ms", target="<= 300 ms",
+               note=f"{len(during)} saves during the retrain, niceness {nice}; it ended: {status['message']}")
+    report.add("key press -> \"Saved\" p99 while retraining", float(np.percentile(during, 99)), "ms",
+               baseline=float(np.percentile(outside, 99)) if outside else None,
+               baseline_name="p99 of the saves before and after it")  # fmt: skip
+    report.add("key press -> \"Saved\" p50 while retraining", float(np.percentile(during, 50)), "ms",
+               baseline=float(np.percentile(outside, 50)) if outside else None,
+               baseline_name="p50 of the saves before and after it")  # fmt: skip
     report.finish()
 
 

@@ -164,7 +164,7 @@ def test_a_question_belongs_to_its_clip_moving_away_cancels_it(running_app, page
     page.keyboard.press("Enter")
     wait_status(page, "New name:")
     page.keyboard.press("Escape")
-    assert "Not saved: edit the name" in status(page) and not page.locator("#v2c-question").is_visible()
+    assert "Not saved: edit the object" in status(page) and not page.locator("#v2c-question").is_visible()
 
 
 # ---- 6: after a click, the keys keep working -----------------------------------------------------------

@@ -89,6 +89,8 @@ def test_sigstop_in_flight_then_sigkill_and_restart_stores_the_decision_once_and
         os.kill(server.pid, signal.SIGCONT)
         told = wait_status(page, "Saved", timeout=60_000)
         assert clip in told
+        said = " | ".join(page.evaluate("window.v2c.statusLog"))
+        assert "never got it" not in said  # the server may have held the first send queued (issue 34 item 6)
         rows = [r for r in stored(root) if r["clip_id"] == clip]
         assert len(rows) == 1, rows
         # 2. stopped with the request in flight, then killed (never stored) and restarted: resent with the same id

@@ -345,6 +345,9 @@ def test_team_state_kept_up_to_date_per_save_equals_reading_the_whole_journal(sa
             assert kept.head == full.head, i
             assert list(kept.first) == list(full.first) and list(kept.to_adjudicate) == list(full.to_adjudicate), i
             assert kept.adjudicate == full.adjudicate, i
+            assert kept.judges == full.judges, i
+        assert queue.team().judges[queue._row_of[a]] == ("ana", "ben")  # ben judged it after ana: blind
+        assert queue.hidden_from(a, "ben") and not queue.hidden_from(a, "ana") and not queue.hidden_from(a, "dan")
         assert queue.ids(QueueFilter(status="adjudicate", order="id")) == sorted([a, b])
         assert queue.ids(QueueFilter(status="second_review", reviewer="ana", order="id")) == [d]
         assert queue.ids(QueueFilter(status="second_review", reviewer="ben", order="id")) == []

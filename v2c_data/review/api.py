@@ -149,12 +149,15 @@ def playable_video(ws: Workspace, clip: dict) -> Path | None:
     target = ws.clip_media_dir(clip["clip_id"]) / f"video{source.suffix.lower()}"
     if not target.is_file():
         target.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(target) as tmp:
-            tmp.unlink()
-            try:
-                os.link(source, tmp)
-            except OSError:
-                shutil.copyfile(source, tmp)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.link")
+        try:  # a hard link names the source's own (durable) data: renamed into place, no fsync on a save's path
+            tmp.unlink(missing_ok=True)
+            os.link(source, tmp)
+            os.replace(tmp, target)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+            with atomic_path(target) as copy:  # another file system: a real copy, written atomically
+                shutil.copyfile(source, copy)
     return target
 
 
@@ -207,6 +210,7 @@ class ReviewApp:
         self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
         self._agreement: tuple[int, dict] | None = None
         self._videos: dict[str, str] = {}  # clip id -> URL of its playable video
+        self._card: tuple[ReviewQueue, dict | None] | None = None  # the queue's run's model card
         self._agreement_lock = threading.Lock()
 
     # ---- the closed loop (v2c_data.learn) -------------------------------------------------------------
@@ -232,8 +236,11 @@ class ReviewApp:
         from v2c_data.learn import model_card, proposal_info
         from v2c_data.pipeline.runs import run_of_file
 
-        found = run_of_file(self.queue.run_path) if self.queue.run_path else None
-        card = model_card(self.ws, found[1]) if found else None
+        queue = self.queue
+        if self._card is None or self._card[0] is not queue:  # read once per queue (a retrain swaps it)
+            found = run_of_file(queue.run_path) if queue.run_path else None
+            self._card = (queue, model_card(self.ws, found[1]) if found else None)
+        card = self._card[1]
         return proposal_info(card, prediction, self.store.head_revision()) if card else None
 
     def is_adjudicator(self, reviewer: str | None) -> bool:

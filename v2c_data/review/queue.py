@@ -216,11 +216,16 @@ def _strings(column: pa.ChunkedArray) -> np.ndarray:
     return np.asarray(column.to_pylist(), dtype=object)
 
 
-def _codes(values: np.ndarray) -> tuple[dict[str, int], np.ndarray]:
-    """Small integer codes of a string column (None is a value too), for filters that compare integers."""
-    keys = ["" if v is None else str(v) for v in values]
-    names, codes = np.unique(np.asarray(keys, dtype=object), return_inverse=True)
-    return {str(name): i for i, name in enumerate(names)}, codes.astype(np.int32)
+def _codes(column: pa.ChunkedArray) -> tuple[dict[str, int], np.ndarray]:
+    """Small integer codes of a string column (None is a value too, as ""), for filters that compare integers.
+
+    Arrow's hash encoding, not ``np.unique`` over Python strings: that sort holds the GIL for ~0.3 s per
+    150,000-clip column, which a queue rebuilt after a background retrain would take from every save meanwhile.
+    """
+    encoded = pc.dictionary_encode(pc.fill_null(column.cast(pa.string()), "")).combine_chunks()
+    names = encoded.dictionary.to_pylist()
+    codes = encoded.indices.to_numpy(zero_copy_only=False).astype(np.int32)
+    return {str(name): i for i, name in enumerate(names)}, codes
 
 
 class ReviewQueue:
@@ -242,7 +247,7 @@ class ReviewQueue:
         self._split = _strings(self.clips["split"])
         self._primitive = _strings(self.clips["primitive"])
         self._object_set = _strings(self.clips["object_set"])
-        self._filter_codes = {name: _codes(getattr(self, f"_{name}")) for name in ("split", "primitive", "object_set")}
+        self._filter_codes = {name: _codes(self.clips[name]) for name in ("split", "primitive", "object_set")}
         label_command = _strings(self.clips["command"])
         newest = latest_learned_run(ws) or latest_run(ws)  # the closed loop's newest model wins (v2c learn)
         self.run_path = Path(run) if run is not None else (newest.path if newest else None)
