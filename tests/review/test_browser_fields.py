@@ -102,6 +102,7 @@ def test_fields_the_grammar_drops_are_greyed_and_a_typed_target_is_asked_about(r
     wait_status(page, f"Saved {first['clip_id']}: corrected pick {first['object']}")
     # a typed target on a touch clip is asked about, never dropped without a word
     open_clip(page, running_app[0], second["clip_id"], reviewer="bea")
+    watch_clips(page)
     page.keyboard.press("1")  # touch
     page.keyboard.press("t")
     page.keyboard.type("spoon")
@@ -110,6 +111,7 @@ def test_fields_the_grammar_drops_are_greyed_and_a_typed_target_is_asked_about(r
     asked = wait_status(page, "touch takes no target")
     assert "“spoon” will not be stored" in asked and page.locator("#v2c-question").is_visible()
     assert page.locator("#v2c-confirm").inner_text() == "Save without the target (Enter)"
+    assert set(page.evaluate("window.shownClips")) == {second["clip_id"]}  # the page knew it would ask: no next clip
     assert [r["clip_id"] for r in journal(review_workspace, start)] == [first["clip_id"]]
     page.keyboard.press("Escape")
     assert active(page) == "v2c-target"  # back to the field the question is about

@@ -396,7 +396,8 @@
     try {
       const {data} = await api('/compose', {clip_id: view.clip, ...fields});
       if (seq === state.composeSeq && state.view === view) {
-        state.composed = {key: JSON.stringify(fields), error: data.error, preposition: data.preposition};
+        state.composed = {key: JSON.stringify(fields), error: data.error, preposition: data.preposition,
+          new_names: data.new_names, reduced: data.reduced};
         showCommand(data.command, data.error, data.new_names, data.reduced);
         markDropped();
       }
@@ -555,7 +556,13 @@
     const composed = state.composed && state.composed.key === JSON.stringify(fields) ? state.composed : null;
     const needsFields = ['accept', 'correct', 'adjudicate'].includes(kind);
     const savable = !needsFields || (fields.action && fields.object.trim() && !(composed && composed.error));
-    const ahead = savable && view.ahead && view.ahead.clip ? view.ahead : null;
+    // ... and one the server will ask about first (a typed target the action cannot take, a name the stored one
+    // leaves words out of, a new name the clip did not propose) keeps it too, for the question
+    const own = [view.fields.object, view.fields.target].filter(Boolean);
+    const willAsk = needsFields && ((state.typed.target && fields.target && fields.target.trim() && !takesTarget(fields.action)) ||
+      (composed && (Object.keys(composed.reduced || {}).length ||
+        Object.values(composed.new_names || {}).some((n) => !own.includes(n)))));
+    const ahead = savable && (!willAsk || confirmNew) && view.ahead && view.ahead.clip ? view.ahead : null;
     state.ahead = ahead ? {from: view.clip, to: ahead.clip, shownAt: null} : null;
     const sent = send(keyAt);  // the request leaves first; the next clip is drawn while the server stores this one
     if (ahead) { showView(ahead); state.ahead.shownAt = performance.now(); }
