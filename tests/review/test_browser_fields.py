@@ -293,6 +293,15 @@ def test_no_answer_of_a_blind_second_review_changes_with_the_hidden_judgement(re
                 body = {"kind": "accept", "clip_id": clip, "base_revision": None, "reviewer": "Olga", **fields,
                         "decision_id": str(uuid.uuid4()), "confirm_new": True, "object": obj or fields["object"]}
                 assert api.post("/decide", json=body).status_code == 200
+
+            def listed(status: str | None) -> list[str]:  # ben's queue under a status filter
+                rows = api.post("/queue", json={"reviewer": "ben", "filters": {"status": status, "order": "id"},
+                                                "page": 1}).json()["rows"]  # fmt: skip
+                return [r["clip_id"] for r in rows if r["clip_id"] in (agreeing, differing)]
+
+            # Olga accepted one and corrected the other: no status list of ben's tells which
+            assert [listed(s) for s in ("accepted", "corrected", "rejected")] == [[], [], []]
+            assert sorted(listed(None)) == sorted(listed("second_review")) == sorted([agreeing, differing])
             context = browser.new_context(viewport={"width": 1280, "height": 720})
             try:
                 ben = context.new_page()

@@ -75,6 +75,7 @@ from v2c_data.review.queue import (
     FILTER_STATUSES,
     ORDERS,
     SECOND_REVIEW,
+    TEAM_MODES,
     UNKNOWN_NAME,
     Claims,
     QueueFilter,
@@ -270,7 +271,9 @@ class ReviewApp:
         """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value.
 
         ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own) and for the
-        ``adjudicate`` list of a reviewer who is not an adjudicator (it leaves out the clips they judged blind)."""
+        ``adjudicate`` list of a reviewer who is not an adjudicator (it leaves out the clips they judged blind).
+        With double review, a reviewer who is not an adjudicator never finds a clip waiting for their blind review
+        under a status filter (``blind``): that would tell them its first judgement."""
         raw = raw if isinstance(raw, dict) else {}
 
         def pick(name, allowed):
@@ -282,6 +285,7 @@ class ReviewApp:
             return value
 
         status = pick("status", FILTER_STATUSES)
+        blind = bool(self.queue.double_review) and status not in TEAM_MODES and not self.is_adjudicator(reviewer)
         return QueueFilter(
             split=pick("split", schema.SPLITS),
             primitive=pick("primitive", schema.PRIMITIVES),
@@ -291,6 +295,8 @@ class ReviewApp:
             order=pick("order", ORDERS) or "uncertainty",
             reviewer=reviewer if status == SECOND_REVIEW or (status == ADJUDICATE and not self.is_adjudicator(reviewer))
             else None,
+            blind=blind,
+            blind_to=reviewer if blind else None,
         )
 
     def _check_clip(self, clip_id: object) -> str:

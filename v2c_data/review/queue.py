@@ -99,6 +99,8 @@ class QueueFilter:
     disagree: bool = False
     order: str = "uncertainty"
     reviewer: str | None = None  # whose ``second_review`` queue (each reviewer's is their own)
+    blind: bool = False  # the viewer is no adjudicator: a clip waiting for their blind review has no status for them
+    blind_to: str | None = None  # that viewer (None: no name, so every clip judged once by someone is blind)
 
 
 def _confidence(predictions: pa.Table, action_score: np.ndarray) -> np.ndarray:
@@ -409,7 +411,7 @@ class ReviewQueue:
         if f.status == ADJUDICATION:
             mask &= self._conflict
         elif f.status == SECOND_REVIEW:  # sampled, judged once, by someone else than f.reviewer
-            mask &= (team.first != None) & (team.first != f.reviewer)  # noqa: E711 - elementwise on objects
+            mask &= self._waiting_for(team, f.reviewer)
         elif f.status == ADJUDICATE:
             mask &= team.to_adjudicate
             if f.reviewer is not None:  # not an adjudicator: never the clips they judged blind (see hidden_from)
@@ -418,11 +420,21 @@ class ReviewQueue:
             if f.status not in QUEUE_STATUSES:
                 raise QueueError(f"status filter {f.status!r} is not one of {', '.join(FILTER_STATUSES)}")
             mask &= self._status == QUEUE_STATUSES.index(f.status)
+            if f.blind:  # a clip waiting for the viewer's blind review is in no status list (that would tell the
+                mask &= ~self._waiting_for(team, f.blind_to)  # first judgement): in the default one and second_review
         else:  # rejected clips only on purpose
-            mask &= self._status != QUEUE_STATUSES.index("rejected")
+            keep = self._status != QUEUE_STATUSES.index("rejected")
+            if f.blind:
+                keep |= self._waiting_for(team, f.blind_to)
+            mask &= keep
         if f.disagree:
             mask &= self._disagree
         return mask
+
+    @staticmethod
+    def _waiting_for(team: TeamState, viewer: str | None) -> np.ndarray:
+        """Rows of the sampled clips judged once, by someone other than ``viewer``: their blind second review."""
+        return (team.first != None) & (team.first != viewer)  # noqa: E711 - elementwise on objects
 
     def _queue(self, f: QueueFilter) -> tuple[np.ndarray, np.ndarray]:
         """Rows matching ``f`` in queue order, and their ranks in the full order (ascending); cached.
@@ -432,7 +444,7 @@ class ReviewQueue:
         if f.order not in self._orders:
             raise QueueError(f"order {f.order!r} is not one of {', '.join(ORDERS)}")
         self.refresh()
-        team = self.team() if f.status in TEAM_MODES else None
+        team = self.team() if f.status in TEAM_MODES or f.blind else None
         with self._lock:
             cached = self._cache.get(f)
             if cached is None:

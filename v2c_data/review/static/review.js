@@ -564,10 +564,9 @@
         Object.values(composed.new_names || {}).some((n) => !own.includes(n)))));
     const ahead = savable && (!willAsk || confirmNew) && view.ahead && view.ahead.clip ? view.ahead : null;
     state.ahead = ahead ? {from: view.clip, to: ahead.clip, shownAt: null} : null;
-    const sent = send(keyAt);  // the request leaves first; the next clip is drawn while the server stores this one
     if (ahead) { showView(ahead); state.ahead.shownAt = performance.now(); }
-    if (state.pending) setStatus(`Saving ${kind} of ${view.clip}…` + (ahead ? ` (next: ${ahead.clip})` : ''), 'pending');
-    await sent;
+    setStatus(`Saving ${kind} of ${view.clip}…` + (ahead ? ` (next: ${ahead.clip})` : ''), 'pending');
+    await send(keyAt);
   }
 
   function bringBack(p) {  // the clip a save was about, on screen again (its save failed or waits), as it was typed
