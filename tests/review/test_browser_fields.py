@@ -295,7 +295,7 @@ def test_no_answer_of_a_blind_second_review_changes_with_the_hidden_judgement(re
                 assert api.post("/decide", json=body).status_code == 200
 
             def listed(status: str | None) -> list[str]:  # ben's queue under a status filter
-                rows = api.post("/queue", json={"reviewer": "ben", "filters": {"status": status, "order": "id"},
+                rows = api.post("/queue", json={"reviewer": "ben", "filters": {"status": status},  # scored first
                                                 "page": 1}).json()["rows"]  # fmt: skip
                 return [r["clip_id"] for r in rows if r["clip_id"] in (agreeing, differing)]
 
