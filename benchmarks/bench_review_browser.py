@@ -159,10 +159,13 @@ def retrain(args) -> None:
             with sync_playwright() as pw:
                 browser, page = open_review(pw, demo.server_port)
                 deadline = time.monotonic() + (60 if args.smoke else 900)
-                i = 0
+                i, began, ended = 0, None, None
                 while time.monotonic() < deadline:
                     training = app.learner.status()["state"] == "training"
-                    page.keyboard.press("Enter")
+                    began = began or (time.monotonic() if training else None)
+                    # Enter accepts; a clip with nothing to accept (unlabelled, no action) is rejected: a save too
+                    page.keyboard.press(page.evaluate("(() => { const f = window.v2c.state.view.fields; "
+                                                      "return f.action && f.object ? 'Enter' : 'r'; })()"))
                     page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
                                            timeout=60_000)  # fmt: skip
                     t = page.evaluate(f"window.v2c.timings[{i}]")
@@ -170,6 +173,7 @@ def retrain(args) -> None:
                         t["saved"] - t["key"])
                     i += 1
                     if app.learner.runs >= 1:  # the first retrain ended (another may start on the saves since)
+                        ended = time.monotonic()
                         break
                     page.wait_for_timeout(150)  # a reviewer's pace, not a tight loop
                 status = app.learner.status()
@@ -180,8 +184,10 @@ def retrain(args) -> None:
     if not during:
         raise SystemExit(f"no save was made while the retrain ran ({status})")
     nice = api.LEARN_NICENESS
+    took = f"{ended - began:.0f} s" if began and ended else "did not end"
     report.add("key press -> \"Saved\" max while retraining", max(during), "ms", target="<= 300 ms",
-               note=f"{len(during)} saves during the retrain, niceness {nice}; it ended: {status['message']}")
+               note=f"{len(during)} saves during the retrain ({took}, niceness {nice}; {status['runs']} run(s), "
+                    f"{status['failures']} failed)")  # fmt: skip
     report.add("key press -> \"Saved\" p99 while retraining", float(np.percentile(during, 99)), "ms",
                baseline=float(np.percentile(outside, 99)) if outside else None,
                baseline_name="p99 of the saves before and after it")  # fmt: skip
