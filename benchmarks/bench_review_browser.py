@@ -66,6 +66,11 @@ def main() -> None:
                     page.wait_for_function(f"() => window.v2c.timings.length > {i} && !window.v2c.state.busy",
                                            timeout=30_000)  # fmt: skip
                 timings = page.evaluate("window.v2c.timings")
+                entries = page.evaluate("performance.getEntriesByType('resource').filter(e => e.name.endsWith("
+                                        "'/v2c/api/decide')).map(e => [(e.serverTiming[0] || {}).duration, "
+                                        "e.responseEnd - e.startTime])")  # fmt: skip
+                server = [e[0] for e in entries]
+                network = [e[1] for e in entries]
                 # The same with the video paused (Space): what the playing video costs this machine's cores,
                 # which the browser shares with the server here.
                 page.keyboard.press("Space")
@@ -101,6 +106,14 @@ def main() -> None:
                baseline_name="page no-op round trip p99", target="<= 100 ms")  # fmt: skip
     report.add("of which the /decide request p50", p["trip"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50")  # fmt: skip
+    server = [v for v in server if v is not None]
+    if server:
+        report.add("of which the server's handler p50", float(np.percentile(server, 50)), "ms",
+                   note="Server-Timing of /decide: record, fsync, next views")  # fmt: skip
+        report.add("of which the server's handler p99", float(np.percentile(server, 99)), "ms")
+        report.add("/decide as the network saw it p50", float(np.percentile(network, 50)), "ms",
+                   note="Resource Timing: request start to response end; the rest of the request waited for the "
+                        "page's main thread")  # fmt: skip
     report.add("next clip shown p50, video paused", p["paused"][0], "ms", baseline=p["ping"][0],
                baseline_name="page no-op round trip p50", note=f"{len(paused)} more decisions after Space")
     report.add("next clip shown p99, video paused", p["paused"][1], "ms", baseline=p["ping"][1],
@@ -117,6 +130,7 @@ def open_review(pw, port: int):
     page.keyboard.type("bench")
     page.keyboard.press("Enter")
     page.wait_for_function("() => window.v2c.state.view && !window.v2c.state.busy", timeout=60_000)
+    page.evaluate("performance.setResourceTimingBufferSize(100000)")  # every request's timing is kept
     return browser, page
 
 

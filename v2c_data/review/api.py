@@ -60,6 +60,7 @@ import json
 import os
 import shutil
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote
@@ -718,13 +719,17 @@ class ReviewApp:
                         return JSONResponse({"error": f"request body is not JSON ({err})"}, 400)
                     if not isinstance(body, dict):
                         return JSONResponse({"error": "request body must be a JSON object"}, 400)
+                started = time.perf_counter()
                 try:
                     answer = await run_in_threadpool(handler, body, login)
                 except ApiError as err:
                     return JSONResponse({"error": str(err), **err.extra}, err.status)
                 except V2CError as err:
                     return JSONResponse({"error": str(err)}, 400)
-                return JSONResponse(answer)
+                # the handler's own time (thread pool included), which the page's Resource Timing shows beside the
+                # round trip: where a slow save's time went (benchmarks/bench_review_browser.py reports it)
+                timing = {"Server-Timing": f"app;dur={1000 * (time.perf_counter() - started):.1f}"}
+                return JSONResponse(answer, headers=timing)
 
             app.add_api_route(API + path, endpoint, methods=[method], include_in_schema=False)
 
