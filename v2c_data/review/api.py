@@ -18,8 +18,15 @@ the page); every route re-checks its input on the server, whoever calls it:
 ``POST /v2c/api/compose`` ``{clip_id, action, object, preposition, target}``: the command the grammar gives
 ``POST /v2c/api/export`` ``{name, replace}``: export; an existing name is refused unless ``replace``
 ``GET  /v2c/api/agreement`` the team-review summary (double-reviewed clips, kappa, exact match, clips
-                        waiting for adjudication), computed once per journal revision
+                        waiting for adjudication), computed once per journal revision; ``?reviewer=``: with
+                        double review, kappa and exact match only for an adjudicator, and the viewer's blind
+                        clips left out of the count (see :meth:`ReviewApp.agreement`)
+``POST /v2c/api/progress`` ``{reviewer}``: the progress line alone (with ``--learn-every`` the idle page polls it,
+                        so a background retrain's end shows when it happens)
 ======================= ==========================================================================
+
+Every answer carries a ``Server-Timing: app;dur=MS`` header: the handler's own time, which the page's
+Resource Timing shows beside the round trip.
 
 Every answer carries ``notices`` (conflicts that overrode the caller's decisions since the newest one they
 were shown, which the journal remembers per reviewer, so a fresh browser does not show old ones again) and
