@@ -18,8 +18,15 @@ the page); every route re-checks its input on the server, whoever calls it:
 ``POST /v2c/api/compose`` ``{clip_id, action, object, preposition, target}``: the command the grammar gives
 ``POST /v2c/api/export`` ``{name, replace}``: export; an existing name is refused unless ``replace``
 ``GET  /v2c/api/agreement`` the team-review summary (double-reviewed clips, kappa, exact match, clips
-                        waiting for adjudication), computed once per journal revision
+                        waiting for adjudication), computed once per journal revision; ``?reviewer=``: with
+                        double review, kappa and exact match only for an adjudicator, and the viewer's blind
+                        clips left out of the count (see :meth:`ReviewApp.agreement`)
+``POST /v2c/api/progress`` ``{reviewer}``: the progress line alone (with ``--learn-every`` the idle page polls it,
+                        so a background retrain's end shows when it happens)
 ======================= ==========================================================================
+
+Every answer carries a ``Server-Timing: app;dur=MS`` header: the handler's own time, which the page's
+Resource Timing shows beside the round trip.
 
 Every answer carries ``notices`` (conflicts that overrode the caller's decisions since the newest one they
 were shown, which the journal remembers per reviewer, so a fresh browser does not show old ones again) and
@@ -60,6 +67,7 @@ import json
 import os
 import shutil
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote
@@ -67,10 +75,22 @@ from urllib.parse import quote
 from fastapi import Request
 
 from v2c_data import schema
-from v2c_data.commands import PREPOSITIONS
+from v2c_data.commands import DEFAULT_PREPOSITIONS, PREPOSITIONS
 from v2c_data.errors import V2CError
 from v2c_data.objects import vocabulary
-from v2c_data.review.queue import FILTER_STATUSES, ORDERS, SECOND_REVIEW, Claims, QueueFilter, ReviewQueue
+from v2c_data.review.queue import (
+    ADJUDICATE,
+    FILTER_STATUSES,
+    ORDERS,
+    SECOND_REVIEW,
+    TEAM_MODES,
+    UNKNOWN_NAME,
+    Claims,
+    QueueFilter,
+    ReviewQueue,
+    is_unknown,
+    proposal_sources,
+)
 from v2c_data.review.store import NewNameError, ReviewStore, dropped_words, normalize_fields
 from v2c_data.review.team import blind_view
 from v2c_data.workspace import Workspace, atomic_path
@@ -101,6 +121,8 @@ KEYS: tuple[tuple[str, str], ...] = (
     ("/", "filters and export (Esc closes)"),
 )
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+POLL_MS = 2000  # with --learn-every: how often an idle page asks for the progress line (a retrain's end shows then)
+LEARN_NICENESS = 15  # the background retrain's niceness: saves keep the CPU they need while it trains
 MAX_INT = 2**63 - 1
 
 
@@ -136,12 +158,15 @@ def playable_video(ws: Workspace, clip: dict) -> Path | None:
     target = ws.clip_media_dir(clip["clip_id"]) / f"video{source.suffix.lower()}"
     if not target.is_file():
         target.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(target) as tmp:
-            tmp.unlink()
-            try:
-                os.link(source, tmp)
-            except OSError:
-                shutil.copyfile(source, tmp)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.link")
+        try:  # a hard link names the source's own (durable) data: renamed into place, no fsync on a save's path
+            tmp.unlink(missing_ok=True)
+            os.link(source, tmp)
+            os.replace(tmp, target)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+            with atomic_path(target) as copy:  # another file system: a real copy, written atomically
+                shutil.copyfile(source, copy)
     return target
 
 
@@ -162,9 +187,10 @@ def _selections(prediction: dict | None) -> list[dict]:
     for role in ("object", "target"):
         sel = (prediction or {}).get(f"{role}_selection")
         if sel and sel.get("xyxy"):
+            unknown = is_unknown(sel)
             out.append({"role": role, "frame": sel.get("frame_index"), "xyxy": list(sel["xyxy"]),
-                        "name": sel.get("name"), "answer": sel.get("answer"),
-                        "crop": sel.get("crop_path")})  # fmt: skip
+                        "name": None if unknown else sel.get("name"), "answer": sel.get("answer"),
+                        "unknown": unknown, "crop": sel.get("crop_path")})  # fmt: skip
     return out
 
 
@@ -193,6 +219,7 @@ class ReviewApp:
         self._blind_base: dict[tuple[str, str], int | None] = {}  # (reviewer, clip) -> the revision hidden from them
         self._agreement: tuple[int, dict] | None = None
         self._videos: dict[str, str] = {}  # clip id -> URL of its playable video
+        self._card: tuple[ReviewQueue, dict | None] | None = None  # the queue's run's model card
         self._agreement_lock = threading.Lock()
 
     # ---- the closed loop (v2c_data.learn) -------------------------------------------------------------
@@ -203,18 +230,26 @@ class ReviewApp:
             return None
         from v2c_data.learn import BackgroundLearner
 
+        class NiceLearner(BackgroundLearner):  # the child runs at a low priority (coreutils' nice)
+            def _command(self) -> list[str]:
+                command = super()._command()
+                return ["nice", "-n", str(LEARN_NICENESS), *command] if shutil.which("nice") else command
+
         def reranked(card: dict) -> None:
             self.queue = ReviewQueue(self.ws, self.store, run=run, double_review=double_review)
 
-        return BackgroundLearner(self.ws, every, on_done=reranked, head_revision=self.store.head_revision)
+        return NiceLearner(self.ws, every, on_done=reranked, head_revision=self.store.head_revision)
 
     def model_info(self, prediction: dict | None) -> dict | None:
         """Which learned model proposed the clip, its scores, and whether it predates the journal's head."""
         from v2c_data.learn import model_card, proposal_info
         from v2c_data.pipeline.runs import run_of_file
 
-        found = run_of_file(self.queue.run_path) if self.queue.run_path else None
-        card = model_card(self.ws, found[1]) if found else None
+        queue = self.queue
+        if self._card is None or self._card[0] is not queue:  # read once per queue (a retrain swaps it)
+            found = run_of_file(queue.run_path) if queue.run_path else None
+            self._card = (queue, model_card(self.ws, found[1]) if found else None)
+        card = self._card[1]
         return proposal_info(card, prediction, self.store.head_revision()) if card else None
 
     def is_adjudicator(self, reviewer: str | None) -> bool:
@@ -240,11 +275,13 @@ class ReviewApp:
             raise ApiError("type your name in the Reviewer field (top left) first")
         return name
 
-    @staticmethod
-    def filter_of(raw: object, reviewer: str | None = None) -> QueueFilter:
+    def filter_of(self, raw: object, reviewer: str | None = None) -> QueueFilter:
         """A :class:`QueueFilter` from the page's ``filters`` object; a refusal names the bad value.
 
-        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own)."""
+        ``reviewer`` is kept only for the ``second_review`` mode (each reviewer's queue is their own) and for the
+        ``adjudicate`` list of a reviewer who is not an adjudicator (it leaves out the clips they judged blind).
+        With double review, a reviewer who is not an adjudicator never finds a clip waiting for their blind review
+        under a status filter (``blind``): that would tell them its first judgement."""
         raw = raw if isinstance(raw, dict) else {}
 
         def pick(name, allowed):
@@ -256,6 +293,7 @@ class ReviewApp:
             return value
 
         status = pick("status", FILTER_STATUSES)
+        blind = bool(self.queue.double_review) and status not in TEAM_MODES and not self.is_adjudicator(reviewer)
         return QueueFilter(
             split=pick("split", schema.SPLITS),
             primitive=pick("primitive", schema.PRIMITIVES),
@@ -263,7 +301,10 @@ class ReviewApp:
             status=status,
             disagree=raw.get("disagree") is True,
             order=pick("order", ORDERS) or "uncertainty",
-            reviewer=reviewer if status == SECOND_REVIEW else None,
+            reviewer=reviewer if status == SECOND_REVIEW or (status == ADJUDICATE and not self.is_adjudicator(reviewer))
+            else None,
+            blind=blind,
+            blind_to=reviewer if blind else None,
         )
 
     def _check_clip(self, clip_id: object) -> str:
@@ -300,12 +341,23 @@ class ReviewApp:
         effective = self.store.latest_decision(clip_id) if history else None
         proposal = self.queue.proposal(clip_id)
         fields = {k: proposal[k] for k in ("action", "object", "preposition", "target", "command", "source")}
-        adjudicate = self.queue.team().adjudicate.get(clip_id) if self.is_adjudicator(reviewer) else None
-        first = None if adjudicate else self.queue.blind_for(clip_id, reviewer)
-        if first is not None:  # a blind second review: nothing of the first decision goes to the page
+        if fields["source"] == "prediction" and UNKNOWN_NAME in (fields["object"], fields["target"]):
+            # a namer's "unknown" is no name: the field starts empty, for the reviewer to name
+            fields = {**fields, "command": None, **{r: None for r in ("object", "target") if fields[r] == UNKNOWN_NAME}}
+        adjudicator = self.is_adjudicator(reviewer)
+        adjudicate = self.queue.team().adjudicate.get(clip_id) if adjudicator else None
+        if adjudicator:  # an adjudicator sees every judgement, except of a second review still to be made
+            hidden = adjudicate is None and self.queue.blind_for(clip_id, reviewer) is not None
+        else:
+            hidden = self.queue.hidden_from(clip_id, reviewer)
+        own: list = []
+        if hidden:  # blind: nothing of another reviewer's judgement goes to the page, before or after one's own
             if reviewer:
                 self._blind_base[(reviewer, clip_id)] = revision
-            history, effective, status, revision = [], None, SECOND_REVIEW, None
+            own = [d for d in history if d.reviewer == reviewer and (d.author or d.reviewer) == reviewer]
+            mine = [d for d in own if d.status != "skipped"]
+            history, status, revision = own, SECOND_REVIEW, None
+            effective = mine[-1] if mine and mine[-1].status != "undone" else None
         if effective is not None and effective.action:
             fields = {k: getattr(effective, k) for k in ("action", "object", "preposition", "target", "command")}
             fields["source"] = f"decision {effective.revision}"
@@ -340,6 +392,7 @@ class ReviewApp:
                 "topk": [{"action": t.get("action"), "score": t.get("score")}
                          for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
                 "model": self.model_info(prediction),
+                "sources": proposal_sources(prediction),
             },  # fmt: skip
             "label": {"command": clip.get("command"), "text": clip.get("label")},
             "fields": fields,
@@ -348,8 +401,12 @@ class ReviewApp:
             "message": message,
             "adjudicate": adjudicate,
         }
-        if first is not None:
+        if hidden:
             shown = self._blind(shown, prediction)
+            if own:  # the reviewer's own rows (their blind judgement and what followed it) are theirs to see
+                shown["history"] = [d.to_dict() for d in reversed(own)]
+                if effective is not None:
+                    shown["status"] = effective.status
         if ahead:
             shown["ahead"] = self.view(following, f, reviewer, ahead=False, peek=True) if following else None
         return shown
@@ -405,16 +462,24 @@ class ReviewApp:
         return self.view(found, f, reviewer, message)
 
     def compose(self, clip_id, action, object_text, preposition, target_text) -> dict:
-        """The command the fields give, normalised by the grammar, or the reason they give none."""
-        try:
-            parts = normalize_fields(str(clip_id or "?"), "corrected", action or None, object_text, preposition or None,
+        """The command the fields give, normalised by the grammar, or the reason they give none; with the
+        preposition and target that would be stored (a transfer without a preposition takes its default, a
+        single-object action drops both) and ``unused``: a typed target the action cannot take."""
+        try:  # "accepted": what Enter (and Ctrl+S) send; the store makes it "corrected" when the fields were edited
+            parts = normalize_fields(str(clip_id or "?"), "accepted", action or None, object_text, preposition or None,
                                      target_text)  # fmt: skip
         except V2CError as err:
-            return {"command": None, "error": str(err), "new_names": {}, "reduced": {}}
+            return {"command": None, "error": str(err), "new_names": {}, "reduced": {}, "unused": {},
+                    "preposition": None, "target": None}  # fmt: skip
         reduced = {role: {"typed": " ".join(typed.split()), "stored": parts[role], "dropped": dropped}
                    for role, typed in (("object", object_text), ("target", target_text))
                    if isinstance(typed, str) and (dropped := dropped_words(typed, parts[role]))}  # fmt: skip
-        return {"command": parts["command"], "error": None, "new_names": parts["new_names"], "reduced": reduced}
+        unused = {}
+        if isinstance(target_text, str) and target_text.strip() and parts["target"] is None \
+                and parts["action"] not in schema.TRANSFER_PRIMITIVES:  # fmt: skip
+            unused["target"] = {"typed": " ".join(target_text.split()), "action": parts["action"]}
+        return {"command": parts["command"], "error": None, "new_names": parts["new_names"], "reduced": reduced,
+                "unused": unused, "preposition": parts["preposition"], "target": parts["target"]}  # fmt: skip
 
     # ---- decisions -------------------------------------------------------------------------------
     def decide(self, body: dict, reviewer: str) -> dict:
@@ -423,7 +488,7 @@ class ReviewApp:
         if kind not in DECISION_KINDS:
             raise ApiError(f"kind {str(kind)[:40]!r} is not one of {', '.join(DECISION_KINDS)}")
         clip_id = self._check_clip(body.get("clip_id"))
-        f = self.filter_of(body.get("filters"))
+        f = self.filter_of(body.get("filters"), reviewer)
         base = self._revision(body.get("base_revision"), "base_revision")
         status = DECISION_KINDS[kind]
         if status == "adjudicated" and not self.is_adjudicator(reviewer):
@@ -450,13 +515,14 @@ class ReviewApp:
         clip = self.queue.clip_row(clip_id)
         proposal = self.queue.proposal(clip_id)
         own_names = {clip.get("object"), clip.get("target"), proposal["object"], proposal["target"]} - {None}
+        repeat = self.store.by_decision_id(texts["decision_id"]) is not None  # a resend of a stored decision
         try:  # the store holds the decision rules (accepted or corrected, which fields a status keeps, names)
             decision = self.store.record(clip_id, reviewer, status, note=texts["note"], base_revision=base,
                                          decision_id=texts["decision_id"], confirm_new=body.get("confirm_new") is True,
                                          shown_names=own_names, proposed=proposal["command"], check_dropped=True,
                                          **fields)  # fmt: skip
         except NewNameError as err:
-            raise ApiError(str(err), 409, new_names=err.names, reduced=err.reduced) from err
+            raise ApiError(str(err), 409, new_names=err.names, reduced=err.reduced, unused=err.unused) from err
         except V2CError as err:
             raise ApiError(str(err)) from err
         self._blind_base.pop((reviewer, clip_id), None)
@@ -464,7 +530,11 @@ class ReviewApp:
         if self.learner is not None:  # after the save returned: it only compares revisions, may start a thread
             self.learner.notice(decision.revision)
         shown = self.step(clip_id, +1, f, reviewer)
-        return {"saved": self.saved(decision), "view": shown}
+        saved = self.saved(decision)
+        if repeat and decision.reviewer == reviewer:
+            saved["repeat"] = True
+            saved["text"] += " · stored from the first send, once"
+        return {"saved": saved, "view": shown}
 
     def saved(self, decision) -> dict:
         """What the page is told of a stored decision (``/decide``'s and ``/decision``'s ``saved``)."""
@@ -475,6 +545,12 @@ class ReviewApp:
                  "new_names": decision.new_names}  # fmt: skip
         if decision.conflict:
             saved["conflict"] = self._conflict_text(decision)
+        if decision.status != "adjudicated" and not self.queue.hidden_from(decision.clip_id, decision.reviewer):
+            effective = self.store.latest_decision(decision.clip_id)
+            if effective is not None and effective.status == "adjudicated" and effective.revision != decision.revision:
+                saved["adjudicated"] = effective.revision
+                saved["text"] += (f" · kept in the history, but the adjudication (revision {effective.revision}) still "
+                                  "decides this clip's export")  # fmt: skip
         return saved
 
     def decision(self, body: dict, reviewer: str) -> dict:
@@ -513,7 +589,7 @@ class ReviewApp:
         decision_id = body.get("decision_id")
         if not isinstance(decision_id, str) or not decision_id:
             raise ApiError("decision_id is missing: the page sends one per decision (reload the page)")
-        f = self.filter_of(body.get("filters"))
+        f = self.filter_of(body.get("filters"), reviewer)
         try:
             decision = self.store.undo_last(reviewer, decision_id=decision_id)
         except V2CError as err:
@@ -534,8 +610,24 @@ class ReviewApp:
         return {"rows": rows, "total": total, "page": min(page, pages), "pages": pages,
                 "order_note": self.queue.order_note(f)}  # fmt: skip
 
-    def agreement(self) -> dict:
-        """The progress panel's team-review summary; computed once per journal revision (never on a save)."""
+    def agreement(self, viewer: str | None = None) -> dict:
+        """The progress panel's team-review summary; computed once per journal revision (never on a save).
+
+        With double review, only an adjudicator gets kappa and exact match: they move with the first judgement a
+        blind second reviewer must not learn (nor probe by saving and undoing). Anyone else gets the
+        double-reviewed count and the clips to adjudicate less the ones they judged blind: no figure of theirs
+        changes with a judgement hidden from them."""
+        if not self.queue.double_review or self.is_adjudicator(viewer):
+            return self._team_summary()
+        blind = self.queue.blind_judged(viewer)
+        team = self.queue.team()  # kept up to date per save: no journal read here
+        waiting = sum(1 for clip_id in team.adjudicate if self.queue.row_of(clip_id) not in blind)
+        return {"double_reviewed": sum(1 for judges in team.judges.values() if len(judges) >= 2), "kappa": None,
+                "kappa_low": None, "kappa_high": None, "exact_match": None, "adjudicate": waiting,
+                "double_review_share": self.queue.double_review, "revision": team.head,
+                "withheld": "kappa and exact match are shown to adjudicators (blind review)"}  # fmt: skip
+
+    def _team_summary(self) -> dict:
         from v2c_data.review.agreement import team_review
 
         with self._agreement_lock:  # one computation at a time; requests meanwhile wait and reuse it
@@ -597,6 +689,10 @@ class ReviewApp:
             "adjudicator": self.is_adjudicator(login if self.auth is not None else self.fixed_reviewer),
             "double_review": self.queue.double_review,
             "speeds": list(SPEEDS),
+            "transfer_primitives": list(schema.TRANSFER_PRIMITIVES),
+            "default_prepositions": dict(DEFAULT_PREPOSITIONS),
+            "learn": self.learner is not None,
+            "poll_ms": POLL_MS,
         }
 
     # ---- HTTP ------------------------------------------------------------------------------------
@@ -622,7 +718,7 @@ class ReviewApp:
                 login = await user_of(request)
                 if self.auth is not None and login is None:
                     return JSONResponse({"error": "not logged in: reload the page and log in"}, 401)
-                body: object = {}
+                body: object = dict(request.query_params)  # a GET's (the viewer's name: ?reviewer=)
                 if method == "POST":
                     try:
                         body = json.loads(await request.body() or b"{}")
@@ -630,13 +726,17 @@ class ReviewApp:
                         return JSONResponse({"error": f"request body is not JSON ({err})"}, 400)
                     if not isinstance(body, dict):
                         return JSONResponse({"error": "request body must be a JSON object"}, 400)
+                started = time.perf_counter()
                 try:
                     answer = await run_in_threadpool(handler, body, login)
                 except ApiError as err:
                     return JSONResponse({"error": str(err), **err.extra}, err.status)
                 except V2CError as err:
                     return JSONResponse({"error": str(err)}, 400)
-                return JSONResponse(answer)
+                # the handler's own time (thread pool included), which the page's Resource Timing shows beside the
+                # round trip: where a slow save's time went (benchmarks/bench_review_browser.py reports it)
+                timing = {"Server-Timing": f"app;dur={1000 * (time.perf_counter() - started):.1f}"}
+                return JSONResponse(answer, headers=timing)
 
             app.add_api_route(API + path, endpoint, methods=[method], include_in_schema=False)
 
@@ -688,7 +788,8 @@ class ReviewApp:
         route("/export", export)
         route("/config", lambda body, login: self.config(login), "GET")
         route("/ping", lambda body, login: {"ok": True}, "GET")
-        route("/agreement", lambda body, login: self.agreement(), "GET")
+        route("/agreement", lambda body, login: self.agreement(viewer(body, login)), "GET")
+        route("/progress", lambda body, login: {"progress": self.progress(viewer(body, login))})
 
         async def static(name: str):
             if name not in STATIC_FILES:

@@ -60,7 +60,7 @@ from v2c_data.errors import V2CError
 from v2c_data.learn import latest_learned_run, proposal_confidence
 from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.store import DECISIONS, ReviewStore
-from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements
+from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements, judges_in_order
 from v2c_data.workspace import Workspace
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
@@ -102,6 +102,8 @@ class QueueFilter:
     disagree: bool = False
     order: str = "uncertainty"
     reviewer: str | None = None  # whose ``second_review`` queue (each reviewer's is their own)
+    blind: bool = False  # the viewer is no adjudicator: a clip waiting for their blind review has no status for them
+    blind_to: str | None = None  # that viewer (None: no name, so every clip judged once by someone is blind)
 
 
 def _confidence(predictions: pa.Table, action_score: np.ndarray) -> np.ndarray:
@@ -144,6 +146,52 @@ def suggestion(clip: dict, prediction: dict | None) -> dict:
     return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
+UNKNOWN_NAME = "unknown"
+"""What a namer answers for a crop below its threshold: shown as unknown, never put in a field as a name."""
+
+
+def _finite(value: object) -> float | None:
+    return float(value) if isinstance(value, int | float) and np.isfinite(value) else None
+
+
+def is_unknown(selection: dict | None) -> bool:
+    """Whether a selection's namer gave no usable name (its name is :data:`UNKNOWN_NAME`, or its answer is)."""
+    selection = selection or {}
+    name, answer = selection.get("name"), selection.get("answer")
+    return name == UNKNOWN_NAME or (name is None and isinstance(answer, str) and answer.strip().lower() == UNKNOWN_NAME)
+
+
+def proposal_sources(prediction: dict | None) -> list[dict]:
+    """Where each part of a prediction's proposal comes from, and its score, for the page.
+
+    ``[{"role": "action" | "object" | "target", "name", "source", "score", "unknown"}]``: the action's
+    ``action_source`` (model | label | prior | none) and ``action_score`` (a label's score is no confidence: none
+    shown), each selection's ``name_source`` (imagenet, coco, openimages, learned, vlm, clip; absent from older
+    runs) and ``score``. Read with ``get``: runs written before these columns existed give None for them.
+
+    >>> proposal_sources({"action": "pick", "action_source": "prior", "action_score": 0.62,
+    ...                   "object_selection": {"name": "cup", "name_source": "imagenet", "score": 0.81}})[1]
+    {'role': 'object', 'name': 'cup', 'source': 'imagenet', 'score': 0.81, 'unknown': False}
+    """
+    if not prediction:
+        return []
+    out = []
+    if prediction.get("action"):
+        source = prediction.get("action_source") or MODEL_SCORE_SOURCE
+        score = _finite(prediction.get("action_score")) if source != "label" else None
+        out.append({"role": "action", "name": prediction["action"], "source": source, "score": score,
+                    "unknown": False})  # fmt: skip
+    for role in ("object", "target"):
+        selection = prediction.get(f"{role}_selection") or {}
+        name = selection.get("name") or prediction.get(role)
+        if not selection and not name:
+            continue
+        unknown = is_unknown(selection) or name == UNKNOWN_NAME
+        out.append({"role": role, "name": None if unknown else name, "source": selection.get("name_source"),
+                    "score": _finite(selection.get("score")), "unknown": unknown})  # fmt: skip
+    return out
+
+
 def suggestions(clips: pa.Table, predictions: pa.Table | None) -> pa.Table:
     """:func:`suggestion` for many clips at once (the same rule, in Arrow; a test checks both agree).
 
@@ -173,11 +221,16 @@ def _strings(column: pa.ChunkedArray) -> np.ndarray:
     return np.asarray(column.to_pylist(), dtype=object)
 
 
-def _codes(values: np.ndarray) -> tuple[dict[str, int], np.ndarray]:
-    """Small integer codes of a string column (None is a value too), for filters that compare integers."""
-    keys = ["" if v is None else str(v) for v in values]
-    names, codes = np.unique(np.asarray(keys, dtype=object), return_inverse=True)
-    return {str(name): i for i, name in enumerate(names)}, codes.astype(np.int32)
+def _codes(column: pa.ChunkedArray) -> tuple[dict[str, int], np.ndarray]:
+    """Small integer codes of a string column (None is a value too, as ""), for filters that compare integers.
+
+    Arrow's hash encoding, not ``np.unique`` over Python strings: that sort holds the GIL for ~0.3 s per
+    150,000-clip column, which a queue rebuilt after a background retrain would take from every save meanwhile.
+    """
+    encoded = pc.dictionary_encode(pc.fill_null(column.cast(pa.string()), "")).combine_chunks()
+    names = encoded.dictionary.to_pylist()
+    codes = encoded.indices.to_numpy(zero_copy_only=False).astype(np.int32)
+    return {str(name): i for i, name in enumerate(names)}, codes
 
 
 class ReviewQueue:
@@ -199,7 +252,7 @@ class ReviewQueue:
         self._split = _strings(self.clips["split"])
         self._primitive = _strings(self.clips["primitive"])
         self._object_set = _strings(self.clips["object_set"])
-        self._filter_codes = {name: _codes(getattr(self, f"_{name}")) for name in ("split", "primitive", "object_set")}
+        self._filter_codes = {name: _codes(self.clips[name]) for name in ("split", "primitive", "object_set")}
         label_command = _strings(self.clips["command"])
         newest = latest_learned_run(ws) or latest_run(ws)  # the closed loop's newest model wins (v2c learn)
         self.run_path = Path(run) if run is not None else (newest.path if newest else None)
@@ -329,6 +382,24 @@ class ReviewQueue:
         first = self.team().first[self._row_of[clip_id]]
         return first if first is not None and first != reviewer else None
 
+    def hidden_from(self, clip_id: str, reviewer: str | None) -> bool:
+        """Whether the other judgements of ``clip_id`` are hidden from ``reviewer`` (not an adjudicator): a clip
+        sampled for double review that someone else judged first, which ``reviewer`` is to judge blind
+        (:meth:`blind_for`) or judged blind. After their judgement it stays so, or a look at the clip (or at
+        counts that involve it) would tell them how it compared, and undo would let them change it."""
+        if not self.double_review or not self.has_clip(clip_id) or not self._sampled[self._row_of[clip_id]]:
+            return False
+        judges = self.team().judges.get(self._row_of[clip_id])
+        if not judges or judges[0] == reviewer:
+            return False
+        return len(judges) == 1 or reviewer in judges[1:]
+
+    def blind_judged(self, reviewer: str | None) -> set[int]:
+        """Rows of the clips ``reviewer`` judged after someone else (their blind judgements, sampled clips only)."""
+        if not self.double_review:
+            return set()
+        return {row for row, judges in self.team().judges.items() if reviewer in judges[1:] and self._sampled[row]}
+
     # ---- queries -------------------------------------------------------------------------------
     def _mask(self, f: QueueFilter, team: TeamState | None = None) -> np.ndarray:
         """Which rows match ``f`` now (the caller holds the lock, after :meth:`refresh`)."""
@@ -343,18 +414,30 @@ class ReviewQueue:
         if f.status == ADJUDICATION:
             mask &= self._conflict
         elif f.status == SECOND_REVIEW:  # sampled, judged once, by someone else than f.reviewer
-            mask &= (team.first != None) & (team.first != f.reviewer)  # noqa: E711 - elementwise on objects
+            mask &= self._waiting_for(team, f.reviewer)
         elif f.status == ADJUDICATE:
             mask &= team.to_adjudicate
+            if f.reviewer is not None:  # not an adjudicator: never the clips they judged blind (see hidden_from)
+                mask[list(self.blind_judged(f.reviewer))] = False
         elif f.status:
             if f.status not in QUEUE_STATUSES:
                 raise QueueError(f"status filter {f.status!r} is not one of {', '.join(FILTER_STATUSES)}")
             mask &= self._status == QUEUE_STATUSES.index(f.status)
+            if f.blind:  # a clip waiting for the viewer's blind review is in no status list (that would tell the
+                mask &= ~self._waiting_for(team, f.blind_to)  # first judgement): in the default one and second_review
         else:  # rejected clips only on purpose
-            mask &= self._status != QUEUE_STATUSES.index("rejected")
+            keep = self._status != QUEUE_STATUSES.index("rejected")
+            if f.blind:
+                keep |= self._waiting_for(team, f.blind_to)
+            mask &= keep
         if f.disagree:
             mask &= self._disagree
         return mask
+
+    @staticmethod
+    def _waiting_for(team: TeamState, viewer: str | None) -> np.ndarray:
+        """Rows of the sampled clips judged once, by someone other than ``viewer``: their blind second review."""
+        return (team.first != None) & (team.first != viewer)  # noqa: E711 - elementwise on objects
 
     def _queue(self, f: QueueFilter) -> tuple[np.ndarray, np.ndarray]:
         """Rows matching ``f`` in queue order, and their ranks in the full order (ascending); cached.
@@ -364,7 +447,7 @@ class ReviewQueue:
         if f.order not in self._orders:
             raise QueueError(f"order {f.order!r} is not one of {', '.join(ORDERS)}")
         self.refresh()
-        team = self.team() if f.status in TEAM_MODES else None
+        team = self.team() if f.status in TEAM_MODES or f.blind else None
         with self._lock:
             cached = self._cache.get(f)
             if cached is None:
@@ -398,7 +481,7 @@ class ReviewQueue:
         rows = []
         for row in positions[offset : offset + limit]:
             score = self._score[row]
-            if self.blind_for(str(self.clip_ids[row]), viewer):
+            if self.hidden_from(str(self.clip_ids[row]), viewer) and self._reviewer[row] != viewer:
                 rows.append({"clip_id": str(self.clip_ids[row]), "split": self._split[row],
                              "primitive": self._primitive[row], "score": None if np.isnan(score) else
                              round(float(score), 3), "score_source": self._score_source[row],
@@ -462,6 +545,10 @@ class ReviewQueue:
         return (at + 1 if found else None), len(positions)
 
     # ---- one clip --------------------------------------------------------------------------------
+    def row_of(self, clip_id: str) -> int | None:
+        """The clip's row in :attr:`clips` (None for an unknown id)."""
+        return self._row_of.get(clip_id)
+
     def has_clip(self, clip_id: str) -> bool:
         return isinstance(clip_id, str) and clip_id in self._row_of
 
@@ -531,8 +618,9 @@ class TeamState:
     """What double review and adjudication need from the journal at revision ``head``, per clip row.
 
     ``first``: the one reviewer who judged a sampled clip (None when the clip is not sampled, or judged by
-    nobody or by two or more); ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries
-    (every judgement side by side) by clip id. Every rule is per clip (undo rows undo rows of their own clip),
+    nobody or by two or more); ``judges``: clip row -> its judges in order (:func:`judges_in_order`);
+    ``to_adjudicate``: clips of :func:`adjudicate_set`; ``adjudicate``: its entries (every judgement side by
+    side) by clip id. Every rule is per clip (undo rows undo rows of their own clip),
     so :meth:`update` recomputes only the clips that changed.
     """
 
@@ -540,6 +628,7 @@ class TeamState:
     first: np.ndarray
     to_adjudicate: np.ndarray
     adjudicate: dict[str, dict]
+    judges: dict[int, tuple[str, ...]]
 
     @classmethod
     def of(cls, store: ReviewStore, head: int, sampled: np.ndarray, clip_ids: np.ndarray,
@@ -548,17 +637,16 @@ class TeamState:
         first = np.full(n, None, dtype=object)
         to_adjudicate = np.zeros(n, dtype=bool)
         if head == 0:
-            return cls(head, first, to_adjudicate, {})
+            return cls(head, first, to_adjudicate, {}, {})
         frame = journal_frame(store.to_table())
         marks = judgements(frame)
-        judged = marks.groupby("clip_id")["reviewer"].agg(list)
-        for clip_id, names in judged.items():
-            row = row_of.get(clip_id)
-            if row is not None and sampled[row] and len(names) == 1:
+        judges = {row_of[c]: names for c, names in judges_in_order(frame).items() if c in row_of}
+        for row, names in judges.items():
+            if sampled[row] and len(names) == 1:
                 first[row] = names[0]
         entries = {e["clip_id"]: e for e in adjudicate_set(frame, marks) if e["clip_id"] in row_of}
         to_adjudicate[[row_of[c] for c in entries]] = True
-        return cls(head, first, to_adjudicate, entries)
+        return cls(head, first, to_adjudicate, entries, judges)
 
     def update(self, store: ReviewStore, clip_ids: set[str], head: int, sampled: np.ndarray,
                row_of: dict[str, int]) -> None:  # fmt: skip
@@ -571,6 +659,11 @@ class TeamState:
             frame = journal_frame(history)
             marks = judgements(frame)
             self.first[row] = marks["reviewer"].iloc[0] if sampled[row] and len(marks) == 1 else None
+            names = judges_in_order(frame).get(clip_id)
+            if names:
+                self.judges[row] = names
+            else:
+                self.judges.pop(row, None)
             entry = adjudicate_set(frame, marks)
             self.to_adjudicate[row] = bool(entry)
             if entry:
