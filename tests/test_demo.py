@@ -55,7 +55,8 @@ def test_make_demo_check_with_a_relative_workspace(venv, tmp_path):
     out = make(venv, workspace, "demo-check")
     real = 2 if opencv_doc_clip("cup.mp4", tmp_path) and opencv_doc_clip("box.mp4", tmp_path) else 0  # beside it
     assert "no_video" not in out and f"demo check passed: {77 + real} clips predicted" in out
-    assert f"page 200; first clip {'self' if real else 'ssv2'}:" in out  # the queue opens on real footage
+    # the queue's own order picks the first clip (the label its path contradicts most, issue 31), real or sample
+    assert "page 200; first clip ssv2:" in out or (real and "page 200; first clip self:" in out)
     clips = Workspace.open(workspace).load_clips()
     ssv2 = [row["video_path"] for row in clips.to_pylist() if row["source"] == "ssv2" and row["video_path"]]
     assert ssv2 and all(p.startswith("sources/ssv2/videos/") for p in ssv2)

@@ -62,6 +62,7 @@ from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements, judges_in_order
 from v2c_data.workspace import Workspace
+from v2c_data.pipeline.names import UNKNOWN
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
 """A clip's queue status; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
@@ -146,8 +147,9 @@ def suggestion(clip: dict, prediction: dict | None) -> dict:
     return {"action": action, "object": None, "preposition": None, "target": None, "command": None, "source": "none"}
 
 
-UNKNOWN_NAME = "unknown"
-"""What a namer answers for a crop below its threshold: shown as unknown, never put in a field as a name."""
+UNKNOWN_NAME = UNKNOWN
+"""What a namer answers for a crop below its threshold (:data:`v2c_data.pipeline.names.UNKNOWN`): shown as unknown,
+never put in a field as a name."""
 
 
 def _finite(value: object) -> float | None:
