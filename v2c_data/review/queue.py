@@ -58,11 +58,11 @@ import pyarrow.compute as pc
 
 from v2c_data.errors import V2CError
 from v2c_data.learn import latest_learned_run, proposal_confidence
+from v2c_data.pipeline.names import UNKNOWN
 from v2c_data.pipeline.runs import latest_run, load_run_file
 from v2c_data.review.store import DECISIONS, ReviewStore
 from v2c_data.review.team import adjudicate_set, double_review_sample, journal_frame, judgements, judges_in_order
 from v2c_data.workspace import Workspace
-from v2c_data.pipeline.names import UNKNOWN
 
 QUEUE_STATUSES: tuple[str, ...] = ("unreviewed", "accepted", "corrected", "rejected", "flagged", "adjudicated")
 """A clip's queue status; ``undone`` clips count as unreviewed; ``skipped`` never changes a status."""
