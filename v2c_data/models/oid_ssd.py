@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from v2c_data.models.weights import weight_path
+from v2c_data.models.weights import quiet_native_logs, weight_path
 
 INPUT_SIDE = 300
 CLASS_NAMES = ("???", "Bicycle", "Boot", "Laptop", "Person", "Chair", "Cattle", "Desk", "Cat", "Computer mouse",
@@ -89,8 +89,9 @@ class OidSsd:
         except ImportError as err:
             raise ImportError(f"the Open Images SSD needs LiteRT ({err}); pip install 'ai-edge-litert==2.4.1'") from err
         self.min_score, self.max_proposals = min_score, max_proposals
-        self._net = Interpreter(model_path=str(weight_path("oid-ssd")), num_threads=threads)
-        self._net.allocate_tensors()
+        with quiet_native_logs():
+            self._net = Interpreter(model_path=str(weight_path("oid-ssd")), num_threads=threads)
+            self._net.allocate_tensors()
         self._input = self._net.get_input_details()[0]["index"]
         outputs = {d["name"]: d["index"] for d in self._net.get_output_details()}
         self._boxes = next(i for n, i in outputs.items() if "box" in n)
@@ -105,7 +106,8 @@ class OidSsd:
         rgb = cv2.cvtColor(cv2.resize(frame_bgr, (INPUT_SIDE, INPUT_SIDE), interpolation=cv2.INTER_AREA),
                            cv2.COLOR_BGR2RGB)  # fmt: skip
         self._net.set_tensor(self._input, (rgb.astype(np.float32) / 127.5 - 1.0)[None])
-        self._net.invoke()
+        with quiet_native_logs():  # the first invoke prints LiteRT's delegate line
+            self._net.invoke()
         code = self._net.get_tensor(self._boxes)[0].astype(np.float64)
         logits = self._net.get_tensor(self._classes)[0].astype(np.float64)
         a = self._anchors

@@ -15,6 +15,10 @@ is absent or damaged.
 from __future__ import annotations
 
 import os
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,3 +90,37 @@ def has_weights(key: str) -> bool:
     except WeightsError:
         return False
     return True
+
+
+_QUIET = threading.Lock()
+_quiet_depth = 0
+_saved_stderr: int | None = None
+
+
+@contextmanager
+def quiet_native_logs() -> Iterator[None]:
+    """The process's stderr (file descriptor 2) to /dev/null while native model code runs.
+
+    LiteRT and MediaPipe print start-up chatter from C++ straight to the descriptor ("INFO: Created TensorFlow Lite
+    XNNPACK delegate for CPU.", absl's "W0000 ... Feedback manager requires a model with a single signature"),
+    which no logging setting of theirs silences and which a user would read as errors. Their failures are raised
+    as Python exceptions, so nothing a user needs is lost; Python's own ``sys.stderr`` is flushed first. Nested and
+    concurrent uses (threads) share one redirection: the first in saves the descriptor, the last out restores it.
+    """
+    global _quiet_depth, _saved_stderr
+    with _QUIET:
+        if _quiet_depth == 0:
+            sys.stderr.flush()
+            _saved_stderr = os.dup(2)
+            with open(os.devnull, "wb") as null:
+                os.dup2(null.fileno(), 2)
+        _quiet_depth += 1
+    try:
+        yield
+    finally:
+        with _QUIET:
+            _quiet_depth -= 1
+            if _quiet_depth == 0 and _saved_stderr is not None:
+                os.dup2(_saved_stderr, 2)
+                os.close(_saved_stderr)
+                _saved_stderr = None

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field, fields, replace
 import cv2
 import numpy as np
 
+from v2c_data.models.weights import quiet_native_logs
 from v2c_data.pipeline import boxes as box_math
 from v2c_data.pipeline.detect_base import DetectorError
 from v2c_data.pipeline.tracks import Tracks
@@ -141,13 +142,14 @@ class HandsDetector:
     # ---- the hand model ----------------------------------------------------------------------
     def _hands_model(self):
         mp = _import_mediapipe()
-        return mp.solutions.hands.Hands(
-            static_image_mode=self.static,
-            max_num_hands=self.max_hands,
-            model_complexity=MODELS[self.model],
-            min_detection_confidence=self.min_conf,
-            min_tracking_confidence=self.min_conf,
-        )
+        with quiet_native_logs():
+            return mp.solutions.hands.Hands(
+                static_image_mode=self.static,
+                max_num_hands=self.max_hands,
+                model_complexity=MODELS[self.model],
+                min_detection_confidence=self.min_conf,
+                min_tracking_confidence=self.min_conf,
+            )
 
     @contextmanager
     def _model_for_clip(self):
@@ -168,7 +170,8 @@ class HandsDetector:
         found: list[HandSample] = []
         with self._model_for_clip() as model:
             for index in sample:
-                result = model.process(cv2.cvtColor(frames[int(index)], cv2.COLOR_BGR2RGB))
+                with quiet_native_logs():  # MediaPipe's C++ warnings (absl W0000 lines) on its first hands
+                    result = model.process(cv2.cvtColor(frames[int(index)], cv2.COLOR_BGR2RGB))
                 if not result.multi_hand_landmarks:
                     continue
                 for marks, handed in zip(result.multi_hand_landmarks, result.multi_handedness, strict=True):
