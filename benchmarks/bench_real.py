@@ -37,6 +37,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import Report, make_parser  # noqa: E402
 
+from v2c_data.pipeline.boxes import iou_few  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 TUNED = ("2", "4", "862", "2003", "3201", "6981", "13201")
 HELD_OUT = ("22983", "44862", "57082", "77005", "80962", "151201")
@@ -54,10 +56,8 @@ def boxes_file(real: Path) -> Path:
 
 
 def iou(a, b) -> float:
-    x1, y1, x2, y2 = max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3])
-    inter = max(x2 - x1, 0.0) * max(y2 - y1, 0.0)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+    """The pipeline's own IoU (:func:`v2c_data.pipeline.boxes.iou_few`) of two boxes."""
+    return float(iou_few([list(map(float, a))], [list(map(float, b))])[0, 0])
 
 
 def load_truth(path: Path) -> dict[str, dict[int, dict]]:
