@@ -33,7 +33,8 @@ SCRIPT_NAMES = ("v2c", "v2c.exe", "v2c-script.py")
 
 def worker_modules(command: str, detector: str | None = "motion") -> tuple[str, ...]:
     """The modules the server preloads for ``command`` (``predict``'s with ``detector``)."""
-    return WORKER_MODULES[command] + (MOTION_MODULES if command == "predict" and detector == "motion" else ())
+    extra = ("scipy.optimize",) if _bench_off("assign") and command == "predict" else ()
+    return WORKER_MODULES[command] + (MOTION_MODULES if command == "predict" and detector == "motion" else ()) + extra
 
 
 def _option(args: list[str], name: str) -> str | None:
@@ -98,12 +99,22 @@ def one_blas_thread() -> None:
     ~0.05 CPU-s per process importing numpy here (the command, its server; the workers are its forks), taken
     from the imports the workers wait for. The local workers are one per core and their per-clip work makes
     no large matrix products (the same reason each runs OpenCV on one thread, ``run._serve``)."""
+    if _bench_off("blas"):
+        return
     if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
         os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
+def _bench_off(name: str) -> bool:  # measuring only
+    import os as _os
+
+    return name in _os.environ.get("V2C_BENCH_OFF", "").split(",")
+
+
 def start_early() -> None:
     """Start the server for this process's command line when this process is ``v2c`` and the command needs it."""
+    if _bench_off("early"):
+        return
     if not _is_the_command():
         return
     modules = command_workers(sys.argv[1:])

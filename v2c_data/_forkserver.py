@@ -42,6 +42,6 @@ def _quiet_orphan(kind, value, trace) -> None:
     sys.__excepthook__(kind, value, trace)
 
 
-if _in_forkserver():
+if _in_forkserver() and not __import__("v2c_data._early")._early._bench_off("exit"):
     atexit.register(_quick_exit)  # last registered, first run: before multiprocessing's own handler
     sys.excepthook = _quiet_orphan  # multiprocessing.forkserver prints a fork's uncaught error with it

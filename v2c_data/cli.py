@@ -73,6 +73,8 @@ def _as_package_main() -> None:
     ``__main__`` is a package's ``__main__`` module, which the console script is in all but name (``python -m
     v2c_data`` runs the same :func:`main`); so it is given that module's spec. Nothing the workers run lives
     in the script."""
+    if _early._bench_off("pkgmain"):
+        return
     script = sys.modules.get("__main__")
     if script is not None and getattr(script, "__spec__", None) is None and getattr(script, "main", None) is main:
         import importlib.util
@@ -608,7 +610,7 @@ def _exit_done() -> None:
     import atexit
     import os
 
-    if _other_threads_running():  # the interpreter waits for them at its exit: let it
+    if _early._bench_off("exit") or _other_threads_running():  # the interpreter waits for them at its exit: let it
         return
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):

@@ -48,6 +48,12 @@ from v2c_data.errors import V2CError
 EXECUTORS = ("local", "ray")
 
 
+def _bench_off(name: str) -> bool:  # measuring only
+    import os as _os
+
+    return name in _os.environ.get("V2C_BENCH_OFF", "").split(",")
+
+
 def default_jobs() -> int:
     """Local workers when ``--jobs`` is not given: the cores this process may run on."""
     try:
@@ -190,6 +196,12 @@ def progress_bar(enabled: bool = True) -> _Bar:
     """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`), as a context
     manager with rich's ``add_task`` and ``update``; rich itself is imported and the bar started by a thread
     (:class:`_Bar`)."""
+    if _bench_off("bar"):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
+        return Progress(*columns, transient=True, disable=not enabled)
     return _Bar(enabled)
 
 
@@ -425,7 +437,7 @@ def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool
     server = getattr(forkserver, "_forkserver", None)
     if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
         multiprocessing.set_forkserver_preload([*(["__main__"] if main else []), "v2c_data._forkserver", *modules])
-        if fork and _single_threaded() and _fork_helpers(server, modules):
+        if fork and not _bench_off("fork") and _single_threaded() and _fork_helpers(server, modules):
             _prestart(workers)
             return
     forkserver.ensure_running()
@@ -447,6 +459,8 @@ def _prestart(count: int) -> None:
     taken idles until this process ends (multiprocessing ends its daemonic children at exit; a worker whose
     caller has gone ends by itself, :func:`_serve`)."""
     count = min(count, _PRESTART_MAX)
+    if _bench_off("prestart"):
+        return
     if count <= 0:
         return
 
@@ -581,6 +595,9 @@ def in_background(fn: Callable[[], object]) -> None:
     results), made while it waits for the workers instead of after them. Its errors are dropped: the main
     thread meets them again where it imports the same modules."""
 
+    if _bench_off("background"):
+        return
+
     def run() -> None:
         try:
             fn()
@@ -704,6 +721,9 @@ def _without_main() -> Iterator[None]:
     In a Ray worker that is Ray's ``default_worker.py``, so each guarded child imported all of Ray again,
     ~0.5-0.8 CPU-s, and used none of it: its work (``fn``, :func:`_serve`) is importable by name.
     """
+    if _bench_off("raymain"):
+        yield
+        return
     from multiprocessing import spawn
 
     prepare = spawn.get_preparation_data

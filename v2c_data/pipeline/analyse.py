@@ -169,6 +169,10 @@ def _keep_heap() -> None:
     copy into one array they replace). A no-op where the C library has no ``mallopt``."""
     if _HEAP_KEPT:
         return
+    from v2c_data._early import _bench_off
+
+    if _bench_off("heap"):
+        return
     _HEAP_KEPT.append(True)
     import ctypes  # not ctypes.util.find_library: it runs ldconfig in a subprocess (~16 ms)
 
