@@ -60,6 +60,8 @@ def _start_workers(*modules: str) -> None:
     """Start the local workers' forkserver now, with the worker-side ``modules`` imported in it once
     (:func:`run.start_forkserver`). The ``v2c`` script is not run again in the server or its workers (see
     :func:`_as_package_main`); a script that calls :func:`main` is, so this module is preloaded for it."""
+    if _early._bench_off("startworkers"):
+        return
     from v2c_data.run import start_forkserver
 
     main_module = sys.modules.get("__main__")
