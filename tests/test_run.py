@@ -29,7 +29,7 @@ from v2c_data.run import (
     map_items,
     ray_resources,
 )
-from v2c_data.testing import CountingModel, crash_always, crash_once, touch, worker_siblings
+from v2c_data.testing import CountingModel, crash_always, crash_once, touch
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 6  # of the sample's 77: enough for several parts and blocks, quick on 2 cores
@@ -109,18 +109,17 @@ def test_an_item_that_kills_its_worker_every_time_is_a_crashed_item(kind):
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts processes in /proc (Linux)")
 def test_a_local_pool_starts_no_more_workers_than_tasks_forked_with_the_preloaded_modules():
     """Issue 22: one clip with four jobs is one worker (a phone clip's run paid for three idle imports); the
-    workers are forks of a forkserver that imported the modules given to start_forkserver."""
-    import multiprocessing.forkserver
-
-    from v2c_data.run import map_guarded, start_forkserver
-
-    fresh = multiprocessing.forkserver._forkserver._forkserver_pid is None
-    start_forkserver(["v2c_data.pipeline.analyse"])
-    [(_, (running, preloaded))] = list(map_guarded(worker_siblings, [()], jobs=4, timeout_s=60))
-    assert running == 1
-    assert preloaded or not fresh  # a forkserver an earlier test of this process started keeps its modules
-    got = dict(map_guarded(worker_siblings, [()] * 3, jobs=2, timeout_s=60))
-    assert sorted(got) == [0, 1, 2] and all(count <= 2 for count, _ in got.values())
+    workers are forks of a forkserver that imported the modules given to preload_worker_modules (in a new
+    process: this one's server may have started with other modules)."""
+    script = (
+        "from v2c_data.run import map_guarded, preload_worker_modules\n"
+        "from v2c_data.testing import worker_siblings\n"
+        "preload_worker_modules(['v2c_data.pipeline.analyse'])\n"
+        "print(list(map_guarded(worker_siblings, [()], jobs=4, timeout_s=60)))\n"
+        "print(all(count <= 2 for _, (count, _) in map_guarded(worker_siblings, [()] * 3, jobs=2, timeout_s=60)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.splitlines() == ["[(0, (1, True))]", "True"], out.stderr
 
 
 def test_a_free_worker_has_its_next_task_while_the_caller_handles_a_result(tmp_path):

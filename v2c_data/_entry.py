@@ -1,7 +1,6 @@
 """The ``v2c`` console script's entry point: :mod:`v2c_data.cli` is imported here, inside the same Ctrl+C
-handling as the command itself, so that Ctrl+C while the command still imports (its first ~0.2 s, when it also
-starts its workers' server, :mod:`v2c_data._early`) ends as it does later: ``aborted``, exit status 130, no
-traceback. Nothing else is imported first.
+handling as the command itself, so that Ctrl+C while the command still imports (its first ~0.2 s) ends as it
+does later: ``aborted``, exit status 130, no traceback.
 """
 
 from __future__ import annotations

@@ -6,24 +6,18 @@ input (add ``--debug`` for the traceback).
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
-from v2c_data import _early
+import click
 
-_early.start_early()  # a command's workers' server, before click and rich (v2c_data._early)
-
-import functools  # noqa: E402
-
-import click  # noqa: E402
-
-from v2c_data.errors import V2CError  # noqa: E402
+from v2c_data.errors import V2CError
 
 
 @functools.cache
 def _console():
-    """The commands' rich console on stderr, made at its first use: ``v2c ingest`` and ``v2c predict`` need
-    rich only for their progress bars, imported while their workers start (~0.03 s)."""
+    """The commands' rich console on stderr, made at its first use (most commands print without it)."""
     from rich.console import Console
 
     return Console(stderr=True)
@@ -54,34 +48,6 @@ def executor_options(fn):
 def cli(ctx: click.Context, debug: bool) -> None:
     """v2c: build, pre-annotate, review and export video -> robot-command datasets."""
     ctx.obj = {"debug": debug}
-
-
-def _start_workers(*modules: str) -> None:
-    """Start the local workers' forkserver now, with the worker-side ``modules`` imported in it once
-    (:func:`run.start_forkserver`). The ``v2c`` script is not run again in the server or its workers (see
-    :func:`_as_package_main`); a script that calls :func:`main` is, so this module is preloaded for it."""
-    if _early._bench_off("startworkers"):
-        return
-    from v2c_data.run import start_forkserver
-
-    main_module = sys.modules.get("__main__")
-    skips_main = getattr(getattr(main_module, "__spec__", None), "name", "").endswith(".__main__")
-    start_forkserver(list(modules) if skips_main else [__name__, *modules])
-
-
-def _as_package_main() -> None:
-    """Spare the workers of a ``v2c`` command the console script: multiprocessing runs a script's ``__main__``
-    again in every new process (the server's workers here: click, rich and this module, ~0.1 s each) unless
-    ``__main__`` is a package's ``__main__`` module, which the console script is in all but name (``python -m
-    v2c_data`` runs the same :func:`main`); so it is given that module's spec. Nothing the workers run lives
-    in the script."""
-    if _early._bench_off("pkgmain"):
-        return
-    script = sys.modules.get("__main__")
-    if script is not None and getattr(script, "__spec__", None) is None and getattr(script, "main", None) is main:
-        import importlib.util
-
-        script.__spec__ = importlib.util.find_spec("v2c_data.__main__")
 
 
 # ---- v2c env ---------------------------------------------------------------------------------------
@@ -407,8 +373,6 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
-    if options["executor"] == "local":  # the workers' forkserver imports stage 1 while this process imports the rest
-        _start_workers(*_early.worker_modules("predict", options["detector"]))  # models: not preloaded
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
@@ -508,8 +472,6 @@ def _media_height(value: str) -> int | None:
               show_default=True, help="Seconds one file may take to decode before it is killed and rejected.")
 def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Ingest the self-recorded videos under DIRECTORY: probe, hash, playable copy, keyframes, clip rows."""
-    if kwargs["executor"] == "local":  # the workers' forkserver imports the scan while this process imports ingest
-        _start_workers(*_early.worker_modules("ingest"))
     from v2c_data.ingest import ingest_recorded, print_report
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M
 
@@ -528,8 +490,6 @@ def ingest_command(tau: float | None, top_m: int | None, **kwargs) -> None:  # f
               show_default=True, help="Seconds one video may take to decode before it is killed.")
 def keyframes_command(workspace: Path, tau: float | None, top_m: int | None, **kwargs) -> None:  # fmt: skip
     """Fill keyframes (frame indices + JPEGs in media/) for every clip of WORKSPACE with a readable video."""
-    if kwargs["executor"] == "local":
-        _start_workers(*_early.worker_modules("keyframes"))
     from v2c_data.pipeline.keyframes import DEFAULT_TAU, DEFAULT_TOP_M, fill_keyframes
 
     report = fill_keyframes(workspace, tau=DEFAULT_TAU if tau is None else tau, top_m=top_m or DEFAULT_TOP_M,
@@ -569,8 +529,6 @@ def doctor_command(workspace: Path, fix_paths: bool) -> None:
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``v2c`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
-    if argv is None:
-        _as_package_main()
     try:
         cli.main(args=argv, prog_name="v2c", standalone_mode=False)
     except click.exceptions.Abort:
@@ -593,34 +551,6 @@ def main(argv: list[str] | None = None) -> None:
             raise
         click.echo(f"error: {err}", err=True)
         sys.exit(1)
-    if argv is None:  # the console script (a caller passing argv, such as a test, gets the normal return)
-        _exit_done()
-
-
-def _other_threads_running() -> bool:
-    import threading
-
-    return any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread())
-
-
-def _exit_done() -> None:
-    """End the ``v2c`` process after a command that finished: the exit handlers run (multiprocessing's, the
-    temporary files', logging's) and the streams are flushed, but the interpreter's teardown of every module
-    and object (0.1-0.3 s with pyarrow, pandas, numpy and OpenCV loaded) is skipped. Every file v2c writes is
-    closed by then (atomic writes, context managers); with a thread still running that is not a daemon, the
-    process ends the normal way (its exit waits for the thread)."""
-    import atexit
-    import os
-
-    if _early._bench_off("exit") or _other_threads_running():  # the interpreter waits for them at its exit: let it
-        return
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe: nothing more to say
-            pass
-    os._exit(0)
 
 
 if __name__ == "__main__":

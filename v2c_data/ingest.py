@@ -48,16 +48,14 @@ from v2c_data.pipeline.keyframes import (  # scan_recording: here before, its wo
     VideoScan,
     scan_new_recording,
 )
-from v2c_data.run import Executor, default_jobs, in_background, map_items, progress_bar
+from v2c_data.run import Executor, default_jobs, map_items, progress_bar
 from v2c_data.video_files import DEFAULT_MEDIA_HEIGHT, VIDEO_SUFFIXES, playable_policy, sha256_file
 from v2c_data.workspace import Workspace
 
 # The main process of `v2c ingest` never imports PyAV or OpenCV (v2c_data.video): it lists and hashes the files
 # and starts the workers, which decode; the workers' results (VideoInfo) and the copy policy come from
-# v2c_data.video_files. pyarrow (~0.1 s with pyarrow.compute) is needed only to write the rows (imported in the
-# background meanwhile, _warm_imports) or to read an earlier clips.parquet, rich only for the progress bar (made
-# by a thread, run.progress_bar), the label grammar only for a sidecar's labels: none of them delays the workers'
-# first files.
+# v2c_data.video_files. pyarrow is needed only to write the rows or to read an earlier clips.parquet, rich only
+# for the progress bar, the label grammar only for a sidecar's labels.
 
 SOURCE = "self"
 FLUSH_EVERY = 20  # rows; clips.parquet is rewritten at most this often, so a crash loses little work
@@ -316,15 +314,6 @@ def ingest_recorded(
         return state.run(fps, height, tau, top_m, jobs or default_jobs(), timeout_s, progress)
 
 
-def _warm_imports() -> None:
-    """What writing the clip rows imports: pyarrow, the schemas and pyarrow.compute, for their merge into
-    clips.parquet (the rows themselves are converted without pandas, :func:`v2c_data.schema.from_rows`)."""
-    import pyarrow.compute  # noqa: F401
-    import pyarrow.parquet  # noqa: F401
-
-    from v2c_data import schema  # noqa: F401
-
-
 class _Ingest:
     """The state of one ingest run: what was found, decided, written and rejected."""
 
@@ -413,7 +402,6 @@ class _Ingest:
                 out_dir = self.ws.clip_media_dir(clip_id_of(sha))
                 tasks.append((str(path), str(out_dir), sha, fps, height, tau, top_m))
                 task_files.append((path, name, sha))
-        in_background(_warm_imports)  # while the workers decode
         self._decode(tasks, task_files, jobs, timeout_s, progress)
         self.flush()
         return self._finish()

@@ -32,7 +32,6 @@ import pickle
 import signal
 import socket
 import sys
-import threading
 import time
 import traceback
 import warnings
@@ -42,16 +41,10 @@ from multiprocessing.connection import wait
 
 from v2c_data.errors import V2CError
 
-# OpenCV is imported where it is used (``cv2.error``, one thread per worker), not here: the CLI imports this
-# module to start the workers' forkserver (:func:`start_forkserver`) before it imports anything heavy.
+# OpenCV is imported where it is used (``cv2.error``, one thread per worker), not here: the main process of a
+# command needs only its classes.
 
 EXECUTORS = ("local", "ray")
-
-
-def _bench_off(name: str) -> bool:  # measuring only
-    import os as _os
-
-    return name in _os.environ.get("V2C_BENCH_OFF", "").split(",")
 
 
 def default_jobs() -> int:
@@ -192,95 +185,14 @@ def stage_counts(stats: RunStats) -> str:
     return " · ".join(parts)
 
 
-def progress_bar(enabled: bool = True) -> _Bar:
-    """A rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`), as a context
-    manager with rich's ``add_task`` and ``update``; rich itself is imported and the bar started by a thread
-    (:class:`_Bar`)."""
-    if _bench_off("bar"):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def progress_bar(enabled: bool = True):
+    """A transient rich progress bar whose tasks carry a ``counts`` field (see :func:`stage_counts`); disabled,
+    it shows nothing."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
-        return Progress(*columns, transient=True, disable=not enabled)
-    return _Bar(enabled)
-
-
-def _shown() -> bool:
-    """Whether a transient rich bar on standard output would show anything: rich draws it only on a terminal
-    (its own test: ``TTY_COMPATIBLE``, then ``FORCE_COLOR``, then ``isatty``) or in Jupyter, and a transient one
-    leaves nothing behind elsewhere but the empty line its stop prints (:meth:`_Bar.__exit__` prints it too), so
-    a command whose output goes to a file or a pipe needs no rich (~0.05 CPU-s, imported beside the workers)."""
-    import builtins
-
-    if hasattr(builtins, "get_ipython"):  # IPython or Jupyter: rich's own rules (a widget there)
-        return True
-    compatible, force = os.environ.get("TTY_COMPATIBLE", ""), os.environ.get("FORCE_COLOR")
-    if compatible in ("0", "1"):
-        return compatible == "1"
-    if force is not None:
-        return force != ""
-    try:
-        return sys.stdout is not None and sys.stdout.isatty()
-    except (AttributeError, ValueError):  # no isatty, or a closed stream
-        return False
-
-
-class _Bar:
-    """A transient rich progress bar made by a thread: rich's import (~0.03 s) and the bar's start then
-    overlap with the start of the workers (the first tasks are sent meanwhile) instead of delaying them.
-    ``add_task`` and ``update`` made before the bar is up are applied to it once it is; leaving the block
-    waits for it and stops it, as rich's own block does. Disabled, or with nowhere to show it (:func:`_shown`),
-    it imports nothing and shows nothing."""
-
-    def __init__(self, enabled: bool = True):
-        self.requested, self.enabled = enabled, enabled and _shown()
-        self._lock = threading.Lock()
-        self._progress = None
-        self._tasks: list[tuple[str, dict]] = []  # our task id -> (description, add_task's keywords)
-        self._updates: list[tuple[int, dict]] = []  # made before the bar was up
-        self._thread: threading.Thread | None = None
-
-    def _start(self) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
-        progress = Progress(*columns, transient=True)
-        progress.__enter__()
-        with self._lock:
-            for description, fields in self._tasks:
-                progress.add_task(description, **fields)  # rich numbers its tasks 0, 1, ... as we do
-            for task_id, fields in self._updates:
-                progress.update(task_id, **fields)
-            self._progress = progress
-
-    def __enter__(self) -> _Bar:
-        if self.enabled:
-            self._thread = threading.Thread(target=self._start, name="v2c-progress", daemon=True)
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._thread is not None:
-            self._thread.join()
-            if self._progress is not None:
-                self._progress.__exit__(*exc)
-        elif self.requested and os.environ.get("TTY_INTERACTIVE") != "1":
-            print(file=sys.stdout)  # what rich's bar leaves where it shows nothing: its non-interactive stop's line
-
-    def add_task(self, description: str, **fields) -> int:
-        with self._lock:
-            self._tasks.append((description, fields))
-            if self._progress is not None:
-                return self._progress.add_task(description, **fields)
-        return len(self._tasks) - 1
-
-    def update(self, task_id: int, **fields) -> None:
-        with self._lock:
-            if self._progress is not None:
-                self._progress.update(task_id, **fields)
-            elif self.enabled:
-                self._updates.append((task_id, fields))
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[counts]}"), TimeElapsedColumn()]  # fmt: skip
+    return Progress(*columns, transient=True, disable=not enabled)
 
 
 def map_items(
@@ -362,7 +274,7 @@ def _serve(conn) -> None:
     try:
         conn.send("ready")
         task = conn.recv()
-    except (EOFError, OSError):  # the caller has gone: a worker started ahead (_prestart) it never needed
+    except (EOFError, OSError):  # the caller has gone
         return
     while task is not None:
         fn, args = task
@@ -411,200 +323,22 @@ class _Worker:
             self.kill()
 
 
-def start_forkserver(modules: Sequence[str] = (), fork: bool = False, main: bool = True, workers: int = 0) -> None:
-    """Start the forkserver the local workers are forked from now, with ``modules`` imported in it once.
+_PRELOADED: set[str] = set()
+"""The modules asked for so far by :func:`preload_worker_modules` (the forkserver imports them all)."""
 
-    Each worker is then a fork of a process that has already imported what the work needs (a worker of
-    ``v2c predict`` imports nothing more to unpickle its first task), instead of a fresh interpreter importing
-    it all itself; started early (the CLI does it before its own heavy imports) the server's imports overlap
-    with the caller's. ``modules`` should be light and must not start threads at import (the workers are
-    forks of the server). A no-op for the modules when the server already runs (they are then what its
-    first start imported; workers import the rest themselves, as before).
 
-    With ``fork`` (the ``v2c`` command's own early start, :mod:`v2c_data._early`, before it imports anything
-    heavy) the server and multiprocessing's resource tracker are forks of this process instead of new
-    interpreters, where this process has a single thread (:func:`_fork_helpers`).
+def preload_worker_modules(modules: Sequence[str] = (), main: bool = True) -> None:
+    """Have the forkserver the local workers are forked from import ``modules`` (with those asked for before)
+    once, when it starts at the first worker: each worker is then a fork of a process that has imported what
+    the work needs, instead of importing it itself. ``modules`` should be light and must not start threads at
+    import (the workers are forks). Once the server runs, its modules are the ones it started with.
 
     ``main=False`` leaves out multiprocessing's default preload of this process's ``__main__`` (for work
     defined there): a Ray worker's guard (:class:`_Guard`), whose ``__main__`` is Ray's ``default_worker.py``.
-
-    ``workers`` (the ``v2c`` command's own start, which knows its ``--jobs``): that many workers are forked
-    from the server as soon as its imports are done, from a thread of this process, while this process goes
-    on with its own imports; :func:`map_guarded` takes them before it starts any (:func:`_prestarted`).
     """
-    from multiprocessing import forkserver
-
-    server = getattr(forkserver, "_forkserver", None)
-    if getattr(server, "_forkserver_pid", None) is None:  # v2c_data._forkserver: its quick exit
-        multiprocessing.set_forkserver_preload([*(["__main__"] if main else []), "v2c_data._forkserver", *modules])
-        if fork and not _bench_off("fork") and _single_threaded() and _fork_helpers(server, modules):
-            _prestart(workers)
-            return
-    forkserver.ensure_running()
-    _prestart(workers)
-
-
-_PRESTARTED: list[_Worker] = []
-"""Workers started ahead of the first :func:`map_guarded` (``start_forkserver(workers=N)``), not yet taken."""
-_prestarting = threading.Condition()
-_prestart_left = [0]  # workers the thread has still to start (under _prestarting)
-_PRESTART_MAX = 8
-"""At most this many workers are started ahead (a run with fewer clips than workers leaves the rest idle until
-it ends); :func:`map_guarded` starts any others itself, as always."""
-
-
-def _prestart(count: int) -> None:
-    """Start ``min(count, _PRESTART_MAX)`` workers from a daemon thread: each start waits for the server's
-    preloads (a worker is forked once they are done), which this process need not wait for. A worker never
-    taken idles until this process ends (multiprocessing ends its daemonic children at exit; a worker whose
-    caller has gone ends by itself, :func:`_serve`)."""
-    count = min(count, _PRESTART_MAX)
-    if _bench_off("prestart"):
-        return
-    if count <= 0:
-        return
-
-    def start() -> None:
-        context = multiprocessing.get_context("forkserver")
-        try:
-            for _ in range(count):
-                worker = _Worker(context)
-                with _prestarting:
-                    _PRESTARTED.append(worker)
-                    _prestart_left[0] -= 1
-                    _prestarting.notify_all()
-        except Exception:  # noqa: BLE001, S110 - map_guarded then starts its own, and meets the error itself
-            pass
-        finally:
-            with _prestarting:
-                _prestart_left[0] = 0
-                _prestarting.notify_all()
-
-    with _prestarting:
-        _prestart_left[0] += count
-    threading.Thread(target=start, name="v2c-workers", daemon=True).start()
-
-
-def _prestarted() -> _Worker | None:
-    """A worker started ahead (:func:`_prestart`) that is still alive, waiting for the next one while the thread
-    still starts them; None when none is (left)."""
-    with _prestarting:
-        while True:
-            while not _PRESTARTED and _prestart_left[0] > 0:
-                _prestarting.wait()
-            if not _PRESTARTED:
-                return None
-            worker = _PRESTARTED.pop(0)
-            if worker.process.is_alive():
-                return worker
-            worker.kill()
-
-
-def _single_threaded() -> bool:
-    """Whether this process has one thread, C threads included (Linux: ``/proc/self/task``)."""
-    try:
-        return len(os.listdir("/proc/self/task")) == 1
-    except OSError:
-        return False
-
-
-def _forked(keep: Sequence[int], run: Callable[[], object]) -> int:
-    """Fork a child that keeps only the file descriptors ``keep`` (as a spawned helper would have them), runs
-    ``run`` and ends without this process's teardown; return its pid."""
-    for stream in (sys.stdout, sys.stderr):  # what is buffered is written once, not once more by the child
-        with contextlib.suppress(Exception):
-            stream.flush()
-    pid = os.fork()
-    if pid:
-        return pid
-    code = 1
-    try:
-        previous = -1
-        for fd in sorted(set(keep)):
-            if fd > previous + 1:  # (never an empty range: closerange(0, 0) closes every descriptor)
-                os.closerange(previous + 1, fd)
-            previous = fd
-        os.closerange(previous + 1, os.sysconf("SC_OPEN_MAX"))
-        run()
-        code = 0
-    except SystemExit as stop:
-        code = stop.code if isinstance(stop.code, int) else 0
-    except BaseException:  # noqa: BLE001 - the helper's own error, on its stderr
-        traceback.print_exc()
-    finally:
-        with contextlib.suppress(Exception):
-            sys.stderr.flush()
-        import posix  # its _exit itself, whatever replaced os._exit: this child never returns into the caller
-
-        posix._exit(code)
-    return 0  # not reached
-
-
-def _fork_helpers(server, modules: Sequence[str]) -> bool:
-    """Start multiprocessing's resource tracker and the forkserver as forks of this process, not new
-    interpreters: each spawned one starts Python again (~0.04 CPU-s and its latency) and, for the server,
-    imports multiprocessing again before its preloads. They then run the standard library's own loops
-    (``resource_tracker.main``, ``forkserver.main``) with the file descriptors a spawned one gets, so
-    everything after is multiprocessing's usual forkserver. Only where this process has one thread (a fork
-    copies no other thread; ``v2c`` does it before it imports anything heavy) and on the Python the project is
-    checked on (3.11: the private state of ``forkserver`` and ``resource_tracker`` it sets is that version's;
-    another version gets multiprocessing's own spawned helpers); False where it cannot."""
-    import signal as signals
-    import socket as sockets
-    from multiprocessing import connection, forkserver, resource_tracker, util
-
-    tracker = resource_tracker._resource_tracker
-    if sys.version_info[:2] != (3, 11) or getattr(tracker, "_fd", 0) is not None or not hasattr(os, "fork") \
-            or server is None:  # fmt: skip
-        return False
-    stderr = sys.stderr.fileno() if sys.stderr is not None else 2
-    r, w = os.pipe()
-    signals.pthread_sigmask(signals.SIG_BLOCK, (signals.SIGINT, signals.SIGTERM))  # as resource_tracker does
-    try:
-        pid = _forked([stderr, r], lambda: resource_tracker.main(r))
-    finally:
-        signals.pthread_sigmask(signals.SIG_UNBLOCK, (signals.SIGINT, signals.SIGTERM))
-        os.close(r)
-    tracker._fd, tracker._pid = w, pid
-    with sockets.socket(sockets.AF_UNIX) as listener:
-        address = connection.arbitrary_address("AF_UNIX")
-        listener.bind(address)
-        if not util.is_abstract_socket_namespace(address):
-            os.chmod(address, 0o600)
-        listener.listen()
-        alive_r, alive_w = os.pipe()
-        preload = ["__main__", *modules]  # (forked: no __main__ to import again, nor v2c_data._forkserver's exit)
-
-        def serve() -> None:  # Ctrl+C is the command's, from the start (the server's own loop ignores it too)
-            signals.signal(signals.SIGINT, signals.SIG_IGN)
-            forkserver.main(listener.fileno(), alive_r, preload)
-
-        try:
-            pid = _forked([0, 1, 2, listener.fileno(), alive_r], serve)
-        except BaseException:
-            os.close(alive_w)
-            raise
-        finally:
-            os.close(alive_r)
-    server._forkserver_address, server._forkserver_alive_fd, server._forkserver_pid = address, alive_w, pid
-    return True
-
-
-def in_background(fn: Callable[[], object]) -> None:
-    """Run ``fn`` in a daemon thread and forget it: imports the main process needs only later (to write the
-    results), made while it waits for the workers instead of after them. Its errors are dropped: the main
-    thread meets them again where it imports the same modules."""
-
-    if _bench_off("background"):
-        return
-
-    def run() -> None:
-        try:
-            fn()
-        except Exception:  # noqa: BLE001, S110 - see the docstring
-            pass
-
-    threading.Thread(target=run, name="v2c-background", daemon=True).start()
+    _PRELOADED.update(modules)
+    preload = [*(["__main__"] if main else []), *sorted(_PRELOADED)]
+    multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
 
 
 def _modules_of(task: Sequence) -> list[str]:
@@ -641,7 +375,7 @@ def map_guarded(
             yield index, result
         return
     context = multiprocessing.get_context("forkserver")
-    start_forkserver(_modules_of((fn, *tasks[0])) if len(tasks) else ())
+    preload_worker_modules(_modules_of((fn, *tasks[0])) if len(tasks) else ())
     pending = list(range(len(tasks)))[::-1]
     crashes = [0] * len(tasks)
     workers: list[_Worker] = []
@@ -658,7 +392,7 @@ def map_guarded(
         while pending or any(w.task is not None for w in workers):
             idle = sum(w.task is None for w in workers)  # starting or ready for a task
             while pending and len(workers) < max(1, jobs) and idle < len(pending):  # no more workers than tasks
-                workers.append(_prestarted() or _Worker(context))
+                workers.append(_Worker(context))
                 idle += 1
             dispatch()
             wait_s = min((w.deadline for w in workers), default=float("inf")) - time.monotonic()
@@ -713,34 +447,6 @@ def map_guarded(
             worker.join()
 
 
-@contextlib.contextmanager
-def _without_main() -> Iterator[None]:
-    """Processes started in this block do not import this process's ``__main__``.
-
-    multiprocessing's children run the parent's ``__main__`` again (as ``__mp_main__``, for work defined there).
-    In a Ray worker that is Ray's ``default_worker.py``, so each guarded child imported all of Ray again,
-    ~0.5-0.8 CPU-s, and used none of it: its work (``fn``, :func:`_serve`) is importable by name.
-    """
-    if _bench_off("raymain"):
-        yield
-        return
-    from multiprocessing import spawn
-
-    prepare = spawn.get_preparation_data
-
-    def without_main(name: str) -> dict:
-        data = prepare(name)
-        data.pop("init_main_from_path", None)
-        data.pop("init_main_from_name", None)
-        return data
-
-    spawn.get_preparation_data = without_main
-    try:
-        yield
-    finally:
-        spawn.get_preparation_data = prepare
-
-
 class _Guard:
     """One child process that runs calls one at a time under a timeout, kept across calls (Ray workers)."""
 
@@ -748,10 +454,9 @@ class _Guard:
         self.worker: _Worker | None = None
 
     def call(self, fn: Callable, args: tuple, timeout_s: float) -> tuple[str, object, str | None]:
-        if self.worker is None:  # the server preloads the task's modules, not __main__ (see start_forkserver)
-            start_forkserver(_modules_of((fn, *args)), main=False)
-            with _without_main():
-                self.worker = _Worker(multiprocessing.get_context("forkserver"))
+        if self.worker is None:  # the server preloads the task's modules, not __main__
+            preload_worker_modules(_modules_of((fn, *args)), main=False)
+            self.worker = _Worker(multiprocessing.get_context("forkserver"))
             if not self.worker.conn.poll(60) or self.worker.conn.recv() != "ready":
                 self._drop()
                 return "error", WorkerCrashed("guarded worker process did not start"), None

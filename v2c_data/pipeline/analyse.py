@@ -34,7 +34,7 @@ from v2c_data.pipeline.tracks import Tracks
 
 WORKER_IMPORTS = ("v2c_data.video",)
 """What a worker imports at its first clip (PyAV, OpenCV): a forkserver imports it once
-(``v2c_data.run.start_forkserver``); the main process of ``v2c predict`` does not."""
+(``v2c_data.run.preload_worker_modules``); the main process of ``v2c predict`` does not."""
 
 
 @dataclass(frozen=True)
@@ -168,10 +168,6 @@ def _keep_heap() -> None:
     freed at its end would be returned and page-faulted in again by the next (~2,500 faults, more than the
     copy into one array they replace). A no-op where the C library has no ``mallopt``."""
     if _HEAP_KEPT:
-        return
-    from v2c_data._early import _bench_off
-
-    if _bench_off("heap"):
         return
     _HEAP_KEPT.append(True)
     import ctypes  # not ctypes.util.find_library: it runs ldconfig in a subprocess (~16 ms)

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 WORKER_IMPORTS = ("v2c_data.video",)
 """What a worker of this module's scans imports at its first file (PyAV, OpenCV): a forkserver imports it once
-(``v2c_data.run.start_forkserver``)."""
+(``v2c_data.run.preload_worker_modules``)."""
 
 # pyarrow, rich, run and workspace are imported in fill_keyframes: the worker processes that scan videos
 # (scan_video here, ingest's scan_recording) import only this module, numpy, OpenCV and PyAV. OpenCV and

@@ -121,7 +121,7 @@ def compose_row(analysis: ClipAnalysis, context: ClipContext, actions: dict | No
     if action["action"] and object_name:
         target_name = target_sel.get("name") if target_sel else None
         same = action["action"] == context.primitive
-        from v2c_data import commands  # the label grammar: imported while the workers start (_warm_imports)
+        from v2c_data import commands  # the label grammar: only when a namer named objects
 
         composed = commands.from_fields(action["action"], object_name, context.preposition if same else None,
                                         target_name)  # fmt: skip
@@ -299,17 +299,6 @@ def _prompt() -> str:
     return PROMPT
 
 
-def _warm_imports(named: bool) -> None:
-    """What the main process imports for stage 2: pyarrow.compute for the run's merge, and the label grammar of
-    :func:`compose_row` when a namer names objects (without names no command is composed; the grammar's
-    import, ~0.2 CPU-s, would only take a core from the workers). The rows themselves are converted without
-    pandas (:func:`v2c_data.schema.from_rows`)."""
-    import pyarrow.compute  # noqa: F401
-
-    if named:
-        from v2c_data import commands  # noqa: F401
-
-
 def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, progress: bool) -> dict:
     run_settings = _run_settings(settings)
     try:
@@ -333,7 +322,7 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
     contexts = {task.clip_id: context for task, context in pending}
     part_number = len(paths.part_files())
     batch: list[ClipAnalysis] = []
-    from v2c_data.run import RunStats, in_background, progress_bar, stage_counts
+    from v2c_data.run import RunStats, progress_bar, stage_counts
 
     stats = RunStats()
 
@@ -350,7 +339,6 @@ def _predict_locked(ws, paths: RunPaths, settings: PredictSettings, clip_ids, pr
         batch.clear()
         return rows
 
-    in_background(lambda: _warm_imports(named))  # while the workers analyse the first clips
     with progress_bar(progress) as bar:
         job = bar.add_task(f"predict {settings.run}", total=len(pending), counts="")
         for analysis in _analyses(_longest_first([task for task, _ in pending]), settings, stats):

@@ -149,10 +149,6 @@ def _variance(values: np.ndarray) -> float:
     >>> _variance(values) == float(values.var())
     True
     """
-    from v2c_data._early import _bench_off
-
-    if _bench_off("variance"):
-        return float(values.var())
     mean = values.sum() / values.size
     deviation = values - mean
     np.multiply(deviation, deviation, out=deviation)

@@ -123,12 +123,6 @@ def _kept_pairs(cost: np.ndarray, keep: np.ndarray, tolerance: float) -> list[tu
     not needed. Larger problems and ties that keep different pairs go to scipy."""
     if cost.size == 0:
         return []
-    from v2c_data._early import _bench_off
-
-    if _bench_off("assign"):
-        from scipy.optimize import linear_sum_assignment
-
-        return [(int(i), int(j)) for i, j in zip(*linear_sum_assignment(cost), strict=True) if keep[i, j]]
     if cost.shape == (1, 1):  # the only assignment
         return [(0, 0)] if keep[0, 0] else []
     if cost.shape == (2, 2):  # tracking's most common problem: its two assignments, on Python floats
