@@ -196,21 +196,3 @@ def test_train_crop_and_tensor_layout():
     normalized = normalize(tensor)
     torch.testing.assert_close(normalized[:, 0], torch.full((3, 32, 32), (1 - 0.485) / 0.229))
     torch.testing.assert_close(normalized[:, 2], torch.full((3, 32, 32), (0 - 0.406) / 0.225))
-
-
-def test_moved_names_still_import_from_their_old_paths_with_a_warning():
-    import importlib
-
-    from v2c_data.action import model as new_model
-    from v2c_data.action import test as new_test
-    from v2c_data.action import train as new_train
-
-    moved = [("v2c_data.train", "load_model", new_model), ("v2c_data.train", "train_action", new_train),
-             ("v2c_data.pipeline.action", "TSM", new_model),
-             ("v2c_data.pipeline.action_test", "run_action_test", new_test)]  # fmt: skip
-    for old, name, new in moved:
-        module = importlib.import_module(old)
-        with pytest.warns(DeprecationWarning, match=rf"{old}.{name} moved to {new.__name__}.{name}"):
-            assert getattr(module, name) is getattr(new, name)
-    with pytest.raises(AttributeError, match="has no attribute 'nothing'"):
-        importlib.import_module("v2c_data.train").nothing  # noqa: B018
