@@ -15,7 +15,9 @@ The work:
 A variant is ``LABEL=TREE`` (``TREE``: a checkout whose ``v2c_data`` is imported, ``PYTHONPATH=TREE``), optionally
 followed by ``;NAME=VALUE`` environment settings for its processes. Variants run in turn within each repeat
 (ABAB...), so a load change on a shared machine hits them alike; each tree's bytecode is compiled first (as
-``pip install`` does). The load average is printed beside the figures. Default: this checkout alone.
+``pip install`` does). Each figure's baseline is the first variant's; with one variant, a bare ``v2c --version``
+of the same tree (a fresh command's start alone), measured in the same repeats. The load average is printed
+beside the figures. Default: this checkout alone.
 
     .venv/bin/python benchmarks/bench_realistic.py [--variant before=/tmp/base --variant after=.] [--repeats 5]
         [--work predict-1000,predict-real,ingest-50,review] [--clips 1000] [--files 50] [--smoke] [--json PATH]
@@ -54,6 +56,7 @@ REAL_DIRS = [Path(os.environ["V2C_REAL_DIR"])] if "V2C_REAL_DIR" in os.environ e
     [CHECKOUT.parent / "shared" / "real", CHECKOUT.parents[1] / "shared" / "real"]  # beside the checkout or a worktree
 REAL = next((d for d in REAL_DIRS if d.is_dir()), REAL_DIRS[0]) / "something_else" / "videos"
 WORK = ("predict-1000", "predict-real", "ingest-50", "review")
+BARE = "v2c --version"
 
 
 def parse_variant(text: str) -> tuple[str, Path, dict[str, str]]:
@@ -164,7 +167,7 @@ def main() -> None:
         times: dict[tuple[str, str], list[float]] = {}
         loads = []
         for repeat in range(args.repeats):
-            for name in work:
+            for name in [*work, BARE]:
                 for label, tree, settings in variants:
                     env, run = environment(tree, settings), f"r{repeat}-{label}".replace(" ", "-")
                     if name == "predict-1000":
@@ -175,25 +178,26 @@ def main() -> None:
                         seconds = run_command(["predict", str(real), "--run", run], env)
                     elif name == "ingest-50":
                         seconds = run_command(["ingest", str(phones), "--workspace", str(root / f"ws-{run}")], env)
+                    elif name == BARE:
+                        seconds = run_command(["--version"], env)
                     else:
                         seconds = first_clip(many, env)
                     times.setdefault((name, label), []).append(seconds)
                     loads.append(os.getloadavg()[0])
         load = f"load average {min(loads):.1f}-{max(loads):.1f} (1 min) on {os.cpu_count()} cores" if loads else ""
-        for name in work:
-            first = statistics.median(times[name, variants[0][0]]) if (name, variants[0][0]) in times else None
+        for name in [*work, BARE]:
             for label, _, settings in variants:
                 if (name, label) not in times:
                     continue
                 values = times[name, label]
-                shown = f"{name}: {label}"
+                base_name = variants[0][0] if len(variants) > 1 else BARE
+                base = times.get((name, base_name) if len(variants) > 1 else (BARE, label))
                 runs = ", ".join(f"{v:.2f}" for v in values)
-                note = f"{'; '.join(f'{k}={v}' for k, v in settings.items())} runs {runs}; {load}"
-                if label == variants[0][0]:
-                    report.add(shown, statistics.median(values), "s", note=note.strip())
-                else:
-                    report.add(shown, statistics.median(values), "s", baseline=first,
-                               baseline_name=variants[0][0], note=note.strip())  # fmt: skip
+                note = f"{'; '.join(f'{k}={v}' for k, v in settings.items())} runs {runs}; {load}".strip()
+                same = (len(variants) > 1 and label == base_name) or name == BARE
+                report.add(f"{name}: {label}", statistics.median(values), "s",
+                           baseline=None if same or not base else statistics.median(base),
+                           baseline_name=None if same else base_name, note=note)  # fmt: skip
     report.finish()
 
 
