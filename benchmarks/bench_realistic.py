@@ -1,7 +1,9 @@
 """Fresh ``v2c`` commands on realistic work, one or more source trees (or environments) side by side, interleaved.
 
-Each run is a new ``v2c`` process, as a user starts it; its wall time is the figure (median of ``--repeats``).
-The work:
+Each run is a new ``v2c`` process, as a user starts it. Two figures per run, medians of ``--repeats``: its wall
+time, and the CPU seconds (user + system) of its whole process tree, the forkserver and workers included (this
+script is their subreaper on Linux, so the orphaned forkserver is reaped here and counted): on a shared machine
+the wall time follows the load, the CPU seconds far less, so changes are judged on them. The work:
 
 - ``predict-1000``: ``v2c predict WS`` on a workspace of 1,000 clips (the 77 generated sample videos cycled, as
   ``bench_run.py`` maps them), a new run name each time (nothing is skipped), default ``--jobs``;
@@ -20,14 +22,17 @@ of the same tree (a fresh command's start alone), measured in the same repeats. 
 beside the figures. Default: this checkout alone.
 
     .venv/bin/python benchmarks/bench_realistic.py [--variant before=/tmp/base --variant after=.] [--repeats 5]
-        [--work predict-1000,predict-real,ingest-50,review] [--clips 1000] [--files 50] [--smoke] [--json PATH]
+        [--work predict-1000,predict-real,ingest-50,review] [--clips 1000] [--files 50] [--predict-args ARGS]
+        [--smoke] [--json PATH]
 """
 
 from __future__ import annotations
 
 import compileall
+import contextlib
 import json
 import os
+import resource
 import signal
 import statistics
 import subprocess
@@ -87,7 +92,7 @@ def real_clips(root: Path) -> Path | None:
     """A workspace of the real clips, ingested as self-recorded videos (None when the folder is absent)."""
     if not REAL.is_dir():
         return None
-    ingest_recorded(REAL, workspace=root, timeout_s=None, progress=False)
+    ingest_recorded(REAL, workspace=root, jobs=1, timeout_s=None, progress=False)  # in this process
     return root
 
 
@@ -100,20 +105,57 @@ def phone_files(folder: Path, count: int, smoke: bool) -> Path:
     return folder
 
 
+def become_subreaper() -> None:
+    """Adopt the orphaned descendants of the commands (the forkserver outlives its caller for a moment), so that
+    their CPU time reaches this process's ``RUSAGE_CHILDREN`` when they are reaped (Linux; elsewhere a no-op)."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER (linux/prctl.h)
+
+
+def children() -> set[int]:
+    """This process's children now (Linux ``/proc``; empty elsewhere)."""
+    found = set()
+    for task in Path("/proc/self/task").glob("*/children"):
+        with contextlib.suppress(OSError):
+            found.update(int(pid) for pid in task.read_text().split())
+    return found
+
+
+def reap(keep: set[int], timeout_s: float = 60.0) -> None:
+    """Wait for every child but ``keep`` (the adopted forkserver and resource tracker end once their caller has)."""
+    deadline = time.monotonic() + timeout_s
+    while children() - keep and time.monotonic() < deadline:
+        for pid in children() - keep:
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, os.WNOHANG)
+        time.sleep(0.01)
+
+
+def children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def environment(tree: Path, settings: dict[str, str]) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(tree), **settings}
 
 
-def run_command(args: list[str], env: dict[str, str]) -> float:
-    started = time.perf_counter()
+def run_command(args: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """Wall seconds of ``v2c ARGS`` and CPU seconds of its process tree."""
+    keep, cpu, started = children(), children_cpu(), time.perf_counter()
     subprocess.run([V2C, *args], check=True, capture_output=True, env=env)
-    return time.perf_counter() - started
+    wall = time.perf_counter() - started
+    reap(keep)
+    return wall, children_cpu() - cpu
 
 
-def first_clip(workspace: Path, env: dict[str, str], timeout_s: float = 300.0) -> float:
-    """Seconds from starting ``v2c review`` to the first clip's answer from its API."""
+def first_clip(workspace: Path, env: dict[str, str], timeout_s: float = 300.0) -> tuple[float, float]:
+    """Seconds from starting ``v2c review`` to the first clip's answer from its API, and the CPU seconds of the
+    process until it has stopped."""
     port = free_port()
-    started = time.perf_counter()
+    keep, cpu, started = children(), children_cpu(), time.perf_counter()
     process = subprocess.Popen([V2C, "review", str(workspace), "--port", str(port)], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     body = json.dumps({"clip_id": None, "step": 0, "reviewer": "bench"}).encode()
@@ -126,16 +168,21 @@ def first_clip(workspace: Path, env: dict[str, str], timeout_s: float = 300.0) -
             try:
                 with urllib.request.urlopen(request, timeout=5) as answer:
                     if json.loads(answer.read())["view"]["clip"]:
-                        return time.perf_counter() - started
+                        wall = time.perf_counter() - started
+                        break
             except OSError:
                 time.sleep(0.05)
-        raise SystemExit(f"v2c review {workspace}: no clip after {timeout_s:g} s")
+        else:
+            raise SystemExit(f"v2c review {workspace}: no clip after {timeout_s:g} s")
     finally:
         process.send_signal(signal.SIGINT)
         try:
             process.wait(timeout=30)
         except subprocess.TimeoutExpired:
             process.kill()
+            process.wait()
+    reap(keep)
+    return wall, children_cpu() - cpu
 
 
 def main() -> None:
@@ -145,9 +192,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--clips", type=int, default=1000)
     parser.add_argument("--files", type=int, default=50)
+    parser.add_argument("--predict-args", default="", help="more options of the predict runs ('--executor ray')")
     args = parser.parse_args()
     if args.smoke:
         args.repeats, args.clips, args.files = 1, 8, 2
+    extra = args.predict_args.split()
     variants = [parse_variant(v) for v in args.variant] or [("this checkout", CHECKOUT, {})]
     work = [w for w in args.work.split(",") if w]
     unknown = set(work) - set(WORK)
@@ -157,6 +206,7 @@ def main() -> None:
         for _, tree, _ in variants:
             compileall.compile_dir(str(tree / "v2c_data"), quiet=1)
     report = Report("realistic", args)
+    become_subreaper()
     with tempfile.TemporaryDirectory(prefix="bench-realistic-") as tmp:
         root = Path(tmp)
         many = many_clips(root / "many", args.clips, args.smoke) if {"predict-1000", "review"} & set(work) else None
@@ -164,40 +214,41 @@ def main() -> None:
         phones = phone_files(root / "phones", args.files, args.smoke) if "ingest-50" in work else None
         if "review" in work and "predict-1000" not in work:  # the review needs a run to show
             run_command(["predict", str(many), "--run", "review"], environment(*variants[0][1:]))
-        times: dict[tuple[str, str], list[float]] = {}
+        times: dict[tuple[str, str], list[tuple[float, float]]] = {}  # (wall, CPU) per run
         loads = []
         for repeat in range(args.repeats):
             for name in [*work, BARE]:
                 for label, tree, settings in variants:
                     env, run = environment(tree, settings), f"r{repeat}-{label}".replace(" ", "-")
                     if name == "predict-1000":
-                        seconds = run_command(["predict", str(many), "--run", run], env)
+                        measured = run_command(["predict", str(many), "--run", run, *extra], env)
                     elif name == "predict-real":
                         if real is None:
                             continue
-                        seconds = run_command(["predict", str(real), "--run", run], env)
+                        measured = run_command(["predict", str(real), "--run", run, *extra], env)
                     elif name == "ingest-50":
-                        seconds = run_command(["ingest", str(phones), "--workspace", str(root / f"ws-{run}")], env)
+                        measured = run_command(["ingest", str(phones), "--workspace", str(root / f"ws-{run}")], env)
                     elif name == BARE:
-                        seconds = run_command(["--version"], env)
+                        measured = run_command(["--version"], env)
                     else:
-                        seconds = first_clip(many, env)
-                    times.setdefault((name, label), []).append(seconds)
+                        measured = first_clip(many, env)
+                    times.setdefault((name, label), []).append(measured)
                     loads.append(os.getloadavg()[0])
         load = f"load average {min(loads):.1f}-{max(loads):.1f} (1 min) on {os.cpu_count()} cores" if loads else ""
         for name in [*work, BARE]:
             for label, _, settings in variants:
                 if (name, label) not in times:
                     continue
-                values = times[name, label]
                 base_name = variants[0][0] if len(variants) > 1 else BARE
                 base = times.get((name, base_name) if len(variants) > 1 else (BARE, label))
-                runs = ", ".join(f"{v:.2f}" for v in values)
-                note = f"{'; '.join(f'{k}={v}' for k, v in settings.items())} runs {runs}; {load}".strip()
                 same = (len(variants) > 1 and label == base_name) or name == BARE
-                report.add(f"{name}: {label}", statistics.median(values), "s",
-                           baseline=None if same or not base else statistics.median(base),
-                           baseline_name=None if same else base_name, note=note)  # fmt: skip
+                for kind, column in (("wall", 0), ("CPU", 1)):
+                    values = [v[column] for v in times[name, label]]
+                    runs = ", ".join(f"{v:.2f}" for v in values)
+                    note = f"{'; '.join(f'{k}={v}' for k, v in settings.items())} runs {runs}; {load}".strip()
+                    baseline = None if same or not base else statistics.median(v[column] for v in base)
+                    report.add(f"{name}: {label} ({kind})", statistics.median(values), "s", baseline=baseline,
+                               baseline_name=None if same else base_name, note=note)  # fmt: skip
     report.finish()
 
 
