@@ -138,21 +138,8 @@ def blur_scores(frames: np.ndarray, tracks: Tracks, objects_only: bool = False) 
         if crop is None:
             continue
         gray = crop if crop.ndim == 2 else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-        scores[row] = _variance(cv2.Laplacian(gray, cv2.CV_64F))
+        scores[row] = cv2.Laplacian(gray, cv2.CV_64F).var()
     return scores
-
-
-def _variance(values: np.ndarray) -> float:
-    """``values.var()``: the same reductions and divisions in numpy's order, without its per-call overhead.
-
-    >>> values = np.random.default_rng(0).normal(size=(7, 9))
-    >>> _variance(values) == float(values.var())
-    True
-    """
-    mean = values.sum() / values.size
-    deviation = values - mean
-    np.multiply(deviation, deviation, out=deviation)
-    return float(deviation.sum() / values.size)
 
 
 def with_blur(tracks: Tracks, frames: np.ndarray, objects_only: bool = False) -> Tracks:
