@@ -158,29 +158,6 @@ class FrameList(list):
         return stacked if dtype is None else stacked.astype(dtype, copy=False)
 
 
-_HEAP_KEPT = []
-
-
-def _keep_heap() -> None:
-    """Fix glibc's malloc thresholds once per process at their dynamic maximum (32 MB: larger blocks are
-    mapped; up to 64 MB free at the heap's top is kept, not returned to the system). By default they grow
-    with the largest block freed so far, and a clip's frames (30 converter buffers of 300 KB at 426x240)
-    freed at its end would be returned and page-faulted in again by the next (~2,500 faults, more than the
-    copy into one array they replace). A no-op where the C library has no ``mallopt``."""
-    if _HEAP_KEPT:
-        return
-    _HEAP_KEPT.append(True)
-    import ctypes  # not ctypes.util.find_library: it runs ldconfig in a subprocess (~16 ms)
-
-    try:
-        mallopt = ctypes.CDLL(None).mallopt  # the process's own symbols: the C library's where it has mallopt
-    except (OSError, AttributeError):
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
-    mallopt(m_mmap_threshold, 32 << 20)
-    mallopt(m_trim_threshold, 64 << 20)
-
-
 def _decode(path: str, settings: PredictSettings, threads: bool = True, detection_size=None) -> Decoded:
     """One streaming pass over ``path``: every frame decoded, the sampled ones converted once, small, and
     scored for keyframes on the way; of the full-size frames only the keyframe candidates' are held (at most
@@ -190,14 +167,11 @@ def _decode(path: str, settings: PredictSettings, threads: bool = True, detectio
     (width, height) the detector works at for analysis frames of that size, or None: the analysis frames
     are area-downscaled to it on the way, cache-hot (:attr:`Decoded.downscaled`).
 
-    The converter's own arrays are held (:class:`FrameList`, no copy into one array), with glibc's malloc
-    thresholds fixed (:func:`_keep_heap`) so that their memory is not returned after every clip and faulted
-    in again by the next."""
+    The converter's own arrays are held (:class:`FrameList`, no copy into one array)."""
     import cv2
 
     from v2c_data.video import SlotSampler, VideoReader, frame_bgr_sized, upright_short_size
 
-    _keep_heap()
     selector = StreamingSelector(tau=settings.tau, top_m=settings.top_m)
     indices = []
     frames = FrameList()  # the analysis frames, each the converter's own array (no copy)
