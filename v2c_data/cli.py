@@ -27,7 +27,7 @@ EXISTING_FILE = click.Path(exists=True, dir_okay=False, path_type=Path)
 EXISTING_DIR = click.Path(exists=True, file_okay=False, path_type=Path)
 WORKSPACE = click.Path(file_okay=False, path_type=Path)
 EXTRAS = {"torch": "models", "torchvision": "models", "transformers": "models", "tokenizers": "models",
-          "PIL": "models", "ray": "ray"}  # fmt: skip
+          "PIL": "models", "ray": "ray", "fiftyone": "fiftyone", "defusedxml": "interop"}  # fmt: skip
 """Optional packages -> the extra of pyproject.toml that installs them (named when a command needs one)."""
 JOBS_HELP = "Workers [local: this machine's cores, --jobs 1 for one; ray: the cluster's CPUs]."
 
@@ -151,16 +151,31 @@ def export_group() -> None:
 
     \b
     v2c export WORKSPACE --name NAME [--force]   write exports/NAME/ (v2c export write --help)
+    v2c export WORKSPACE --format label-studio   tasks for Label Studio (or cvat, fiftyone; docs/guides/interop.md)
     v2c export diff A B [--workspace WS]         what changed from export A to export B
     """
 
 
 @export_group.command("write", hidden=True)
 @click.argument("workspace", type=EXISTING_DIR)
-@click.option("--name", required=True, help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -).")
+@click.option("--name", help="Export folder name under WORKSPACE/exports/ (letters, digits, . _ -) [required for "
+              "parquet; label-studio, cvat: the format's name; fiftyone: the dataset's, v2c-<workspace folder>].")
 @click.option("--force", is_flag=True, help="Replace an existing export of that name.")
-def export_command(workspace: Path, name: str, force: bool) -> None:
-    """Write the ground truth (train/test/test_novel/self Parquet), dataset card and manifest to exports/NAME/."""
+@click.option("--format", "format_", type=click.Choice(["parquet", "label-studio", "cvat", "fiftyone"]),
+              default="parquet", show_default=True,
+              help="parquet: the ground truth; label-studio, cvat: tasks with the proposals for those tools; "
+                   "fiftyone: a FiftyOne dataset (docs/guides/interop.md).")
+@click.option("--media-url", help="label-studio: prefix of the video URLs [/data/local-files/?d=].")
+def export_command(workspace: Path, name: str | None, force: bool, format_: str, media_url: str | None) -> None:
+    """Write the ground truth (train/test/test_novel/self Parquet), dataset card and manifest to exports/NAME/;
+    or, with --format, the clips and proposals for Label Studio, CVAT or FiftyOne."""
+    if format_ != "parquet":
+        from v2c_data.interop import export_for
+
+        click.echo(export_for(workspace, format_, name=name, force=force, media_url=media_url))
+        return
+    if not name:
+        raise click.UsageError("--name is required for a parquet export (e.g. --name v1)")
     from v2c_data.export import export_workspace
 
     result = export_workspace(workspace, name, force=force)
@@ -183,6 +198,48 @@ def export_diff_command(a: str, b: str, workspace: Path | None, out: Path | None
     if out is not None:
         paths = diff.write(out)
         click.echo(f"diff written to {paths['json']} and {paths['parquet']}")
+
+
+# ---- v2c import ------------------------------------------------------------------------------------
+@cli.group("import")
+def import_group() -> None:
+    """Bring decisions made in Label Studio or CVAT back into the review journal (docs/guides/interop.md)."""
+
+
+def _reviewer_map(values: tuple[str, ...]) -> dict[str, str]:
+    pairs = [value.partition("=") for value in values]
+    bad = [value for value, (_, sep, name) in zip(values, pairs, strict=True) if not sep or not name.strip()]
+    if bad:
+        raise click.BadParameter(f"{bad[0]!r}: expected USER_ID=NAME (e.g. 1=ana)", param_hint="--reviewer")
+    return {user.strip(): name.strip() for user, _, name in pairs}
+
+
+@import_group.command("label-studio")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.argument("export_file", type=EXISTING_FILE)
+@click.option("--reviewer", "reviewers", multiple=True, metavar="USER_ID=NAME",
+              help="Reviewer name of a Label Studio user id (repeatable) [the exported email, else label-studio:ID].")
+@click.option("--confirm-new", is_flag=True, help="Keep object names outside annotations/objects.yaml as new names.")
+def import_label_studio_command(workspace: Path, export_file: Path, reviewers: tuple[str, ...],
+                                confirm_new: bool) -> None:
+    """Store the annotations of a Label Studio JSON export (EXPORT_FILE) as review decisions: all or none."""
+    from v2c_data.interop.label_studio import import_label_studio
+
+    report = import_label_studio(workspace, export_file, reviewers=_reviewer_map(reviewers), confirm_new=confirm_new)
+    click.echo(report.summary())
+
+
+@import_group.command("cvat")
+@click.argument("workspace", type=EXISTING_DIR)
+@click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--reviewer", help="Who reviewed in CVAT [the task's assignee, else its owner].")
+@click.option("--confirm-new", is_flag=True, help="Keep object names outside annotations/objects.yaml as new names.")
+def import_cvat_command(workspace: Path, files: tuple[Path, ...], reviewer: str | None, confirm_new: bool) -> None:
+    """Store the decisions of CVAT exports (FILES: "CVAT for video 1.1" XML, or folders of them): all or none."""
+    from v2c_data.interop.cvat import import_cvat
+
+    report = import_cvat(workspace, list(files), reviewer=reviewer, confirm_new=confirm_new)
+    click.echo(report.summary())
 
 
 # ---- v2c agreement ---------------------------------------------------------------------------------
@@ -340,8 +397,10 @@ def review_command(workspace: Path, host: str, port: int, auth_file: Path | None
 @cli.command("predict")
 @click.argument("workspace", type=EXISTING_DIR)
 @click.option("--run", default="default", show_default=True, help="Run name: writes predictions/RUN.parquet.")
-@click.option("--detector", default="motion", show_default=True,
-              help="motion | hands[:stride=3,model=full|lite,min_conf=0.3,objects=grabcut|none] (MediaPipe, offline) | "
+@click.option("--detector", default="auto", show_default=True,
+              help="auto (hands+oid on self-recorded clips, motion on SSv2 clips) | hands+oid[:stride=6,model=full|"
+                   "lite,min_score=0.03] (MediaPipe hands + the Open Images SSD; weights: make weights) | "
+                   "motion | hands[:stride=3,model=full|lite,min_conf=0.3,objects=grabcut|none] (MediaPipe, offline) | "
                    "something-else:PATH | hand-object:WEIGHTS | zero-shot:MODEL[,hand_threshold=0.3,"
                    "object_threshold=0.25,objects=vocabulary|generic] (Grounding DINO, OWLv2: a hub id or folder) | "
                    "hands+zero-shot:MODEL[,...]")
@@ -401,10 +460,16 @@ def _predict_hints(reasons: dict[str, int], detector: str) -> list[str]:
         hints.append(f"{_clips(reasons['no_namer'])} commands without object names because no namer was given: "
                      "name the crops with --vlm MODEL or --namer clip:MODEL, or review some clips (`v2c review`) "
                      "and run `v2c learn` to train a namer on them")  # fmt: skip
-    if reasons.get("too_many_objects") and detector == "motion":
+    if reasons.get("detector_error") and detector.partition(":")[0] in ("auto", "hands+oid"):
+        from v2c_data.models.weights import WEIGHTS, has_weights
+
+        if not has_weights("oid-ssd"):
+            hints.append(f"{_clips(reasons['detector_error'])} no boxes because the real-footage detector's weights "
+                         f"are missing: run `{WEIGHTS['oid-ssd'].make_target}` (or give --detector motion)")
+    if reasons.get("too_many_objects") and detector in ("motion", "auto"):
         hints.append(f"{_clips(reasons['too_many_objects'])} more than two moving regions at a hand: the default "
                      "motion detector expects a fixed camera and a plain table; on hand-held or cluttered footage "
-                     "try --detector hands")  # fmt: skip
+                     "try --detector hands+oid")  # fmt: skip
     return hints
 
 
