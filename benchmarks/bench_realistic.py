@@ -8,7 +8,8 @@ the wall time follows the load, the CPU seconds far less, so changes are judged 
 - ``predict-1000``: ``v2c predict WS`` on a workspace of 1,000 clips (the 77 generated sample videos cycled, as
   ``bench_run.py`` maps them), a new run name each time (nothing is skipped), default ``--jobs``;
 - ``predict-real``: ``v2c predict WS`` on the 13 real SSv2 clips of ``../shared/real/something_else/videos``
-  (or ``$V2C_REAL_DIR``), ingested first as self-recorded videos; default detector; skipped without the folder;
+  (or ``$V2C_REAL_DIR``), ingested first as self-recorded videos; default detector (its weights: ``make weights``,
+  or ``$V2C_MODELS_DIR``); skipped without the folder;
 - ``ingest-50``: ``v2c ingest DIR --workspace NEW`` of 50 phone-like files (3 s, 1920x1080 stored with a
   90-degree display matrix, 30 fps H.264 + AAC: ``bench_ingest.py``'s clips), into a fresh workspace each time;
 - ``review``: ``v2c review WS`` from its start to the first clip's answer (``POST /v2c/api/view``), on the
@@ -145,9 +146,12 @@ def environment(tree: Path, settings: dict[str, str]) -> dict[str, str]:
 def run_command(args: list[str], env: dict[str, str]) -> tuple[float, float]:
     """Wall seconds of ``v2c ARGS`` and CPU seconds of its process tree."""
     keep, cpu, started = children(), children_cpu(), time.perf_counter()
-    subprocess.run([V2C, *args], check=True, capture_output=True, env=env)
+    done = subprocess.run([V2C, *args], check=True, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - started
     reap(keep)
+    if "detector_error" in done.stdout:  # timing a detector that did not run would mean nothing
+        raise SystemExit(f"v2c {' '.join(args)}: {done.stdout.strip()}\n(the weights: make weights, or "
+                         f"V2C_MODELS_DIR=/path/to/.cache/models)")
     return wall, children_cpu() - cpu
 
 
