@@ -7,6 +7,7 @@ input (add ``--debug`` for the traceback).
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 
@@ -48,6 +49,18 @@ def executor_options(fn):
 def cli(ctx: click.Context, debug: bool) -> None:
     """v2c: build, pre-annotate, review and export video -> robot-command datasets."""
     ctx.obj = {"debug": debug}
+
+
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+"""What OpenBLAS (numpy's) reads for its thread count when it loads; set by the user, they are left alone."""
+
+
+def _one_blas_thread() -> None:
+    """numpy's OpenBLAS on one thread in ``v2c predict`` on local workers (one per core) and in its workers,
+    unless the user chose a count: set before numpy loads, inherited by the workers' forkserver. Their per-clip
+    work makes only small matrix products, for which OpenBLAS's threads cost more than they do."""
+    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
 # ---- v2c env ---------------------------------------------------------------------------------------
@@ -432,6 +445,8 @@ def predict_command(workspace: Path, vlm: str | None, namer: str | None, no_keyf
                     tau: float | None, top_m: int | None, alpha: float, beta: float, clip_ids: tuple[str, ...],
                     action: Path | None, **options) -> None:  # fmt: skip
     """Pre-annotate WORKSPACE's clips: keyframes, hands and objects, tracks, selection, names, command."""
+    if options["executor"] == "local":
+        _one_blas_thread()  # 13% less CPU on the 13 real clips (docs/benchmarks/realistic.md)
     from v2c_data.pipeline.predict import PredictSettings, predict
     from v2c_data.pipeline.select import SelectionParams
 
