@@ -140,3 +140,18 @@ main()
     assert done.stdout.strip() == "aborted" and "Traceback" not in done.stderr, done
 
 
+
+
+def test_predict_runs_numpys_blas_on_one_thread_unless_the_user_chose_a_count(monkeypatch):
+    """Issue 33: `v2c predict` on local workers loads OpenBLAS with one thread (13% less CPU on real clips);
+    a count the user set (OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, ...) is left alone."""
+    import os
+
+    from v2c_data.cli import _one_blas_thread
+
+    monkeypatch.setattr(os, "environ", {"HOME": "/home/x"})
+    _one_blas_thread()
+    assert os.environ == {"HOME": "/home/x", "OPENBLAS_NUM_THREADS": "1"}
+    monkeypatch.setattr(os, "environ", {"OMP_NUM_THREADS": "4"})
+    _one_blas_thread()
+    assert os.environ == {"OMP_NUM_THREADS": "4"}
