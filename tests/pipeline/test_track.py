@@ -78,6 +78,47 @@ def test_fragments_are_stitched_only_within_the_size_motion_and_colour_gates():
         track(carried, stitch_gap=-1)
 
 
+def test_small_assignments_keep_the_pairs_scipys_solver_keeps():
+    """The enumerated assignments (no scipy import) keep exactly the pairs of scipy's optimal assignment, on
+    random IoU-like matrices full of zeros and repeated values (ties), square and not, and on gate costs."""
+    from scipy.optimize import linear_sum_assignment
+
+    from v2c_data.pipeline.track import _kept_pairs
+
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        rows, cols = rng.integers(1, 6, size=2)
+        iou = rng.choice([0.0, 0.0, 0.05, 0.2, 0.5, 0.5, 0.9, rng.random()], size=(rows, cols))
+        keep = iou >= 0.1
+        expected = sorted((int(i), int(j)) for i, j in zip(*linear_sum_assignment(-iou), strict=True) if keep[i, j])
+        assert _kept_pairs(-iou, keep, 1e-9) == expected
+        gated = np.where(rng.random((rows, rows)) < 0.4, rng.choice([0.0, 0.25, 0.5, rng.random()]), np.inf)
+        finite = np.isfinite(gated)
+        cost = np.where(finite, gated, 1e6)
+        expected = sorted((int(i), int(j)) for i, j in zip(*linear_sum_assignment(cost), strict=True) if finite[i, j])
+        assert _kept_pairs(cost, finite, 1e-6) == expected
+
+
+def test_two_by_two_assignments_on_python_floats_keep_the_pairs_scipys_solver_keeps():
+    """Tracking's most common problem (2 live tracks, 2 boxes) is solved on Python floats, not by the enumeration's
+    arrays: the same pairs as scipy's optimal assignment, ties (equal sums within the tolerance) included."""
+    from scipy.optimize import linear_sum_assignment
+
+    from v2c_data.pipeline.track import _kept_pairs
+
+    rng = np.random.default_rng(1)
+    for trial in range(4000):
+        iou = rng.choice([0.0, 0.0, 0.05, 0.2, 0.5, 0.5, 0.9, rng.random()], size=(2, 2))
+        keep = iou >= 0.1
+        expected = sorted((int(i), int(j)) for i, j in zip(*linear_sum_assignment(-iou), strict=True) if keep[i, j])
+        assert _kept_pairs(-iou, keep, 1e-9) == expected, (iou, trial)
+        gated = np.where(rng.random((2, 2)) < 0.4, rng.choice([0.0, 0.25, 0.5, rng.random()]), np.inf)
+        finite = np.isfinite(gated)
+        cost = np.where(finite, gated, 1e6)
+        expected = sorted((int(i), int(j)) for i, j in zip(*linear_sum_assignment(cost), strict=True) if finite[i, j])
+        assert _kept_pairs(cost, finite, 1e-6) == expected, (gated, trial)
+
+
 def test_the_trackers_float_iou_equals_iou_matrix():
     from v2c_data.pipeline.boxes import iou_few
 

@@ -32,9 +32,9 @@ from v2c_data.pipeline.select import SelectionParams, select, with_blur
 from v2c_data.pipeline.track import DEFAULT_MAX_GAP, DEFAULT_MIN_IOU, DEFAULT_STITCH_GAP, track
 from v2c_data.pipeline.tracks import Tracks
 
-WORKER_IMPORTS = ("v2c_data.video", "scipy.optimize")
-"""What a worker imports at its first clip (PyAV, OpenCV; scipy's assignment solver for tracking): a forkserver
-imports it once (``v2c_data.run.preload_worker_modules``); the main process of ``v2c predict`` does not."""
+WORKER_IMPORTS = ("v2c_data.video",)
+"""What a worker imports at its first clip (PyAV, OpenCV): a forkserver imports it once
+(``v2c_data.run.preload_worker_modules``); the main process of ``v2c predict`` does not."""
 
 
 @dataclass(frozen=True)

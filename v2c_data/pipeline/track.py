@@ -2,7 +2,8 @@
 
 Frames are visited in time order. Each live trajectory is compared with the new frame's boxes of the
 same kind (hands with hands, objects with objects) by the IoU of its last box; the assignment maximising
-total IoU is found with :func:`scipy.optimize.linear_sum_assignment`; pairs below ``min_iou`` are not
+total IoU is found by enumeration when the problem is small, else with
+:func:`scipy.optimize.linear_sum_assignment` (the same pairs either way); pairs below ``min_iou`` are not
 linked. A box left over starts a new trajectory; a trajectory not seen for more than ``max_gap`` visited
 frames ends. Boxes that already carry a track id (a detector that knows identities, such as the
 Something-Else annotation) keep it and are not re-linked.
@@ -28,6 +29,9 @@ left where a carried one was released is not a second object.
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
+from itertools import permutations
 
 import numpy as np
 
@@ -90,12 +94,59 @@ def track(
     return linked
 
 
-def _kept_pairs(cost: np.ndarray, keep: np.ndarray) -> list[tuple[int, int]]:
+ENUMERATED_ASSIGNMENTS = 720  # 5% less CPU on the 13 real clips, default detector (docs/benchmarks/realistic.md)
+"""Assignment problems with at most this many candidate assignments (6 by 6) are solved by enumeration
+(:func:`_kept_pairs`); larger ones, and ties, by scipy's solver (whose import costs ~0.5 s a process)."""
+
+
+@lru_cache(maxsize=256)
+def _assignments(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every assignment of the smaller side of a ``rows`` x ``cols`` problem into the larger, as index arrays
+    (assignments, pairs) of rows and of columns; None when there are more than :data:`ENUMERATED_ASSIGNMENTS`."""
+    small, large = min(rows, cols), max(rows, cols)
+    count = 1
+    for factor in range(large - small + 1, large + 1):
+        count *= factor
+    if count > ENUMERATED_ASSIGNMENTS:
+        return None
+    picks = np.array(list(permutations(range(large), small)), np.int64).reshape(count, small)
+    fixed = np.broadcast_to(np.arange(small), picks.shape)
+    return (fixed, picks) if rows <= cols else (picks, fixed)
+
+
+def _kept_pairs(cost: np.ndarray, keep: np.ndarray, tolerance: float) -> list[tuple[int, int]]:
     """The pairs (row, column) with ``keep`` of a minimum-``cost`` assignment (every row or every column
-    assigned, :func:`scipy.optimize.linear_sum_assignment`), in row order."""
+    assigned, as :func:`scipy.optimize.linear_sum_assignment`), in row order.
+
+    Small problems are enumerated: when every assignment within ``tolerance`` of the least total keeps the
+    same pairs, those are the pairs scipy's optimal assignment keeps too, so its solver (and its import) is
+    not needed. Larger problems and ties that keep different pairs go to scipy."""
     if cost.size == 0:
         return []
-    from scipy.optimize import linear_sum_assignment  # here: ~0.5 s to import; the workers have it preloaded
+    if cost.shape == (1, 1):  # the only assignment
+        return [(0, 0)] if keep[0, 0] else []
+    if cost.shape == (2, 2):  # tracking's most common problem: its two assignments, on Python floats
+        (c00, c01), (c10, c11) = cost.tolist()
+        (k00, k01), (k10, k11) = keep.tolist()
+        straight, crossed = c00 + c11, c01 + c10  # the same sums, in the same order, as the enumeration's
+        least = min(straight, crossed) + tolerance
+        kept = set()
+        if straight <= least:
+            kept.add(tuple(pair for pair, kept_pair in (((0, 0), k00), ((1, 1), k11)) if kept_pair))
+        if crossed <= least:
+            kept.add(tuple(pair for pair, kept_pair in (((0, 1), k01), ((1, 0), k10)) if kept_pair))
+        if len(kept) == 1:
+            return list(kept.pop())
+    found = _assignments(*cost.shape)
+    if found is not None:
+        rows, cols = found
+        totals = cost[rows, cols].sum(axis=1)
+        best = np.flatnonzero(totals <= totals.min() + tolerance)
+        kept = {tuple(sorted((int(i), int(j)) for i, j in zip(rows[b], cols[b], strict=True) if keep[i, j]))
+                for b in best}  # fmt: skip
+        if len(kept) == 1:
+            return list(kept.pop())
+    from scipy.optimize import linear_sum_assignment  # here: scipy.optimize costs ~0.5 s to import
 
     return [(int(i), int(j)) for i, j in zip(*linear_sum_assignment(cost), strict=True) if keep[i, j]]
 
@@ -120,7 +171,7 @@ def _link(tracks: Tracks, min_iou: float, max_gap: int) -> Tracks:
             if live and rows.size:
                 live_ids = list(live)
                 iou = iou_few([live[t][0] for t in live_ids], [boxes[r] for r in rows])
-                for i, j in _kept_pairs(-iou, iou >= max(min_iou, 1e-12)):
+                for i, j in _kept_pairs(-iou, iou >= max(min_iou, 1e-12), 1e-9):
                     ids[rows[j]] = live_ids[i]
                     matched.add(j)
             for j, row in enumerate(rows):
@@ -166,7 +217,7 @@ def _stitch(tracks: Tracks, relinked: np.ndarray, stitch_gap: int, frames: np.nd
     if not finite.any():
         return tracks
     # a pair that fails a gate costs 1e6: the most pairs that pass, then the least total jump among them
-    successor = dict(_kept_pairs(np.where(finite, cost, 1e6), finite))
+    successor = dict(_kept_pairs(np.where(finite, cost, 1e6), finite, 1e-6))
     has_predecessor = set(successor.values())
     for head in range(len(fragments)):
         if head in has_predecessor or head not in successor:
