@@ -94,7 +94,7 @@ def track(
     return linked
 
 
-ENUMERATED_ASSIGNMENTS = 720
+ENUMERATED_ASSIGNMENTS = 720  # 5% less CPU on the 13 real clips, default detector (docs/benchmarks/realistic.md)
 """Assignment problems with at most this many candidate assignments (6 by 6) are solved by enumeration
 (:func:`_kept_pairs`); larger ones, and ties, by scipy's solver (whose import costs ~0.5 s a process)."""
 
