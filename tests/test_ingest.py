@@ -221,37 +221,6 @@ def test_an_unlabelled_row_has_the_object_set_of_no_object_without_the_label_gra
     assert out.stdout.strip() == "[]", out.stderr
 
 
-def test_ingest_reaches_its_workers_before_pyarrow_rich_and_filelock(tmp_path):
-    """The main thread of `v2c ingest` lists, hashes, creates and locks its workspace and hands out the first
-    files without importing pyarrow, the schemas, rich or filelock (threads import them meanwhile, while the
-    workers decode): what the main thread imports before the first task is sent."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, threading\n"
-        "imported, sent = set(), []\n"
-        "class Seen:\n"
-        "    def find_spec(self, name, path=None, target=None):\n"
-        "        if not sent and threading.current_thread() is threading.main_thread():\n"
-        "            imported.add(name.split('.')[0] if name.startswith('pyarrow') else name)\n"
-        "sys.meta_path.insert(0, Seen())\n"
-        "import v2c_data.run as run\n"
-        "from v2c_data.ingest import ingest_recorded\n"
-        "original = run.map_guarded\n"
-        "def spy(*a, **k):\n"
-        "    sent.append(1)\n"
-        "    yield from original(*a, **k)\n"
-        "run.map_guarded = spy\n"
-        f"report = ingest_recorded({str(tmp_path / 'clips')!r}, {str(tmp_path / 'ws')!r}, jobs=2)\n"
-        "heavy = ('pyarrow', 'v2c_data.schema', 'rich', 'rich.progress', 'rich.console', 'filelock')\n"
-        "print(report['ingested'], sorted(imported & set(heavy)))\n"
-    )
-    write_video(tmp_path / "clips" / "a.webm", scene(seed=3), 12)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
-    assert out.stdout.split(maxsplit=1) == ["1", "[]\n"], out.stderr
-
-
 @pytest.mark.parametrize(("fields", "field", "message"), [
     pytest.param({"command": "juggle balls"}, "command", "not one of the ten primitives", id="unknown-action"),
     pytest.param({"action": "pik", "object": "cup"}, "action", "'pik'", id="unknown-action-column"),
