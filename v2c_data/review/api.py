@@ -1,9 +1,9 @@
 """The review UI's JSON API: what the page asks (a clip, a decision, the queue...), answered from the queue
 (:mod:`v2c_data.review.queue`) and the journal (:mod:`v2c_data.review.store`). :mod:`v2c_data.review.app`
-hosts it and the page on Gradio; nothing here knows Gradio beyond its login lookup.
+hosts it and the page on Gradio; nothing here knows Gradio.
 
-The page's JS calls the JSON API under ``/v2c/api/`` (mounted on Gradio's FastAPI app before it serves
-the page); every route re-checks its input on the server, whoever calls it:
+The page's JS calls the JSON API under ``/v2c/api/`` (mounted on the FastAPI app before Gradio's page
+is); every route re-checks its input on the server, whoever calls it:
 
 ======================= ==========================================================================
 ``GET  /v2c/api/config`` reviewer (when fixed by ``--auth`` or ``--reviewer``), vocabulary, choices
@@ -696,9 +696,10 @@ class ReviewApp:
         }
 
     # ---- HTTP ------------------------------------------------------------------------------------
-    def mount(self, app) -> None:
-        """Add the JSON API and the page's static files to Gradio's FastAPI ``app`` (before it serves anything:
-        the page never meets a 404 from a route still to come); remove its upload route."""
+    def mount(self, app, user_of: Callable[[Request], str | None] | None = None) -> None:
+        """Add the JSON API and the page's static files to the FastAPI ``app`` (before Gradio's page is mounted
+        on it: matched first, and the page never meets a 404 from a route still to come); close Gradio's upload
+        route. ``user_of`` gives a request's login (:meth:`~v2c_data.review.auth.Sessions.user_of`)."""
         from fastapi.concurrency import run_in_threadpool
         from fastapi.responses import FileResponse, JSONResponse, Response
         from starlette.routing import Route
@@ -710,12 +711,11 @@ class ReviewApp:
         for path in ("/gradio_api/upload", "/gradio_api/upload/", "/gradio_api/upload_progress"):
             app.router.routes.insert(0, Route(path, no_uploads, methods=["GET", "POST", "PUT"]))
 
-        async def user_of(request) -> str | None:
-            return await app.get_current_user(request) if self.auth is not None else None
+        methods: dict[str, str] = {}  # each API path's method
 
         def route(path: str, handler: Callable[[dict, str | None], dict], method: str = "POST") -> None:
             async def endpoint(request: Request):
-                login = await user_of(request)
+                login = user_of(request) if user_of is not None and self.auth is not None else None
                 if self.auth is not None and login is None:
                     return JSONResponse({"error": "not logged in: reload the page and log in"}, 401)
                 body: object = dict(request.query_params)  # a GET's (the viewer's name: ?reviewer=)
@@ -739,6 +739,7 @@ class ReviewApp:
                 return JSONResponse(answer, headers=timing)
 
             app.add_api_route(API + path, endpoint, methods=[method], include_in_schema=False)
+            methods[API + path] = method
 
         def with_extras(reviewer: str | None, body: dict, answer: dict) -> dict:
             return {**answer, "reviewer": reviewer, "progress": self.progress(reviewer),
@@ -797,3 +798,11 @@ class ReviewApp:
             return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
 
         app.add_api_route("/v2c/static/{name}", static, methods=["GET"], include_in_schema=False)
+
+        def elsewhere(request):  # the rest of /v2c/: answered here, never by the page's routes mounted after these
+            path = request.url.path
+            if path in methods:
+                return JSONResponse({"error": f"{path} takes {methods[path]}"}, 405, headers={"Allow": methods[path]})
+            return JSONResponse({"error": f"no such route: {path}"}, 404)
+
+        app.router.routes.append(Route("/v2c/{rest:path}", elsewhere, methods=["GET", "HEAD", "POST", "PUT", "DELETE"]))

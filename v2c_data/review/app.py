@@ -7,9 +7,9 @@ the ground truth, :mod:`v2c_data.review.api` answers the page's JSON requests an
 
 The page: Gradio serves it (one ``gr.HTML`` holding ``<div id="v2c-root">``); the clip panel is our own
 HTML, CSS and JS (``review/static/``), because stock components fight the keyboard flow (dropdowns on the
-Tab path that re-run queries, focus left in text fields). The JSON API and the login route are added to
-Gradio's FastAPI app *before* it starts serving (``launch(_app=...)``), so a page loaded right after a
-restart never meets a 404.
+Tab path that re-run queries, focus left in text fields). The server is our own FastAPI app, served by
+uvicorn: the JSON API and the login route are added first, then Gradio's page (``gr.mount_gradio_app``), and
+only then does it listen, so a page loaded right after a restart never meets a 404.
 
 With ``auth_file`` every page and API call needs a login (a signed cookie that outlives a server restart,
 :mod:`v2c_data.review.auth`) and the reviewer name is the login; ``reviewer`` fixes the name without a login
@@ -23,8 +23,14 @@ the browser.
 from __future__ import annotations
 
 import os
+import socket
 import tempfile
+import threading
+import time
 from pathlib import Path
+
+import uvicorn
+from fastapi import FastAPI
 
 from v2c_data.errors import V2CError
 from v2c_data.review._gradio import gr  # Gradio without its stub rewriting at import (see there)
@@ -65,6 +71,19 @@ def double_review_setting(ws: Workspace) -> float:
 HEAD = '<link rel="stylesheet" href="/v2c/static/review.css"><script src="/v2c/static/review.js" defer></script>'
 
 
+class Served:
+    """A running review server (``launch(block=False)``): its Blocks, where it listens, and :meth:`close`."""
+
+    def __init__(self, blocks: gr.Blocks, server: uvicorn.Server, thread: threading.Thread, host: str, port: int):
+        self.blocks, self.server, self.thread = blocks, server, thread
+        self.server_name, self.server_port = host, port
+
+    def close(self) -> None:
+        """Stop serving and free the port (idempotent)."""
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+
+
 def launch(
     workspace: str | os.PathLike,
     *,
@@ -77,65 +96,79 @@ def launch(
     double_review: float | None = None,
     learn_every: int | None = None,
     block: bool = True,
-) -> tuple[gr.Blocks, ReviewApp]:
+) -> tuple[Served, ReviewApp]:
     """Start the review UI of ``workspace`` on ``host:port`` (127.0.0.1 by default: this machine only).
 
-    With ``block`` False it returns at once (tests, benchmarks); close with ``demo.close()``. ``double_review``
-    None takes the workspace setting (``workspace.json``: ``{"review": {"double_review": 0.1}}``), else 0.
+    With ``block`` False it returns at once (tests, benchmarks) while a thread serves; close with
+    ``served.close()``. ``double_review`` None takes the workspace setting (``workspace.json``:
+    ``{"review": {"double_review": 0.1}}``), else 0. A taken port raises :class:`PortError`.
     """
     users = load_users(auth_file) if auth_file else None
     roles = load_roles(auth_file) if auth_file else None
     ws = Workspace.open(workspace)
     if double_review is None:
         double_review = double_review_setting(ws)
+    try:
+        listening = _listen(host, port)
+    except OSError as err:
+        raise PortError(f"cannot listen on {host}:{port} ({err.strerror or err}: in use by another program, or "
+                        f"another v2c review): pick a free port with --port, e.g. --port {port + 1}") from err
     app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
                     double_review=double_review, learn_every=learn_every)  # fmt: skip
     demo = build(app)
-    server = _server_app(Sessions(ws.root, users) if users else None)
-    if users:
-        mount_login(server, server.sessions, check_login(users))
-    app.mount(server)  # before Gradio serves a page: no 404 from the API right after a (re)start
+    sessions = Sessions(ws.root, users) if users else None
+    server = FastAPI(openapi_url=None, docs_url=None, redoc_url=None)
+    if sessions is not None:
+        mount_login(server, sessions, check_login(users))
+    app.mount(server, sessions.user_of if sessions else None)  # first: matched before Gradio's routes
     # Gradio also serves its upload folder and examples cache: this app uses neither, so block both.
     upload_dir = os.environ.get("GRADIO_TEMP_DIR") or str(Path(tempfile.gettempdir()) / "gradio")
     cache_dir = os.environ.get("GRADIO_EXAMPLES_CACHE") or ".gradio"
-    try:
-        demo.launch(
-            server_name=host,
-            server_port=port,
-            auth=check_login(users) if users else None,
-            allowed_paths=[str(app.ws.media_dir.resolve())],
-            blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
-            prevent_thread_lock=True,
-            quiet=True,  # Gradio's banner advises share=True, which this app never uses
-            head=HEAD,
-            footer_links=[],
-            _app=server,
-        )
-    except OSError as err:
-        app.close()
-        if "port" not in str(err).lower():
-            raise
-        raise PortError(f"cannot listen on {host}:{port} (in use by another program, or another v2c review): "
-                        f"pick a free port with --port, e.g. --port {port + 1}") from err  # fmt: skip
+    gr.mount_gradio_app(
+        server,
+        demo,
+        path="/",
+        server_name=host,
+        server_port=listening.getsockname()[1],
+        auth_dependency=sessions.user_of if sessions else None,
+        allowed_paths=[str(app.ws.media_dir.resolve())],
+        blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
+        head=HEAD,
+        footer_links=[],
+    )
+    uv = uvicorn.Server(uvicorn.Config(server, log_level="warning", timeout_graceful_shutdown=2))
+    port = listening.getsockname()[1]
     if block:
-        print(f"v2c review of {ws.root}: http://{host}:{demo.server_port}/ (Ctrl+C stops it)", flush=True)
-        demo.block_thread()
-    return demo, app
+        print(f"v2c review of {ws.root}: http://{host}:{port}/ (Ctrl+C stops it)", flush=True)
+        try:
+            uv.run(sockets=[listening])
+        except KeyboardInterrupt:  # uvicorn has shut down: it re-raises the Ctrl+C it caught
+            pass
+        finally:
+            app.close()
+        return Served(demo, uv, threading.current_thread(), host, port), app
+    thread = threading.Thread(target=uv.run, kwargs={"sockets": [listening]}, name="v2c-review", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 120
+    while not uv.started and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    if not uv.started:
+        uv.should_exit = True
+        app.close()
+        raise V2CError(f"the review server on {host}:{port} did not start (see the log above)")
+    return Served(demo, uv, thread, host, port), app
 
 
-def _server_app(sessions: Sessions | None):
-    """Gradio's FastAPI app, made before ``launch`` so the API can be mounted first; with ``sessions`` its
-    logins are signed cookies (:class:`~v2c_data.review.auth.Sessions`) under a cookie name that survives a
-    restart."""
-    from gradio.routes import App
-
-    class ReviewServer(App):
-        def configure_app(self, blocks) -> None:
-            super().configure_app(blocks)  # resets self.tokens
-            if sessions is not None:
-                self.tokens = sessions
-                self.cookie_id = sessions.cookie_id
-
-    server = ReviewServer()
-    server.sessions = sessions
-    return server
+def _listen(host: str, port: int) -> socket.socket:
+    """A socket bound to ``host:port`` (port 0: any free one), so a taken port fails here, before anything runs."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a restart reuses a port in TIME_WAIT
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock

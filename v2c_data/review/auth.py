@@ -8,9 +8,9 @@ made on first use). Nothing of a session lives in the server's memory, so a rest
 login. A session lasts :data:`SESSION_DAYS`; a user removed from the users file is logged out with the next
 request. Replacing the key file logs everyone out.
 
-Gradio keeps its logins in ``App.tokens`` (token -> user) under a cookie named after a random id per start;
-:class:`Sessions` stands in for that dict, and the cookie's name is derived from the key, so both survive
-restarts. The ``/login`` route (the form Gradio's login page posts) is ours and is matched before Gradio's.
+The routes are ours, on the FastAPI app that also hosts Gradio's page: ``POST /login`` checks the password and
+sets the cookie; :meth:`Sessions.user_of` reads it (Gradio's ``auth_dependency``, and the JSON API's login);
+:class:`LoginPage` answers a page load without a login with a login form that posts there.
 
 >>> import tempfile
 >>> sessions = Sessions(tempfile.mkdtemp(), {"ana": "pw"})
@@ -28,7 +28,7 @@ import json
 import os
 import secrets
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 from fastapi import Request
@@ -82,7 +82,7 @@ def _read_users(path: str | os.PathLike) -> dict[str, tuple[str, frozenset[str]]
 
 
 def check_login(users: dict[str, str]) -> Callable[[str, str], bool]:
-    """A Gradio ``auth`` callable comparing in constant time (plain or ``sha256:`` passwords)."""
+    """The login's password check, comparing in constant time (plain or ``sha256:`` passwords)."""
 
     def check(username: str, password: str) -> bool:
         secret = users.get(username)
@@ -96,31 +96,30 @@ def check_login(users: dict[str, str]) -> Callable[[str, str], bool]:
 
 
 class Sessions:
-    """Signed session tokens, standing in for Gradio's ``App.tokens`` dict (see the module docstring)."""
+    """Signed session tokens in a cookie (see the module docstring)."""
 
     def __init__(self, folder: str | os.PathLike, users: dict[str, str], *, days: float = SESSION_DAYS):
         self.key = _secret(Path(folder) / SECRET_NAME)
         self.users = users
         self.max_age = days * 86400
-        self._issued: dict[str, str] = {}  # tokens of this process (what Gradio's logout iterates over)
-        self._revoked: set[str] = set()
 
     @property
-    def cookie_id(self) -> str:
-        """The cookie name's suffix: fixed by the key, so a restarted server reads the cookies it set."""
-        return hmac.new(self.key, b"cookie-id", hashlib.sha256).hexdigest()[:22]
+    def cookie_names(self) -> tuple[str, str]:
+        """The cookies' names (the secure one, and the one a plain-http browser keeps): fixed by the key, so a
+        restarted server reads the cookies it set."""
+        suffix = hmac.new(self.key, b"cookie-id", hashlib.sha256).hexdigest()[:22]
+        return f"access-token-{suffix}", f"access-token-unsecure-{suffix}"
 
     def _sign(self, body: str) -> str:
         return base64.urlsafe_b64encode(hmac.new(self.key, body.encode(), hashlib.sha256).digest()).decode().rstrip("=")
 
     def issue(self, user: str) -> str:
         body = f"{base64.urlsafe_b64encode(user.encode()).decode().rstrip('=')}.{int(time.time())}"
-        token = f"{body}.{self._sign(body)}"
-        self._issued[token] = user
-        return token
+        return f"{body}.{self._sign(body)}"
 
     def get(self, token: object, default: str | None = None) -> str | None:
-        if not isinstance(token, str) or token in self._revoked or token.count(".") != 2:
+        """The user of a token signed with this key, still in the users file and not expired; else ``default``."""
+        if not isinstance(token, str) or token.count(".") != 2:
             return default
         body, signature = token.rsplit(".", 1)
         if not hmac.compare_digest(signature, self._sign(body)):
@@ -133,28 +132,10 @@ class Sessions:
             return default
         return user if user in self.users and -60 < age < self.max_age else default
 
-    # the rest of the dict interface Gradio uses (its own login, which ours replaces, and its logout)
-    def __getitem__(self, token: str) -> str:
-        user = self.get(token)
-        if user is None:
-            raise KeyError(token)
-        return user
-
-    def __setitem__(self, token: str, user: str) -> None:
-        raise KeyError("review sessions are issued by Sessions.issue (the v2c login route)")
-
-    def __delitem__(self, token: str) -> None:
-        self._revoked.add(token)
-        self._issued.pop(token, None)
-
-    def __contains__(self, token: object) -> bool:
-        return self.get(token) is not None
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(list(self._issued))
-
-    def keys(self) -> list[str]:
-        return list(self._issued)
+    def user_of(self, request: Request) -> str | None:
+        """The logged-in user of ``request`` (its session cookie), or None."""
+        secure, plain = self.cookie_names
+        return self.get(request.cookies.get(secure) or request.cookies.get(plain))
 
 
 def _secret(path: Path) -> bytes:
@@ -181,7 +162,8 @@ def _secret(path: Path) -> bytes:
 
 
 def mount_login(app, sessions: Sessions, check: Callable[[str, str], bool]) -> None:
-    """Add ``POST /login`` (the form of Gradio's login page) to ``app``, matched before Gradio's own."""
+    """Add ``POST /login`` (form fields ``username``, ``password``; 200 and the session cookie, or 400) to
+    ``app``, and :class:`LoginPage` in front of it."""
     from fastapi.responses import JSONResponse
 
     async def login(request: Request):
@@ -192,10 +174,60 @@ def mount_login(app, sessions: Sessions, check: Callable[[str, str], bool]) -> N
         token = sessions.issue(username)
         response = JSONResponse({"success": True})
         age = int(sessions.max_age)
-        response.set_cookie(f"access-token-{sessions.cookie_id}", token, max_age=age, httponly=True,
-                            samesite="none", secure=True)  # fmt: skip
-        response.set_cookie(f"access-token-unsecure-{sessions.cookie_id}", token, max_age=age, httponly=True)
+        secure, plain = sessions.cookie_names
+        response.set_cookie(secure, token, max_age=age, httponly=True, samesite="none", secure=True)
+        response.set_cookie(plain, token, max_age=age, httponly=True)
         return response
 
     for path in ("/login", "/login/"):
         app.add_api_route(path, login, methods=["POST"], include_in_schema=False)
+    app.add_middleware(LoginPage, sessions=sessions)
+
+
+LOGIN_FORM = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>v2c review: log in</title>
+<style>body{font:16px system-ui,sans-serif;display:grid;place-items:center;min-height:90vh;margin:0}
+form{display:grid;gap:.6em;min-width:16em}input,button{font:inherit;padding:.4em}#v2c-login-error{color:#b00}</style>
+</head><body>
+<form id="v2c-login" method="post" action="/login">
+<h1>v2c review</h1>
+<label>User name <input name="username" autocomplete="username" required autofocus></label>
+<label>Password <input name="password" type="password" autocomplete="current-password" required></label>
+<button type="submit">Log in</button>
+<p id="v2c-login-error" role="alert"></p>
+</form>
+<script>
+document.getElementById('v2c-login').addEventListener('submit', async (event) => {
+  event.preventDefault();
+  const said = document.getElementById('v2c-login-error');
+  said.textContent = '';
+  try {
+    const answer = await fetch('/login', {method: 'POST', body: new FormData(event.target)});
+    if (answer.ok) { location.reload(); return; }
+    said.textContent = answer.status === 400 ? 'Wrong user name or password.' : `The server said ${answer.status}.`;
+  } catch (err) {
+    said.textContent = `The review server did not answer (${err.message}).`;
+  }
+});
+</script>
+</body></html>
+"""
+
+
+class LoginPage:
+    """ASGI middleware: a page load (``GET /``) without a login gets :data:`LOGIN_FORM`; everything else passes
+    (Gradio's routes and the JSON API answer 401 themselves)."""
+
+    def __init__(self, app, sessions: Sessions) -> None:
+        self.app = app
+        self.sessions = sessions
+
+    async def __call__(self, scope, receive, send) -> None:
+        if (scope["type"] == "http" and scope["method"] in ("GET", "HEAD") and scope["path"] in ("", "/")
+                and self.sessions.user_of(Request(scope)) is None):  # fmt: skip
+            from fastapi.responses import HTMLResponse
+
+            await HTMLResponse(LOGIN_FORM, headers={"Cache-Control": "no-store"})(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
