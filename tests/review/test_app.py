@@ -345,9 +345,12 @@ def test_auth_requires_a_login_and_names_the_reviewer(review_workspace, tmp_path
             refused = client.post("/v2c/api/view", json={"clip_id": None})
             assert refused.status_code == 401 and "log in" in refused.json()["error"]
             assert client.get("/gradio_api/info").status_code == 401
+            form = client.get("/")  # a page load without a login: the login form, not the review page
+            assert form.status_code == 200 and 'id="v2c-login"' in form.text and "v2c-root" not in form.text
             assert client.post("/login", data={"username": "dana", "password": "wrong"}).status_code == 400
             assert client.post("/login", data={"username": "dana", "password": "s3cret"}).status_code == 200
             assert client.get("/v2c/api/config").json()["reviewer"] == "dana"
+            assert "v2c-login" not in client.get("/").text and "v2c-root" in client.get("/").text
             clip = fresh(unpredicted)
             shown = client.post("/v2c/api/view", json={"clip_id": clip}).json()["view"]
             saved = client.post("/v2c/api/decide", json={"kind": "reject", "clip_id": clip, "reviewer": "mallory",

@@ -375,7 +375,7 @@ def test_undo_key_restores_and_names_the_undoer(running_app, page, review_worksp
 
 
 ZYGOTE = r"""
-import json, os, signal, sys
+import json, os, signal, sys, traceback
 from v2c_data.review.app import launch  # imported once: each server is a fork of this process
 signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps the servers
 for line in sys.stdin:
@@ -388,6 +388,8 @@ for line in sys.stdin:
         os.dup2(null, 0), os.dup2(null, 1), os.dup2(log, 2)
         try:
             launch(job["root"], port=job["port"], auth_file=job["auth_file"])
+        except BaseException:
+            traceback.print_exc()  # into the log: the exit below skips Python's own report
         finally:
             os._exit(1)
     print(pid, flush=True)
@@ -405,8 +407,14 @@ class Forked:
             os.kill(self.pid, 0)
         except ProcessLookupError:
             return -signal.SIGKILL
-        with open(f"/proc/{self.pid}/stat") as stat:  # a zombie not reaped yet has ended too
-            return -signal.SIGKILL if stat.read().rsplit(")", 1)[1].split()[0] == "Z" else None
+        # a zombie not reaped yet has ended too, once all its threads have (the last one closes its sockets)
+        for task in Path(f"/proc/{self.pid}/task").glob("*"):
+            try:
+                if (task / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+                    return None
+            except (FileNotFoundError, ProcessLookupError):
+                continue  # that thread is gone
+        return -signal.SIGKILL
 
     def wait(self, timeout: float) -> int:
         deadline = time.monotonic() + timeout

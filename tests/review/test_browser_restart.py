@@ -141,3 +141,30 @@ def test_kill_mid_burst_then_a_new_login_resends_the_kept_decision_once(served, 
         assert page.evaluate("localStorage.getItem('v2c-pending:ida')") is None
     finally:
         stop(server)
+
+
+def test_a_page_load_without_a_login_shows_the_login_form_and_the_login_outlives_a_restart(served, page, zygote):
+    """Issue 33: the login page is ours (Gradio's page is mounted with ``auth_dependency``): a wrong password is
+    said there, the right one opens the review page, and after a kill and restart a reload needs no new login."""
+    root, users, port = served
+    url = f"http://127.0.0.1:{port}"
+    server = start(zygote, root, port, users)
+    try:
+        page.goto(url + "/")
+        page.fill("input[name=username]", "ida")
+        page.fill("input[name=password]", "wrong")
+        page.click("button[type=submit]")
+        page.wait_for_function("() => document.getElementById('v2c-login-error').textContent !== ''")
+        assert "Wrong user name or password" in page.inner_text("#v2c-login-error")
+        assert page.context.cookies() == [] and page.locator("#v2c-root").count() == 0
+        page.fill("input[name=password]", "pw-ida")
+        page.click("button[type=submit]")
+        page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)
+        assert page.locator("#v2c-reviewer").input_value() == "ida"
+        stop(server)
+        server = start(zygote, root, port, users)
+        page.reload()
+        page.wait_for_selector("#v2c-root[data-ready]", timeout=30_000)  # the same cookie: no login form
+        assert page.locator("#v2c-reviewer").input_value() == "ida" and page.locator("#v2c-login").count() == 0
+    finally:
+        stop(server)
