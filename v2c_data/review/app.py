@@ -72,7 +72,8 @@ HEAD = '<link rel="stylesheet" href="/v2c/static/review.css"><script src="/v2c/s
 
 
 class Served:
-    """A running review server (``launch(block=False)``): its Blocks, where it listens, and :meth:`close`."""
+    """A running review server: its Blocks (``blocks``), uvicorn's server and thread, where it listens
+    (``server_name``, ``server_port``), and :meth:`close`."""
 
     def __init__(self, blocks: gr.Blocks, server: uvicorn.Server, thread: threading.Thread, host: str, port: int):
         self.blocks, self.server, self.thread = blocks, server, thread
@@ -113,10 +114,33 @@ def launch(
     except OSError as err:
         raise PortError(f"cannot listen on {host}:{port} ({err.strerror or err}: in use by another program, or "
                         f"another v2c review): pick a free port with --port, e.g. --port {port + 1}") from err
-    app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
-                    double_review=double_review, learn_every=learn_every)  # fmt: skip
+    port = listening.getsockname()[1]
+    app = None
+    try:
+        app = ReviewApp(ws, run=run, auth=users, reviewer=reviewer, roles=roles, adjudicator=adjudicator,
+                        double_review=double_review, learn_every=learn_every)  # fmt: skip
+        served = _serve(app, host, port, listening, users)
+    except BaseException:
+        listening.close()
+        if app is not None:
+            app.close()
+        raise
+    if block:
+        print(f"v2c review of {ws.root}: http://{host}:{port}/ (Ctrl+C stops it)", flush=True)
+        try:
+            served.thread.join()
+        except KeyboardInterrupt:
+            served.close()
+        finally:
+            app.close()
+    return served, app
+
+
+def _serve(app: ReviewApp, host: str, port: int, listening: socket.socket, users: dict[str, str] | None) -> Served:
+    """Our FastAPI app (the JSON API and the login first, then Gradio's page), served on ``listening`` by
+    uvicorn in a thread; returns once it answers."""
     demo = build(app)
-    sessions = Sessions(ws.root, users) if users else None
+    sessions = Sessions(app.ws.root, users) if users else None
     server = FastAPI(openapi_url=None, docs_url=None, redoc_url=None)
     if sessions is not None:
         mount_login(server, sessions, check_login(users))
@@ -129,7 +153,7 @@ def launch(
         demo,
         path="/",
         server_name=host,
-        server_port=listening.getsockname()[1],
+        server_port=port,
         auth_dependency=sessions.user_of if sessions else None,
         allowed_paths=[str(app.ws.media_dir.resolve())],
         blocked_paths=[str(Path(upload_dir).resolve()), str(Path(cache_dir).resolve())],
@@ -137,26 +161,15 @@ def launch(
         footer_links=[],
     )
     uv = uvicorn.Server(uvicorn.Config(server, log_level="warning", timeout_graceful_shutdown=2))
-    port = listening.getsockname()[1]
-    if block:
-        print(f"v2c review of {ws.root}: http://{host}:{port}/ (Ctrl+C stops it)", flush=True)
-        try:
-            uv.run(sockets=[listening])
-        except KeyboardInterrupt:  # uvicorn has shut down: it re-raises the Ctrl+C it caught
-            pass
-        finally:
-            app.close()
-        return Served(demo, uv, threading.current_thread(), host, port), app
     thread = threading.Thread(target=uv.run, kwargs={"sockets": [listening]}, name="v2c-review", daemon=True)
-    thread.start()
+    thread.start()  # not the main thread: uvicorn leaves the signals (Ctrl+C) to it
     deadline = time.monotonic() + 120
     while not uv.started and thread.is_alive() and time.monotonic() < deadline:
         time.sleep(0.005)
     if not uv.started:
         uv.should_exit = True
-        app.close()
         raise V2CError(f"the review server on {host}:{port} did not start (see the log above)")
-    return Served(demo, uv, thread, host, port), app
+    return Served(demo, uv, thread, host, port)
 
 
 def _listen(host: str, port: int) -> socket.socket:
