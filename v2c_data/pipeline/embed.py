@@ -255,17 +255,16 @@ class _LiteFeatures:
 
 
 def _efficientnet_lite0(device: str, batch_size: int) -> TorchEmbedder:
-    from v2c_data.models.imagenet import FEATURE_DIM, INPUT_SIZE, MEAN, STD, ImageNetClassifier, ImageNetError
+    from v2c_data.models.imagenet import FEATURE_DIM, INPUT_SIZE, MEAN, STD, ImageNetError, torch_model, weights_path
 
     try:
-        classifier = ImageNetClassifier(device)
-        model = classifier.setup()
+        model, device = torch_model(device)
     except ImageNetError as err:
         raise EmbedError(str(err)) from err
     mean, std = (MEAN / 255.0,) * 3, (STD / 255.0,) * 3
     return TorchEmbedder("efficientnet-lite0-imagenet", _LiteFeatures(model), FEATURE_DIM, size=INPUT_SIZE,
-                         mean=mean, std=std, batch_size=batch_size, device=classifier.device,
-                         source=str(classifier.path))  # fmt: skip
+                         mean=mean, std=std, batch_size=batch_size, device=device,
+                         source=str(weights_path()))  # fmt: skip
 
 
 def _headless(model) -> None:

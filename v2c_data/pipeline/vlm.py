@@ -13,10 +13,10 @@ learned`` takes the newest): the offline image embedding of each crop against th
 categories of ``annotations/objects.yaml``; the answer is the best category.
 
 ``imagenet`` (the default where its weights are installed, :func:`default_namer`): EfficientNet-Lite0's ImageNet-1k
-classifier (:mod:`v2c_data.models.imagenet`, two PyPI packages, offline). A name's score is the probability of the
-ImageNet classes mapped to it by ``annotations/names_imagenet.csv`` (``coffee mug``, ``cup`` and ``espresso`` ->
-cup), and the best name scoring under :data:`IMAGENET_UNKNOWN_BELOW` is ``unknown``: no name, never a guess
-(the threshold is measured on real crops by ``benchmarks/bench_names.py``).
+classifier (:mod:`v2c_data.models.imagenet`, two PyPI packages, offline; run as ONNX by OpenCV, no torch). A
+name's score is the probability of the ImageNet classes mapped to it by ``annotations/names_imagenet.csv``
+(``coffee mug``, ``cup`` and ``espresso`` -> cup), and the best name scoring under :data:`IMAGENET_UNKNOWN_BELOW`
+is ``unknown``: no name, never a guess (the threshold is measured on real crops by ``benchmarks/bench_names.py``).
 
 Namers with scores give :class:`v2c_data.pipeline.names.Proposal` rows through ``propose(crops)``; the others'
 answers are normalised by the pipeline.
@@ -190,12 +190,12 @@ class ImageNetNamer:
 
     source = "imagenet"
 
-    def __init__(self, unknown_below: float = IMAGENET_UNKNOWN_BELOW, device: str | None = None):
+    def __init__(self, unknown_below: float = IMAGENET_UNKNOWN_BELOW):
         from v2c_data.models.imagenet import ImageNetClassifier, ImageNetError
         from v2c_data.pipeline.names import imagenet_table
 
         try:
-            self.classifier = ImageNetClassifier(device)
+            self.classifier = ImageNetClassifier()
         except ImageNetError as err:
             raise NamerError(str(err)) from err
         self.classes, names = imagenet_table()
