@@ -53,10 +53,10 @@ def test_the_onnx_model_gives_torch_s_probabilities_and_features(exported, monke
     np.testing.assert_allclose(probs.sum(1), 1, atol=1e-5)
 
 
-def test_a_damaged_onnx_file_is_refused_naming_it_and_make_weights(tmp_path, monkeypatch, exported):
+def test_a_damaged_onnx_file_is_refused_naming_it_and_what_to_do(tmp_path, monkeypatch, exported):
     monkeypatch.setenv("V2C_MODELS_DIR", str(tmp_path))
     (tmp_path / imagenet.ONNX_FILE).write_bytes(exported.read_bytes()[: 1 << 20])  # cut short
-    with pytest.raises(imagenet.ImageNetError, match=rf"{imagenet.ONNX_FILE}.*make weights"):
+    with pytest.raises(imagenet.ImageNetError, match=rf"{imagenet.ONNX_FILE}: not a readable ONNX model.*delete it"):
         imagenet.ImageNetClassifier().classify(photos()[:1])
 
 

@@ -9,9 +9,9 @@
 ``v2c predict`` runs the same network as ONNX with OpenCV's DNN module (:class:`ImageNetClassifier`), without
 torch: importing torch and running its first batch cost ~1.6 s a process, the ONNX model ~0.2 s, for the same
 probabilities (within 1e-6). :func:`export_onnx` writes that file from the PyPI weights, once, to
-``.cache/models/efficientnet-lite0-imagenet.onnx`` (:func:`v2c_data.models.weights.models_dir`): ``make weights``
-does it at install time (it needs torch and ``onnx``), and a classifier that finds no file makes it at its first
-use. The export checks the ONNX model against torch on a test batch before it keeps the file.
+``.cache/models/efficientnet-lite0-imagenet.onnx`` (:func:`v2c_data.models.weights.models_dir`): the Makefile's
+install (``make test``, ``make demo``) does it (it needs torch and ``onnx``), and a classifier that finds no file
+makes it at its first use. The export checks the ONNX model against torch on a test batch before it keeps the file.
 
 Input: RGB, resized to :data:`INPUT_SIZE` px a side, normalised ``(x - 127) / 128`` (the Lite models' own
 normalisation, not ImageNet's mean and std). :meth:`ImageNetClassifier.classify` gives the 1000 class
@@ -187,7 +187,7 @@ def _read_onnx(path: Path):
         return cv2.dnn.readNetFromONNX(str(path))
     except cv2.error as err:
         raise ImageNetError(f"{path}: not a readable ONNX model ({str(err).strip().splitlines()[-1]}); delete it "
-                            "and run `make weights`") from err  # fmt: skip
+                            "and run again: it is made anew from the PyPI weights") from err  # fmt: skip
 
 
 def _run_onnx(net, batch: np.ndarray) -> list[np.ndarray]:
@@ -219,7 +219,7 @@ class ImageNetClassifier:
             probs, features = _run_onnx(self._net, preprocess(_test_images()[:1]))
             if probs.shape != (1, NUM_CLASSES) or features.shape != (1, FEATURE_DIM):
                 raise ImageNetError(f"{self.path}: expected outputs (1, {NUM_CLASSES}) and (1, {FEATURE_DIM}), "
-                                    f"got {probs.shape} and {features.shape}; delete it and run `make weights`")
+                                    f"got {probs.shape} and {features.shape}; delete it and run again")
         return self._net
 
     def classify(self, images_rgb: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
