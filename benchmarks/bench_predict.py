@@ -106,9 +106,10 @@ def plain_decode(path: Path) -> int:
 def stage_costs(paths: list[Path], spec: str, namer, media: Path) -> dict[str, float]:
     """Mean CPU seconds per clip of each stage over ``paths``, the stages of ``analyse_clip`` one by one."""
     settings = PredictSettings(detector=spec)
-    detector = load_detector(spec)
+    clip_detector = load_detector(spec)
     totals = dict.fromkeys(STAGES, 0.0)
     for path in paths:
+        detector = clip_detector.for_clip(path.stem) if hasattr(clip_detector, "for_clip") else clip_detector
         plain_decode(path)  # untimed: the file in the page cache and FFmpeg's first-use costs paid, for both passes
         clock = time.process_time()
         plain_decode(path)

@@ -148,13 +148,17 @@ def _fuzzy(head: str) -> str | None:
     from rapidfuzz import fuzz, process
     from rapidfuzz.distance import DamerauLevenshtein
 
-    if len(head) < FUZZY_MIN_LENGTH or getLemma(head, upos="NOUN", lemmatize_oov=False):
-        return None  # a real English noun (speaker, cooler, market) is not a typo of a category
+    if len(head) < FUZZY_MIN_LENGTH:
+        return None
     aliases = vocabulary().aliases
     match = process.extractOne(head, aliases.keys(), scorer=fuzz.ratio, score_cutoff=FUZZY_MIN_SCORE)
     if match is None and len(head) >= FUZZY_EDIT_MIN_LENGTH:  # one edit or swap: "botlle", "bottel"
         match = process.extractOne(head, aliases.keys(), scorer=DamerauLevenshtein.distance, score_cutoff=1)
-    return aliases[match[0]] if match and match[0][0] == head[0] else None
+    if not match or match[0][0] != head[0]:
+        return None
+    # a real English noun (speaker, cooler, market) is not a typo of a category; asked last, as lemminflect's
+    # dictionary takes ~0.5 s to load and most heads near no category need no answer from it
+    return None if getLemma(head, upos="NOUN", lemmatize_oov=False) else aliases[match[0]]
 
 
 def _head_phrase(tokens: list[str]) -> list[str]:

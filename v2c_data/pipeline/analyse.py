@@ -382,6 +382,8 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
     the source frames."""
     result = ClipAnalysis(clip_id=task.clip_id)
     detector = _detector(settings.detector)
+    if hasattr(detector, "for_clip"):  # auto: the clip's own detector, so that only its needs shape the decode
+        detector = detector.for_clip(task.clip_id)
     decoded = frames = None
     if task.video_path is None or not Path(task.video_path).is_file():
         result.reason = "no_video"

@@ -116,10 +116,6 @@ class AutoDetector:
             self._detectors[spec] = load_detector(spec)
         return self._detectors[spec]
 
-    def detection_size(self, height: int, width: int) -> tuple[int, int] | None:
-        """The motion detector's working size (the frames are downscaled to it while decoding, for SSv2 clips)."""
-        return self.for_clip("ssv2:").detection_size(height, width)
-
     def settings(self) -> dict:
         """The two detectors' names and the motion detector's settings; hands+oid's parameters are its defaults in
         this version of v2c (stored with the run), and are not read here: that would import OpenCV and MediaPipe's
@@ -129,10 +125,7 @@ class AutoDetector:
         return {"name": self.name, "self": {"name": "hands+oid", "oid_ssd_sha256": WEIGHTS["oid-ssd"].sha256},
                 "other": self.for_clip("ssv2:").settings()}  # fmt: skip
 
-    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str,
-               downscaled: np.ndarray | None = None) -> Tracks:  # fmt: skip
-        """The boxes of :meth:`for_clip`'s detector (``downscaled``: the frames at the motion detector's size)."""
-        detector = self.for_clip(clip_id)
-        if detector.name == "motion":
-            return detector.detect(frames, frame_indices, clip_id, downscaled=downscaled)
-        return detector.detect(frames, frame_indices, clip_id)
+    def detect(self, frames: np.ndarray | None, frame_indices: np.ndarray, clip_id: str, **hints) -> Tracks:
+        """The boxes of :meth:`for_clip`'s detector. The pipeline asks :meth:`for_clip` itself before decoding, so
+        that only the motion detector's clips are downscaled on the way (``hints``: what that detector takes)."""
+        return self.for_clip(clip_id).detect(frames, frame_indices, clip_id, **hints)
