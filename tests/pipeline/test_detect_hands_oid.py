@@ -21,8 +21,11 @@ from v2c_data.pipeline.boxes import iou
 from v2c_data.pipeline.detect import AutoDetector, DetectorError, load_detector
 from v2c_data.pipeline.detect_hands_oid import (
     HandsOidDetector,
+    arm_hands,
+    camera_motion,
     choose_path,
     choose_target,
+    moving_share,
     parse_spec,
     spread,
     stays_placeable,
@@ -107,6 +110,28 @@ def test_path_keeps_the_object_through_frames_without_a_hand_and_under_camera_mo
     path = choose_path(sample, proposals, {}, (240, 320), {6: pan})
     assert path[0][0].tolist() == obj
     assert path[6][0].tolist() == [130.0, 100, 170, 140]
+
+
+def test_the_person_box_taken_as_a_hand_is_the_one_that_moves():
+    """Where MediaPipe finds no hand, of two hand-sized Person boxes the moving one stands in for the hand, though
+    the still one (a dark patch the SSD also calls a person) scores higher."""
+    rng = np.random.default_rng(3)
+    scene = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    frames = np.repeat(scene[None], 7, 0)
+    for f, x in ((0, 150), (6, 180)):  # a bright "hand" moving 30 px right between the sampled frames
+        frames[f, 120:200, x : x + 50] = 250
+    still, moving = [10.0, 100, 90, 230], [140.0, 110, 240, 210]
+    people = Proposals(np.zeros((0, 4)), np.zeros(0), np.zeros(0, object), np.array([still, moving]),
+                       np.array([0.4, 0.3]))  # fmt: skip
+    sample = np.array([0, 6])
+    proposals = {0: people, 6: people}
+    motion = camera_motion(frames, sample, {})
+    _, person_moving = moving_share(frames, sample, motion, proposals)
+    assert person_moving[0][1] > 0.3 > 0.01 > person_moving[0][0]
+    chains = arm_hands(proposals, {}, (240, 320), person_moving)
+    assert [{f: b.tolist() for f, b in c.items()} for c in chains] == [{0: moving, 6: moving}]
+    assert [{f: b.tolist() for f, b in c.items()} for c in arm_hands(proposals, {}, (240, 320))] == [
+        {0: still, 6: still}]  # by score alone
 
 
 def test_target_is_the_box_beside_the_object_carried_with_the_camera():

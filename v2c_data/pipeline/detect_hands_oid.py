@@ -33,8 +33,8 @@ never changes which track the selection takes as the object.
 **Tracking between.** Hand boxes are linked over the sampled frames (same side, near), the object's boxes
 come as one track and the target's as another; the frames in between get boxes interpolated linearly, and
 the ends are held for up to ``stride - 1`` frames (these boxes and the carried ones score 0.5: not
-measured). Where MediaPipe finds no hand, the SSD's confident, hand-sized ``Person`` box is taken as one
-(:func:`arm_hands`). The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as
+measured). Where MediaPipe finds no hand, the SSD's confident, hand-sized ``Person`` box that moves most is taken
+as one (:func:`arm_hands`). The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as
 from any detector's.
 
 Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 6), ``model`` (``lite`` |
@@ -148,7 +148,7 @@ class HandsOidDetector:
         proposals = {int(f): ssd.propose(frames[int(f)]) for f in sample}
         shape = frames.shape[1:3]
         motion = camera_motion(frames, sample, by_frame)
-        moving = moving_share(frames, sample, motion, proposals)
+        moving, person_moving = moving_share(frames, sample, motion, proposals)
         path = choose_path(sample, proposals, by_frame, shape, motion, moving)
         target = choose_target(sample, proposals, by_frame, path, motion, moving) if self.target else {}
         hold = self.stride - 1
@@ -158,7 +158,7 @@ class HandsOidDetector:
             rows = spread(at, [h.box for h in chain], requested, hold)
             sides = {h.frame_index: h.side for h in chain}
             parts.append(_rows_to_tracks(rows, "hand", track_id, side=lambda f, s=sides, a=at: s[_nearest(a, f)]))
-        for chain in arm_hands(proposals, by_frame, shape):
+        for chain in arm_hands(proposals, by_frame, shape, person_moving):
             at = sorted(chain)
             parts.append(_rows_to_tracks(spread(at, [chain[f] for f in at], requested, hold), "hand", len(parts)))
         object_rows: list = []
@@ -220,10 +220,13 @@ def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: 
     return out
 
 
-def arm_hands(proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int]) -> list[dict]:
-    """Hand boxes where MediaPipe found none: the SSD's best ``Person`` box of the frame when it is confident
+def arm_hands(proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
+              moving: dict | None = None) -> list[dict]:  # fmt: skip
+    """Hand boxes where MediaPipe found none: among the SSD's ``Person`` boxes of the frame that are confident
     (:data:`ARM_HAND_SCORE`) and no larger than :data:`ARM_HAND_FRAC` of the frame (in a close-up of a
-    manipulation the person seen is the hand and its wrist), linked over consecutive sampled frames while they
+    manipulation the person seen is the hand and its wrist), the one whose score plus share of moving pixels
+    (``moving[f]``, :func:`moving_share`'s, camera motion undone) is highest: a hand moves, the dark patch or the
+    furniture the SSD also calls a person does not. They are linked over consecutive sampled frames while they
     overlap. They count as hands for the selection (its hand overlap) but do not seed the association, which
     needs the fingertips. Returns chains of frame -> box."""
     height, width = shape
@@ -235,7 +238,8 @@ def arm_hands(proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[
         if hands.get(f) or not fits.any():
             last = None
             continue
-        box = p.person_xyxy[np.flatnonzero(fits)[np.argmax(p.person_score[fits])]]
+        rank = p.person_score + (moving[f] if moving is not None else 0.0)
+        box = p.person_xyxy[np.flatnonzero(fits)[np.argmax(rank[fits])]]
         if last is not None and box_math.iou(box[None], last[None])[0, 0] > 0.1:
             chains[-1][f] = box
         else:
@@ -518,17 +522,19 @@ def camera_motion(frames: np.ndarray, sample: np.ndarray,
     return out
 
 
-def moving_share(frames: np.ndarray, sample: np.ndarray, motion: dict[int, np.ndarray], proposals: dict) -> dict:
-    """Per sampled frame, the share of each proposal's pixels that changed against the neighbouring sampled frame
-    once the camera's motion is undone (:func:`camera_motion`): what moved in the scene, not with the camera.
-    The first frame is compared with the second, every other one with the one before."""
+def moving_share(frames: np.ndarray, sample: np.ndarray, motion: dict[int, np.ndarray],
+                 proposals: dict) -> tuple[dict, dict]:  # fmt: skip
+    """Per sampled frame, the share of each proposal's pixels, and of each ``Person`` box's, that changed against
+    the neighbouring sampled frame once the camera's motion is undone (:func:`camera_motion`): what moved in the
+    scene, not with the camera. The first frame is compared with the second, every other one with the one
+    before. Returns ``(proposals' shares, Person boxes' shares)``, frame -> array."""
     order = [int(f) for f in sample]
-    out = {}
+    out, people = {}, {}
     height, width = frames.shape[1:3]
     for k, f in enumerate(order):
         p = proposals[f]
-        if len(order) < 2 or not len(p.xyxy):
-            out[f] = np.zeros(len(p.xyxy))
+        if len(order) < 2 or not (len(p.xyxy) or len(p.person_xyxy)):
+            out[f], people[f] = np.zeros(len(p.xyxy)), np.zeros(len(p.person_xyxy))
             continue
         other = order[k - 1] if k else order[1]
         homography = motion.get(f if k else other)
@@ -540,10 +546,15 @@ def moving_share(frames: np.ndarray, sample: np.ndarray, motion: dict[int, np.nd
             a = cv2.warpPerspective(a, homography, (width, height), borderMode=cv2.BORDER_REPLICATE)
         changed = (cv2.absdiff(a, b) > MOVING_GREY).astype(np.float64)
         integral = cv2.integral(changed)
-        x1, y1, x2, y2 = np.round(p.xyxy).astype(int).clip(0, [width, height, width, height]).T
-        inside = integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]
-        out[f] = inside / np.maximum((x2 - x1) * (y2 - y1), 1)
-    return out
+        out[f], people[f] = (_share(integral, xyxy, width, height) for xyxy in (p.xyxy, p.person_xyxy))
+    return out, people
+
+
+def _share(integral: np.ndarray, xyxy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The mean of an image inside each box, from its integral image."""
+    x1, y1, x2, y2 = np.round(np.asarray(xyxy).reshape(-1, 4)).astype(int).clip(0, [width, height, width, height]).T
+    inside = integral[y2, x2] - integral[y1, x2] - integral[y2, x1] + integral[y1, x1]
+    return inside / np.maximum((x2 - x1) * (y2 - y1), 1)
 
 
 SPEC_KEYS = ("stride", "model", "min_conf", "min_score", "pad", "target")
