@@ -420,6 +420,8 @@ def analyse_clip(task: ClipTask, settings: PredictSettings) -> ClipAnalysis:
         result.reason = result.reason or "detector_error"
         result.detail.append(f"detector {settings.detector}: {err}")
         return result
+    if frames is not None:  # a detector's padded, carried or interpolated boxes end at the frame's edges
+        boxes = boxes.clipped(frames.shape[2], frames.shape[1])
     tracks = track(boxes, settings.min_iou, settings.max_gap, settings.stitch_gap, frames)
     if frames is not None:
         tracks = with_blur(tracks, decoded.gray if decoded.gray is not None else frames, objects_only=True)

@@ -180,6 +180,19 @@ class Tracks:
         """A copy with a per-box blur score column (the original is unchanged)."""
         return replace(self, blur=np.asarray(blur, dtype=np.float64))
 
+    def clipped(self, width: int, height: int) -> Tracks:
+        """The boxes cut to the frame (``0..width`` x ``0..height``); rows left with no area (a box carried or
+        padded wholly off the frame) are dropped.
+
+        >>> t = Tracks.from_boxes([0, 1], np.array([[-5.0, 10, 20, 30], [330, 0, 350, 9]]), ["hand", "object"])
+        >>> c = t.clipped(320, 240)
+        >>> c.xyxy.tolist(), c.frame_index.tolist()
+        ([[0.0, 10.0, 20.0, 30.0]], [0])
+        """
+        xyxy = self.xyxy.clip(0, [width, height, width, height])
+        keep = (xyxy[:, 2] > xyxy[:, 0]) & (xyxy[:, 3] > xyxy[:, 1])
+        return replace(self, xyxy=xyxy)[keep]
+
     def sorted(self) -> Tracks:
         """A copy sorted by (track_id, frame_index) - the order trajectories are read in."""
         return self[np.lexsort((self.frame_index, self.track_id))]
