@@ -5,7 +5,9 @@ frame carries hand and object boxes (``../shared/ssv2/something-else-boxes-sampl
 temporary workspace as self-recorded videos (``v2c ingest``) and pre-annotated (``v2c predict``, default jobs,
 the default detector unless ``--detector``), as a user would. Per clip and in total, per annotated frame:
 
-- hand recall: annotated hand boxes matched (IoU >= 0.5) by a predicted hand box of the same frame;
+- hand recall: annotated hand boxes matched (IoU >= 0.5) by a predicted hand box of the same frame; hand
+  precision: predicted hand boxes of the annotated frames that match an annotated hand (a false hand is drawn on
+  the review page and counts in the selection's hand overlap);
 - object rate: annotated frames of the clip's object (its first placeholder) where the selected object's
   track has a box with IoU >= 0.5; the clip's object is *right* when that holds on at least half its frames;
 - the target (second placeholder, where the clip has one) the same way, with the selected target's track, and
@@ -101,9 +103,12 @@ def score_clip(row: dict, truth: dict[int, dict]) -> dict:
             for frame, box in zip(track["frame_index"], track["xyxy"], strict=True):
                 hands.setdefault(frame, []).append(box)
     selected = {key: track_boxes(row, (row[f"{key}_selection"] or {}).get("track_id")) for key in ("object", "target")}
-    out = {"hand_frames": 0, "hand_hits": 0, "object_frames": 0, "object_hits": 0, "target_frames": 0,
-           "target_hits": 0, "object_iou": 0.0, "target_iou": 0.0}  # fmt: skip
+    out = {"hand_frames": 0, "hand_hits": 0, "hand_boxes": 0, "hand_true": 0, "object_frames": 0, "object_hits": 0,
+           "target_frames": 0, "target_hits": 0, "object_iou": 0.0, "target_iou": 0.0}  # fmt: skip
     for frame, entry in truth.items():
+        for found in hands.get(frame, []):  # precision: predicted hand boxes of annotated frames that are a hand
+            out["hand_boxes"] += 1
+            out["hand_true"] += any(iou(found, box) >= MATCH_IOU for box in entry["hands"])
         for box in entry["hands"]:
             out["hand_frames"] += 1
             out["hand_hits"] += any(iou(p, box) >= MATCH_IOU for p in hands.get(frame, []))
@@ -220,10 +225,13 @@ def main() -> None:
         chosen = [results[i] for i in members if i in results]
         if not chosen:
             continue
-        total = {k: sum(r[k] for r in chosen) for k in ("hand_frames", "hand_hits", "object_frames", "object_hits")}
+        total = {k: sum(r[k] for r in chosen) for k in ("hand_frames", "hand_hits", "hand_boxes", "hand_true",
+                                                         "object_frames", "object_hits")}  # fmt: skip
         report.add(f"{group}: hand recall", total["hand_hits"] / max(total["hand_frames"], 1), unit="",
                    target=">= 0.85" if group == "all" else None,
                    note=f"{total['hand_hits']}/{total['hand_frames']} annotated hand boxes")  # fmt: skip
+        report.add(f"{group}: hand precision", total["hand_true"] / max(total["hand_boxes"], 1), unit="",
+                   note=f"{total['hand_true']}/{total['hand_boxes']} predicted hand boxes of annotated frames")
         report.add(f"{group}: object IoU>=0.5 rate", total["object_hits"] / max(total["object_frames"], 1), unit="",
                    target=">= 0.6", note=f"{total['object_hits']}/{total['object_frames']} annotated object frames")
         report.add(f"{group}: right object", sum(r["right_object"] for r in chosen), unit="clips",

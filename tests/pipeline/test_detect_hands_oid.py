@@ -114,7 +114,7 @@ def test_path_keeps_the_object_through_frames_without_a_hand_and_under_camera_mo
 
 def test_the_person_box_taken_as_a_hand_is_the_one_that_moves():
     """Where MediaPipe finds no hand, of two hand-sized Person boxes the moving one stands in for the hand, though
-    the still one (a dark patch the SSD also calls a person) scores higher."""
+    the still one (a dark patch the SSD also calls a person) scores higher; a still one alone stands in for none."""
     rng = np.random.default_rng(3)
     scene = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
     frames = np.repeat(scene[None], 7, 0)
@@ -132,6 +132,9 @@ def test_the_person_box_taken_as_a_hand_is_the_one_that_moves():
     assert [{f: b.tolist() for f, b in c.items()} for c in chains] == [{0: moving, 6: moving}]
     assert [{f: b.tolist() for f, b in c.items()} for c in arm_hands(proposals, {}, (240, 320))] == [
         {0: still, 6: still}]  # by score alone
+    only_still = Proposals(people.xyxy, people.score, people.label, np.array([still]), np.array([0.4]))
+    moving_of_still = {f: m[:1] for f, m in person_moving.items()}
+    assert arm_hands({0: only_still, 6: only_still}, {}, (240, 320), moving_of_still) == []  # nothing moves
 
 
 def test_target_is_the_box_beside_the_object_carried_with_the_camera():

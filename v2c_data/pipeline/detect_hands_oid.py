@@ -71,6 +71,7 @@ CONTINUITY = 1.0  # weight of consecutive boxes' overlap in the path
 SIZE_CHANGE = 0.3  # penalty per unit of |log area ratio| between consecutive boxes
 CANDIDATES = 8  # proposals a sampled frame offers the path (the best scored)
 ARM_HAND_SCORE, ARM_HAND_FRAC = 0.2, 0.5  # a Person box this confident and at most this large is a hand
+ARM_HAND_MOVING = 0.15  # ... when at least this share of it moves (camera motion undone): a hand moves
 CARRY, CARRIED = 0.3, 2  # the previous frame's best CARRIED boxes are offered again, at CARRY times their score
 MAX_GAP = 30  # frames between two measured boxes of one track that are bridged by interpolation
 CORNERS = 120  # background corners tracked for the camera motion
@@ -223,18 +224,21 @@ def spread(at: list[int], boxes: list[np.ndarray], requested: np.ndarray, hold: 
 def arm_hands(proposals: dict, hands: dict[int, list[HandSample]], shape: tuple[int, int],
               moving: dict | None = None) -> list[dict]:  # fmt: skip
     """Hand boxes where MediaPipe found none: among the SSD's ``Person`` boxes of the frame that are confident
-    (:data:`ARM_HAND_SCORE`) and no larger than :data:`ARM_HAND_FRAC` of the frame (in a close-up of a
-    manipulation the person seen is the hand and its wrist), the one whose score plus share of moving pixels
-    (``moving[f]``, :func:`moving_share`'s, camera motion undone) is highest: a hand moves, the dark patch or the
-    furniture the SSD also calls a person does not. They are linked over consecutive sampled frames while they
-    overlap. They count as hands for the selection (its hand overlap) but do not seed the association, which
-    needs the fingertips. Returns chains of frame -> box."""
+    (:data:`ARM_HAND_SCORE`), no larger than :data:`ARM_HAND_FRAC` of the frame (in a close-up of a manipulation
+    the person seen is the hand and its wrist) and moving (``moving[f]``, :func:`moving_share`'s share of moving
+    pixels, camera motion undone, at least :data:`ARM_HAND_MOVING`), the one whose score plus moving share is
+    highest: a hand moves, the dark patch or the furniture the SSD also calls a person does not (on the tuned
+    real clips the stand-ins that were a hand moved 0.23-0.63, the others 0-0.07 but one). They are linked over
+    consecutive sampled frames while they overlap. They count as hands for the selection (its hand overlap) but
+    do not seed the association, which needs the fingertips. Returns chains of frame -> box."""
     height, width = shape
     chains: list[dict] = []
     last = None
     for f in sorted(proposals):
         p = proposals[f]
         fits = (p.person_score >= ARM_HAND_SCORE) & (box_math.area(p.person_xyxy) <= ARM_HAND_FRAC * height * width)
+        if moving is not None:
+            fits &= moving[f] >= ARM_HAND_MOVING
         if hands.get(f) or not fits.any():
             last = None
             continue
