@@ -6,8 +6,8 @@
 - :mod:`v2c_data.interop.fiftyone`: a FiftyOne dataset of video samples (:func:`to_fiftyone`), predictions
   beside reviews.
 
-Every reader ends in :func:`v2c_data.interop.base.store_decisions` (:meth:`ReviewStore.record`, like the review
-page). docs/guides/interop.md shows the commands and what maps to what.
+Every reader ends in :func:`v2c_data.interop.base.store_decisions` (:meth:`ReviewStore.record_many`: the review
+page's rules, one file one transaction). docs/guides/interop.md shows the commands and what maps to what.
 """
 
 from __future__ import annotations

@@ -5,9 +5,10 @@ A writer (Label Studio tasks, CVAT XML, a FiftyOne dataset) takes :func:`load_cl
 :func:`v2c_data.review.queue.suggestion`, over the newest run: the closed loop's newest ``v2c learn`` run first,
 as the queue takes it), that run's boxes as :class:`BoxTrack` (object, target, hands) and the clip's
 effective review decision. A reader turns a file into :class:`ImportedDecision` rows and hands them all to
-:func:`store_decisions`, which checks every one with the journal's own rules before it stores any, then stores
-each through :meth:`ReviewStore.record` (the decision id makes a second import of the same file store
-nothing). A file with one bad entry stores nothing and says which entries are bad, and why.
+:func:`store_decisions`, which stores them through :meth:`ReviewStore.record_many` as one transaction: the
+journal's own rules check every one under its write lock, and the file is stored whole or not at all (the
+decision ids make a second import of the same file store nothing). A file with one bad entry stores nothing and
+says which entries are bad, and why.
 
 >>> import tempfile
 >>> from v2c_data.testing import make_clips
@@ -33,16 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from v2c_data.errors import V2CError
-from v2c_data.review.store import (
-    GROUND_TRUTH_STATUSES,
-    MAX_DECISION_ID_CHARS,
-    MAX_NOTE_CHARS,
-    MAX_REVIEWER_CHARS,
-    NOT_GIVEN,
-    ReviewError,
-    ReviewStore,
-    normalize_fields,
-)
+from v2c_data.review.store import NOT_GIVEN, BatchRefusedError, NewNameError, ReviewError, ReviewStore
 from v2c_data.workspace import Workspace
 
 ROLES: tuple[str, ...] = ("object", "target", "hand")
@@ -234,70 +226,49 @@ def load_clip_records(workspace: str | os.PathLike | Workspace,
     return records
 
 
-def _refusal(store: ReviewStore, clip_ids: frozenset[str], d: ImportedDecision, confirm_new: bool) -> str | None:
-    """Why the journal would refuse ``d`` (its own rules: :func:`normalize_fields`, the clip, the names), or None."""
-    if d.clip_id not in clip_ids:
-        return f"clip {d.clip_id!r} is not in this workspace"
-    if not d.reviewer or not d.reviewer.strip() or len(d.reviewer) > MAX_REVIEWER_CHARS or not d.reviewer.isprintable():
-        return f"reviewer {d.reviewer!r} must be 1-{MAX_REVIEWER_CHARS} printable characters"
-    if d.decision_id is not None and (len(d.decision_id) > MAX_DECISION_ID_CHARS or not d.decision_id.isprintable()):
-        return f"decision id {d.decision_id[:40]!r} must be 1-{MAX_DECISION_ID_CHARS} printable characters"
-    if d.base_revision is not None and d.base_revision <= 0:
-        return f"base revision {d.base_revision} is not a journal revision"
-    if d.note is not None and len(d.note.strip()) > MAX_NOTE_CHARS:
-        return f"clip {d.clip_id}: note is {len(d.note.strip())} characters long, at most {MAX_NOTE_CHARS} allowed"
-    try:
-        parts = normalize_fields(d.clip_id, d.status, d.action, d.object, d.preposition, d.target)
-    except ReviewError as err:
-        return str(err)
-    if d.status == "flagged" and not (d.note or "").strip():
-        return f"clip {d.clip_id}: a flag needs a note saying what to check"
-    if d.status in GROUND_TRUTH_STATUSES and parts["new_names"] and not confirm_new:
-        known = set(_names(d.proposed))  # names the proposal showed are only kept, as on the page
-        confirmed = {n for row in store.history(d.clip_id) for n in (row.object, row.target) if n}
-        new = {role: name for role, name in parts["new_names"].items()
-               if name not in confirmed and name not in known}  # fmt: skip
-        if new:
-            said = "; ".join(f"{role} {name!r} is not in annotations/objects.yaml" for role, name in new.items())
-            return f"clip {d.clip_id}: {said}: type a known name, or import with --confirm-new to add it"
-    return None
+def _entry(d: ImportedDecision, confirm_new: bool) -> dict:
+    """``d`` as an entry of :meth:`ReviewStore.record_many`: the names its proposal showed are only kept, as on
+    the page, and an ``accepted`` entry whose fields give another command than the one shown is ``corrected``."""
+    return {"clip_id": d.clip_id, "reviewer": d.reviewer, "status": d.status, "action": d.action, "object": d.object,
+            "preposition": d.preposition, "target": d.target, "note": d.note, "base_revision": d.base_revision,
+            "decision_id": d.decision_id, "confirm_new": confirm_new, "shown_names": _names(d.proposed),
+            "proposed": d.proposed if d.status == "accepted" else NOT_GIVEN}  # fmt: skip
+
+
+def _reason(err: ReviewError, d: ImportedDecision) -> str:
+    """The journal's refusal of ``d`` as the importer is told it: for a new name, how to add it on the command line."""
+    if isinstance(err, NewNameError) and err.names and not (err.reduced or err.unused):
+        said = "; ".join(f"{role} {name!r} is not in annotations/objects.yaml" for role, name in err.names.items())
+        return f"clip {d.clip_id}: {said}: type a known name, or import with --confirm-new to add it"
+    return str(err)
 
 
 def store_decisions(workspace: str | os.PathLike | Workspace, decisions: list[ImportedDecision], *, source: str,
                     confirm_new: bool = False) -> ImportReport:  # fmt: skip
     """Store ``decisions`` (read from the file ``source``) in the workspace's journal, all of them or none.
 
-    Every decision is first checked by the journal's rules; when any is refused, :class:`InteropError` lists
-    each refused entry with its reason and nothing is stored. Then each goes through
-    :meth:`ReviewStore.record` with its ``decision_id``: an entry already imported is not stored again
-    (``unchanged``). Names outside the vocabulary need ``confirm_new``, as on the review page, unless the
-    proposal the annotator was shown named them.
+    They go to :meth:`ReviewStore.record_many` as one batch: one transaction, checked by the journal's rules
+    under its write lock, so another writer (a reviewer saving, a second import) cannot change the journal
+    between the check and the write. When any entry is refused, :class:`InteropError` lists each refused entry
+    with its reason and nothing is stored; so it is when another writer holds the journal too long. Each entry
+    carries its ``decision_id``: one already imported is not stored again (``unchanged``). Names outside the
+    vocabulary need ``confirm_new``, as on the review page, unless the proposal the annotator was shown named
+    them.
     """
     ws = workspace if isinstance(workspace, Workspace) else Workspace.open(workspace)
     with ReviewStore.open(ws) as store:
-        clip_ids = frozenset(ws.load_clips().column("clip_id").to_pylist()) if ws.clips_path.exists() else frozenset()
-        unique = list({d.decision_id or id(d): d for d in decisions}.values())  # a file given twice: once
-        fresh = [d for d in unique if d.decision_id is None or store.by_decision_id(d.decision_id) is None]
-        refused = [(d, why) for d in fresh if (why := _refusal(store, clip_ids, d, confirm_new)) is not None]
-        if refused:
-            lines = "\n".join(f"  {d.where}: {why}" for d, why in refused)
-            raise InteropError(f"{source}: {len(refused)} of {len(decisions)} decisions refused, nothing stored:\n"
-                               f"{lines}")  # fmt: skip
-        by_status: dict[str, int] = {}
-        stored = 0
-        for d in fresh:
-            try:
-                row = store.record(d.clip_id, d.reviewer, d.status, action=d.action, object=d.object,
-                                   preposition=d.preposition, target=d.target, note=d.note,
-                                   base_revision=d.base_revision, decision_id=d.decision_id,
-                                   confirm_new=confirm_new, shown_names=_names(d.proposed),
-                                   proposed=d.proposed if d.status == "accepted" else NOT_GIVEN)  # fmt: skip
-            except ReviewError as err:  # checked above: only a journal changed meanwhile by another writer
-                raise InteropError(f"{source}: {d.where}: {err} ({stored} decisions of this file were stored before "
-                                   "it; import the file again to store the rest)") from err  # fmt: skip
-            stored += 1
-            by_status[row.status] = by_status.get(row.status, 0) + 1
-    return ImportReport(source, stored, len(decisions) - len(fresh), by_status)
+        try:
+            rows = store.record_many(_entry(d, confirm_new) for d in decisions)
+        except BatchRefusedError as err:
+            lines = "\n".join(f"  {decisions[i].where}: {_reason(why, decisions[i])}" for i, why in err.refused)
+            raise InteropError(f"{source}: {len(err.refused)} of {len(decisions)} decisions refused, nothing stored:\n"
+                               f"{lines}") from err  # fmt: skip
+        except ReviewError as err:  # the journal itself: busy past its timeout
+            raise InteropError(f"{source}: {err}; nothing of this file was stored, import it again") from err
+    by_status: dict[str, int] = {}
+    for row in rows:
+        by_status[row.status] = by_status.get(row.status, 0) + 1
+    return ImportReport(source, len(rows), len(decisions) - len(rows), by_status)
 
 
 def _names(command: str | None) -> tuple[str, ...]:

@@ -45,16 +45,16 @@ Names: object and target text must be letters, spaces, hyphens and apostrophes o
 vocabulary is refused with :class:`NewNameError` unless the caller passes ``confirm_new=True``; the row then
 lists it in ``new_names``.
 
-Durability: :meth:`ReviewStore.record` returns only after the transaction is committed and fsynced, so
-a caller (the UI) may say "saved" exactly then; a kill at any moment loses at most the decision in
-flight. Writers from several threads share one connection behind a lock; writers from several processes
-serialise on SQLite's write lock (``BEGIN IMMEDIATE``, 10 s busy timeout), so the conflict check and the
-insert are one atomic step. Queries use a second connection with its own lock: in WAL mode they read the
-last committed state and never wait for a write in progress (an fsync, or another process's lock). WAL
-checkpoints (copying committed pages into the main file) run in a background thread every
-:data:`CHECKPOINT_EVERY` commits instead of inside the commit that crosses SQLite's threshold, so no save
-pays for one (SQLite's own remains as a safety net at :data:`WAL_SAFETY_PAGES`); they change nothing about
-durability, which the WAL's fsync at commit gives.
+Durability: :meth:`ReviewStore.record` returns only after the transaction is committed and fsynced, so a caller
+(the UI) may say "saved" exactly then; a kill at any moment loses at most the decision in flight (or the
+:meth:`ReviewStore.record_many` batch in flight, whole: a batch is one transaction). Writers from several
+threads share one connection behind a lock; writers from several processes serialise on SQLite's write lock
+(``BEGIN IMMEDIATE``, 10 s busy timeout), so the conflict check and the insert are one atomic step. Queries use
+a second connection with its own lock: in WAL mode they read the last committed state and never wait for a write
+in progress (an fsync, or another process's lock). WAL checkpoints (copying committed pages into the main file)
+run in a background thread every :data:`CHECKPOINT_EVERY` commits instead of inside the commit that crosses
+SQLite's threshold, so no save pays for one (SQLite's own remains as a safety net at :data:`WAL_SAFETY_PAGES`);
+they change nothing about durability, which the WAL's fsync at commit gives.
 
 >>> import tempfile, os
 >>> path = os.path.join(tempfile.mkdtemp(), "review.sqlite")
@@ -207,6 +207,21 @@ class NewNameError(ReviewError):
         self.unused = unused or {}  # role -> {"typed", "action"}: typed text the action's grammar leaves out
 
 
+class BatchRefusedError(ReviewError):
+    """Entries of a :meth:`ReviewStore.record_many` batch that the journal refused; nothing of the batch is stored.
+
+    ``refused`` holds ``(index, error)`` for each refused entry, in batch order: its position in the batch and
+    the :class:`ReviewError` :meth:`ReviewStore.record` would have raised for it (a :class:`NewNameError` keeps
+    its ``names``). ``total`` is the number of entries in the batch.
+    """
+
+    def __init__(self, refused: list[tuple[int, ReviewError]], total: int):
+        said = "; ".join(f"entry {i}: {err}" for i, err in refused[:5]) + ("; ..." if len(refused) > 5 else "")
+        super().__init__(f"{len(refused)} of {total} decisions refused, nothing stored: {said}")
+        self.refused = refused
+        self.total = total
+
+
 NOT_GIVEN = object()
 """Default of :meth:`ReviewStore.record`'s ``proposed``: no proposal to compare an ``accepted`` decision with."""
 
@@ -302,6 +317,13 @@ def check_name(text: str | None, field: str, where: str) -> str | None:
     if len(value.split()) > MAX_NAME_WORDS:
         raise ReviewError(f"{where}: {field} {value!r} has {len(value.split())} words; at most {MAX_NAME_WORDS}")
     return value
+
+
+def _check_base_revision(clip_id: str, base_revision: object) -> None:
+    if base_revision is not None and (isinstance(base_revision, bool) or not isinstance(base_revision, int)
+                                      or not 0 < base_revision <= MAX_REVISION):  # fmt: skip
+        raise ReviewError(f"clip {clip_id}: base_revision must be a revision (1-{MAX_REVISION}) or None, "
+                          f"got {str(base_revision)[:40]!r}")  # fmt: skip
 
 
 def normalize_fields(
@@ -475,11 +497,9 @@ class ReviewStore:
                              confirm_new, shown_names, proposed, check_dropped)  # fmt: skip
         row["decision_id"] = decision_id
         with self._lock, self._transaction():
-            if decision_id is not None:  # a twin request may have committed while this one validated
-                stored = self._conn.execute(f"SELECT {_COLUMNS} FROM decisions WHERE decision_id = ?",
-                                            (decision_id,)).fetchone()  # fmt: skip
-                if stored is not None:
-                    return Decision.from_row(stored)
+            # a twin request may have committed while this one validated
+            if decision_id is not None and (stored := self._stored(decision_id)) is not None:
+                return stored
             return self._insert(row, base_revision)
 
     def by_decision_id(self, decision_id: str) -> Decision | None:
@@ -500,16 +520,57 @@ class ReviewStore:
         return decision_id
 
     def record_many(self, decisions: Iterable[dict]) -> list[Decision]:
-        """Record several decisions (dicts of :meth:`record`'s arguments) in one transaction: all or none."""
-        rows = [
-            (self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
-                            d.get("preposition"), d.get("target"), d.get("command"), d.get("note"),
-                            d.get("confirm_new", False), d.get("shown_names", ()), d.get("proposed", NOT_GIVEN),
-                            d.get("check_dropped", False)),
-             d.get("base_revision"))
-            for d in decisions
-        ]  # fmt: skip
+        """Record several decisions (dicts of :meth:`record`'s arguments) in one durable transaction, all or none;
+        return the rows stored, in the batch's order.
+
+        Each entry is checked by :meth:`record`'s rules inside the transaction, under the journal's write lock:
+        the batch is checked against the very journal it is appended to, so no other writer (a reviewer saving,
+        a second import) changes the journal between the check and the write, and the batch's rows are
+        consecutive revisions. When any entry is refused, :class:`BatchRefusedError` lists every refused entry
+        and nothing is stored. An entry's ``decision_id`` makes it idempotent as in :meth:`record`: an entry
+        whose id is already in the journal, or repeats an earlier entry's, stores nothing and has no row in the
+        result (:meth:`by_decision_id` gives the stored one), so a batch sent twice stores nothing the second
+        time. Raises :class:`ReviewError` (nothing stored) when another writer holds the journal past
+        :data:`BUSY_TIMEOUT_S`.
+
+        >>> import tempfile, os
+        >>> store = ReviewStore(os.path.join(tempfile.mkdtemp(), "review.sqlite"), clip_ids={"ssv2:1", "ssv2:2"})
+        >>> batch = [{"clip_id": "ssv2:1", "reviewer": "ana", "status": "rejected", "decision_id": "f:1"},
+        ...          {"clip_id": "ssv2:2", "reviewer": "ana", "status": "accepted", "action": "pick",
+        ...           "object": "cup", "decision_id": "f:2"}]
+        >>> [row.revision for row in store.record_many(batch)], store.record_many(batch)
+        ([1, 2], [])
+        >>> store.record_many([{**batch[0], "decision_id": "f:3"}, {**batch[1], "action": "fly", "decision_id": "f:4"}])
+        Traceback (most recent call last):
+        ...
+        v2c_data.review.store.BatchRefusedError: 1 of 2 decisions refused, nothing stored: entry 1: clip ssv2:2: ...
+        >>> store.head_revision()
+        2
+        >>> store.close()
+        """
+        batch = list(decisions)
         with self._lock, self._transaction():
+            rows: list[tuple[dict, int | None]] = []
+            refused: list[tuple[int, ReviewError]] = []
+            seen: set[str] = set()
+            for i, d in enumerate(batch):
+                try:
+                    decision_id = self._check_decision_id(d.get("decision_id"), d["clip_id"])
+                    if decision_id is not None and (decision_id in seen or self._stored(decision_id) is not None):
+                        continue
+                    row = self._validate(d["clip_id"], d["reviewer"], d["status"], d.get("action"), d.get("object"),
+                                         d.get("preposition"), d.get("target"), d.get("command"), d.get("note"),
+                                         d.get("confirm_new", False), d.get("shown_names", ()),
+                                         d.get("proposed", NOT_GIVEN), d.get("check_dropped", False))  # fmt: skip
+                    _check_base_revision(d["clip_id"], d.get("base_revision"))
+                except ReviewError as err:
+                    refused.append((i, err))
+                    continue
+                if decision_id is not None:
+                    seen.add(decision_id)
+                rows.append(({**row, "decision_id": decision_id}, d.get("base_revision")))
+            if refused:
+                raise BatchRefusedError(refused, len(batch))
             return [self._insert(row, base) for row, base in rows]
 
     def undo_last(self, reviewer: str, clip_id: str | None = None, decision_id: str | None = None) -> Decision:
@@ -635,11 +696,13 @@ class ReviewStore:
         (revision,) = self._conn.execute(_EFFECTIVE_ONE, (clip_id,)).fetchone()
         return revision
 
+    def _stored(self, decision_id: str) -> Decision | None:
+        """The row stored under ``decision_id``, read on the writer's connection (inside its transaction)."""
+        row = self._conn.execute(f"SELECT {_COLUMNS} FROM decisions WHERE decision_id = ?", (decision_id,)).fetchone()
+        return Decision.from_row(row) if row else None
+
     def _insert(self, row: dict, base_revision: int | None) -> Decision:
-        if base_revision is not None and (isinstance(base_revision, bool) or not isinstance(base_revision, int)
-                                          or not 0 < base_revision <= MAX_REVISION):  # fmt: skip
-            raise ReviewError(f"clip {row['clip_id']}: base_revision must be a revision (1-{MAX_REVISION}) or None, "
-                              f"got {str(base_revision)[:40]!r}")  # fmt: skip
+        _check_base_revision(row["clip_id"], base_revision)
         current = self._effective_revision(row["clip_id"])
         conflict = row["status"] != "skipped" and current != base_revision
         values = {"decision_id": None, "author": None, "new_names": None, **row, "base_revision": base_revision,
