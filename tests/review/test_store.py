@@ -202,6 +202,98 @@ def test_record_many_is_all_or_nothing(store: ReviewStore):
     assert [r.revision for r in rows] == [1, 2]
 
 
+def _entry(clip: str, decision_id: str | None = None, **fields) -> dict:
+    return {"clip_id": clip, "reviewer": "ana", "status": "accepted", "action": "pick", "object": "cup",
+            "decision_id": decision_id, **fields}  # fmt: skip
+
+
+def test_record_many_stores_each_decision_id_once(store: ReviewStore):
+    """A decision id already in the journal, or repeated in the batch, stores nothing; a batch sent again stores 0."""
+    saved = store.record("ssv2:1", "ana", "rejected", decision_id="f:1")
+    batch = [_entry("ssv2:1", "f:1"), _entry("ssv2:2", "f:2"), _entry("ssv2:3"), _entry("ssv2:2", "f:2"),
+             _entry("ssv2:4", "f:4", status="flagged", note="two cups?")]  # fmt: skip
+    rows = store.record_many(batch)
+    assert [(r.revision, r.clip_id, r.decision_id) for r in rows] == [(2, "ssv2:2", "f:2"), (3, "ssv2:3", None),
+                                                                     (4, "ssv2:4", "f:4")]  # fmt: skip
+    assert store.by_decision_id("f:1") == saved  # the stored row wins, as in record
+    assert store.record_many(batch[:2] + batch[3:]) == [] and store.head_revision() == 4
+    ids = store.to_table()["decision_id"].to_pylist()
+    assert sorted(i for i in ids if i) == ["f:1", "f:2", "f:4"]
+
+
+def test_record_many_lists_every_refused_entry_and_stores_none_of_the_batch(store: ReviewStore):
+    earlier = [store.record("ssv2:1", "ben", "rejected"), store.record("ssv2:2", "ben", "flagged", note="dark")]
+    batch = [_entry(f"ssv2:{i}", f"f:{i}") for i in range(1, 7)]
+    batch[2] = _entry("ssv2:3", "f:3", action="fly")
+    batch[4] = _entry("ssv2:5", "f:5", object="zorblat")
+    batch[5] = _entry("ssv2:6", "f:6", base_revision=0)
+    with pytest.raises(store_module.BatchRefusedError, match=r"^3 of 6 decisions refused, nothing stored: entry 2: "
+                       r"clip ssv2:3: action 'fly'") as refused:  # fmt: skip
+        store.record_many(batch)
+    assert [i for i, _ in refused.value.refused] == [2, 4, 5] and refused.value.total == 6
+    assert refused.value.refused[1][1].names == {"object": "zorblat"}  # a NewNameError, as record raises it
+    assert "base_revision must be a revision" in str(refused.value.refused[2][1])
+    assert store.to_table().to_pylist() == [d.to_dict() for d in earlier]  # earlier decisions intact, nothing new
+    assert store.by_decision_id("f:1") is None
+
+
+def test_record_many_checks_the_journal_it_writes_to(store: ReviewStore):
+    """The rules that read the journal (a new name confirmed on the clip before, the conflict check) see the rows
+    another writer committed while the batch waited for the write lock: check and write are one step."""
+    other = sqlite3.connect(store.path, isolation_level=None, check_same_thread=False)
+    other.execute("BEGIN IMMEDIATE")
+    other.execute("INSERT INTO decisions (clip_id, reviewer, status, action, object, command, created_at, new_names) "
+                  "VALUES ('ssv2:1', 'ben', 'corrected', 'pick', 'zorblat', 'pick zorblat', 'now', 'zorblat')")
+    release = threading.Timer(0.3, lambda: other.execute("COMMIT"))
+    release.start()
+    rows = store.record_many([_entry("ssv2:1", "f:1", object="zorblat"), _entry("ssv2:2", "f:2")])
+    release.join()
+    other.close()
+    assert [r.revision for r in rows] == [2, 3] and rows[0].new_names == "zorblat"  # confirmed by ben: not asked
+    assert rows[0].conflict and rows[0].overrides == 1  # it saw ben's row as the clip's effective decision
+
+
+def test_record_many_stores_nothing_when_another_writer_holds_the_journal(tmp_path: Path, monkeypatch):
+    monkeypatch.setattr(store_module, "BUSY_TIMEOUT_S", 0.2)
+    path = tmp_path / "review.sqlite"
+    with ReviewStore(path, clip_ids=CLIPS) as store:
+        store.record("ssv2:1", "ana", "rejected")
+        other = sqlite3.connect(path, isolation_level=None)
+        other.execute("BEGIN IMMEDIATE")
+        other.execute("INSERT INTO decisions (clip_id, reviewer, status, created_at) VALUES ('ssv2:2', 'ben', "
+                      "'rejected', 'now')")  # fmt: skip
+        with pytest.raises(ReviewError, match="journal busy"):
+            store.record_many([_entry(f"ssv2:{i}", f"f:{i}") for i in range(1, 11)])
+        other.execute("COMMIT")
+        other.close()
+        assert store.to_table()["reviewer"].to_pylist() == ["ana", "ben"]
+        assert len(store.record_many([_entry(f"ssv2:{i}", f"f:{i}") for i in range(1, 11)])) == 10
+
+
+def test_a_batch_is_consecutive_revisions_while_another_store_saves(tmp_path: Path):
+    path = tmp_path / "review.sqlite"
+    ReviewStore(path).close()
+    started = threading.Event()
+
+    def reviewer() -> None:
+        with ReviewStore(path, clip_ids=CLIPS) as page:
+            for i in range(60):
+                page.record(f"ssv2:{i % 20 + 1}", "ben", "rejected", decision_id=f"page:{i}")
+                started.set()
+
+    thread = threading.Thread(target=reviewer)
+    thread.start()
+    started.wait(10)
+    with ReviewStore(path, clip_ids=CLIPS) as store:
+        batches = [store.record_many(_entry(f"ssv2:{i % 20 + 1}", f"f:{k}:{i}") for i in range(100))
+                   for k in range(3)]  # fmt: skip
+        thread.join()
+        for rows in batches:
+            assert [r.revision for r in rows] == list(range(rows[0].revision, rows[0].revision + 100))
+        ids = set(store.to_table()["decision_id"].to_pylist())
+    assert ids == {f"page:{i}" for i in range(60)} | {f"f:{k}:{i}" for k in range(3) for i in range(100)}
+
+
 def test_open_on_a_workspace_checks_its_clips(tmp_path: Path):
     ws = Workspace.create(tmp_path / "ws")
     rows = [{"clip_id": "ssv2:7", "source": "ssv2", "source_split": "train", "split": "train"}]
