@@ -1,8 +1,8 @@
 """Storing an outside tool's file of decisions: one transaction for the file against one transaction per entry.
 
-A workspace of ``--entries`` clips and a file of as many decisions (accepted as shown, corrected to a transfer
-command, flagged with a note; each with its decision id, as the Label Studio and CVAT readers give them), stored
-through :func:`v2c_data.interop.base.store_decisions`, then imported again (every id already in the journal).
+A workspace of ``--entries`` clips and a file of as many decisions
+(:func:`v2c_data.testing.make_imported_decisions`: accepted as shown, corrected, flagged; each with its decision
+id, as the Label Studio and CVAT readers give them), stored through :func:`v2c_data.interop.base.store_decisions`, then imported again (every id already in the journal).
 The baseline, in the same run on a fresh workspace: the same entries each stored through
 ``ReviewStore.record`` in its own fsync'd transaction (how an import stored them before it was one
 transaction). The import's time is also about how long it holds the journal's write lock, which a reviewer
@@ -25,22 +25,8 @@ from _common import Report, make_parser  # noqa: E402
 
 from v2c_data.interop.base import ImportedDecision, store_decisions  # noqa: E402
 from v2c_data.review.store import ReviewStore  # noqa: E402
-from v2c_data.testing import make_clips  # noqa: E402
+from v2c_data.testing import make_clips, make_imported_decisions  # noqa: E402
 from v2c_data.workspace import Workspace  # noqa: E402
-
-
-def make_file(num: int) -> list[ImportedDecision]:
-    """``num`` decisions of a tool's file, one per clip ``ssv2:1..num``, ids ``bench:<k>``."""
-    out = []
-    for k in range(num):
-        fields = {"status": "accepted", "action": "pick", "object": "cup", "proposed": "pick cup"}
-        if k % 3 == 1:
-            fields = {"status": "corrected", "action": "put", "object": "apple", "preposition": "into",
-                      "target": "bowl", "proposed": "pick cup"}  # fmt: skip
-        elif k % 3 == 2:
-            fields = {"status": "flagged", "note": "two cups?"}
-        out.append(ImportedDecision(f"task {k}", f"ssv2:{k + 1}", f"r{k % 3}", decision_id=f"bench:{k}", **fields))
-    return out
 
 
 def new_workspace(root: Path, num: int) -> Workspace:
@@ -67,7 +53,7 @@ def main() -> None:
     if args.smoke:
         args.entries, args.repeats = 50, 1
     report = Report("import", args)
-    entries = make_file(args.entries)
+    entries = make_imported_decisions(args.entries, prefix="bench")
     first, again, baseline = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         store_decisions(new_workspace(Path(tmp), 3), entries[:3], source="warm-up")  # vocabulary, imports: once

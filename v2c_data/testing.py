@@ -48,6 +48,31 @@ def make_clips(*rows: dict, **defaults: object) -> pa.Table:
     return schema.from_rows(out, schema.CLIPS, "make_clips")
 
 
+def make_imported_decisions(num: int, prefix: str = "t", num_clips: int | None = None, **changes: dict) -> list:
+    """``num`` :class:`~v2c_data.interop.base.ImportedDecision` rows as a tool's file gives them: entry ``k``
+    (``task k``, decision id ``<prefix>:<k>``, reviewer ``ana``) decides clip ``ssv2:<k % num_clips + 1>``, in turn
+    accepted as shown (``pick cup``), corrected to ``put apple into bowl`` and flagged with a note;
+    ``changes[f"e{k}"]`` changes entry ``k``'s fields.
+
+    >>> [(d.where, d.clip_id, d.status) for d in make_imported_decisions(3, num_clips=2, e2={"status": "rejected"})]
+    [('task 0', 'ssv2:1', 'accepted'), ('task 1', 'ssv2:2', 'corrected'), ('task 2', 'ssv2:1', 'rejected')]
+    """
+    from v2c_data.interop.base import ImportedDecision
+
+    out = []
+    for k in range(num):
+        fields = {"status": "accepted", "action": "pick", "object": "cup", "proposed": "pick cup"}
+        if k % 3 == 1:
+            fields = {"status": "corrected", "action": "put", "object": "apple", "preposition": "into",
+                      "target": "bowl", "proposed": "pick cup"}  # fmt: skip
+        elif k % 3 == 2:
+            fields = {"status": "flagged", "note": "two cups?"}
+        fields = {"reviewer": "ana", **fields, **changes.get(f"e{k}", {})}
+        clip = f"ssv2:{k % (num_clips or num) + 1}"
+        out.append(ImportedDecision(f"task {k}", clip, decision_id=f"{prefix}:{k}", **fields))
+    return out
+
+
 def make_tracks(num_frames: int = 6, lift: float = 40.0, slide: float = 0.0, with_hand: bool = True) -> Tracks:
     """A linked put-like clip: track 0 a hand, track 1 an object lifted by ``lift`` px (and slid by
     ``slide`` px) over ``num_frames`` frames with the hand on it, track 2 a static container.

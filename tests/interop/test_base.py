@@ -11,7 +11,7 @@ import pytest
 from v2c_data.interop.base import ImportedDecision, InteropError, store_decisions
 from v2c_data.review import store as store_module
 from v2c_data.review.store import ReviewStore
-from v2c_data.testing import make_clips
+from v2c_data.testing import make_clips, make_imported_decisions
 from v2c_data.workspace import Workspace
 
 NUM_CLIPS = 40
@@ -25,18 +25,7 @@ def ws(tmp_path: Path) -> Workspace:
 
 
 def _file(num: int, prefix: str = "t", **changes: dict) -> list[ImportedDecision]:
-    """``num`` decisions as a tool's file gives them, entry k (0-based) changed by ``changes[f"e{k}"]``."""
-    out = []
-    for k in range(num):
-        fields = {"status": "accepted", "action": "pick", "object": "cup", "proposed": "pick cup"}
-        if k % 3 == 1:
-            fields = {"status": "corrected", "action": "put", "object": "apple", "preposition": "into",
-                      "target": "bowl", "proposed": "pick cup"}  # fmt: skip
-        elif k % 3 == 2:
-            fields = {"status": "flagged", "note": "two cups?"}
-        fields = {"reviewer": "ana", **fields, **changes.get(f"e{k}", {})}
-        out.append(ImportedDecision(f"task {k}", f"ssv2:{k % NUM_CLIPS + 1}", decision_id=f"{prefix}:{k}", **fields))
-    return out
+    return make_imported_decisions(num, prefix, NUM_CLIPS, **changes)
 
 
 def _journal(ws: Workspace) -> list[dict]:
