@@ -1,12 +1,12 @@
 """Storing an outside tool's file of decisions: one transaction for the file against one transaction per entry.
 
 A workspace of ``--entries`` clips and a file of as many decisions
-(:func:`v2c_data.testing.make_imported_decisions`: accepted as shown, corrected, flagged; each with its decision
-id, as the Label Studio and CVAT readers give them), stored through :func:`v2c_data.interop.base.store_decisions`,
-then imported again (every id already in the journal). The baseline, in the same run on a fresh workspace: the same entries each stored through
-``ReviewStore.record`` in its own fsync'd transaction (how an import stored them before it was one
-transaction). The import's time is also about how long it holds the journal's write lock, which a reviewer
-saving at that moment waits for.
+(:func:`v2c_data.testing.make_imported_decisions`: accepted as shown, corrected, flagged; each with its decision id,
+as the Label Studio and CVAT readers give them), stored through :func:`v2c_data.interop.base.store_decisions`, then
+imported again (every id already in the journal). The baseline, in the same run on a fresh workspace: the same
+entries each stored through ``ReviewStore.record`` in its own fsync'd transaction (how an import stored them before
+it was one transaction). The import's time is also about how long it holds the journal's write lock, which a
+reviewer saving at that moment waits for.
 
 Run: ``python benchmarks/bench_import.py [--entries 1000] [--repeats 5] [--json PATH]`` (``--smoke``: 50 entries,
 one repeat).
