@@ -389,6 +389,7 @@ class ReviewApp:
             "predicted": None if prediction is None else {
                 "command": prediction.get("command"), "status": prediction.get("status"),
                 "detail": prediction.get("detail"), "score": score, "score_source": score_source,
+                "score_note": proposal["score_note"],
                 "topk": [{"action": t.get("action"), "score": t.get("score")}
                          for t in (prediction.get("action_topk") or [])[:5]] if score is not None else [],
                 "model": self.model_info(prediction),

@@ -8,12 +8,13 @@ changes, so "next" and "where am I" are binary searches. Review statuses come fr
 (:meth:`ReviewStore.changes_since`, by this app or by another process); progress counts are kept up to date
 with them.
 
-Order ``uncertainty`` puts the lowest top-1 action score of the newest prediction run first (clips with
-no score last); only scores of an action model or the trajectory prior count (``action_source`` model, prior or
-label_prior): a score copied from the label is no confidence, so a run without model scores falls back to id
-order, and :meth:`ReviewQueue.order_note`
-says so. Order ``id`` sorts by clip id. "Disagrees" means the predicted command differs from the SSv2
-label-derived one (both present).
+Order ``uncertainty`` puts the lowest proposal score of the newest prediction run first (clips with no score
+last): the action score times the name scores where the run has them, 0 for a proposal without a command (it needs
+a correction for sure). Only action scores of an action model or the trajectory prior count (``action_source``
+model, prior or label_prior): a score copied from the label is no confidence, so a run without model scores falls
+back to id order, and :meth:`ReviewQueue.order_note` says so. :func:`score_note` says in words which number the
+review page shows above the proposed command, the one this order sorts by. Order ``id`` sorts by clip id.
+"Disagrees" means the predicted command differs from the SSv2 label-derived one (both present).
 
 The closed loop (:mod:`v2c_data.learn`): the newest run written by ``v2c learn`` is preferred to any other run,
 and its score is the whole proposal's confidence (the action score times the learned namer's name scores).
@@ -194,6 +195,51 @@ def proposal_sources(prediction: dict | None) -> list[dict]:
     return out
 
 
+SCORE_SOURCE_WORDS = {MODEL_SCORE_SOURCE: "model", "prior": "trajectory prior",
+                      "label_prior": "trajectory prior of the label's action"}  # fmt: skip
+"""What :func:`score_note` calls each of :data:`SCORED_SOURCES` (``pipeline.predict``'s ``action_source``)."""
+
+
+def score_note(prediction: dict | None, score: float | None) -> str | None:
+    """What the review page says above the proposed command: which number ``score`` is and where it came from.
+
+    ``score`` is the clip's score in the uncertainty order (:meth:`ReviewQueue.score_of`), so the page and the
+    order show one number: the action score of a model or the trajectory prior, times the name scores where the
+    run has them; a proposal without a command sorts first (score 0), which the note says in words instead of a 0
+    that reads as "sure of nothing". A score copied from the label, or no score, says so. None without a prediction.
+
+    >>> score_note({"action_source": "label_prior", "action_score": 0.34, "command": "move cup"}, 0.34)
+    "action score 0.34 (trajectory prior of the label's action)"
+    >>> score_note({"action_source": "model", "action_score": 0.9, "command": "pick cup",
+    ...             "object_selection": {"score": 0.5}}, 0.45)
+    'command score 0.45 = action 0.90 (model) × object name 0.50'
+    >>> score_note({"action_source": "prior", "action_score": 0.62, "command": None}, 0.0)
+    'action score 0.62 (trajectory prior) · no command: first in uncertainty order'
+    >>> score_note({"action_source": "label", "action_score": 1.0, "command": "pick cup"}, None)
+    'score: label (copied from the label, not a confidence)'
+    """
+    if not prediction:
+        return None
+    source = prediction.get("action_source") or MODEL_SCORE_SOURCE
+    if source == "label":
+        return "score: label (copied from the label, not a confidence)"
+    if source == "none":
+        return "no score (no action was proposed)"
+    if source not in SCORED_SOURCES:
+        return f"no score (action source {source!r} gives no confidence)"
+    action = _finite(prediction.get("action_score"))
+    words = SCORE_SOURCE_WORDS[source]
+    if action is None or score is None:
+        return f"no score (the {words} gave no action score)"
+    if not prediction.get("command"):
+        return f"action score {action:.2f} ({words}) · no command: first in uncertainty order"
+    names = [(role, _finite((prediction.get(f"{role}_selection") or {}).get("score"))) for role in ("object", "target")]
+    names = [f"{role} name {value:.2f}" for role, value in names if value is not None]
+    if not names:
+        return f"action score {score:.2f} ({words})"
+    return f"command score {score:.2f} = action {action:.2f} ({words}) × " + " × ".join(names)
+
+
 def suggestions(clips: pa.Table, predictions: pa.Table | None) -> pa.Table:
     """:func:`suggestion` for many clips at once (the same rule, in Arrow; a test checks both agree).
 
@@ -263,7 +309,7 @@ class ReviewQueue:
         self.prediction_row = pred_rows  # clip row -> prediction row, -1 when none
         has_pred = pred_rows >= 0
         self._score = np.full(n, np.nan)
-        self._score_source = np.full(n, None, dtype=object)  # model | label | none, per clip with a prediction
+        self._score_source = np.full(n, None, dtype=object)  # action_source, per clip with a prediction
         pred_command = np.full(n, None, dtype=object)
         if has_pred.any():
             score = self.predictions["action_score"].to_numpy(zero_copy_only=False).astype(float)
@@ -580,16 +626,19 @@ class ReviewQueue:
     def proposal(self, clip_id: str) -> dict:
         """The clip's proposal (:func:`suggestion`) with its score: the one place both are built for a clip.
 
-        Keys: action, object, preposition, target, command, source (prediction | label | none), score (the
-        top-1 model score or None), score_source, run (the prediction run's name, None without one).
+        Keys: action, object, preposition, target, command, source (prediction | label | none), score (its
+        score in the uncertainty order, or None), score_source, score_note (:func:`score_note`: that score in
+        words), run (the prediction run's name, None without one).
         """
         score, score_source = self.score_of(clip_id)
+        prediction = self.prediction(clip_id)
         run = self.run_path.stem if self.run_path is not None else None
-        return suggestion(self.clip_row(clip_id), self.prediction(clip_id)) | {
-            "score": score, "score_source": score_source, "run": run}  # fmt: skip
+        return suggestion(self.clip_row(clip_id), prediction) | {
+            "score": score, "score_source": score_source, "score_note": score_note(prediction, score),
+            "run": run}  # fmt: skip
 
     def score_of(self, clip_id: str) -> tuple[float | None, str | None]:
-        """The clip's top-1 model score (None when not a model's) and where its score came from."""
+        """The clip's score in the uncertainty order (None when no model's or prior's) and its ``action_source``."""
         row = self._row_of[clip_id]
         score = self._score[row]
         return (None if np.isnan(score) else float(score)), self._score_source[row]

@@ -192,16 +192,10 @@
     text($('v2c-predicted'), pred ? (pred.command || '—') : '— (no prediction run for this clip)');
     let score = '';
     if (pred) {
-      if (pred.score != null) score = `top-1 ${pred.score.toFixed(3)}`;
-      else if (pred.score_source === 'label') score = 'score: label (copied from the label, not a confidence)';
-      else score = `score: ${pred.score_source || 'none'}`;
+      score = pred.score_note || '';  // the server's words for the number the uncertainty order sorts by (queue.py)
       if (pred.status && pred.status !== 'ok') score += ` · ${pred.status}${pred.detail ? ': ' + pred.detail : ''}`;
-      const m = pred.model;  // the closed loop's model that proposed it (v2c learn), its scores, whether it is stale
-      if (m) {
-        const parts = [['action', m.action_score], ['object', m.object_score], ['target', m.target_score]]
-          .filter(([, v]) => v != null).map(([k, v]) => `${k} ${v.toFixed(2)}`);
-        score += ` · proposed by the ${m.stale ? 'STALE ' : ''}${m.label}${parts.length ? ' · ' + parts.join(', ') : ''}`;
-      }
+      const m = pred.model;  // the closed loop's model that proposed it (v2c learn; its scores are in the note)
+      if (m) score += ` · proposed by the ${m.stale ? 'STALE ' : ''}${m.label}`;
     }
     text($('v2c-score'), score);
     showSources(pred);
