@@ -165,7 +165,7 @@ def test_layout_fits_1280x720_and_tells_where_scores_come_from(running_app, page
         assert box["width"] > 10 and box["height"] < 24 and box["x"] + box["width"] <= VIEWPORT["width"]
         assert th.evaluate("el => el.scrollWidth <= el.clientWidth"), th.inner_text()
     assert page.evaluate("document.documentElement.scrollHeight <= innerHeight + 1")
-    assert page.locator("#v2c-score").inner_text().startswith("top-1 0.400")  # a model's score
+    assert page.locator("#v2c-score").inner_text() == "action score 0.40 (model)"  # what the number is
     assert page.locator(".v2c-mark").count() == 1  # the keyframe, on the timeline
     # `make docs-pictures` sets V2C_DOCS_PICTURES=docs/assets: this screenshot is the docs' picture of the page
     pictures = Path(os.environ.get("V2C_DOCS_PICTURES") or tmp_path)
@@ -520,3 +520,45 @@ def test_a_link_to_an_unknown_clip_says_so_and_opens_the_queue(running_app, page
     text = wait_status(page, "Refused: clip 'ssv2:404404' is not in this workspace")
     assert page.locator("#v2c-status.error").is_visible() and "pick one from the queue" in text
     assert shown(page).startswith("ssv2:") and shown(page) != "ssv2:404404"
+
+
+def test_the_score_line_says_which_number_it_shows(review_workspace, page, tmp_path):
+    """The line above the proposed command names its score's source: the trajectory prior's score of the label's
+    action, the prior's proposal without a command (once shown as "top-1 0.000"), a score copied from the label."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from v2c_data import schema
+    from v2c_data.review.app import launch
+
+    root = tmp_path / "ws"
+    shutil.copytree(review_workspace.root, root, ignore=shutil.ignore_patterns("review.sqlite*", "exports"))
+    rows = pq.read_table(root / "predictions" / "run1.parquet").to_pylist()[:3]
+    rows[0]["action_source"] = "label_prior"  # score 0.9
+    rows[1].update(action_source="prior", command=None)  # score 0.8, no object named
+    rows[2]["action_source"] = "label"
+    pq.write_table(schema.from_rows(rows, schema.PREDICTIONS, "run2"), root / "predictions" / "run2.parquet")
+    port = free_port()
+    demo, app = launch(root, port=port, run=root / "predictions" / "run2.parquet", block=False)
+    try:
+        url = f"http://127.0.0.1:{port}/"
+        open_page(page, url)  # the uncertainty order's first clip: the one without a command (score 0), then 0.9
+        expected = [
+            (rows[1]["clip_id"], "action score 0.80 (trajectory prior) · no command: first in uncertainty order"),
+            (rows[0]["clip_id"], "action score 0.90 (trajectory prior of the label's action)"),
+            (rows[2]["clip_id"], "score: label (copied from the label, not a confidence)"),
+        ]
+        for i, (clip, note) in enumerate(expected):
+            if i == 1:
+                page.keyboard.press("j")
+            elif i == 2:  # no score: among the clips without one, in id order
+                page.goto(f"{url}?clip={clip}")
+            page.wait_for_function("c => window.v2c && window.v2c.state.view && window.v2c.state.view.clip === c && "
+                                   "!window.v2c.state.busy", arg=clip, timeout=15_000)  # fmt: skip
+            assert page.locator("#v2c-score").inner_text() == note
+            line, sources = page.locator("#v2c-score").bounding_box(), page.locator("#v2c-sources").bounding_box()
+            assert line["y"] + line["height"] <= sources["y"] + 0.5  # above the sources, not over them
+    finally:
+        demo.close()
+        app.close()

@@ -174,3 +174,49 @@ def test_suggestions_for_many_clips_follow_the_one_clip_rule():
     by_id = {p["clip_id"]: p for p in predictions}
     assert table == [{"clip_id": c["clip_id"], **suggestion(c, by_id.get(c["clip_id"]))} for c in clips]
     assert [row["source"] for row in table] == ["label", "none", "prediction", "none"]
+
+
+SCORED = [  # (clip, prediction fields, what the page's header says, the score the uncertainty order sorts by)
+    pytest.param("ssv2:01", {"action_source": "model", "action_score": 0.91, "command": "pick cup"},
+                 "action score 0.91 (model)", 0.91, id="model"),
+    pytest.param("ssv2:02", {"action_source": "prior", "action_score": 0.62, "command": "pick cup"},
+                 "action score 0.62 (trajectory prior)", 0.62, id="prior"),
+    pytest.param("ssv2:03", {"action_source": "label_prior", "action_score": 0.34, "command": None},
+                 "action score 0.34 (trajectory prior of the label's action) · no command: first in uncertainty "
+                 "order", 0.0, id="label-prior-no-command"),
+    pytest.param("ssv2:04", {"action_source": "model", "action_score": 0.9, "command": "pick cup",
+                             "object_selection": {"name": "cup", "score": 0.5}},
+                 "command score 0.45 = action 0.90 (model) × object name 0.50", 0.45, id="model-times-name"),
+    pytest.param("ssv2:05", {"action_source": "label", "action_score": 1.0, "command": "pick cup"},
+                 "score: label (copied from the label, not a confidence)", None, id="label"),
+    pytest.param("ssv2:06", {"action_source": "none", "action": None, "action_score": None, "command": None},
+                 "no score (no action was proposed)", None, id="none"),
+]  # fmt: skip
+
+
+@pytest.fixture
+def scored_queue(ws: Workspace):
+    """A queue over a run whose six clips have every kind of score of :data:`SCORED`."""
+    import pyarrow.parquet as pq
+
+    preds = [{"clip_id": p.values[0], "run": "r", "status": "ok", "action": "pick", **p.values[1]} for p in SCORED]
+    ws.predictions_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(schema.from_rows(preds, schema.PREDICTIONS, "r"), ws.predictions_dir / "r.parquet")
+    with ReviewStore.open(ws) as store:
+        yield ReviewQueue(ws, store)
+
+
+@pytest.mark.parametrize(("clip", "fields", "note", "score"), SCORED)
+def test_the_header_says_which_score_the_uncertainty_order_sorts_by(scored_queue, clip, fields, note, score):
+    """A proposal's score note names the number the queue sorts by (never a bare "top-1 0.000" for a proposal
+    without a command, whose action the trajectory prior scored 0.34)."""
+    proposal = scored_queue.proposal(clip)
+    assert proposal["score_note"] == note
+    assert proposal["score"] == (None if score is None else pytest.approx(score))
+    assert scored_queue.score_of(clip)[0] == proposal["score"]
+
+
+def test_the_uncertainty_order_is_the_order_of_the_scores_the_header_shows(scored_queue):
+    order = scored_queue.ids(QueueFilter())
+    assert order[:6] == ["ssv2:03", "ssv2:04", "ssv2:02", "ssv2:01", "ssv2:05", "ssv2:06"]  # no score: last
+    assert scored_queue.proposal("ssv2:07")["score_note"] is None  # no prediction: nothing to say
