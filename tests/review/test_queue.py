@@ -219,4 +219,7 @@ def test_the_header_says_which_score_the_uncertainty_order_sorts_by(scored_queue
 def test_the_uncertainty_order_is_the_order_of_the_scores_the_header_shows(scored_queue):
     order = scored_queue.ids(QueueFilter())
     assert order[:6] == ["ssv2:03", "ssv2:04", "ssv2:02", "ssv2:01", "ssv2:05", "ssv2:06"]  # no score: last
+    rows = scored_queue.page(QueueFilter(), 0, 6)[0]
+    assert [(r["score"], r["no_command"]) for r in rows] == [(0.0, True), (0.45, False), (0.62, False), (0.91, False),
+                                                             (None, False), (None, False)]  # fmt: skip
     assert scored_queue.proposal("ssv2:07")["score_note"] is None  # no prediction: nothing to say

@@ -329,6 +329,7 @@ class ReviewQueue:
             self._no_model_scores = f"no model scores ({why}): uncertainty order falls back to id order"
         both = (pred_command != None) & (label_command != None)  # noqa: E711 - elementwise on objects
         self._disagree = both & (pred_command != label_command)
+        self._no_command = np.isfinite(self._score) & (pred_command == None)  # noqa: E711 - scored 0: no command
         self._comparable = int(both.sum())  # clips with a predicted and a label command
         # Stable sort keys: NaN scores sort last; ties keep clip-id order.
         by_score = np.argsort(np.where(np.isnan(self._score), np.inf, self._score), kind="stable")
@@ -523,6 +524,8 @@ class ReviewQueue:
     def page(self, f: QueueFilter, offset: int, limit: int, viewer: str | None = None) -> tuple[list[dict], int]:
         """One page of queue rows (clip id, split, label command, prediction, score, status) and the total.
 
+        ``no_command``: the score is 0 because the proposal has no command (it sorts first; see :func:`score_note`).
+
         A clip ``viewer`` may only see blind (:meth:`blind_for`) shows status ``second_review`` and no reviewer.
         """
         positions = self._positions(f)
@@ -533,7 +536,8 @@ class ReviewQueue:
                 rows.append({"clip_id": str(self.clip_ids[row]), "split": self._split[row],
                              "primitive": self._primitive[row], "score": None if np.isnan(score) else
                              round(float(score), 3), "score_source": self._score_source[row],
-                             "status": SECOND_REVIEW, "reviewer": None, "conflict": False})  # fmt: skip
+                             "no_command": bool(self._no_command[row]), "status": SECOND_REVIEW, "reviewer": None,
+                             "conflict": False})  # fmt: skip
                 continue
             rows.append({
                 "clip_id": str(self.clip_ids[row]),
@@ -541,6 +545,7 @@ class ReviewQueue:
                 "primitive": self._primitive[row],
                 "score": None if np.isnan(score) else round(float(score), 3),
                 "score_source": self._score_source[row],
+                "no_command": bool(self._no_command[row]),  # score 0: a proposal without a command (score_note)
                 "status": QUEUE_STATUSES[self._status[row]],
                 "reviewer": self._reviewer[row],
                 "conflict": bool(self._conflict[row]),

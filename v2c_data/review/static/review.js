@@ -757,7 +757,10 @@
       const status = (short[r.status] || r.status) + (r.conflict ? '!' : '');
       const cells = [r.clip_id, SPLIT_SHORT[r.split] || r.split || '',
         r.primitive, score, status, r.reviewer || ''];
-      const titles = [r.clip_id, r.split, r.primitive, score, r.status + (r.conflict ? ' (conflict)' : ''), r.reviewer];
+      const scoreTitle = r.no_command ? `${score}: no command proposed, first in uncertainty order` :
+        (r.score_source === 'label' ? 'copied from the label, not a confidence' : score);
+      const titles = [r.clip_id, r.split, r.primitive, scoreTitle, r.status + (r.conflict ? ' (conflict)' : ''),
+        r.reviewer];
       cells.forEach((v, i) => { const td = tr.insertCell(); text(td, v); td.title = titles[i] || ''; });
       fitTail(tr.cells[0], r.clip_id);  // neighbouring ids differ at their end: show it
       tr.cells[4].dataset.status = r.status;
