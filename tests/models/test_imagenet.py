@@ -84,3 +84,18 @@ def test_the_export_command_writes_the_model_where_it_is_told(tmp_path, exported
     bad = subprocess.run([sys.executable, "-m", "v2c_data.models.imagenet", "--what"], env=env,
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "usage:" in bad.stderr
+
+
+def test_without_the_file_or_onnx_to_make_it_the_namer_is_not_offered(tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnx" else real(name, *a))
+    monkeypatch.setenv("V2C_MODELS_DIR", str(tmp_path))
+    assert not imagenet.available()
+    with pytest.raises(imagenet.ImageNetError, match="needs the onnx package"):
+        imagenet.ImageNetClassifier()
+    from v2c_data.pipeline.vlm import default_namer
+
+    spec, line = default_namer()
+    assert spec is None and "onnx==1.17.0" in line

@@ -83,7 +83,7 @@ def onnx_path() -> Path:
 
 
 def available() -> bool:
-    """Whether the namer can run: its ONNX file is there, or both packages are installed to make it (nothing
+    """Whether the namer can run: its ONNX file is there, or the packages that make it are installed (nothing
     imported)."""
     if onnx_path().is_file():
         return True
@@ -91,7 +91,7 @@ def available() -> bool:
         weights_path()
     except ImageNetError:
         return False
-    return True
+    return importlib.util.find_spec("onnx") is not None
 
 
 def preprocess(images_rgb: Sequence[np.ndarray], size: int = INPUT_SIZE) -> np.ndarray:
@@ -203,8 +203,9 @@ class ImageNetClassifier:
         self.batch_size = batch_size
         self._net = None
         self.path = onnx_path()
-        if not self.path.is_file():
-            weights_path()  # ImageNetError naming the packages where the file cannot be made either
+        if not self.path.is_file() and not available():  # nor can it be made: name the packages
+            weights_path()
+            raise ImageNetError(f"{self.path} is missing and making it needs the onnx package: {INSTALL}")
 
     def settings(self) -> dict:
         return {"model": MODEL_NAME, "weights": str(self.path), "licence": LICENCE, "input_size": INPUT_SIZE,
