@@ -33,9 +33,9 @@ never changes which track the selection takes as the object.
 **Tracking between.** Hand boxes are linked over the sampled frames (same side, near), the object's boxes
 come as one track and the target's as another; the frames in between get boxes interpolated linearly, and
 the ends are held for up to ``stride - 1`` frames (these boxes and the carried ones score 0.5: not
-measured). Where MediaPipe finds no hand, the SSD's confident, hand-sized ``Person`` box that moves most is taken
-as one (:func:`arm_hands`). The selection (:mod:`.select`, the paper's Eq. 8-10) then chooses from these tracks as
-from any detector's.
+measured). Where MediaPipe finds no hand, a confident, hand-sized ``Person`` box of the SSD that moves (camera
+motion undone; the one that moves most) is taken as one (:func:`arm_hands`). The selection (:mod:`.select`,
+the paper's Eq. 8-10) then chooses from these tracks as from any detector's.
 
 Spec: ``hands+oid`` or ``hands+oid:key=value,...``, keys ``stride`` (default 6), ``model`` (``lite`` |
 ``full``), ``min_conf`` (0.3), ``min_score`` (the SSD's, 0.03), ``pad`` (0.2), ``target`` (1; 0: no target
