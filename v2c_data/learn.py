@@ -165,20 +165,27 @@ def proposal_info(card: dict | None, prediction: dict | None, head_revision: int
     }
 
 
-def proposal_confidence(action_score, object_score, target_score, has_command=None) -> np.ndarray:
+def proposal_confidence(action_score, object_score, target_score, has_command=None, target_used=None) -> np.ndarray:
     """The confidence of a whole proposed command: the product of the scores it has (NaN: none); 0 where the
     proposal has no command at all (it needs a correction for sure, so the uncertainty order shows it first).
 
-    Vectorised over numpy arrays (NaN where a part has no score; a missing name score counts as 1).
+    Vectorised over numpy arrays (NaN where a part has no score; a missing name score counts as 1). The target's
+    name score counts only where the command names the target (``target_used``; the grammar drops a target the
+    action takes none of, and an ``unknown`` target is no part of the command); None: wherever it has a score.
 
     >>> proposal_confidence(np.array([0.5, np.nan, 0.9]), np.array([0.5, 0.9, np.nan]), np.full(3, np.nan),
     ...                     np.array([True, True, False])).tolist()
     [0.25, nan, 0.0]
+    >>> proposal_confidence(np.array([0.5, 0.5]), np.array([0.8, 0.8]), np.array([0.5, 0.5]),
+    ...                     target_used=np.array([True, False])).tolist()
+    [0.2, 0.4]
     """
     action = np.asarray(action_score, float)
     names = np.ones_like(action)
-    for part in (object_score, target_score):
-        part = np.asarray(part, float)
+    target = np.asarray(target_score, float)
+    if target_used is not None:
+        target = np.where(np.asarray(target_used, bool), target, np.nan)
+    for part in (np.asarray(object_score, float), target):
         names = names * np.where(np.isnan(part), 1.0, part)
     confidence = action * names
     if has_command is not None:

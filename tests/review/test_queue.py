@@ -223,3 +223,24 @@ def test_the_uncertainty_order_is_the_order_of_the_scores_the_header_shows(score
     assert [(r["score"], r["no_command"]) for r in rows] == [(0.0, True), (0.45, False), (0.62, False), (0.91, False),
                                                              (None, False), (None, False)]  # fmt: skip
     assert scored_queue.proposal("ssv2:07")["score_note"] is None  # no prediction: nothing to say
+
+
+def test_a_target_the_command_does_not_name_does_not_lower_its_score(ws: Workspace):
+    """The target's name score counts only where the command names the target: "pick cup" drops the target the
+    detector found (and an ``unknown`` target names nothing), so its low score must not sink the clip."""
+    import pyarrow.parquet as pq
+
+    base = {"run": "r", "status": "ok", "action_source": "model", "action_score": 0.9,
+            "object_selection": {"name": "cup", "score": 0.5}, "target_selection": {"name": "bowl", "score": 0.2}}
+    preds = [{**base, "clip_id": "ssv2:01", "action": "pick", "object": "cup", "target": None, "command": "pick cup"},
+             {**base, "clip_id": "ssv2:02", "action": "put", "object": "cup", "preposition": "into", "target": "bowl",
+              "command": "put cup into bowl"}]  # fmt: skip
+    ws.predictions_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(schema.from_rows(preds, schema.PREDICTIONS, "r"), ws.predictions_dir / "r.parquet")
+    with ReviewStore.open(ws) as store:
+        queue = ReviewQueue(ws, store)
+        dropped, named = queue.proposal("ssv2:01"), queue.proposal("ssv2:02")
+    assert dropped["score"] == pytest.approx(0.45)
+    assert dropped["score_note"] == "command score 0.45 = action 0.90 (model) × object name 0.50"
+    assert named["score"] == pytest.approx(0.09)
+    assert named["score_note"] == "command score 0.09 = action 0.90 (model) × object name 0.50 × target name 0.20"

@@ -156,8 +156,10 @@ def _model_score(prediction: dict | None) -> float | None:
         return None
     names = [(prediction.get(f"{role}_selection") or {}).get("score") for role in ("object", "target")]
     parts = [np.array([np.nan if s is None else s], float) for s in names]
+    uses_target = bool(prediction.get("target")) if "target" in prediction else None
     value = proposal_confidence(np.array([prediction["action_score"]], float), *parts,
-                                np.array([bool(prediction.get("command"))]))[0]  # fmt: skip
+                                np.array([bool(prediction.get("command"))]),
+                                None if uses_target is None else np.array([uses_target]))[0]  # fmt: skip
     return None if np.isnan(value) else float(value)
 
 

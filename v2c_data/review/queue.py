@@ -119,7 +119,9 @@ def _confidence(predictions: pa.Table, action_score: np.ndarray) -> np.ndarray:
             continue
         parts.append(pc.struct_field(values, "score").to_numpy(zero_copy_only=False).astype(float))
     has_command = pc.is_valid(predictions["command"]).to_numpy(zero_copy_only=False)
-    return proposal_confidence(action_score, *parts, has_command)
+    target_used = (pc.is_valid(predictions["target"]).to_numpy(zero_copy_only=False)
+                   if "target" in predictions.column_names else None)  # fmt: skip
+    return proposal_confidence(action_score, *parts, has_command, target_used)
 
 
 def suggestion(clip: dict, prediction: dict | None) -> dict:
@@ -233,8 +235,9 @@ def score_note(prediction: dict | None, score: float | None) -> str | None:
         return f"no score (the {words} gave no action score)"
     if not prediction.get("command"):
         return f"action score {action:.2f} ({words}) · no command: first in uncertainty order"
-    names = [(role, _finite((prediction.get(f"{role}_selection") or {}).get("score"))) for role in ("object", "target")]
-    names = [f"{role} name {value:.2f}" for role, value in names if value is not None]
+    roles = ("object", "target") if prediction.get("target") or "target" not in prediction else ("object",)
+    names = [(role, _finite((prediction.get(f"{role}_selection") or {}).get("score"))) for role in roles]
+    names = [f"{role} name {value:.2f}" for role, value in names if value is not None]  # those the command uses
     if not names:
         return f"action score {score:.2f} ({words})"
     return f"command score {score:.2f} = action {action:.2f} ({words}) × " + " × ".join(names)
