@@ -244,3 +244,20 @@ def test_a_target_the_command_does_not_name_does_not_lower_its_score(ws: Workspa
     assert dropped["score_note"] == "command score 0.45 = action 0.90 (model) × object name 0.50"
     assert named["score"] == pytest.approx(0.09)
     assert named["score_note"] == "command score 0.09 = action 0.90 (model) × object name 0.50 × target name 0.20"
+
+
+def test_proposals_without_a_command_come_first_least_sure_action_first(ws: Workspace):
+    """Every proposal without a command scores 0 (a correction is needed for sure); among them the uncertainty
+    order puts the least sure action first, not the clip ids' order (the generated sample has 56 such clips)."""
+    import pyarrow.parquet as pq
+
+    scores = {"ssv2:01": 0.6, "ssv2:02": 0.3, "ssv2:03": 0.45}
+    preds = [{"clip_id": c, "run": "r", "status": "partial", "action": "pick", "action_source": "prior",
+              "action_score": v, "command": None} for c, v in scores.items()]  # fmt: skip
+    preds.append({"clip_id": "ssv2:04", "run": "r", "status": "ok", "action": "pick", "action_source": "prior",
+                  "action_score": 0.2, "object": "cup", "command": "pick cup"})
+    ws.predictions_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(schema.from_rows(preds, schema.PREDICTIONS, "r"), ws.predictions_dir / "r.parquet")
+    with ReviewStore.open(ws) as store:
+        order = ReviewQueue(ws, store).ids(QueueFilter())
+    assert order[:4] == ["ssv2:02", "ssv2:03", "ssv2:01", "ssv2:04"]

@@ -312,6 +312,7 @@ class ReviewQueue:
         self.prediction_row = pred_rows  # clip row -> prediction row, -1 when none
         has_pred = pred_rows >= 0
         self._score = np.full(n, np.nan)
+        action_score = np.full(n, np.nan)  # breaks the ties of equal scores (the proposals without a command)
         self._score_source = np.full(n, None, dtype=object)  # action_source, per clip with a prediction
         pred_command = np.full(n, None, dtype=object)
         if has_pred.any():
@@ -324,6 +325,7 @@ class ReviewQueue:
             from_model = has_pred.copy()
             from_model[has_pred] = np.isin(source[pred_rows[has_pred]], SCORED_SOURCES)
             self._score[from_model] = _confidence(self.predictions, score)[pred_rows[from_model]]
+            action_score[from_model] = score[pred_rows[from_model]]
             pred_command[has_pred] = _strings(self.predictions["command"])[pred_rows[has_pred]]
         self._no_model_scores = None  # what order_note says when no clip has a model score
         if not np.isfinite(self._score).any():
@@ -334,8 +336,10 @@ class ReviewQueue:
         self._disagree = both & (pred_command != label_command)
         self._no_command = np.isfinite(self._score) & (pred_command == None)  # noqa: E711 - scored 0: no command
         self._comparable = int(both.sum())  # clips with a predicted and a label command
-        # Stable sort keys: NaN scores sort last; ties keep clip-id order.
-        by_score = np.argsort(np.where(np.isnan(self._score), np.inf, self._score), kind="stable")
+        # Sort keys: NaN scores sort last; equal scores (all proposals without a command score 0) by their action
+        # score, the least sure first; remaining ties keep clip-id order (lexsort is stable).
+        last = lambda x: np.where(np.isnan(x), np.inf, x)  # noqa: E731
+        by_score = np.lexsort((last(action_score), last(self._score)))
         self._orders = {"id": np.arange(n), "uncertainty": by_score}
         self._ranks = {name: np.argsort(order, kind="stable") for name, order in self._orders.items()}
         self._status = np.zeros(n, dtype=np.int8)  # index into QUEUE_STATUSES
