@@ -606,3 +606,27 @@ def test_seen_notices_are_remembered_per_reviewer(store: ReviewStore):
     store.mark_seen("ana", 7)
     store.mark_seen("ana", 3)  # never goes back
     assert store.seen_notice("ana") == 7 and store.seen_notice("ben") == 0
+
+
+def test_a_write_sqlite_refuses_is_one_review_error_and_keeps_what_was_saved(tmp_path):
+    """A full disk (here SQLite refusing the insert from a trigger, as it refuses a write to a full disk) is one
+    ReviewError naming the journal, for one decision and for a batch; what was saved before stays, nothing of the
+    refused write is stored, and the journal takes writes again once SQLite does."""
+    path = tmp_path / "review.sqlite"
+    store = ReviewStore(path, clip_ids={"ssv2:1", "ssv2:2"})
+    first = store.record("ssv2:1", "ana", "rejected")
+    other = sqlite3.connect(path)
+    other.execute("CREATE TRIGGER full BEFORE INSERT ON decisions BEGIN SELECT RAISE(ABORT, 'database or disk is "
+                  "full'); END")  # fmt: skip
+    other.commit()
+    with pytest.raises(ReviewError, match=r"review.sqlite: the journal could not be written \(database or disk"):
+        store.record("ssv2:2", "ana", "accepted", action="pick", object="cup")
+    with pytest.raises(ReviewError, match="could not be written"):
+        store.record_many([{"clip_id": "ssv2:2", "reviewer": "ana", "status": "rejected", "decision_id": "f:1"}])
+    assert store.head_revision() == 1 and store.by_decision_id("f:1") is None
+    other.execute("DROP TRIGGER full")
+    other.commit()
+    other.close()
+    assert store.record("ssv2:2", "ana", "rejected").revision == 2
+    assert store.history("ssv2:1")[0].decision_id == first.decision_id
+    store.close()

@@ -717,7 +717,9 @@ class ReviewStore:
 
     @contextlib.contextmanager
     def _transaction(self) -> Iterator[None]:
-        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (rolled back on error): takes the write lock before reading."""
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (rolled back on error): takes the write lock before reading. SQLite's
+        own failures while writing (a full disk, a read-only file) become one :class:`ReviewError` naming the
+        journal; nothing of the transaction is stored."""
         try:
             self._conn.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as err:
@@ -726,10 +728,14 @@ class ReviewStore:
             ) from err
         try:
             yield
-        except BaseException:
-            self._conn.execute("ROLLBACK")
+            self._conn.execute("COMMIT")
+        except BaseException as err:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
+            if isinstance(err, sqlite3.Error):
+                raise ReviewError(f"{self.path}: the journal could not be written ({err}); nothing of this was "
+                                  "stored") from err  # fmt: skip
             raise
-        self._conn.execute("COMMIT")
         self._commits += 1
         if self._commits >= CHECKPOINT_EVERY and not (self._checkpointer and self._checkpointer.is_alive()):
             self._commits = 0
