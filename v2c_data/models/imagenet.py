@@ -217,10 +217,6 @@ class ImageNetClassifier:
                 print(f"making the ImageNet namer's ONNX model once: {self.path}", file=sys.stderr)
                 export_onnx(self.path)
             self._net = _read_onnx(self.path)
-            probs, features = _run_onnx(self._net, preprocess(_test_images()[:1]))
-            if probs.shape != (1, NUM_CLASSES) or features.shape != (1, FEATURE_DIM):
-                raise ImageNetError(f"{self.path}: expected outputs (1, {NUM_CLASSES}) and (1, {FEATURE_DIM}), "
-                                    f"got {probs.shape} and {features.shape}; delete it and run again")
         return self._net
 
     def classify(self, images_rgb: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -230,7 +226,11 @@ class ImageNetClassifier:
         net = self.setup()
         probs, features = [], []
         for start in range(0, len(images_rgb), self.batch_size):
-            p, f = _run_onnx(net, preprocess(images_rgb[start : start + self.batch_size]))
+            batch = preprocess(images_rgb[start : start + self.batch_size])
+            p, f = _run_onnx(net, batch)
+            if p.shape != (len(batch), NUM_CLASSES) or f.shape != (len(batch), FEATURE_DIM):  # another network's file
+                raise ImageNetError(f"{self.path}: expected outputs (N, {NUM_CLASSES}) and (N, {FEATURE_DIM}), "
+                                    f"got {p.shape} and {f.shape}; delete it and run again")
             probs.append(p.astype(np.float32, copy=False))
             features.append(f.astype(np.float32, copy=False))
         return np.concatenate(probs), np.concatenate(features)
